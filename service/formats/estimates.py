@@ -1,0 +1,96 @@
+"""Estimate CSVs: read and write `#timestamp [ns],qw,qx,qy,qz`, and read the OriNet authors' layout.
+
+OriNet published layout (`shared/data/orinet_published/*.csv`):
+`Time,,OriNet_Q0,OriNet_Q1,OriNet_Q2,OriNet_Q3,,GT_Q0,GT_Q1,GT_Q2,GT_Q3` with `Time` in ns written in
+floating point (≈10 µs resolution); Q0..Q3 are w, x, y, z.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from service.errors import DataFormatError
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """An orientation track. t_ns: (K,) int64; quat_wxyz: (K, 4) unit. `quat_gt_wxyz` when the file carries it."""
+
+    t_ns: np.ndarray
+    quat_wxyz: np.ndarray
+    quat_gt_wxyz: np.ndarray | None = None
+    layout: str = "asl"
+
+
+def _read_text(data: bytes | str | os.PathLike, source: str | None) -> tuple[str, str]:
+    if isinstance(data, (bytes, bytearray)):
+        src = source or "estimate.csv"
+        try:
+            return bytes(data).decode("utf-8-sig"), src
+        except UnicodeDecodeError:
+            raise DataFormatError("not UTF-8 text; expected a CSV file", source=src) from None
+    if isinstance(data, str) and "\n" in data:
+        return data, source or "estimate.csv"
+    p = Path(data)
+    if not p.is_file():
+        raise DataFormatError("file not found", source=str(p))
+    return p.read_text(encoding="utf-8-sig"), source or str(p)
+
+
+def read_estimate_csv(data: bytes | str | os.PathLike, source: str | None = None) -> Estimate:
+    """Read an estimate in our layout or the OriNet published layout (detected from the header)."""
+    text, src = _read_text(data, source)
+    lines = text.splitlines()
+    header = next((ln for ln in lines if ln.strip()), "")
+    published = header.replace(" ", "").lower().startswith("time,,orinet_q0")
+    t: list[int] = []
+    q: list[list[float]] = []
+    g: list[list[float]] = []
+    want = 11 if published else 5
+    for lineno, raw in enumerate(lines, start=1):
+        line = raw.strip()
+        if not line or line.startswith("#") or (lineno == 1 and any(c.isalpha() for c in line.split(",")[0])):
+            continue
+        cells = [c.strip() for c in line.split(",")]
+        if len(cells) != want:
+            raise DataFormatError(f"expected {want} columns, found {len(cells)}", source=src, line=lineno)
+        try:
+            # published Time is float ns (e.g. 1.40363685954167E+018); ours is an integer
+            ts = int(round(float(cells[0]))) if published else int(cells[0])
+            nums = [float(c) for c in (cells[2:6] + cells[7:11] if published else cells[1:5])]
+        except ValueError:
+            raise DataFormatError("a cell is not a number", source=src, line=lineno) from None
+        if not all(math.isfinite(v) for v in nums):
+            raise DataFormatError("a value is not finite", source=src, line=lineno)
+        if t and ts <= t[-1]:
+            raise DataFormatError(f"timestamp {ts} does not increase (previous {t[-1]})", source=src, line=lineno)
+        if math.sqrt(sum(v * v for v in nums[:4])) < 1e-6:
+            raise DataFormatError("quaternion has zero norm", source=src, line=lineno)
+        t.append(ts)
+        q.append(nums[:4])
+        if published:
+            g.append(nums[4:8])
+    if not t:
+        raise DataFormatError("no data rows", source=src)
+    qa = np.array(q)
+    qa /= np.linalg.norm(qa, axis=1, keepdims=True)
+    ga = None
+    if published:
+        ga = np.array(g)
+        ga /= np.linalg.norm(ga, axis=1, keepdims=True)
+    return Estimate(np.array(t, dtype=np.int64), qa, ga, "orinet_published" if published else "asl")
+
+
+def write_estimate_csv(path: str | os.PathLike, t_ns: np.ndarray, quat_wxyz: np.ndarray) -> None:
+    """Write `#timestamp [ns],qw,qx,qy,qz`, full float64 precision (repr) so a reread is exact."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    with p.open("w", encoding="utf-8") as fh:
+        fh.write("#timestamp [ns],qw,qx,qy,qz\n")
+        for ts, row in zip(np.asarray(t_ns).tolist(), np.asarray(quat_wxyz).tolist()):
+            fh.write(f"{ts},{row[0]!r},{row[1]!r},{row[2]!r},{row[3]!r}\n")

@@ -1,0 +1,262 @@
+"""EuRoC MAV (ASL layout) readers: IMU and ground-truth CSVs, from a folder, a zip, or bytes.
+
+Layout: `<seq>/mav0/imu0/data.csv` (t_ns, gyro xyz rad/s, accel xyz m/s²) and
+`<seq>/mav0/state_groundtruth_estimate0/data.csv` (t_ns, p xyz m, q_RS w x y z, then optional
+velocity and bias columns: 17 columns in the original files, 8 in pose-only exports).
+
+Timestamps stay integer nanoseconds (`t_ns`, int64); conversions to seconds are done where used.
+Every rejection raises `DataFormatError` naming the file and the 1-based line.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from service.errors import DataFormatError
+
+IMU_REL = "mav0/imu0/data.csv"
+GT_REL = "mav0/state_groundtruth_estimate0/data.csv"
+IMU_COLUMNS = 7
+GT_COLUMNS = (8, 17)
+MAX_ZIP_UNCOMPRESSED_BYTES = 512 * 1024 * 1024  # a zip bomb stops here
+GAP_FACTOR = 1.5  # an interval above 1.5× the median interval is reported as a gap
+
+
+@dataclass(frozen=True)
+class ImuData:
+    """IMU samples. t_ns: (K,) int64 ns; gyro_rad_s, accel_m_s2: (K, 3) float64, body frame."""
+
+    t_ns: np.ndarray
+    gyro_rad_s: np.ndarray
+    accel_m_s2: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    def slice(self, start: int, stop: int | None = None) -> "ImuData":
+        s = np.s_[start:stop]
+        return ImuData(self.t_ns[s], self.gyro_rad_s[s], self.accel_m_s2[s])
+
+
+@dataclass(frozen=True)
+class GroundTruth:
+    """Ground-truth poses. t_ns: (K,) int64; quat_wxyz: (K, 4) unit, body→world; position_m: (K, 3)."""
+
+    t_ns: np.ndarray
+    quat_wxyz: np.ndarray
+    position_m: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+
+@dataclass
+class Sequence:
+    """One recording: IMU, ground truth, and warnings found while reading (gaps, …)."""
+
+    name: str
+    imu: ImuData
+    groundtruth: GroundTruth
+    warnings: list[str] = field(default_factory=list)
+
+
+def _decode(data: bytes | str, source: str) -> str:
+    if isinstance(data, str):
+        return data
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise DataFormatError(f"not UTF-8 text (byte {exc.start}); expected a CSV file", source=source) from None
+
+
+def _parse_rows(text: str, source: str, allowed_columns: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """Parse numeric CSV rows. Returns (t_ns int64 (K,), values float64 (K, C-1), line numbers).
+
+    Header lines start with '#' or contain a letter in the first cell; blank lines are skipped.
+    """
+    t_list: list[int] = []
+    rows: list[list[float]] = []
+    lines: list[int] = []
+    ncols: int | None = None
+    seen_line = False
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line:
+            continue
+        first_line, seen_line = not seen_line, True
+        # A header is '#…' anywhere before the data, or a first line whose first cell has letters
+        # (`timestamp,...`). Anything else is data and must parse.
+        if line.startswith("#") or (first_line and any(c.isalpha() for c in line.split(",")[0])):
+            if rows:
+                raise DataFormatError("header line after data rows", source=source, line=lineno)
+            continue
+        cells = [c.strip() for c in line.split(",")]
+        if ncols is None:
+            if len(cells) not in allowed_columns:
+                want = " or ".join(str(c) for c in allowed_columns)
+                raise DataFormatError(
+                    f"expected {want} columns, found {len(cells)}", source=source, line=lineno
+                )
+            ncols = len(cells)
+        elif len(cells) != ncols:
+            raise DataFormatError(
+                f"expected {ncols} columns like the first data row, found {len(cells)}", source=source, line=lineno
+            )
+        try:
+            t = int(cells[0])
+        except ValueError:
+            raise DataFormatError(
+                f"timestamp {cells[0]!r} is not an integer number of nanoseconds", source=source, line=lineno
+            ) from None
+        vals = []
+        for col, cell in enumerate(cells[1:], start=2):
+            try:
+                v = float(cell)
+            except ValueError:
+                raise DataFormatError(f"column {col}: {cell!r} is not a number", source=source, line=lineno) from None
+            if not math.isfinite(v):
+                raise DataFormatError(f"column {col}: {cell!r} is not finite", source=source, line=lineno)
+            vals.append(v)
+        if t_list and t <= t_list[-1]:
+            what = "duplicate" if t == t_list[-1] else "decreasing"
+            raise DataFormatError(
+                f"{what} timestamp {t} (previous row {t_list[-1]}); timestamps must increase",
+                source=source,
+                line=lineno,
+            )
+        t_list.append(t)
+        rows.append(vals)
+        lines.append(lineno)
+    if not rows:
+        raise DataFormatError("no data rows (empty file or header only)", source=source)
+    return np.array(t_list, dtype=np.int64), np.array(rows, dtype=float), lines
+
+
+def gap_warnings(t_ns: np.ndarray, source: str, lines: list[int] | None = None) -> list[str]:
+    """Warnings for intervals longer than GAP_FACTOR × the median interval (missing samples)."""
+    if len(t_ns) < 3:
+        return []
+    dt = np.diff(t_ns)
+    med = float(np.median(dt))
+    out = []
+    for k in np.nonzero(dt > GAP_FACTOR * med)[0]:
+        missing = int(round(dt[k] / med)) - 1
+        where = f"line {lines[k + 1]}" if lines else f"sample {k + 1}"
+        out.append(
+            f"{source}: gap of {dt[k] / 1e6:.1f} ms before {where} (about {missing} sample(s) missing)"
+        )
+    return out
+
+
+def read_imu_csv(data: bytes | str, source: str = "imu0/data.csv") -> tuple[ImuData, list[str]]:
+    """Read an EuRoC `imu0/data.csv`. Returns the data and gap warnings."""
+    t, vals, lines = _parse_rows(_decode(data, source), source, (IMU_COLUMNS,))
+    imu = ImuData(t_ns=t, gyro_rad_s=vals[:, 0:3].copy(), accel_m_s2=vals[:, 3:6].copy())
+    return imu, gap_warnings(t, source, lines)
+
+
+def read_groundtruth_csv(data: bytes | str, source: str = "state_groundtruth_estimate0/data.csv") -> GroundTruth:
+    """Read an EuRoC ground-truth CSV (8 or 17 columns). Quaternions are normalised; zero norm is an error."""
+    t, vals, lines = _parse_rows(_decode(data, source), source, GT_COLUMNS)
+    q = vals[:, 3:7]
+    n = np.linalg.norm(q, axis=1)
+    bad = np.nonzero(n < 1e-6)[0]
+    if bad.size:
+        raise DataFormatError("quaternion q_RS has zero norm", source=source, line=lines[bad[0]])
+    return GroundTruth(t_ns=t, quat_wxyz=q / n[:, None], position_m=vals[:, 0:3].copy())
+
+
+def _check_overlap(name: str, imu: ImuData, gt: GroundTruth) -> None:
+    lo = max(imu.t_ns[0], gt.t_ns[0])
+    hi = min(imu.t_ns[-1], gt.t_ns[-1])
+    inside = np.count_nonzero((imu.t_ns >= lo) & (imu.t_ns <= hi))
+    if hi <= lo or inside < 2:
+        raise DataFormatError(
+            f"ground truth [{gt.t_ns[0]}, {gt.t_ns[-1]}] ns does not overlap the IMU span "
+            f"[{imu.t_ns[0]}, {imu.t_ns[-1]}] ns (fewer than 2 IMU samples inside)",
+            source=name,
+        )
+
+
+def sequence_from_bytes(
+    imu_bytes: bytes | str,
+    gt_bytes: bytes | str,
+    name: str = "upload",
+    imu_source: str = "imu0/data.csv",
+    gt_source: str = "state_groundtruth_estimate0/data.csv",
+) -> Sequence:
+    """Build a Sequence from the two CSV files' contents (what the service receives)."""
+    imu, warnings = read_imu_csv(imu_bytes, imu_source)
+    gt = read_groundtruth_csv(gt_bytes, gt_source)
+    _check_overlap(name, imu, gt)
+    return Sequence(name=name, imu=imu, groundtruth=gt, warnings=warnings)
+
+
+def _zip_member(zf: zipfile.ZipFile, rel: str, source: str) -> zipfile.ZipInfo:
+    hits = [i for i in zf.infolist() if i.filename.replace("\\", "/").endswith(rel) and not i.is_dir()]
+    if not hits:
+        raise DataFormatError(f"the archive has no '{rel}' (expected an ASL sequence folder)", source=source)
+    if len(hits) > 1:
+        raise DataFormatError(
+            f"the archive holds {len(hits)} files ending in '{rel}'; upload one sequence per archive",
+            source=source,
+        )
+    return hits[0]
+
+
+def sequence_from_zip(data: bytes | str | os.PathLike, name: str | None = None) -> Sequence:
+    """Read a `.zip` of a sequence folder (the folder itself or its `mav0` at any depth).
+
+    Nothing is extracted to disk; members are read into memory with a cap on the uncompressed size.
+    """
+    source = name or "archive.zip"
+    try:
+        if isinstance(data, (bytes, bytearray)):
+            zf = zipfile.ZipFile(io.BytesIO(data))
+        else:
+            zf = zipfile.ZipFile(data)
+    except zipfile.BadZipFile:
+        raise DataFormatError("not a zip archive", source=source) from None
+    with zf:
+        parts = []
+        for rel in (IMU_REL, GT_REL):
+            info = _zip_member(zf, rel, source)
+            if info.file_size > MAX_ZIP_UNCOMPRESSED_BYTES:
+                raise DataFormatError(
+                    f"'{info.filename}' unpacks to {info.file_size} bytes, over the "
+                    f"{MAX_ZIP_UNCOMPRESSED_BYTES}-byte limit",
+                    source=source,
+                )
+            with zf.open(info) as fh:
+                blob = fh.read(MAX_ZIP_UNCOMPRESSED_BYTES + 1)
+            if len(blob) > MAX_ZIP_UNCOMPRESSED_BYTES:
+                raise DataFormatError(f"'{info.filename}' unpacks past the size limit", source=source)
+            parts.append((blob, f"{source}:{info.filename}"))
+    seq_name = name or "archive"
+    if seq_name.endswith(".zip"):
+        seq_name = seq_name[:-4]
+    return sequence_from_bytes(parts[0][0], parts[1][0], seq_name, parts[0][1], parts[1][1])
+
+
+def load_sequence(path: str | os.PathLike) -> Sequence:
+    """Read a sequence from an ASL folder (`<path>/mav0/...`) or a `.zip` of one."""
+    p = Path(path)
+    if p.is_file() and p.suffix.lower() == ".zip":
+        return sequence_from_zip(p, name=p.stem)
+    imu_path = p / IMU_REL
+    gt_path = p / GT_REL
+    for f in (imu_path, gt_path):
+        if not f.is_file():
+            raise DataFormatError(f"missing file {f} (expected an ASL sequence folder or a .zip)", source=str(p))
+    imu, warnings = read_imu_csv(imu_path.read_bytes(), str(imu_path))
+    gt = read_groundtruth_csv(gt_path.read_bytes(), str(gt_path))
+    name = p.name if p.name != "mav0" else p.parent.name
+    _check_overlap(name, imu, gt)
+    return Sequence(name=name, imu=imu, groundtruth=gt, warnings=warnings)
