@@ -39,7 +39,11 @@ def _read_text(data: bytes | str | os.PathLike, source: str | None) -> tuple[str
     p = Path(data)
     if not p.is_file():
         raise DataFormatError("file not found", source=str(p))
-    return p.read_text(encoding="utf-8-sig"), source or str(p)
+    src = source or str(p)
+    try:
+        return p.read_bytes().decode("utf-8-sig"), src
+    except UnicodeDecodeError:
+        raise DataFormatError("not UTF-8 text; expected a CSV file", source=src) from None
 
 
 def read_estimate_csv(data: bytes | str | os.PathLike, source: str | None = None) -> Estimate:
@@ -63,14 +67,20 @@ def read_estimate_csv(data: bytes | str | os.PathLike, source: str | None = None
             # published Time is float ns (e.g. 1.40363685954167E+018); ours is an integer
             ts = int(round(float(cells[0]))) if published else int(cells[0])
             nums = [float(c) for c in (cells[2:6] + cells[7:11] if published else cells[1:5])]
-        except ValueError:
+        except (ValueError, OverflowError):  # OverflowError: int(round(inf)) of a published Time
             raise DataFormatError("a cell is not a number", source=src, line=lineno) from None
         if not all(math.isfinite(v) for v in nums):
             raise DataFormatError("a value is not finite", source=src, line=lineno)
+        if not -(2**63) <= ts < 2**63:
+            raise DataFormatError(f"timestamp {cells[0]} does not fit in int64 nanoseconds", source=src, line=lineno)
         if t and ts <= t[-1]:
             raise DataFormatError(f"timestamp {ts} does not increase (previous {t[-1]})", source=src, line=lineno)
-        if math.sqrt(sum(v * v for v in nums[:4])) < 1e-6:
-            raise DataFormatError("quaternion has zero norm", source=src, line=lineno)
+        for part, what in ((nums[:4], "quaternion"), (nums[4:8], "ground-truth quaternion")):
+            norm = math.hypot(*part) if part else 1.0  # hypot does not overflow
+            if norm < 1e-6:
+                raise DataFormatError(f"{what} has zero norm", source=src, line=lineno)
+            if norm > 1e150:  # squaring it in the normalisation below would overflow
+                raise DataFormatError(f"{what} is too large (norm {norm:.3g})", source=src, line=lineno)
         t.append(ts)
         q.append(nums[:4])
         if published:

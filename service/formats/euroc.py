@@ -11,9 +11,11 @@ Every rejection raises `DataFormatError` naming the file and the 1-based line.
 from __future__ import annotations
 
 import io
+import lzma
 import math
 import os
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,7 +28,11 @@ GT_REL = "mav0/state_groundtruth_estimate0/data.csv"
 IMU_COLUMNS = 7
 GT_COLUMNS = (8, 17)
 MAX_ZIP_UNCOMPRESSED_BYTES = 512 * 1024 * 1024  # a zip bomb stops here
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
 GAP_FACTOR = 1.5  # an interval above 1.5× the median interval is reported as a gap
+# what reading a corrupt, encrypted or oddly compressed zip member raises (deflate, bzip2, lzma)
+_MEMBER_READ_ERRORS = (zipfile.BadZipFile, zlib.error, lzma.LZMAError, OSError, EOFError, NotImplementedError,
+                       RuntimeError, ValueError)
 
 
 @dataclass(frozen=True)
@@ -69,7 +75,7 @@ class Sequence:
 
 def _decode(data: bytes | str, source: str) -> str:
     if isinstance(data, str):
-        return data
+        return data.removeprefix("\ufeff")  # a BOM left by a plain utf-8 decode
     try:
         return data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
@@ -115,6 +121,10 @@ def _parse_rows(text: str, source: str, allowed_columns: tuple[int, ...]) -> tup
             raise DataFormatError(
                 f"timestamp {cells[0]!r} is not an integer number of nanoseconds", source=source, line=lineno
             ) from None
+        if not INT64_MIN <= t <= INT64_MAX:
+            raise DataFormatError(
+                f"timestamp {cells[0]!r} does not fit in int64 nanoseconds", source=source, line=lineno
+            )
         vals = []
         for col, cell in enumerate(cells[1:], start=2):
             try:
@@ -166,10 +176,14 @@ def read_groundtruth_csv(data: bytes | str, source: str = "state_groundtruth_est
     """Read an EuRoC ground-truth CSV (8 or 17 columns). Quaternions are normalised; zero norm is an error."""
     t, vals, lines = _parse_rows(_decode(data, source), source, GT_COLUMNS)
     q = vals[:, 3:7]
-    n = np.linalg.norm(q, axis=1)
+    with np.errstate(over="ignore"):
+        n = np.linalg.norm(q, axis=1)
     bad = np.nonzero(n < 1e-6)[0]
     if bad.size:
         raise DataFormatError("quaternion q_RS has zero norm", source=source, line=lines[bad[0]])
+    bad = np.nonzero(~np.isfinite(n))[0]
+    if bad.size:
+        raise DataFormatError("quaternion q_RS is too large (its norm overflows)", source=source, line=lines[bad[0]])
     return GroundTruth(t_ns=t, quat_wxyz=q / n[:, None], position_m=vals[:, 0:3].copy())
 
 
@@ -224,6 +238,8 @@ def sequence_from_zip(data: bytes | str | os.PathLike, name: str | None = None) 
             zf = zipfile.ZipFile(data)
     except zipfile.BadZipFile:
         raise DataFormatError("not a zip archive", source=source) from None
+    except (NotImplementedError, EOFError, ValueError) as exc:  # a zip header that cannot be handled
+        raise DataFormatError(f"unreadable zip archive ({exc})", source=source) from None
     with zf:
         parts = []
         for rel in (IMU_REL, GT_REL):
@@ -234,8 +250,11 @@ def sequence_from_zip(data: bytes | str | os.PathLike, name: str | None = None) 
                     f"{MAX_ZIP_UNCOMPRESSED_BYTES}-byte limit",
                     source=source,
                 )
-            with zf.open(info) as fh:
-                blob = fh.read(MAX_ZIP_UNCOMPRESSED_BYTES + 1)
+            try:
+                with zf.open(info) as fh:
+                    blob = fh.read(MAX_ZIP_UNCOMPRESSED_BYTES + 1)
+            except _MEMBER_READ_ERRORS as exc:
+                raise DataFormatError(f"cannot read '{info.filename}' from the archive ({exc})", source=source) from None
             if len(blob) > MAX_ZIP_UNCOMPRESSED_BYTES:
                 raise DataFormatError(f"'{info.filename}' unpacks past the size limit", source=source)
             parts.append((blob, f"{source}:{info.filename}"))
