@@ -1,0 +1,140 @@
+"""`orinet evaluate SEQ_DIR... --method M[,M...]|all`: Tables IV and V for baselines, models and files.
+
+    orinet evaluate data/euroc/MH_02_easy data/euroc/V1_01_easy --method all \
+        --published data/orinet_published --external brossard=data/brossard_estimates \
+        --json rows.json --plot fig7.png --save-estimates out/
+
+SEQ_DIR is an ASL sequence folder or a .zip of one. Methods: see `service.evaluation`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+from service.errors import ConfigError
+from service.evaluation import (
+    METRIC_FIELDS,
+    PUBLISHED_METHOD,
+    EvaluationResult,
+    evaluate,
+    expand_methods,
+    parse_external,
+)
+from service.formats.euroc import load_sequence
+
+HEADERS = {
+    "theta_d_mean_deg": "θD mean",
+    "theta_d_median_deg": "θD med",
+    "theta_d_rmse_deg": "θD RMSE",
+    "theta_d_max_deg": "θD max",
+    "mae_qw": "MAE qw",
+    "mae_qx": "MAE qx",
+    "mae_qy": "MAE qy",
+    "mae_qz": "MAE qz",
+    "q_error_len_mean": "|Q|",
+    "dq_mae": "ΔQ MAE",
+    "dq_rmse": "ΔQ RMSE",
+}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("sequences", nargs="+", type=Path, metavar="SEQ_DIR", help="ASL sequence folder or .zip")
+    p.add_argument("--method", default="all", help="comma-separated method names, or 'all' (default)")
+    p.add_argument("--calib-seconds", type=float, default=2.0, help="calibration segment length, s (default 2)")
+    p.add_argument("--json", type=Path, metavar="FILE", help='write {"rows": [...]} here')
+    p.add_argument("--plot", type=Path, metavar="FILE.png", help="quaternion components vs time, first sequence")
+    p.add_argument("--save-estimates", type=Path, metavar="DIR", help="write DIR/<seq>/<method>.csv")
+    p.add_argument("--published", type=Path, metavar="DIR", help="OriNet published estimates (<SEQ>.csv)")
+    p.add_argument("--external", action="append", default=[], metavar="NAME=DIR",
+                   help="another estimate folder (<SEQ>.csv), scored as method NAME; repeatable")
+    p.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
+
+
+def _fmt(v) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    if abs(v) >= 100:
+        return f"{v:.2f}"
+    return f"{v:.4f}" if abs(v) < 1 else f"{v:.3f}"
+
+
+def format_table(rows: list[dict]) -> str:
+    """A fixed-width text table of rows (sequence, method, the metric fields, samples)."""
+    heads = ["sequence", "method", *(HEADERS[f] for f in METRIC_FIELDS), "samples"]
+    cells = [[str(r["sequence"]), str(r["method"]), *(_fmt(r[f]) for f in METRIC_FIELDS), str(r["samples"])]
+             for r in rows]
+    widths = [max([len(h), *(len(c[i]) for c in cells)]) for i, h in enumerate(heads)]
+    lines = ["  ".join(h.ljust(w) if i < 2 else h.rjust(w) for i, (h, w) in enumerate(zip(heads, widths)))]
+    prev = None
+    for c, r in zip(cells, rows):
+        if prev is not None and r["sequence"] != prev:
+            lines.append("")
+        prev = r["sequence"]
+        lines.append("  ".join(x.ljust(w) if i < 2 else x.rjust(w) for i, (x, w) in enumerate(zip(c, widths))))
+    return "\n".join(lines)
+
+
+def _json_safe(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: _json_safe(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_json_safe(x) for x in v]
+    return v
+
+
+def write_json(path: Path, result: EvaluationResult) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"rows": _json_safe(result.rows)}, indent=1, ensure_ascii=False) + "\n")
+
+
+def run(args: argparse.Namespace) -> int:
+    methods = [m for m in args.method.split(",") if m.strip()]
+    external = parse_external(args.external)
+    if args.published is not None:
+        if not args.published.is_dir():
+            raise ConfigError(f"--published {args.published}: not a folder")
+        external = {PUBLISHED_METHOD: args.published, **external}
+    names = expand_methods(methods)  # fail on a bad name before reading any data
+    sequences = [load_sequence(p) for p in args.sequences]
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        total = len(sequences) * (len(names) + len(external))
+        bar = tqdm(total=total, file=sys.stderr, unit="run", desc="evaluate")
+
+    def progress(seq: str, method: str) -> None:
+        if bar is not None:
+            bar.set_postfix_str(f"{seq} {method}")
+            bar.update(1)
+
+    try:
+        result = evaluate(sequences, names, args.calib_seconds, args.save_estimates, external, progress=progress)
+    finally:
+        if bar is not None:
+            bar.close()
+    per_seq = result.per_sequence()
+    print(format_table(per_seq))
+    print()
+    print(f"overall (mean over sequences; calibration segment {args.calib_seconds:g} s where used)")
+    print(format_table(result.means()))
+    for r in per_seq:
+        for w in r["warnings"]:
+            print(f"warning: {r['sequence']} {r['method']}: {w}", file=sys.stderr)
+    for w in result.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    if args.json is not None:
+        write_json(args.json, result)
+    if args.plot is not None:
+        from service.formats.plotting import plot_quaternions
+
+        first = sequences[0].name
+        a = result.aligned[first]
+        plot_quaternions(a.t_ns, a.quat_gt_wxyz, result.estimates[first], args.plot, title=first)
+    return 0

@@ -1,0 +1,306 @@
+"""Typed evaluation API: score classical baselines, network models and external estimates on sequences.
+
+What the CLI (`orinet evaluate`, `orinet score`) and the web API call. Metrics are `metrics.score`
+(Tables IV and V of the paper); every estimate is first-state aligned and scored on every IMU sample of
+the ground-truth span (BASELINES.md).
+
+Method names: the classical `baselines.Method` values; `orinet` (the default model) and `orinet:NAME`
+(the model in `models/NAME/`), run by `service.model_eval.run_model`; `all` = every baseline plus every
+model found under `models/`. External estimates (`orinet-published`, `--external NAME=DIR`) are files
+scored with `score_estimate`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from service.core import baselines, metrics
+from service.core.alignment import AlignedSequence, align_sequence, first_state_align, groundtruth_at
+from service.core.baselines import Method
+from service.errors import ConfigError, DataFormatError
+from service.formats import estimates as est_io
+from service.formats.euroc import GroundTruth, ImuData, Sequence
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+MODELS_DIR = REPO_ROOT / "models"
+TUNED_GAINS_PATH = Path(__file__).resolve().parent / "core" / "tuned_gains.json"
+PUBLISHED_METHOD = "orinet-published"
+MODEL_METHOD = "orinet"
+
+# The numeric fields of a row, in table order (Table V, then Table IV).
+METRIC_FIELDS = (
+    "theta_d_mean_deg",
+    "theta_d_median_deg",
+    "theta_d_rmse_deg",
+    "theta_d_max_deg",
+    "mae_qw",
+    "mae_qx",
+    "mae_qy",
+    "mae_qz",
+    "q_error_len_mean",
+    "dq_mae",
+    "dq_rmse",
+)
+
+
+@dataclass
+class EvaluationResult:
+    """`rows`: one dict per (sequence, method), then one `sequence: "mean"` row per method.
+
+    Per-sequence rows: `sequence, method`, the `METRIC_FIELDS`, `samples`, `calib_seconds` (None for
+    methods that do not use the calibration segment) and `warnings` (list of str). Mean rows: the mean
+    of the per-sequence metric values, `samples` = their total, `sequences` = how many.
+    `estimates[seq][method]` = (K, 4) first-state aligned estimate on `aligned[seq].t_ns` (external
+    estimates are on their own instants and are not kept here). `warnings`: run-level notes (an
+    external folder without a file for some sequence).
+    """
+
+    rows: list[dict] = field(default_factory=list)
+    aligned: dict[str, AlignedSequence] = field(default_factory=dict)
+    estimates: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+    def per_sequence(self) -> list[dict]:
+        return [r for r in self.rows if r["sequence"] != "mean"]
+
+    def means(self) -> list[dict]:
+        return [r for r in self.rows if r["sequence"] == "mean"]
+
+    def row(self, sequence: str, method: str) -> dict:
+        for r in self.rows:
+            if r["sequence"] == sequence and r["method"] == method:
+                return r
+        raise KeyError((sequence, method))
+
+
+def is_model_method(name: str) -> bool:
+    """`orinet` or `orinet:NAME` (not `orinet-published`, which is an external estimate)."""
+    return name == MODEL_METHOD or name.startswith(MODEL_METHOD + ":")
+
+
+def available_models(models_dir: Path = MODELS_DIR) -> list[str]:
+    """NAMEs of `models_dir/NAME/model.json`, sorted."""
+    if not models_dir.is_dir():
+        return []
+    return sorted(p.parent.name for p in models_dir.glob("*/model.json"))
+
+
+def expand_methods(methods: Iterable[str], models_dir: Path = MODELS_DIR) -> list[str]:
+    """Validate method names and expand `all`; keeps order, drops repeats. ConfigError on unknown names."""
+    models = available_models(models_dir)
+    out: list[str] = []
+    for raw in methods:
+        name = raw.strip()
+        if not name:
+            continue
+        if name == "all":
+            names = [m.value for m in Method] + ([MODEL_METHOD] + [f"{MODEL_METHOD}:{n}" for n in models] if models else [])
+        elif is_model_method(name):
+            if name != MODEL_METHOD and not name.split(":", 1)[1]:
+                raise ConfigError(f"method {name!r}: give a model name after 'orinet:' (found: {models or 'none'})")
+            names = [name]
+        else:
+            try:
+                names = [Method(name).value]
+            except ValueError:
+                valid = [m.value for m in Method] + [MODEL_METHOD] + [f"{MODEL_METHOD}:{n}" for n in models] + ["all"]
+                raise ConfigError(f"unknown method {name!r}; valid names: {', '.join(valid)}") from None
+        out.extend(n for n in names if n not in out)
+    if not out:
+        raise ConfigError("no method given; use --method NAME[,NAME...] or --method all")
+    return out
+
+
+def load_tuned_gains(path: Path = TUNED_GAINS_PATH) -> dict[str, dict]:
+    """{method: gains} from `tuned_gains.json` (written by `python -m service.tuning`)."""
+    if not path.is_file():
+        raise ConfigError(f"tuned gains file {path} is missing; create it with: python -m service.tuning")
+    try:
+        doc = json.loads(path.read_text())
+        return {m: dict(entry["gains"]) for m, entry in doc["methods"].items()}
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ConfigError(f"tuned gains file {path} is not valid ({exc}); rerun: python -m service.tuning") from None
+
+
+def _gains_for(method: Method, tuned: Mapping[str, dict] | None) -> dict:
+    if not method.tuned:
+        return {}
+    if tuned is None or method.value not in tuned:
+        raise ConfigError(f"no tuned gains for {method.value!r} in {TUNED_GAINS_PATH}; run: python -m service.tuning")
+    return dict(tuned[method.value])
+
+
+def _score_row(sequence: str, method: str, est: np.ndarray, gt: np.ndarray, calib_seconds: float | None,
+               warnings: list[str]) -> dict:
+    row = {"sequence": sequence, "method": method}
+    row.update(metrics.score(est, gt))
+    row["calib_seconds"] = calib_seconds
+    row["warnings"] = list(warnings)
+    return row
+
+
+def _mean_rows(rows: list[dict]) -> list[dict]:
+    out = []
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    for m in methods:
+        rs = [r for r in rows if r["method"] == m]
+        mean = {"sequence": "mean", "method": m}
+        for f in METRIC_FIELDS:
+            vals = [r[f] for r in rs if r[f] is not None and not math.isnan(r[f])]
+            mean[f] = float(np.mean(vals)) if vals else float("nan")
+        mean["samples"] = int(sum(r["samples"] for r in rs))
+        mean["sequences"] = len(rs)
+        mean["calib_seconds"] = rs[0]["calib_seconds"]
+        mean["warnings"] = []
+        out.append(mean)
+    return out
+
+
+def _run_models(method: str, aligned: list[AlignedSequence], calib_seconds: float) -> list[np.ndarray]:
+    try:
+        model_eval = importlib.import_module("service.model_eval")
+    except ModuleNotFoundError as exc:
+        if exc.name != "service.model_eval":
+            raise
+        raise ConfigError(
+            f"method {method!r}: the model path is not available (service.model_eval is not installed)"
+        ) from None
+    out = model_eval.run_model(method, aligned, calib_seconds)
+    if len(out) != len(aligned):
+        raise ConfigError(f"method {method!r}: run_model returned {len(out)} estimates for {len(aligned)} sequences")
+    return out
+
+
+def safe_file_stem(method: str) -> str:
+    """File name for a method's estimate (`orinet:NAME` → `orinet_NAME`)."""
+    return method.replace(":", "_").replace("/", "_")
+
+
+def evaluate(
+    sequences: list[Sequence],
+    methods: list[str],
+    calib_seconds: float = 2.0,
+    save_estimates: Path | None = None,
+    external: Mapping[str, Path] | None = None,
+    tuned_gains: Mapping[str, dict] | None = None,
+    progress: Callable[[str, str], None] | None = None,
+    models_dir: Path = MODELS_DIR,
+) -> EvaluationResult:
+    """Score `methods` on `sequences` (see the module docstring for names).
+
+    external: {method name: folder of `<sequence name>.csv`} (our layout or the OriNet published
+    layout), scored with `score_estimate`; a sequence without a file gets no row for that name.
+    save_estimates: writes `DIR/<seq>/<method>.csv` for every method run here.
+    tuned_gains: {method: gains}; read from `tuned_gains.json` when None and a tuned method is asked.
+    progress(sequence, method) is called before each run.
+    """
+    names = expand_methods(methods, models_dir)
+    if tuned_gains is None and any(not is_model_method(n) and Method(n).tuned for n in names):
+        tuned_gains = load_tuned_gains()
+    if not sequences:
+        raise ConfigError("no sequence given")
+    result = EvaluationResult()
+    seen: set[str] = set()
+    for seq in sequences:
+        if seq.name in seen:
+            raise ConfigError(f"sequence {seq.name!r} given twice")
+        seen.add(seq.name)
+        a = align_sequence(seq)
+        result.aligned[seq.name] = a
+        result.estimates[seq.name] = {}
+    aligned = list(result.aligned.values())
+    rows: list[dict] = []
+    for name in names:
+        if is_model_method(name):
+            ests = _run_models(name, aligned, calib_seconds)
+            for a, est in zip(aligned, ests):
+                if progress:
+                    progress(a.name, name)
+                est = np.asarray(est, dtype=float)
+                if est.shape != a.quat_gt_wxyz.shape:
+                    raise ConfigError(f"{name}: estimate {est.shape} for {a.name}, expected {a.quat_gt_wxyz.shape}")
+                est = first_state_align(est, a.quat_gt_wxyz)
+                result.estimates[a.name][name] = est
+                rows.append(_score_row(a.name, name, est, a.quat_gt_wxyz, calib_seconds, a.warnings))
+            continue
+        m = Method(name)
+        gains = _gains_for(m, tuned_gains)
+        for a in aligned:
+            if progress:
+                progress(a.name, name)
+            est = baselines.run_baseline(m, a, calib_seconds, gains)
+            result.estimates[a.name][name] = est
+            rows.append(_score_row(a.name, name, est, a.quat_gt_wxyz, calib_seconds if m.calibrated else None,
+                                   a.warnings))
+    for ext_name, folder in (external or {}).items():
+        for seq in sequences:
+            path = Path(folder) / f"{seq.name}.csv"
+            if not path.is_file():
+                result.warnings.append(f"{ext_name}: no {path.name} in {folder}; {seq.name} has no {ext_name} row")
+                continue
+            if progress:
+                progress(seq.name, ext_name)
+            row = {"sequence": seq.name, "method": ext_name}
+            row.update(score_estimate(est_io.read_estimate_csv(path), seq))
+            row["calib_seconds"] = None
+            row["warnings"] = list(seq.warnings)
+            rows.append(row)
+    # Rows grouped by sequence (in the given order), methods in the order run.
+    order = {s.name: i for i, s in enumerate(sequences)}
+    rows.sort(key=lambda r: order[r["sequence"]])
+    result.rows = rows + _mean_rows(rows)
+    if save_estimates is not None:
+        for seq_name, per_method in result.estimates.items():
+            t_ns = result.aligned[seq_name].t_ns
+            for method, q in per_method.items():
+                est_io.write_estimate_csv(Path(save_estimates) / seq_name / f"{safe_file_stem(method)}.csv", t_ns, q)
+    return result
+
+
+def score_estimate(estimate: est_io.Estimate, sequence: Sequence | GroundTruth) -> dict:
+    """Table IV and V metrics of an estimate file against ground truth (interpolated at its instants).
+
+    Only the estimate's samples inside the ground-truth span are scored; the estimate is first-state
+    aligned on the first of them. Adds `samples_outside_groundtruth`.
+    """
+    seq = sequence
+    if isinstance(sequence, GroundTruth):
+        empty = ImuData(np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3)))
+        seq = Sequence(name="groundtruth", imu=empty, groundtruth=sequence)
+    mask, q_gt = groundtruth_at(seq, estimate.t_ns)
+    inside = int(np.count_nonzero(mask))
+    if inside < 2:
+        raise DataFormatError(
+            f"only {inside} estimate sample(s) inside the ground-truth span "
+            f"[{seq.groundtruth.t_ns[0]}, {seq.groundtruth.t_ns[-1]}] ns; is it the right sequence?",
+            source=seq.name,
+        )
+    est = first_state_align(estimate.quat_wxyz[mask], q_gt)
+    out = metrics.score(est, q_gt)
+    out["samples_outside_groundtruth"] = int(len(mask) - inside)
+    return out
+
+
+def parse_external(specs: Iterable[str]) -> dict[str, Path]:
+    """`NAME=DIR` strings → {NAME: DIR}; ConfigError on a bad spec or a clash with a method name."""
+    out: dict[str, Path] = {}
+    for spec in specs:
+        name, sep, folder = spec.partition("=")
+        name = name.strip()
+        if not sep or not name or not folder:
+            raise ConfigError(f"--external {spec!r}: expected NAME=DIR")
+        if name in {m.value for m in Method} or is_model_method(name) or name == "all":
+            raise ConfigError(f"--external {spec!r}: {name!r} is a method name; pick another label")
+        if not Path(folder).is_dir():
+            raise ConfigError(f"--external {spec!r}: {folder} is not a folder")
+        if name in out:
+            raise ConfigError(f"--external {name!r} given twice")
+        out[name] = Path(folder)
+    return out

@@ -1,0 +1,85 @@
+"""Plots (matplotlib, Agg; no pyplot state, so it is safe inside the web service's threads)."""
+
+from __future__ import annotations
+
+import io
+import os
+
+import matplotlib
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+COMPONENTS = ("q_w", "q_x", "q_y", "q_z")
+
+
+def plot_quaternions(
+    t_ns: np.ndarray,
+    gt: np.ndarray,
+    estimates: dict[str, np.ndarray],
+    path_or_buffer: str | os.PathLike | io.IOBase,
+    title: str | None = None,
+) -> None:
+    """Each quaternion component against time, ground truth and every estimate (like the paper's Fig. 7).
+
+    t_ns: (K,) int64 ns; gt and each estimate: (K, 4) wxyz at those instants. Four stacked panels, time
+    in s from the first sample. An estimate is drawn on the ground truth's sign (q and −q are the same
+    rotation; without this the curves would jump between hemispheres). Writes a PNG to a path or a
+    binary file object.
+    """
+    t_ns = np.asarray(t_ns)
+    gt = np.asarray(gt, dtype=float)
+    if gt.shape != (len(t_ns), 4):
+        raise ValueError(f"ground truth must be ({len(t_ns)}, 4), got {gt.shape}")
+    t_s = (t_ns - t_ns[0]).astype(float) * 1e-9  # ns → s
+    fig = Figure(figsize=(10, 9), constrained_layout=True)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(4, 1, sharex=True)
+    cmap = matplotlib.colormaps["tab20" if len(estimates) > 10 else "tab10"]
+    for c, ax in enumerate(axes):
+        ax.plot(t_s, gt[:, c], color="black", linewidth=1.6, label="ground truth")
+        for j, (name, q) in enumerate(estimates.items()):
+            q = np.asarray(q, dtype=float)
+            if q.shape != gt.shape:
+                raise ValueError(f"estimate {name!r} must be {gt.shape}, got {q.shape}")
+            sign = np.where(np.sum(q * gt, axis=1) < 0, -1.0, 1.0)
+            ax.plot(t_s, sign * q[:, c], linewidth=0.8, label=name, color=cmap(j % cmap.N))
+        ax.set_ylabel(COMPONENTS[c])
+        ax.grid(True, linewidth=0.3)
+    axes[-1].set_xlabel("time [s]")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", fontsize="small", ncol=min(5, len(labels)))
+    if title:
+        fig.suptitle(title)
+    fig.savefig(path_or_buffer, format="png", dpi=110)
+
+
+def plot_ga_fitness(
+    best_fitness: list[float],
+    mean_fitness: list[float],
+    path_or_buffer: str | os.PathLike | io.IOBase,
+    title: str | None = None,
+) -> None:
+    """Best and mean fitness against the generation (like the paper's Fig. 6), log scale.
+
+    best_fitness, mean_fitness: one value per generation, generation 0 = the initial population.
+    Writes a PNG to a path or a binary file object.
+    """
+    best = np.asarray(best_fitness, dtype=float)
+    mean = np.asarray(mean_fitness, dtype=float)
+    if best.shape != mean.shape or best.ndim != 1 or not len(best):
+        raise ValueError(f"best and mean fitness must be equal-length 1-D lists, got {best.shape}, {mean.shape}")
+    gen = np.arange(len(best))
+    fig = Figure(figsize=(7, 4), constrained_layout=True)
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    ax.plot(gen, mean, color="tab:blue", linewidth=1.2, label="mean fitness")
+    ax.plot(gen, best, color="tab:red", linewidth=1.6, label="best fitness")
+    if np.all(best[np.isfinite(best)] > 0) and np.all(mean[np.isfinite(mean)] > 0):
+        ax.set_yscale("log")
+    ax.set_xlabel("generation")
+    ax.set_ylabel("fitness (MSE of quaternions)")
+    ax.grid(True, linewidth=0.3)
+    ax.legend(loc="upper right", fontsize="small")
+    ax.set_title(title or "GA bias calibration")
+    fig.savefig(path_or_buffer, format="png", dpi=110)
