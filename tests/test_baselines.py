@@ -151,7 +151,7 @@ def test_streamer_contract_flags_and_misuse():
     with pytest.raises(SessionError, match="increase strictly"):
         s.push(Samples(np.array([20, 30], dtype=np.int64), np.zeros((2, 3))))
     with pytest.raises(ConfigError, match="cannot stream"):
-        bl.make_streamer("madgwick", q0, np.zeros(3))
+        bl.make_streamer("vqf", q0, np.zeros(3))
     with pytest.raises(ConfigError, match="unknown sins-tilt parameter"):
         bl.make_streamer("sins-tilt", q0, np.zeros(3), gain=1.0)
     with pytest.raises(ConfigError, match="valid names: sins, sins-calibrated"):
@@ -277,3 +277,15 @@ def test_sins_tilt_reproduces_baselines_on_the_test_split(euroc_root):
         got.append(float(np.mean(theta(bl.run_baseline("sins-tilt", a, 2.0, {"gain_rad_s": 0.03}), a))))
         assert got[-1] == pytest.approx(ref, abs=0.02), name
     assert np.mean(got) == pytest.approx(1.08, abs=0.01)
+
+
+def test_madgwick_streamer_in_chunks_equals_the_offline_library_run():
+    a = constant_rate_sequence([0.3, -0.2, 0.5], [0.01, 0.02, -0.03], duration_s=3.0)
+    b = np.array([0.01, 0.02, -0.03])
+    offline = bl.run_madgwick(a.t_ns, a.gyro_rad_s - b, a.accel_m_s2, a.quat_gt_wxyz[0], gain=0.003)
+    chunked = _stream(bl.make_streamer("madgwick-calibrated", a.quat_gt_wxyz[0], b, gain=0.003), a, 7)
+    np.testing.assert_array_equal(chunked.t_ns, a.t_ns)
+    assert np.abs(offline - chunked.quat_wxyz).max() <= 1e-12
+    assert bl.make_streamer("madgwick", a.quat_gt_wxyz[0], b).bias_rad_s.tolist() == [0.0, 0.0, 0.0]
+    with pytest.raises(ConfigError, match="unknown madgwick-calibrated parameter"):
+        bl.make_streamer("madgwick-calibrated", a.quat_gt_wxyz[0], b, k_P=1.0)

@@ -91,7 +91,7 @@ class Method(StrEnum):
 
 _UNCALIBRATED = frozenset({Method.SINS, Method.MADGWICK, Method.AQUA, Method.COMPLEMENTARY, Method.MAHONY, Method.VQF})
 _LIBRARY_FILTERS = ("madgwick", "aqua", "complementary", "mahony", "vqf")
-STREAMABLE = (Method.SINS, Method.SINS_CALIBRATED, Method.SINS_TILT)
+STREAMABLE = (Method.SINS, Method.SINS_CALIBRATED, Method.SINS_TILT, Method.MADGWICK, Method.MADGWICK_CALIBRATED)
 
 
 def parse_method(name: str) -> Method:
@@ -392,6 +392,52 @@ class TiltCorrectedIntegrator:
         return Emitted.empty()
 
 
+class MadgwickStreamer:
+    """Streaming `ahrs.filters.Madgwick.updateIMU` (`madgwick`, `madgwick-calibrated`); lag 0, needs accel.
+
+    The same update calls as `run_madgwick` (sample t's gyro − b and accelerometer carry t−1 → t, with
+    the real Δt), so streaming equals the offline run started from the same quaternion. The filter's
+    world is z-up (at rest the accelerometer reads +g along world z): the initial quaternion must be
+    given in such a world (EuRoC's is). Offline evaluation additionally rotates the start into the
+    "up" measured on the calibration segment (`run_baseline`); a live session has no such segment.
+    """
+
+    needs_accel = True
+    lag_samples = 0
+
+    def __init__(self, q0_wxyz: np.ndarray, gyro_bias_rad_s: np.ndarray | None = None, gain: float = 0.033):
+        from ahrs.filters import Madgwick
+
+        self._filter = Madgwick(gain=float(gain))
+        self._q = quat.normalize(np.asarray(q0_wxyz, dtype=float).reshape(4))
+        self._bias = np.zeros(3)
+        self.set_bias(np.zeros(3) if gyro_bias_rad_s is None else gyro_bias_rad_s)
+        self._last_t_ns: int | None = None
+
+    @property
+    def bias_rad_s(self) -> np.ndarray:
+        return self._bias.copy()
+
+    def set_bias(self, gyro_bias_rad_s: np.ndarray) -> None:
+        GyroIntegrator.set_bias(self, gyro_bias_rad_s)  # same validation
+
+    def push(self, samples: Samples) -> Emitted:
+        t, g, a = _check_samples(samples, self._last_t_ns, True)
+        out = np.empty((len(t), 4))
+        q = self._q
+        for i in range(len(t)):
+            if self._last_t_ns is not None:
+                dt_s = (int(t[i]) - self._last_t_ns) * NS_TO_S  # ns → s
+                q = self._filter.updateIMU(q, g[i] - self._bias, a[i], dt=dt_s)
+            self._last_t_ns = int(t[i])
+            out[i] = q
+        self._q = q
+        return Emitted(t.copy(), out)
+
+    def flush(self) -> Emitted:
+        return Emitted.empty()
+
+
 def make_streamer(method: str, q0_wxyz: np.ndarray, gyro_bias_rad_s: np.ndarray | None = None, **params):
     """A `Streamer` for a streamable classical method (`sins`, `sins-calibrated`, `sins-tilt`).
 
@@ -404,6 +450,12 @@ def make_streamer(method: str, q0_wxyz: np.ndarray, gyro_bias_rad_s: np.ndarray 
         raise ConfigError(
             f"method {m.value!r} cannot stream; streamable methods: {', '.join(s.value for s in STREAMABLE)}"
         )
+    if m in (Method.MADGWICK, Method.MADGWICK_CALIBRATED):
+        unknown = set(params) - {"gain"}
+        if unknown:
+            raise ConfigError(f"unknown {m.value} parameter(s) {sorted(unknown)}; known: gain")
+        bias = None if m is Method.MADGWICK else gyro_bias_rad_s
+        return MadgwickStreamer(q0_wxyz, bias, **params)
     if m is Method.SINS_TILT:
         world_up = params.pop("world_up", None)
         unknown = set(params) - set(TiltParams.__dataclass_fields__)
