@@ -1,0 +1,60 @@
+"""`orinet export RUN_DIR --out models/NAME`: a training run → ONNX graphs + model card.
+
+    .venv/bin/orinet export runs/compact-paper --out models/compact-paper
+
+Needs the `train` extra (torch, onnx). See `export.onnx_export` for the steps and checks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from service.errors import ConfigError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_dir", help="training run folder (holding best.pt) or a checkpoint file")
+    p.add_argument("--out", required=True, help="model folder to write, e.g. models/compact-paper")
+    p.add_argument("--name", help="model name in the card (default: the --out folder's name)")
+    p.add_argument("--metrics-json", help="JSON file whose object goes into the card's metrics")
+    p.add_argument("--opset", type=int, default=17, help="ONNX opset (≥ 17; default 17)")
+    p.add_argument("--euroc", help="EuRoC root for the real-data parity check (default: $ORINET_EUROC or ../shared/data/euroc)")
+    p.add_argument("--parity-sequence", default="MH_01_easy", help="EuRoC sequence for the real-data parity check")
+    p.add_argument("--skip-real-parity", action="store_true", help="check parity on random windows only")
+    p.add_argument("--force", action="store_true", help="replace an existing model folder")
+    p.add_argument("--allow-incomplete", action="store_true",
+                   help="export a checkpoint whose ΔQ_Net stage has not run (for inspection only)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from export.onnx_export import export_run  # torch is imported only when the command runs
+
+    metrics = None
+    if args.metrics_json:
+        try:
+            metrics = json.loads(Path(args.metrics_json).read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ConfigError(f"--metrics-json {args.metrics_json}: {exc}") from None
+        if not isinstance(metrics, dict):
+            raise ConfigError(f"--metrics-json {args.metrics_json} must hold a JSON object")
+    res = export_run(
+        args.run_dir,
+        args.out,
+        name=args.name,
+        metrics=metrics,
+        opset=args.opset,
+        euroc_root=args.euroc,
+        parity_sequence=args.parity_sequence,
+        real_parity=not args.skip_real_parity,
+        force=args.force,
+        allow_incomplete=args.allow_incomplete,
+    )
+    print(f"exported {res.checkpoint} → {res.out_dir} in {res.seconds:.1f} s")
+    for f, size in res.sizes.items():
+        print(f"  {f}: {size / 1024:.0f} KiB, sha256 {res.card.files[f][:16]}…")
+    worst = max(res.parity.values())
+    print(f"  parity torch vs onnxruntime: max |Δ| = {worst:.2e} over {len(res.parity)} checks (limit 1e-5)")
+    print(f"  gate {res.card.gate_default}, weights {res.card.gate_weights}, inputs {res.card.inputs}")
+    return 0

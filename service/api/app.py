@@ -1,0 +1,121 @@
+"""The FastAPI app factory: `create_app(settings) -> FastAPI`.
+
+    uvicorn --factory service.api.app:create_app        # settings from ORINET_* environment variables
+    orinet serve --host 127.0.0.1 --port 8000           # the same, via the CLI
+
+Routers (one per resource): sessions (+ calibration upload), stream (WebSocket), jobs, evaluate,
+models, health (+ metrics). Errors map to responses in `service.api.errors` only.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import AsyncIterator
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.openapi.utils import get_openapi
+
+from service.api import evaluate, health, jobs, models, sessions, stream
+from service.api.errors import CloseCode, install_handlers
+from service.api.middleware import BodyLimitMiddleware, TokenAuthMiddleware
+from service.api.schemas import CalibrationRequest
+from service.api.settings import Settings
+from service.api.state import AppContext
+
+log = logging.getLogger("orinet.api")
+
+DESCRIPTION = """
+3-D orientation from an IMU gyroscope (OriNet, RA-L 2020) and classical integrators, streamed.
+
+Quaternions are `[w, x, y, z]` (Hamilton, body→world); gyro `[x, y, z]` rad/s; accel m/s²;
+`t_ns` int64 nanoseconds; gyro bias: measured = true + b.
+
+**Streaming** — `POST /sessions`, then a WebSocket to `/sessions/{session_id}/stream`:
+
+* first server frame: `{"session_id", "last_emitted_t_ns", "last_t_ns", "method", "window_size", "needs_accel"}`;
+* send `{"t_ns": 1, "gyro": [x, y, z], "accel": [x, y, z]}` → one `{"t_ns", "q"}` frame per
+  quaternion it finalises (none while a network window fills);
+* send `{"samples": [...]}` → exactly one `{"quaternions": [{"t_ns", "q"}, ...]}` frame;
+* send `{"flush": true}` → the tail as one batch frame; the stream ends;
+* a bad frame → `{"error": CODE, "detail": ...}`, the connection carries on; a bad batch is rejected whole;
+* close codes: 4401 unauthorised, 4404 unknown session, 4409 already connected, 4410 session deleted,
+  1011 internal error, 1009 frame above the transport limit, 1012 server shutdown.
+
+**Auth** — when `ORINET_API_TOKEN` is set: `Authorization: Bearer TOKEN` (or `?token=TOKEN`) on every
+request and WebSocket; `/docs` and `/openapi.json` stay open.
+"""
+
+
+async def _expire_loop(ctx: AppContext) -> None:
+    while True:
+        await asyncio.sleep(ctx.settings.expiry_check_interval_s)
+        for s in ctx.sessions.idle_expired():
+            log.info("session %s… expired after %.0f s idle", s.session_id[:6], s.idle_s())
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the app. `settings` default: `Settings()` (the ORINET_* environment)."""
+    settings = settings or Settings()
+    ctx = AppContext.build(settings)
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        ctx.worker.start()
+        expiry = asyncio.create_task(_expire_loop(ctx))
+        try:
+            yield
+        finally:
+            expiry.cancel()
+            for s in ctx.sessions.all():
+                if s._connection is not None:
+                    s._connection(int(CloseCode.SERVICE_RESTART), "server shutting down")
+            ctx.worker.stop()
+            ctx.jobs.shutdown()
+
+    app = FastAPI(
+        title="OriNet orientation service",
+        version=_version(),
+        description=DESCRIPTION,
+        lifespan=lifespan,
+    )
+    app.state.ctx = ctx
+    install_handlers(app)
+    for r in (sessions.router, stream.router, jobs.router, evaluate.router, models.router, health.router):
+        app.include_router(r)
+
+    # Outermost last: CORS (answers preflights) → auth → body limit → routes.
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
+    token = settings.token()
+    if token:
+        app.add_middleware(TokenAuthMiddleware, token=token)
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "POST", "DELETE"],
+            allow_headers=["authorization", "content-type"],
+        )
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+            comps = schema.setdefault("components", {}).setdefault("schemas", {})
+            extra = CalibrationRequest.model_json_schema(ref_template="#/components/schemas/{model}")
+            for name, sub in extra.pop("$defs", {}).items():
+                comps.setdefault(name, sub)
+            comps.setdefault("CalibrationRequest", extra)
+            if token:
+                schema["components"]["securitySchemes"] = {"bearer": {"type": "http", "scheme": "bearer"}}
+                schema["security"] = [{"bearer": []}]
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+    return app
+
+
+def _version() -> str:
+    return health._version()

@@ -1,0 +1,155 @@
+"""`POST /evaluate`: score methods on an uploaded EuRoC sequence, as a job (`orinet evaluate`'s rows)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated
+
+from fastapi import APIRouter, File, Form, UploadFile, status
+from starlette.concurrency import run_in_threadpool
+
+from service.api.deps import CtxDep
+from service.api.methods import ORINET
+from service.api.schemas import ErrorResponse, JobSubmittedResponse
+from service.api.state import AppContext, Job
+from service.errors import ConfigError, DataFormatError
+from service.formats.euroc import Sequence, sequence_from_bytes, sequence_from_zip
+
+router = APIRouter(tags=["evaluate"])
+
+DEFAULT_METHODS = "orinet,sins-calibrated,sins-tilt"
+MAX_CALIB_SECONDS = 60.0
+
+
+def _models_dir() -> Path | None:
+    try:
+        from service.core.models import models_dir
+    except ModuleNotFoundError:
+        return None
+    return models_dir()
+
+
+def plan_methods(ctx: AppContext, methods: str | None) -> tuple[list[str], list[str]]:
+    """Validated method names and warnings. Without `methods`, the default list drops `orinet` when no
+    default model is installed (with a warning); an explicit `orinet` then is a 422."""
+    from service import evaluation
+
+    warnings: list[str] = []
+    explicit = methods is not None and methods.strip() != ""
+    names = [m.strip() for m in (methods if explicit else DEFAULT_METHODS).split(",") if m.strip()]
+    out: list[str] = []
+    for name in names:
+        if evaluation.is_model_method(name):
+            if not explicit and name == ORINET and ctx.registry.default_model_name() is None:
+                warnings.append("no default model is installed: 'orinet' was left out of the default methods")
+                continue
+            resolved = ctx.registry.resolve(name)  # ModelError / ConfigError → 422 with the valid names
+            # ORINET_MODEL overrides models/DEFAULT: name the model explicitly for the evaluation.
+            if name == ORINET and ctx.settings.model:
+                name = f"{ORINET}:{resolved.model_name}"
+        out.append(name)
+    md = _models_dir()
+    out = evaluation.expand_methods(out, md) if md is not None else evaluation.expand_methods(out)
+    return out, warnings
+
+
+async def _read(upload: UploadFile | None) -> bytes | None:
+    if upload is None:
+        return None
+    try:
+        return await upload.read()
+    finally:
+        await upload.close()
+
+
+def parse_sequence(imu: bytes | None, gt: bytes | None, archive: bytes | None,
+                   imu_name: str, gt_name: str, archive_name: str, seq_name: str | None) -> Sequence:
+    """The uploaded sequence; DataFormatError (→ 422) names the file and line."""
+    if archive is not None:
+        if imu is not None or gt is not None:
+            raise DataFormatError("send either 'archive' or the two files 'imu' and 'groundtruth', not both",
+                                  source="upload")
+        seq = sequence_from_zip(archive, name=archive_name)
+        if seq_name:
+            seq.name = seq_name
+        return seq
+    if imu is None or gt is None:
+        missing = [n for n, v in (("imu", imu), ("groundtruth", gt)) if v is None]
+        raise DataFormatError(
+            f"missing multipart file field(s) {', '.join(missing)}: send 'imu' (imu0/data.csv) and "
+            "'groundtruth' (state_groundtruth_estimate0/data.csv), or 'archive' (a .zip of a sequence folder)",
+            source="upload",
+        )
+    return sequence_from_bytes(imu, gt, name=seq_name or "upload", imu_source=imu_name, gt_source=gt_name)
+
+
+@router.post(
+    "/evaluate",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=JobSubmittedResponse,
+    responses={
+        413: {"model": ErrorResponse, "description": "upload over the size limit"},
+        422: {"model": ErrorResponse, "description": "bad file (file and line named), unknown method, bad option"},
+        503: {"model": ErrorResponse, "description": "too many jobs"},
+    },
+    summary="Evaluate methods on an uploaded EuRoC sequence",
+)
+async def evaluate_upload(
+    ctx: CtxDep,
+    imu: Annotated[UploadFile | None, File(description="EuRoC mav0/imu0/data.csv")] = None,
+    groundtruth: Annotated[UploadFile | None, File(description="EuRoC mav0/state_groundtruth_estimate0/data.csv")] = None,
+    archive: Annotated[UploadFile | None, File(description="a .zip of one sequence folder (instead of the two files)")] = None,
+    methods: Annotated[str | None, Form(description=f"comma list; default {DEFAULT_METHODS}")] = None,
+    calib_seconds: Annotated[float, Form(description="calibration segment at the start, s")] = 2.0,
+    name: Annotated[str | None, Form(description="sequence name for the rows; default from the file name")] = None,
+) -> JobSubmittedResponse:
+    """Upload `imu` + `groundtruth` (or `archive`), get a job whose result is `{rows, warnings}` (the rows
+    of `orinet evaluate --json`: Tables IV and V per method, then a mean row per method); then
+    `GET /jobs/{job_id}/plot.png` draws the quaternion components against ground truth.
+
+    ```
+    D=../shared/data/euroc/V1_01_easy/mav0
+    curl -F imu=@$D/imu0/data.csv -F groundtruth=@$D/state_groundtruth_estimate0/data.csv \\
+         -F methods=sins-calibrated,sins-tilt -F calib_seconds=2 localhost:8000/evaluate
+    ```
+    """
+    if not (math.isfinite(calib_seconds) and 0 < calib_seconds <= MAX_CALIB_SECONDS):
+        raise ConfigError(f"calib_seconds must be in (0, {MAX_CALIB_SECONDS:g}] s, got {calib_seconds}")
+    names, warnings = await run_in_threadpool(plan_methods, ctx, methods)
+    imu_b, gt_b, zip_b = await _read(imu), await _read(groundtruth), await _read(archive)
+    seq = await run_in_threadpool(
+        parse_sequence, imu_b, gt_b, zip_b,
+        (imu.filename if imu is not None else None) or "imu",
+        (groundtruth.filename if groundtruth is not None else None) or "groundtruth",
+        (archive.filename if archive is not None else None) or "archive.zip",
+        name,
+    )
+    job = submit(ctx, seq, names, calib_seconds, warnings)
+    return JobSubmittedResponse(job_id=job.job_id, status_url=f"/jobs/{job.job_id}")
+
+
+def submit(ctx: AppContext, seq: Sequence, names: list[str], calib_seconds: float, warnings: list[str]) -> Job:
+    def run(job: Job, progress) -> dict:
+        from service import evaluation
+
+        total = len(names)
+        done_methods: list[str] = []
+
+        def on_step(sequence: str, method: str) -> None:
+            if method not in done_methods:
+                done_methods.append(method)
+            progress(method=method, done=len(done_methods) - 1, total=total)
+
+        progress(done=0, total=total)
+        kwargs = {}
+        md = _models_dir()
+        if md is not None:
+            kwargs["models_dir"] = md
+        result = evaluation.evaluate([seq], names, calib_seconds, progress=on_step, **kwargs)
+        progress(done=total, total=total, method=None)
+        job.artifacts["aligned"] = result.aligned
+        job.artifacts["estimates"] = result.estimates
+        return {"rows": result.rows, "warnings": [*warnings, *seq.warnings], "sequence": seq.name}
+
+    return ctx.jobs.submit("evaluation", run)

@@ -1,0 +1,103 @@
+"""`/jobs/{job_id}`: status, progress and result of calibration and evaluation jobs; the evaluation plot."""
+
+from __future__ import annotations
+
+import io
+import math
+from typing import Annotated, Any
+
+import numpy as np
+from fastapi import APIRouter, Query, Response
+from starlette.concurrency import run_in_threadpool
+
+from service.api.deps import JobDep
+from service.api.errors import JobNotReady
+from service.api.schemas import ErrorResponse, JobResponse
+from service.api.state import Job
+
+router = APIRouter(prefix="/jobs", tags=["jobs"])
+
+PLOT_MAX_POINTS = 10_000  # longer tracks are drawn every k-th sample
+
+
+def json_safe(obj: Any) -> Any:
+    """NaN/inf → None, numpy scalars → Python (JSON has no NaN)."""
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def job_response(job: Job) -> JobResponse:
+    return JobResponse(
+        job_id=job.job_id,
+        kind=job.kind,
+        status=job.status,
+        progress=json_safe(job.progress),
+        result=json_safe(job.result) if job.status == "done" else None,
+        error=job.error,
+        created_at=job.created_at,
+        finished_at=job.finished_at,
+    )
+
+
+@router.get(
+    "/{job_id}",
+    response_model=JobResponse,
+    responses={404: {"model": ErrorResponse, "description": "unknown job"}},
+    summary="A job's status, progress and result",
+)
+async def get_job(job: JobDep) -> JobResponse:
+    """Poll until `status` is `done` (then `result`) or `failed` (then `error`).
+
+    ```
+    curl localhost:8000/jobs/$JOB
+    ```
+    """
+    return job_response(job)
+
+
+def render_plot(job: Job, sequence: str | None) -> bytes:
+    from service.formats.plotting import plot_quaternions
+
+    aligned = job.artifacts["aligned"]
+    estimates = job.artifacts["estimates"]
+    name = sequence or next(iter(aligned))
+    if name not in aligned:
+        raise JobNotReady(f"sequence {name!r} is not in this job; it has: {', '.join(aligned)}")
+    a = aligned[name]
+    step = max(1, math.ceil(len(a.t_ns) / PLOT_MAX_POINTS))
+    ests = {m: q[::step] for m, q in estimates[name].items()}
+    buf = io.BytesIO()
+    plot_quaternions(a.t_ns[::step], a.quat_gt_wxyz[::step], ests, buf, title=f"{name}: quaternion vs ground truth")
+    return buf.getvalue()
+
+
+@router.get(
+    "/{job_id}/plot.png",
+    response_class=Response,
+    responses={
+        200: {"content": {"image/png": {}}, "description": "q_w, q_x, q_y, q_z vs time (the paper's Fig. 7)"},
+        404: {"model": ErrorResponse, "description": "unknown job"},
+        409: {"model": ErrorResponse, "description": "not an evaluation job, or not done"},
+    },
+    summary="Quaternion components of every method against ground truth",
+)
+async def get_plot(
+    job: JobDep,
+    sequence: Annotated[str | None, Query(description="sequence name; default the first")] = None,
+) -> Response:
+    """```
+    curl -o plot.png localhost:8000/jobs/$JOB/plot.png
+    ```"""
+    if job.kind != "evaluation":
+        raise JobNotReady("plots exist for evaluation jobs only")
+    if job.status != "done":
+        raise JobNotReady(f"the job is {job.status}; the plot exists once it is done")
+    png = await run_in_threadpool(render_plot, job, sequence)
+    return Response(png, media_type="image/png")

@@ -1,0 +1,193 @@
+"""Method names the service accepts, and how each becomes a `Streamer`.
+
+Names: `orinet` (the default model: `Settings.model`, else the folder named in `models/DEFAULT`),
+`orinet:NAME` (model folder `models/NAME`), and the classical streamers `sins` (raw gyro
+integration), `sins-calibrated` (integration minus the session's gyro bias) and `sins-tilt`
+(calibrated integration with an accelerometer tilt correction; needs `accel` in every sample).
+
+The engine and model modules are imported when first needed, so the service starts (and the
+classical methods work) without them.
+"""
+
+from __future__ import annotations
+
+import importlib
+import threading
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any
+
+import numpy as np
+
+from service.core.streaming import Streamer
+from service.errors import ConfigError, ModelError
+
+ORINET = "orinet"
+CLASSICAL = ("sins", "sins-calibrated", "sins-tilt")
+
+
+class Gate(StrEnum):
+    """How a network session aggregates the N estimates of one state (the paper's Sec. III-B)."""
+
+    AVERAGE = "average"
+    DQ_NET = "dq_net"
+    WEIGHTING = "weighting"
+
+
+@dataclass(frozen=True)
+class ResolvedMethod:
+    """A validated method name. `model_name` is the model folder for network methods, else None."""
+
+    name: str
+    model_name: str | None
+
+    @property
+    def is_network(self) -> bool:
+        return self.model_name is not None
+
+
+def _optional_module(name: str):
+    try:
+        return importlib.import_module(name)
+    except ModuleNotFoundError as exc:
+        if exc.name == name:
+            return None
+        raise
+
+
+class MethodRegistry:
+    """Resolves method names, loads each model once (thread-safe), builds streamers."""
+
+    def __init__(self, default_model: str | None = None):
+        self._default_model_override = default_model
+        self._models: dict[str, Any] = {}
+        self._engines: dict[tuple, Any] = {}
+        self._registered: dict[str, Any] = {}  # in-memory models (embedding, tests): name → WindowModel
+        self._lock = threading.Lock()
+
+    # ---- model catalogue ----
+
+    def models_module(self):
+        return _optional_module("service.core.models")
+
+    def engine_module(self):
+        return _optional_module("service.core.engine")
+
+    def register_model(self, name: str, model: Any) -> None:
+        """Serve an in-memory `engine.WindowModel` as `orinet:NAME` (no model folder needed)."""
+        with self._lock:
+            self._registered[name] = model
+            self._models[name] = model
+
+    def model_names(self) -> list[str]:
+        mod = self.models_module()
+        if mod is None:
+            return sorted(self._registered)
+        try:
+            names = mod.list_models()
+        except Exception:  # noqa: BLE001 - a broken models/ folder must not take the listing down
+            names = []
+        return sorted({*(n if isinstance(n, str) else n.name for n in names), *self._registered})
+
+    def model_cards(self) -> list[dict]:
+        mod = self.models_module()
+        if mod is None:
+            return []
+        return [c.to_dict() for c in mod.list_models()]
+
+    def default_model_name(self) -> str | None:
+        """The model `orinet` means, or None when there is none (no engine, no models/DEFAULT)."""
+        if self._default_model_override:
+            return self._default_model_override
+        mod = self.models_module()
+        if mod is None:
+            return None
+        try:
+            return mod.default_model_name()
+        except Exception:  # noqa: BLE001 - missing DEFAULT is reported by resolve()
+            return None
+
+    def valid_methods(self) -> list[str]:
+        """Every name `resolve` accepts now, for error messages and GET /models."""
+        out = [ORINET] if self.default_model_name() else []
+        out += [f"{ORINET}:{n}" for n in self.model_names()]
+        return out + list(CLASSICAL)
+
+    def _unknown(self, method: str) -> ConfigError:
+        return ConfigError(f"unknown method {method!r}; valid methods: {', '.join(self.valid_methods())}")
+
+    def resolve(self, method: str) -> ResolvedMethod:
+        """Validate a method name (ConfigError listing the valid ones; ModelError if its model is missing)."""
+        method = method.strip()
+        if method in CLASSICAL:
+            return ResolvedMethod(method, None)
+        if method == ORINET:
+            name = self.default_model_name()
+            if not name:
+                raise ModelError(
+                    "method 'orinet' needs the default model, and none is installed (no models/DEFAULT "
+                    "or ORINET_MODEL); use one of: " + ", ".join(self.valid_methods())
+                )
+            return ResolvedMethod(method, name)
+        if method.startswith(ORINET + ":"):
+            name = method.split(":", 1)[1]
+            if not name or name not in self.model_names():
+                raise self._unknown(method)
+            return ResolvedMethod(method, name)
+        raise self._unknown(method)
+
+    def model(self, name: str):
+        """The loaded model `name` (loaded on first use, then shared by every session)."""
+        with self._lock:
+            if name in self._models:
+                return self._models[name]
+        mod = self.models_module()
+        if mod is None:
+            raise ModelError("the network engine is not installed (service.core.models is missing)")
+        loaded = mod.load_model(name)
+        with self._lock:
+            return self._models.setdefault(name, loaded)
+
+    def engine(self, model_name: str, gate: Gate | None):
+        """The shared `engine.Engine` for (model, gate): its sessions are advanced in one batched call."""
+        model = self.model(model_name)
+        gate_value = gate.value if gate is not None else getattr(model, "gate_default", None)
+        key = (model_name, gate_value)  # the card's default gate and the same gate named share an engine
+        with self._lock:
+            if key in self._engines:
+                return self._engines[key]
+        engine_mod = self.engine_module()
+        if engine_mod is None:
+            raise ModelError("the network engine is not installed (service.core.engine is missing)")
+        eng = engine_mod.Engine(model, gate_value)
+        with self._lock:
+            return self._engines.setdefault(key, eng)
+
+    # ---- streamers ----
+
+    def make_streamer(
+        self, resolved: ResolvedMethod, q0_wxyz: np.ndarray, gyro_bias_rad_s: np.ndarray, gate: Gate | None
+    ) -> Streamer:
+        if not resolved.is_network:
+            from service.core.baselines import make_streamer
+
+            if gate is not None:
+                raise ConfigError(f"gate applies to the orinet methods only, not to {resolved.name!r}")
+            return make_streamer(resolved.name, q0_wxyz, gyro_bias_rad_s)
+        return self.engine(resolved.model_name, gate).open(q0_wxyz, gyro_bias_rad_s)
+
+    @staticmethod
+    def batch_key(streamer: Streamer):
+        """Streamers with the same key advance together (the engine that opened them), else None."""
+        return getattr(streamer, "engine", None)
+
+    def batch_push(self, key: Any):
+        """The batched push for streamers of one engine (one onnxruntime run per window step), or None."""
+        engine_mod = self.engine_module()
+        if engine_mod is None or key is None:
+            return None
+        return lambda streamers, samples: key.step_batch(list(zip(streamers, samples, strict=True)))
+
+    def window_size(self, streamer: Streamer) -> int:
+        """Samples per window: N for the network (it lags N−1 samples), 1 for the classical methods."""
+        return int(getattr(streamer, "lag_samples", 0)) + 1

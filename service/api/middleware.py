@@ -1,0 +1,126 @@
+"""Pure ASGI middleware: bearer-token authentication and the request-body size limit.
+
+Both answer in the service's JSON error shape (`service.api.errors`) before any route runs.
+"""
+
+from __future__ import annotations
+
+import json
+import secrets
+from urllib.parse import parse_qs
+
+from service.api.errors import CloseCode, ErrorCode
+
+# The API description carries no data; it stays readable without the token.
+OPEN_PATHS = frozenset({"/docs", "/docs/oauth2-redirect", "/redoc", "/openapi.json"})
+
+
+async def _send_json(send, status: int, body: dict, headers: list[tuple[bytes, bytes]] | None = None) -> None:
+    raw = json.dumps(body).encode()
+    hdrs = [(b"content-type", b"application/json"), (b"content-length", str(len(raw)).encode())]
+    await send({"type": "http.response.start", "status": status, "headers": hdrs + (headers or [])})
+    await send({"type": "http.response.body", "body": raw})
+
+
+def _token_of(scope) -> str | None:
+    for name, value in scope.get("headers", ()):
+        if name == b"authorization":
+            text = value.decode("latin-1")
+            if text[:7].lower() == "bearer ":
+                return text[7:].strip()
+    qs = parse_qs(scope.get("query_string", b"").decode("latin-1"))
+    vals = qs.get("token")
+    return vals[0] if vals else None
+
+
+class TokenAuthMiddleware:
+    """Require `Authorization: Bearer TOKEN` (or `?token=TOKEN`) on every HTTP request and WebSocket.
+
+    HTTP: 401 `{"detail", "code": "unauthorized"}`. WebSocket: the handshake is accepted and the
+    connection closed at once with 4401, so that clients see a close code and reason.
+    """
+
+    def __init__(self, app, token: str):
+        self.app = app
+        self._token = token.encode()
+
+    def _ok(self, scope) -> bool:
+        got = _token_of(scope)
+        return got is not None and secrets.compare_digest(got.encode(), self._token)
+
+    async def __call__(self, scope, receive, send):
+        kind = scope["type"]
+        if kind not in ("http", "websocket") or scope.get("path") in OPEN_PATHS or self._ok(scope):
+            await self.app(scope, receive, send)
+            return
+        if kind == "http":
+            await _send_json(
+                send,
+                401,
+                {"detail": "missing or wrong bearer token (Authorization: Bearer TOKEN)", "code": ErrorCode.UNAUTHORIZED.value},
+                [(b"www-authenticate", b"Bearer")],
+            )
+            return
+        msg = await receive()
+        if msg["type"] != "websocket.connect":
+            return
+        await send({"type": "websocket.accept"})
+        await send({"type": "websocket.close", "code": int(CloseCode.UNAUTHORIZED),
+                    "reason": "missing or wrong token (?token=TOKEN or Authorization: Bearer TOKEN)"})
+
+
+class BodyLimitMiddleware:
+    """413 for an HTTP request body over `max_bytes`, whether announced (Content-Length) or streamed."""
+
+    def __init__(self, app, max_bytes: int):
+        self.app = app
+        self._max = max_bytes
+
+    def _too_large(self) -> dict:
+        return {
+            "detail": f"request body over the {self._max}-byte upload limit (ORINET_MAX_UPLOAD_BYTES)",
+            "code": ErrorCode.PAYLOAD_TOO_LARGE.value,
+        }
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        length = None
+        for name, value in scope.get("headers", ()):
+            if name == b"content-length":
+                try:
+                    length = int(value)
+                except ValueError:
+                    length = None
+        if length is not None and length > self._max:
+            await _send_json(send, 413, self._too_large())
+            return
+        if length is not None:
+            await self.app(scope, receive, send)
+            return
+        # No Content-Length (chunked): read it all here, up to the limit, then replay it.
+        chunks: list[bytes] = []
+        total = 0
+        while True:
+            msg = await receive()
+            if msg["type"] != "http.request":
+                return
+            body = msg.get("body", b"")
+            total += len(body)
+            if total > self._max:
+                await _send_json(send, 413, self._too_large())
+                return
+            chunks.append(body)
+            if not msg.get("more_body", False):
+                break
+        replayed = False
+
+        async def replay():
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": b"".join(chunks), "more_body": False}
+            return await receive()
+
+        await self.app(scope, replay, send)

@@ -1,0 +1,27 @@
+"""`GET /models`: the installed model cards and the method names the service accepts."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+from starlette.concurrency import run_in_threadpool
+
+from service.api.deps import CtxDep
+from service.api.schemas import ModelsResponse
+
+router = APIRouter(tags=["models"])
+
+
+@router.get("/models", response_model=ModelsResponse, summary="Model cards and valid method names")
+async def list_models(ctx: CtxDep) -> ModelsResponse:
+    """```
+    curl localhost:8000/models
+    ```"""
+
+    def collect() -> ModelsResponse:
+        return ModelsResponse(
+            default=ctx.registry.default_model_name(),
+            methods=ctx.registry.valid_methods(),
+            models=ctx.registry.model_cards(),
+        )
+
+    return await run_in_threadpool(collect)

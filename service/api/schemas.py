@@ -1,0 +1,189 @@
+"""Request and response bodies of the HTTP API (pydantic), kept apart: `*Request` in, `*Response` out.
+
+Quaternions are `[w, x, y, z]` (Hamilton, body→world); gyro biases `[x, y, z]` in rad/s
+(measured = true + b); times `t_ns` int64 nanoseconds.
+"""
+
+from __future__ import annotations
+
+import math
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from service.api.methods import Gate
+
+Q_IDENTITY_EXAMPLE = [0.060514, -0.828459, -0.058956, -0.553641]  # V1_01_easy's first ground-truth pose
+
+
+def _finite_vector(v: list[float], n: int, what: str) -> list[float]:
+    if len(v) != n:
+        raise ValueError(f"must have {n} elements {what}, got {len(v)}")
+    for i, x in enumerate(v):
+        if not math.isfinite(x):
+            raise ValueError(f"element {i} is {x}; every element must be a finite number")
+    return v
+
+
+class ErrorResponse(BaseModel):
+    detail: str = Field(description="what was wrong, and where")
+    code: str = Field(description="an ErrorCode value (service.api.errors)")
+
+
+class CreateSessionRequest(BaseModel):
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {"initial_quaternion": Q_IDENTITY_EXAMPLE, "method": "sins-calibrated", "gyro_bias": [-0.0021, 0.0206, 0.0757]},
+                {"initial_quaternion": [1, 0, 0, 0], "method": "orinet", "gate": "dq_net"},
+            ]
+        },
+    )
+
+    initial_quaternion: list[float] = Field(
+        description="orientation [w, x, y, z] at the first streamed sample's t_ns; normalised if not unit"
+    )
+    method: str = Field("orinet", description="orinet | orinet:NAME | sins | sins-calibrated | sins-tilt")
+    gyro_bias: list[float] | None = Field(None, description="gyro bias [x, y, z] rad/s; default zero")
+    gate: Gate | None = Field(None, description="orinet only: average | dq_net | weighting; default the model card's")
+
+    @field_validator("initial_quaternion")
+    @classmethod
+    def _q(cls, v: list[float]) -> list[float]:
+        _finite_vector(v, 4, "[w, x, y, z]")
+        if math.sqrt(sum(x * x for x in v)) < 1e-9:
+            raise ValueError("has zero norm; a quaternion needs a direction")
+        return v
+
+    @field_validator("gyro_bias")
+    @classmethod
+    def _b(cls, v: list[float] | None) -> list[float] | None:
+        return None if v is None else _finite_vector(v, 3, "[x, y, z] rad/s")
+
+
+class SessionCreatedResponse(BaseModel):
+    session_id: str = Field(description="unguessable id; keep it secret, it is the key to the session")
+    method: str
+    window_size: int = Field(description="samples per window N (1 for classical methods); outputs lag N−1 samples")
+    created_at: datetime
+    initial_quaternion: list[float] = Field(description="the initial quaternion as used (unit)")
+    normalized: bool = Field(description="true when the given initial quaternion was not unit and was normalised")
+    stream_url: str = Field(description="path of the WebSocket stream")
+
+
+class CalibrationStatus(BaseModel):
+    status: Literal["none", "queued", "running", "done", "failed"]
+    job_id: str | None = None
+    gyro_bias: list[float] | None = Field(None, description="the bias the last successful calibration found")
+    error: str | None = None
+
+
+class SessionResponse(BaseModel):
+    session_id: str
+    method: str
+    gate: str | None = Field(description="the gate in use (orinet methods), else null")
+    window_size: int
+    created_at: datetime
+    initial_quaternion: list[float]
+    connected: bool
+    flushed: bool
+    samples_in: int
+    samples_out: int
+    last_t_ns: int | None = Field(description="t_ns of the last sample accepted; resume sending after it")
+    last_emitted_t_ns: int | None = Field(description="t_ns of the last quaternion produced")
+    quaternion: list[float] | None = Field(description="the last quaternion produced [w, x, y, z]")
+    gyro_bias: list[float] = Field(description="the bias in use, rad/s")
+    calibration: CalibrationStatus
+    idle_s: float
+
+
+class SessionsSummaryResponse(BaseModel):
+    sessions: int
+    connected: int
+    max_sessions: int
+    by_method: dict[str, int]
+    worker_queue: int = Field(description="requests waiting for the inference worker")
+    jobs_pending: int
+
+
+class JobSubmittedResponse(BaseModel):
+    job_id: str
+    status_url: str
+
+
+class JobResponse(BaseModel):
+    job_id: str
+    kind: Literal["calibration", "evaluation"]
+    status: Literal["queued", "running", "done", "failed"]
+    progress: dict[str, Any] = Field(description="calibration: generation, best_fitness; evaluation: done, total")
+    result: dict[str, Any] | None = None
+    error: str | None = None
+    created_at: datetime
+    finished_at: datetime | None = None
+
+
+class CalibrationSample(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    t_ns: int
+    gyro: list[float]
+    accel: list[float] | None = None
+
+    @field_validator("gyro")
+    @classmethod
+    def _g(cls, v: list[float]) -> list[float]:
+        return _finite_vector(v, 3, "[x, y, z] rad/s")
+
+    @field_validator("accel")
+    @classmethod
+    def _a(cls, v: list[float] | None) -> list[float] | None:
+        return None if v is None else _finite_vector(v, 3, "[x, y, z] m/s²")
+
+
+class CalibrationRequest(BaseModel):
+    """A stationary segment (true rate zero) with its known orientation."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "samples": [
+                        {"t_ns": 1403715273262142976, "gyro": [-0.0021, 0.0175, 0.0775], "accel": [9.09, 0.13, -3.69]},
+                        {"t_ns": 1403715273267142912, "gyro": [-0.0014, 0.0195, 0.0782], "accel": [9.08, 0.12, -3.69]},
+                    ],
+                    "quaternion": Q_IDENTITY_EXAMPLE,
+                }
+            ]
+        },
+    )
+
+    samples: list[CalibrationSample] = Field(min_length=2)
+    quaternion: list[float] | None = Field(None, description="orientation held during the segment; default the session's initial one")
+
+    @field_validator("quaternion")
+    @classmethod
+    def _q(cls, v: list[float] | None) -> list[float] | None:
+        if v is None:
+            return v
+        _finite_vector(v, 4, "[w, x, y, z]")
+        if math.sqrt(sum(x * x for x in v)) < 1e-9:
+            raise ValueError("has zero norm; a quaternion needs a direction")
+        return v
+
+
+class HealthResponse(BaseModel):
+    status: Literal["ok"]
+    version: str
+    default_model: str | None
+    methods: list[str]
+    sessions: int
+    uptime_s: float
+
+
+class ModelsResponse(BaseModel):
+    default: str | None
+    methods: list[str]
+    models: list[dict[str, Any]] = Field(description="model cards (models/NAME/model.json)")

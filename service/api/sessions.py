@@ -1,0 +1,157 @@
+"""`/sessions`: create, inspect, delete streaming sessions; upload a calibration segment."""
+
+from __future__ import annotations
+
+import numpy as np
+from fastapi import APIRouter, Request, Response, status
+from starlette.concurrency import run_in_threadpool
+
+from service.api import calibration
+from service.api.deps import CtxDep, SessionDep
+from service.api.errors import CloseCode
+from service.api.schemas import (
+    CalibrationStatus,
+    CreateSessionRequest,
+    ErrorResponse,
+    JobSubmittedResponse,
+    SessionCreatedResponse,
+    SessionResponse,
+    SessionsSummaryResponse,
+)
+from service.api.state import Session
+
+router = APIRouter(prefix="/sessions", tags=["sessions"])
+
+_ERRORS = {
+    404: {"model": ErrorResponse, "description": "unknown or expired session"},
+    422: {"model": ErrorResponse, "description": "bad field (named in detail), unknown method, model missing"},
+}
+
+
+def _as_list(v: np.ndarray | None) -> list[float] | None:
+    return None if v is None else [float(x) for x in v]
+
+
+def session_response(s: Session) -> SessionResponse:
+    return SessionResponse(
+        session_id=s.session_id,
+        method=s.method.name,
+        gate=s.effective_gate,
+        window_size=s.window_size,
+        created_at=s.created_at,
+        initial_quaternion=_as_list(s.initial_quaternion),
+        connected=s.connected,
+        flushed=s.flushed,
+        samples_in=s.samples_in,
+        samples_out=s.samples_out,
+        last_t_ns=s.last_t_ns,
+        last_emitted_t_ns=s.last_emitted_t_ns,
+        quaternion=_as_list(s.last_quaternion),
+        gyro_bias=_as_list(s.gyro_bias_rad_s),
+        calibration=CalibrationStatus(**s.calibration),
+        idle_s=round(s.idle_s(), 3),
+    )
+
+
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    response_model=SessionCreatedResponse,
+    responses={**_ERRORS, 503: {"model": ErrorResponse, "description": "session limit reached"}},
+    summary="Create a streaming session",
+)
+async def create_session(body: CreateSessionRequest, ctx: CtxDep) -> SessionCreatedResponse:
+    """Create a session. `initial_quaternion` is the orientation at the first streamed sample's t_ns
+    (normalised when not unit; `normalized` says so). Then open `WS /sessions/{session_id}/stream`.
+
+    ```
+    curl -X POST localhost:8000/sessions -H 'content-type: application/json' \\
+         -d '{"initial_quaternion": [1, 0, 0, 0], "method": "sins-calibrated", "gyro_bias": [0.001, 0, 0]}'
+    ```
+    """
+    q = np.asarray(body.initial_quaternion, dtype=float)
+    norm = float(np.linalg.norm(q))
+    # Loading a model the first time reads ONNX files: keep that off the event loop.
+    s = await run_in_threadpool(ctx.sessions.create, body.method, q, body.gyro_bias, body.gate)
+    return SessionCreatedResponse(
+        session_id=s.session_id,
+        method=s.method.name,
+        window_size=s.window_size,
+        created_at=s.created_at,
+        initial_quaternion=_as_list(s.initial_quaternion),
+        normalized=abs(norm - 1.0) > 1e-9,
+        stream_url=f"/sessions/{s.session_id}/stream",
+    )
+
+
+@router.get("", response_model=SessionsSummaryResponse, summary="Session counts and load")
+async def list_sessions(ctx: CtxDep) -> SessionsSummaryResponse:
+    """How many sessions exist and are connected, and the worker's load. Never lists session ids."""
+    return SessionsSummaryResponse(
+        **ctx.sessions.summary(), worker_queue=ctx.worker.queue_depth(), jobs_pending=ctx.jobs.pending()
+    )
+
+
+@router.get("/{session_id}", response_model=SessionResponse, responses=_ERRORS, summary="One session's state")
+async def get_session(session: SessionDep) -> SessionResponse:
+    return session_response(session)
+
+
+@router.delete(
+    "/{session_id}", status_code=status.HTTP_204_NO_CONTENT, responses=_ERRORS, summary="Delete a session"
+)
+async def delete_session(session: SessionDep, ctx: CtxDep) -> Response:
+    """Delete the session; a live connection is closed with 4410."""
+    ctx.sessions.remove(session.session_id)
+    if session._connection is not None:
+        session._connection(int(CloseCode.SESSION_GONE), "session deleted")
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.post(
+    "/{session_id}/calibration",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=JobSubmittedResponse,
+    responses={**_ERRORS, 413: {"model": ErrorResponse, "description": "upload over the size limit"}},
+    summary="Calibrate the session's gyro bias from a stationary segment",
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {
+                "application/json": {"schema": {"$ref": "#/components/schemas/CalibrationRequest"}},
+                "multipart/form-data": {
+                    "schema": {
+                        "type": "object",
+                        "required": ["imu"],
+                        "properties": {
+                            "imu": {"type": "string", "format": "binary", "description": "EuRoC imu0/data.csv"},
+                            "quaternion": {
+                                "type": "string",
+                                "description": "JSON list [w, x, y, z]; default the session's initial quaternion",
+                            },
+                        },
+                    }
+                },
+            },
+        }
+    },
+)
+async def calibrate_session(session: SessionDep, request: Request, ctx: CtxDep) -> JobSubmittedResponse:
+    """Upload a segment recorded at rest (true rate zero) with its known orientation → a job.
+
+    - network sessions: the paper's GA calibration (Sec. III-C) through the model; job progress is
+      the GA generation and the best fitness so far;
+    - classical sessions: the closed-form bias, the mean gyro over the segment (true rate 0).
+
+    When the job is done the session uses the bias (`set_bias`) for every later sample.
+
+    ```
+    curl -X POST localhost:8000/sessions/$SID/calibration -F imu=@rest_imu.csv
+    curl -X POST localhost:8000/sessions/$SID/calibration -H 'content-type: application/json' \\
+         -d '{"samples": [{"t_ns": 0, "gyro": [0.001, 0, 0]}, {"t_ns": 5000000, "gyro": [0.001, 0, 0]}]}'
+    ```
+    """
+    segment = await calibration.read_upload(request, session)
+    job = calibration.submit(ctx, session, segment)
+    return JobSubmittedResponse(job_id=job.job_id, status_url=f"/jobs/{job.job_id}")
+

@@ -1,0 +1,60 @@
+"""Service settings, read from the environment (prefix `ORINET_`) through pydantic-settings.
+
+Every limit the service enforces is here, with its unit in the name. Examples:
+
+    ORINET_API_TOKEN=s3cret ORINET_MAX_SESSIONS=16 orinet serve --port 8000
+    ORINET_CORS_ORIGINS='["https://dashboard.example"]' orinet serve
+
+`ORINET_API_TOKEN` unset (the default) means no authentication; set, every endpoint and the
+WebSocket require it (`Authorization: Bearer <token>`, or `?token=<token>` on the URL).
+CORS is closed unless `ORINET_CORS_ORIGINS` lists origins.
+"""
+
+from __future__ import annotations
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Typed service configuration. Construct directly in tests: `Settings(max_sessions=2)`."""
+
+    model_config = SettingsConfigDict(env_prefix="ORINET_", extra="ignore", frozen=True)
+
+    model: str | None = Field(
+        None, description="model folder name used for method `orinet`; default: the one named in models/DEFAULT"
+    )
+    api_token: SecretStr | None = Field(None, description="bearer token; unset = no authentication")
+    cors_origins: list[str] = Field(default_factory=list, description="allowed CORS origins; empty = CORS closed")
+
+    max_sessions: int = Field(64, ge=1, description="sessions alive at once; one more → 503")
+    session_idle_expiry_s: float = Field(
+        1800.0, gt=0, description="a session with no connection and no request for this long is deleted"
+    )
+    expiry_check_interval_s: float = Field(5.0, gt=0, description="how often idle sessions are looked for")
+    max_upload_bytes: int = Field(64 * 1024 * 1024, ge=1024, description="largest HTTP request body; more → 413")
+    max_samples_per_frame: int = Field(2000, ge=1, description="samples in one WebSocket batch frame")
+    max_frame_bytes: int = Field(1024 * 1024, ge=256, description="largest WebSocket text frame accepted")
+    queue_size: int = Field(
+        32, ge=1, description="frames read ahead per connection; when full the server stops reading (backpressure)"
+    )
+    ws_compression: bool = Field(
+        False, description="permessage-deflate on WebSockets (off: it costs more CPU than it saves on small frames)"
+    )
+    worker_max_batch: int = Field(64, ge=1, description="requests the inference worker takes in one round")
+    job_workers: int = Field(2, ge=1, description="threads running calibration/evaluation jobs")
+    max_jobs_kept: int = Field(64, ge=1, description="finished jobs kept for GET /jobs; the oldest go first")
+    max_pending_jobs: int = Field(16, ge=1, description="queued + running jobs at once; one more → 503")
+    calibration_max_seconds: float = Field(
+        30.0, gt=0, description="longest stationary calibration segment accepted, in seconds of samples"
+    )
+
+    def ws_max_size_bytes(self) -> int:
+        """The transport's hard frame limit (uvicorn `ws_max_size`): above it the connection closes with 1009.
+
+        Kept at 4× `max_frame_bytes` so that frames between the two get an error frame instead.
+        """
+        return 4 * self.max_frame_bytes + 4096
+
+    def token(self) -> str | None:
+        return self.api_token.get_secret_value() if self.api_token is not None else None

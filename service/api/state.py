@@ -1,0 +1,320 @@
+"""What the service holds between requests: sessions, jobs, and the app context that owns them.
+
+Threads: the event loop (HTTP + WebSocket handlers), the AnyIO thread pool (sync endpoints), the
+job pool, and the inference worker. Session and job tables are guarded by locks; a session's
+streamer is only ever called by the inference worker (`service.api.worker`).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import logging
+import secrets
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+
+from service.api.errors import AlreadyConnected, Busy, SessionLimit, UnknownJob, UnknownSession, message_of
+from service.api.methods import Gate, MethodRegistry, ResolvedMethod
+from service.api.metrics import Metrics
+from service.api.settings import Settings
+from service.api.worker import InferenceWorker, Target
+from service.core import quaternion as quat
+from service.core.streaming import Streamer
+from service.errors import OriNetError
+
+log = logging.getLogger("orinet.api")
+
+
+def _now() -> datetime:
+    return datetime.now(UTC)
+
+
+# ----------------------------------------------------------------------------------------------
+# Sessions
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Session:
+    """One streaming session. Counters are updated on the event loop; the streamer by the worker."""
+
+    session_id: str
+    method: ResolvedMethod
+    gate: Gate | None
+    streamer: Streamer
+    target: Target
+    window_size: int
+    initial_quaternion: np.ndarray
+    gyro_bias_rad_s: np.ndarray
+    created_at: datetime = field(default_factory=_now)
+    samples_in: int = 0
+    samples_out: int = 0
+    last_t_ns: int | None = None  # last sample accepted
+    last_emitted_t_ns: int | None = None
+    last_quaternion: np.ndarray | None = None
+    flushed: bool = False
+    calibration: dict = field(default_factory=lambda: {"status": "none", "job_id": None, "gyro_bias": None, "error": None})
+    undelivered: list[str] = field(default_factory=list)  # reply frames a dropped connection did not take
+    last_activity_s: float = field(default_factory=time.monotonic)
+    _connection: Any = None  # the live connection's close callback (async fn(code, reason)) or None
+
+    @property
+    def needs_accel(self) -> bool:
+        return bool(getattr(self.streamer, "needs_accel", False))
+
+    @property
+    def effective_gate(self) -> str | None:
+        """The gate in use (the model card's default unless one was asked); None for classical methods."""
+        eng_gate = getattr(getattr(self.streamer, "engine", None), "gate", None)
+        return None if eng_gate is None else str(getattr(eng_gate, "value", eng_gate))
+
+    @property
+    def connected(self) -> bool:
+        return self._connection is not None
+
+    def touch(self) -> None:
+        self.last_activity_s = time.monotonic()
+
+    def idle_s(self) -> float:
+        return time.monotonic() - self.last_activity_s
+
+
+class SessionStore:
+    """The session table. Ids are `secrets.token_urlsafe(24)` (192 random bits)."""
+
+    def __init__(self, settings: Settings, registry: MethodRegistry, metrics: Metrics):
+        self._settings = settings
+        self._registry = registry
+        self._metrics = metrics
+        self._sessions: dict[str, Session] = {}
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self._sessions)
+
+    def create(
+        self, method: str, initial_quaternion: np.ndarray, gyro_bias_rad_s: np.ndarray | None, gate: Gate | None
+    ) -> Session:
+        """Build a session (loads the model on first use: call from a thread, not the event loop)."""
+        if len(self._sessions) >= self._settings.max_sessions:
+            raise self._limit_error()
+        resolved = self._registry.resolve(method)
+        q0 = quat.normalize(np.asarray(initial_quaternion, dtype=float))
+        bias = np.zeros(3) if gyro_bias_rad_s is None else np.asarray(gyro_bias_rad_s, dtype=float)
+        streamer = self._registry.make_streamer(resolved, q0, bias, gate)
+        key = self._registry.batch_key(streamer)
+        session = Session(
+            session_id=secrets.token_urlsafe(24),
+            method=resolved,
+            gate=gate,
+            streamer=streamer,
+            target=Target(streamer, key),
+            window_size=self._registry.window_size(streamer),
+            initial_quaternion=q0,
+            gyro_bias_rad_s=bias,
+        )
+        with self._lock:
+            if len(self._sessions) >= self._settings.max_sessions:
+                raise self._limit_error()
+            self._sessions[session.session_id] = session
+            self._metrics.sessions.set(len(self._sessions))
+        return session
+
+    def _limit_error(self) -> SessionLimit:
+        return SessionLimit(
+            f"session limit reached ({self._settings.max_sessions} sessions); delete one (DELETE /sessions/ID) "
+            f"or wait until idle ones expire (after {self._settings.session_idle_expiry_s:g} s without use)"
+        )
+
+    def get(self, session_id: str) -> Session:
+        s = self._sessions.get(session_id)
+        if s is None:
+            raise UnknownSession("unknown or expired session (it was never created, was deleted, or expired)")
+        return s
+
+    def remove(self, session_id: str) -> Session:
+        with self._lock:
+            s = self._sessions.pop(session_id, None)
+            self._metrics.sessions.set(len(self._sessions))
+        if s is None:
+            raise UnknownSession("unknown or expired session (it was never created, was deleted, or expired)")
+        return s
+
+    def attach(self, session: Session, closer: Callable) -> None:
+        with self._lock:
+            if session.session_id not in self._sessions:
+                raise UnknownSession("unknown or expired session (it was never created, was deleted, or expired)")
+            if session._connection is not None:
+                raise AlreadyConnected(
+                    "this session already has a live connection; close it first (one connection per session)"
+                )
+            session._connection = closer
+            session.touch()
+
+    def detach(self, session: Session, closer: Callable) -> None:
+        with self._lock:
+            if session._connection == closer:  # bound methods: equal, not identical
+                session._connection = None
+            session.touch()
+
+    def idle_expired(self) -> list[Session]:
+        """Remove and return the sessions with no connection idle for longer than the expiry."""
+        limit = self._settings.session_idle_expiry_s
+        with self._lock:
+            gone = [s for s in self._sessions.values() if s._connection is None and s.idle_s() > limit]
+            for s in gone:
+                del self._sessions[s.session_id]
+            self._metrics.sessions.set(len(self._sessions))
+        return gone
+
+    def summary(self) -> dict:
+        with self._lock:
+            sessions = list(self._sessions.values())
+        by_method: dict[str, int] = {}
+        for s in sessions:
+            by_method[s.method.name] = by_method.get(s.method.name, 0) + 1
+        return {
+            "sessions": len(sessions),
+            "connected": sum(1 for s in sessions if s.connected),
+            "max_sessions": self._settings.max_sessions,
+            "by_method": by_method,
+        }
+
+    def all(self) -> list[Session]:
+        with self._lock:
+            return list(self._sessions.values())
+
+
+# ----------------------------------------------------------------------------------------------
+# Jobs
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Job:
+    job_id: str
+    kind: str  # "calibration" | "evaluation"
+    status: str = "queued"  # queued | running | done | failed
+    progress: dict = field(default_factory=dict)
+    result: dict | None = None
+    error: str | None = None
+    created_at: datetime = field(default_factory=_now)
+    finished_at: datetime | None = None
+    artifacts: dict = field(default_factory=dict)  # server-side only (e.g. the arrays behind plot.png)
+
+
+ProgressFn = Callable[..., None]
+
+
+class JobStore:
+    """Runs jobs in a thread pool; keeps the last `max_jobs_kept` finished ones."""
+
+    def __init__(self, settings: Settings, metrics: Metrics):
+        self._settings = settings
+        self._metrics = metrics
+        self._pool = concurrent.futures.ThreadPoolExecutor(settings.job_workers, thread_name_prefix="orinet-job")
+        self._jobs: OrderedDict[str, Job] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def pending(self) -> int:
+        with self._lock:
+            return sum(1 for j in self._jobs.values() if j.status in ("queued", "running"))
+
+    def submit(
+        self,
+        kind: str,
+        fn: Callable[[Job, ProgressFn], dict],
+        on_done: Callable[[Job], None] | None = None,
+        on_queued: Callable[[Job], None] | None = None,
+    ) -> Job:
+        """Queue `fn(job, progress)`; its return value becomes `job.result`, an exception `job.error`.
+
+        `on_queued(job)` runs before the job can start, `on_done(job)` after it ended."""
+        with self._lock:
+            busy = sum(1 for j in self._jobs.values() if j.status in ("queued", "running"))
+            if busy >= self._settings.max_pending_jobs:
+                raise Busy(
+                    f"{busy} jobs are queued or running (limit {self._settings.max_pending_jobs}); retry later"
+                )
+            job = Job(job_id=secrets.token_urlsafe(18), kind=kind)
+            self._jobs[job.job_id] = job
+            self._trim()
+        if on_queued is not None:
+            on_queued(job)
+        self._pool.submit(self._run, job, fn, on_done)
+        return job
+
+    def _trim(self) -> None:
+        finished = [k for k, j in self._jobs.items() if j.status in ("done", "failed")]
+        for k in finished[: max(0, len(self._jobs) - self._settings.max_jobs_kept)]:
+            del self._jobs[k]
+
+    def _run(self, job: Job, fn: Callable[[Job, ProgressFn], dict], on_done) -> None:
+        job.status = "running"
+
+        def progress(**fields: Any) -> None:
+            job.progress = {**job.progress, **fields}
+
+        try:
+            job.result = fn(job, progress)
+            job.status = "done"
+        except Exception as exc:
+            if isinstance(exc, OriNetError):
+                log.info("job %s (%s) failed: %s", job.job_id, job.kind, exc)
+            else:
+                log.exception("job %s (%s) failed", job.job_id, job.kind)
+            job.error = message_of(exc)
+            job.status = "failed"
+        job.finished_at = _now()
+        self._metrics.jobs.labels(job.kind, job.status).inc()
+        if on_done is not None:
+            try:
+                on_done(job)
+            except Exception:
+                log.exception("job %s: completion hook failed", job.job_id)
+
+    def get(self, job_id: str) -> Job:
+        j = self._jobs.get(job_id)
+        if j is None:
+            raise UnknownJob("unknown job id (never submitted, or dropped from the finished-job history)")
+        return j
+
+    def shutdown(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# The app context
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class AppContext:
+    settings: Settings
+    metrics: Metrics
+    registry: MethodRegistry
+    worker: InferenceWorker
+    sessions: SessionStore
+    jobs: JobStore
+    started_s: float = field(default_factory=time.monotonic)
+
+    @staticmethod
+    def build(settings: Settings) -> AppContext:
+        metrics = Metrics()
+        registry = MethodRegistry(settings.model)
+        worker = InferenceWorker(metrics, settings.worker_max_batch, batch_push=registry.batch_push)
+        return AppContext(
+            settings=settings,
+            metrics=metrics,
+            registry=registry,
+            worker=worker,
+            sessions=SessionStore(settings, registry, metrics),
+            jobs=JobStore(settings, metrics),
+        )

@@ -1,0 +1,386 @@
+"""`WS /sessions/{session_id}/stream`: IMU samples in, quaternions out.
+
+Protocol (JSON text frames):
+
+- On connect the server sends `{"session_id", "last_emitted_t_ns", "last_t_ns", "method",
+  "window_size", "needs_accel"}`; `last_emitted_t_ns` / `last_t_ns` are null before any output /
+  input. A reconnecting client resends its samples after `last_t_ns`. Reply frames that a dropped
+  connection could not take are sent right after this first frame.
+- Client → server, one of:
+  - one sample `{"t_ns": int, "gyro": [x, y, z], "accel": [x, y, z]?}` (rad/s, m/s², int64 ns);
+    answered by one frame `{"t_ns", "q": [w, x, y, z]}` per quaternion it finalises — none while
+    the network's window fills (it lags window_size − 1 samples), exactly one per sample afterwards;
+  - a batch `{"samples": [sample, ...]}` → exactly one frame `{"quaternions": [{"t_ns", "q"}, ...]}`
+    (possibly empty), in order;
+  - `{"flush": true}` → one batch frame with the tail; the stream ends (later samples get
+    `session_flushed`).
+- A bad frame gets an error frame `{"error": CODE, "detail": MESSAGE, "sample_index"?, "field"?}`
+  (codes: `service.api.errors.ErrorCode`); the session and the connection carry on. A batch with
+  one bad sample is rejected whole: none of its samples is applied.
+- Backpressure: up to `Settings.queue_size` frames are read ahead per connection; when that queue
+  is full the server stops reading (TCP flow control then slows the client). Nothing is dropped.
+- One live connection per session: a second one waits up to `RECONNECT_GRACE_S` (1 s) for the
+  first to finish closing (a quick reconnect), else it is closed with 4409.
+- Close codes: `service.api.errors.CloseCode` (4404 unknown session, 4409 already connected,
+  4401 unauthorised, 4410 session deleted, 1011 internal error, 1012 server shutdown).
+- Disconnecting keeps the session (until it idles out); frames read but not yet applied when the
+  client went away are discarded, so `last_t_ns` tells exactly what was applied.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+
+import numpy as np
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+
+from service.api.deps import WsCtxDep
+from service.api.errors import (
+    AlreadyConnected,
+    CloseCode,
+    ErrorCode,
+    FrameError,
+    UnknownSession,
+    error_frame,
+)
+from service.api.state import AppContext, Session
+from service.api.worker import WorkerStopped
+from service.core.streaming import Emitted, Samples
+from service.errors import OriNetError
+
+log = logging.getLogger("orinet.stream")
+
+router = APIRouter(tags=["stream"])
+
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
+_SAMPLE_FIELDS = frozenset({"t_ns", "gyro", "accel"})
+_DISCONNECT = ("disconnect", None)
+RECONNECT_GRACE_S = 1.0  # a second connection waits this long for the first to finish closing
+
+
+def _dumps(obj) -> str:
+    return json.dumps(obj, separators=(",", ":"))
+
+
+# ----------------------------------------------------------------------------------------------
+# Frame parsing (pure; raises FrameError)
+# ----------------------------------------------------------------------------------------------
+
+
+def _vector3(v, where: str, field: str, unit: str, index: int | None, tail: str) -> list[float]:
+    if not isinstance(v, list) or len(v) != 3:
+        got = f"{len(v)} elements" if isinstance(v, list) else f"a {type(v).__name__}"
+        raise FrameError(
+            ErrorCode.BAD_SAMPLE, f"{where}{field}: expected 3 numbers [x, y, z] in {unit}, got {got}{tail}",
+            sample_index=index, field=field,
+        )
+    for j, x in enumerate(v):
+        if isinstance(x, bool) or not isinstance(x, (int, float)):
+            raise FrameError(
+                ErrorCode.BAD_SAMPLE, f"{where}{field}[{j}]: {x!r} is not a number{tail}", sample_index=index, field=field
+            )
+        if not math.isfinite(x):
+            raise FrameError(
+                ErrorCode.BAD_SAMPLE, f"{where}{field}[{j}]: {x!r} is not finite{tail}", sample_index=index, field=field
+            )
+    return v
+
+
+def parse_frame(
+    text: str, *, max_samples: int, last_t_ns: int | None, needs_accel: bool, method: str
+) -> tuple[str, Samples | None]:
+    """Parse one client frame → ("sample" | "batch", Samples) or ("flush", None).
+
+    Checks everything before anything is applied: JSON, shape, finiteness, t_ns strictly after
+    `last_t_ns` and increasing within a batch, accel present when `needs_accel`.
+    """
+    try:
+        obj = json.loads(text)
+    except RecursionError:
+        raise FrameError(ErrorCode.BAD_JSON, "the frame is nested too deeply to parse") from None
+    except ValueError as exc:
+        msg = getattr(exc, "msg", str(exc))
+        where = f" at line {exc.lineno} column {exc.colno}" if hasattr(exc, "lineno") else ""
+        raise FrameError(ErrorCode.BAD_JSON, f"the frame is not valid JSON: {msg}{where}") from None
+    if not isinstance(obj, dict):
+        raise FrameError(
+            ErrorCode.BAD_MESSAGE,
+            f"expected a JSON object (a sample, {{\"samples\": [...]}} or {{\"flush\": true}}), got a {type(obj).__name__}",
+        )
+    if "flush" in obj:
+        if len(obj) != 1 or obj["flush"] is not True:
+            raise FrameError(ErrorCode.BAD_MESSAGE, 'a flush frame is exactly {"flush": true}', field="flush")
+        return "flush", None
+    if "samples" in obj:
+        extra = sorted(set(obj) - {"samples"})
+        if extra:
+            raise FrameError(ErrorCode.BAD_MESSAGE, f"unknown field(s) {extra} next to 'samples'", field=extra[0])
+        items = obj["samples"]
+        if not isinstance(items, list):
+            raise FrameError(
+                ErrorCode.BAD_MESSAGE, f"'samples' must be a list of samples, got a {type(items).__name__}", field="samples"
+            )
+        if len(items) > max_samples:
+            raise FrameError(
+                ErrorCode.TOO_MANY_SAMPLES,
+                f"{len(items)} samples in one frame, over the limit of {max_samples} (ORINET_MAX_SAMPLES_PER_FRAME); "
+                "the batch was rejected whole, none of its samples was applied; split it",
+                field="samples",
+            )
+        kind = "batch"
+        tail = "; the batch was rejected whole, none of its samples was applied"
+    elif "t_ns" in obj or "gyro" in obj:
+        items = [obj]
+        kind = "sample"
+        tail = "; the sample was not applied"
+    else:
+        raise FrameError(
+            ErrorCode.BAD_MESSAGE,
+            f"unknown frame with field(s) {sorted(obj)}; send a sample {{t_ns, gyro, accel?}}, "
+            '{"samples": [...]} or {"flush": true}',
+        )
+    n = len(items)
+    t = np.empty(n, dtype=np.int64)
+    g = np.empty((n, 3))
+    a = np.empty((n, 3))
+    have_accel = True
+    prev = last_t_ns
+    for i, s in enumerate(items):
+        index = i if kind == "batch" else None
+        where = f"samples[{i}]." if kind == "batch" else ""
+        if not isinstance(s, dict):
+            raise FrameError(
+                ErrorCode.BAD_SAMPLE, f"samples[{i}]: expected an object {{t_ns, gyro, accel?}}, got a "
+                f"{type(s).__name__}{tail}", sample_index=index,
+            )
+        unknown = sorted(set(s) - _SAMPLE_FIELDS)
+        if unknown:
+            raise FrameError(
+                ErrorCode.BAD_SAMPLE, f"{where}{unknown[0]}: unknown field (a sample has t_ns, gyro, accel){tail}",
+                sample_index=index, field=unknown[0],
+            )
+        for req in ("t_ns", "gyro"):
+            if req not in s:
+                raise FrameError(
+                    ErrorCode.BAD_SAMPLE, f"{where}{req}: missing{tail}", sample_index=index, field=req
+                )
+        ti = s["t_ns"]
+        if isinstance(ti, bool) or not isinstance(ti, int):
+            raise FrameError(
+                ErrorCode.BAD_SAMPLE, f"{where}t_ns: {ti!r} is not an integer number of nanoseconds{tail}",
+                sample_index=index, field="t_ns",
+            )
+        if not INT64_MIN <= ti <= INT64_MAX:
+            raise FrameError(
+                ErrorCode.BAD_SAMPLE, f"{where}t_ns: {ti} is outside the int64 range{tail}", sample_index=index, field="t_ns"
+            )
+        if prev is not None and ti <= prev:
+            which = "the previous sample's" if (kind == "batch" and i > 0) else "the last accepted sample's"
+            raise FrameError(
+                ErrorCode.NON_INCREASING_T_NS,
+                f"{where}t_ns: {ti} is not after {which} t_ns {prev}; t_ns must increase strictly{tail}",
+                sample_index=index, field="t_ns",
+            )
+        prev = ti
+        t[i] = ti
+        g[i] = _vector3(s["gyro"], where, "gyro", "rad/s", index, tail)
+        acc = s.get("accel")
+        if acc is None:
+            if needs_accel:
+                raise FrameError(
+                    ErrorCode.MISSING_ACCEL,
+                    f"{where}accel: method {method!r} needs accel [x, y, z] in m/s² in every sample{tail}",
+                    sample_index=index, field="accel",
+                )
+            have_accel = False
+        else:
+            a[i] = _vector3(acc, where, "accel", "m/s²", index, tail)
+    accel = a if (needs_accel and have_accel) else None
+    return kind, Samples(t, g, accel)
+
+
+def _quat_items(emitted: Emitted) -> list[dict]:
+    ts = emitted.t_ns.tolist()
+    qs = emitted.quat_wxyz.tolist()
+    return [{"t_ns": t, "q": q} for t, q in zip(ts, qs, strict=True)]
+
+
+# ----------------------------------------------------------------------------------------------
+# One connection
+# ----------------------------------------------------------------------------------------------
+
+
+class Connection:
+    """Reader task (bounded queue = backpressure) + a processor that answers frames in order."""
+
+    def __init__(self, ws: WebSocket, session: Session, ctx: AppContext):
+        self.ws = ws
+        self.session = session
+        self.ctx = ctx
+        self.queue: asyncio.Queue = asyncio.Queue(maxsize=ctx.settings.queue_size)
+        self.gone = asyncio.Event()  # client went away, or the server wants to close
+        self.close_with: tuple[int, str] | None = None
+
+    def request_close(self, code: int, reason: str) -> None:
+        """Ask the connection to close (session deleted, server shutdown). Call on the event loop."""
+        self.close_with = (code, reason)
+        self.gone.set()
+        with contextlib.suppress(asyncio.QueueFull):
+            self.queue.put_nowait(_DISCONNECT)
+
+    async def _reader(self) -> None:
+        limit = self.ctx.settings.max_frame_bytes
+        try:
+            while True:
+                msg = await self.ws.receive()
+                kind = msg["type"]
+                if kind == "websocket.disconnect":
+                    break
+                text = msg.get("text")
+                if text is not None:
+                    size = len(text.encode("utf-8")) if len(text) * 4 > limit else len(text)
+                    item = ("too_large", size) if size > limit else ("text", text)
+                else:
+                    item = ("bytes", len(msg.get("bytes") or b""))
+                await self.queue.put(item)  # blocks when full: we stop reading (backpressure)
+        except (WebSocketDisconnect, RuntimeError):
+            pass
+        self.gone.set()
+        with contextlib.suppress(asyncio.QueueFull):
+            self.queue.put_nowait(_DISCONNECT)
+
+    async def _send(self, frames: list[str]) -> bool:
+        for k, f in enumerate(frames):
+            try:
+                await self.ws.send_text(f)
+            except Exception:  # noqa: BLE001 - the peer is gone; keep what it missed for a reconnect
+                self.session.undelivered.extend(frames[k:])
+                self.gone.set()
+                return False
+        return True
+
+    async def run(self) -> None:
+        s = self.session
+        hello = {
+            "session_id": s.session_id,
+            "last_emitted_t_ns": s.last_emitted_t_ns,
+            "last_t_ns": s.last_t_ns,
+            "method": s.method.name,
+            "window_size": s.window_size,
+            "needs_accel": s.needs_accel,
+        }
+        backlog, s.undelivered = s.undelivered, []
+        if not await self._send([_dumps(hello), *backlog]):
+            return
+        reader = asyncio.create_task(self._reader())
+        try:
+            while True:
+                item = await self.queue.get()
+                if self.gone.is_set() or item is _DISCONNECT:
+                    break
+                frames, fatal = await self._answer(item)
+                if not await self._send(frames):
+                    break
+                if fatal is not None:
+                    self.close_with = fatal
+                    break
+        finally:
+            reader.cancel()
+            with contextlib.suppress(BaseException):
+                await reader
+        if self.close_with is not None:
+            with contextlib.suppress(Exception):
+                await self.ws.close(*self.close_with)
+
+    def _error(self, exc: BaseException) -> str:
+        frame = error_frame(exc)
+        self.ctx.metrics.error_frames.labels(frame["error"]).inc()
+        return _dumps(frame)
+
+    async def _answer(self, item: tuple[str, object]) -> tuple[list[str], tuple[int, str] | None]:
+        """Reply frames for one client frame, and a close (code, reason) when the connection must end."""
+        s = self.session
+        settings = self.ctx.settings
+        kind, data = item
+        try:
+            if kind == "bytes":
+                raise FrameError(ErrorCode.BINARY_FRAME, "binary frames are not accepted; send JSON text frames")
+            if kind == "too_large":
+                raise FrameError(
+                    ErrorCode.FRAME_TOO_LARGE,
+                    f"frame of {data} bytes is over the {settings.max_frame_bytes}-byte limit "
+                    "(ORINET_MAX_FRAME_BYTES); nothing from it was applied; send smaller batches",
+                )
+            what, samples = parse_frame(
+                data, max_samples=settings.max_samples_per_frame, last_t_ns=s.last_t_ns,
+                needs_accel=s.needs_accel, method=s.method.name,
+            )
+            if s.flushed:
+                raise FrameError(
+                    ErrorCode.SESSION_FLUSHED,
+                    "the stream was flushed (ended); create a new session to stream more",
+                )
+            s.touch()
+            if what == "flush":
+                emitted = await self.ctx.worker.run(s.target, "flush")
+                s.flushed = True
+            elif len(samples) == 0:
+                emitted = Emitted.empty()
+            else:
+                emitted = await self.ctx.worker.run(s.target, "push", samples)
+                s.samples_in += len(samples)
+                s.last_t_ns = int(samples.t_ns[-1])
+                self.ctx.metrics.samples_in.labels(s.method.name).inc(len(samples))
+            if len(emitted):
+                s.samples_out += len(emitted)
+                s.last_emitted_t_ns = int(emitted.t_ns[-1])
+                s.last_quaternion = np.array(emitted.quat_wxyz[-1])
+                self.ctx.metrics.samples_out.labels(s.method.name).inc(len(emitted))
+            items = _quat_items(emitted)
+            if what == "sample":
+                return [_dumps(it) for it in items], None
+            return [_dumps({"quaternions": items})], None
+        except WorkerStopped as exc:
+            return [self._error(exc)], (int(CloseCode.SERVICE_RESTART), "server shutting down")
+        except OriNetError as exc:
+            return [self._error(exc)], None
+        except Exception as exc:
+            log.exception("session %s…: internal error while streaming", s.session_id[:6])
+            return [self._error(exc)], (int(CloseCode.INTERNAL), "internal error; the server logged it")
+
+
+@router.websocket("/sessions/{session_id}/stream")
+async def stream(websocket: WebSocket, session_id: str, ctx: WsCtxDep) -> None:
+    """Stream IMU samples and receive quaternions (see the module docstring for the protocol)."""
+    await websocket.accept()
+    try:
+        session = ctx.sessions.get(session_id)
+    except UnknownSession:
+        await websocket.close(int(CloseCode.UNKNOWN_SESSION), "unknown or expired session")
+        return
+    conn = Connection(websocket, session, ctx)
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + RECONNECT_GRACE_S
+    while True:
+        try:
+            ctx.sessions.attach(session, conn.request_close)
+            break
+        except AlreadyConnected:
+            # A client that reconnects at once may beat the server's handling of its own close.
+            if loop.time() >= deadline:
+                await websocket.close(int(CloseCode.ALREADY_CONNECTED), "session already has a live connection")
+                return
+            await asyncio.sleep(0.01)
+        except UnknownSession:
+            await websocket.close(int(CloseCode.UNKNOWN_SESSION), "unknown or expired session")
+            return
+    ctx.metrics.connections.inc()
+    try:
+        await conn.run()
+    finally:
+        ctx.sessions.detach(session, conn.request_close)
+        ctx.metrics.connections.dec()

@@ -1,0 +1,271 @@
+"""GA gyro-bias calibration of a model on a segment with known orientation (the paper's Sec. III-C).
+
+Fitness of a candidate bias b (rad/s, measured = true + b), eq. 8 with our sign (the paper adds its
+b_w; b = −b_w): the model's rollout over the segment through the engine, from the known quaternion
+at the first sample, with b subtracted from every gyro sample and the ΔQ_Net gate only (the paper:
+"the ΔQ_Net gate is only considered ... during the bias estimation"); the fitness is the MSE over
+every later sample and the 4 components between the rollout and the known quaternion (sign-aligned
+per sample: q and −q are the same rotation).
+
+A segment is known either at rest (`CalibrationSegment.at_rest`: the known quaternion is q0 at every
+sample) or along ground truth (`from_groundtruth`, `from_aligned`: the orientation is interpolated
+to every IMU sample). The GA population (20 candidates) of every segment is evaluated in ONE
+batched engine rollout per generation: population × segments sessions of the batch API.
+
+    from service.core.models import load_model
+    res = calibrate(load_model(), CalibrationSegment.at_rest(imu, q0), seconds=5)
+    res.gyro_bias_rad_s, res.generations, res.best_fitness_history
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from service.core import quaternion as quat
+from service.core.alignment import AlignedSequence
+from service.core.engine import Engine, Gate, WindowModel
+from service.core.ga import NARROW_RANGE_RAD_S, PAPER_RANGE_RAD_S, GaConfig, GaResult, minimise_batch
+from service.core.streaming import Samples
+from service.errors import CalibrationError
+from service.formats.euroc import GroundTruth, ImuData
+
+DEFAULT_SECONDS = 5.0  # the paper calibrates on the first 5 s
+
+
+@dataclass(frozen=True)
+class CalibrationSegment:
+    """IMU samples with the orientation known at each: t_ns (K,) int64; gyro_rad_s (K, 3);
+    accel_m_s2 (K, 3) or None; quat_known_wxyz (K, 4) unit, body→world."""
+
+    t_ns: np.ndarray
+    gyro_rad_s: np.ndarray
+    quat_known_wxyz: np.ndarray
+    accel_m_s2: np.ndarray | None = None
+    source: str = "segment"
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t_ns[-1] - self.t_ns[0]) * 1e-9 if len(self) else 0.0  # ns → s
+
+    @staticmethod
+    def at_rest(imu: ImuData, q0_wxyz: np.ndarray, source: str = "segment") -> CalibrationSegment:
+        """A stationary segment with known orientation q0 (the same at every sample)."""
+        q0 = np.asarray(q0_wxyz, dtype=float)
+        if q0.shape != (4,) or not np.all(np.isfinite(q0)) or np.linalg.norm(q0) < 1e-6:
+            raise CalibrationError(f"q0 must be 4 finite numbers w,x,y,z with a non-zero norm, got {q0_wxyz!r}")
+        q = np.repeat(quat.normalize(q0)[None, :], len(imu), axis=0)
+        return CalibrationSegment(imu.t_ns, imu.gyro_rad_s, q, imu.accel_m_s2, source)
+
+    @staticmethod
+    def from_groundtruth(imu: ImuData, gt: GroundTruth, source: str = "segment") -> CalibrationSegment:
+        """The IMU samples inside the ground-truth span, with ground truth slerp-interpolated to them."""
+        inside = (imu.t_ns >= gt.t_ns[0]) & (imu.t_ns <= gt.t_ns[-1])
+        if np.count_nonzero(inside) < 2:
+            raise CalibrationError(
+                f"{source}: the ground truth [{gt.t_ns[0]}, {gt.t_ns[-1]}] ns covers fewer than 2 IMU samples"
+            )
+        t = imu.t_ns[inside]
+        q = quat.make_continuous(quat.interpolate(gt.t_ns, quat.make_continuous(gt.quat_wxyz), t))
+        return CalibrationSegment(t, imu.gyro_rad_s[inside], q, imu.accel_m_s2[inside], source)
+
+    @staticmethod
+    def from_aligned(aligned: AlignedSequence, seconds: float) -> CalibrationSegment:
+        """The first `seconds` of an aligned sequence (ground truth at every sample)."""
+        head = aligned.head(seconds)
+        return CalibrationSegment(head.t_ns, head.gyro_rad_s, head.quat_gt_wxyz, head.accel_m_s2, aligned.name)
+
+    def head(self, seconds: float | None) -> CalibrationSegment:
+        """The samples within the first `seconds` (t − t0 ≤ seconds); None = all."""
+        if seconds is None:
+            return self
+        if not seconds > 0:
+            raise CalibrationError(f"calibration seconds must be > 0, got {seconds}")
+        k = int(np.searchsorted(self.t_ns, self.t_ns[0] + round(seconds * 1e9), side="right"))
+        acc = None if self.accel_m_s2 is None else self.accel_m_s2[:k]
+        return replace(self, t_ns=self.t_ns[:k], gyro_rad_s=self.gyro_rad_s[:k], quat_known_wxyz=self.quat_known_wxyz[:k],
+                       accel_m_s2=acc)
+
+    def check(self, window_n: int, needs_accel: bool) -> None:
+        k = len(self.t_ns)
+        if k < window_n + 1:
+            raise CalibrationError(
+                f"{self.source}: {k} samples are too few to calibrate; need at least a window + 1 "
+                f"({window_n + 1} samples); a few seconds of samples is usual"
+            )
+        if self.gyro_rad_s.shape != (k, 3) or self.quat_known_wxyz.shape != (k, 4):
+            raise CalibrationError(f"{self.source}: gyro must be ({k}, 3) and the known quaternions ({k}, 4)")
+        if not (np.all(np.isfinite(self.gyro_rad_s)) and np.all(np.isfinite(self.quat_known_wxyz))):
+            raise CalibrationError(f"{self.source}: the segment holds non-finite values")
+        if np.any(np.diff(self.t_ns) <= 0):
+            raise CalibrationError(f"{self.source}: timestamps must increase strictly")
+        if needs_accel and self.accel_m_s2 is None:
+            raise CalibrationError(f"{self.source}: this model needs the accelerometer, the segment has none")
+
+
+@dataclass
+class CalibrationResult:
+    """gyro_bias_rad_s (3,) (measured = true + b); best_fitness: the final best; fitness histories
+    per generation (generation 0 = the initial population)."""
+
+    gyro_bias_rad_s: np.ndarray
+    generations: int
+    best_fitness: float
+    best_fitness_history: list[float]
+    mean_fitness_history: list[float]
+    seconds: float
+    converged: bool
+    samples: int
+    segment_seconds: float
+    init_range_rad_s: tuple[float, float]
+    seed: int
+    extra: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        """The JSON of `orinet calibrate --json`: bias [x, y, z] rad/s, generations, best_fitness and
+        mean_fitness (lists, one value per generation from generation 0), final_fitness, seconds, …"""
+        return {
+            "bias": [float(v) for v in self.gyro_bias_rad_s],
+            "generations": int(self.generations),
+            "best_fitness": [float(v) for v in self.best_fitness_history],
+            "mean_fitness": [float(v) for v in self.mean_fitness_history],
+            "final_fitness": float(self.best_fitness),
+            "seconds": float(self.seconds),
+            "converged": bool(self.converged),
+            "samples": int(self.samples),
+            "segment_seconds": float(self.segment_seconds),
+            "init_range_rad_s": [float(v) for v in self.init_range_rad_s],
+            "seed": int(self.seed),
+            **self.extra,
+        }
+
+
+def ga_config(narrow: bool = False, seed: int = 0, **overrides) -> GaConfig:
+    """The paper's GA (population 20, ~50 generations), initial range [−0.5, 0.5] or narrow [−0.005, 0.005]."""
+    lo, hi = NARROW_RANGE_RAD_S if narrow else PAPER_RANGE_RAD_S
+    return replace(GaConfig(init_low=lo, init_high=hi, seed=seed), **overrides)
+
+
+def rollout_fitness(
+    engine: Engine, segments: Sequence[CalibrationSegment], seg_index: np.ndarray, biases: np.ndarray
+) -> np.ndarray:
+    """MSE per candidate: candidate j runs segment seg_index[j] with bias biases[j] (all in one batch).
+
+    Returns (len(biases),). Sessions start from the segment's first known quaternion."""
+    q0s, streams = [], []
+    for m in seg_index:
+        s = segments[m]
+        q0s.append(s.quat_known_wxyz[0])
+        streams.append(Samples(s.t_ns, s.gyro_rad_s, s.accel_m_s2 if engine.model.needs_accel else None))
+    outs = engine.run(q0s, streams, list(biases))
+    fit = np.empty(len(seg_index))
+    for j, (m, out) in enumerate(zip(seg_index, outs)):
+        known = segments[m].quat_known_wxyz
+        est = out.quat_wxyz
+        sign = np.where(np.sum(est * known, axis=1) < 0, -1.0, 1.0)
+        fit[j] = float(np.mean((sign[1:, None] * est[1:] - known[1:]) ** 2))
+    return fit
+
+
+def calibrate_many(
+    model: WindowModel,
+    segments: Sequence[CalibrationSegment],
+    seconds: float | None = None,
+    config: GaConfig | None = None,
+    gate: str | Gate = Gate.DQ_NET,
+    progress: Callable[[int, list[float]], None] | None = None,
+) -> list[CalibrationResult]:
+    """One GA per segment, run in lockstep (one batched rollout of every population per generation).
+
+    seconds: use the first `seconds` of each segment (None = all). progress(generation, best fitness
+    of each segment still running)."""
+    if not segments:
+        raise CalibrationError("no calibration segment given")
+    cfg = config or ga_config()
+    try:
+        cfg.validate()
+    except ValueError as exc:
+        raise CalibrationError(f"GA configuration: {exc}") from None
+    segs = [s.head(seconds) for s in segments]
+    for s in segs:
+        s.check(model.window_n, model.needs_accel)
+    engine = Engine(model, gate)
+
+    def fitness(ids: np.ndarray, pops: np.ndarray) -> np.ndarray:
+        m, p, _ = pops.shape
+        seg_index = np.repeat(ids, p)
+        return rollout_fitness(engine, segs, seg_index, pops.reshape(m * p, 3)).reshape(m, p)
+
+    prog = None if progress is None else (lambda g, b: progress(g, [float(v) for v in b]))
+    t0 = time.perf_counter()
+    results: list[GaResult] = minimise_batch(fitness, len(segs), cfg, prog)
+    seconds_used = time.perf_counter() - t0
+    return [
+        CalibrationResult(
+            gyro_bias_rad_s=r.best.copy(),
+            generations=r.generations,
+            best_fitness=r.best_fitness,
+            best_fitness_history=list(r.best_fitness_history),
+            mean_fitness_history=list(r.mean_fitness_history),
+            seconds=seconds_used,
+            converged=r.converged,
+            samples=len(s),
+            segment_seconds=s.duration_s,
+            init_range_rad_s=(cfg.init_low, cfg.init_high),
+            seed=cfg.seed,
+            extra={"gate": Gate.parse(gate).value, "source": s.source},
+        )
+        for r, s in zip(results, segs)
+    ]
+
+
+def calibrate(
+    model: WindowModel,
+    segment: CalibrationSegment,
+    seconds: float | None = DEFAULT_SECONDS,
+    narrow: bool = False,
+    seed: int = 0,
+    config: GaConfig | None = None,
+    progress: Callable[[int, float], None] | None = None,
+) -> CalibrationResult:
+    """The GA bias of one segment (first `seconds`, default 5 s as in the paper; None = all)."""
+    cfg = config or ga_config(narrow=narrow, seed=seed)
+    prog = None if progress is None else (lambda g, b: progress(g, b[0]))
+    return calibrate_many(model, [segment], seconds, cfg, Gate.DQ_NET, prog)[0]
+
+
+def calibrate_segment(
+    model: WindowModel,
+    t_ns: np.ndarray,
+    gyro_rad_s: np.ndarray,
+    quat_wxyz: np.ndarray,
+    progress: Callable[[int, float], None] | None = None,
+    accel_m_s2: np.ndarray | None = None,
+    seconds: float | None = DEFAULT_SECONDS,
+    narrow: bool = False,
+    seed: int = 0,
+) -> CalibrationResult:
+    """Arrays in, for the web service: quat_wxyz (4,) = a segment at rest with that orientation, or
+    (K, 4) = the orientation known at every sample. progress(generation, best fitness)."""
+    t = np.asarray(t_ns, dtype=np.int64)
+    g = np.asarray(gyro_rad_s, dtype=float)
+    q = np.asarray(quat_wxyz, dtype=float)
+    acc = None if accel_m_s2 is None else np.asarray(accel_m_s2, dtype=float)
+    if q.shape == (4,):
+        if not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-6:
+            raise CalibrationError(f"the known quaternion must be finite with a non-zero norm, got {quat_wxyz!r}")
+        seg = CalibrationSegment(t, g, np.repeat(quat.normalize(q)[None, :], len(t), axis=0), acc, "upload")
+    elif q.shape == (len(t), 4):
+        norms = np.linalg.norm(q, axis=1)
+        if not np.all(np.isfinite(norms)) or np.any(norms < 1e-6):
+            raise CalibrationError("the known quaternions must be finite with a non-zero norm")
+        seg = CalibrationSegment(t, g, quat.make_continuous(q / norms[:, None]), acc, "upload")
+    else:
+        raise CalibrationError(f"quat_wxyz must be (4,) or ({len(t)}, 4), got {q.shape}")
+    return calibrate(model, seg, seconds=seconds, narrow=narrow, seed=seed, progress=progress)

@@ -1,0 +1,105 @@
+"""`orinet calibrate SEGMENT.csv (--q0 w,x,y,z | --groundtruth GT.csv)`: GA gyro bias through a model.
+
+    .venv/bin/orinet calibrate rest_imu.csv --q0 1,0,0,0 --seconds 5 --json bias.json --plot ga.png
+    .venv/bin/orinet calibrate ../shared/data/euroc/V1_01_easy/mav0/imu0/data.csv \
+        --groundtruth ../shared/data/euroc/V1_01_easy/mav0/state_groundtruth_estimate0/data.csv --seconds 2
+
+SEGMENT.csv is an EuRoC `imu0/data.csv`. `--q0`: the segment is at rest with that orientation (the
+known quaternion at every sample); `--groundtruth`: the orientation at every sample is interpolated
+from an EuRoC ground-truth CSV. The first `--seconds` (default 5, the paper's) are used. The bias is
+printed and, with `--json`, written as {bias [x, y, z] rad/s, generations, best_fitness,
+best_fitness and mean_fitness (per generation), seconds, ...}; `--plot` draws best and mean fitness per generation
+(the paper's Fig. 6). Sign: measured = true + bias.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from service.calibration import DEFAULT_SECONDS, CalibrationSegment, calibrate_many, ga_config
+from service.core.models import load_model
+from service.errors import ConfigError, DataFormatError
+from service.formats.euroc import read_groundtruth_csv, read_imu_csv
+
+
+def _q0(text: str) -> np.ndarray:
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise ConfigError(f"--q0 {text!r}: expected four numbers w,x,y,z") from None
+    if len(vals) != 4 or not np.all(np.isfinite(vals)) or np.linalg.norm(vals) < 1e-6:
+        raise ConfigError(f"--q0 {text!r}: expected four finite numbers w,x,y,z with a non-zero norm")
+    return np.array(vals)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("segment", type=Path, metavar="SEGMENT.csv", help="EuRoC imu0/data.csv")
+    known = p.add_mutually_exclusive_group(required=True)
+    known.add_argument("--q0", help="segment at rest with this orientation w,x,y,z")
+    known.add_argument("--groundtruth", type=Path, metavar="GT.csv", help="EuRoC ground-truth CSV of the segment")
+    p.add_argument("--model", help="model folder name under models/ or a path (default: models/DEFAULT)")
+    p.add_argument("--seconds", type=float, default=DEFAULT_SECONDS,
+                   help=f"use the first S seconds of the segment (default {DEFAULT_SECONDS:g})")
+    p.add_argument("--narrow", action="store_true", help="initial population in [−0.005, 0.005] rad/s (default [−0.5, 0.5])")
+    p.add_argument("--seed", type=int, default=0, help="GA seed (default 0)")
+    p.add_argument("--generations", type=int, default=50, help="at most this many generations (default 50)")
+    p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (default 1)")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write the result as JSON")
+    p.add_argument("--plot", type=Path, metavar="FILE.png", help="draw best and mean fitness per generation")
+
+
+def run(args: argparse.Namespace) -> int:
+    if not args.seconds > 0:
+        raise ConfigError(f"--seconds must be > 0, got {args.seconds}")
+    if args.generations < 1:
+        raise ConfigError(f"--generations must be ≥ 1, got {args.generations}")
+    if not args.segment.is_file():
+        raise DataFormatError("file not found (expected an EuRoC imu0/data.csv)", source=str(args.segment))
+    imu, warnings = read_imu_csv(args.segment.read_bytes(), str(args.segment))
+    for w in warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    if args.q0 is not None:
+        seg = CalibrationSegment.at_rest(imu, _q0(args.q0), source=str(args.segment))
+    else:
+        if not args.groundtruth.is_file():
+            raise DataFormatError("file not found (expected an EuRoC ground-truth CSV)", source=str(args.groundtruth))
+        gt = read_groundtruth_csv(args.groundtruth.read_bytes(), str(args.groundtruth))
+        seg = CalibrationSegment.from_groundtruth(imu, gt, source=str(args.segment))
+    if seg.duration_s < args.seconds:
+        print(f"note: the segment lasts {seg.duration_s:.2f} s, less than --seconds {args.seconds:g}; using all of it",
+              file=sys.stderr)
+    model = load_model(args.model, intra_op_num_threads=args.threads)
+    cfg = ga_config(narrow=args.narrow, seed=args.seed, generations=args.generations)
+
+    tty = sys.stderr.isatty()
+
+    def progress(gen: int, best: list[float]) -> None:
+        line = f"generation {gen:3d}  best fitness {best[0]:.4e}"
+        print("\r" + line if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
+
+    res = calibrate_many(model, [seg], args.seconds, cfg, progress=progress)[0]
+    if tty:
+        print(file=sys.stderr)
+    out = res.to_dict()
+    out["model"] = model.name
+    out["segment"] = str(args.segment)
+    b = res.gyro_bias_rad_s
+    print(f"gyro bias [rad/s] (measured = true + b): {b[0]:+.6f} {b[1]:+.6f} {b[2]:+.6f}")
+    print(f"generations {res.generations} ({'converged' if res.converged else 'limit reached'}), "
+          f"best fitness {res.best_fitness:.4e}, {res.samples} samples ({res.segment_seconds:.2f} s), "
+          f"{res.seconds:.1f} s, model {model.name}")
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(out, indent=1) + "\n", encoding="utf-8")
+    if args.plot is not None:
+        from service.formats.plotting import plot_ga_fitness
+
+        args.plot.parent.mkdir(parents=True, exist_ok=True)
+        plot_ga_fitness(res.best_fitness_history, res.mean_fitness_history, args.plot,
+                        title=f"GA bias calibration, {model.name}, {args.segment.name}")
+    return 0

@@ -1,0 +1,297 @@
+"""Model folders (`models/NAME/`): the model card, checksums, and onnxruntime sessions. Torch-free.
+
+A model folder holds `lstm.onnx`, `dqnet.onnx` and `model.json` (the card; schema in `ModelCard`,
+contract in ARCHITECTURE.md). `models/DEFAULT` names the default model's folder. The models folder
+is the repository's `models/` unless the environment variable `ORINET_MODELS_DIR` says otherwise.
+
+`load_model` checks the card, the sha256 of every file the card lists, and that the graphs' inputs
+and outputs are those of the contract, then opens one onnxruntime session per graph (CPU,
+`intra_op_num_threads` threads, default 1: the service runs many small requests side by side).
+The returned `LoadedModel` is the engine's `WindowModel`: float64 in, float32 to onnxruntime,
+float64 out.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+from dataclasses import MISSING, asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from service.errors import ModelError
+
+CARD_FILE = "model.json"
+DEFAULT_FILE = "DEFAULT"
+LSTM_FILE = "lstm.onnx"
+DQNET_FILE = "dqnet.onnx"
+CARD_FORMAT = "orinet-model-card"
+CARD_VERSION = 1
+BASE_INPUTS = ("gyro_t", "gyro_prev", "dt_s", "q_prev")
+ACCEL_INPUT = "accel"
+GATES = ("average", "dq_net", "weighting")
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+
+
+def models_dir() -> Path:
+    """`ORINET_MODELS_DIR` if set, else the repository's `models/`."""
+    env = os.environ.get("ORINET_MODELS_DIR")
+    return Path(env) if env else Path(__file__).resolve().parents[2] / "models"
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+@dataclass
+class ModelCard:
+    """The model card (`model.json`).
+
+    name: folder name; preset: network sizes (training.config presets); variant: paper | residual;
+    window_n: N; inputs: ONNX input names of lstm.onnx (`accel` only if used); gate_default:
+    average | dq_net | weighting; gate_weights: {w1, w2} of the weighting gate; scaling: the
+    constants applied inside the graph (for the record); training: {sequences, validation, epochs,
+    minutes, seed, noise_density}; code_version: `git describe` or the package version; files:
+    {file name: sha256 hex}; metrics: test-split results (filled by evaluation); notes: free text.
+    """
+
+    name: str
+    preset: str
+    variant: str
+    window_n: int
+    inputs: list[str]
+    gate_default: str
+    gate_weights: dict[str, float]
+    scaling: dict
+    training: dict
+    code_version: str
+    files: dict[str, str]
+    metrics: dict = field(default_factory=dict)
+    notes: str = ""
+    format: str = CARD_FORMAT
+    format_version: int = CARD_VERSION
+    extra: dict = field(default_factory=dict)  # any further keys of the file (e.g. opset, table_iii)
+
+    @property
+    def needs_accel(self) -> bool:
+        return ACCEL_INPUT in self.inputs
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        extra = d.pop("extra")
+        d.update(extra)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = CARD_FILE) -> ModelCard:
+        """Validate and build; `ModelError` names the file and the field."""
+        if not isinstance(d, dict):
+            raise ModelError(f"{source}: the model card must be a JSON object")
+        known = {f.name for f in fields(cls)} - {"extra"}
+        required = [f.name for f in fields(cls) if f.default is MISSING and f.default_factory is MISSING]
+        missing = [k for k in required if k not in d]
+        if missing:
+            raise ModelError(f"{source}: model card lacks {', '.join(missing)}")
+        if d.get("format", CARD_FORMAT) != CARD_FORMAT:
+            raise ModelError(f"{source}: format {d.get('format')!r} is not {CARD_FORMAT!r}")
+        if d.get("format_version", CARD_VERSION) != CARD_VERSION:
+            raise ModelError(f"{source}: card version {d.get('format_version')} is not supported (want {CARD_VERSION})")
+        kw = {k: d[k] for k in known if k in d}
+        kw["extra"] = {k: v for k, v in d.items() if k not in known}
+        card = cls(**kw)
+        card.validate(source)
+        return card
+
+    def validate(self, source: str = CARD_FILE) -> None:
+        def bad(what: str) -> ModelError:
+            return ModelError(f"{source}: {what}")
+
+        if not isinstance(self.name, str) or not _NAME_RE.match(self.name):
+            raise bad(f"name {self.name!r} must be 1–64 letters, digits, '.', '_' or '-'")
+        if not isinstance(self.window_n, int) or self.window_n < 1:
+            raise bad(f"window_n must be a positive integer, got {self.window_n!r}")
+        if not isinstance(self.inputs, list) or list(self.inputs[:4]) != list(BASE_INPUTS):
+            raise bad(f"inputs must start with {list(BASE_INPUTS)}, got {self.inputs!r}")
+        if set(self.inputs[4:]) - {ACCEL_INPUT} or len(self.inputs) > 5:
+            raise bad(f"inputs may only add {ACCEL_INPUT!r}, got {self.inputs!r}")
+        if self.gate_default not in GATES:
+            raise bad(f"gate_default {self.gate_default!r} is not one of {', '.join(GATES)}")
+        gw = self.gate_weights
+        if not isinstance(gw, dict) or set(gw) != {"w1", "w2"}:
+            raise bad(f"gate_weights must be {{'w1': …, 'w2': …}}, got {gw!r}")
+        try:
+            w1, w2 = float(gw["w1"]), float(gw["w2"])
+        except (TypeError, ValueError):
+            raise bad(f"gate_weights must be numbers, got {gw!r}") from None
+        if not (np.isfinite(w1) and np.isfinite(w2) and w1 >= 0 and w2 >= 0 and w1 + w2 > 0):
+            raise bad(f"gate_weights must be ≥ 0 with a positive sum, got {gw!r}")
+        if not isinstance(self.files, dict) or not {LSTM_FILE, DQNET_FILE} <= set(self.files):
+            raise bad(f"files must list {LSTM_FILE} and {DQNET_FILE} with their sha256")
+        for fname, digest in self.files.items():
+            if not isinstance(digest, str) or not re.fullmatch(r"[0-9a-f]{64}", digest):
+                raise bad(f"files[{fname!r}] must be a 64-hex-digit sha256, got {digest!r}")
+            if "/" in fname or "\\" in fname or fname.startswith("."):
+                raise bad(f"files may only name files inside the folder, got {fname!r}")
+        for name in ("scaling", "training", "metrics"):
+            if not isinstance(getattr(self, name), dict):
+                raise bad(f"{name} must be an object")
+
+
+def read_card(folder: str | os.PathLike) -> ModelCard:
+    """Read and validate `folder/model.json` (no checksum check)."""
+    path = Path(folder) / CARD_FILE
+    if not path.is_file():
+        raise ModelError(f"{Path(folder)} is not a model folder: {CARD_FILE} is missing")
+    try:
+        d = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ModelError(f"{path}: cannot read the model card: {exc}") from None
+    return ModelCard.from_dict(d, source=str(path))
+
+
+def write_card(folder: str | os.PathLike, card: ModelCard) -> Path:
+    card.validate()
+    path = Path(folder) / CARD_FILE
+    path.write_text(json.dumps(card.to_dict(), indent=2, sort_keys=False) + "\n", encoding="utf-8")
+    return path
+
+
+def default_model_name(directory: str | os.PathLike | None = None) -> str:
+    """The folder name written in `models/DEFAULT`."""
+    d = Path(directory) if directory is not None else models_dir()
+    path = d / DEFAULT_FILE
+    if not path.is_file():
+        raise ModelError(f"no default model: {path} is missing (write the default model's folder name there)")
+    name = path.read_text(encoding="utf-8").strip()
+    if not _NAME_RE.match(name):
+        raise ModelError(f"{path} must hold a model folder name, got {name!r}")
+    if not (d / name / CARD_FILE).is_file():
+        raise ModelError(f"{path} names {name!r}, but {d / name} holds no {CARD_FILE}")
+    return name
+
+
+def list_models(directory: str | os.PathLike | None = None) -> list[ModelCard]:
+    """Cards of every folder under `directory` that holds a model.json, sorted by name.
+
+    A folder whose card is invalid raises `ModelError` (a broken shipped model should be seen)."""
+    d = Path(directory) if directory is not None else models_dir()
+    if not d.is_dir():
+        return []
+    return [read_card(p) for p in sorted(d.iterdir()) if p.is_dir() and (p / CARD_FILE).is_file()]
+
+
+def resolve_model_path(name_or_path: str | os.PathLike | None, directory: str | os.PathLike | None = None) -> Path:
+    """A folder path from a model name (`models/NAME`), a path to a folder, or None (the default)."""
+    d = Path(directory) if directory is not None else models_dir()
+    if name_or_path is None or str(name_or_path) in ("", "default"):
+        return d / default_model_name(d)
+    s = str(name_or_path)
+    if _NAME_RE.match(s) and (d / s / CARD_FILE).is_file():
+        return d / s  # a name under the models folder wins over a same-named folder elsewhere
+    p = Path(s)
+    if p.is_dir():
+        return p
+    if _NAME_RE.match(s):
+        have = [q.name for q in sorted(d.iterdir()) if (q / CARD_FILE).is_file()] if d.is_dir() else []
+        raise ModelError(f"model {s!r} not found in {d}; installed: {', '.join(have) or 'none'}")
+    raise ModelError(f"model {s!r} not found (neither a folder nor a name under {d})")
+
+
+class LoadedModel:
+    """A checked model folder with its two onnxruntime sessions (a `WindowModel` for the engine)."""
+
+    def __init__(self, path: Path, card: ModelCard, intra_op_num_threads: int = 1):
+        import onnxruntime as ort  # imported here: listing cards needs no runtime
+
+        self.path = path
+        self.card = card
+        self.window_n = card.window_n
+        self.needs_accel = card.needs_accel
+        self.gate_default = card.gate_default
+        self.gate_weights = (float(card.gate_weights["w1"]), float(card.gate_weights["w2"]))
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = int(intra_op_num_threads)
+        opts.inter_op_num_threads = 1
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        opts.log_severity_level = 3
+        try:
+            self.lstm = ort.InferenceSession(str(path / LSTM_FILE), opts, providers=["CPUExecutionProvider"])
+            self.dqnet = ort.InferenceSession(str(path / DQNET_FILE), opts, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # noqa: BLE001 - onnxruntime raises its own exception types
+            raise ModelError(f"{path}: onnxruntime cannot open the graphs: {exc}") from None
+        self._check_graphs()
+
+    @property
+    def name(self) -> str:
+        return self.card.name
+
+    def _check_graphs(self) -> None:
+        n = self.window_n
+        want = {"gyro_t": [n, 3], "gyro_prev": [n, 3], "dt_s": [n, 1], "q_prev": [4]}
+        if self.needs_accel:
+            want[ACCEL_INPUT] = [n, 3]
+        got = {i.name: i.shape for i in self.lstm.get_inputs()}
+        if set(got) != set(want):
+            raise ModelError(f"{self.path / LSTM_FILE}: inputs {sorted(got)} do not match the card's {self.card.inputs}")
+        for k, shape in want.items():
+            if list(got[k][1:]) != shape:
+                raise ModelError(f"{self.path / LSTM_FILE}: input {k} has shape {got[k]}, expected [B, {shape}]")
+        outs = [o.name for o in self.lstm.get_outputs()]
+        if outs != ["dq"]:
+            raise ModelError(f"{self.path / LSTM_FILE}: outputs {outs}, expected ['dq']")
+        dq_in = {i.name: i.shape for i in self.dqnet.get_inputs()}
+        if list(dq_in) != ["dq_estimates"] or list(dq_in["dq_estimates"][1:]) != [n, 4]:
+            raise ModelError(f"{self.path / DQNET_FILE}: inputs {dq_in}, expected dq_estimates [B, {n}, 4]")
+        if [o.name for o in self.dqnet.get_outputs()] != ["dq"]:
+            raise ModelError(f"{self.path / DQNET_FILE}: output must be named 'dq'")
+
+    def run_windows(self, gyro_t, gyro_prev, dt_s, q_prev, accel=None) -> np.ndarray:
+        """One onnxruntime call over B windows; float32 in, float64 (B, N, 4) out."""
+        feeds = {
+            "gyro_t": np.ascontiguousarray(gyro_t, dtype=np.float32),
+            "gyro_prev": np.ascontiguousarray(gyro_prev, dtype=np.float32),
+            "dt_s": np.ascontiguousarray(dt_s, dtype=np.float32),
+            "q_prev": np.ascontiguousarray(q_prev, dtype=np.float32),
+        }
+        if self.needs_accel:
+            if accel is None:
+                raise ModelError(f"model {self.name} needs the accelerometer input")
+            feeds[ACCEL_INPUT] = np.ascontiguousarray(accel, dtype=np.float32)
+        return self.lstm.run(None, feeds)[0].astype(np.float64)
+
+    def run_dqnet(self, dq_estimates) -> np.ndarray:
+        """ΔQ_Net over B states: (B, N, 4) → (B, 4) float64."""
+        x = np.ascontiguousarray(dq_estimates, dtype=np.float32)
+        return self.dqnet.run(None, {"dq_estimates": x})[0].astype(np.float64)
+
+
+def load_model(
+    name_or_path: str | os.PathLike | None = None,
+    directory: str | os.PathLike | None = None,
+    intra_op_num_threads: int = 1,
+) -> LoadedModel:
+    """Open a model by name (`models/NAME`), folder path, or None for `models/DEFAULT`.
+
+    Raises `ModelError` when the folder, the card, a file, a checksum or a graph is wrong."""
+    if int(intra_op_num_threads) < 1:
+        raise ModelError(f"intra_op_num_threads must be ≥ 1, got {intra_op_num_threads}")
+    path = resolve_model_path(name_or_path, directory)
+    card = read_card(path)
+    for fname, digest in card.files.items():
+        f = path / fname
+        if not f.is_file():
+            raise ModelError(f"{path}: {fname} listed in {CARD_FILE} is missing")
+        actual = sha256_file(f)
+        if actual != digest:
+            raise ModelError(
+                f"{f}: sha256 {actual[:12]}… does not match the card's {digest[:12]}… "
+                "(the file changed after export; re-export the model)"
+            )
+    return LoadedModel(path, card, intra_op_num_threads)

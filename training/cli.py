@@ -1,0 +1,69 @@
+"""`orinet train`: train an OriNet model on EuRoC (needs the train extra: torch).
+
+    .venv/bin/orinet train --preset compact --data ../shared/data/euroc --out runs/compact-paper \
+        --max-minutes 45 --seed 0
+
+Default sequences: the `train` list of EUROC_ROOT/split.json; the test list is refused for training.
+See `training.train` for the procedure and `training.config` for the presets and Table III variants.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from service.errors import ConfigError
+from training.config import MODEL_PRESETS, TABLE_III, TrainConfig, Variant
+from training.windows import default_euroc_root
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", choices=sorted(MODEL_PRESETS), default="compact",
+                   help="network sizes: paper (Table II), compact (CPU-sized; default), tiny (tests)")
+    p.add_argument("--data", type=Path, default=None, help="EuRoC root holding split.json (default $ORINET_EUROC)")
+    p.add_argument("--out", type=Path, required=True, help="run directory (checkpoints, report)")
+    p.add_argument("--sequences", default=None, help="comma-separated training sequences (default: split.json train)")
+    p.add_argument("--epochs", type=int, default=None, help="maximum epochs of the LSTM stage")
+    p.add_argument("--max-minutes", type=float, default=45.0, help="wall-clock budget of this run (default 45)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--variant", choices=[v.value for v in Variant], default=Variant.PAPER.value)
+    p.add_argument("--table-iii", choices=sorted(TABLE_III), default="orinet5",
+                   help="Table III variant (gates, dropout schedule on/off); default orinet5")
+    p.add_argument("--noise-density", type=float, default=None,
+                   help="gyro noise density rad/s/√Hz (default: sensor.yaml, else ADIS16448 1.6968e-4)")
+    p.add_argument("--use-accel", action="store_true", help="add the accelerometer as a fifth input channel")
+    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--batches-per-epoch", type=int, default=None)
+    p.add_argument("--patience", type=int, default=None, help="dropout-schedule patience P in epochs")
+    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--dqnet-epochs", type=int, default=None)
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: shared machine)")
+    p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt")
+    p.add_argument("--no-eval-test", action="store_true",
+                   help="skip the teacher-forced Table IV on the test split after training")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (per-epoch lines only)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from training.train import train_run
+
+    data = Path(args.data) if args.data is not None else default_euroc_root()
+    if not (data / "split.json").is_file():
+        raise ConfigError(f"--data {data}: no split.json there (expected the EuRoC root)")
+    kw = {"preset": args.preset, "table_iii": args.table_iii, "seed": args.seed,
+          "max_minutes": args.max_minutes, "threads": args.threads}
+    if args.sequences:
+        kw["sequences"] = tuple(s.strip() for s in args.sequences.split(",") if s.strip())
+    for name in ("epochs", "batch_size", "batches_per_epoch", "patience", "lr", "dqnet_epochs"):
+        v = getattr(args, name)
+        if v is not None:
+            kw[name] = v
+    if args.max_minutes <= 0:
+        raise ConfigError(f"--max-minutes must be positive, got {args.max_minutes}")
+    tcfg = TrainConfig(**kw)
+    report = train_run(Path(args.out), data, tcfg, variant=args.variant, noise_density_flag=args.noise_density,
+                       resume=args.resume, use_accel=args.use_accel, eval_test=not args.no_eval_test,
+                       progress=not args.no_progress)
+    print(f"best checkpoint: {report['checkpoints']['best']}  (epoch {report['best_epoch']}, "
+          f"val Loss1 {report['best_val_loss1']:.5f}); report: {Path(args.out) / 'report.json'}")
+    return 0

@@ -1,0 +1,250 @@
+"""Typed configuration of OriNet: the network (`ModelConfig`) and its training run (`TrainConfig`).
+
+Both are plain dataclasses that round-trip through `to_dict` / `from_dict` (JSON-safe: tuples become
+lists), so a checkpoint carries its own configuration and `export/` can rebuild the network from the
+checkpoint alone. Nothing here imports torch.
+
+Presets (`MODEL_PRESETS`):
+- `paper`: the sizes of the paper's Table II — one bidirectional LSTM of 100 units per input channel,
+  two bidirectional LSTMs (250, 100) after the slow fusion, time-distributed dense 20 → 4,
+  ΔQ_Net dense 150 → 4.
+- `compact`: the same code with small sizes that train on a 2-core CPU within an hour
+  (24 units per channel, fused (32, 16)).
+
+Table III variants (`TABLE_III`): OriNet1–5 as switches (bias calibration, average gate, ΔQ_Net
+gate, weighting gate, the "large to small dropout" training approach). Bias calibration is a
+test-time GA step (done by the service), so here it is only recorded for the model card.
+
+Scaling constants (means/stds of the inputs, scale of the targets) are fields of `ModelConfig`; the
+network keeps them as buffers and applies them inside `forward`, which therefore takes and returns
+physical units (rad/s, s, unit quaternion, additive quaternion increments).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+from enum import Enum
+
+from service.errors import ConfigError
+
+WINDOW_N = 11
+ADIS16448_GYRO_NOISE_DENSITY = 1.6968e-4  # rad/s/√Hz, EuRoC's sensor.yaml `gyroscope_noise_density`
+
+
+class Variant(str, Enum):
+    """How the per-step increments are produced."""
+
+    PAPER = "paper"  # the LSTM stack regresses ΔQ_t directly (the paper)
+    RESIDUAL = "residual"  # exact gyro-integration increment + learned correction (zero at init)
+
+
+class Gate(str, Enum):
+    """How the N estimates of one state are aggregated (the paper's Sec. III-A, eqs. 6–7)."""
+
+    AVERAGE = "average"
+    DQ_NET = "dq_net"
+    WEIGHTING = "weighting"
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Network arguments and the scaling constants (physical units noted per field).
+
+    The scaling fields default to identity; `training.windows.fit_scaling` fills them from the
+    training data. `noise_std_rad_s` is the σ of the zero-mean Gaussian noise added to the gyro
+    inputs in train mode only (σ = noise density · √f_s).
+    """
+
+    window_n: int = WINDOW_N
+    lstm_in_units: int = 100
+    lstm_fused_units: tuple[int, int] = (250, 100)
+    fc_units: int = 20
+    dqnet_units: int = 150
+    dropout: float = 0.25
+    noise_std_rad_s: float = 0.0
+    variant: str = Variant.PAPER.value
+    use_accel: bool = False
+    dqnet_residual: bool = False  # ΔQ_Net = average + learned correction (zero at init) instead of a plain MLP
+    # input scaling: x_scaled = (x − mean) / std, per component
+    gyro_mean_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gyro_std_rad_s: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    dt_mean_s: float = 0.005
+    dt_std_s: float = 0.005
+    q_mean: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    q_std: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    accel_mean_m_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    accel_std_m_s2: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    # target scaling: the network's last layer outputs ΔQ / dq_scale
+    dq_scale: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+
+    def __post_init__(self) -> None:
+        if self.window_n < 1:
+            raise ConfigError(f"window_n must be ≥ 1, got {self.window_n}")
+        if self.variant not in {v.value for v in Variant}:
+            raise ConfigError(f"unknown variant {self.variant!r}; choose one of {[v.value for v in Variant]}")
+        if min(self.lstm_in_units, *self.lstm_fused_units, self.fc_units, self.dqnet_units) < 1:
+            raise ConfigError("layer sizes must be ≥ 1")
+        if len(self.lstm_fused_units) != 2:
+            raise ConfigError(f"lstm_fused_units must hold 2 sizes, got {self.lstm_fused_units}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ConfigError(f"dropout must lie in [0, 1), got {self.dropout}")
+        if self.noise_std_rad_s < 0:
+            raise ConfigError(f"noise_std_rad_s must be ≥ 0, got {self.noise_std_rad_s}")
+        for name in ("gyro_std_rad_s", "q_std", "accel_std_m_s2", "dq_scale"):
+            if min(getattr(self, name)) <= 0:
+                raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.dt_std_s <= 0:
+            raise ConfigError(f"dt_std_s must be positive, got {self.dt_std_s}")
+
+    def to_dict(self) -> dict:
+        return _jsonable(asdict(self))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ModelConfig:
+        return cls(**_from_dict(cls, d))
+
+    def with_scaling(self, scaling: dict) -> ModelConfig:
+        """A copy with the scaling fields replaced (keys as the field names)."""
+        return replace(self, **_from_dict(type(self), scaling))
+
+    def scaling(self) -> dict:
+        """The scaling constants only (for the model card)."""
+        keys = ("gyro_mean_rad_s", "gyro_std_rad_s", "dt_mean_s", "dt_std_s", "q_mean", "q_std",
+                "accel_mean_m_s2", "accel_std_m_s2", "dq_scale")
+        return {k: _jsonable(getattr(self, k)) for k in keys}
+
+
+MODEL_PRESETS: dict[str, dict] = {
+    "paper": {"lstm_in_units": 100, "lstm_fused_units": (250, 100), "fc_units": 20, "dqnet_units": 150},
+    "compact": {"lstm_in_units": 24, "lstm_fused_units": (32, 16), "fc_units": 20, "dqnet_units": 150},
+    # for tests only: trains in a second
+    "tiny": {"lstm_in_units": 4, "lstm_fused_units": (6, 4), "fc_units": 6, "dqnet_units": 8},
+}
+
+
+def model_config(preset: str, **overrides) -> ModelConfig:
+    """The ModelConfig of a preset, with overrides (e.g. variant="residual")."""
+    if preset not in MODEL_PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}; choose one of {sorted(MODEL_PRESETS)}")
+    kw = dict(MODEL_PRESETS[preset])
+    kw.update(overrides)
+    if kw.get("variant") == Variant.RESIDUAL.value and "dqnet_residual" not in overrides:
+        kw["dqnet_residual"] = True
+    return ModelConfig(**kw)
+
+
+@dataclass(frozen=True)
+class TableIIIVariant:
+    """One row of the paper's Table III."""
+
+    name: str
+    bias_calibration: bool
+    average_gate: bool
+    dq_net_gate: bool
+    weighting_gate: bool
+    training_approach: bool  # large-to-small dropout schedule; off = trained without dropout
+
+    @property
+    def gate_default(self) -> str:
+        if self.weighting_gate:
+            return Gate.WEIGHTING.value
+        if self.dq_net_gate:
+            return Gate.DQ_NET.value
+        return Gate.AVERAGE.value
+
+
+TABLE_III: dict[str, TableIIIVariant] = {
+    v.name: v
+    for v in (
+        TableIIIVariant("orinet1", True, False, True, False, True),
+        TableIIIVariant("orinet2", False, False, True, False, True),
+        TableIIIVariant("orinet3", False, True, False, False, True),
+        TableIIIVariant("orinet4", False, False, True, True, False),
+        TableIIIVariant("orinet5", True, True, True, True, True),
+    )
+}
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run. Stored in the checkpoint as a plain dict.
+
+    An "epoch" is `batches_per_epoch` batches of `batch_size` windows drawn at random (with
+    replacement across epochs) from all training windows, not a full pass: a full pass over
+    ~120k windows would make the dropout schedule's patience far too coarse for our CPU budget.
+    Validation after every epoch on every validation window (tail of each training sequence).
+    """
+
+    preset: str = "compact"
+    table_iii: str = "orinet5"
+    sequences: tuple[str, ...] = ()
+    validation_fraction: float = 0.15
+    epochs: int = 100000
+    max_minutes: float = 45.0
+    seed: int = 0
+    batch_size: int = 512
+    batches_per_epoch: int = 40
+    lr: float = 2e-3
+    lr_min_factor: float = 0.1  # lr falls linearly in log scale to lr·factor at the last dropout step
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
+    dropout_start: float = 0.25
+    dropout_step: float = 0.05
+    patience: int = 10  # epochs; why: see training.train
+    min_rel_improvement: float = 1e-3
+    stop_when_schedule_done: bool = True
+    noise_density: float = ADIS16448_GYRO_NOISE_DENSITY  # rad/s/√Hz
+    noise_density_source: str = "default ADIS16448 datasheet value"
+    sample_rate_hz: float = 0.0  # from the training timestamps (filled at run time)
+    dqnet_epochs: int = 30
+    dqnet_lr: float = 1e-3
+    threads: int = 1
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.table_iii not in TABLE_III:
+            raise ConfigError(f"unknown Table III variant {self.table_iii!r}; choose one of {sorted(TABLE_III)}")
+        if not 0.0 < self.validation_fraction < 0.5:
+            raise ConfigError(f"validation_fraction must lie in (0, 0.5), got {self.validation_fraction}")
+        if self.batch_size < 1 or self.batches_per_epoch < 1 or self.epochs < 0:
+            raise ConfigError("batch_size and batches_per_epoch must be ≥ 1, epochs ≥ 0")
+        if self.patience < 1:
+            raise ConfigError(f"patience must be ≥ 1, got {self.patience}")
+        if self.noise_density < 0:
+            raise ConfigError(f"noise density must be ≥ 0, got {self.noise_density}")
+
+    @property
+    def variant(self) -> TableIIIVariant:
+        return TABLE_III[self.table_iii]
+
+    def to_dict(self) -> dict:
+        return _jsonable(asdict(self))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        return cls(**_from_dict(cls, d))
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, Enum):
+        return x.value
+    if hasattr(x, "item") and not isinstance(x, (int, float, str, bool)):
+        return x.item()
+    return x
+
+
+def _from_dict(cls, d: dict) -> dict:
+    known = {f.name: f for f in fields(cls)}
+    unknown = set(d) - set(known)
+    if unknown:
+        raise ConfigError(f"unknown {cls.__name__} keys {sorted(unknown)}")
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, list):
+            v = tuple(v)
+        out[k] = v
+    return out
