@@ -116,9 +116,17 @@ def replay(streamer, imu: ImuData, chunks: list[tuple[int, int]]) -> Emitted:
     return Emitted.concat([*parts, streamer.flush()])
 
 
+def tuned(method: str) -> dict:
+    """The training-split gains a session of `method` streams with (empty for untuned methods)."""
+    from service.core.baselines import parse_method
+    from service.evaluation import load_tuned_gains
+
+    return load_tuned_gains().get(method, {}) if parse_method(method).tuned else {}
+
+
 def offline_classical(method: str, imu: ImuData, stop: int) -> Emitted:
-    """Offline in one push (the reference 'whole')."""
-    return replay(make_streamer(method, Q0, BIAS), imu, [(0, stop)])
+    """Offline in one push (the reference 'whole'), with the gains the service uses."""
+    return replay(make_streamer(method, Q0, BIAS, **tuned(method)), imu, [(0, stop)])
 
 
 def stream_with_reconnect(srv, sid: str, imu: ImuData, lag: int, chunks: list, accel=False) -> list[dict]:
@@ -173,8 +181,22 @@ def test_sins_tilt_stream_equals_offline_and_needs_accel(srv, http, imu):
         got = send_plan(ws, imu, 0, N_SAMPLES, singles=10, batch=MAX_SAMPLES, accel=True, chunks=chunks)
     t, q = as_arrays(got)
     np.testing.assert_array_equal(t, imu.t_ns)
-    np.testing.assert_array_equal(q, replay(make_streamer("sins-tilt", Q0, BIAS), imu, chunks).quat_wxyz)
+    np.testing.assert_array_equal(q, replay(make_streamer("sins-tilt", Q0, BIAS, **tuned("sins-tilt")), imu, chunks).quat_wxyz)
     np.testing.assert_allclose(q, offline_classical("sins-tilt", imu, N_SAMPLES).quat_wxyz, rtol=0, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_madgwick_calibrated_streams_with_the_tuned_gain_like_offline(srv, http, imu):
+    gains = tuned("madgwick-calibrated")
+    assert set(gains) == {"gain"}  # the training-split tuned gain, not the library default
+    sid = create(http, "madgwick-calibrated")["session_id"]
+    with ws_connect(srv, sid) as ws:
+        recv_json(ws)
+        chunks: list = []
+        got = send_plan(ws, imu, 0, N_SAMPLES, singles=3, batch=MAX_SAMPLES, accel=True, chunks=chunks)
+    t, q = as_arrays(got)
+    np.testing.assert_array_equal(t, imu.t_ns)
+    np.testing.assert_allclose(q, offline_classical("madgwick-calibrated", imu, N_SAMPLES).quat_wxyz, rtol=0, atol=1e-12)
 
 
 @pytest.mark.slow

@@ -2,8 +2,12 @@
 
 Names: `orinet` (the default model: `Settings.model`, else the folder named in `models/DEFAULT`),
 `orinet:NAME` (model folder `models/NAME`), and the classical streamers `sins` (raw gyro
-integration), `sins-calibrated` (integration minus the session's gyro bias) and `sins-tilt`
-(calibrated integration with an accelerometer tilt correction; needs `accel` in every sample).
+integration), `sins-calibrated` (integration minus the session's gyro bias), `sins-tilt`
+(calibrated integration with an accelerometer tilt correction; needs `accel` in every sample) and
+`madgwick` / `madgwick-calibrated` (ahrs' Madgwick filter; needs `accel`; the calibrated one is the best
+classical method measured on EuRoC, see README). Tuned methods (`sins-tilt`, `madgwick-calibrated`)
+stream with the gains tuned on the training split (`service/core/tuned_gains.json`), the same gains
+`orinet evaluate` uses, so a session and an offline evaluation agree.
 
 The engine and model modules are imported when first needed, so the service starts (and the
 classical methods work) without them.
@@ -23,7 +27,7 @@ from service.core.streaming import Streamer
 from service.errors import ConfigError, ModelError
 
 ORINET = "orinet"
-CLASSICAL = ("sins", "sins-calibrated", "sins-tilt")
+CLASSICAL = ("sins", "sins-calibrated", "sins-tilt", "madgwick", "madgwick-calibrated")
 
 
 class Gate(StrEnum):
@@ -169,11 +173,14 @@ class MethodRegistry:
         self, resolved: ResolvedMethod, q0_wxyz: np.ndarray, gyro_bias_rad_s: np.ndarray, gate: Gate | None
     ) -> Streamer:
         if not resolved.is_network:
-            from service.core.baselines import make_streamer
+            from service.core.baselines import make_streamer, parse_method
+            from service.evaluation import load_tuned_gains
 
             if gate is not None:
                 raise ConfigError(f"gate applies to the orinet methods only, not to {resolved.name!r}")
-            return make_streamer(resolved.name, q0_wxyz, gyro_bias_rad_s)
+            method = parse_method(resolved.name)
+            params = load_tuned_gains().get(method.value, {}) if method.tuned else {}
+            return make_streamer(resolved.name, q0_wxyz, gyro_bias_rad_s, **params)
         return self.engine(resolved.model_name, gate).open(q0_wxyz, gyro_bias_rad_s)
 
     @staticmethod
