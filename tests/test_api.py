@@ -117,9 +117,9 @@ def test_create_session_422_nan_and_bad_json(http):
 def test_unknown_method_lists_the_valid_ones(srv, http):
     valid = srv.ctx.registry.valid_methods()
     assert {"sins", "sins-calibrated", "sins-tilt", "orinet:exact"} <= set(valid)
-    r = http.post("/sessions", json={"initial_quaternion": [1, 0, 0, 0], "method": "madgwick"})
+    r = http.post("/sessions", json={"initial_quaternion": [1, 0, 0, 0], "method": "kalman"})
     assert r.status_code == 422
-    assert r.json() == {"detail": f"unknown method 'madgwick'; valid methods: {', '.join(valid)}", "code": "bad_option"}
+    assert r.json() == {"detail": f"unknown method 'kalman'; valid methods: {', '.join(valid)}", "code": "bad_option"}
     r = http.post("/sessions", json={"initial_quaternion": [1, 0, 0, 0], "method": "sins", "gate": "average"})
     assert r.status_code == 422
     assert r.json() == {"detail": "gate applies to the orinet methods only, not to 'sins'", "code": "bad_option"}
