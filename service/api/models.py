@@ -7,6 +7,8 @@ from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import CtxDep
 from service.api.schemas import ModelsResponse
+from service.core.models import models_dir
+from service.leaderboard import recommend
 
 router = APIRouter(tags=["models"])
 
@@ -18,10 +20,12 @@ async def list_models(ctx: CtxDep) -> ModelsResponse:
     ```"""
 
     def collect() -> ModelsResponse:
+        rec = recommend(models_dir(), ctx.registry.default_model_name())
         return ModelsResponse(
             default=ctx.registry.default_model_name(),
             methods=ctx.registry.valid_methods(),
             models=ctx.registry.model_cards(),
+            recommendation=rec.to_dict() if rec else None,
         )
 
     return await run_in_threadpool(collect)

@@ -17,12 +17,31 @@ from service.api.methods import Gate
 Q_IDENTITY_EXAMPLE = [0.060514, -0.828459, -0.058956, -0.553641]  # V1_01_easy's first ground-truth pose
 
 
-def _finite_vector(v: list[float], n: int, what: str) -> list[float]:
+# Bounds on what an IMU can report: far beyond any real sensor (MEMS gyros: ±35–70 rad/s, accelerometers:
+# ±16–400 g), so they only reject wrong units or garbage, whose squares would overflow the integrators
+# into NaN quaternions (e.g. a gyro of 1e300 rad/s).
+MAX_ABS_GYRO_RAD_S = 1e3
+MAX_ABS_ACCEL_M_S2 = 1e4
+
+
+def _finite_vector(v: list[float], n: int, what: str, max_abs: float | None = None) -> list[float]:
     if len(v) != n:
         raise ValueError(f"must have {n} elements {what}, got {len(v)}")
     for i, x in enumerate(v):
         if not math.isfinite(x):
             raise ValueError(f"element {i} is {x}; every element must be a finite number")
+        if max_abs is not None and abs(x) > max_abs:
+            raise ValueError(f"element {i} is {x}, outside ±{max_abs:g} (no IMU measures that; check the units)")
+    return v
+
+
+def _quaternion(v: list[float]) -> list[float]:
+    _finite_vector(v, 4, "[w, x, y, z]")
+    norm = math.sqrt(sum(x * x for x in v))
+    if norm < 1e-9:
+        raise ValueError("has zero norm; a quaternion needs a direction")
+    if not math.isfinite(norm):  # e.g. [1e200, 0, 0, 0]: finite elements whose norm overflows
+        raise ValueError("has a norm too large to normalise; send a unit quaternion [w, x, y, z]")
     return v
 
 
@@ -52,15 +71,12 @@ class CreateSessionRequest(BaseModel):
     @field_validator("initial_quaternion")
     @classmethod
     def _q(cls, v: list[float]) -> list[float]:
-        _finite_vector(v, 4, "[w, x, y, z]")
-        if math.sqrt(sum(x * x for x in v)) < 1e-9:
-            raise ValueError("has zero norm; a quaternion needs a direction")
-        return v
+        return _quaternion(v)
 
     @field_validator("gyro_bias")
     @classmethod
     def _b(cls, v: list[float] | None) -> list[float] | None:
-        return None if v is None else _finite_vector(v, 3, "[x, y, z] rad/s")
+        return None if v is None else _finite_vector(v, 3, "[x, y, z] rad/s", MAX_ABS_GYRO_RAD_S)
 
 
 class SessionCreatedResponse(BaseModel):
@@ -71,6 +87,10 @@ class SessionCreatedResponse(BaseModel):
     initial_quaternion: list[float] = Field(description="the initial quaternion as used (unit)")
     normalized: bool = Field(description="true when the given initial quaternion was not unit and was normalised")
     stream_url: str = Field(description="path of the WebSocket stream")
+    advisory: str | None = Field(
+        None, description="set when a classical method measured more accurate than this session's model "
+        "(models/RESULTS.json, EuRoC test split); names that method"
+    )
 
 
 class CalibrationStatus(BaseModel):
@@ -127,19 +147,19 @@ class JobResponse(BaseModel):
 class CalibrationSample(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    t_ns: int
+    t_ns: int = Field(ge=-(2**63), le=2**63 - 1, description="int64 nanoseconds")
     gyro: list[float]
     accel: list[float] | None = None
 
     @field_validator("gyro")
     @classmethod
     def _g(cls, v: list[float]) -> list[float]:
-        return _finite_vector(v, 3, "[x, y, z] rad/s")
+        return _finite_vector(v, 3, "[x, y, z] rad/s", MAX_ABS_GYRO_RAD_S)
 
     @field_validator("accel")
     @classmethod
     def _a(cls, v: list[float] | None) -> list[float] | None:
-        return None if v is None else _finite_vector(v, 3, "[x, y, z] m/s²")
+        return None if v is None else _finite_vector(v, 3, "[x, y, z] m/s²", MAX_ABS_ACCEL_M_S2)
 
 
 class CalibrationRequest(BaseModel):
@@ -168,10 +188,7 @@ class CalibrationRequest(BaseModel):
     def _q(cls, v: list[float] | None) -> list[float] | None:
         if v is None:
             return v
-        _finite_vector(v, 4, "[w, x, y, z]")
-        if math.sqrt(sum(x * x for x in v)) < 1e-9:
-            raise ValueError("has zero norm; a quaternion needs a direction")
-        return v
+        return _quaternion(v)
 
 
 class HealthResponse(BaseModel):
@@ -187,3 +204,7 @@ class ModelsResponse(BaseModel):
     default: str | None
     methods: list[str]
     models: list[dict[str, Any]] = Field(description="model cards (models/NAME/model.json)")
+    recommendation: dict[str, Any] | None = Field(
+        None, description="the best streamable classical method vs the default model, as measured on the "
+        "EuRoC test split (models/RESULTS.json); null when no results file is installed"
+    )

@@ -19,6 +19,8 @@ from service.api.schemas import (
     SessionsSummaryResponse,
 )
 from service.api.state import Session
+from service.core.models import models_dir
+from service.leaderboard import advisory
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
@@ -81,6 +83,7 @@ async def create_session(body: CreateSessionRequest, ctx: CtxDep) -> SessionCrea
         initial_quaternion=_as_list(s.initial_quaternion),
         normalized=abs(norm - 1.0) > 1e-9,
         stream_url=f"/sessions/{s.session_id}/stream",
+        advisory=advisory(models_dir(), s.method.model_name) if s.method.model_name else None,
     )
 
 

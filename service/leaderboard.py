@@ -1,0 +1,113 @@
+"""Which method is most accurate, from a measured results file — so the service can say so.
+
+`models/RESULTS.json` is written by `python -m service.leaderboard write` from real `orinet evaluate`
+runs on the EuRoC test split (the README's results table comes from the same file). It holds the
+mean rows (`sequence == "mean"`) of every method. Nothing here is hard-coded: with no file there is
+no advice.
+
+The service uses it in two places: `GET /models` returns `recommendation` (the best streamable
+classical method and the default model, with their figures), and `POST /sessions` for a network method
+whose model is beaten returns an `advisory` naming the better method.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from service.core.baselines import STREAMABLE, Method
+from service.errors import ConfigError
+
+RESULTS_NAME = "RESULTS.json"
+
+
+@dataclass(frozen=True)
+class Recommendation:
+    best_classical_method: str
+    best_classical_theta_d_mean_deg: float
+    model_method: str | None
+    model_theta_d_mean_deg: float | None
+    model_is_better: bool | None
+    split: str
+    source: str
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def load_mean_rows(models_dir: Path) -> dict[str, dict] | None:
+    """{method: mean row} from `models_dir/RESULTS.json`, or None when there is no file."""
+    path = Path(models_dir) / RESULTS_NAME
+    if not path.is_file():
+        return None
+    try:
+        doc = json.loads(path.read_text())
+        return {r["method"]: r for r in doc["rows"] if r.get("sequence") == "mean"}
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ConfigError(f"{path} is not a valid results file ({exc}); rewrite it: python -m service.leaderboard write") from None
+
+
+def recommend(models_dir: Path, model_name: str | None) -> Recommendation | None:
+    """The best streamable classical method vs `orinet:<model_name>` on the results file's split."""
+    rows = load_mean_rows(models_dir)
+    if not rows:
+        return None
+    streamable = {m.value for m in STREAMABLE}
+    classical = {m: r for m, r in rows.items() if m in streamable}
+    if not classical:
+        return None
+    best = min(classical, key=lambda m: classical[m]["theta_d_mean_deg"])
+    best_deg = float(classical[best]["theta_d_mean_deg"])
+    model_key = f"orinet:{model_name}" if model_name else None
+    model_deg = float(rows[model_key]["theta_d_mean_deg"]) if model_key in rows else None
+    return Recommendation(
+        best_classical_method=best,
+        best_classical_theta_d_mean_deg=best_deg,
+        model_method=model_key,
+        model_theta_d_mean_deg=model_deg,
+        model_is_better=None if model_deg is None else model_deg < best_deg,
+        split="EuRoC test split (Table I), mean θ_D over 5 sequences",
+        source=str(Path(models_dir) / RESULTS_NAME),
+    )
+
+
+def advisory(models_dir: Path, model_name: str) -> str | None:
+    """A sentence for a session of `orinet:<model_name>` when a classical method measured better."""
+    rec = recommend(models_dir, model_name)
+    if rec is None or rec.model_is_better is not False:
+        return None
+    needs = " (it needs accel in every sample)" if Method(rec.best_classical_method) is not Method.SINS_CALIBRATED else ""
+    return (
+        f"model {model_name!r} scores {rec.model_theta_d_mean_deg:.2f}° mean θ_D on the {rec.split}; "
+        f"the classical method {rec.best_classical_method!r} scores {rec.best_classical_theta_d_mean_deg:.2f}°: "
+        f"create the session with method {rec.best_classical_method!r} for better accuracy{needs}"
+    )
+
+
+def write(results: list[Path], out: Path) -> dict:
+    """Merge the mean rows of several `orinet evaluate --json` files into `out` (later files win)."""
+    rows: dict[str, dict] = {}
+    sources = []
+    for p in results:
+        doc = json.loads(Path(p).read_text())
+        sources.append(str(p))
+        for r in doc["rows"]:
+            if r.get("sequence") == "mean":
+                rows[r["method"]] = r
+    doc = {"split": "test", "from": sources, "rows": sorted(rows.values(), key=lambda r: r["theta_d_mean_deg"])}
+    Path(out).write_text(json.dumps(doc, indent=1) + "\n")
+    return doc
+
+
+if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser(description="merge `orinet evaluate --json` results into models/RESULTS.json")
+    ap.add_argument("cmd", choices=["write"])
+    ap.add_argument("results", nargs="+", type=Path)
+    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "models" / RESULTS_NAME)
+    a = ap.parse_args()
+    d = write(a.results, a.out)
+    for r in d["rows"]:
+        print(f"{r['method']:28s} {r['theta_d_mean_deg']:8.3f}")

@@ -1,0 +1,54 @@
+"""The service's accuracy advice comes from a measured results file, never from constants."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from service.errors import ConfigError
+from service.leaderboard import RESULTS_NAME, advisory, load_mean_rows, recommend, write
+
+
+def _rows(**means: float) -> list[dict]:
+    rows = [{"sequence": "mean", "method": m, "theta_d_mean_deg": v} for m, v in means.items()]
+    rows.append({"sequence": "MH_02_easy", "method": "sins", "theta_d_mean_deg": 0.01})  # not a mean row
+    return rows
+
+
+def test_best_streamable_classical_method_is_recommended_over_a_worse_model(tmp_path):
+    # aqua-calibrated is lower but cannot stream in a session, so the advice names madgwick-calibrated
+    (tmp_path / RESULTS_NAME).write_text(json.dumps({"rows": _rows(**{
+        "aqua-calibrated": 1.0, "madgwick-calibrated": 1.063, "sins-tilt": 1.093, "sins": 112.5,
+        "orinet:compact-paper": 5.64, "orinet-published": 7.89})}))
+    rec = recommend(tmp_path, "compact-paper")
+    assert rec.best_classical_method == "madgwick-calibrated"
+    assert rec.best_classical_theta_d_mean_deg == 1.063
+    assert rec.model_theta_d_mean_deg == 5.64 and rec.model_is_better is False
+    text = advisory(tmp_path, "compact-paper")
+    assert text == (
+        "model 'compact-paper' scores 5.64° mean θ_D on the EuRoC test split (Table I), mean θ_D over 5 sequences; "
+        "the classical method 'madgwick-calibrated' scores 1.06°: create the session with method "
+        "'madgwick-calibrated' for better accuracy (it needs accel in every sample)"
+    )
+
+
+def test_no_advice_when_the_model_is_better_or_unmeasured_or_no_file(tmp_path):
+    assert recommend(tmp_path, "m") is None and advisory(tmp_path, "m") is None  # no file
+    (tmp_path / RESULTS_NAME).write_text(json.dumps({"rows": _rows(**{"sins-calibrated": 1.3, "orinet:good": 0.9})}))
+    assert recommend(tmp_path, "good").model_is_better is True
+    assert advisory(tmp_path, "good") is None
+    assert recommend(tmp_path, "other").model_theta_d_mean_deg is None
+    assert advisory(tmp_path, "other") is None
+
+
+def test_write_merges_mean_rows_later_files_win_and_bad_file_is_a_clear_error(tmp_path):
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps({"rows": _rows(**{"sins-calibrated": 1.3, "orinet:x": 6.0})}))
+    b.write_text(json.dumps({"rows": _rows(**{"orinet:x": 5.5})}))
+    doc = write([a, b], tmp_path / RESULTS_NAME)
+    assert [(r["method"], r["theta_d_mean_deg"]) for r in doc["rows"]] == [("sins-calibrated", 1.3), ("orinet:x", 5.5)]
+    assert set(load_mean_rows(tmp_path)) == {"sins-calibrated", "orinet:x"}
+    (tmp_path / RESULTS_NAME).write_text("{not json")
+    with pytest.raises(ConfigError, match="is not a valid results file"):
+        load_mean_rows(tmp_path)
