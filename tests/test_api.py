@@ -438,3 +438,25 @@ def test_cors_closed_by_default_and_open_when_configured():
     with running_server(Settings(cors_origins=["https://dash.example"])) as s, httpx.Client(base_url=s.url) as c:
         r = c.options("/sessions", headers=origin)
         assert r.status_code == 200 and r.headers["access-control-allow-origin"] == "https://dash.example"
+
+
+def test_the_service_says_when_a_classical_method_beats_the_model(srv, http):
+    from service.core.models import models_dir
+    from service.leaderboard import load_mean_rows, recommend
+
+    name = srv.ctx.registry.default_model_name()
+    rows = load_mean_rows(models_dir())
+    if name is None or not rows or f"orinet:{name}" not in rows:
+        pytest.skip("no default model or no measured results for it (models/RESULTS.json)")
+    expected = recommend(models_dir(), name)
+    rec = http.get("/models").json()["recommendation"]
+    assert rec == expected.to_dict()
+    assert rec["best_classical_method"] in srv.ctx.registry.valid_methods()  # a session can use it
+    made = create(http, method="orinet")
+    if expected.model_is_better:
+        assert made["advisory"] is None
+    else:
+        assert f"the classical method {rec['best_classical_method']!r}" in made["advisory"]
+    assert create(http, method="sins-calibrated")["advisory"] is None
+    # the recommended method streams in a session like any other
+    assert create(http, method=rec["best_classical_method"])["method"] == rec["best_classical_method"]
