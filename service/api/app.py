@@ -20,7 +20,7 @@ from fastapi.openapi.utils import get_openapi
 
 from service.api import evaluate, health, jobs, models, sessions, stream
 from service.api.errors import CloseCode, install_handlers
-from service.api.middleware import BodyLimitMiddleware, TokenAuthMiddleware
+from service.api.middleware import BodyLimitMiddleware, RateLimitMiddleware, TokenAuthMiddleware
 from service.api.schemas import CalibrationRequest
 from service.api.settings import Settings
 from service.api.state import AppContext
@@ -42,6 +42,7 @@ Quaternions are `[w, x, y, z]` (Hamilton, body→world); gyro `[x, y, z]` rad/s;
 * send `{"flush": true}` → the tail as one batch frame; the stream ends;
 * a bad frame → `{"error": CODE, "detail": ...}`, the connection carries on; a bad batch is rejected whole;
 * close codes: 4401 unauthorised, 4404 unknown session, 4409 already connected, 4410 session deleted,
+  4429 rate limited,
   1011 internal error, 1009 frame above the transport limit, 1012 server shutdown.
 
 **Auth** — when `ORINET_API_TOKEN` is set: `Authorization: Bearer TOKEN` (or `?token=TOKEN`) on every
@@ -86,11 +87,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for r in (sessions.router, stream.router, jobs.router, evaluate.router, models.router, health.router):
         app.include_router(r)
 
-    # Outermost last: CORS (answers preflights) → auth → body limit → routes.
+    # Outermost last: CORS (answers preflights) → rate limit → auth → body limit → routes.
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
     token = settings.token()
     if token:
         app.add_middleware(TokenAuthMiddleware, token=token)
+    if settings.rate_limit_per_s > 0:
+        app.add_middleware(RateLimitMiddleware, rate_per_s=settings.rate_limit_per_s, burst=settings.rate_limit_burst)
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,

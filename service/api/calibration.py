@@ -27,7 +27,7 @@ from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException
 from starlette.formparsers import MultiPartException
 
-from service.api.schemas import CalibrationRequest
+from service.api.schemas import MAX_ABS_GYRO_RAD_S, CalibrationRequest
 from service.api.state import AppContext, Job, Session
 from service.core import quaternion as quat
 from service.errors import CalibrationError, DataFormatError, ModelError
@@ -166,8 +166,9 @@ def submit(ctx: AppContext, session: Session, segment: Segment) -> Job:
             bias, extra = closed_form_bias(segment), {}
             progress(stage="closed_form", fraction=1.0)
             how = "closed_form"
-        if not np.all(np.isfinite(bias)):
-            raise CalibrationError("calibration produced a non-finite bias; is the segment really at rest?")
+        if not np.all(np.isfinite(bias)) or np.any(np.abs(bias) > MAX_ABS_GYRO_RAD_S):
+            raise CalibrationError(f"calibration produced the bias {bias.tolist()} rad/s (non-finite or beyond "
+                                   f"±{MAX_ABS_GYRO_RAD_S:g}); is the segment really at rest, in rad/s?")
         ctx.worker.call(session.target, "set_bias", bias)
         session.gyro_bias_rad_s = bias.copy()
         return {

@@ -15,6 +15,7 @@ HTTP statuses (first matching class wins, see `HTTP_MAP`):
 | JobNotReady | 409 | job_not_ready |
 | AlreadyConnected | 409 | already_connected |
 | PayloadTooLarge | 413 | payload_too_large |
+| (rate-limit middleware) | 429 | rate_limited |
 | SessionLimit | 503 | session_limit |
 | Busy | 503 | busy |
 | DataFormatError | 422 | bad_data |
@@ -28,8 +29,9 @@ HTTP statuses (first matching class wins, see `HTTP_MAP`):
 
 WebSocket close codes (`CloseCode`): 4401 unauthorised (bad or missing token), 4404 unknown or
 expired session, 4409 the session already has a live connection, 4410 the session was deleted or
-expired while connected, 1011 internal error, 1009 a frame above the transport limit
-(`Settings.ws_max_size_bytes()`), 1012 server shutting down, 1000 normal close.
+expired while connected, 4429 rate limited (a handshake over ORINET_RATE_LIMIT_*), 1011 internal error,
+1009 a frame above the transport limit (`Settings.ws_max_size_bytes()`), 1012 server shutting down,
+1000 normal close.
 """
 
 from __future__ import annotations
@@ -64,6 +66,7 @@ class ErrorCode(str, Enum):
     JOB_NOT_READY = "job_not_ready"
     ALREADY_CONNECTED = "already_connected"
     PAYLOAD_TOO_LARGE = "payload_too_large"
+    RATE_LIMITED = "rate_limited"  # answered by the rate-limit middleware (429), not from an exception
     SESSION_LIMIT = "session_limit"
     BUSY = "busy"
     BAD_DATA = "bad_data"
@@ -99,6 +102,7 @@ class CloseCode(IntEnum):
     UNKNOWN_SESSION = 4404
     ALREADY_CONNECTED = 4409
     SESSION_GONE = 4410
+    RATE_LIMITED = 4429
 
 
 # ---- errors only the web layer raises (subclasses of the project's roots) ----

@@ -1,12 +1,13 @@
-"""Pure ASGI middleware: bearer-token authentication and the request-body size limit.
+"""Pure ASGI middleware: bearer-token authentication, the request-body size limit, a per-client rate limit.
 
-Both answer in the service's JSON error shape (`service.api.errors`) before any route runs.
+All three answer in the service's JSON error shape (`service.api.errors`) before any route runs.
 """
 
 from __future__ import annotations
 
 import json
 import secrets
+import time
 from urllib.parse import parse_qs
 
 from service.api.errors import CloseCode, ErrorCode
@@ -124,3 +125,62 @@ class BodyLimitMiddleware:
             return await receive()
 
         await self.app(scope, replay, send)
+
+
+class RateLimitMiddleware:
+    """Per-client token bucket on HTTP requests and WebSocket handshakes (not on frames: those are
+    paced by backpressure). A client is its peer IP address (behind a reverse proxy every client shares
+    the proxy's address: limit there instead). Each client may make `burst` requests at once, refilled
+    at `rate_per_s`; one more → 429 `{"detail", "code": "rate_limited"}` with `Retry-After` (s), or, for
+    a WebSocket, an accepted handshake closed at once with 4429. Off unless ORINET_RATE_LIMIT_PER_S > 0.
+    """
+
+    MAX_CLIENTS = 10_000  # buckets kept; full (idle) ones are dropped first when there are more
+
+    def __init__(self, app, rate_per_s: float, burst: int, clock=time.monotonic):
+        self.app = app
+        self._rate = float(rate_per_s)
+        self._burst = float(burst)
+        self._clock = clock
+        self._buckets: dict[str, tuple[float, float]] = {}  # client → (tokens, at)
+
+    def _take(self, client: str) -> float:
+        """Take a token for `client`: 0.0 if granted, else the seconds until one is available."""
+        now = self._clock()
+        tokens, at = self._buckets.get(client, (self._burst, now))
+        tokens = min(self._burst, tokens + (now - at) * self._rate)
+        if tokens >= 1.0:
+            self._buckets[client] = (tokens - 1.0, now)
+            if len(self._buckets) > self.MAX_CLIENTS:
+                self._prune(now)
+            return 0.0
+        self._buckets[client] = (tokens, now)
+        return (1.0 - tokens) / self._rate
+
+    def _prune(self, now: float) -> None:
+        full = [c for c, (t, at) in self._buckets.items() if t + (now - at) * self._rate >= self._burst]
+        for c in full:
+            del self._buckets[c]
+
+    async def __call__(self, scope, receive, send):
+        kind = scope["type"]
+        if kind not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+        client = (scope.get("client") or ("unknown", 0))[0]
+        wait_s = self._take(client)
+        if wait_s == 0.0:
+            await self.app(scope, receive, send)
+            return
+        retry = str(max(1, int(wait_s + 0.999)))
+        detail = (f"rate limit: more than {self._burst:g} requests at once or {self._rate:g}/s from this client "
+                  f"(ORINET_RATE_LIMIT_PER_S, ORINET_RATE_LIMIT_BURST); retry in {retry} s")
+        if kind == "http":
+            await _send_json(send, 429, {"detail": detail, "code": ErrorCode.RATE_LIMITED.value},
+                             [(b"retry-after", retry.encode())])
+            return
+        msg = await receive()
+        if msg["type"] != "websocket.connect":
+            return
+        await send({"type": "websocket.accept"})
+        await send({"type": "websocket.close", "code": int(CloseCode.RATE_LIMITED), "reason": detail[:120]})

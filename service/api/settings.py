@@ -7,7 +7,8 @@ Every limit the service enforces is here, with its unit in the name. Examples:
 
 `ORINET_API_TOKEN` unset (the default) means no authentication; set, every endpoint and the
 WebSocket require it (`Authorization: Bearer <token>`, or `?token=<token>` on the URL).
-CORS is closed unless `ORINET_CORS_ORIGINS` lists origins.
+CORS is closed unless `ORINET_CORS_ORIGINS` lists origins. A per-client rate limit (token bucket,
+429 past it) is off unless `ORINET_RATE_LIMIT_PER_S` is above 0 (`ORINET_RATE_LIMIT_BURST`, default 20).
 """
 
 from __future__ import annotations
@@ -27,6 +28,10 @@ class Settings(BaseSettings):
     api_token: SecretStr | None = Field(None, description="bearer token; unset = no authentication")
     cors_origins: list[str] = Field(default_factory=list, description="allowed CORS origins; empty = CORS closed")
 
+    rate_limit_per_s: float = Field(
+        0.0, ge=0, description="HTTP requests + WebSocket handshakes per second per client IP; 0 = no rate limit"
+    )
+    rate_limit_burst: int = Field(20, ge=1, description="requests a client may make at once before the rate applies")
     max_sessions: int = Field(64, ge=1, description="sessions alive at once; one more → 503")
     session_idle_expiry_s: float = Field(
         1800.0, gt=0, description="a session with no connection and no request for this long is deleted"

@@ -47,6 +47,7 @@ from service.api.errors import (
     UnknownSession,
     error_frame,
 )
+from service.api.schemas import MAX_ABS_ACCEL_M_S2, MAX_ABS_GYRO_RAD_S
 from service.api.state import AppContext, Session
 from service.api.worker import WorkerStopped
 from service.core.streaming import Emitted, Samples
@@ -63,7 +64,7 @@ RECONNECT_GRACE_S = 1.0  # a second connection waits this long for the first to 
 
 
 def _dumps(obj) -> str:
-    return json.dumps(obj, separators=(",", ":"))
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False)  # NaN is not JSON: fail loudly instead
 
 
 # ----------------------------------------------------------------------------------------------
@@ -71,7 +72,14 @@ def _dumps(obj) -> str:
 # ----------------------------------------------------------------------------------------------
 
 
-def _vector3(v, where: str, field: str, unit: str, index: int | None, tail: str) -> list[float]:
+def _short(x: float) -> str:
+    """A number for an error message: huge JSON integers (which no float can hold) by their length."""
+    if isinstance(x, int) and abs(x) >= 10**16:
+        return f"an integer of {len(str(abs(x)))} digits"
+    return f"{x:g}"
+
+
+def _vector3(v, where: str, field: str, unit: str, index: int | None, tail: str, max_abs: float) -> list[float]:
     if not isinstance(v, list) or len(v) != 3:
         got = f"{len(v)} elements" if isinstance(v, list) else f"a {type(v).__name__}"
         raise FrameError(
@@ -83,9 +91,14 @@ def _vector3(v, where: str, field: str, unit: str, index: int | None, tail: str)
             raise FrameError(
                 ErrorCode.BAD_SAMPLE, f"{where}{field}[{j}]: {x!r} is not a number{tail}", sample_index=index, field=field
             )
-        if not math.isfinite(x):
+        if not (isinstance(x, int) or math.isfinite(x)):  # ints are finite (and may be too big for a float)
             raise FrameError(
                 ErrorCode.BAD_SAMPLE, f"{where}{field}[{j}]: {x!r} is not finite{tail}", sample_index=index, field=field
+            )
+        if abs(x) > max_abs:
+            raise FrameError(
+                ErrorCode.BAD_SAMPLE, f"{where}{field}[{j}]: {_short(x)} is outside ±{max_abs:g} {unit} (no IMU measures "
+                f"that; check the units){tail}", sample_index=index, field=field,
             )
     return v
 
@@ -95,7 +108,8 @@ def parse_frame(
 ) -> tuple[str, Samples | None]:
     """Parse one client frame → ("sample" | "batch", Samples) or ("flush", None).
 
-    Checks everything before anything is applied: JSON, shape, finiteness, t_ns strictly after
+    Checks everything before anything is applied: JSON, shape, finiteness, magnitude (|gyro| ≤
+    `MAX_ABS_GYRO_RAD_S`, |accel| ≤ `MAX_ABS_ACCEL_M_S2`), t_ns strictly after
     `last_t_ns` and increasing within a batch, accel present when `needs_accel`.
     """
     try:
@@ -187,7 +201,7 @@ def parse_frame(
             )
         prev = ti
         t[i] = ti
-        g[i] = _vector3(s["gyro"], where, "gyro", "rad/s", index, tail)
+        g[i] = _vector3(s["gyro"], where, "gyro", "rad/s", index, tail, MAX_ABS_GYRO_RAD_S)
         acc = s.get("accel")
         if acc is None:
             if needs_accel:
@@ -198,7 +212,7 @@ def parse_frame(
                 )
             have_accel = False
         else:
-            a[i] = _vector3(acc, where, "accel", "m/s²", index, tail)
+            a[i] = _vector3(acc, where, "accel", "m/s²", index, tail, MAX_ABS_ACCEL_M_S2)
     accel = a if (needs_accel and have_accel) else None
     return kind, Samples(t, g, accel)
 
