@@ -100,14 +100,35 @@ def write(results: list[Path], out: Path) -> dict:
     return doc
 
 
+def markdown_table(results: list[Path]) -> str:
+    """Per-sequence θ_D mean and the mean of each method, from `orinet evaluate --json` files, best first."""
+    per: dict[str, dict[str, float]] = {}
+    seqs: list[str] = []
+    for p in results:
+        for r in json.loads(Path(p).read_text())["rows"]:
+            per.setdefault(r["method"], {})[r["sequence"]] = r["theta_d_mean_deg"]
+            if r["sequence"] != "mean" and r["sequence"] not in seqs:
+                seqs.append(r["sequence"])
+    order = sorted(per, key=lambda m: per[m].get("mean", float("inf")))
+    lines = ["| method | " + " | ".join(seqs) + " | mean |", "|---" * (len(seqs) + 2) + "|"]
+    for m in order:
+        cells = [f"{per[m][s]:.2f}" if s in per[m] else "–" for s in seqs]
+        lines.append(f"| `{m}` | " + " | ".join(cells) + f" | **{per[m].get('mean', float('nan')):.2f}** |")
+    return "\n".join(lines)
+
+
 if __name__ == "__main__":
     import argparse
 
-    ap = argparse.ArgumentParser(description="merge `orinet evaluate --json` results into models/RESULTS.json")
-    ap.add_argument("cmd", choices=["write"])
+    ap = argparse.ArgumentParser(description="merge `orinet evaluate --json` results into models/RESULTS.json, "
+                                 "or print them as the README's markdown table")
+    ap.add_argument("cmd", choices=["write", "table"])
     ap.add_argument("results", nargs="+", type=Path)
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "models" / RESULTS_NAME)
     a = ap.parse_args()
-    d = write(a.results, a.out)
-    for r in d["rows"]:
-        print(f"{r['method']:28s} {r['theta_d_mean_deg']:8.3f}")
+    if a.cmd == "table":
+        print(markdown_table(a.results))
+    else:
+        d = write(a.results, a.out)
+        for r in d["rows"]:
+            print(f"{r['method']:28s} {r['theta_d_mean_deg']:8.3f}")

@@ -52,3 +52,22 @@ def test_write_merges_mean_rows_later_files_win_and_bad_file_is_a_clear_error(tm
     (tmp_path / RESULTS_NAME).write_text("{not json")
     with pytest.raises(ConfigError, match="is not a valid results file"):
         load_mean_rows(tmp_path)
+
+
+def test_markdown_table_orders_methods_by_mean_and_marks_missing_sequences(tmp_path):
+    a = tmp_path / "a.json"
+    a.write_text(json.dumps({"rows": [
+        {"sequence": "S1", "method": "m1", "theta_d_mean_deg": 2.0},
+        {"sequence": "S2", "method": "m1", "theta_d_mean_deg": 4.0},
+        {"sequence": "mean", "method": "m1", "theta_d_mean_deg": 3.0},
+        {"sequence": "S1", "method": "m2", "theta_d_mean_deg": 1.0},
+        {"sequence": "mean", "method": "m2", "theta_d_mean_deg": 1.0},
+    ]}))
+    from service.leaderboard import markdown_table
+
+    assert markdown_table([a]).splitlines() == [
+        "| method | S1 | S2 | mean |",
+        "|---|---|---|---|",
+        "| `m2` | 1.00 | – | **1.00** |",
+        "| `m1` | 2.00 | 4.00 | **3.00** |",
+    ]
