@@ -1,0 +1,66 @@
+"""Choose the default model on validation data only (issue 6): the tail of each training sequence.
+
+The validation part is the one training used for early stopping (`training.windows.split_train_validation`,
+the last 15 % of each Table I training sequence). Each tail becomes its own sequence (IMU samples of the
+tail, ground truth at those instants), and every candidate is scored there with the project's protocol:
+network models with GA calibration on the first 5 s, calibrated classical methods with the closed-form
+bias of the first 2 s, first-state alignment, θ_D over every sample. No test sequence is read.
+
+    .venv/bin/python benchmarks/select_default.py --json out/validation.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from service.core.alignment import align_sequence  # noqa: E402
+from service.evaluation import evaluate  # noqa: E402
+from service.formats.euroc import GroundTruth, ImuData, Sequence, load_sequence  # noqa: E402
+from service.leaderboard import markdown_table  # noqa: E402
+
+VALIDATION_FRACTION = 0.15  # the same tail training held out (training/config.py: validation_fraction)
+
+
+def validation_tail(seq: Sequence, fraction: float = VALIDATION_FRACTION) -> Sequence:
+    """The last `fraction` of the aligned sequence as a Sequence of its own."""
+    a = align_sequence(seq)
+    cut = int(np.floor(len(a) * (1.0 - fraction)))
+    imu = ImuData(a.t_ns[cut:], a.gyro_rad_s[cut:], a.accel_m_s2[cut:])
+    gt = GroundTruth(a.t_ns[cut:], a.quat_gt_wxyz[cut:], np.zeros((len(a) - cut, 3)))
+    return Sequence(name=f"{seq.name}[val]", imu=imu, groundtruth=gt, warnings=list(seq.warnings))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=Path(os.environ.get("ORINET_EUROC", ROOT.parent / "shared/data/euroc")))
+    ap.add_argument("--models", default="orinet:compact-paper,orinet:compact-residual")
+    ap.add_argument("--classical", default="sins-calibrated,sins-tilt,madgwick-calibrated,aqua-calibrated")
+    ap.add_argument("--json", type=Path)
+    a = ap.parse_args()
+    split = json.loads((a.data / "split.json").read_text())
+    tails = [validation_tail(load_sequence(a.data / name)) for name in split["train"]]
+    t0 = time.perf_counter()
+    classical = evaluate(tails, a.classical.split(","), calib_seconds=2.0)
+    nets = evaluate(tails, a.models.split(","), calib_seconds=5.0)
+    rows = classical.rows + nets.rows
+    print(f"validation (tails of {len(tails)} training sequences, {sum(len(t.imu) for t in tails)} samples) "
+          f"in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    out = a.json or Path("/tmp/validation.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"split": "validation (train tails)", "rows": rows}, indent=1, default=float))
+    print(markdown_table([out]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
