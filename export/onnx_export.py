@@ -43,9 +43,23 @@ DEFAULT_PARITY_SEQUENCE = "MH_01_easy"
 NOTES = (
     "OriNet (Esfahani et al., RA-L 2020) exported from a PyTorch checkpoint. "
     "The gyro goes in as recorded, so the network may have learned this IMU's typical bias; "
-    "the GA finds what remains. Trained on EuRoC MAV (one ADIS16448 IMU, 200 Hz): another IMU, rate or "
-    "noise model is outside what it has seen."
+    "the GA finds what remains."
 )
+
+
+def card_notes(training: dict) -> str:
+    """NOTES plus what the model was trained on, from the checkpoint's training info (rate from the
+    timestamps, gyro noise density and its source), never an assumed EuRoC/ADIS16448 200 Hz."""
+    seqs = list(training.get("sequences") or [])
+    rate = training.get("sample_rate_hz")
+    density = training.get("noise_density")
+    what = f"Trained on {', '.join(seqs)}" if seqs else "Trained on unrecorded data"
+    what += f" at {float(rate):.4g} Hz" if rate else " at an unrecorded rate"
+    if density is not None:
+        what += f", gyro noise density {float(density):.4g} rad/s/√Hz"
+        if training.get("noise_density_source"):
+            what += f" ({training['noise_density_source']})"
+    return f"{NOTES} {what}: another IMU, rate or noise model is outside what it has seen."
 
 
 @dataclass
@@ -255,7 +269,7 @@ def _card(
         code_version=code_version(),
         files=files,
         metrics=metrics,
-        notes=NOTES,
+        notes=card_notes(card_training),
         extra=json.loads(json.dumps(extra, default=str)),
     )
 
