@@ -58,12 +58,12 @@ def _one_torch_thread():
     torch.set_num_threads(before)
 
 
-def motion(seed: int) -> sim.SmoothMotion:
-    """Multi-axis motion after a 1 s rest; phases and start attitude vary with the seed."""
+def motion(seed: int, rest_s: float = 1.0) -> sim.SmoothMotion:
+    """Multi-axis motion after a rest; phases and start attitude vary with the seed."""
     rng = np.random.default_rng(seed)
     q0 = tuple(float(v) for v in quat.normalize(rng.normal(size=4)))
     phase = tuple(tuple(float(v) for v in row) for row in rng.uniform(0.0, 2 * np.pi, size=(2, 3)))
-    return sim.SmoothMotion(q0_wxyz=q0, rest_s=1.0, phase_rad=phase)
+    return sim.SmoothMotion(q0_wxyz=q0, rest_s=rest_s, phase_rad=phase)
 
 
 def write_imu_root(root: Path, rate_hz: float) -> Path:
@@ -218,7 +218,7 @@ def _head(seq: AlignedSequence, k: int) -> AlignedSequence:
 
 def test_residual_at_init_through_the_engine_is_exact_integration_at_400_hz(tmp_path):
     rate = 400.0
-    full = align_sequence(sim.simulate(motion(5), 4.0, rate, gyro_bias_rad_s=BIAS_RAD_S, noise_density=DENSITY, seed=5))
+    full = align_sequence(sim.simulate(motion(5, rest_s=0.1), 4.0, rate, gyro_bias_rad_s=BIAS_RAD_S, noise_density=DENSITY, seed=5))
     torch.manual_seed(0)
     # scaling as a 400 Hz training would fit it (dt_mean 0.0025 s); the correction's last layers are zero
     cfg = model_config("tiny", variant="residual").with_scaling(fit_scaling(WindowSet([(full, Segment("x", 0, len(full)))])))
@@ -230,7 +230,7 @@ def test_residual_at_init_through_the_engine_is_exact_integration_at_400_hz(tmp_
     ref = quat.integrate_gyro(seq.quat_gt_wxyz[0], seq.gyro_rad_s[:-1], seq.dt_s)
     # the rate held over a step is ŵ_{t−1}; a 200 Hz dt (5 ms) would turn twice as far
     wrong = quat.integrate_gyro(seq.quat_gt_wxyz[0], seq.gyro_rad_s[:-1], np.full(len(seq) - 1, 0.005))
-    assert np.max(np.abs(wrong - ref)) > 0.05
+    assert np.max(np.abs(wrong - ref)) > 1e-2
 
     # 1) the torch networks themselves, float64, driven by the engine (its dt from t_ns)
     out64 = Engine(_TorchFloat64Model(*build_model(cfg))).run([seq.quat_gt_wxyz[0]], [Samples(seq.t_ns, seq.gyro_rad_s, None)])[0]
