@@ -98,7 +98,10 @@ def main() -> int:
 
     folder = Path(args.euroc) / SEQ
     aligned = align_sequence(load_sequence(folder))
-    bias = closed_form_bias(aligned, 2.0)
+    # The classical session gets the closed-form bias. The network gets none: it takes the gyro as
+    # recorded and has learned this IMU's typical bias, so subtracting the whole bias again would
+    # correct it twice (its GA calibration finds only the remainder, a few mrad/s).
+    bias = closed_form_bias(aligned, 2.0) if method == "sins-calibrated" else np.zeros(3)
     a = aligned.head(STREAM_S)
     r = http.post("/sessions", json={"initial_quaternion": a.quat_gt_wxyz[0].tolist(), "method": method,
                                      "gyro_bias": bias.tolist()})
