@@ -68,7 +68,7 @@ def recommend(models_dir: Path, model_name: str | None) -> Recommendation | None
         model_theta_d_mean_deg=model_deg,
         model_is_better=None if model_deg is None else model_deg < best_deg,
         split="EuRoC test split (Table I), mean θ_D over 5 sequences",
-        source=str(Path(models_dir) / RESULTS_NAME),
+        source=f"models/{RESULTS_NAME}",
     )
 
 
