@@ -20,11 +20,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from service.calibration import CalibrationSegment, calibrate_many, ga_config  # noqa: E402
-from service.core.alignment import align_sequence  # noqa: E402
-from service.core.baselines import closed_form_bias  # noqa: E402
-from service.core.models import load_model  # noqa: E402
-from service.formats.euroc import load_sequence  # noqa: E402
+from service.calibration import CalibrationSegment, calibrate_many, ga_config
+from service.core.alignment import align_sequence
+from service.core.baselines import closed_form_bias
+from service.core.models import load_model
+from service.formats.euroc import load_sequence
 
 
 def main() -> int:

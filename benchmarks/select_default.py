@@ -23,10 +23,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from service.core.alignment import align_sequence  # noqa: E402
-from service.evaluation import evaluate  # noqa: E402
-from service.formats.euroc import GroundTruth, ImuData, Sequence, load_sequence  # noqa: E402
-from service.leaderboard import markdown_table  # noqa: E402
+from service.core.alignment import align_sequence
+from service.evaluation import evaluate
+from service.formats.euroc import GroundTruth, ImuData, Sequence, load_sequence
+from service.leaderboard import markdown_table
 
 VALIDATION_FRACTION = 0.15  # the same tail training held out (training/config.py: validation_fraction)
 

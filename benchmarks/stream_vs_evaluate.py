@@ -27,27 +27,25 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from load_ws import start_server, stop_server  # noqa: E402
+from load_ws import start_server, stop_server
 
-from service.core.alignment import align_sequence  # noqa: E402
-from service.formats.estimates import read_estimate_csv  # noqa: E402
-from service.formats.euroc import GT_REL, IMU_REL, load_sequence  # noqa: E402
+from service.core.alignment import align_sequence
+from service.formats.estimates import read_estimate_csv
+from service.formats.euroc import GT_REL, IMU_REL, load_sequence
 
 
 def cut_sequence(src: Path, dst: Path, seconds: float) -> np.ndarray:
     """Write the IMU rows in [t0, t0 + seconds] (t0 = first IMU sample inside the ground truth) and
-    the ground-truth rows bracketing them; returns the IMU t_ns written."""
+    all ground-truth rows; returns the IMU t_ns written."""
     a = align_sequence(load_sequence(src))
     t0 = int(a.t_ns[0])
-    t1 = t0 + int(round(seconds * 1e9))  # s → ns
+    t1 = t0 + round(seconds * 1e9)  # s → ns
     for rel, lo, hi in ((IMU_REL, t0, t1), (GT_REL, None, None)):
         lines = (src / rel).read_text().splitlines()
         keep = [lines[0]]
         for ln in lines[1:]:
             t = int(ln.split(",", 1)[0])
-            if lo is None:  # ground truth: keep one row either side of the IMU span
-                keep.append(ln)
-            elif lo <= t <= hi:
+            if lo is None or lo <= t <= hi:  # ground truth: every row (evaluation crops to the IMU span)
                 keep.append(ln)
         out = dst / rel
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -60,8 +58,8 @@ def main() -> int:
     ap.add_argument("--data", type=Path, default=Path(os.environ.get("ORINET_EUROC", ROOT.parent / "shared/data/euroc")))
     ap.add_argument("--seconds", type=float, default=60.0)
     a = ap.parse_args()
-    from websockets.sync.client import connect
     import httpx
+    from websockets.sync.client import connect
 
     with tempfile.TemporaryDirectory() as tmp:
         cut = Path(tmp) / "V1_01_easy"

@@ -38,9 +38,9 @@ class AlignedSequence:
         """(K−1,) intervals in s between consecutive samples (ns → s: × 1e-9)."""
         return np.diff(self.t_ns).astype(float) * 1e-9
 
-    def head(self, seconds: float) -> "AlignedSequence":
+    def head(self, seconds: float) -> AlignedSequence:
         """The samples within the first `seconds` (t − t0 ≤ seconds)."""
-        k = int(np.searchsorted(self.t_ns, self.t_ns[0] + int(round(seconds * 1e9)), side="right"))
+        k = int(np.searchsorted(self.t_ns, self.t_ns[0] + round(seconds * 1e9), side="right"))
         return AlignedSequence(
             self.name, self.t_ns[:k], self.gyro_rad_s[:k], self.accel_m_s2[:k], self.quat_gt_wxyz[:k], self.warnings
         )

@@ -64,7 +64,7 @@ def table_v(quat_est_wxyz: np.ndarray, quat_gt_wxyz: np.ndarray) -> TableV:
         mae_qy=float(mae[2]),
         mae_qz=float(mae[3]),
         q_error_len_mean=float(np.mean(np.linalg.norm(err, axis=1))),
-        samples=int(len(est)),
+        samples=len(est),
     )
 
 

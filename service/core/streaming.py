@@ -39,11 +39,11 @@ class Emitted:
         return len(self.t_ns)
 
     @staticmethod
-    def empty() -> "Emitted":
+    def empty() -> Emitted:
         return Emitted(np.zeros(0, dtype=np.int64), np.zeros((0, 4)))
 
     @staticmethod
-    def concat(parts: list["Emitted"]) -> "Emitted":
+    def concat(parts: list[Emitted]) -> Emitted:
         parts = [p for p in parts if len(p)]
         if not parts:
             return Emitted.empty()

@@ -65,7 +65,7 @@ def read_estimate_csv(data: bytes | str | os.PathLike, source: str | None = None
             raise DataFormatError(f"expected {want} columns, found {len(cells)}", source=src, line=lineno)
         try:
             # published Time is float ns (e.g. 1.40363685954167E+018); ours is an integer
-            ts = int(round(float(cells[0]))) if published else int(cells[0])
+            ts = round(float(cells[0])) if published else int(cells[0])
             nums = [float(c) for c in (cells[2:6] + cells[7:11] if published else cells[1:5])]
         except (ValueError, OverflowError):  # OverflowError: int(round(inf)) of a published Time
             raise DataFormatError("a cell is not a number", source=src, line=lineno) from None

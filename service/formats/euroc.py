@@ -46,7 +46,7 @@ class ImuData:
     def __len__(self) -> int:
         return len(self.t_ns)
 
-    def slice(self, start: int, stop: int | None = None) -> "ImuData":
+    def slice(self, start: int, stop: int | None = None) -> ImuData:
         s = np.s_[start:stop]
         return ImuData(self.t_ns[s], self.gyro_rad_s[s], self.accel_m_s2[s])
 
@@ -157,7 +157,7 @@ def gap_warnings(t_ns: np.ndarray, source: str, lines: list[int] | None = None) 
     med = float(np.median(dt))
     out = []
     for k in np.nonzero(dt > GAP_FACTOR * med)[0]:
-        missing = int(round(dt[k] / med)) - 1
+        missing = round(dt[k] / med) - 1
         where = f"line {lines[k + 1]}" if lines else f"sample {k + 1}"
         out.append(
             f"{source}: gap of {dt[k] / 1e6:.1f} ms before {where} (about {missing} sample(s) missing)"
@@ -259,8 +259,7 @@ def sequence_from_zip(data: bytes | str | os.PathLike, name: str | None = None) 
                 raise DataFormatError(f"'{info.filename}' unpacks past the size limit", source=source)
             parts.append((blob, f"{source}:{info.filename}"))
     seq_name = name or "archive"
-    if seq_name.endswith(".zip"):
-        seq_name = seq_name[:-4]
+    seq_name = seq_name.removesuffix(".zip")
     return sequence_from_bytes(parts[0][0], parts[1][0], seq_name, parts[0][1], parts[1][1])
 
 
