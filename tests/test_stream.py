@@ -227,8 +227,7 @@ def test_default_orinet_model_streams_like_offline(srv, http, imu):
     except Exception as exc:  # noqa: BLE001
         pytest.skip(f"no default model installed: {exc}")
     model = models.load_model(name)
-    if model.needs_accel:
-        pytest.skip("the default model needs accel; covered by the classical accel test")
+    accel = bool(model.needs_accel)  # a model with an accelerometer channel gets accel in every sample
     made = create(http, "orinet")
     n = made["window_size"]
     assert n == model.window_n
@@ -236,14 +235,15 @@ def test_default_orinet_model_streams_like_offline(srv, http, imu):
     chunks: list = []
     with ws_connect(srv, sid) as ws:
         recv_json(ws)
-        got = send_plan(ws, imu, 0, 600, singles=30, batch=MAX_SAMPLES, chunks=chunks)
+        got = send_plan(ws, imu, 0, 600, singles=30, batch=MAX_SAMPLES, accel=accel, chunks=chunks)
         ws.send(json.dumps({"flush": True}))
         got += recv_json(ws)["quaternions"]
     t, q = as_arrays(got)
     eng = engine.Engine(model)
     np.testing.assert_array_equal(t, imu.t_ns[:600])
     np.testing.assert_array_equal(q, replay(eng.open(Q0, BIAS), imu, chunks).quat_wxyz)
-    ref = eng.run([Q0], [Samples(imu.t_ns[:600], imu.gyro_rad_s[:600])], [BIAS])[0]
+    acc = imu.accel_m_s2[:600] if accel else None
+    ref = eng.run([Q0], [Samples(imu.t_ns[:600], imu.gyro_rad_s[:600], acc)], [BIAS])[0]
     np.testing.assert_allclose(q, ref.quat_wxyz, rtol=0, atol=1e-6)  # float32 inside onnxruntime
 
 
