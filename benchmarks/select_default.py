@@ -27,17 +27,20 @@ from service.core.alignment import align_sequence
 from service.evaluation import evaluate
 from service.formats.euroc import GroundTruth, ImuData, Sequence, load_sequence
 from service.leaderboard import markdown_table
+from training.config import TrainConfig  # torch-free, like training.windows
+from training.windows import split_train_validation
 
-VALIDATION_FRACTION = 0.15  # the same tail training held out (training/config.py: validation_fraction)
 
-
-def validation_tail(seq: Sequence, fraction: float = VALIDATION_FRACTION) -> Sequence:
-    """The last `fraction` of the aligned sequence as a Sequence of its own."""
-    a = align_sequence(seq)
-    cut = int(np.floor(len(a) * (1.0 - fraction)))
-    imu = ImuData(a.t_ns[cut:], a.gyro_rad_s[cut:], a.accel_m_s2[cut:])
-    gt = GroundTruth(a.t_ns[cut:], a.quat_gt_wxyz[cut:], np.zeros((len(a) - cut, 3)))
-    return Sequence(name=f"{seq.name}[val]", imu=imu, groundtruth=gt, warnings=list(seq.warnings))
+def validation_tails(seqs: list[Sequence], fraction: float = TrainConfig.validation_fraction) -> list[Sequence]:
+    """The validation part training held out (`split_train_validation`), each as a Sequence of its own."""
+    _, val = split_train_validation([align_sequence(s) for s in seqs], fraction)
+    out = []
+    for a, seg in val:
+        k = slice(seg.start, seg.stop)
+        imu = ImuData(a.t_ns[k], a.gyro_rad_s[k], a.accel_m_s2[k])
+        gt = GroundTruth(a.t_ns[k], a.quat_gt_wxyz[k], np.zeros((seg.stop - seg.start, 3)))
+        out.append(Sequence(name=f"{a.name}[val]", imu=imu, groundtruth=gt, warnings=list(a.warnings)))
+    return out
 
 
 def main() -> int:
@@ -48,7 +51,7 @@ def main() -> int:
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
     split = json.loads((a.data / "split.json").read_text())
-    tails = [validation_tail(load_sequence(a.data / name)) for name in split["train"]]
+    tails = validation_tails([load_sequence(a.data / name) for name in split["train"]])
     t0 = time.perf_counter()
     classical = evaluate(tails, a.classical.split(","), calib_seconds=2.0)
     nets = evaluate(tails, a.models.split(","), calib_seconds=5.0)

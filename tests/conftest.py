@@ -63,3 +63,13 @@ def tmp_sequence(tmp_path: Path, sim_sequence: Sequence) -> Path:
     folder = tmp_path / "SIM_01"
     sim.write_asl(sim_sequence, folder, gyro_bias_rad_s=sim.DEFAULT_GYRO_BIAS_RAD_S)
     return folder
+
+
+@pytest.fixture(scope="module")
+def http(srv):
+    """An HTTP client for the module's own real-uvicorn `srv` fixture (each test module defines `srv`
+    with the settings it needs)."""
+    import httpx
+
+    with httpx.Client(base_url=srv.url, timeout=20) as c:
+        yield c

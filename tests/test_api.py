@@ -31,12 +31,6 @@ def srv():
         yield s
 
 
-@pytest.fixture(scope="module")
-def http(srv):
-    with httpx.Client(base_url=srv.url, timeout=20) as c:
-        yield c
-
-
 def wait_job(http: httpx.Client, status_url: str) -> dict:
     deadline = time.monotonic() + POLL_TIMEOUT_S
     while time.monotonic() < deadline:

@@ -62,12 +62,6 @@ def srv():
         yield s
 
 
-@pytest.fixture(scope="module")
-def http(srv):
-    with httpx.Client(base_url=srv.url, timeout=20) as c:
-        yield c
-
-
 def create(http, method: str) -> str:
     r = http.post("/sessions", json={"initial_quaternion": [1, 0, 0, 0], "method": method})
     assert r.status_code == 201, r.text

@@ -19,7 +19,6 @@ import time
 from collections import Counter
 from pathlib import Path
 
-import httpx
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, Phase, given, settings
@@ -48,12 +47,6 @@ def srv():
     with running_server(settings) as s:
         s.ctx.registry.register_model("exact", engine.ExactIntegrationModel(window_n=11))
         yield s
-
-
-@pytest.fixture(scope="module")
-def http(srv):
-    with httpx.Client(base_url=srv.url, timeout=20) as c:
-        yield c
 
 
 def create(http, method: str = "sins-calibrated") -> str:

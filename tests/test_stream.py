@@ -45,14 +45,6 @@ def srv():
         yield s
 
 
-@pytest.fixture(scope="module")
-def http(srv):
-    import httpx
-
-    with httpx.Client(base_url=srv.url, timeout=10) as c:
-        yield c
-
-
 def create(http, method: str, q0=Q0, bias=BIAS) -> dict:
     body = {"initial_quaternion": [float(x) for x in q0], "method": method}
     if bias is not None:
