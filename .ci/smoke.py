@@ -39,6 +39,7 @@ SEQ = "V1_01_easy"
 STREAM_S = 10.0
 BATCH = 10
 MAX_MEAN_ERROR_DEG = {"sins-calibrated": 3.0, "orinet": 10.0}  # sins-calibrated: 2.1° on the first 20 s
+MAX_MEAN_ERROR_CLOSED_FORM_DEG = 3.0  # a default model calibrated in closed form (variant tilt): 10 s of V1_01
 
 
 def fail(msg: str) -> None:
@@ -98,10 +99,14 @@ def main() -> int:
 
     folder = Path(args.euroc) / SEQ
     aligned = align_sequence(load_sequence(folder))
-    # The classical session gets the closed-form bias. The network gets none: it takes the gyro as
-    # recorded and has learned this IMU's typical bias, so subtracting the whole bias again would
-    # correct it twice (its GA calibration finds only the remainder, a few mrad/s).
-    bias = closed_form_bias(aligned, 2.0) if method == "sins-calibrated" else np.zeros(3)
+    # The classical session gets the closed-form bias, and so does a default model whose card says
+    # `calibration_method: closed-form` (variant tilt: calibrated integration inside the graph). The
+    # LSTM networks get none: they take the gyro as recorded and have learned this IMU's typical bias,
+    # so subtracting the whole bias again would correct it twice (their GA finds only the remainder).
+    cards = {c["name"]: c for c in http.get("/models").json()["models"]}
+    card = cards.get(health.get("default_model") or "", {})
+    closed_form = method == "sins-calibrated" or card.get("training", {}).get("calibration_method") == "closed-form"
+    bias = closed_form_bias(aligned, 2.0) if closed_form else np.zeros(3)
     a = aligned.head(STREAM_S)
     r = http.post("/sessions", json={"initial_quaternion": a.quat_gt_wxyz[0].tolist(), "method": method,
                                      "gyro_bias": bias.tolist()})
@@ -122,7 +127,8 @@ def main() -> int:
     if norm_err > 1e-6:
         fail(f"quaternions are not unit (max |‖q‖ − 1| = {norm_err:.2e})")
     err = quat.distance_deg(first_state_align(q, a.quat_gt_wxyz), a.quat_gt_wxyz)
-    bound = args.max_error_deg if args.max_error_deg is not None else MAX_MEAN_ERROR_DEG[method]
+    bound = args.max_error_deg if args.max_error_deg is not None else (
+        MAX_MEAN_ERROR_CLOSED_FORM_DEG if method == "orinet" and closed_form else MAX_MEAN_ERROR_DEG[method])
     print(f"smoke: streamed {len(a)} samples ({STREAM_S:g} s) in {wall:.2f} s; angle to ground truth: "
           f"mean {err.mean():.3f}°, max {err.max():.3f}° (bound: mean < {bound}°)")
     if not err.mean() < bound:

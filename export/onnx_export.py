@@ -47,7 +47,16 @@ NOTES = (
 )
 
 
-def card_notes(training: dict) -> str:
+TILT_NOTES = (
+    "OriNet graph, variant tilt: exact gyro integration with accelerometer tilt feedback inside the graph "
+    "(learned accelerometer alignment R_a and gains k, σ: model_config), plus the LSTM correction, which is "
+    "zero (not trained). The world up is +z of the state's frame: give the initial quaternion in a frame "
+    "whose z is up, or calibrate (the evaluation turns the frame to the up measured over the calibration "
+    "segment). The gyro goes in bias-corrected (GA or closed form)."
+)
+
+
+def card_notes(training: dict, variant: str = "paper") -> str:
     """NOTES plus what the model was trained on, from the checkpoint's training info (rate from the
     timestamps, gyro noise density and its source), never an assumed EuRoC/ADIS16448 200 Hz."""
     seqs = list(training.get("sequences") or [])
@@ -59,7 +68,8 @@ def card_notes(training: dict) -> str:
         what += f", gyro noise density {float(density):.4g} rad/s/√Hz"
         if training.get("noise_density_source"):
             what += f" ({training['noise_density_source']})"
-    return f"{NOTES} {what}: another IMU, rate or noise model is outside what it has seen."
+    base = TILT_NOTES if variant == "tilt" else NOTES
+    return f"{base} {what}: another IMU, rate or noise model is outside what it has seen."
 
 
 @dataclass
@@ -269,7 +279,7 @@ def _card(
         code_version=code_version(),
         files=files,
         metrics=metrics,
-        notes=card_notes(card_training),
+        notes=card_notes(card_training, str(cfg.variant)),
         extra=json.loads(json.dumps(extra, default=str)),
     )
 

@@ -9,6 +9,19 @@ calibration, b = 0); every sequence's GA runs in lockstep, one batched rollout p
 the engine over the whole sequence from q_gt[0] with that bias, every sequence in one batch (the batch
 API), with the model card's gate unless `gate` says otherwise. The engine emits every sample once
 flushed, so each estimate is (K, 4), aligned with the sequence's samples.
+
+World up (variant `tilt`, whose graph takes the world up as +z of the state's frame): the up comes from
+the calibration segment as for `sins-tilt` (the mean over it of q_gt ⊗ (R_a·a) ⊗ q_gt*, R_a the card's
+accelerometer alignment; `world_up_for`), and every quaternion the model sees is expressed in a frame
+turned so that this up is +z: q' = r ⊗ q with r the shortest arc from the up to +z (ground truth of the
+GA segment and the initial state); the estimates are turned back, est = r* ⊗ est'. With no
+calibration (calib_seconds = 0) the up is +z of the ground-truth frame.
+
+Bias method: the GA (the paper's) unless the card's `training.calibration_method` says
+`closed-form` (the mean of measured − true rate over the segment, `baselines.closed_form_bias`, what
+calibrated integration uses). The `tilt` variant says so: on its training flights the GA's 2 s bias
+cost it 1.30° against 0.73° on MH_01_easy with everything else equal (the GA fits the orientation
+error over the segment, which the tilt feedback flattens); README "Decisions".
 """
 
 from __future__ import annotations
@@ -20,7 +33,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.calibration import CalibrationResult, CalibrationSegment, calibrate_many, ga_config
+from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence
+from service.core.baselines import closed_form_bias, rotation_between
 from service.core.engine import Engine
 from service.core.models import LoadedModel, load_model
 from service.core.streaming import Samples
@@ -58,6 +73,35 @@ class ModelRun:
         return self.samples / self.engine_seconds_wall if self.engine_seconds_wall > 0 else float("inf")
 
 
+def model_config_of(lm: LoadedModel) -> dict:
+    """The training configuration stored in the card (`model_config`), {} when absent."""
+    mc = lm.card.extra.get("model_config")
+    return mc if isinstance(mc, dict) else {}
+
+
+def world_up_for(lm: LoadedModel, t_ns, accel_m_s2, quat_known_wxyz) -> np.ndarray:
+    """World up (unit (3,)) from a segment with known orientation: mean of q ⊗ (R_a·a) ⊗ q*."""
+    from scipy.spatial.transform import Rotation
+
+    rv = model_config_of(lm).get("accel_align_rotvec_rad", [0.0, 0.0, 0.0])
+    acc = Rotation.from_rotvec(np.asarray(rv, dtype=float)).apply(np.asarray(accel_m_s2, dtype=float))
+    q = np.asarray(quat_known_wxyz, dtype=float)
+    u = np.mean(quat.rotate(q if q.ndim == 2 else np.broadcast_to(q, (len(acc), 4)), acc), axis=0)
+    n = float(np.linalg.norm(u))
+    if not (n > 1e-9 and np.isfinite(n)):
+        raise ConfigError("the accelerometer gives no direction over the calibration segment (zero or non-finite mean)")
+    return u / n
+
+
+def frame_to_up(up: np.ndarray) -> np.ndarray:
+    """r (wxyz) with r ⊗ up ⊗ r* = +z: the turn that makes the world up the frame's +z."""
+    return rotation_between(np.asarray(up, dtype=float), np.array([0.0, 0.0, 1.0]))
+
+
+def _with_quats(a: AlignedSequence, q: np.ndarray) -> AlignedSequence:
+    return AlignedSequence(a.name, a.t_ns, a.gyro_rad_s, a.accel_m_s2, q, a.warnings)
+
+
 def run_model_detailed(
     method: str,
     aligned_sequences: Sequence[AlignedSequence],
@@ -66,6 +110,7 @@ def run_model_detailed(
     model: LoadedModel | None = None,
     seed: int = 0,
     narrow: bool = False,
+    bias_method: str | None = None,
 ) -> ModelRun:
     """`run_model` with everything it found (see the module docstring). `model` skips loading."""
     if calib_seconds < 0:
@@ -73,9 +118,21 @@ def run_model_detailed(
     if not aligned_sequences:
         return ModelRun(method, [], [], [], gate or "")
     lm = model if model is not None else load_model(model_name_of(method))
+    frames = [np.array([1.0, 0.0, 0.0, 0.0]) for _ in aligned_sequences]
+    if lm.card.variant == "tilt":
+        if calib_seconds > 0:
+            heads = [a.head(calib_seconds) for a in aligned_sequences]
+            frames = [frame_to_up(world_up_for(lm, h.t_ns, h.accel_m_s2, h.quat_gt_wxyz)) for h in heads]
+        aligned_sequences = [_with_quats(a, quat.multiply(r[None], a.quat_gt_wxyz))
+                             for a, r in zip(aligned_sequences, frames)]
     calibs: list[CalibrationResult | None] = [None] * len(aligned_sequences)
     t0 = time.perf_counter()
-    if calib_seconds > 0:
+    method = bias_method or str(lm.card.training.get("calibration_method", "ga"))
+    if method not in ("ga", "closed-form"):
+        raise ConfigError(f"bias method {method!r}: use 'ga' or 'closed-form'")
+    if calib_seconds > 0 and method == "closed-form":
+        biases = [closed_form_bias(a, calib_seconds) for a in aligned_sequences]
+    elif calib_seconds > 0:
         segs = [CalibrationSegment.from_aligned(a, calib_seconds) for a in aligned_sequences]
         calibs = list(calibrate_many(lm, segs, None, ga_config(narrow=narrow, seed=seed)))
         biases = [c.gyro_bias_rad_s for c in calibs]
@@ -89,16 +146,17 @@ def run_model_detailed(
     outs = engine.run([a.quat_gt_wxyz[0] for a in aligned_sequences], streams, biases)
     t2 = time.perf_counter()
     estimates = []
-    for a, out in zip(aligned_sequences, outs):
+    for a, out, r in zip(aligned_sequences, outs, frames):
         if len(out) != len(a) or not np.array_equal(out.t_ns, a.t_ns):
             raise ModelError(f"{a.name}: the engine emitted {len(out)} states for {len(a)} samples")
-        estimates.append(out.quat_wxyz)
+        estimates.append(quat.multiply(quat.conjugate(r)[None], out.quat_wxyz))
     return ModelRun(
         model=lm.name,
         estimates=estimates,
         gyro_biases_rad_s=biases,
         calibrations=calibs,
         gate=engine.gate.value,
+        extra={"bias_method": method if calib_seconds > 0 else None},
         calib_seconds_wall=t1 - t0,
         engine_seconds_wall=t2 - t1,
         samples=sum(len(a) for a in aligned_sequences),

@@ -26,7 +26,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--epochs", type=int, default=None, help="maximum epochs of the LSTM stage")
     p.add_argument("--max-minutes", type=float, default=45.0, help="wall-clock budget of this run (default 45)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--variant", choices=[v.value for v in Variant], default=Variant.PAPER.value)
+    p.add_argument("--variant", choices=[v.value for v in Variant], default=Variant.PAPER.value,
+                   help="paper | residual | tilt (tilt: fitted alignment and gains, implies the accelerometer; "
+                        "preset defaults to tiny there, its LSTM correction is zero)")
     p.add_argument("--table-iii", choices=sorted(TABLE_III), default="orinet5",
                    help="Table III variant (gates, dropout schedule on/off); default orinet5")
     p.add_argument("--noise-density", type=float, default=None,
@@ -45,11 +47,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from training.train import train_run
-
     data = Path(args.data) if args.data is not None else default_euroc_root()
     if not (data / "split.json").is_file():
         raise ConfigError(f"--data {data}: no split.json there (expected the EuRoC root)")
+    if args.variant == Variant.TILT.value:
+        # no gradient training: alignment and gains fitted, chosen by leave-one-out (training.tilt)
+        from training.tilt import fit_run
+
+        seqs = [s.strip() for s in args.sequences.split(",") if s.strip()] if args.sequences else None
+        preset = args.preset if args.preset != "compact" else "tiny"
+        report = fit_run(Path(args.out), data, seqs, preset=preset, seed=args.seed, progress=not args.no_progress)
+        print(f"checkpoint: {report['checkpoints']['best']}; report: {Path(args.out) / 'report.json'}")
+        return 0
+    from training.train import train_run
+
     kw = {"preset": args.preset, "table_iii": args.table_iii, "seed": args.seed,
           "max_minutes": args.max_minutes, "threads": args.threads}
     if args.sequences:

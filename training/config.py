@@ -36,6 +36,7 @@ class Variant(str, Enum):
 
     PAPER = "paper"  # the LSTM stack regresses ΔQ_t directly (the paper)
     RESIDUAL = "residual"  # exact gyro-integration increment + learned correction (zero at init)
+    TILT = "tilt"  # integration with accelerometer tilt feedback (learned alignment, gains) + learned correction
 
 
 class Gate(str, Enum):
@@ -76,6 +77,12 @@ class ModelConfig:
     accel_std_m_s2: tuple[float, float, float] = (1.0, 1.0, 1.0)
     # target scaling: the network's last layer outputs ΔQ / dq_scale
     dq_scale: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    # variant `tilt` (training.tilt): accelerometer alignment R_a (rotation vector, rad), feedback gain
+    # k (rad/s), gate width σ (m/s²) and g (m/s²); the world up is +z of the state's frame
+    accel_align_rotvec_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    tilt_gain_rad_s: float = 0.0
+    tilt_sigma_m_s2: float = 0.5
+    gravity_m_s2: float = 9.81
 
     def __post_init__(self) -> None:
         if self.window_n < 1:
@@ -95,6 +102,10 @@ class ModelConfig:
                 raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
         if self.dt_std_s <= 0:
             raise ConfigError(f"dt_std_s must be positive, got {self.dt_std_s}")
+        if self.variant == Variant.TILT.value and not self.use_accel:
+            raise ConfigError("variant 'tilt' needs the accelerometer (use_accel=True)")
+        if self.tilt_gain_rad_s < 0 or self.tilt_sigma_m_s2 <= 0 or self.gravity_m_s2 <= 0:
+            raise ConfigError("tilt_gain_rad_s must be ≥ 0, tilt_sigma_m_s2 and gravity_m_s2 positive")
 
     def to_dict(self) -> dict:
         return _jsonable(asdict(self))
@@ -128,7 +139,7 @@ def model_config(preset: str, **overrides) -> ModelConfig:
         raise ConfigError(f"unknown preset {preset!r}; choose one of {sorted(MODEL_PRESETS)}")
     kw = dict(MODEL_PRESETS[preset])
     kw.update(overrides)
-    if kw.get("variant") == Variant.RESIDUAL.value and "dqnet_residual" not in overrides:
+    if kw.get("variant") in (Variant.RESIDUAL.value, Variant.TILT.value) and "dqnet_residual" not in overrides:
         kw["dqnet_residual"] = True
     return ModelConfig(**kw)
 

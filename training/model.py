@@ -20,6 +20,9 @@ gyro noise layer and dropout act only in train mode):
     from normalize(Q_{s−1}): q_t = normalize(q_{t−1} ⊗ exp(ŵ_{t−1}·T_t)), increment q_t − q_{t−1},
     where the first increment is taken against the given Q_{s−1} itself (so a slightly non-unit
     running state is pulled back to unit norm).
+    Variant `tilt`: as `residual`, with the accelerometer tilt feedback of `tilt_increments` added to
+    the rate of every step (learned accelerometer alignment R_a, gain k, gate σ: `training.tilt`); the
+    world up is +z of the state's frame (the engine's caller rotates the frame: `service.model_eval`).
 
 `DQNet.forward(dq_estimates) -> dq`
     dq_estimates (B, N, 4): the N estimates one state collected; estimate i (index i−1) comes from the
@@ -103,6 +106,51 @@ def integration_increments(gyro_rad_s: torch.Tensor, dt_s: torch.Tensor, q_prev:
     return torch.stack(out, dim=1)
 
 
+def tilt_increments(
+    gyro_rad_s: torch.Tensor,
+    dt_s: torch.Tensor,
+    q_prev: torch.Tensor,
+    accel_m_s2: torch.Tensor,
+    align: torch.Tensor,
+    gain_rad_s: float,
+    sigma_m_s2: float,
+    gravity_m_s2: float,
+) -> torch.Tensor:
+    """`integration_increments` with accelerometer tilt feedback, world up = +z of the state's frame.
+
+    ā = mean over the window of align·accel (align (3, 3) the learned R_a), gate
+    k_eff = gain·exp(−((|ā| − g)/σ)²); per step ω_t = gyro_t + k_eff·(ā/|ā| × v̂_{t−1}) with
+    v̂ = R(q_{t−1})ᵀ·[0, 0, 1] the up seen from the body, then the exact increment as in
+    `integration_increments`. (B, N, 3), (B, N, 1), (B, 4), (B, N, 3) → (B, N, 4).
+    """
+    a = (accel_m_s2 @ align.T).mean(dim=1)  # (B, 3)
+    a_norm = torch.sqrt((a * a).sum(-1, keepdim=True)).clamp_min(1e-9)
+    k_eff = gain_rad_s * torch.exp(-(((a_norm - gravity_m_s2) / sigma_m_s2) ** 2))
+    a_dir = a / a_norm
+    q = quat_normalize(q_prev)
+    last = q_prev
+    out = []
+    for t in range(gyro_rad_s.shape[1]):
+        w, x, y, z = q.unbind(-1)
+        v = torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], dim=-1)
+        omega = gyro_rad_s[:, t] + k_eff * torch.linalg.cross(a_dir, v)
+        q = quat_normalize(quat_multiply(q, quat_exp_rotvec(omega * dt_s[:, t])))
+        out.append(q - last)
+        last = q
+    return torch.stack(out, dim=1)
+
+
+def rotation_matrix(rotvec) -> np.ndarray:
+    """Rodrigues: rotation vector (rad) → (3, 3) float32."""
+    r = np.asarray(rotvec, dtype=float)
+    th = float(np.linalg.norm(r))
+    if th < 1e-12:
+        return np.eye(3, dtype=np.float32)
+    k = r / th
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return (np.eye(3) + np.sin(th) * kx + (1 - np.cos(th)) * kx @ kx).astype(np.float32)
+
+
 # ---------------------------------------------------------------------------------------------
 # the networks
 
@@ -120,6 +168,7 @@ class OriNet(nn.Module):
         self.cfg = cfg
         self.window_n = cfg.window_n
         self.residual = cfg.variant == Variant.RESIDUAL.value
+        self.tilt = cfg.variant == Variant.TILT.value
         self.use_accel = cfg.use_accel
         self.noise_std_rad_s = float(cfg.noise_std_rad_s)
         h = cfg.lstm_in_units
@@ -139,9 +188,11 @@ class OriNet(nn.Module):
         self.drop_fused2 = nn.Dropout(cfg.dropout)
         self.fc1 = nn.Linear(2 * h2, cfg.fc_units)
         self.fc2 = nn.Linear(cfg.fc_units, 4)
-        if self.residual:
+        if self.residual or self.tilt:
             nn.init.zeros_(self.fc2.weight)
             nn.init.zeros_(self.fc2.bias)
+        if self.tilt:  # only here, so that checkpoints of the other variants keep their keys
+            self.register_buffer("accel_align", torch.from_numpy(rotation_matrix(cfg.accel_align_rotvec_rad)))
         self.register_buffer("gyro_mean", _as_buffer(cfg.gyro_mean_rad_s))
         self.register_buffer("gyro_std", _as_buffer(cfg.gyro_std_rad_s))
         self.register_buffer("dt_mean", _as_buffer([cfg.dt_mean_s]))
@@ -204,6 +255,10 @@ class OriNet(nn.Module):
         dq = self.fc2(torch.tanh(self.fc1(x))) * self.dq_scale
         if self.residual:
             dq = dq + integration_increments(gyro_prev, dt_s, q_prev)
+        elif self.tilt:
+            cfg = self.cfg
+            dq = dq + tilt_increments(gyro_prev, dt_s, q_prev, accel, self.accel_align, cfg.tilt_gain_rad_s,
+                                      cfg.tilt_sigma_m_s2, cfg.gravity_m_s2)
         return dq
 
 

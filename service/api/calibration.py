@@ -150,12 +150,20 @@ def cal_run(cal, model, segment: Segment, progress) -> tuple[np.ndarray, dict]:
     return bias, extra
 
 
+def _card_says_closed_form(ctx: AppContext, session: Session) -> bool:
+    """A model whose card's `training.calibration_method` is `closed-form` (variant `tilt`: its physics
+    path is calibrated integration, and the GA's bias was worse for it; README "Decisions")."""
+    card = getattr(ctx.registry.model(session.method.model_name), "card", None)
+    training = getattr(card, "training", None)
+    return isinstance(training, dict) and training.get("calibration_method") == "closed-form"
+
+
 def submit(ctx: AppContext, session: Session, segment: Segment) -> Job:
     """Queue the calibration job; the session's `calibration` status follows it."""
 
     def run(job: Job, progress) -> dict:
         session.calibration = {**session.calibration, "status": "running"}
-        if session.method.is_network:
+        if session.method.is_network and not _card_says_closed_form(ctx, session):
 
             def on_generation(generation: int, best_fitness: float) -> None:
                 progress(generation=int(generation), best_fitness=float(best_fitness))

@@ -1,0 +1,322 @@
+"""The `tilt` variant's fitting: a learned accelerometer alignment and the tilt-feedback gains.
+
+Why this variant exists (measured, README "Results"): most of calibrated integration's error on
+EuRoC is tilt, and the accelerometer observes tilt; but on every EuRoC sequence the low-passed
+accelerometer direction and the ground-truth "up" seen from the body disagree by a nearly constant
+0.4–1° (`accel_up_offsets`: the same direction, about 0.7° about the body z axis, in 9 of 11
+sequences). A classical filter that trusts the accelerometer is pulled to that offset. The offset
+is a property of the sensor (accelerometer bias / misalignment against the gyro frame that the
+ground truth uses), which is what a model trained on one particular IMU can learn.
+
+What is learned, on the training split only:
+1. `accel_alignment`: the rotation R_a that maps the low-passed accelerometer direction onto the
+   ground-truth up in the body frame: the mean rotation over every training sample of the shortest
+   arc between the two (`scipy.spatial.transform.Rotation.mean`), edges of each flight dropped.
+2. the tilt-feedback gain k (rad/s) and the gate width σ (m/s²) of
+       ω ← ω̂ + k·exp(−((|ā| − g)/σ)²)·(ā/|ā| × v̂),   v̂ = R(q)ᵀ·u,
+   ā the accelerometer after R_a averaged over the window (the network's window), u the world up;
+   chosen by leave-one-sequence-out validation over the training sequences (`select_gains`):
+   each fold refits R_a without the held-out flight and scores the whole held-out flight.
+
+`tilt_filter` is the numpy surrogate of the graph used for that choice (the graph itself,
+`training.model.tilt_increments`, runs in the engine: N overlapping windows per step, fused). The
+surrogate's ā_k is the triangular mean over samples k−N+1 … k+N−1 of the corrected accelerometer,
+which is what the average of the N windows' means containing step k amounts to.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.signal import butter, sosfiltfilt
+from scipy.spatial.transform import Rotation
+
+from service.core import quaternion as quat
+from service.core.alignment import AlignedSequence
+from service.core.baselines import closed_form_bias
+from service.errors import ConfigError
+
+GRAVITY_M_S2 = 9.81
+LOWPASS_HZ = 0.5  # accelerometer low-pass for the alignment fit (gravity direction, not motion)
+EDGE_S = 2.5  # seconds dropped at both ends of a flight for the alignment fit (filter edges)
+GAIN_GRID_RAD_S = (0.03, 0.05, 0.1, 0.2)
+SIGMA_GRID_M_S2 = (0.25, 0.5, 1.0, 1e9)  # 1e9: no gate
+
+
+def _rate_hz(t_ns: np.ndarray) -> float:
+    return 1e9 / float(np.median(np.diff(t_ns)))
+
+
+def body_up_gt(a: AlignedSequence) -> np.ndarray:
+    """Ground-truth world up (+z) seen from the body, (K, 3)."""
+    z = np.broadcast_to([0.0, 0.0, 1.0], (len(a), 3))
+    return quat.rotate(quat.conjugate(a.quat_gt_wxyz), z)
+
+
+def lowpassed_accel_dir(a: AlignedSequence) -> np.ndarray:
+    """Unit directions of the zero-phase low-passed accelerometer (LOWPASS_HZ, 2nd-order Butterworth)."""
+    fs = _rate_hz(a.t_ns)
+    sos = butter(2, LOWPASS_HZ, fs=fs, output="sos")
+    f = sosfiltfilt(sos, a.accel_m_s2, axis=0)
+    return f / np.linalg.norm(f, axis=1, keepdims=True)
+
+
+def _fit_pairs(a: AlignedSequence) -> tuple[np.ndarray, np.ndarray]:
+    edge = round(EDGE_S * _rate_hz(a.t_ns))
+    if len(a) <= 2 * edge + 10:
+        raise ConfigError(f"{a.name}: {len(a)} samples are too few to fit the accelerometer alignment")
+    return lowpassed_accel_dir(a)[edge:-edge], body_up_gt(a)[edge:-edge]
+
+
+def _shortest_arcs(acc_dir: np.ndarray, up: np.ndarray) -> Rotation:
+    """Per sample, the shortest-arc rotation taking the accelerometer direction onto the up."""
+    axis = np.cross(acc_dir, up)
+    s = np.linalg.norm(axis, axis=1, keepdims=True)
+    ang = np.arctan2(s, np.sum(acc_dir * up, axis=1, keepdims=True))
+    return Rotation.from_rotvec(axis / np.maximum(s, 1e-15) * ang)
+
+
+def accel_up_offsets(sequences: list[AlignedSequence]) -> dict[str, np.ndarray]:
+    """Per flight: rotation vector (rad) of its `accel_alignment` fitted on that flight alone."""
+    return {a.name: _shortest_arcs(*_fit_pairs(a)).mean().as_rotvec() for a in sequences}
+
+
+def accel_alignment(sequences: list[AlignedSequence]) -> np.ndarray:
+    """Rotation vector (rad, (3,)) of R_a: the mean (`Rotation.mean`, chordal) over all samples of all
+    sequences of the shortest-arc rotation taking the low-passed accelerometer direction onto the
+    ground-truth up.
+
+    Not Wahba's least squares (`Rotation.align_vectors`): with the body's up always near one axis the
+    rotation about that axis is unobservable, and the least-squares fit wanders there (25° on the
+    training split); shortest arcs carry no rotation about the up, only the tilt offset.
+    """
+    if not sequences:
+        raise ConfigError("no sequence to fit the accelerometer alignment on")
+    acc, up = zip(*(_fit_pairs(a) for a in sequences))
+    return _shortest_arcs(np.concatenate(acc), np.concatenate(up)).mean().as_rotvec()
+
+
+def window_mean_accel(accel_m_s2: np.ndarray, n: int) -> np.ndarray:
+    """ā_k: triangular mean over samples k−n+1 … k+n−1 (ends: the samples present)."""
+    w = np.concatenate([np.arange(1, n + 1), np.arange(n - 1, 0, -1)]).astype(float)
+    num = np.stack([np.convolve(accel_m_s2[:, j], w, mode="same") for j in range(3)], axis=1)
+    den = np.convolve(np.ones(len(accel_m_s2)), w, mode="same")[:, None]
+    return num / den
+
+
+@dataclass(frozen=True)
+class TiltGains:
+    gain_rad_s: float
+    sigma_m_s2: float
+
+
+def segment_up(a: AlignedSequence, calib_seconds: float, align_rotvec: np.ndarray) -> np.ndarray:
+    """World up from the calibration segment: mean of q_gt ⊗ (R_a·a) ⊗ q_gt* over its samples, unit."""
+    seg = a.head(calib_seconds)
+    acc = Rotation.from_rotvec(align_rotvec).apply(seg.accel_m_s2)
+    u = np.mean(quat.rotate(seg.quat_gt_wxyz, acc), axis=0)
+    return u / np.linalg.norm(u)
+
+
+def tilt_filter(
+    a: AlignedSequence,
+    align_rotvec: np.ndarray,
+    gains: TiltGains,
+    calib_seconds: float = 5.0,
+    n: int = 11,
+    gravity_m_s2: float = GRAVITY_M_S2,
+    bias_rad_s: np.ndarray | None = None,
+    up: np.ndarray | None = None,
+) -> np.ndarray:
+    """The surrogate: closed-form bias and world up from the first `calib_seconds` (or the given
+    `bias_rad_s`, `up`), then the tilt feedback per sample from q_gt[0]. Returns (K, 4)."""
+    b = closed_form_bias(a, calib_seconds) if bias_rad_s is None else np.asarray(bias_rad_s, dtype=float)
+    u = segment_up(a, calib_seconds, align_rotvec) if up is None else np.asarray(up, dtype=float)
+    acc = window_mean_accel(Rotation.from_rotvec(align_rotvec).apply(a.accel_m_s2), n)
+    g = (a.gyro_rad_s - b).tolist()
+    acc_l = acc.tolist()
+    dt = (np.diff(a.t_ns) * 1e-9).tolist()
+    k, sig = float(gains.gain_rad_s), float(gains.sigma_m_s2)
+    w, x, y, z = (float(v) for v in quat.normalize(a.quat_gt_wxyz[0]))
+    ux, uy, uz = (float(v) for v in u)
+    out = np.empty((len(a), 4))
+    out[0] = (w, x, y, z)
+    for i in range(1, len(a)):
+        ox, oy, oz = g[i - 1]
+        ax, ay, az = acc_l[i - 1]
+        an = math.sqrt(ax * ax + ay * ay + az * az)
+        if k > 0 and an > 1e-9:
+            kg = k * math.exp(-(((an - gravity_m_s2) / sig) ** 2))
+            vx = (1 - 2 * (y * y + z * z)) * ux + 2 * (x * y + w * z) * uy + 2 * (x * z - w * y) * uz
+            vy = 2 * (x * y - w * z) * ux + (1 - 2 * (x * x + z * z)) * uy + 2 * (y * z + w * x) * uz
+            vz = 2 * (x * z + w * y) * ux + 2 * (y * z - w * x) * uy + (1 - 2 * (x * x + y * y)) * uz
+            hx, hy, hz = ax / an, ay / an, az / an
+            ox += kg * (hy * vz - hz * vy)
+            oy += kg * (hz * vx - hx * vz)
+            oz += kg * (hx * vy - hy * vx)
+        d = dt[i - 1]
+        rx, ry, rz = ox * d, oy * d, oz * d
+        ang = math.sqrt(rx * rx + ry * ry + rz * rz)
+        s = math.sin(0.5 * ang) / ang if ang > 1e-9 else 0.5
+        qa, qb, qc, qd = math.cos(0.5 * ang), rx * s, ry * s, rz * s
+        w, x, y, z = (
+            w * qa - x * qb - y * qc - z * qd,
+            w * qb + x * qa + y * qd - z * qc,
+            w * qc - x * qd + y * qa + z * qb,
+            w * qd + x * qc - y * qb + z * qa,
+        )
+        nn = math.sqrt(w * w + x * x + y * y + z * z)
+        w, x, y, z = w / nn, x / nn, y / nn, z / nn
+        out[i] = (w, x, y, z)
+    return out
+
+
+def _score(args) -> tuple[int, int, float]:
+    fold, gi, a, rotvec, gains, calib_seconds, n = args
+    est = tilt_filter(a, rotvec, gains, calib_seconds, n)
+    return fold, gi, float(np.mean(quat.distance_deg(est, a.quat_gt_wxyz)))
+
+
+def select_gains(
+    sequences: list[AlignedSequence],
+    calib_seconds: float = 5.0,
+    n: int = 11,
+    gain_grid=GAIN_GRID_RAD_S,
+    sigma_grid=SIGMA_GRID_M_S2,
+    processes: int = 2,
+    progress=None,
+) -> dict:
+    """Leave-one-sequence-out over `sequences`: per fold R_a from the others, every (k, σ) scored on
+    the whole held-out flight (mean θ_D). Returns the grid, per-fold scores, the chosen gains (best
+    mean over folds) and the folds' alignments."""
+    if len(sequences) < 2:
+        raise ConfigError("leave-one-out needs at least 2 training sequences")
+    grid = [TiltGains(k, s) for k, s in itertools.product(gain_grid, sigma_grid)]
+    rotvecs = [accel_alignment([b for j, b in enumerate(sequences) if j != i]) for i in range(len(sequences))]
+    jobs = [(i, gi, a, rotvecs[i], g, calib_seconds, n) for i, a in enumerate(sequences) for gi, g in enumerate(grid)]
+    scores = np.full((len(sequences), len(grid)), np.nan)
+    if processes > 1:
+        from multiprocessing import get_context
+
+        with get_context("fork").Pool(processes) as pool:
+            for done, (i, gi, v) in enumerate(pool.imap_unordered(_score, jobs), 1):
+                scores[i, gi] = v
+                if progress:
+                    progress(done, len(jobs))
+    else:
+        for done, job in enumerate(jobs, 1):
+            i, gi, v = _score(job)
+            scores[i, gi] = v
+            if progress:
+                progress(done, len(jobs))
+    means = scores.mean(axis=0)
+    best = int(np.argmin(means))
+    return {
+        "calib_seconds": calib_seconds,
+        "sequences": [a.name for a in sequences],
+        "grid": [{"gain_rad_s": g.gain_rad_s, "sigma_m_s2": g.sigma_m_s2, "loo_mean_deg": float(m),
+                  "per_sequence_deg": [float(v) for v in scores[:, gi]]} for gi, (g, m) in enumerate(zip(grid, means))],
+        "chosen": {"gain_rad_s": grid[best].gain_rad_s, "sigma_m_s2": grid[best].sigma_m_s2},
+        "loo_mean_deg": float(means[best]),
+        "loo_per_sequence_deg": {a.name: float(scores[i, best]) for i, a in enumerate(sequences)},
+        "fold_alignments_rotvec_rad": {a.name: [float(v) for v in rotvecs[i]] for i, a in enumerate(sequences)},
+    }
+
+
+CALIB_SECONDS_GRID = (2.0, 5.0)
+
+
+def fit_run(
+    out_dir,
+    data_root,
+    sequences: list[str] | None = None,
+    preset: str = "tiny",
+    seed: int = 0,
+    calib_grid=CALIB_SECONDS_GRID,
+    processes: int = 2,
+    progress: bool = True,
+) -> dict:
+    """`orinet train --variant tilt`: fit R_a, choose (calibration length, k, σ) by leave-one-out on the
+    training sequences, and write RUN_DIR/best.pt (the checkpoint format of `training.model`) and
+    RUN_DIR/report.json. The LSTM correction stays at its zero initialisation (see README: the learned
+    part of this variant is the alignment and the gains). Never reads the test list."""
+    import time
+    from pathlib import Path
+
+    import torch
+
+    from training.config import TrainConfig, Variant, model_config
+    from training.model import build_model, save_checkpoint
+    from training.report import write_report
+    from training.windows import WindowSet, fit_scaling, load_aligned, read_split
+
+    t0 = time.time()
+    out_dir = Path(out_dir)
+    split = read_split(data_root)
+    names = list(sequences) if sequences else list(split["train"])
+    leak = sorted(set(names) & set(split["test"]))
+    if leak:
+        raise ConfigError(f"training sequences {leak} are in split.json's test list; train on the train list only")
+    seqs = load_aligned(data_root, names)
+    rate_hz = float(np.median([_rate_hz(a.t_ns) for a in seqs]))
+    per_calib = {}
+    for cs in calib_grid:
+        def show(done, total, cs=cs):
+            if progress and (done == total or done % 8 == 0):
+                print(f"  calibration {cs:g} s: {done}/{total} leave-one-out runs", flush=True)
+        per_calib[cs] = select_gains(seqs, calib_seconds=cs, processes=processes, progress=show)
+        print(f"calibration {cs:g} s: best leave-one-out mean θ_D {per_calib[cs]['loo_mean_deg']:.4f}° at "
+              f"{per_calib[cs]['chosen']}", flush=True)
+    best_cs = min(per_calib, key=lambda c: per_calib[c]["loo_mean_deg"])
+    chosen = per_calib[best_cs]
+    rotvec = accel_alignment(seqs)
+    torch.manual_seed(seed)
+    ws = WindowSet([(a, _whole_segment(a)) for a in seqs], with_accel=True)
+    mcfg = model_config(
+        preset, variant=Variant.TILT.value, use_accel=True, dropout=0.0,
+        accel_align_rotvec_rad=tuple(float(v) for v in rotvec),
+        tilt_gain_rad_s=float(chosen["chosen"]["gain_rad_s"]),
+        tilt_sigma_m_s2=float(chosen["chosen"]["sigma_m_s2"]),
+    ).with_scaling(fit_scaling(ws))
+    model, dqnet = build_model(mcfg)
+    minutes = (time.time() - t0) / 60.0
+    validation = {
+        "rule": "leave-one-sequence-out over the training sequences, whole held-out flights, mean θ_D "
+                "(surrogate filter training.tilt.tilt_filter, closed-form bias over the calibration segment)",
+        "calibration_seconds": best_cs,
+        "loo_mean_deg": chosen["loo_mean_deg"],
+        "loo_per_sequence_deg": chosen["loo_per_sequence_deg"],
+        "per_calibration": {f"{c:g}": {"loo_mean_deg": r["loo_mean_deg"], "chosen": r["chosen"]}
+                            for c, r in per_calib.items()},
+    }
+    tcfg = TrainConfig(preset=preset, sequences=tuple(names), seed=seed, epochs=0, sample_rate_hz=rate_hz,
+                       extra={"variant": "tilt"})
+    training = {
+        "sequences": names, "validation": validation, "epochs": 0, "minutes": minutes, "seed": seed,
+        "noise_density": None, "noise_density_source": "not used by this variant",
+        "sample_rate_hz": rate_hz, "calibration_seconds": best_cs, "calibration_method": "closed-form",
+        "learned": {"accel_align_rotvec_rad": [float(v) for v in rotvec],
+                    "accel_align_deg": float(np.degrees(np.linalg.norm(rotvec))),
+                    **chosen["chosen"]},
+    }
+    state = {"gate_weights": {"w1": 1.0, "w2": 0.0}, "gate_default": "average", "training": training,
+             "stage": "done", "epoch": 0, "minutes": minutes}
+    save_checkpoint(out_dir / "best.pt", model, dqnet, mcfg, tcfg.to_dict(), state)
+    report = {"run_dir": str(out_dir), "variant": "tilt", "preset": preset, "model_config": mcfg.to_dict(),
+              "training": training, "leave_one_out": {f"{c:g}": r for c, r in per_calib.items()},
+              "accel_up_offsets_rotvec_rad": {k: [float(x) for x in v] for k, v in accel_up_offsets(seqs).items()},
+              "minutes": minutes, "checkpoints": {"best": str(out_dir / "best.pt")}}
+    write_report(out_dir, report)
+    print(f"tilt: calibration {best_cs:g} s, k {mcfg.tilt_gain_rad_s} rad/s, σ {mcfg.tilt_sigma_m_s2} m/s², "
+          f"R_a {np.degrees(np.linalg.norm(rotvec)):.3f}°; leave-one-out mean θ_D {chosen['loo_mean_deg']:.4f}° "
+          f"({minutes:.1f} min)", flush=True)
+    return report
+
+
+def _whole_segment(a: AlignedSequence):
+    from training.windows import Segment
+
+    return Segment(a.name, 0, len(a))
