@@ -216,6 +216,23 @@ def test_classical_calibration_multipart_csv(http):
     assert job["result"]["quaternion"] == [1.0, 0.0, 0.0, 0.0]
 
 
+def test_closed_form_model_calibration_job_takes_the_mean_gyro(http):
+    """`orinet:tilt-accel` (shipped; card: calibration_method closed-form) is calibrated like the classical
+    methods, not by the GA: at rest the bias is the mean measured rate."""
+    if "orinet:tilt-accel" not in http.get("/models").json()["methods"]:
+        pytest.skip("models/tilt-accel is not installed")
+    bias_true = np.array([0.004, -0.003, 0.0786])
+    t, gyro, accel = rest_segment(400, bias_true, seed=7)
+    sid = create(http, method="orinet:tilt-accel")["session_id"]
+    body = {"samples": [{"t_ns": int(t[i]), "gyro": gyro[i].tolist(), "accel": accel[i].tolist()}
+                        for i in range(len(t))]}
+    job = wait_job(http, http.post(f"/sessions/{sid}/calibration", json=body).json()["status_url"])
+    assert job["status"] == "done", job
+    assert job["result"]["method"] == "closed_form"
+    np.testing.assert_allclose(job["result"]["gyro_bias"], np.mean(gyro, axis=0), rtol=0, atol=1e-15)
+    assert http.get(f"/sessions/{sid}").json()["gyro_bias"] == job["result"]["gyro_bias"]
+
+
 @pytest.mark.slow
 def test_network_calibration_job_runs_the_ga(http):
     """`orinet:exact` (exact physics, so the GA's optimum is the true bias) on 1 s at rest."""
