@@ -12,7 +12,7 @@ flushed, so each estimate is (K, 4), aligned with the sequence's samples.
 
 World up (variant `tilt`, whose graph takes the world up as +z of the state's frame): the up comes from
 the calibration segment as for `sins-tilt` (the mean over it of q_gt ⊗ (R_a·a) ⊗ q_gt*, R_a the card's
-accelerometer alignment; `world_up_for`), and every quaternion the model sees is expressed in a frame
+accelerometer alignment; `baselines.world_up_from_segment`), and every quaternion the model sees is expressed in a frame
 turned so that this up is +z: q' = r ⊗ q with r the shortest arc from the up to +z (ground truth of the
 GA segment and the initial state); the estimates are turned back, est = r* ⊗ est'. With no
 calibration (calib_seconds = 0) the up is +z of the ground-truth frame.
@@ -35,7 +35,7 @@ import numpy as np
 from service.calibration import CalibrationResult, CalibrationSegment, calibrate_many, ga_config
 from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence
-from service.core.baselines import closed_form_bias, rotation_between
+from service.core.baselines import WORLD_UP, closed_form_bias, rotation_between, world_up_from_segment
 from service.core.engine import Engine
 from service.core.models import LoadedModel, load_model
 from service.core.streaming import Samples
@@ -79,25 +79,6 @@ def model_config_of(lm: LoadedModel) -> dict:
     return mc if isinstance(mc, dict) else {}
 
 
-def world_up_for(lm: LoadedModel, t_ns, accel_m_s2, quat_known_wxyz) -> np.ndarray:
-    """World up (unit (3,)) from a segment with known orientation: mean of q ⊗ (R_a·a) ⊗ q*."""
-    from scipy.spatial.transform import Rotation
-
-    rv = model_config_of(lm).get("accel_align_rotvec_rad", [0.0, 0.0, 0.0])
-    acc = Rotation.from_rotvec(np.asarray(rv, dtype=float)).apply(np.asarray(accel_m_s2, dtype=float))
-    q = np.asarray(quat_known_wxyz, dtype=float)
-    u = np.mean(quat.rotate(q if q.ndim == 2 else np.broadcast_to(q, (len(acc), 4)), acc), axis=0)
-    n = float(np.linalg.norm(u))
-    if not (n > 1e-9 and np.isfinite(n)):
-        raise ConfigError("the accelerometer gives no direction over the calibration segment (zero or non-finite mean)")
-    return u / n
-
-
-def frame_to_up(up: np.ndarray) -> np.ndarray:
-    """r (wxyz) with r ⊗ up ⊗ r* = +z: the turn that makes the world up the frame's +z."""
-    return rotation_between(np.asarray(up, dtype=float), np.array([0.0, 0.0, 1.0]))
-
-
 def _with_quats(a: AlignedSequence, q: np.ndarray) -> AlignedSequence:
     return AlignedSequence(a.name, a.t_ns, a.gyro_rad_s, a.accel_m_s2, q, a.warnings)
 
@@ -121,16 +102,17 @@ def run_model_detailed(
     frames = [np.array([1.0, 0.0, 0.0, 0.0]) for _ in aligned_sequences]
     if lm.card.variant == "tilt":
         if calib_seconds > 0:
-            heads = [a.head(calib_seconds) for a in aligned_sequences]
-            frames = [frame_to_up(world_up_for(lm, h.t_ns, h.accel_m_s2, h.quat_gt_wxyz)) for h in heads]
+            rv = model_config_of(lm).get("accel_align_rotvec_rad")
+            # r ⊗ up ⊗ r* = +z: the turn that makes the measured world up the frame's +z
+            frames = [rotation_between(world_up_from_segment(a, calib_seconds, rv), WORLD_UP) for a in aligned_sequences]
         aligned_sequences = [_with_quats(a, quat.multiply(r[None], a.quat_gt_wxyz))
                              for a, r in zip(aligned_sequences, frames)]
     calibs: list[CalibrationResult | None] = [None] * len(aligned_sequences)
     t0 = time.perf_counter()
-    method = bias_method or str(lm.card.training.get("calibration_method", "ga"))
-    if method not in ("ga", "closed-form"):
-        raise ConfigError(f"bias method {method!r}: use 'ga' or 'closed-form'")
-    if calib_seconds > 0 and method == "closed-form":
+    how = bias_method or lm.card.calibration_method
+    if how not in ("ga", "closed-form"):
+        raise ConfigError(f"bias method {how!r}: use 'ga' or 'closed-form'")
+    if calib_seconds > 0 and how == "closed-form":
         biases = [closed_form_bias(a, calib_seconds) for a in aligned_sequences]
     elif calib_seconds > 0:
         segs = [CalibrationSegment.from_aligned(a, calib_seconds) for a in aligned_sequences]
@@ -156,7 +138,7 @@ def run_model_detailed(
         gyro_biases_rad_s=biases,
         calibrations=calibs,
         gate=engine.gate.value,
-        extra={"bias_method": method if calib_seconds > 0 else None},
+        extra={"bias_method": how if calib_seconds > 0 else None},
         calib_seconds_wall=t1 - t0,
         engine_seconds_wall=t2 - t1,
         samples=sum(len(a) for a in aligned_sequences),

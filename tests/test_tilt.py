@@ -21,9 +21,10 @@ from service.cli import main as cli_main
 from service.core import quaternion as quat
 from service.core import simulate as sim
 from service.core.alignment import AlignedSequence, align_sequence
+from service.core.baselines import WORLD_UP, rotation_between
 from service.core.metrics import table_v
 from service.errors import ConfigError
-from service.model_eval import frame_to_up, run_model_detailed
+from service.model_eval import run_model_detailed
 from training import tilt
 from training.config import model_config
 from training.model import integration_increments, load_checkpoint, rotation_matrix, tilt_increments
@@ -214,7 +215,7 @@ def test_model_runner_turns_the_frame_to_the_measured_up(tilt_model, user_root, 
     # the same flight with its ground truth in a world frame turned by 20° about x (up is no longer +z)
     w = quat.exp_rotvec(np.radians([20.0, 0.0, 35.0]))
     a_turned = AlignedSequence(a.name, a.t_ns, a.gyro_rad_s, a.accel_m_s2, quat.multiply(w[None], a.quat_gt_wxyz))
-    r = frame_to_up(quat.rotate(w, [0.0, 0.0, 1.0]))
+    r = rotation_between(quat.rotate(w, [0.0, 0.0, 1.0]), WORLD_UP)
     np.testing.assert_allclose(quat.rotate(r, quat.rotate(w, [0.0, 0.0, 1.0])), [0, 0, 1], atol=1e-12)
     runs = [run_model_detailed("orinet:tilt-test", [s], calib_seconds=2.0, seed=0) for s in (a, a_turned)]
     errs = [table_v(r_.estimates[0], s.quat_gt_wxyz).theta_d_mean_deg for r_, s in zip(runs, (a, a_turned))]

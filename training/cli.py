@@ -18,8 +18,9 @@ from training.windows import default_euroc_root
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", choices=sorted(MODEL_PRESETS), default="compact",
-                   help="network sizes: paper (Table II), compact (CPU-sized; default), tiny (tests)")
+    p.add_argument("--preset", choices=sorted(MODEL_PRESETS), default=None,
+                   help="network sizes: paper (Table II), compact (CPU-sized; the default), tiny (tests; the "
+                        "default of --variant tilt, whose LSTM correction is zero)")
     p.add_argument("--data", type=Path, default=None, help="EuRoC root holding split.json (default $ORINET_EUROC)")
     p.add_argument("--out", type=Path, required=True, help="run directory (checkpoints, report)")
     p.add_argument("--sequences", default=None, help="comma-separated training sequences (default: split.json train)")
@@ -27,8 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-minutes", type=float, default=45.0, help="wall-clock budget of this run (default 45)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--variant", choices=[v.value for v in Variant], default=Variant.PAPER.value,
-                   help="paper | residual | tilt (tilt: fitted alignment and gains, implies the accelerometer; "
-                        "preset defaults to tiny there, its LSTM correction is zero)")
+                   help="paper | residual | tilt (tilt: fitted alignment and gains, implies the accelerometer)")
     p.add_argument("--table-iii", choices=sorted(TABLE_III), default="orinet5",
                    help="Table III variant (gates, dropout schedule on/off); default orinet5")
     p.add_argument("--noise-density", type=float, default=None,
@@ -55,13 +55,12 @@ def run(args: argparse.Namespace) -> int:
         from training.tilt import fit_run
 
         seqs = [s.strip() for s in args.sequences.split(",") if s.strip()] if args.sequences else None
-        preset = args.preset if args.preset != "compact" else "tiny"
-        report = fit_run(Path(args.out), data, seqs, preset=preset, seed=args.seed, progress=not args.no_progress)
+        report = fit_run(Path(args.out), data, seqs, preset=args.preset or "tiny", seed=args.seed, progress=not args.no_progress)
         print(f"checkpoint: {report['checkpoints']['best']}; report: {Path(args.out) / 'report.json'}")
         return 0
     from training.train import train_run
 
-    kw = {"preset": args.preset, "table_iii": args.table_iii, "seed": args.seed,
+    kw = {"preset": args.preset or "compact", "table_iii": args.table_iii, "seed": args.seed,
           "max_minutes": args.max_minutes, "threads": args.threads}
     if args.sequences:
         kw["sequences"] = tuple(s.strip() for s in args.sequences.split(",") if s.strip())

@@ -141,14 +141,10 @@ def tilt_increments(
 
 
 def rotation_matrix(rotvec) -> np.ndarray:
-    """Rodrigues: rotation vector (rad) → (3, 3) float32."""
-    r = np.asarray(rotvec, dtype=float)
-    th = float(np.linalg.norm(r))
-    if th < 1e-12:
-        return np.eye(3, dtype=np.float32)
-    k = r / th
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return (np.eye(3) + np.sin(th) * kx + (1 - np.cos(th)) * kx @ kx).astype(np.float32)
+    """Rotation vector (rad) → (3, 3) float32 matrix (scipy's `Rotation.from_rotvec`)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(np.asarray(rotvec, dtype=float)).as_matrix().astype(np.float32)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -27,7 +27,6 @@ which is what the average of the N windows' means containing step k amounts to.
 from __future__ import annotations
 
 import itertools
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,7 +35,13 @@ from scipy.spatial.transform import Rotation
 
 from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence
-from service.core.baselines import closed_form_bias
+from service.core.baselines import (
+    TiltCorrectedIntegrator,
+    TiltParams,
+    closed_form_bias,
+    world_up_from_segment,
+)
+from service.core.streaming import Samples
 from service.errors import ConfigError
 
 GRAVITY_M_S2 = 9.81
@@ -113,14 +118,6 @@ class TiltGains:
     sigma_m_s2: float
 
 
-def segment_up(a: AlignedSequence, calib_seconds: float, align_rotvec: np.ndarray) -> np.ndarray:
-    """World up from the calibration segment: mean of q_gt ⊗ (R_a·a) ⊗ q_gt* over its samples, unit."""
-    seg = a.head(calib_seconds)
-    acc = Rotation.from_rotvec(align_rotvec).apply(seg.accel_m_s2)
-    u = np.mean(quat.rotate(seg.quat_gt_wxyz, acc), axis=0)
-    return u / np.linalg.norm(u)
-
-
 def tilt_filter(
     a: AlignedSequence,
     align_rotvec: np.ndarray,
@@ -132,46 +129,17 @@ def tilt_filter(
     up: np.ndarray | None = None,
 ) -> np.ndarray:
     """The surrogate: closed-form bias and world up from the first `calib_seconds` (or the given
-    `bias_rad_s`, `up`), then the tilt feedback per sample from q_gt[0]. Returns (K, 4)."""
+    `bias_rad_s`, `up`), then the tilt feedback per sample from q_gt[0]. Returns (K, 4).
+
+    It is `sins-tilt`'s loop (`baselines.TiltCorrectedIntegrator`) fed the window-mean corrected
+    accelerometer ā, with no low-pass of its own (τ = 0) and the gate σ."""
     b = closed_form_bias(a, calib_seconds) if bias_rad_s is None else np.asarray(bias_rad_s, dtype=float)
-    u = segment_up(a, calib_seconds, align_rotvec) if up is None else np.asarray(up, dtype=float)
+    u = world_up_from_segment(a, calib_seconds, align_rotvec) if up is None else np.asarray(up, dtype=float)
     acc = window_mean_accel(Rotation.from_rotvec(align_rotvec).apply(a.accel_m_s2), n)
-    g = (a.gyro_rad_s - b).tolist()
-    acc_l = acc.tolist()
-    dt = (np.diff(a.t_ns) * 1e-9).tolist()
-    k, sig = float(gains.gain_rad_s), float(gains.sigma_m_s2)
-    w, x, y, z = (float(v) for v in quat.normalize(a.quat_gt_wxyz[0]))
-    ux, uy, uz = (float(v) for v in u)
-    out = np.empty((len(a), 4))
-    out[0] = (w, x, y, z)
-    for i in range(1, len(a)):
-        ox, oy, oz = g[i - 1]
-        ax, ay, az = acc_l[i - 1]
-        an = math.sqrt(ax * ax + ay * ay + az * az)
-        if k > 0 and an > 1e-9:
-            kg = k * math.exp(-(((an - gravity_m_s2) / sig) ** 2))
-            vx = (1 - 2 * (y * y + z * z)) * ux + 2 * (x * y + w * z) * uy + 2 * (x * z - w * y) * uz
-            vy = 2 * (x * y - w * z) * ux + (1 - 2 * (x * x + z * z)) * uy + 2 * (y * z + w * x) * uz
-            vz = 2 * (x * z + w * y) * ux + 2 * (y * z - w * x) * uy + (1 - 2 * (x * x + y * y)) * uz
-            hx, hy, hz = ax / an, ay / an, az / an
-            ox += kg * (hy * vz - hz * vy)
-            oy += kg * (hz * vx - hx * vz)
-            oz += kg * (hx * vy - hy * vx)
-        d = dt[i - 1]
-        rx, ry, rz = ox * d, oy * d, oz * d
-        ang = math.sqrt(rx * rx + ry * ry + rz * rz)
-        s = math.sin(0.5 * ang) / ang if ang > 1e-9 else 0.5
-        qa, qb, qc, qd = math.cos(0.5 * ang), rx * s, ry * s, rz * s
-        w, x, y, z = (
-            w * qa - x * qb - y * qc - z * qd,
-            w * qb + x * qa + y * qd - z * qc,
-            w * qc - x * qd + y * qa + z * qb,
-            w * qd + x * qc - y * qb + z * qa,
-        )
-        nn = math.sqrt(w * w + x * x + y * y + z * z)
-        w, x, y, z = w / nn, x / nn, y / nn, z / nn
-        out[i] = (w, x, y, z)
-    return out
+    params = TiltParams(gain_rad_s=float(gains.gain_rad_s), tau_s=0.0, gate_sigma_m_s2=float(gains.sigma_m_s2),
+                        gravity_m_s2=float(gravity_m_s2))
+    f = TiltCorrectedIntegrator(a.quat_gt_wxyz[0], b, u, params)
+    return f.push(Samples(a.t_ns, a.gyro_rad_s, acc)).quat_wxyz
 
 
 def _score(args) -> tuple[int, int, float]:

@@ -151,11 +151,11 @@ def cal_run(cal, model, segment: Segment, progress) -> tuple[np.ndarray, dict]:
 
 
 def _card_says_closed_form(ctx: AppContext, session: Session) -> bool:
-    """A model whose card's `training.calibration_method` is `closed-form` (variant `tilt`: its physics
-    path is calibrated integration, and the GA's bias was worse for it; README "Decisions")."""
+    """A model whose card says `calibration_method` `closed-form` (variant `tilt`: its physics path is
+    calibrated integration, and the GA's bias was worse for it; README "Decisions"). In-memory models
+    without a card get the GA."""
     card = getattr(ctx.registry.model(session.method.model_name), "card", None)
-    training = getattr(card, "training", None)
-    return isinstance(training, dict) and training.get("calibration_method") == "closed-form"
+    return getattr(card, "calibration_method", "ga") == "closed-form"
 
 
 def submit(ctx: AppContext, session: Session, segment: Segment) -> Job:

@@ -130,15 +130,22 @@ def closed_form_bias(aligned: AlignedSequence, calib_seconds: float) -> np.ndarr
     return np.mean(seg.gyro_rad_s[:-1] - true_rate, axis=0)
 
 
-def world_up_from_segment(aligned: AlignedSequence, calib_seconds: float) -> np.ndarray:
+def world_up_from_segment(
+    aligned: AlignedSequence, calib_seconds: float, accel_align_rotvec_rad: np.ndarray | None = None
+) -> np.ndarray:
     """World "up" (unit (3,)): the direction of the mean over the segment of the accelerometer
     vectors rotated to the world by the ground-truth quaternions, a_world = q_gt ⊗ a ⊗ q_gt*.
+    `accel_align_rotvec_rad`: an accelerometer alignment R_a applied first, a ← R_a·a (the `tilt`
+    model variant's; rotation vector, rad).
 
     The vectors are averaged as measured (m/s², not normalised first), which is how BASELINES.md's
     sins-tilt figures were measured (normalising first moves MH_02 from 0.60° to 0.54°).
     """
     seg = _calibration_segment(aligned, calib_seconds)
-    return _unit(np.mean(quat.rotate(seg.quat_gt_wxyz, seg.accel_m_s2), axis=0))
+    acc = seg.accel_m_s2
+    if accel_align_rotvec_rad is not None:
+        acc = quat.rotate(quat.exp_rotvec(np.asarray(accel_align_rotvec_rad, dtype=float)), acc)
+    return _unit(np.mean(quat.rotate(seg.quat_gt_wxyz, acc), axis=0))
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -250,27 +257,34 @@ class GyroIntegrator:
 
 @dataclass(frozen=True)
 class TiltParams:
-    """sins-tilt options. gain_rad_s: k of ω ← ω − b + k·(â × v̂), rad/s; tau_s: accelerometer low-pass
-    time constant, s; up_window_s: without a given world up, the seconds of samples it is averaged over
-    (correction off meanwhile)."""
+    """sins-tilt options. gain_rad_s: k of ω ← ω − b + k·g(|â|)·(â × v̂), rad/s; tau_s: accelerometer
+    low-pass time constant, s (0: no low-pass, the sample itself); up_window_s: without a given world
+    up, the seconds of samples it is averaged over (correction off meanwhile); gate_sigma_m_s2,
+    gravity_m_s2: the gate g(|a|) = exp(−((|a| − gravity)/σ)²) on the low-passed magnitude (σ = ∞: no
+    gate, g = 1; the `tilt` model variant's surrogate, `training.tilt.tilt_filter`, uses it)."""
 
     gain_rad_s: float = 0.03
     tau_s: float = 0.5
     up_window_s: float = 0.5
+    gate_sigma_m_s2: float = math.inf
+    gravity_m_s2: float = 9.81
 
     def __post_init__(self) -> None:
-        for name in ("gain_rad_s", "tau_s", "up_window_s"):
+        for name in ("gain_rad_s", "tau_s", "up_window_s", "gravity_m_s2"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0) or (name == "tau_s" and v == 0):
-                raise ConfigError(f"sins-tilt option {name} must be a finite number ≥ 0 (τ > 0), got {v!r}")
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ConfigError(f"sins-tilt option {name} must be a finite number ≥ 0, got {v!r}")
+        v = self.gate_sigma_m_s2
+        if not (isinstance(v, (int, float)) and v > 0):
+            raise ConfigError(f"sins-tilt option gate_sigma_m_s2 must be > 0 (inf: no gate), got {v!r}")
 
 
 class TiltCorrectedIntegrator:
     """Streaming `sins-tilt`: gyro integration with the Mahony-style accelerometer tilt correction.
 
-    Step k → k+1: ω = gyro_k − b + k_gain·(â_k × v̂_k), q_{k+1} = q_k ⊗ exp(ω·Δt_k), where â_k is the
+    Step k → k+1: ω = gyro_k − b + k_gain·g·(â_k × v̂_k), q_{k+1} = q_k ⊗ exp(ω·Δt_k), where â_k is the
     unit low-passed accelerometer through sample k (a_lp ← a_lp + (1 − e^{−Δt/τ})·(a − a_lp), started at
-    the first sample) and v̂_k = R(q_k)ᵀ·u the world up u seen from the body. Lag 0.
+    the first sample; τ = 0: a_lp = a), g the optional gate of `TiltParams` and v̂_k = R(q_k)ᵀ·u the world up u seen from the body. Lag 0.
 
     `world_up`: u in world coordinates. Offline it comes from the ground truth over the calibration
     segment (`world_up_from_segment`). A live service has no ground truth: pass None and u is the mean
@@ -323,6 +337,9 @@ class TiltCorrectedIntegrator:
         out = np.empty((len(t), 4))
         k_gain = float(self.params.gain_rad_s)
         tau_s = float(self.params.tau_s)
+        sigma = float(self.params.gate_sigma_m_s2)
+        gravity = float(self.params.gravity_m_s2)
+        gated = math.isfinite(sigma)
         up_window_ns = round(self.params.up_window_s * 1e9)
         w, x, y, z = self._q
         bx, by, bz = self._bias
@@ -350,9 +367,10 @@ class TiltCorrectedIntegrator:
                         vy = 2 * (x * y - w * z) * ux + (1 - 2 * (x * x + z * z)) * uy + 2 * (y * z + w * x) * uz
                         vz = 2 * (x * z + w * y) * ux + 2 * (y * z - w * x) * uy + (1 - 2 * (x * x + y * y)) * uz
                         hx, hy, hz = lx / ln, ly / ln, lz / ln
-                        ox += k_gain * (hy * vz - hz * vy)
-                        oy += k_gain * (hz * vx - hx * vz)
-                        oz += k_gain * (hx * vy - hy * vx)
+                        kg = k_gain * math.exp(-(((ln - gravity) / sigma) ** 2)) if gated else k_gain
+                        ox += kg * (hy * vz - hz * vy)
+                        oy += kg * (hz * vx - hx * vz)
+                        oz += kg * (hx * vy - hy * vx)
                 rx, ry, rz = ox * dt_s, oy * dt_s, oz * dt_s
                 ang = math.sqrt(rx * rx + ry * ry + rz * rz)
                 if ang < 1e-6:
@@ -368,7 +386,7 @@ class TiltCorrectedIntegrator:
                 )
                 n = math.sqrt(w * w + x * x + y * y + z * z)
                 w, x, y, z = w / n, x / n, y / n, z / n
-                alpha = 1.0 - math.exp(-dt_s / tau_s)
+                alpha = 1.0 - math.exp(-dt_s / tau_s) if tau_s > 0 else 1.0
                 lx += alpha * (ax - lx)
                 ly += alpha * (ay - ly)
                 lz += alpha * (az - lz)

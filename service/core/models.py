@@ -83,6 +83,12 @@ class ModelCard:
     def needs_accel(self) -> bool:
         return ACCEL_INPUT in self.inputs
 
+    @property
+    def calibration_method(self) -> str:
+        """How a bias is found for this model: `ga` (the paper's GA; the default) or `closed-form`
+        (mean of measured − true rate over the segment), from `training.calibration_method`."""
+        return str(self.training.get("calibration_method", "ga"))
+
     def to_dict(self) -> dict:
         d = asdict(self)
         extra = d.pop("extra")
@@ -142,6 +148,8 @@ class ModelCard:
         for name in ("scaling", "training", "metrics"):
             if not isinstance(getattr(self, name), dict):
                 raise bad(f"{name} must be an object")
+        if self.calibration_method not in ("ga", "closed-form"):
+            raise bad(f"training.calibration_method must be 'ga' or 'closed-form', got {self.calibration_method!r}")
 
 
 def read_card(folder: str | os.PathLike) -> ModelCard:
