@@ -50,9 +50,9 @@ NOTES = (
 TILT_NOTES = (
     "OriNet graph, variant tilt: exact gyro integration with accelerometer tilt feedback inside the graph "
     "(learned accelerometer alignment R_a and gains k, σ: model_config), plus the LSTM correction, which is "
-    "zero (not trained). The world up is +z of the state's frame: give the initial quaternion in a frame "
-    "whose z is up, or calibrate (the evaluation turns the frame to the up measured over the calibration "
-    "segment). The gyro goes in bias-corrected (GA or closed form)."
+    "zero (not trained). The world up is +z of the state's frame: the engine turns a session's frame to "
+    "its up (EngineSession.set_world_up; the calibration measures it), else give the initial quaternion "
+    "in a frame whose z is up. The gyro goes in bias-corrected (GA or closed form)."
 )
 
 

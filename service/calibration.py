@@ -153,17 +153,23 @@ def ga_config(narrow: bool = False, seed: int = 0, **overrides) -> GaConfig:
 
 
 def rollout_fitness(
-    engine: Engine, segments: Sequence[CalibrationSegment], seg_index: np.ndarray, biases: np.ndarray
+    engine: Engine,
+    segments: Sequence[CalibrationSegment],
+    seg_index: np.ndarray,
+    biases: np.ndarray,
+    world_ups: Sequence[np.ndarray | None] | None = None,
 ) -> np.ndarray:
     """MSE per candidate: candidate j runs segment seg_index[j] with bias biases[j] (all in one batch).
 
-    Returns (len(biases),). Sessions start from the segment's first known quaternion."""
+    Returns (len(biases),). Sessions start from the segment's first known quaternion; world_ups[m]:
+    the world up of segment m's frame (`EngineSession.set_world_up`), None: +z."""
     q0s, streams = [], []
     for m in seg_index:
         s = segments[m]
         q0s.append(s.quat_known_wxyz[0])
         streams.append(Samples(s.t_ns, s.gyro_rad_s, s.accel_m_s2 if engine.model.needs_accel else None))
-    outs = engine.run(q0s, streams, list(biases))
+    ups = None if world_ups is None else [world_ups[m] for m in seg_index]
+    outs = engine.run(q0s, streams, list(biases), ups)
     fit = np.empty(len(seg_index))
     for j, (m, out) in enumerate(zip(seg_index, outs)):
         known = segments[m].quat_known_wxyz
@@ -180,11 +186,12 @@ def calibrate_many(
     config: GaConfig | None = None,
     gate: str | Gate = Gate.DQ_NET,
     progress: Callable[[int, list[float]], None] | None = None,
+    world_ups: Sequence[np.ndarray | None] | None = None,
 ) -> list[CalibrationResult]:
     """One GA per segment, run in lockstep (one batched rollout of every population per generation).
 
     seconds: use the first `seconds` of each segment (None = all). progress(generation, best fitness
-    of each segment still running)."""
+    of each segment still running). world_ups: per segment, its frame's world up (None: +z)."""
     if not segments:
         raise CalibrationError("no calibration segment given")
     cfg = config or ga_config()
@@ -200,7 +207,7 @@ def calibrate_many(
     def fitness(ids: np.ndarray, pops: np.ndarray) -> np.ndarray:
         m, p, _ = pops.shape
         seg_index = np.repeat(ids, p)
-        return rollout_fitness(engine, segs, seg_index, pops.reshape(m * p, 3)).reshape(m, p)
+        return rollout_fitness(engine, segs, seg_index, pops.reshape(m * p, 3), world_ups).reshape(m, p)
 
     prog = None if progress is None else (lambda g, b: progress(g, [float(v) for v in b]))
     t0 = time.perf_counter()

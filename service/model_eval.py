@@ -10,12 +10,11 @@ the engine over the whole sequence from q_gt[0] with that bias, every sequence i
 API), with the model card's gate unless `gate` says otherwise. The engine emits every sample once
 flushed, so each estimate is (K, 4), aligned with the sequence's samples.
 
-World up (variant `tilt`, whose graph takes the world up as +z of the state's frame): the up comes from
-the calibration segment as for `sins-tilt` (the mean over it of q_gt ⊗ (R_a·a) ⊗ q_gt*, R_a the card's
-accelerometer alignment; `baselines.world_up_from_segment`), and every quaternion the model sees is expressed in a frame
-turned so that this up is +z: q' = r ⊗ q with r the shortest arc from the up to +z (ground truth of the
-GA segment and the initial state); the estimates are turned back, est = r* ⊗ est'. With no
-calibration (calib_seconds = 0) the up is +z of the ground-truth frame.
+World up (variant `tilt`, whose graph takes the world up as +z): the up comes from the calibration
+segment as for `sins-tilt` (the mean over it of q_gt ⊗ (R_a·a) ⊗ q_gt*, R_a the card's accelerometer
+alignment; `baselines.world_up_from_segment`) and is given to every engine session, the GA's rollouts
+included (`EngineSession.set_world_up`: the engine turns the frame). With no calibration
+(calib_seconds = 0) the up is +z of the ground-truth frame.
 
 Bias method: the GA (the paper's) unless the card's `training.calibration_method` says
 `closed-form` (the mean of measured − true rate over the segment, `baselines.closed_form_bias`, what
@@ -33,9 +32,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.calibration import CalibrationResult, CalibrationSegment, calibrate_many, ga_config
-from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence
-from service.core.baselines import WORLD_UP, closed_form_bias, rotation_between, world_up_from_segment
+from service.core.baselines import closed_form_bias, world_up_from_segment
 from service.core.engine import Engine
 from service.core.models import LoadedModel, load_model
 from service.core.streaming import Samples
@@ -73,16 +71,6 @@ class ModelRun:
         return self.samples / self.engine_seconds_wall if self.engine_seconds_wall > 0 else float("inf")
 
 
-def model_config_of(lm: LoadedModel) -> dict:
-    """The training configuration stored in the card (`model_config`), {} when absent."""
-    mc = lm.card.extra.get("model_config")
-    return mc if isinstance(mc, dict) else {}
-
-
-def _with_quats(a: AlignedSequence, q: np.ndarray) -> AlignedSequence:
-    return AlignedSequence(a.name, a.t_ns, a.gyro_rad_s, a.accel_m_s2, q, a.warnings)
-
-
 def run_model_detailed(
     method: str,
     aligned_sequences: Sequence[AlignedSequence],
@@ -99,14 +87,10 @@ def run_model_detailed(
     if not aligned_sequences:
         return ModelRun(method, [], [], [], gate or "")
     lm = model if model is not None else load_model(model_name_of(method))
-    frames = [np.array([1.0, 0.0, 0.0, 0.0]) for _ in aligned_sequences]
-    if lm.card.variant == "tilt":
-        if calib_seconds > 0:
-            rv = model_config_of(lm).get("accel_align_rotvec_rad")
-            # r ⊗ up ⊗ r* = +z: the turn that makes the measured world up the frame's +z
-            frames = [rotation_between(world_up_from_segment(a, calib_seconds, rv), WORLD_UP) for a in aligned_sequences]
-        aligned_sequences = [_with_quats(a, quat.multiply(r[None], a.quat_gt_wxyz))
-                             for a, r in zip(aligned_sequences, frames)]
+    ups = None
+    if lm.card.takes_world_up and calib_seconds > 0:
+        rv = lm.card.accel_align_rotvec_rad()
+        ups = [world_up_from_segment(a, calib_seconds, rv) for a in aligned_sequences]
     calibs: list[CalibrationResult | None] = [None] * len(aligned_sequences)
     t0 = time.perf_counter()
     how = bias_method or lm.card.calibration_method
@@ -116,7 +100,7 @@ def run_model_detailed(
         biases = [closed_form_bias(a, calib_seconds) for a in aligned_sequences]
     elif calib_seconds > 0:
         segs = [CalibrationSegment.from_aligned(a, calib_seconds) for a in aligned_sequences]
-        calibs = list(calibrate_many(lm, segs, None, ga_config(narrow=narrow, seed=seed)))
+        calibs = list(calibrate_many(lm, segs, None, ga_config(narrow=narrow, seed=seed), world_ups=ups))
         biases = [c.gyro_bias_rad_s for c in calibs]
     else:
         biases = [np.zeros(3) for _ in aligned_sequences]
@@ -125,13 +109,13 @@ def run_model_detailed(
     streams = [
         Samples(a.t_ns, a.gyro_rad_s, a.accel_m_s2 if lm.needs_accel else None) for a in aligned_sequences
     ]
-    outs = engine.run([a.quat_gt_wxyz[0] for a in aligned_sequences], streams, biases)
+    outs = engine.run([a.quat_gt_wxyz[0] for a in aligned_sequences], streams, biases, ups)
     t2 = time.perf_counter()
     estimates = []
-    for a, out, r in zip(aligned_sequences, outs, frames):
+    for a, out in zip(aligned_sequences, outs):
         if len(out) != len(a) or not np.array_equal(out.t_ns, a.t_ns):
             raise ModelError(f"{a.name}: the engine emitted {len(out)} states for {len(a)} samples")
-        estimates.append(quat.multiply(quat.conjugate(r)[None], out.quat_wxyz))
+        estimates.append(out.quat_wxyz)
     return ModelRun(
         model=lm.name,
         estimates=estimates,

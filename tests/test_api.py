@@ -14,6 +14,7 @@ import pytest
 from server import close_code, recv_json, running_server, ws_connect
 
 from service.api.settings import Settings
+from service.core import quaternion as quat
 from service.core.baselines import make_streamer
 from service.core.streaming import Emitted, Samples
 from service.formats.euroc import GT_REL, IMU_REL, sequence_from_bytes
@@ -231,6 +232,45 @@ def test_closed_form_model_calibration_job_takes_the_mean_gyro(http):
     assert job["result"]["method"] == "closed_form"
     np.testing.assert_allclose(job["result"]["gyro_bias"], np.mean(gyro, axis=0), rtol=0, atol=1e-15)
     assert http.get(f"/sessions/{sid}").json()["gyro_bias"] == job["result"]["gyro_bias"]
+
+
+def test_tilt_model_calibration_measures_the_world_up_of_the_session_frame(srv, http):
+    """Q0's frame has its up 22.4° away from +z (the body's +x, along which the accelerometer reads g, is
+    up at rest). Calibrated at rest before streaming, a `tilt-accel` session takes that up and holds Q0
+    over 2 s more at rest; an uncalibrated one is pulled towards +z (k = 0.1 rad/s)."""
+    if "orinet:tilt-accel" not in http.get("/models").json()["methods"]:
+        pytest.skip("models/tilt-accel is not installed")
+    q0 = np.array(Q0) / np.linalg.norm(Q0)
+    up_expected = quat.rotate(q0, [1.0, 0.0, 0.0])
+    t, gyro, accel = rest_segment(400, np.array([0.004, -0.003, 0.0786]), seed=8)
+
+    def body(lo: int, hi: int) -> dict:
+        return {"samples": [{"t_ns": int(t[i]), "gyro": gyro[i].tolist(), "accel": accel[i].tolist()}
+                            for i in range(lo, hi)]}
+
+    def final_angle_deg(sid: str) -> float:
+        with ws_connect(srv, sid) as ws:
+            recv_json(ws)
+            ws.send(json.dumps(body(200, 400)))
+            q = np.array([x["q"] for x in recv_json(ws)["quaternions"]])
+        return float(np.degrees(2 * np.arccos(min(1.0, abs(float(q[-1] @ q0))))))
+
+    sid = create(http, method="orinet:tilt-accel")["session_id"]
+    job = wait_job(http, http.post(f"/sessions/{sid}/calibration", json=body(0, 200)).json()["status_url"])
+    assert job["status"] == "done", job
+    res = job["result"]
+    assert res["world_up_applied"] is True
+    # the measured up is the accelerometer's, turned by the model's 0.54° alignment
+    assert np.degrees(np.arccos(np.clip(np.dot(res["world_up"], up_expected), -1, 1))) < 1.0
+    calibrated = final_angle_deg(sid)
+    other = create(http, method="orinet:tilt-accel", gyro_bias=res["gyro_bias"])["session_id"]
+    uncalibrated = final_angle_deg(other)
+    assert calibrated < 0.3
+    assert uncalibrated > 1.0
+    # once samples have streamed the frame stays: the job says so and still sets the bias
+    job = wait_job(http, http.post(f"/sessions/{other}/calibration", json=body(0, 200)).json()["status_url"])
+    assert job["status"] == "done" and job["result"]["world_up_applied"] is False
+    assert "before the first sample" in job["result"]["world_up_note"]
 
 
 @pytest.mark.slow

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from service.core import quaternion as quat
+from service.core.baselines import rotation_between
 from service.core.engine import Engine, ExactIntegrationModel, Gate, advance_many
 from service.core.streaming import Emitted, Samples
 from service.errors import ConfigError, ModelError, SessionError
@@ -216,6 +217,43 @@ def test_bias_is_subtracted_from_samples_pushed_after_set_bias():
     ref = quat.integrate_gyro(q0, g[:-1], np.diff(s.t_ns).astype(float) * 1e-9)
     assert np.max(np.abs(out.quat_wxyz - ref)) < 1e-12
     assert np.array_equal(sess.bias_rad_s, b)
+
+
+def test_world_up_turns_the_frame_in_and_back():
+    """Exact integration does not care where up is: with the frame turned in (Q' = r ⊗ Q) and back, a
+    session given a world up emits what one without does; the model saw the turned states."""
+    s = _stream(200)
+    q0 = _q0()
+    up = np.array([0.3, -0.5, 0.8])
+    seen = []
+
+    class Recording(ExactIntegrationModel):
+        def run_windows(self, gyro_t, gyro_prev, dt_s, q_prev, accel):
+            seen.append(np.array(q_prev))
+            return super().run_windows(gyro_t, gyro_prev, dt_s, q_prev, accel)
+
+    eng = Engine(Recording())
+    plain = eng.run([q0], [s])[0]
+    seen.clear()
+    sess = eng.open(q0, world_up=up)
+    np.testing.assert_allclose(sess.world_up, up / np.linalg.norm(up), atol=1e-15)
+    turned = _chunks(sess, s, 37)
+    np.testing.assert_array_equal(turned.t_ns, plain.t_ns)
+    assert np.max(np.abs(turned.quat_wxyz - plain.quat_wxyz)) < 1e-12
+    r = rotation_between(up, [0.0, 0.0, 1.0])
+    np.testing.assert_allclose(seen[0][0], quat.multiply(r, q0), atol=1e-15)  # the first window's Q_0
+    assert np.max(np.abs(seen[0][0] - q0)) > 0.1
+
+
+def test_world_up_is_refused_after_the_first_sample_and_when_zero():
+    s = _stream(20)
+    sess = Engine(ExactIntegrationModel()).open(_q0())
+    with pytest.raises(SessionError, match="not all zero"):
+        sess.set_world_up([0.0, 0.0, 0.0])
+    sess.push(Samples(s.t_ns[:3], s.gyro_rad_s[:3]))
+    with pytest.raises(SessionError, match="before the first sample"):
+        sess.set_world_up([0.0, 1.0, 0.0])
+    np.testing.assert_array_equal(sess.world_up, [0.0, 0.0, 1.0])
 
 
 # -- batch API -------------------------------------------------------------------------------------------

@@ -229,3 +229,27 @@ def sim_load(path: Path):
     from service.formats.euroc import load_sequence
 
     return load_sequence(path)
+
+
+@pytest.mark.skipif(not (EUROC / "MH_01_easy").is_dir(), reason="EuRoC data not beside the repository")
+def test_shipped_tilt_model_needs_the_world_up_of_a_turned_frame():
+    """The shipped model on 20 s of MH_01_easy in the ground truth's frame (up = +z), and in a frame turned
+    by 25° about x: told the up (`open(..., world_up=)`), it gives the same orientations turned; not told,
+    the feedback pulls the state towards the wrong up."""
+    from service.core.engine import Engine
+    from service.core.models import load_model
+    from service.core.streaming import Samples
+    from service.formats.euroc import load_sequence
+
+    lm = load_model("tilt-accel")
+    a = align_sequence(load_sequence(EUROC / "MH_01_easy")).head(20.0)
+    b = tilt.closed_form_bias(a, 2.0)
+    stream = Samples(a.t_ns, a.gyro_rad_s, a.accel_m_s2)
+    w = quat.exp_rotvec(np.radians([25.0, 0.0, 0.0]))
+    eng = Engine(lm)
+    q0 = a.quat_gt_wxyz[0]
+    base, told, untold = eng.run([q0, quat.multiply(w, q0), quat.multiply(w, q0)], [stream] * 3, [b] * 3,
+                                 [None, quat.rotate(w, [0.0, 0.0, 1.0]), None])
+    assert np.max(quat.distance_deg(told.quat_wxyz, quat.multiply(w[None], base.quat_wxyz))) < 1e-3
+    drift = quat.distance_deg(untold.quat_wxyz, quat.multiply(w[None], base.quat_wxyz))
+    assert drift[-1] > 5.0  # k = 0.1 rad/s for 20 s towards an up 25° off

@@ -30,7 +30,7 @@ from starlette.formparsers import MultiPartException
 from service.api.schemas import MAX_ABS_GYRO_RAD_S, CalibrationRequest
 from service.api.state import AppContext, Job, Session
 from service.core import quaternion as quat
-from service.errors import CalibrationError, DataFormatError, ModelError
+from service.errors import CalibrationError, DataFormatError, ModelError, SessionError
 from service.formats.euroc import read_imu_csv
 
 
@@ -158,6 +158,29 @@ def _card_says_closed_form(ctx: AppContext, session: Session) -> bool:
     return getattr(card, "calibration_method", "ga") == "closed-form"
 
 
+def _world_up(ctx: AppContext, session: Session, segment: Segment) -> dict:
+    """For a model that takes the world up (variant `tilt`): measure it over the segment (the mean of
+    q ⊗ (R_a·a) ⊗ q*, `baselines.world_up_from_segment`) and give it to the session, which accepts it
+    only before its first sample. Returns the result fields `world_up` and `world_up_applied`."""
+    if not session.method.is_network:
+        return {}
+    card = getattr(ctx.registry.model(session.method.model_name), "card", None)
+    if not getattr(card, "takes_world_up", False) or segment.accel_m_s2 is None:
+        return {}
+    from service.core.alignment import AlignedSequence
+    from service.core.baselines import world_up_from_segment
+
+    k = len(segment.t_ns)
+    q = np.broadcast_to(quat.normalize(segment.quat_wxyz), (k, 4))
+    seg = AlignedSequence("upload", segment.t_ns, segment.gyro_rad_s, segment.accel_m_s2, q)
+    up = world_up_from_segment(seg, float(segment.t_ns[-1] - segment.t_ns[0]) * 1e-9, card.accel_align_rotvec_rad())
+    try:
+        ctx.worker.call(session.target, "set_world_up", up)
+    except SessionError as exc:  # samples already streamed: the frame stays as it was
+        return {"world_up": [float(v) for v in up], "world_up_applied": False, "world_up_note": str(exc)}
+    return {"world_up": [float(v) for v in up], "world_up_applied": True}
+
+
 def submit(ctx: AppContext, session: Session, segment: Segment) -> Job:
     """Queue the calibration job; the session's `calibration` status follows it."""
 
@@ -177,6 +200,7 @@ def submit(ctx: AppContext, session: Session, segment: Segment) -> Job:
         if not np.all(np.isfinite(bias)) or np.any(np.abs(bias) > MAX_ABS_GYRO_RAD_S):
             raise CalibrationError(f"calibration produced the bias {bias.tolist()} rad/s (non-finite or beyond "
                                    f"±{MAX_ABS_GYRO_RAD_S:g}); is the segment really at rest, in rad/s?")
+        extra.update(_world_up(ctx, session, segment))
         ctx.worker.call(session.target, "set_bias", bias)
         session.gyro_bias_rad_s = bias.copy()
         return {

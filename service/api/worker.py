@@ -47,7 +47,7 @@ class Target:
 @dataclass
 class _Request:
     target: Target
-    op: str  # "push" | "flush" | "set_bias"
+    op: str  # "push" | "flush" | "set_bias" | "set_world_up"
     payload: Any
     future: concurrent.futures.Future
 
@@ -194,5 +194,8 @@ def _apply(r: _Request) -> Any:
         return s.flush()
     if r.op == "set_bias":
         s.set_bias(np.asarray(r.payload, dtype=float))
+        return None
+    if r.op == "set_world_up":
+        s.set_world_up(np.asarray(r.payload, dtype=float))
         return None
     raise ValueError(f"unknown worker op {r.op!r}")

@@ -39,6 +39,12 @@ Gates (the paper's eqs. 6–7): `average` = mean of the estimates; `dq_net` = dq
 Gyro bias b (measured = true + b): `set_bias` applies to the samples pushed after the call; each
 sample's gyro is corrected (ŵ − b) once, when it arrives.
 
+World up. The models were trained in gravity-aligned frames (+z up), and the `tilt` variant's graph
+takes +z as the world up. A session whose frame has its up elsewhere says so with `set_world_up(u)`
+(before its first sample): the engine then runs the model in the frame turned by r, the shortest arc
+with r ⊗ u ⊗ r* = +z (state Q' = r ⊗ Q), and emits r* ⊗ Q' in the session's own frame. Without it,
+the session's frame is the model's.
+
 Numbers: the state, the estimates and the fusion are float64; the model adapter casts its inputs to
 float32 for onnxruntime. The batch API (`Engine.step_batch`, `advance_many`) advances many sessions
 with one model call per window-step across them; a session fed sample by sample, in chunks or at
@@ -55,6 +61,7 @@ from typing import Protocol
 import numpy as np
 
 from service.core import quaternion as quat
+from service.core.baselines import WORLD_UP, rotation_between
 from service.core.streaming import Emitted, Samples
 from service.errors import ConfigError, ModelError, SessionError
 
@@ -155,6 +162,8 @@ class EngineSession:
         self.needs_accel = engine.model.needs_accel
         self.lag_samples = n - 1
         self._q = quat.normalize(q0)
+        self._q0 = self._q.copy()
+        self._frame: np.ndarray | None = None  # r of `set_world_up`, None: the session's frame is the model's
         self._n_seen = 0
         self._n_final = -1  # index of the last finalised sample
         self._tail_t = np.zeros(0, dtype=np.int64)
@@ -184,6 +193,25 @@ class EngineSession:
         if b.shape != (3,) or not np.all(np.isfinite(b)):
             raise SessionError(f"gyro bias must be 3 finite numbers (rad/s), got {gyro_bias_rad_s!r}")
         self._bias = b.copy()
+
+    @property
+    def world_up(self) -> np.ndarray:
+        """The session frame's up (unit (3,)); +z unless `set_world_up` said otherwise."""
+        z = np.array([0.0, 0.0, 1.0])
+        return z if self._frame is None else quat.rotate(quat.conjugate(self._frame), z)
+
+    def set_world_up(self, up: np.ndarray) -> None:
+        """Where the session frame's up is (3 finite numbers, any norm > 0); before the first sample."""
+        u = np.asarray(up, dtype=float)
+        if u.shape != (3,) or not np.all(np.isfinite(u)) or np.linalg.norm(u) < 1e-9:
+            raise SessionError(f"world up must be 3 finite numbers, not all zero, got {up!r}")
+        if self._n_seen:
+            raise SessionError("the world up can only be set before the first sample of a session")
+        self._frame = rotation_between(u, WORLD_UP)
+        self._q = quat.normalize(quat.multiply(self._frame, self._q0))
+
+    def _to_session_frame(self, q_wxyz: np.ndarray) -> np.ndarray:
+        return q_wxyz if self._frame is None else quat.multiply(quat.conjugate(self._frame)[None], q_wxyz)
 
     # -- checks --------------------------------------------------------------------------------
     def _check(self, samples: Samples) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -234,11 +262,15 @@ class Engine:
             raise ModelError(f"weighting gate needs w1 + w2 ≠ 0, got w1={w1}, w2={w2}")
         self._w = (w1, w2)
 
-    def open(self, q0_wxyz: np.ndarray, gyro_bias_rad_s: np.ndarray | None = None) -> EngineSession:
+    def open(
+        self, q0_wxyz: np.ndarray, gyro_bias_rad_s: np.ndarray | None = None, world_up: np.ndarray | None = None
+    ) -> EngineSession:
         """A new session starting from q0 (the orientation at its first sample's t_ns)."""
         s = EngineSession(self, q0_wxyz)
         if gyro_bias_rad_s is not None:
             s.set_bias(gyro_bias_rad_s)
+        if world_up is not None:
+            s.set_world_up(world_up)
         return s
 
     # -- fusion --------------------------------------------------------------------------------
@@ -376,7 +408,8 @@ class Engine:
             if needs_accel:
                 s._tail_accel = la[j][-n:].copy()
             if out_t[j]:
-                results.append(Emitted(np.concatenate(out_t[j]).astype(np.int64), np.concatenate(out_q[j])))
+                results.append(Emitted(np.concatenate(out_t[j]).astype(np.int64),
+                                       s._to_session_frame(np.concatenate(out_q[j]))))
             else:
                 results.append(Emitted.empty())
         return results
@@ -434,7 +467,7 @@ class Engine:
             s._q = q[0].copy()
             s._n_final = s._n_seen - 1
             s._mask[:] = False
-            out[id(s)] = Emitted(t_ks.astype(np.int64), qs)
+            out[id(s)] = Emitted(t_ks.astype(np.int64), s._to_session_frame(qs))
         for s in sessions:
             s._flushed = True
         return [out.get(id(s), Emitted.empty()) for s in sessions]
@@ -444,12 +477,14 @@ class Engine:
         q0_wxyz: Sequence[np.ndarray],
         samples: Sequence[Samples],
         gyro_bias_rad_s: Sequence[np.ndarray | None] | None = None,
+        world_ups: Sequence[np.ndarray | None] | None = None,
     ) -> list[Emitted]:
         """Offline: open one session per stream, push everything, flush. Returns every sample's state."""
         if len(q0_wxyz) != len(samples):
             raise ConfigError(f"{len(q0_wxyz)} initial quaternions for {len(samples)} streams")
         biases = gyro_bias_rad_s if gyro_bias_rad_s is not None else [None] * len(samples)
-        sessions = [self.open(q0, b) for q0, b in zip(q0_wxyz, biases)]
+        ups = world_ups if world_ups is not None else [None] * len(samples)
+        sessions = [self.open(q0, b, u) for q0, b, u in zip(q0_wxyz, biases, ups, strict=True)]
         first = self.step_batch(list(zip(sessions, samples)))
         last = self.flush_batch(sessions)
         return [Emitted.concat([a, z]) for a, z in zip(first, last)]

@@ -84,6 +84,17 @@ class ModelCard:
         return ACCEL_INPUT in self.inputs
 
     @property
+    def takes_world_up(self) -> bool:
+        """The graph takes +z as the world up (variant `tilt`): sessions say where their up is."""
+        return self.variant == "tilt"
+
+    def accel_align_rotvec_rad(self) -> np.ndarray | None:
+        """The `tilt` variant's accelerometer alignment R_a (rotation vector, rad), from `model_config`."""
+        mc = self.extra.get("model_config")
+        rv = mc.get("accel_align_rotvec_rad") if isinstance(mc, dict) else None
+        return None if rv is None else np.asarray(rv, dtype=float)
+
+    @property
     def calibration_method(self) -> str:
         """How a bias is found for this model: `ga` (the paper's GA; the default) or `closed-form`
         (mean of measured − true rate over the segment), from `training.calibration_method`."""
