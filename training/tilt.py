@@ -27,7 +27,9 @@ which is what the average of the N windows' means containing step k amounts to.
 from __future__ import annotations
 
 import itertools
+import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy.signal import butter, sosfiltfilt
@@ -43,6 +45,7 @@ from service.core.baselines import (
 )
 from service.core.streaming import Samples
 from service.errors import ConfigError
+from training.windows import Segment, WindowSet, fit_scaling, load_aligned, read_split
 
 GRAVITY_M_S2 = 9.81
 LOWPASS_HZ = 0.5  # accelerometer low-pass for the alignment fit (gravity direction, not motion)
@@ -211,15 +214,11 @@ def fit_run(
     training sequences, and write RUN_DIR/best.pt (the checkpoint format of `training.model`) and
     RUN_DIR/report.json. The LSTM correction stays at its zero initialisation (see README: the learned
     part of this variant is the alignment and the gains). Never reads the test list."""
-    import time
-    from pathlib import Path
-
-    import torch
+    import torch  # here: the rest of this module is numpy and scipy
 
     from training.config import TrainConfig, Variant, model_config
     from training.model import build_model, save_checkpoint
     from training.report import write_report
-    from training.windows import WindowSet, fit_scaling, load_aligned, read_split
 
     t0 = time.time()
     out_dir = Path(out_dir)
@@ -242,7 +241,7 @@ def fit_run(
     chosen = per_calib[best_cs]
     rotvec = accel_alignment(seqs)
     torch.manual_seed(seed)
-    ws = WindowSet([(a, _whole_segment(a)) for a in seqs], with_accel=True)
+    ws = WindowSet([(a, Segment(a.name, 0, len(a))) for a in seqs], with_accel=True)
     mcfg = model_config(
         preset, variant=Variant.TILT.value, use_accel=True, dropout=0.0,
         accel_align_rotvec_rad=tuple(float(v) for v in rotvec),
@@ -283,8 +282,3 @@ def fit_run(
           f"({minutes:.1f} min)", flush=True)
     return report
 
-
-def _whole_segment(a: AlignedSequence):
-    from training.windows import Segment
-
-    return Segment(a.name, 0, len(a))
