@@ -34,12 +34,14 @@ TUNED_GAINS_PATH = Path(__file__).resolve().parent / "core" / "tuned_gains.json"
 PUBLISHED_METHOD = "orinet-published"
 MODEL_METHOD = "orinet"
 
-# The numeric fields of a row, in table order (Table V, then Table IV).
+# The numeric fields of a row, in table order (Table V with θ_D's tilt/heading split, then Table IV).
 METRIC_FIELDS = (
     "theta_d_mean_deg",
     "theta_d_median_deg",
     "theta_d_rmse_deg",
     "theta_d_max_deg",
+    "theta_tilt_mean_deg",
+    "theta_heading_mean_deg",
     "mae_qw",
     "mae_qx",
     "mae_qy",

@@ -39,7 +39,7 @@ class RunningServer:
 
 
 @contextlib.contextmanager
-def running_server(settings: Settings | None = None) -> Iterator[RunningServer]:
+def running_server(settings: Settings | None = None, log_level: str = "warning") -> Iterator[RunningServer]:
     settings = settings or Settings()
     app = create_app(settings)
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -48,7 +48,7 @@ def running_server(settings: Settings | None = None) -> Iterator[RunningServer]:
     port = sock.getsockname()[1]
     config = uvicorn.Config(
         app,
-        log_level="warning",
+        log_level=log_level,
         ws="websockets-sansio",
         ws_max_size=settings.ws_max_size_bytes(),
         ws_per_message_deflate=settings.ws_compression,
@@ -79,11 +79,12 @@ def running_server(settings: Settings | None = None) -> Iterator[RunningServer]:
 RECV_TIMEOUT_S = 10.0
 
 
-def ws_connect(srv: RunningServer, session_id: str, token: str | None = None):
+def ws_connect(srv: RunningServer, session_id: str, token: str | None = None, origin: str | None = None):
+    """A WebSocket to the session's stream; `origin` sends an `Origin` header, as a browser page would."""
     from websockets.sync.client import connect
 
     url = f"{srv.ws_url}/sessions/{session_id}/stream" + (f"?token={token}" if token else "")
-    return connect(url, open_timeout=RECV_TIMEOUT_S, close_timeout=2, max_size=None)
+    return connect(url, open_timeout=RECV_TIMEOUT_S, close_timeout=2, max_size=None, origin=origin)
 
 
 def recv_json(ws, timeout_s: float = RECV_TIMEOUT_S) -> dict:

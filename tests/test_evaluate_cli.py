@@ -23,7 +23,7 @@ from service.formats.euroc import load_sequence
 
 ROW_FIELDS = {
     "sequence", "method", "theta_d_mean_deg", "theta_d_median_deg", "theta_d_rmse_deg", "theta_d_max_deg",
-    "mae_qw", "mae_qx", "mae_qy", "mae_qz", "q_error_len_mean", "dq_mae", "dq_rmse", "samples",
+    "theta_tilt_mean_deg", "theta_heading_mean_deg", "mae_qw", "mae_qx", "mae_qy", "mae_qz", "q_error_len_mean", "dq_mae", "dq_rmse", "samples",
     "calib_seconds", "warnings",
 }
 PUBLISHED_THETA_D = {"MH_02_easy": 5.10, "MH_04_difficult": 7.67, "V1_03_difficult": 12.30,

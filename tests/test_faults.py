@@ -24,7 +24,6 @@ from server import close_code, recv_json, running_server, ws_connect
 from service.api.settings import Settings
 from service.core import engine
 from service.core.streaming import Samples
-from service.formats import euroc
 from service.formats.euroc import GT_REL, IMU_REL
 
 REPO = Path(__file__).resolve().parents[1]
@@ -342,24 +341,25 @@ def _claim_size(blob: bytes, member: str, size: int) -> bytes:
     return bytes(out)
 
 
-def test_zip_bombs_are_422_before_they_unpack(http, monkeypatch):
+def test_zip_bombs_are_422_before_they_unpack(http):
     imu = (IMU_HEADER + "\n1,0,0,0,0,0,9.8\n").encode()
     # (1) a header that claims 4 GB: refused on the claim, nothing unpacked
     blob = _claim_size(_zip({"S/" + IMU_REL: imu, "S/" + GT_REL: b"1,0,0,0,1,0,0,0\n"}),
                        "S/" + IMU_REL, 0xFFFFFFF0)
     d = err(http.post("/evaluate", files={"archive": ("bomb.zip", blob)}, data={"methods": "sins"}), 422, "bad_data")
-    assert d == f"bomb.zip: 'S/{IMU_REL}' unpacks to {0xFFFFFFF0} bytes, over the 536870912-byte limit"
-    # (2) a member that really expands past the cap (the cap lowered to 1 MB so the test stays small):
-    #     8 kB of zip → 2 MB of zeros, refused by size, and (3) one whose header lies about its size
-    monkeypatch.setattr(euroc, "MAX_ZIP_UNCOMPRESSED_BYTES", 1 << 20)
+    assert d == f"bomb.zip: 'S/{IMU_REL}' unpacks to {0xFFFFFFF0} bytes, over the 134217728-byte limit"
+    # (2) a member that really expands past the cap (the cap set to 1 MB, ORINET_MAX_ZIP_UNPACKED_BYTES,
+    #     so the test stays small): 8 kB of zip → 2 MB of zeros, refused by size, and (3) one whose
+    #     header lies about its size
     zeros = b"0" * (2 << 20)
     blob = _zip({"S/" + IMU_REL: zeros, "S/" + GT_REL: b"1"})
     assert len(blob) < 16_000
-    d = err(http.post("/evaluate", files={"archive": ("bomb2.zip", blob)}, data={"methods": "sins"}), 422, "bad_data")
-    assert d == f"bomb2.zip: 'S/{IMU_REL}' unpacks to {2 << 20} bytes, over the 1048576-byte limit"
-    liar = _claim_size(blob, "S/" + IMU_REL, 1000)
-    d = err(http.post("/evaluate", files={"archive": ("liar.zip", liar)}, data={"methods": "sins"}), 422, "bad_data")
-    assert d.startswith(f"liar.zip: cannot read 'S/{IMU_REL}' from the archive ("), d
+    with running_server(Settings(max_zip_unpacked_bytes=1 << 20)) as s, httpx.Client(base_url=s.url, timeout=30) as c:
+        d = err(c.post("/evaluate", files={"archive": ("bomb2.zip", blob)}, data={"methods": "sins"}), 422, "bad_data")
+        assert d == f"bomb2.zip: 'S/{IMU_REL}' unpacks to {2 << 20} bytes, over the 1048576-byte limit"
+        liar = _claim_size(blob, "S/" + IMU_REL, 1000)
+        d = err(c.post("/evaluate", files={"archive": ("liar.zip", liar)}, data={"methods": "sins"}), 422, "bad_data")
+        assert d.startswith(f"liar.zip: cannot read 'S/{IMU_REL}' from the archive ("), d
 
 
 def test_zip_path_traversal_writes_nothing_and_is_422(http):

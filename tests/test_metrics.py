@@ -146,4 +146,44 @@ def test_score_merges_both_tables():
         "samples",
         "dq_mae",
         "dq_rmse",
+        "theta_tilt_mean_deg",
+        "theta_heading_mean_deg",
     }
+
+
+# θ_D split into tilt and heading. The error rotation is taken in the world frame, E = est ⊗ gt*,
+# and split about world z. Cases by hand, each on a ground truth that is itself far from identity
+# (gt = 50° about x then 30° about y), so that a body-frame error would not pass:
+# - est = (2° about z) ⊗ gt: a pure heading error  → tilt 0°, heading 2°;
+# - est = (3° about x) ⊗ gt: a pure tilt error     → tilt 3°, heading 0°;
+# - est = (4° about z) ⊗ (3° about x) ⊗ gt: E = yaw ⊗ roll = (yaw·roll·yaw*) ⊗ yaw, a swing of 3° about a
+#   horizontal axis after a twist of 4° → tilt 3°, heading 4° (θ_D itself is about 5°, not 7°);
+# - est = −gt: no error (the sign does not count).
+def test_tilt_heading_split_pinned_by_hand():
+    gt = quat.multiply(about("y", 30.0), about("x", 50.0))
+    est = np.stack([
+        quat.multiply(about("z", 2.0), gt),
+        quat.multiply(about("x", 3.0), gt),
+        quat.multiply(quat.multiply(about("z", 4.0), about("x", 3.0)), gt),
+        -gt,
+    ])
+    tilt, heading = metrics.tilt_heading_deg(est, np.broadcast_to(gt, est.shape))
+    np.testing.assert_allclose(tilt, [0.0, 3.0, 3.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(heading, [2.0, 0.0, 4.0, 0.0], atol=1e-9)
+    # the up seen from the body, the definition a user checks against: angle(R_estᵀ z, R_gtᵀ z) = tilt
+    z = np.broadcast_to([0.0, 0.0, 1.0], (4, 3))
+    ue = quat.rotate(quat.conjugate(est), z)
+    ug = quat.rotate(quat.conjugate(np.broadcast_to(gt, est.shape)), z)
+    np.testing.assert_allclose(np.degrees(np.arccos(np.clip(np.sum(ue * ug, axis=1), -1, 1))), tilt, atol=1e-5)  # arccos: ~1e-6° near 0
+    out = metrics.score(est, np.broadcast_to(gt, est.shape), n=2)
+    assert out["theta_tilt_mean_deg"] == pytest.approx(1.5, abs=1e-9)
+    assert out["theta_heading_mean_deg"] == pytest.approx(1.5, abs=1e-9)
+
+
+def test_tilt_heading_about_another_up():
+    """With up = x the roles swap: an error about x is heading, one about z is tilt."""
+    gt = np.broadcast_to(about("y", 20.0), (2, 4))
+    est = np.stack([quat.multiply(about("x", 5.0), gt[0]), quat.multiply(about("z", 5.0), gt[0])])
+    tilt, heading = metrics.tilt_heading_deg(est, gt, up=(2.0, 0.0, 0.0))
+    np.testing.assert_allclose(tilt, [0.0, 5.0], atol=1e-9)
+    np.testing.assert_allclose(heading, [5.0, 0.0], atol=1e-9)

@@ -23,6 +23,7 @@ from server import close_code, recv_json, running_server, ws_connect
 
 from service.api.middleware import OPEN_PATHS, RateLimitMiddleware
 from service.api.settings import Settings
+from service.formats import euroc
 
 REPO = Path(__file__).resolve().parents[1]
 TOKEN = "s3cret-token-for-tests"
@@ -161,6 +162,55 @@ def test_cors_is_closed_by_default_and_only_the_configured_origin_gets_in():
         assert "access-control-allow-origin" not in c.get("/health", headers=evil).headers
 
 
+def test_a_browser_page_of_another_site_cannot_open_the_stream():
+    """Browsers apply no CORS to WebSockets: the Origin header is the only line of defence."""
+    sins = {"initial_quaternion": [1, 0, 0, 0], "method": "sins"}
+    with running_server(Settings()) as s, httpx.Client(base_url=s.url, timeout=10) as c:
+        sid = c.post("/sessions", json=sins).json()["session_id"]
+        with ws_connect(s, sid, origin="https://evil.example") as ws:
+            assert close_code(ws) == (4403, "origin 'https://evil.example' is not allowed (list it in ORINET_CORS_ORIGINS)")
+        # the refused handshake did not take the session: the same-site page and a plain client get in
+        with ws_connect(s, sid, origin=f"http://127.0.0.1:{s.port}") as ws:
+            assert recv_json(ws)["session_id"] == sid
+        with ws_connect(s, sid) as ws:
+            assert recv_json(ws)["session_id"] == sid
+        with ws_connect(s, sid, origin=f"http://127.0.0.1:{s.port + 1}") as ws:  # another port is another site
+            assert close_code(ws)[0] == 4403
+    with running_server(Settings(cors_origins=["https://dash.example"])) as s, httpx.Client(base_url=s.url) as c:
+        sid = c.post("/sessions", json=sins).json()["session_id"]
+        with ws_connect(s, sid, origin="https://dash.example") as ws:
+            assert recv_json(ws)["session_id"] == sid
+        with ws_connect(s, sid, origin="https://evil.example") as ws:
+            assert close_code(ws)[0] == 4403
+
+
+def test_the_token_is_masked_in_the_access_log():
+    import logging
+
+    lines: list[str] = []
+
+    class Keep(logging.Handler):
+        def emit(self, record):
+            lines.append(record.getMessage())
+
+    keep = Keep()
+    access = logging.getLogger("uvicorn.access")
+    try:
+        with running_server(Settings(api_token=TOKEN), log_level="info") as s, httpx.Client(base_url=s.url) as c:
+            access.addHandler(keep)  # after uvicorn's logging config, which replaces the handlers
+            assert c.get(f"/health?token={TOKEN}&x=1").status_code == 200
+            assert c.get(f"/health?x=1&TOKEN={TOKEN}").status_code == 401  # the name is case-sensitive; masked anyway
+            deadline = time.monotonic() + 5
+            while len(lines) < 2 and time.monotonic() < deadline:
+                time.sleep(0.01)
+    finally:
+        access.removeHandler(keep)
+    health = [ln for ln in lines if "/health" in ln]
+    assert len(health) == 2, lines
+    assert all(TOKEN not in ln for ln in lines), lines
+    assert "GET /health?token=***&x=1 HTTP/1.1" in health[0] and "/health?x=1&TOKEN=***" in health[1]
+
+
 # ---------------------------------------------------------------------------------------------
 # Limits
 # ---------------------------------------------------------------------------------------------
@@ -205,6 +255,8 @@ def test_size_limits_are_settings_with_sane_defaults():
     assert d.max_upload_bytes == 64 * 2**20 and d.max_frame_bytes == 2**20 and d.max_samples_per_frame == 2000
     assert d.ws_max_size_bytes() == 4 * d.max_frame_bytes + 4096 and d.max_sessions == 64
     assert d.max_pending_jobs == 16 and d.queue_size == 32 and d.rate_limit_per_s == 0.0
+    # an upload of 64 MiB may unpack to at most 2 × 128 MiB (a 4:1 CSV ratio), not the CLI's 2 × 512 MiB
+    assert d.max_zip_unpacked_bytes == 128 * 2**20 < euroc.MAX_ZIP_UNCOMPRESSED_BYTES
 
 
 # ---------------------------------------------------------------------------------------------

@@ -20,7 +20,13 @@ from fastapi.openapi.utils import get_openapi
 
 from service.api import evaluate, health, jobs, models, sessions, stream
 from service.api.errors import CloseCode, install_handlers
-from service.api.middleware import BodyLimitMiddleware, RateLimitMiddleware, TokenAuthMiddleware
+from service.api.middleware import (
+    BodyLimitMiddleware,
+    RateLimitMiddleware,
+    TokenAuthMiddleware,
+    WebSocketOriginMiddleware,
+    install_log_redaction,
+)
 from service.api.schemas import CalibrationRequest
 from service.api.settings import Settings
 from service.api.state import AppContext
@@ -41,12 +47,12 @@ Quaternions are `[w, x, y, z]` (Hamilton, body→world); gyro `[x, y, z]` rad/s;
 * send `{"samples": [...]}` → exactly one `{"quaternions": [{"t_ns", "q"}, ...]}` frame;
 * send `{"flush": true}` → the tail as one batch frame; the stream ends;
 * a bad frame → `{"error": CODE, "detail": ...}`, the connection carries on; a bad batch is rejected whole;
-* close codes: 4401 unauthorised, 4404 unknown session, 4409 already connected, 4410 session deleted,
-  4429 rate limited,
-  1011 internal error, 1009 frame above the transport limit, 1012 server shutdown.
+* close codes: 4401 unauthorised, 4403 origin not allowed (a browser page of another site; list it in
+  `ORINET_CORS_ORIGINS`), 4404 unknown session, 4409 already connected, 4410 session deleted,
+  4429 rate limited, 1011 internal error, 1009 frame above the transport limit, 1012 server shutdown.
 
 **Auth** — when `ORINET_API_TOKEN` is set: `Authorization: Bearer TOKEN` (or `?token=TOKEN`) on every
-request and WebSocket; `/docs` and `/openapi.json` stay open.
+request and WebSocket; `/docs` and `/openapi.json` stay open. `token=` is masked in the access log.
 """
 
 
@@ -87,8 +93,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for r in (sessions.router, stream.router, jobs.router, evaluate.router, models.router, health.router):
         app.include_router(r)
 
-    # Outermost last: CORS (answers preflights) → rate limit → auth → body limit → routes.
+    # Outermost last: CORS (answers preflights) → rate limit → auth → WebSocket origin → body limit → routes.
+    install_log_redaction()
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
+    app.add_middleware(WebSocketOriginMiddleware, allowed_origins=settings.cors_origins)
     token = settings.token()
     if token:
         app.add_middleware(TokenAuthMiddleware, token=token)

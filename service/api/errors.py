@@ -27,9 +27,9 @@ HTTP statuses (first matching class wins, see `HTTP_MAP`):
 | OriNetError (other) | 400 | bad_request |
 | anything else | 500 | internal |
 
-WebSocket close codes (`CloseCode`): 4401 unauthorised (bad or missing token), 4404 unknown or
-expired session, 4409 the session already has a live connection, 4410 the session was deleted or
-expired while connected, 4429 rate limited (a handshake over ORINET_RATE_LIMIT_*), 1011 internal error,
+WebSocket close codes (`CloseCode`): 4401 unauthorised (bad or missing token), 4403 a page of another
+site (Origin not allowed), 4404 unknown or expired session, 4409 the session already has a live
+connection, 4410 the session was deleted or expired while connected, 4429 rate limited (a handshake over ORINET_RATE_LIMIT_*), 1011 internal error,
 1009 a frame above the transport limit (`Settings.ws_max_size_bytes()`), 1012 server shutting down,
 1000 normal close.
 """
@@ -99,6 +99,7 @@ class CloseCode(IntEnum):
     INTERNAL = 1011
     SERVICE_RESTART = 1012
     UNAUTHORIZED = 4401
+    FORBIDDEN_ORIGIN = 4403  # a browser page of another site (Origin not allowed)
     UNKNOWN_SESSION = 4404
     ALREADY_CONNECTED = 4409
     SESSION_GONE = 4410

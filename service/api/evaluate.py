@@ -64,13 +64,14 @@ async def _read(upload: UploadFile | None) -> bytes | None:
 
 
 def parse_sequence(imu: bytes | None, gt: bytes | None, archive: bytes | None,
-                   imu_name: str, gt_name: str, archive_name: str, seq_name: str | None) -> Sequence:
+                   imu_name: str, gt_name: str, archive_name: str, seq_name: str | None,
+                   max_unpacked_bytes: int | None = None) -> Sequence:
     """The uploaded sequence; DataFormatError (→ 422) names the file and line."""
     if archive is not None:
         if imu is not None or gt is not None:
             raise DataFormatError("send either 'archive' or the two files 'imu' and 'groundtruth', not both",
                                   source="upload")
-        seq = sequence_from_zip(archive, name=archive_name)
+        seq = sequence_from_zip(archive, name=archive_name, max_unpacked_bytes=max_unpacked_bytes)
         if seq_name:
             seq.name = seq_name
         return seq
@@ -124,6 +125,7 @@ async def evaluate_upload(
         (groundtruth.filename if groundtruth is not None else None) or "groundtruth",
         (archive.filename if archive is not None else None) or "archive.zip",
         name,
+        ctx.settings.max_zip_unpacked_bytes,
     )
     job = submit(ctx, seq, names, calib_seconds, warnings)
     return JobSubmittedResponse(job_id=job.job_id, status_url=f"/jobs/{job.job_id}")

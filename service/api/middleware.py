@@ -1,14 +1,17 @@
-"""Pure ASGI middleware: bearer-token authentication, the request-body size limit, a per-client rate limit.
+"""Pure ASGI middleware: bearer-token authentication, the request-body size limit, a per-client rate
+limit, the WebSocket Origin check; and the access-log filter that keeps `?token=` out of the logs.
 
-All three answer in the service's JSON error shape (`service.api.errors`) before any route runs.
+All of them answer in the service's JSON error shape (`service.api.errors`) before any route runs.
 """
 
 from __future__ import annotations
 
 import json
+import logging
+import re
 import secrets
 import time
-from urllib.parse import parse_qs
+from urllib.parse import parse_qs, urlsplit
 
 from service.api.errors import CloseCode, ErrorCode
 
@@ -68,6 +71,72 @@ class TokenAuthMiddleware:
         await send({"type": "websocket.accept"})
         await send({"type": "websocket.close", "code": int(CloseCode.UNAUTHORIZED),
                     "reason": "missing or wrong token (?token=TOKEN or Authorization: Bearer TOKEN)"})
+
+
+class WebSocketOriginMiddleware:
+    """Refuse a WebSocket handshake whose `Origin` is another site's (cross-site WebSocket hijacking).
+
+    Browsers do not apply CORS to WebSockets: any page a user opens could otherwise stream into, and
+    read from, a service on their machine or network. A handshake is let through when it carries no
+    `Origin` (not a browser: the Python, C++ and ROS clients send none), when the origin's host:port is
+    the `Host` it was sent to (the service's own pages), or when the origin is listed in
+    `ORINET_CORS_ORIGINS` (the same list that opens CORS for HTTP). Anything else is accepted and
+    closed at once with 4403 and a reason naming the origin, like 4401 for a bad token.
+    """
+
+    def __init__(self, app, allowed_origins: list[str] | tuple[str, ...] = ()):
+        self.app = app
+        self._allowed = {o.rstrip("/").lower() for o in allowed_origins}
+
+    def _ok(self, scope) -> tuple[bool, str]:
+        headers = dict(scope.get("headers", ()))
+        origin = headers.get(b"origin")
+        if origin is None:
+            return True, ""
+        text = origin.decode("latin-1").strip()
+        if text.rstrip("/").lower() in self._allowed or "*" in self._allowed:
+            return True, text
+        host = headers.get(b"host", b"").decode("latin-1").strip().lower()
+        netloc = urlsplit(text).netloc.lower() if "://" in text else ""
+        return bool(host) and netloc == host, text
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "websocket":
+            await self.app(scope, receive, send)
+            return
+        ok, origin = self._ok(scope)
+        if ok:
+            await self.app(scope, receive, send)
+            return
+        msg = await receive()
+        if msg["type"] != "websocket.connect":
+            return
+        await send({"type": "websocket.accept"})
+        reason = f"origin {origin[:60]!r} is not allowed (list it in ORINET_CORS_ORIGINS)"
+        await send({"type": "websocket.close", "code": int(CloseCode.FORBIDDEN_ORIGIN), "reason": reason[:120]})
+
+
+_TOKEN_IN_QUERY = re.compile(r"([?&]token=)[^&\s]*", re.IGNORECASE)
+
+
+class RedactTokenFilter(logging.Filter):
+    """Masks `token=...` in a log line's arguments (uvicorn's access log prints the full path with the
+    query string: `?token=` would otherwise land in every log file the service writes)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if isinstance(record.args, tuple) and record.args:
+            record.args = tuple(_TOKEN_IN_QUERY.sub(r"\1***", a) if isinstance(a, str) else a for a in record.args)
+        elif isinstance(record.msg, str):
+            record.msg = _TOKEN_IN_QUERY.sub(r"\1***", record.msg)
+        return True
+
+
+def install_log_redaction() -> None:
+    """Add `RedactTokenFilter` to uvicorn's access and error loggers (once)."""
+    for name in ("uvicorn.access", "uvicorn.error"):
+        lg = logging.getLogger(name)
+        if not any(isinstance(f, RedactTokenFilter) for f in lg.filters):
+            lg.addFilter(RedactTokenFilter())
 
 
 class BodyLimitMiddleware:

@@ -38,6 +38,10 @@ class Settings(BaseSettings):
     )
     expiry_check_interval_s: float = Field(5.0, gt=0, description="how often idle sessions are looked for")
     max_upload_bytes: int = Field(64 * 1024 * 1024, ge=1024, description="largest HTTP request body; more → 413")
+    max_zip_unpacked_bytes: int = Field(
+        128 * 1024 * 1024, ge=1024,
+        description="largest CSV an uploaded .zip may unpack to (each of the two); more → 422 (zip bombs)",
+    )
     max_samples_per_frame: int = Field(2000, ge=1, description="samples in one WebSocket batch frame")
     max_frame_bytes: int = Field(1024 * 1024, ge=256, description="largest WebSocket text frame accepted")
     queue_size: int = Field(

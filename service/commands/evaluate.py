@@ -31,6 +31,8 @@ HEADERS = {
     "theta_d_median_deg": "θD med",
     "theta_d_rmse_deg": "θD RMSE",
     "theta_d_max_deg": "θD max",
+    "theta_tilt_mean_deg": "tilt",
+    "theta_heading_mean_deg": "heading",
     "mae_qw": "MAE qw",
     "mae_qx": "MAE qx",
     "mae_qy": "MAE qy",

@@ -9,6 +9,12 @@ Table IV (quaternion-displacement accuracy, Sec. IV-B, eq. 9): over a sign-conti
 d_k = ‖q[k] − q[k−1]‖; for each window j of N consecutive increments (stride 1)
 |ΔQ|_j = Σ_{k=j}^{j+N−1} d_k, for the estimate and for ground truth; `dq_mae` and `dq_rmse` are the
 MAE and RMSE of |ΔQ|_est − |ΔQ|_gt over all windows.
+
+Beyond the paper, θ_D split into what an accelerometer can observe and what it cannot
+(`tilt_heading_deg`): the world-frame error rotation q_est ⊗ q_gt* = swing ⊗ twist, twist about the
+world up (+z: the ground truth's world is gravity-aligned, as EuRoC's is). `theta_tilt_mean_deg` is the
+mean swing angle, which is the angle between the world up seen from the estimate and from ground
+truth; `theta_heading_mean_deg` the mean twist angle (yaw error). Neither adds up to θ_D; both are ≤ it.
 """
 
 from __future__ import annotations
@@ -102,10 +108,28 @@ def table_iv(quat_est_wxyz: np.ndarray, quat_gt_wxyz: np.ndarray, n: int = WINDO
     return table_iv_from_increments(increment_norms(quat_est_wxyz), increment_norms(quat_gt_wxyz), n)
 
 
+def tilt_heading_deg(quat_est_wxyz: np.ndarray, quat_gt_wxyz: np.ndarray,
+                     up: np.ndarray = (0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample (tilt, heading) error in degrees, each (K,): the swing and twist angles about the
+    world `up` of the world-frame error rotation q_est ⊗ q_gt*."""
+    u = np.asarray(up, dtype=float)
+    u = u / np.linalg.norm(u)
+    e = quat.multiply(quat.normalize(quat_est_wxyz), quat.conjugate(quat.normalize(quat_gt_wxyz)))
+    w = np.abs(e[:, 0])
+    along = np.abs(e[:, 1:] @ u)  # |v·u|, the vector part along the up axis (twist)
+    across = np.sqrt(np.maximum(np.sum(e[:, 1:] ** 2, axis=1) - along**2, 0.0))
+    heading = 2.0 * np.arctan2(along, w)
+    tilt = 2.0 * np.arctan2(across, np.sqrt(w**2 + along**2))
+    return np.degrees(tilt), np.degrees(heading)
+
+
 def score(quat_est_wxyz: np.ndarray, quat_gt_wxyz: np.ndarray, n: int = WINDOW_N) -> dict:
     """Both tables as one flat dict (the `rows` entries of `orinet evaluate --json`)."""
     out = asdict(table_v(quat_est_wxyz, quat_gt_wxyz))
     t4 = table_iv(quat_est_wxyz, quat_gt_wxyz, n)
     out["dq_mae"] = t4.dq_mae
     out["dq_rmse"] = t4.dq_rmse
+    tilt, heading = tilt_heading_deg(quat_est_wxyz, quat_gt_wxyz)
+    out["theta_tilt_mean_deg"] = float(np.mean(tilt))
+    out["theta_heading_mean_deg"] = float(np.mean(heading))
     return out

@@ -225,11 +225,15 @@ def _zip_member(zf: zipfile.ZipFile, rel: str, source: str) -> zipfile.ZipInfo:
     return hits[0]
 
 
-def sequence_from_zip(data: bytes | str | os.PathLike, name: str | None = None) -> Sequence:
+def sequence_from_zip(data: bytes | str | os.PathLike, name: str | None = None,
+                      max_unpacked_bytes: int | None = None) -> Sequence:
     """Read a `.zip` of a sequence folder (the folder itself or its `mav0` at any depth).
 
-    Nothing is extracted to disk; members are read into memory with a cap on the uncompressed size.
+    Nothing is extracted to disk; the two CSVs are read into memory, each refused past
+    `max_unpacked_bytes` (default `MAX_ZIP_UNCOMPRESSED_BYTES`; the service passes its own, smaller,
+    `ORINET_MAX_ZIP_UNPACKED_BYTES`), on the size the header claims and again on what really unpacks.
     """
+    cap = MAX_ZIP_UNCOMPRESSED_BYTES if max_unpacked_bytes is None else int(max_unpacked_bytes)
     source = name or "archive.zip"
     try:
         if isinstance(data, (bytes, bytearray)):
@@ -244,18 +248,17 @@ def sequence_from_zip(data: bytes | str | os.PathLike, name: str | None = None) 
         parts = []
         for rel in (IMU_REL, GT_REL):
             info = _zip_member(zf, rel, source)
-            if info.file_size > MAX_ZIP_UNCOMPRESSED_BYTES:
+            if info.file_size > cap:
                 raise DataFormatError(
-                    f"'{info.filename}' unpacks to {info.file_size} bytes, over the "
-                    f"{MAX_ZIP_UNCOMPRESSED_BYTES}-byte limit",
+                    f"'{info.filename}' unpacks to {info.file_size} bytes, over the {cap}-byte limit",
                     source=source,
                 )
             try:
                 with zf.open(info) as fh:
-                    blob = fh.read(MAX_ZIP_UNCOMPRESSED_BYTES + 1)
+                    blob = fh.read(cap + 1)
             except _MEMBER_READ_ERRORS as exc:
                 raise DataFormatError(f"cannot read '{info.filename}' from the archive ({exc})", source=source) from None
-            if len(blob) > MAX_ZIP_UNCOMPRESSED_BYTES:
+            if len(blob) > cap:
                 raise DataFormatError(f"'{info.filename}' unpacks past the size limit", source=source)
             parts.append((blob, f"{source}:{info.filename}"))
     seq_name = name or "archive"
