@@ -141,7 +141,8 @@ def test_model_error_is_an_error_frame_and_the_connection_carries_on(srv, http):
 
 @pytest.mark.slow
 def test_a_stalled_model_delays_answers_but_drops_nothing_and_http_stays_up(srv, http):
-    """There is no inference timeout: a model that takes 0.3 s per window call holds the single
+    """There is no inference timeout (a round is not cut; /health reports a long one, next test): a
+    model that takes 0.3 s per window call holds the single
     inference thread, so every session's frames wait (in order, nothing dropped, none wrong) while
     HTTP (health, sessions) keeps answering at once."""
     model = FlakyExact()
@@ -173,6 +174,46 @@ def test_a_stalled_model_delays_answers_but_drops_nothing_and_http_stays_up(srv,
     np.testing.assert_allclose([g["q"] for g in got], offline_exact(stream, 40), rtol=0, atol=1e-12)
     assert bystander.problems == [], bystander.problems
     assert max(bystander.reply_ms) >= 200  # the bystander waited behind the stall (one inference thread)
+
+
+def test_health_turns_503_stalled_while_a_round_outlasts_the_limit_and_recovers():
+    """With ORINET_INFERENCE_STALL_S = 0.5 s, a round of 5 window calls at 0.4 s each (2 s) is reported
+    as stalled by /health (503, how long it has run, what waits behind it) and the stream still gets
+    every quaternion, exactly, once the round ends; then /health is 200 again."""
+    model = FlakyExact()
+    stream = imu_stream(16)
+    with running_server(Settings(inference_stall_s=0.5)) as s, httpx.Client(base_url=s.url, timeout=10) as c:
+        s.ctx.registry.register_model("stall", model)
+        h = c.get("/health")
+        assert h.status_code == 200 and h.json()["status"] == "ok" and h.json()["inference_busy_s"] == 0.0
+        sid = create(c, "orinet:stall")
+        other = create(c, "sins")
+        with ws_connect(s, sid) as ws, ws_connect(s, other) as ws2:
+            recv_json(ws), recv_json(ws2)
+            ws.send(batch(stream, 0, 11))
+            got = recv_json(ws)["quaternions"]
+            model.delay_s = 0.4
+            ws.send(batch(stream, 11, 16))
+            time.sleep(0.2)
+            ws2.send(batch(stream, 0, 3))  # queued behind the stalled round
+            deadline, seen = time.monotonic() + 10, None
+            while time.monotonic() < deadline:
+                r = c.get("/health")
+                if r.status_code == 503:
+                    seen = r.json()
+                    break
+                time.sleep(0.05)
+            assert seen is not None, "health never reported the stall"
+            assert seen["status"] == "stalled" and seen["inference_busy_s"] > 0.5 and seen["inference_queue"] >= 1
+            got += recv_json(ws, timeout_s=30)["quaternions"]
+            assert len(recv_json(ws2, timeout_s=30)["quaternions"]) == 3
+            model.delay_s = 0.0
+            ws.send('{"flush": true}')
+            got += recv_json(ws)["quaternions"]
+        h = c.get("/health")
+        assert h.status_code == 200 and h.json()["status"] == "ok" and h.json()["inference_busy_s"] == 0.0
+    assert [g["t_ns"] for g in got] == stream.t_ns.tolist()
+    np.testing.assert_allclose([g["q"] for g in got], offline_exact(stream, 16), rtol=0, atol=1e-12)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -22,19 +22,33 @@ def _version() -> str:
         return "unknown"
 
 
-@router.get("/health", response_model=HealthResponse, summary="Liveness and installed methods")
-async def health(ctx: CtxDep) -> HealthResponse:
-    """```
+@router.get(
+    "/health",
+    response_model=HealthResponse,
+    responses={503: {"model": HealthResponse, "description": "the inference worker is stalled"}},
+    summary="Liveness and installed methods",
+)
+async def health(ctx: CtxDep, response: Response) -> HealthResponse:
+    """200 `status: ok`, or 503 `status: stalled` while an inference round has run longer than
+    `ORINET_INFERENCE_STALL_S` (a hung model call: every stream waits on that one thread).
+
+    ```
     curl localhost:8000/health
     ```"""
     methods = await run_in_threadpool(ctx.registry.valid_methods)
+    busy_s = ctx.worker.busy_s()
+    stalled = busy_s > ctx.settings.inference_stall_s
+    if stalled:
+        response.status_code = 503
     return HealthResponse(
-        status="ok",
+        status="stalled" if stalled else "ok",
         version=_version(),
         default_model=ctx.registry.default_model_name(),
         methods=methods,
         sessions=len(ctx.sessions),
         uptime_s=round(time.monotonic() - ctx.started_s, 3),
+        inference_busy_s=round(busy_s, 3),
+        inference_queue=ctx.worker.queue_depth(),
     )
 
 

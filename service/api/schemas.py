@@ -192,12 +192,16 @@ class CalibrationRequest(BaseModel):
 
 
 class HealthResponse(BaseModel):
-    status: Literal["ok"]
+    status: Literal["ok", "stalled"] = Field(
+        description="stalled (HTTP 503): the inference round now running has taken over ORINET_INFERENCE_STALL_S"
+    )
     version: str
     default_model: str | None
     methods: list[str]
     sessions: int
     uptime_s: float
+    inference_busy_s: float = Field(description="how long the inference round now running has taken; 0 when idle")
+    inference_queue: int = Field(description="requests waiting for the inference worker")
 
 
 class ModelsResponse(BaseModel):

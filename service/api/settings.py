@@ -51,6 +51,9 @@ class Settings(BaseSettings):
         False, description="permessage-deflate on WebSockets (off: it costs more CPU than it saves on small frames)"
     )
     worker_max_batch: int = Field(64, ge=1, description="requests the inference worker takes in one round")
+    inference_stall_s: float = Field(
+        30.0, gt=0, description="an inference round running longer than this makes GET /health answer 503 (stalled)"
+    )
     job_workers: int = Field(2, ge=1, description="threads running calibration/evaluation jobs")
     max_jobs_kept: int = Field(64, ge=1, description="finished jobs kept for GET /jobs; the oldest go first")
     max_pending_jobs: int = Field(16, ge=1, description="queued + running jobs at once; one more → 503")

@@ -7,6 +7,11 @@ runs the rest (classical methods, flushes, bias changes) one by one. A session n
 requests in one round, so each session sees its requests in submission order.
 
 Because only this thread touches streamers, a streamer needs no lock of its own.
+
+`busy_s()` is how long the round now running has taken (0 when idle): `GET /health` reports a stall
+past `ORINET_INFERENCE_STALL_S` with 503, so that the container's HEALTHCHECK (and an orchestrator)
+see a hung inference thread. A round is not interrupted: a Python thread cannot be, and cutting a
+push half-way would lose samples the session has accepted.
 """
 
 from __future__ import annotations
@@ -65,6 +70,7 @@ class InferenceWorker:
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
         self._stopped = threading.Event()
+        self._busy_since: float | None = None  # time.monotonic() at the start of the running round
         self.rounds = 0
 
     # ---- lifecycle ----
@@ -91,6 +97,11 @@ class InferenceWorker:
 
     def queue_depth(self) -> int:
         return self._queue.qsize()
+
+    def busy_s(self) -> float:
+        """Seconds the current round has been running; 0.0 when the worker waits for work."""
+        since = self._busy_since
+        return 0.0 if since is None else max(0.0, time.monotonic() - since)
 
     # ---- submitting ----
 
@@ -134,16 +145,20 @@ class InferenceWorker:
             if reqs is None:
                 return
             t0 = time.perf_counter()
-            # Split into rounds where each streamer appears once (keeps per-session order).
-            while reqs:
-                seen: set[int] = set()
-                now, later = [], []
-                for r in reqs:
-                    key = id(r.target.streamer)
-                    (later if key in seen else now).append(r)
-                    seen.add(key)
-                self._process(now)
-                reqs = later
+            self._busy_since = time.monotonic()
+            try:
+                # Split into rounds where each streamer appears once (keeps per-session order).
+                while reqs:
+                    seen: set[int] = set()
+                    now, later = [], []
+                    for r in reqs:
+                        key = id(r.target.streamer)
+                        (later if key in seen else now).append(r)
+                        seen.add(key)
+                    self._process(now)
+                    reqs = later
+            finally:
+                self._busy_since = None
             self.rounds += 1
             self._metrics.inference_latency.observe(time.perf_counter() - t0)
 
