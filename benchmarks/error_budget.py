@@ -21,7 +21,8 @@ to explain a figure that was already measured; no setting is chosen from it.
    φ. It is first-state aligned like any estimate and scored with θ_D, and φ is V1_01's accelerometer
    offset at rest.
 
-    .venv/bin/python benchmarks/error_budget.py [bias|drift|offset|ekf|frame ...]    # all: about 1 min on 2 cores
+    .venv/bin/python benchmarks/error_budget.py [bias|drift|offset|ekf|frame ...] [--plot docs/v1_01_frame.png]
+    # all: about 1 min on 2 cores
 
 The figures are in the README, "Where the error is".
 """
@@ -180,7 +181,7 @@ def study_ekf(seqs, loo: dict) -> None:
     print("   mean " + "   ".join(f"{k} {np.mean(r, axis=0)[0]:.3f} / {np.mean(r, axis=0)[1]:.3f}" for k, r in rows.items()))
 
 
-def study_frame(root: Path) -> None:
+def study_frame(root: Path, train, plot: Path | None = None) -> None:
     (a,) = load_aligned(root, ["V1_01_easy"])
     seg = a.head(CALIB_S)
     acc_dir = seg.accel_m_s2.mean(0) / np.linalg.norm(seg.accel_m_s2.mean(0))
@@ -189,11 +190,22 @@ def study_frame(root: Path) -> None:
     phi = Rotation.align_vectors([up_gt], [acc_dir])[0]  # shortest arc, accelerometer → reference up
     print(f"4. V1_01_easy: accelerometer vs reference up at rest (first {CALIB_S:g} s): {np.degrees(phi.magnitude()):.2f}°")
     q_phi = phi.as_quat()[[3, 0, 1, 2]]
-    est = first_state_align(quat.multiply(a.quat_gt_wxyz, np.broadcast_to(q_phi, (len(a), 4))), a.quat_gt_wxyz)
-    th = quat.distance_deg(est, a.quat_gt_wxyz)
-    t, h = metrics.tilt_heading_deg(est, a.quat_gt_wxyz)
+    frame = first_state_align(quat.multiply(a.quat_gt_wxyz, np.broadcast_to(q_phi, (len(a), 4))), a.quat_gt_wxyz)
+    th = quat.distance_deg(frame, a.quat_gt_wxyz)
+    t, h = metrics.tilt_heading_deg(frame, a.quat_gt_wxyz)
     print(f"   a perfect IMU attitude seen from a reference frame turned by it: θ_D {th.mean():.3f}° "
           f"(tilt {t.mean():.3f}°, heading {h.mean():.3f}°, max {th.max():.2f}°)")
+    if plot is not None:
+        from service.formats.plotting import plot_errors
+
+        gyro_only = quat.integrate_gyro(a.quat_gt_wxyz[0], a.gyro_rad_s[:-1] - closed_form_bias(a, CALIB_S), a.dt_s)
+        surrogate = tilt.tilt_filter(a, tilt.accel_alignment(train), CHOSEN, CALIB_S)
+        plot_errors(a.t_ns, a.quat_gt_wxyz, {
+            f"perfect attitude, reference frame turned {np.degrees(phi.magnitude()):.2f}°": frame,
+            "sins-calibrated (gyro only)": gyro_only,
+            "tilt-accel (surrogate)": surrogate,
+        }, plot, title="V1_01_easy")
+        print(f"   plot: {plot}")
 
 
 def main() -> int:
@@ -201,6 +213,8 @@ def main() -> int:
     studies = {"bias", "drift", "offset", "ekf", "frame"}
     ap.add_argument("studies", nargs="*", default=["bias", "drift", "offset", "ekf", "frame"],
                     help=", ".join(sorted(studies)))
+    ap.add_argument("--plot", type=Path, default=None, metavar="FILE.png",
+                    help="frame study: error vs time of the turned-frame attitude and two methods")
     args = ap.parse_args()
     if set(args.studies) - studies:
         ap.error(f"unknown studies {sorted(set(args.studies) - studies)}; known: {sorted(studies)}")
@@ -210,7 +224,7 @@ def main() -> int:
     loo = {a.name: tilt.accel_alignment([b for b in seqs if b is not a]) for a in seqs}
     for s in args.studies:
         {"bias": lambda: study_bias(seqs), "drift": lambda: study_drift(seqs, loo), "offset": lambda: study_offset(seqs, loo),
-         "ekf": lambda: study_ekf(seqs, loo), "frame": lambda: study_frame(root)}[s]()
+         "ekf": lambda: study_ekf(seqs, loo), "frame": lambda: study_frame(root, seqs, args.plot)}[s]()
     return 0
 
 

@@ -74,11 +74,13 @@ def load_sequence_copy(seq, name, seed_shift):
 def test_evaluate_plot_save_estimates_and_zip_input(tmp_sequence, tmp_path):
     archive = shutil.make_archive(str(tmp_path / "SIM_Z"), "zip", root_dir=tmp_sequence)
     png = tmp_path / "fig.png"
+    errors_png = tmp_path / "errors.png"
     est_dir = tmp_path / "est"
     rc = cli.main(["evaluate", archive, "--method", "sins-calibrated,madgwick", "--plot", str(png),
-                   "--save-estimates", str(est_dir), "--quiet"])
+                   "--plot-errors", str(errors_png), "--save-estimates", str(est_dir), "--quiet"])
     assert rc == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert errors_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     saved = read_estimate_csv(est_dir / "SIM_Z" / "sins-calibrated.csv")
     res = evaluation.evaluate([load_sequence(archive)], ["sins-calibrated"])
     # written with repr; the reader renormalises, which may move the last bit

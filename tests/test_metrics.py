@@ -187,3 +187,17 @@ def test_tilt_heading_about_another_up():
     tilt, heading = metrics.tilt_heading_deg(est, gt, up=(2.0, 0.0, 0.0))
     np.testing.assert_allclose(tilt, [0.0, 5.0], atol=1e-9)
     np.testing.assert_allclose(heading, [5.0, 0.0], atol=1e-9)
+
+
+def test_error_plot_draws_the_split_it_computes(tmp_path):
+    """`plot_errors` returns the curves it drew: a pure heading error of 2° then a pure tilt error of 3°."""
+    from service.formats.plotting import plot_errors
+
+    gt = np.broadcast_to(quat.multiply(about("y", 30.0), about("x", 50.0)), (4, 4))
+    est = np.stack([quat.multiply(about("z", 2.0), gt[0])] * 2 + [quat.multiply(about("x", 3.0), gt[0])] * 2)
+    png = tmp_path / "errors.png"
+    curves = plot_errors(np.arange(4, dtype=np.int64) * 5_000_000, gt, {"m": est}, png, title="hand case")
+    np.testing.assert_allclose(curves["m"], [[2, 0, 2], [2, 0, 2], [3, 3, 0], [3, 3, 0]], atol=1e-9)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="estimate 'bad' must be"):
+        plot_errors(np.arange(4, dtype=np.int64), gt, {"bad": est[:3]}, tmp_path / "x.png")

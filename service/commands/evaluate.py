@@ -2,7 +2,7 @@
 
     orinet evaluate data/euroc/MH_02_easy data/euroc/V1_01_easy --method all \
         --published data/orinet_published --external brossard=data/brossard_estimates \
-        --json rows.json --plot fig7.png --save-estimates out/
+        --json rows.json --plot fig7.png --plot-errors errors.png --save-estimates out/
 
 SEQ_DIR is an ASL sequence folder or a .zip of one. Methods: see `service.evaluation`.
 """
@@ -49,6 +49,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calib-seconds", type=float, default=2.0, help="calibration segment length, s (default 2)")
     p.add_argument("--json", type=Path, metavar="FILE", help='write {"rows": [...]} here')
     p.add_argument("--plot", type=Path, metavar="FILE.png", help="quaternion components vs time, first sequence")
+    p.add_argument("--plot-errors", type=Path, metavar="FILE.png",
+                   help="θ_D, tilt and heading error vs time of every method, first sequence")
     p.add_argument("--save-estimates", type=Path, metavar="DIR", help="write DIR/<seq>/<method>.csv")
     p.add_argument("--published", type=Path, metavar="DIR", help="OriNet published estimates (<SEQ>.csv)")
     p.add_argument("--external", action="append", default=[], metavar="NAME=DIR",
@@ -133,10 +135,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"warning: {w}", file=sys.stderr)
     if args.json is not None:
         write_json(args.json, result)
-    if args.plot is not None:
-        from service.formats.plotting import plot_quaternions
+    if args.plot is not None or args.plot_errors is not None:
+        from service.formats.plotting import plot_errors, plot_quaternions
 
         first = sequences[0].name
         a = result.aligned[first]
-        plot_quaternions(a.t_ns, a.quat_gt_wxyz, result.estimates[first], args.plot, title=first)
+        if args.plot is not None:
+            plot_quaternions(a.t_ns, a.quat_gt_wxyz, result.estimates[first], args.plot, title=first)
+        if args.plot_errors is not None:
+            plot_errors(a.t_ns, a.quat_gt_wxyz, result.estimates[first], args.plot_errors, title=first)
     return 0

@@ -54,6 +54,54 @@ def plot_quaternions(
     fig.savefig(path_or_buffer, format="png", dpi=110)
 
 
+ERROR_PANELS = ("θ_D [°]", "tilt [°]", "heading [°]")
+
+
+def plot_errors(
+    t_ns: np.ndarray,
+    gt: np.ndarray,
+    estimates: dict[str, np.ndarray],
+    path_or_buffer: str | os.PathLike | io.IOBase,
+    title: str | None = None,
+) -> dict[str, np.ndarray]:
+    """Each estimate's error against time: θ_D, and its split into tilt and heading
+    (`service.core.metrics.tilt_heading_deg`), three stacked panels. Shows where a method loses: a
+    heading that drifts alike for every method is the gyro bias, a tilt that differs is the
+    accelerometer's use. Writes a PNG; returns {name: (K, 3) [θ_D, tilt, heading] in degrees}.
+    """
+    from service.core import quaternion as quat
+    from service.core.metrics import tilt_heading_deg
+
+    t_ns = np.asarray(t_ns)
+    gt = np.asarray(gt, dtype=float)
+    if gt.shape != (len(t_ns), 4):
+        raise ValueError(f"ground truth must be ({len(t_ns)}, 4), got {gt.shape}")
+    t_s = (t_ns - t_ns[0]).astype(float) * 1e-9  # ns → s
+    curves: dict[str, np.ndarray] = {}
+    for name, q in estimates.items():
+        q = np.asarray(q, dtype=float)
+        if q.shape != gt.shape:
+            raise ValueError(f"estimate {name!r} must be {gt.shape}, got {q.shape}")
+        curves[name] = np.stack([quat.distance_deg(q, gt), *tilt_heading_deg(q, gt)], axis=1)
+    fig = Figure(figsize=(10, 8), constrained_layout=True)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(3, 1, sharex=True)
+    cmap = matplotlib.colormaps["tab20" if len(estimates) > 10 else "tab10"]
+    for c, ax in enumerate(axes):
+        for j, (name, e) in enumerate(curves.items()):
+            ax.plot(t_s, e[:, c], linewidth=0.9, color=cmap(j % cmap.N),
+                    label=f"{name} (mean {e[:, 0].mean():.2f}° / {e[:, 1].mean():.2f}° / {e[:, 2].mean():.2f}°)")
+        ax.set_ylabel(ERROR_PANELS[c])
+        ax.grid(True, linewidth=0.3)
+    axes[-1].set_xlabel("time [s]")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", fontsize="small", ncol=min(2, max(1, len(labels))))
+    if title:
+        fig.suptitle(title + " — mean θ_D / tilt / heading in the legend")
+    fig.savefig(path_or_buffer, format="png", dpi=110)
+    return curves
+
+
 def plot_ga_fitness(
     best_fitness: list[float],
     mean_fitness: list[float],
