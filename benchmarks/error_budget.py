@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.signal import butter, sosfiltfilt
 from scipy.spatial.transform import Rotation
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -80,7 +81,12 @@ def study_drift(seqs, loo: dict) -> None:
         k = len(a.head(CALIB_S))
         true_rate = quat.rate_from_quaternions(a.quat_gt_wxyz, a.dt_s)
         drift[a.name] = np.mean(a.gyro_rad_s[k:-1] - true_rate[k:], axis=0) - closed_form_bias(a, CALIB_S)
-        print(f"   {a.name:16s} in-flight − segment bias (mrad/s): {np.round(drift[a.name] * 1e3, 3)}")
+        # vibration: RMS of the 20 Hz high-passed accelerometer (motors off, idling, flying)
+        hf = np.linalg.norm(sosfiltfilt(butter(4, 20.0, btype="high", fs=1e9 / np.median(np.diff(a.t_ns)),
+                                               output="sos"), a.accel_m_s2, axis=0), axis=1)
+        vib = (np.sqrt(np.mean(hf[:k] ** 2)), np.sqrt(np.mean(hf[k:] ** 2)))
+        print(f"   {a.name:16s} in-flight − segment bias (mrad/s): {np.round(drift[a.name] * 1e3, 3)}; "
+              f"vibration segment / flight {vib[0]:.2f} / {vib[1]:.2f} m/s²")
     for axes, mask in (("all axes", np.ones(3)), ("x only", np.array([1.0, 0.0, 0.0]))):
         for scale in (0.0, 0.5, 1.0):
             rows = []
