@@ -1,6 +1,6 @@
 """Where the remaining error of the calibrated methods comes from (issue 6), measured.
 
-Five studies. The first four read the training flights only. The last reads one test flight, V1_01_easy,
+Six studies. The first five read the training flights only. The last reads one test flight, V1_01_easy,
 to explain a figure that was already measured; no setting is chosen from it.
 
 1. `bias`: the heading error of calibrated gyro integration against the calibration length, for two
@@ -13,6 +13,10 @@ to explain a figure that was already measured; no setting is chosen from it.
    0.5 or 1, and runs the `tilt-accel` surrogate.
 2. `offset`: the `tilt-accel` surrogate with each flight's accelerometer alignment fitted on that flight
    itself (an oracle no deployment has), against the leave-one-out alignment it really gets.
+2b. `mount`: a mount correction from the calibration segment. R_m, the shortest arc that takes the
+   aligned accelerometer at rest onto the ground-truth up at rest, turns the gyro (and the
+   accelerometer alignment) into the reference body frame before the surrogate runs; the same for
+   gyro-only calibrated integration.
 3. `ekf`: an error-state Kalman filter (attitude, velocity, position, gyro and accelerometer bias) with
    the pseudo-measurement that a flight stays near its start (σ_p), heading updates cut. A bounded
    position observes tilt through the double integral of the accelerometer, with no trust in its
@@ -21,7 +25,7 @@ to explain a figure that was already measured; no setting is chosen from it.
    φ. It is first-state aligned like any estimate and scored with θ_D, and φ is V1_01's accelerometer
    offset at rest.
 
-    .venv/bin/python benchmarks/error_budget.py [bias|drift|offset|ekf|frame ...] [--plot docs/v1_01_frame.png]
+    .venv/bin/python benchmarks/error_budget.py [bias|drift|offset|mount|ekf|frame ...] [--plot docs/v1_01_frame.png]
     # all: about 1 min on 2 cores
 
 The figures are in the README, "Where the error is".
@@ -31,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -117,6 +122,28 @@ def study_offset(seqs, loo: dict) -> None:
     for label, rows in acc.items():
         m = np.mean(rows, axis=0)
         print(f"   mean {label}: {m[0]:.3f} / {m[1]:.3f}")
+
+
+def study_mount(seqs, loo: dict) -> None:
+    print("2b. θ_D (°) without / with a mount correction from the calibration segment (tilt-accel surrogate; sins-calibrated)")
+    rows = []
+    for a in seqs:
+        ra = Rotation.from_rotvec(np.array(loo[a.name]))
+        seg = a.head(CALIB_S)
+        acc = ra.apply(seg.accel_m_s2).mean(0)
+        up = tilt.body_up_gt(seg).mean(0)
+        rm = Rotation.align_vectors([up / np.linalg.norm(up)], [acc / np.linalg.norm(acc)])[0]
+        turned = replace(a, gyro_rad_s=rm.apply(a.gyro_rad_s))
+        row = []
+        for seq, align in ((a, ra), (turned, rm * ra)):
+            est = tilt.tilt_filter(seq, align.as_rotvec(), CHOSEN, CALIB_S)
+            q = quat.integrate_gyro(seq.quat_gt_wxyz[0], seq.gyro_rad_s[:-1] - closed_form_bias(seq, CALIB_S), seq.dt_s)
+            row += [float(quat.distance_deg(est, a.quat_gt_wxyz).mean()), float(quat.distance_deg(q, a.quat_gt_wxyz).mean())]
+        rows.append(row)
+        print(f"   {a.name:16s} R_m {np.degrees(rm.magnitude()):.2f}°: tilt-accel {row[0]:.3f} → {row[2]:.3f}, "
+              f"sins-calibrated {row[1]:.3f} → {row[3]:.3f}")
+    m = np.mean(rows, axis=0)
+    print(f"   mean: tilt-accel {m[0]:.3f} → {m[2]:.3f}, sins-calibrated {m[1]:.3f} → {m[3]:.3f}")
 
 
 def _skew(v):
@@ -216,8 +243,8 @@ def study_frame(root: Path, train, plot: Path | None = None) -> None:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    studies = {"bias", "drift", "offset", "ekf", "frame"}
-    ap.add_argument("studies", nargs="*", default=["bias", "drift", "offset", "ekf", "frame"],
+    studies = {"bias", "drift", "offset", "mount", "ekf", "frame"}
+    ap.add_argument("studies", nargs="*", default=["bias", "drift", "offset", "mount", "ekf", "frame"],
                     help=", ".join(sorted(studies)))
     ap.add_argument("--plot", type=Path, default=None, metavar="FILE.png",
                     help="frame study: error vs time of the turned-frame attitude and two methods")
@@ -230,6 +257,7 @@ def main() -> int:
     loo = {a.name: tilt.accel_alignment([b for b in seqs if b is not a]) for a in seqs}
     for s in args.studies:
         {"bias": lambda: study_bias(seqs), "drift": lambda: study_drift(seqs, loo), "offset": lambda: study_offset(seqs, loo),
+         "mount": lambda: study_mount(seqs, loo),
          "ekf": lambda: study_ekf(seqs, loo), "frame": lambda: study_frame(root, seqs, args.plot)}[s]()
     return 0
 
