@@ -216,6 +216,38 @@ def test_health_turns_503_stalled_while_a_round_outlasts_the_limit_and_recovers(
     np.testing.assert_allclose([g["q"] for g in got], offline_exact(stream, 16), rtol=0, atol=1e-12)
 
 
+def test_a_round_that_raises_fails_its_requests_and_the_worker_lives_on():
+    """A batched call that breaks its contract (returns fewer results than sessions) used to end the
+    inference thread, leaving every stream hanging; now its requests get the error and the next
+    request is served. A stopped worker makes /health 503 `stopped`."""
+    from service.api.metrics import Metrics
+    from service.api.worker import InferenceWorker, Target
+
+    class Echo:
+        def push(self, samples):
+            return samples
+
+    key = object()
+    worker = InferenceWorker(Metrics(), batch_push=lambda k: (lambda streamers, samples: []) if k is key else None)
+    worker.start()
+    try:
+        a, b = Target(Echo(), batch_key=key), Target(Echo(), batch_key=key)
+        futures = [worker.submit(a, "push", 1), worker.submit(b, "push", 2)]
+        for f in futures:
+            with pytest.raises(ValueError, match="zip"):
+                f.result(timeout=5)
+        assert worker.alive()
+        assert worker.call(Target(Echo()), "push", 3, timeout_s=5) == 3
+    finally:
+        worker.stop()
+    assert not worker.alive()
+    with running_server(Settings()) as s, httpx.Client(base_url=s.url, timeout=10) as c:
+        assert c.get("/health").json()["status"] == "ok"
+        s.ctx.worker.stop()
+        r = c.get("/health")
+        assert r.status_code == 503 and r.json()["status"] == "stopped"
+
+
 # ---------------------------------------------------------------------------------------------
 # Clients killed mid-stream
 # ---------------------------------------------------------------------------------------------

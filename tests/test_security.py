@@ -176,12 +176,34 @@ def test_a_browser_page_of_another_site_cannot_open_the_stream():
             assert recv_json(ws)["session_id"] == sid
         with ws_connect(s, sid, origin=f"http://127.0.0.1:{s.port + 1}") as ws:  # another port is another site
             assert close_code(ws)[0] == 4403
+        with ws_connect(s, sid, origin="null") as ws:  # a file:// page or a sandboxed frame
+            assert close_code(ws) == (4403, "origin 'null' is not allowed (list it in ORINET_CORS_ORIGINS)")
     with running_server(Settings(cors_origins=["https://dash.example"])) as s, httpx.Client(base_url=s.url) as c:
         sid = c.post("/sessions", json=sins).json()["session_id"]
         with ws_connect(s, sid, origin="https://dash.example") as ws:
             assert recv_json(ws)["session_id"] == sid
         with ws_connect(s, sid, origin="https://evil.example") as ws:
             assert close_code(ws)[0] == 4403
+
+
+def test_the_origin_rule_by_hand():
+    """Same host:port (default ports optional on either side), listed origins, and the close reason
+    kept ASCII and within a close frame's 123 bytes for any origin."""
+    from service.api.middleware import CLOSE_REASON_MAX_BYTES, WebSocketOriginMiddleware, origin_refusal
+
+    mw = WebSocketOriginMiddleware(None, ["https://dash.example/"])
+
+    def ok(origin, host):
+        return mw._ok({"headers": [(b"origin", origin.encode("latin-1")), (b"host", host.encode())]})[0]
+
+    assert ok("http://localhost", "localhost:80") and ok("https://svc.example:443", "svc.example")
+    assert ok("http://[::1]:8000", "[::1]:8000") and ok("https://DASH.example", "elsewhere:1")
+    assert not ok("https://localhost", "localhost:80")  # https's default port is 443, not 80
+    assert not ok("http://localhost:8001", "localhost:8000") and not ok("localhost:8000", "localhost:8000")
+    assert not ok("http://user@localhost:8000", "localhost:8000")
+    for origin in ("https://" + "é" * 200, "x" * 500, "null"):
+        reason = origin_refusal(origin)
+        assert reason.isascii() and len(reason.encode()) <= CLOSE_REASON_MAX_BYTES, reason
 
 
 def test_the_token_is_masked_in_the_access_log():
@@ -200,15 +222,36 @@ def test_the_token_is_masked_in_the_access_log():
             access.addHandler(keep)  # after uvicorn's logging config, which replaces the handlers
             assert c.get(f"/health?token={TOKEN}&x=1").status_code == 200
             assert c.get(f"/health?x=1&TOKEN={TOKEN}").status_code == 401  # the name is case-sensitive; masked anyway
+            assert c.get(f"/health?%74oken={TOKEN}").status_code == 200  # an encoded name authenticates: masked too
             deadline = time.monotonic() + 5
-            while len(lines) < 2 and time.monotonic() < deadline:
+            while len(lines) < 3 and time.monotonic() < deadline:
                 time.sleep(0.01)
     finally:
         access.removeHandler(keep)
     health = [ln for ln in lines if "/health" in ln]
-    assert len(health) == 2, lines
+    assert len(health) == 3, lines
     assert all(TOKEN not in ln for ln in lines), lines
     assert "GET /health?token=***&x=1 HTTP/1.1" in health[0] and "/health?x=1&TOKEN=***" in health[1]
+    assert "/health?%74oken=*** HTTP/1.1" in health[2]
+
+
+def test_the_log_filter_masks_headers_and_leaves_other_lines_alone():
+    """The WebSocket library logs each handshake header at debug level as ("< %s: %s", name, value)."""
+    import logging
+
+    from service.api.middleware import RedactTokenFilter, mask_secrets
+
+    def through(msg, *args):
+        rec = logging.LogRecord("uvicorn.error", logging.DEBUG, __file__, 1, msg, args, None)
+        assert RedactTokenFilter().filter(rec) is True
+        return rec.getMessage()
+
+    assert through("< %s: %s", "Authorization", f"Bearer {TOKEN}") == "< Authorization: ***"
+    assert through("< %s: %s", "cookie", "session=abc") == "< cookie: ***"
+    assert through("< %s: %s", "host", "127.0.0.1:8000") == "< host: 127.0.0.1:8000"
+    assert through("< GET %s HTTP/1.1", f"/sessions/x/stream?token={TOKEN}") == "< GET /sessions/x/stream?token=*** HTTP/1.1"
+    assert through(f"raw authorization: Bearer {TOKEN} here") == "raw authorization: Bearer *** here"
+    assert mask_secrets("/a?tokens=1&my_token=2&tok%65n=3#token=4") == "/a?tokens=1&my_token=2&tok%65n=***#token=4"
 
 
 # ---------------------------------------------------------------------------------------------

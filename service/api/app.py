@@ -52,7 +52,7 @@ Quaternions are `[w, x, y, z]` (Hamilton, body→world); gyro `[x, y, z]` rad/s;
   4429 rate limited, 1011 internal error, 1009 frame above the transport limit, 1012 server shutdown.
 
 **Auth** — when `ORINET_API_TOKEN` is set: `Authorization: Bearer TOKEN` (or `?token=TOKEN`) on every
-request and WebSocket; `/docs` and `/openapi.json` stay open. `token=` is masked in the access log.
+request and WebSocket; `/docs` and `/openapi.json` stay open. Both are masked in uvicorn's logs.
 """
 
 

@@ -25,23 +25,28 @@ def _version() -> str:
 @router.get(
     "/health",
     response_model=HealthResponse,
-    responses={503: {"model": HealthResponse, "description": "the inference worker is stalled"}},
+    responses={503: {"model": HealthResponse, "description": "the inference worker is stalled or stopped"}},
     summary="Liveness and installed methods",
 )
 async def health(ctx: CtxDep, response: Response) -> HealthResponse:
-    """200 `status: ok`, or 503 `status: stalled` while an inference round has run longer than
-    `ORINET_INFERENCE_STALL_S` (a hung model call: every stream waits on that one thread).
+    """200 `status: ok`; 503 `status: stalled` while an inference round has run longer than
+    `ORINET_INFERENCE_STALL_S` (a hung model call: every stream waits on that one thread), or 503
+    `status: stopped` when the inference thread is not running.
 
     ```
     curl localhost:8000/health
     ```"""
     methods = await run_in_threadpool(ctx.registry.valid_methods)
     busy_s = ctx.worker.busy_s()
-    stalled = busy_s > ctx.settings.inference_stall_s
-    if stalled:
+    status = "ok"
+    if not ctx.worker.alive():
+        status = "stopped"
+    elif busy_s > ctx.settings.inference_stall_s:
+        status = "stalled"
+    if status != "ok":
         response.status_code = 503
     return HealthResponse(
-        status="stalled" if stalled else "ok",
+        status=status,
         version=_version(),
         default_model=ctx.registry.default_model_name(),
         methods=methods,

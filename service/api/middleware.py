@@ -11,7 +11,7 @@ import logging
 import re
 import secrets
 import time
-from urllib.parse import parse_qs, urlsplit
+from urllib.parse import parse_qs, unquote_plus, urlsplit
 
 from service.api.errors import CloseCode, ErrorCode
 
@@ -73,15 +73,29 @@ class TokenAuthMiddleware:
                     "reason": "missing or wrong token (?token=TOKEN or Authorization: Bearer TOKEN)"})
 
 
+_DEFAULT_PORT = {"http": "80", "https": "443", "ws": "80", "wss": "443"}
+CLOSE_REASON_MAX_BYTES = 123  # RFC 6455: a close frame's payload is ≤ 125 bytes, 2 of them the code
+
+
+def origin_refusal(origin: str) -> str:
+    """The 4403 close reason: the origin in `ascii()` form (so the reason is ASCII), cut to fit a frame."""
+    return f"origin {origin[:40]!a} is not allowed (list it in ORINET_CORS_ORIGINS)"[:CLOSE_REASON_MAX_BYTES]
+
+
 class WebSocketOriginMiddleware:
     """Refuse a WebSocket handshake whose `Origin` is another site's (cross-site WebSocket hijacking).
 
     Browsers do not apply CORS to WebSockets: any page a user opens could otherwise stream into, and
     read from, a service on their machine or network. A handshake is let through when it carries no
     `Origin` (not a browser: the Python, C++ and ROS clients send none), when the origin's host:port is
-    the `Host` it was sent to (the service's own pages), or when the origin is listed in
-    `ORINET_CORS_ORIGINS` (the same list that opens CORS for HTTP). Anything else is accepted and
-    closed at once with 4403 and a reason naming the origin, like 4401 for a bad token.
+    the `Host` it was sent to (the service's own pages; a default port, 80 or 443, may be left out on
+    either side), or when the origin is listed in `ORINET_CORS_ORIGINS` (the same list that opens CORS
+    for HTTP). Anything else is accepted and closed at once with 4403 and a reason naming the origin,
+    like 4401 for a bad token.
+
+    What it does not stop: DNS rebinding (a hostile name re-pointed at this service makes its page
+    "same host"), which reaches the HTTP routes as well. Where a browser can reach the service, set
+    `ORINET_API_TOKEN`: a page cannot know it.
     """
 
     def __init__(self, app, allowed_origins: list[str] | tuple[str, ...] = ()):
@@ -97,8 +111,15 @@ class WebSocketOriginMiddleware:
         if text.rstrip("/").lower() in self._allowed or "*" in self._allowed:
             return True, text
         host = headers.get(b"host", b"").decode("latin-1").strip().lower()
-        netloc = urlsplit(text).netloc.lower() if "://" in text else ""
-        return bool(host) and netloc == host, text
+        if "://" not in text or not host:
+            return False, text
+        parts = urlsplit(text)
+        port = _DEFAULT_PORT.get(parts.scheme.lower())
+
+        def bare(netloc: str) -> str:
+            return netloc[: -len(port) - 1] if port and netloc.endswith(":" + port) else netloc
+
+        return bare(parts.netloc.lower()) == bare(host), text
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "websocket":
@@ -112,22 +133,45 @@ class WebSocketOriginMiddleware:
         if msg["type"] != "websocket.connect":
             return
         await send({"type": "websocket.accept"})
-        reason = f"origin {origin[:60]!r} is not allowed (list it in ORINET_CORS_ORIGINS)"
-        await send({"type": "websocket.close", "code": int(CloseCode.FORBIDDEN_ORIGIN), "reason": reason[:120]})
+        await send({"type": "websocket.close", "code": int(CloseCode.FORBIDDEN_ORIGIN), "reason": origin_refusal(origin)})
 
 
-_TOKEN_IN_QUERY = re.compile(r"([?&]token=)[^&\s]*", re.IGNORECASE)
+_QUERY_PARAM = re.compile(r"([?&])([^=&\s#]+)=([^&\s#]*)")
+_BEARER = re.compile(r"(authorization:\s*bearer\s+)\S+", re.IGNORECASE)
+_SECRET_HEADERS = frozenset({"authorization", "cookie", "proxy-authorization"})
+
+
+def mask_secrets(text: str) -> str:
+    """`text` with the value of every query parameter whose decoded name is `token` (any case, so
+    `?%74oken=` too: the token check decodes names) and every `Authorization: Bearer …` replaced by ***."""
+
+    def param(m: re.Match) -> str:
+        return f"{m[1]}{m[2]}=***" if unquote_plus(m[2]).lower() == "token" else m[0]
+
+    return _BEARER.sub(r"\1***", _QUERY_PARAM.sub(param, text))
 
 
 class RedactTokenFilter(logging.Filter):
-    """Masks `token=...` in a log line's arguments (uvicorn's access log prints the full path with the
-    query string: `?token=` would otherwise land in every log file the service writes)."""
+    """Masks the token in log lines: `?token=` in a path (uvicorn's access log prints the full path
+    with the query string), and the `Authorization` header that the WebSocket library logs at debug
+    level (`"< %s: %s", name, value`). The arguments stay a tuple: uvicorn's access formatter unpacks
+    them."""
 
     def filter(self, record: logging.LogRecord) -> bool:
-        if isinstance(record.args, tuple) and record.args:
-            record.args = tuple(_TOKEN_IN_QUERY.sub(r"\1***", a) if isinstance(a, str) else a for a in record.args)
-        elif isinstance(record.msg, str):
-            record.msg = _TOKEN_IN_QUERY.sub(r"\1***", record.msg)
+        args = record.args
+        if isinstance(args, tuple) and args:
+            out = []
+            for i, a in enumerate(args):
+                prev = args[i - 1] if i else None
+                if isinstance(a, str) and isinstance(prev, str) and prev.strip().lower() in _SECRET_HEADERS:
+                    out.append("***")
+                else:
+                    out.append(mask_secrets(a) if isinstance(a, str) else a)
+            record.args = tuple(out)
+        elif isinstance(args, dict) and args:
+            record.args = {k: mask_secrets(v) if isinstance(v, str) else v for k, v in args.items()}
+        if isinstance(record.msg, str):
+            record.msg = mask_secrets(record.msg)
         return True
 
 

@@ -192,8 +192,9 @@ class CalibrationRequest(BaseModel):
 
 
 class HealthResponse(BaseModel):
-    status: Literal["ok", "stalled"] = Field(
-        description="stalled (HTTP 503): the inference round now running has taken over ORINET_INFERENCE_STALL_S"
+    status: Literal["ok", "stalled", "stopped"] = Field(
+        description="stalled (HTTP 503): the inference round now running has taken over ORINET_INFERENCE_STALL_S; "
+                    "stopped (HTTP 503): the inference thread is not running"
     )
     version: str
     default_model: str | None

@@ -26,7 +26,11 @@ class Settings(BaseSettings):
         None, description="model folder name used for method `orinet`; default: the one named in models/DEFAULT"
     )
     api_token: SecretStr | None = Field(None, description="bearer token; unset = no authentication")
-    cors_origins: list[str] = Field(default_factory=list, description="allowed CORS origins; empty = CORS closed")
+    cors_origins: list[str] = Field(
+        default_factory=list,
+        description="allowed CORS origins, and the browser origins whose pages may open the WebSocket; "
+                    "empty = CORS closed and only same-host pages",
+    )
 
     rate_limit_per_s: float = Field(
         0.0, ge=0, description="HTTP requests + WebSocket handshakes per second per client IP; 0 = no rate limit"
@@ -52,7 +56,8 @@ class Settings(BaseSettings):
     )
     worker_max_batch: int = Field(64, ge=1, description="requests the inference worker takes in one round")
     inference_stall_s: float = Field(
-        30.0, gt=0, description="an inference round running longer than this makes GET /health answer 503 (stalled)"
+        30.0, gt=0, description="an inference round (every request taken at once, up to worker_max_batch pushes) "
+                                "running longer than this makes GET /health answer 503 (stalled)"
     )
     job_workers: int = Field(2, ge=1, description="threads running calibration/evaluation jobs")
     max_jobs_kept: int = Field(64, ge=1, description="finished jobs kept for GET /jobs; the oldest go first")

@@ -8,8 +8,9 @@ requests in one round, so each session sees its requests in submission order.
 
 Because only this thread touches streamers, a streamer needs no lock of its own.
 
-`busy_s()` is how long the round now running has taken (0 when idle): `GET /health` reports a stall
-past `ORINET_INFERENCE_STALL_S` with 503, so that the container's HEALTHCHECK (and an orchestrator)
+`busy_s()` is how long the round now running has taken (0 when idle; a round is every request taken
+at once, up to `max_batch` pushes): `GET /health` reports a stall past `ORINET_INFERENCE_STALL_S`,
+and a thread that is not running, with 503, so that the container's HEALTHCHECK (and an orchestrator)
 see a hung inference thread. A round is not interrupted: a Python thread cannot be, and cutting a
 push half-way would lose samples the session has accepted.
 """
@@ -98,6 +99,10 @@ class InferenceWorker:
     def queue_depth(self) -> int:
         return self._queue.qsize()
 
+    def alive(self) -> bool:
+        """Whether the inference thread is running (False before `start` and after `stop`)."""
+        return self._thread is not None and self._thread.is_alive()
+
     def busy_s(self) -> float:
         """Seconds the current round has been running; 0.0 when the worker waits for work."""
         since = self._busy_since
@@ -155,7 +160,13 @@ class InferenceWorker:
                         key = id(r.target.streamer)
                         (later if key in seen else now).append(r)
                         seen.add(key)
-                    self._process(now)
+                    try:
+                        self._process(now)
+                    except BaseException as exc:
+                        log.exception("inference round failed; its %d request(s) get the error", len(now))
+                        for r in now:
+                            if not r.future.done():
+                                r.future.set_exception(exc)
                     reqs = later
             finally:
                 self._busy_since = None
@@ -198,7 +209,10 @@ class InferenceWorker:
 
 def _resolve(fut: concurrent.futures.Future, value: Any) -> None:
     if not fut.done():
-        fut.set_result(value)
+        try:
+            fut.set_result(value)
+        except concurrent.futures.InvalidStateError:  # cancelled between the check and the set
+            pass
 
 
 def _apply(r: _Request) -> Any:

@@ -15,6 +15,8 @@ Beyond the paper, θ_D split into what an accelerometer can observe and what it 
 world up (+z: the ground truth's world is gravity-aligned, as EuRoC's is). `theta_tilt_mean_deg` is the
 mean swing angle, which is the angle between the world up seen from the estimate and from ground
 truth; `theta_heading_mean_deg` the mean twist angle (yaw error). Neither adds up to θ_D; both are ≤ it.
+At a tilt error near 180° the split is singular (the twist axis is undefined there); heading then
+jumps between 0° and 180°.
 """
 
 from __future__ import annotations
