@@ -162,11 +162,10 @@ class InferenceWorker:
                         seen.add(key)
                     try:
                         self._process(now)
-                    except BaseException as exc:
+                    except Exception as exc:  # one bad round must not end the thread every stream waits on
                         log.exception("inference round failed; its %d request(s) get the error", len(now))
                         for r in now:
-                            if not r.future.done():
-                                r.future.set_exception(exc)
+                            _fail(r.future, exc)
                     reqs = later
             finally:
                 self._busy_since = None
@@ -201,8 +200,7 @@ class InferenceWorker:
             try:
                 res = _apply(r)
             except BaseException as exc:  # noqa: BLE001 - handed to the awaiting side, which maps it
-                if not r.future.done():
-                    r.future.set_exception(exc)
+                _fail(r.future, exc)
                 continue
             _resolve(r.future, res)
 
@@ -211,6 +209,14 @@ def _resolve(fut: concurrent.futures.Future, value: Any) -> None:
     if not fut.done():
         try:
             fut.set_result(value)
+        except concurrent.futures.InvalidStateError:  # cancelled between the check and the set
+            pass
+
+
+def _fail(fut: concurrent.futures.Future, exc: BaseException) -> None:
+    if not fut.done():
+        try:
+            fut.set_exception(exc)
         except concurrent.futures.InvalidStateError:  # cancelled between the check and the set
             pass
 
