@@ -165,7 +165,7 @@ class InferenceWorker:
                     except Exception as exc:  # one bad round must not end the thread every stream waits on
                         log.exception("inference round failed; its %d request(s) get the error", len(now))
                         for r in now:
-                            _fail(r.future, exc)
+                            _settle(r.future, exc=exc)
                     reqs = later
             finally:
                 self._busy_since = None
@@ -193,32 +193,29 @@ class InferenceWorker:
                 singles.extend(group)
                 continue
             for r, res in zip(group, results, strict=True):
-                _resolve(r.future, res)
+                _settle(r.future, res)
         if singles and not groups:
             self._metrics.batch_size.observe(len(singles))
         for r in singles:
             try:
                 res = _apply(r)
             except BaseException as exc:  # noqa: BLE001 - handed to the awaiting side, which maps it
-                _fail(r.future, exc)
+                _settle(r.future, exc=exc)
                 continue
-            _resolve(r.future, res)
+            _settle(r.future, res)
 
 
-def _resolve(fut: concurrent.futures.Future, value: Any) -> None:
-    if not fut.done():
-        try:
+def _settle(fut: concurrent.futures.Future, value: Any = None, exc: BaseException | None = None) -> None:
+    """Give the awaiting side its result (or `exc`), unless it gave up (a cancelled future) meanwhile."""
+    if fut.done():
+        return
+    try:
+        if exc is None:
             fut.set_result(value)
-        except concurrent.futures.InvalidStateError:  # cancelled between the check and the set
-            pass
-
-
-def _fail(fut: concurrent.futures.Future, exc: BaseException) -> None:
-    if not fut.done():
-        try:
+        else:
             fut.set_exception(exc)
-        except concurrent.futures.InvalidStateError:  # cancelled between the check and the set
-            pass
+    except concurrent.futures.InvalidStateError:  # cancelled between the check and the set
+        pass
 
 
 def _apply(r: _Request) -> Any:

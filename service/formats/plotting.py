@@ -13,6 +13,15 @@ from matplotlib.figure import Figure
 COMPONENTS = ("q_w", "q_x", "q_y", "q_z")
 
 
+def _time_and_truth(t_ns: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Seconds from the first sample, and the (K, 4) ground truth checked against the K instants."""
+    t_ns = np.asarray(t_ns)
+    gt = np.asarray(gt, dtype=float)
+    if gt.shape != (len(t_ns), 4):
+        raise ValueError(f"ground truth must be ({len(t_ns)}, 4), got {gt.shape}")
+    return (t_ns - t_ns[0]).astype(float) * 1e-9, gt  # ns → s
+
+
 def plot_quaternions(
     t_ns: np.ndarray,
     gt: np.ndarray,
@@ -27,11 +36,7 @@ def plot_quaternions(
     rotation; without this the curves would jump between hemispheres). Writes a PNG to a path or a
     binary file object.
     """
-    t_ns = np.asarray(t_ns)
-    gt = np.asarray(gt, dtype=float)
-    if gt.shape != (len(t_ns), 4):
-        raise ValueError(f"ground truth must be ({len(t_ns)}, 4), got {gt.shape}")
-    t_s = (t_ns - t_ns[0]).astype(float) * 1e-9  # ns → s
+    t_s, gt = _time_and_truth(t_ns, gt)
     fig = Figure(figsize=(10, 9), constrained_layout=True)
     FigureCanvasAgg(fig)
     axes = fig.subplots(4, 1, sharex=True)
@@ -72,11 +77,7 @@ def plot_errors(
     from service.core import quaternion as quat
     from service.core.metrics import tilt_heading_deg
 
-    t_ns = np.asarray(t_ns)
-    gt = np.asarray(gt, dtype=float)
-    if gt.shape != (len(t_ns), 4):
-        raise ValueError(f"ground truth must be ({len(t_ns)}, 4), got {gt.shape}")
-    t_s = (t_ns - t_ns[0]).astype(float) * 1e-9  # ns → s
+    t_s, gt = _time_and_truth(t_ns, gt)
     curves: dict[str, np.ndarray] = {}
     for name, q in estimates.items():
         q = np.asarray(q, dtype=float)
