@@ -370,6 +370,10 @@ def test_evaluate_upload_rows_equal_the_function_api_and_plot_is_png(http, excer
     png = http.get(f"/jobs/{job['job_id']}/plot.png")
     assert png.status_code == 200 and png.headers["content-type"] == "image/png"
     assert png.content[:8] == b"\x89PNG\r\n\x1a\n" and len(png.content) > 10_000
+    errors = http.get(f"/jobs/{job['job_id']}/plot.png", params={"kind": "errors"})
+    assert errors.status_code == 200 and errors.content[:8] == b"\x89PNG\r\n\x1a\n" and errors.content != png.content
+    bad = http.get(f"/jobs/{job['job_id']}/plot.png", params={"kind": "bogus"})
+    assert bad.status_code == 422 and "kind" in bad.text
 
 
 @pytest.mark.slow

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import io
 import math
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, Query, Response
@@ -62,8 +62,11 @@ async def get_job(job: JobDep) -> JobResponse:
     return job_response(job)
 
 
-def render_plot(job: Job, sequence: str | None) -> bytes:
-    from service.formats.plotting import plot_quaternions
+PlotKind = Literal["quaternions", "errors"]
+
+
+def render_plot(job: Job, sequence: str | None, kind: PlotKind = "quaternions") -> bytes:
+    from service.formats.plotting import plot_errors, plot_quaternions
 
     aligned = job.artifacts["aligned"]
     estimates = job.artifacts["estimates"]
@@ -74,7 +77,10 @@ def render_plot(job: Job, sequence: str | None) -> bytes:
     step = max(1, math.ceil(len(a.t_ns) / PLOT_MAX_POINTS))
     ests = {m: q[::step] for m, q in estimates[name].items()}
     buf = io.BytesIO()
-    plot_quaternions(a.t_ns[::step], a.quat_gt_wxyz[::step], ests, buf, title=f"{name}: quaternion vs ground truth")
+    if kind == "errors":
+        plot_errors(a.t_ns[::step], a.quat_gt_wxyz[::step], ests, buf, title=f"{name}: error vs ground truth")
+    else:
+        plot_quaternions(a.t_ns[::step], a.quat_gt_wxyz[::step], ests, buf, title=f"{name}: quaternion vs ground truth")
     return buf.getvalue()
 
 
@@ -82,22 +88,26 @@ def render_plot(job: Job, sequence: str | None) -> bytes:
     "/{job_id}/plot.png",
     response_class=Response,
     responses={
-        200: {"content": {"image/png": {}}, "description": "q_w, q_x, q_y, q_z vs time (the paper's Fig. 7)"},
+        200: {"content": {"image/png": {}},
+              "description": "q_w, q_x, q_y, q_z vs time (the paper's Fig. 7), or with kind=errors θ_D, tilt "
+                             "and heading error vs time"},
         404: {"model": ErrorResponse, "description": "unknown job"},
         409: {"model": ErrorResponse, "description": "not an evaluation job, or not done"},
     },
-    summary="Quaternion components of every method against ground truth",
+    summary="Quaternion components of every method against ground truth, or their errors",
 )
 async def get_plot(
     job: JobDep,
     sequence: Annotated[str | None, Query(description="sequence name; default the first")] = None,
+    kind: Annotated[PlotKind, Query(description="quaternions (Fig. 7) or errors (θ_D, tilt, heading)")] = "quaternions",
 ) -> Response:
     """```
     curl -o plot.png localhost:8000/jobs/$JOB/plot.png
+    curl -o errors.png 'localhost:8000/jobs/$JOB/plot.png?kind=errors'
     ```"""
     if job.kind != "evaluation":
         raise JobNotReady("plots exist for evaluation jobs only")
     if job.status != "done":
         raise JobNotReady(f"the job is {job.status}; the plot exists once it is done")
-    png = await run_in_threadpool(render_plot, job, sequence)
+    png = await run_in_threadpool(render_plot, job, sequence, kind)
     return Response(png, media_type="image/png")
