@@ -49,7 +49,15 @@ sys.path.insert(0, str(ROOT))
 from service.core import metrics
 from service.core import quaternion as quat
 from service.core.alignment import first_state_align
-from service.core.baselines import closed_form_bias, world_up_from_segment
+from service.core.baselines import (
+    GyroIntegrator,
+    closed_form_bias,
+    rotation_between,
+    run_baseline,
+    world_up_from_segment,
+)
+from service.core.simulate import skew
+from service.core.streaming import Samples
 from training import tilt
 from training.windows import default_euroc_root, load_aligned, read_split
 
@@ -74,7 +82,7 @@ def study_bias(seqs) -> None:
         for cs in (1.0, 2.0, 3.0, 5.0, 10.0):
             heads = []
             for a in seqs:
-                q = quat.integrate_gyro(a.quat_gt_wxyz[0], a.gyro_rad_s[:-1] - fn(a, cs), a.dt_s)
+                q = GyroIntegrator(a.quat_gt_wxyz[0], fn(a, cs)).push(Samples(a.t_ns, a.gyro_rad_s)).quat_wxyz
                 heads.append(metrics.tilt_heading_deg(q, a.quat_gt_wxyz)[1].mean())
             print(f"   {name:22s} {cs:4.0f} s: " + " ".join(f"{h:.3f}" for h in heads) + f"  mean {np.mean(heads):.3f}")
 
@@ -124,30 +132,31 @@ def study_offset(seqs, loo: dict) -> None:
         print(f"   mean {label}: {m[0]:.3f} / {m[1]:.3f}")
 
 
+def rest_arc(a, align: Rotation) -> Rotation:
+    """The shortest arc from the aligned accelerometer at rest (mean over the calibration segment) to
+    the ground-truth up seen from the body there (`baselines.rotation_between`)."""
+    seg = a.head(CALIB_S)
+    q = rotation_between(align.apply(seg.accel_m_s2).mean(0), tilt.body_up_gt(seg).mean(0))
+    return Rotation.from_quat(q[[1, 2, 3, 0]])
+
+
 def study_mount(seqs, loo: dict) -> None:
     print("2b. θ_D (°) without / with a mount correction from the calibration segment (tilt-accel surrogate; sins-calibrated)")
     rows = []
     for a in seqs:
         ra = Rotation.from_rotvec(np.array(loo[a.name]))
-        seg = a.head(CALIB_S)
-        acc = ra.apply(seg.accel_m_s2).mean(0)
-        up = tilt.body_up_gt(seg).mean(0)
-        rm = Rotation.align_vectors([up / np.linalg.norm(up)], [acc / np.linalg.norm(acc)])[0]
+        rm = rest_arc(a, ra)
         turned = replace(a, gyro_rad_s=rm.apply(a.gyro_rad_s))
         row = []
         for seq, align in ((a, ra), (turned, rm * ra)):
             est = tilt.tilt_filter(seq, align.as_rotvec(), CHOSEN, CALIB_S)
-            q = quat.integrate_gyro(seq.quat_gt_wxyz[0], seq.gyro_rad_s[:-1] - closed_form_bias(seq, CALIB_S), seq.dt_s)
+            q = run_baseline("sins-calibrated", seq, CALIB_S)
             row += [float(quat.distance_deg(est, a.quat_gt_wxyz).mean()), float(quat.distance_deg(q, a.quat_gt_wxyz).mean())]
         rows.append(row)
         print(f"   {a.name:16s} R_m {np.degrees(rm.magnitude()):.2f}°: tilt-accel {row[0]:.3f} → {row[2]:.3f}, "
               f"sins-calibrated {row[1]:.3f} → {row[3]:.3f}")
     m = np.mean(rows, axis=0)
     print(f"   mean: tilt-accel {m[0]:.3f} → {m[2]:.3f}, sins-calibrated {m[1]:.3f} → {m[3]:.3f}")
-
-
-def _skew(v):
-    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
 
 
 def bounded_motion_ekf(a, align_rotvec, calib_seconds=CALIB_S, sigma_p_m=5.0, every=400,
@@ -171,7 +180,7 @@ def bounded_motion_ekf(a, align_rotvec, calib_seconds=CALIB_S, sigma_p_m=5.0, ev
         rf = rot @ f
         jac = np.zeros((15, 15))
         jac[0:3, 9:12] = -rot
-        jac[3:6, 0:3] = -_skew(rf)
+        jac[3:6, 0:3] = -skew(rf)
         jac[3:6, 12:15] = -rot
         jac[6:9, 3:6] = np.eye(3)
         fk = eye + jac * dt
@@ -216,11 +225,7 @@ def study_ekf(seqs, loo: dict) -> None:
 
 def study_frame(root: Path, train, plot: Path | None = None) -> None:
     (a,) = load_aligned(root, ["V1_01_easy"])
-    seg = a.head(CALIB_S)
-    acc_dir = seg.accel_m_s2.mean(0) / np.linalg.norm(seg.accel_m_s2.mean(0))
-    up_gt = tilt.body_up_gt(seg).mean(0)
-    up_gt /= np.linalg.norm(up_gt)
-    phi = Rotation.align_vectors([up_gt], [acc_dir])[0]  # shortest arc, accelerometer → reference up
+    phi = rest_arc(a, Rotation.identity())  # the raw accelerometer → the reference up
     print(f"4. V1_01_easy: accelerometer vs reference up at rest (first {CALIB_S:g} s): {np.degrees(phi.magnitude()):.2f}°")
     q_phi = phi.as_quat()[[3, 0, 1, 2]]
     frame = first_state_align(quat.multiply(a.quat_gt_wxyz, np.broadcast_to(q_phi, (len(a), 4))), a.quat_gt_wxyz)
@@ -231,7 +236,7 @@ def study_frame(root: Path, train, plot: Path | None = None) -> None:
     if plot is not None:
         from service.formats.plotting import plot_errors
 
-        gyro_only = quat.integrate_gyro(a.quat_gt_wxyz[0], a.gyro_rad_s[:-1] - closed_form_bias(a, CALIB_S), a.dt_s)
+        gyro_only = run_baseline("sins-calibrated", a, CALIB_S)
         surrogate = tilt.tilt_filter(a, tilt.accel_alignment(train), CHOSEN, CALIB_S)
         plot_errors(a.t_ns, a.quat_gt_wxyz, {
             f"perfect attitude, reference frame turned {np.degrees(phi.magnitude()):.2f}°": frame,

@@ -29,9 +29,9 @@ HTTP statuses (first matching class wins, see `HTTP_MAP`):
 
 WebSocket close codes (`CloseCode`): 4401 unauthorised (bad or missing token), 4403 a page of another
 site (Origin not allowed), 4404 unknown or expired session, 4409 the session already has a live
-connection, 4410 the session was deleted or expired while connected, 4429 rate limited (a handshake over ORINET_RATE_LIMIT_*), 1011 internal error,
-1009 a frame above the transport limit (`Settings.ws_max_size_bytes()`), 1012 server shutting down,
-1000 normal close.
+connection, 4410 the session was deleted or expired while connected, 4429 rate limited (a handshake
+over ORINET_RATE_LIMIT_*), 1011 internal error, 1009 a frame above the transport limit
+(`Settings.ws_max_size_bytes()`), 1012 server shutting down, 1000 normal close.
 """
 
 from __future__ import annotations

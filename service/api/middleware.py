@@ -160,14 +160,11 @@ class RedactTokenFilter(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
         args = record.args
         if isinstance(args, tuple) and args:
-            out = []
-            for i, a in enumerate(args):
-                prev = args[i - 1] if i else None
-                if isinstance(a, str) and isinstance(prev, str) and prev.strip().lower() in _SECRET_HEADERS:
-                    out.append("***")
-                else:
-                    out.append(mask_secrets(a) if isinstance(a, str) else a)
-            record.args = tuple(out)
+            record.args = tuple(
+                ("***" if isinstance(prev, str) and prev.strip().lower() in _SECRET_HEADERS else mask_secrets(a))
+                if isinstance(a, str) else a
+                for prev, a in zip((None, *args), args)
+            )
         elif isinstance(args, dict) and args:
             record.args = {k: mask_secrets(v) if isinstance(v, str) else v for k, v in args.items()}
         if isinstance(record.msg, str):

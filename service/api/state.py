@@ -86,6 +86,12 @@ class Session:
         return time.monotonic() - self.last_activity_s
 
 
+UNKNOWN_SESSION = (
+    "unknown or expired session (it was never created, was deleted, expired, or the service restarted: "
+    "sessions live in memory)"
+)
+
+
 class SessionStore:
     """The session table. Ids are `secrets.token_urlsafe(24)` (192 random bits)."""
 
@@ -136,7 +142,7 @@ class SessionStore:
     def get(self, session_id: str) -> Session:
         s = self._sessions.get(session_id)
         if s is None:
-            raise UnknownSession("unknown or expired session (it was never created, was deleted, expired, or the service restarted: sessions live in memory)")
+            raise UnknownSession(UNKNOWN_SESSION)
         return s
 
     def remove(self, session_id: str) -> Session:
@@ -144,13 +150,13 @@ class SessionStore:
             s = self._sessions.pop(session_id, None)
             self._metrics.sessions.set(len(self._sessions))
         if s is None:
-            raise UnknownSession("unknown or expired session (it was never created, was deleted, expired, or the service restarted: sessions live in memory)")
+            raise UnknownSession(UNKNOWN_SESSION)
         return s
 
     def attach(self, session: Session, closer: Callable) -> None:
         with self._lock:
             if session.session_id not in self._sessions:
-                raise UnknownSession("unknown or expired session (it was never created, was deleted, expired, or the service restarted: sessions live in memory)")
+                raise UnknownSession(UNKNOWN_SESSION)
             if session._connection is not None:
                 raise AlreadyConnected(
                     "this session already has a live connection; close it first (one connection per session)"
@@ -283,7 +289,10 @@ class JobStore:
     def get(self, job_id: str) -> Job:
         j = self._jobs.get(job_id)
         if j is None:
-            raise UnknownJob("unknown job id (never submitted, dropped from the finished-job history, or the service restarted: jobs live in memory)")
+            raise UnknownJob(
+                "unknown job id (never submitted, dropped from the finished-job history, or the service "
+                "restarted: jobs live in memory)"
+            )
         return j
 
     def shutdown(self) -> None:

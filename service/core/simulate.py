@@ -60,7 +60,7 @@ GT_HEADER = (
 )
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
+def skew(v: np.ndarray) -> np.ndarray:
     """[v]×, (..., 3) → (..., 3, 3)."""
     x, y, z = np.moveaxis(v, -1, 0)
     o = np.zeros_like(x)
@@ -78,7 +78,7 @@ def right_jacobian(rotvec: np.ndarray) -> np.ndarray:
     ts = np.where(small, 1.0, th)
     a = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(ts)) / ts**2)
     b = np.where(small, 1.0 / 6.0 - th**2 / 120.0, (ts - np.sin(ts)) / ts**3)
-    k = _skew(phi)
+    k = skew(phi)
     eye = np.broadcast_to(np.eye(3), k.shape)
     return eye - a[..., None, None] * k + b[..., None, None] * (k @ k)
 

@@ -10,6 +10,9 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from service.core import quaternion as quat
+from service.core.metrics import tilt_heading_deg
+
 COMPONENTS = ("q_w", "q_x", "q_y", "q_z")
 
 
@@ -74,9 +77,6 @@ def plot_errors(
     heading that drifts alike for every method is the gyro bias, a tilt that differs is the
     accelerometer's use. Writes a PNG; returns {name: (K, 3) [θ_D, tilt, heading] in degrees}.
     """
-    from service.core import quaternion as quat
-    from service.core.metrics import tilt_heading_deg
-
     t_s, gt = _time_and_truth(t_ns, gt)
     curves: dict[str, np.ndarray] = {}
     for name, q in estimates.items():
