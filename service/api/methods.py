@@ -18,24 +18,16 @@ from __future__ import annotations
 import importlib
 import threading
 from dataclasses import dataclass
-from enum import StrEnum
 from typing import Any
 
 import numpy as np
 
+from service.core.gates import Gate
 from service.core.streaming import Streamer
 from service.errors import ConfigError, ModelError
 
 ORINET = "orinet"
 CLASSICAL = ("sins", "sins-calibrated", "sins-tilt", "madgwick", "madgwick-calibrated")
-
-
-class Gate(StrEnum):
-    """How a network session aggregates the N estimates of one state (the paper's Sec. III-B)."""
-
-    AVERAGE = "average"
-    DQ_NET = "dq_net"
-    WEIGHTING = "weighting"
 
 
 @dataclass(frozen=True)

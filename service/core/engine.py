@@ -55,31 +55,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import Enum
 from typing import Protocol
 
 import numpy as np
 
 from service.core import quaternion as quat
 from service.core.baselines import WORLD_UP, rotation_between
+from service.core.gates import Gate
 from service.core.streaming import Emitted, Samples
 from service.errors import ConfigError, ModelError, SessionError
-
-
-class Gate(str, Enum):
-    """How a step's N estimates become its increment (the paper's three gates)."""
-
-    AVERAGE = "average"
-    DQ_NET = "dq_net"
-    WEIGHTING = "weighting"
-
-    @classmethod
-    def parse(cls, value: str | Gate) -> Gate:
-        try:
-            return cls(value)
-        except ValueError:
-            choices = ", ".join(g.value for g in cls)
-            raise ConfigError(f"unknown gate {value!r}; choose one of {choices}") from None
 
 
 class WindowModel(Protocol):

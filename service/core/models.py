@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from service import paths
+from service.core.gates import Gate
 from service.errors import ModelError
 
 CARD_FILE = "model.json"
@@ -32,14 +34,13 @@ CARD_FORMAT = "orinet-model-card"
 CARD_VERSION = 1
 BASE_INPUTS = ("gyro_t", "gyro_prev", "dt_s", "q_prev")
 ACCEL_INPUT = "accel"
-GATES = ("average", "dq_net", "weighting")
+GATES = tuple(g.value for g in Gate)
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 
 
 def models_dir() -> Path:
-    """`ORINET_MODELS_DIR` if set, else the repository's `models/`."""
-    env = os.environ.get("ORINET_MODELS_DIR")
-    return Path(env) if env else Path(__file__).resolve().parents[2] / "models"
+    """`ORINET_MODELS_DIR` if set, else the repository's `models/` (`service.paths.models_dir`)."""
+    return paths.models_dir()
 
 
 def sha256_file(path: str | os.PathLike) -> str:
