@@ -32,7 +32,7 @@ sys.path.insert(0, str(REPO))
 
 from service.core import quaternion as quat
 from service.core.alignment import align_sequence, first_state_align
-from service.core.baselines import closed_form_bias
+from service.core.segment import closed_form_bias
 from service.formats.euroc import GT_REL, IMU_REL, load_sequence
 
 SEQ = "V1_01_easy"

@@ -49,13 +49,10 @@ sys.path.insert(0, str(ROOT))
 from service.core import metrics
 from service.core import quaternion as quat
 from service.core.alignment import first_state_align
-from service.core.baselines import (
-    GyroIntegrator,
-    closed_form_bias,
-    rotation_between,
-    run_baseline,
-    world_up_from_segment,
-)
+from service.core.catalogue import run_offline as run_baseline
+from service.core.geometry import rotation_between
+from service.core.integrators import GyroIntegrator
+from service.core.segment import closed_form_bias, world_up_from_segment
 from service.core.simulate import skew
 from service.core.streaming import Samples
 from training import tilt
@@ -134,7 +131,7 @@ def study_offset(seqs, loo: dict) -> None:
 
 def rest_arc(a, align: Rotation) -> Rotation:
     """The shortest arc from the aligned accelerometer at rest (mean over the calibration segment) to
-    the ground-truth up seen from the body there (`baselines.rotation_between`)."""
+    the ground-truth up seen from the body there (`geometry.rotation_between`)."""
     seg = a.head(CALIB_S)
     q = rotation_between(align.apply(seg.accel_m_s2).mean(0), tilt.body_up_gt(seg).mean(0))
     return Rotation.from_quat(q[[1, 2, 3, 0]])

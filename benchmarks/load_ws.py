@@ -319,11 +319,9 @@ Reference = Callable[[SessionPlan, ImuStream], Emitted]
 
 def classical_reference(plan: SessionPlan, stream: ImuStream) -> Emitted:
     """What one offline push of the same samples gives, with the gains the service streams with."""
-    from service.core.baselines import make_streamer, parse_method
-    from service.evaluation import load_tuned_gains
+    from service.core.catalogue import gains_for, get, load_tuned_gains, make_streamer
 
-    method = parse_method(plan.method)
-    params = load_tuned_gains().get(method.value, {}) if method.tuned else {}
+    params = gains_for(get(plan.method), load_tuned_gains())
     st = make_streamer(plan.method, np.array(plan.q0), np.array(plan.gyro_bias), **params)
     return Emitted.concat([st.push(stream.samples(st.needs_accel)), st.flush()])
 
@@ -343,9 +341,9 @@ def engine_reference(model) -> Reference:
 
 def default_reference(method: str) -> Reference | None:
     """Classical methods; `orinet` (models/DEFAULT) or `orinet:NAME` from ORINET_MODELS_DIR / models (loaded here)."""
-    from service.api.methods import CLASSICAL
+    from service.core import catalogue
 
-    if method in CLASSICAL:
+    if method in catalogue.streamable_names():
         return classical_reference
     if method == "orinet" or method.startswith("orinet:"):
         from service.core.models import load_model

@@ -24,8 +24,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from service.core.alignment import align_sequence
+from service.core.types import GroundTruth, ImuData, Sequence
 from service.evaluation import evaluate
-from service.formats.euroc import GroundTruth, ImuData, Sequence, load_sequence
+from service.formats.euroc import load_sequence
 from service.leaderboard import markdown_table
 from training.config import TrainConfig  # torch-free, like training.windows
 from training.windows import split_train_validation

@@ -30,8 +30,8 @@ from service.core.alignment import AlignedSequence
 from service.core.engine import Engine, Gate, WindowModel
 from service.core.ga import NARROW_RANGE_RAD_S, PAPER_RANGE_RAD_S, GaConfig, GaResult, minimise_batch
 from service.core.streaming import Samples
+from service.core.types import GroundTruth, ImuData
 from service.errors import CalibrationError
-from service.formats.euroc import GroundTruth, ImuData
 
 DEFAULT_SECONDS = 5.0  # the paper calibrates on the first 5 s
 

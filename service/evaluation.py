@@ -4,16 +4,16 @@ What the CLI (`orinet evaluate`, `orinet score`) and the web API call. Metrics a
 (Tables IV and V of the paper); every estimate is first-state aligned and scored on every IMU sample of
 the ground-truth span (BASELINES.md).
 
-Method names: the classical `baselines.Method` values; `orinet` (the default model) and `orinet:NAME`
-(the model in `models/NAME/`), run by `service.model_eval.run_model`; `all` = every baseline plus every
-model found under `models/`. External estimates (`orinet-published`, `--external NAME=DIR`) are files
+Method names (`catalogue.parse_method_name`): the classical records of `service.core.catalogue`;
+`orinet` (the default model) and `orinet:NAME` (the model in `models/NAME/`), run by
+`service.model_eval.run_model`; `all` = every classical method plus every model found in the models
+folder (`service.paths.models_dir()`: `$ORINET_MODELS_DIR`, else `models/`).
+External estimates (`orinet-published`, `--external NAME=DIR`) are files
 scored with `score_estimate`.
 """
 
 from __future__ import annotations
 
-import importlib
-import json
 import math
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -21,18 +21,16 @@ from pathlib import Path
 
 import numpy as np
 
-from service.core import baselines, metrics
+from service import model_eval, paths
+from service.core import catalogue, metrics
 from service.core.alignment import AlignedSequence, align_sequence, first_state_align, groundtruth_at
-from service.core.baselines import Method
+from service.core.catalogue import is_model_method
+from service.core.types import GroundTruth, ImuData, Sequence
 from service.errors import ConfigError, DataFormatError
 from service.formats import estimates as est_io
-from service.formats.euroc import GroundTruth, ImuData, Sequence
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-MODELS_DIR = REPO_ROOT / "models"
-TUNED_GAINS_PATH = Path(__file__).resolve().parent / "core" / "tuned_gains.json"
 PUBLISHED_METHOD = "orinet-published"
-MODEL_METHOD = "orinet"
+MODEL_METHOD = catalogue.MODEL_METHOD
 
 # The numeric fields of a row, in table order (Table V with θ_D's tilt/heading split, then Table IV).
 METRIC_FIELDS = (
@@ -82,19 +80,15 @@ class EvaluationResult:
         raise KeyError((sequence, method))
 
 
-def is_model_method(name: str) -> bool:
-    """`orinet` or `orinet:NAME` (not `orinet-published`, which is an external estimate)."""
-    return name == MODEL_METHOD or name.startswith(MODEL_METHOD + ":")
-
-
-def available_models(models_dir: Path = MODELS_DIR) -> list[str]:
-    """NAMEs of `models_dir/NAME/model.json`, sorted."""
+def available_models(models_dir: Path | None = None) -> list[str]:
+    """NAMEs of `models_dir/NAME/model.json` (default `paths.models_dir()`), sorted."""
+    models_dir = Path(models_dir) if models_dir is not None else paths.models_dir()
     if not models_dir.is_dir():
         return []
     return sorted(p.parent.name for p in models_dir.glob("*/model.json"))
 
 
-def expand_methods(methods: Iterable[str], models_dir: Path = MODELS_DIR) -> list[str]:
+def expand_methods(methods: Iterable[str], models_dir: Path | None = None) -> list[str]:
     """Validate method names and expand `all`; keeps order, drops repeats. ConfigError on unknown names."""
     models = available_models(models_dir)
     out: list[str] = []
@@ -103,16 +97,14 @@ def expand_methods(methods: Iterable[str], models_dir: Path = MODELS_DIR) -> lis
         if not name:
             continue
         if name == "all":
-            names = [m.value for m in Method] + ([MODEL_METHOD] + [f"{MODEL_METHOD}:{n}" for n in models] if models else [])
-        elif is_model_method(name):
-            if name != MODEL_METHOD and not name.split(":", 1)[1]:
-                raise ConfigError(f"method {name!r}: give a model name after 'orinet:' (found: {models or 'none'})")
-            names = [name]
+            names = catalogue.names() + ([MODEL_METHOD] + [f"{MODEL_METHOD}:{n}" for n in models] if models else [])
         else:
             try:
-                names = [Method(name).value]
-            except ValueError:
-                valid = [m.value for m in Method] + [MODEL_METHOD] + [f"{MODEL_METHOD}:{n}" for n in models] + ["all"]
+                names = [catalogue.parse_method_name(name).name]
+            except ConfigError as exc:
+                if "give a model name" in str(exc):
+                    raise
+                valid = catalogue.names() + [MODEL_METHOD] + [f"{MODEL_METHOD}:{n}" for n in models] + ["all"]
                 raise ConfigError(f"unknown method {name!r}; valid names: {', '.join(valid)}") from None
         out.extend(n for n in names if n not in out)
     if not out:
@@ -120,29 +112,20 @@ def expand_methods(methods: Iterable[str], models_dir: Path = MODELS_DIR) -> lis
     return out
 
 
-def load_tuned_gains(path: Path = TUNED_GAINS_PATH) -> dict[str, dict]:
-    """{method: gains} from `tuned_gains.json` (written by `python -m service.tuning`)."""
-    if not path.is_file():
-        raise ConfigError(f"tuned gains file {path} is missing; create it with: python -m service.tuning")
-    try:
-        doc = json.loads(path.read_text())
-        return {m: dict(entry["gains"]) for m, entry in doc["methods"].items()}
-    except (ValueError, KeyError, TypeError) as exc:
-        raise ConfigError(f"tuned gains file {path} is not valid ({exc}); rerun: python -m service.tuning") from None
-
-
-def _gains_for(method: Method, tuned: Mapping[str, dict] | None) -> dict:
-    if not method.tuned:
-        return {}
-    if tuned is None or method.value not in tuned:
-        raise ConfigError(f"no tuned gains for {method.value!r} in {TUNED_GAINS_PATH}; run: python -m service.tuning")
-    return dict(tuned[method.value])
+# What an attitude-only method (no heading, referenced to gravity) is not scored on: every figure that
+# depends on its arbitrary heading. Its tilt and Table IV's displacement figures still apply.
+HEADING_DEPENDENT_FIELDS = (
+    "theta_d_mean_deg", "theta_d_median_deg", "theta_d_rmse_deg", "theta_d_max_deg", "theta_heading_mean_deg",
+    "mae_qw", "mae_qx", "mae_qy", "mae_qz", "q_error_len_mean",
+)
 
 
 def _score_row(sequence: str, method: str, est: np.ndarray, gt: np.ndarray, calib_seconds: float | None,
-               warnings: list[str]) -> dict:
+               warnings: list[str], attitude_only: bool = False) -> dict:
     row = {"sequence": sequence, "method": method}
     row.update(metrics.score(est, gt))
+    if attitude_only:
+        row.update(dict.fromkeys(HEADING_DEPENDENT_FIELDS))
     row["calib_seconds"] = calib_seconds
     row["warnings"] = list(warnings)
     return row
@@ -156,7 +139,8 @@ def _mean_rows(rows: list[dict]) -> list[dict]:
         mean = {"sequence": "mean", "method": m}
         for f in METRIC_FIELDS:
             vals = [r[f] for r in rs if r[f] is not None and not math.isnan(r[f])]
-            mean[f] = float(np.mean(vals)) if vals else float("nan")
+            # None when no row has the figure (an attitude-only method's θ_D), NaN when they are NaN.
+            mean[f] = float(np.mean(vals)) if vals else (None if all(r[f] is None for r in rs) else float("nan"))
         mean["samples"] = int(sum(r["samples"] for r in rs))
         mean["sequences"] = len(rs)
         mean["calib_seconds"] = rs[0]["calib_seconds"]
@@ -166,14 +150,6 @@ def _mean_rows(rows: list[dict]) -> list[dict]:
 
 
 def _run_models(method: str, aligned: list[AlignedSequence], calib_seconds: float) -> list[np.ndarray]:
-    try:
-        model_eval = importlib.import_module("service.model_eval")
-    except ModuleNotFoundError as exc:
-        if exc.name != "service.model_eval":
-            raise
-        raise ConfigError(
-            f"method {method!r}: the model path is not available (service.model_eval is not installed)"
-        ) from None
     out = model_eval.run_model(method, aligned, calib_seconds)
     if len(out) != len(aligned):
         raise ConfigError(f"method {method!r}: run_model returned {len(out)} estimates for {len(aligned)} sequences")
@@ -193,7 +169,7 @@ def evaluate(
     external: Mapping[str, Path] | None = None,
     tuned_gains: Mapping[str, dict] | None = None,
     progress: Callable[[str, str], None] | None = None,
-    models_dir: Path = MODELS_DIR,
+    models_dir: Path | None = None,
 ) -> EvaluationResult:
     """Score `methods` on `sequences` (see the module docstring for names).
 
@@ -204,8 +180,8 @@ def evaluate(
     progress(sequence, method) is called before each run.
     """
     names = expand_methods(methods, models_dir)
-    if tuned_gains is None and any(not is_model_method(n) and Method(n).tuned for n in names):
-        tuned_gains = load_tuned_gains()
+    if tuned_gains is None and any(not is_model_method(n) and catalogue.get(n).tuned for n in names):
+        tuned_gains = catalogue.load_tuned_gains()
     if not sequences:
         raise ConfigError("no sequence given")
     result = EvaluationResult()
@@ -232,15 +208,15 @@ def evaluate(
                 result.estimates[a.name][name] = est
                 rows.append(_score_row(a.name, name, est, a.quat_gt_wxyz, calib_seconds, a.warnings))
             continue
-        m = Method(name)
-        gains = _gains_for(m, tuned_gains)
+        spec = catalogue.get(name)
+        gains = catalogue.gains_for(spec, tuned_gains)
         for a in aligned:
             if progress:
                 progress(a.name, name)
-            est = baselines.run_baseline(m, a, calib_seconds, gains)
+            est = catalogue.run_offline(spec, a, calib_seconds, gains)
             result.estimates[a.name][name] = est
-            rows.append(_score_row(a.name, name, est, a.quat_gt_wxyz, calib_seconds if m.calibrated else None,
-                                   a.warnings))
+            rows.append(_score_row(a.name, name, est, a.quat_gt_wxyz, calib_seconds if spec.calibrated else None,
+                                   a.warnings, attitude_only=spec.attitude_only))
     for ext_name, folder in (external or {}).items():
         for seq in sequences:
             path = Path(folder) / f"{seq.name}.csv"
@@ -298,7 +274,7 @@ def parse_external(specs: Iterable[str]) -> dict[str, Path]:
         name = name.strip()
         if not sep or not name or not folder:
             raise ConfigError(f"--external {spec!r}: expected NAME=DIR")
-        if name in {m.value for m in Method} or is_model_method(name) or name == "all":
+        if name in catalogue.names() or is_model_method(name) or name == "all":
             raise ConfigError(f"--external {spec!r}: {name!r} is a method name; pick another label")
         if not Path(folder).is_dir():
             raise ConfigError(f"--external {spec!r}: {folder} is not a folder")

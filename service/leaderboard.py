@@ -16,7 +16,7 @@ import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from service.core.baselines import STREAMABLE, Method
+from service.core import catalogue
 from service.errors import ConfigError
 
 RESULTS_NAME = "RESULTS.json"
@@ -53,7 +53,7 @@ def recommend(models_dir: Path, model_name: str | None) -> Recommendation | None
     rows = load_mean_rows(models_dir)
     if not rows:
         return None
-    streamable = {m.value for m in STREAMABLE}
+    streamable = set(catalogue.streamable_names())
     classical = {m: r for m, r in rows.items() if m in streamable}
     if not classical:
         return None
@@ -77,7 +77,7 @@ def advisory(models_dir: Path, model_name: str) -> str | None:
     rec = recommend(models_dir, model_name)
     if rec is None or rec.model_is_better is not False:
         return None
-    needs = " (it needs accel in every sample)" if Method(rec.best_classical_method) is not Method.SINS_CALIBRATED else ""
+    needs = " (it needs accel in every sample)" if catalogue.get(rec.best_classical_method).needs_accel else ""
     return (
         f"model {model_name!r} scores {rec.model_theta_d_mean_deg:.2f}° mean θ_D on the {rec.split}; "
         f"the classical method {rec.best_classical_method!r} scores {rec.best_classical_theta_d_mean_deg:.2f}°: "
@@ -95,7 +95,9 @@ def write(results: list[Path], out: Path) -> dict:
         for r in doc["rows"]:
             if r.get("sequence") == "mean":
                 rows[r["method"]] = r
-    doc = {"split": "test", "from": sources, "rows": sorted(rows.values(), key=lambda r: r["theta_d_mean_deg"])}
+    # Attitude-only methods (no θ_D) sort last.
+    by_theta = sorted(rows.values(), key=lambda r: (r["theta_d_mean_deg"] is None, r["theta_d_mean_deg"] or 0.0))
+    doc = {"split": "test", "from": sources, "rows": by_theta}
     Path(out).write_text(json.dumps(doc, indent=1) + "\n")
     return doc
 

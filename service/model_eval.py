@@ -12,12 +12,12 @@ flushed, so each estimate is (K, 4), aligned with the sequence's samples.
 
 World up (variant `tilt`, whose graph takes the world up as +z): the up comes from the calibration
 segment as for `sins-tilt` (the mean over it of q_gt ⊗ (R_a·a) ⊗ q_gt*, R_a the card's accelerometer
-alignment; `baselines.world_up_from_segment`) and is given to every engine session, the GA's rollouts
+alignment; `segment.world_up_from_segment`) and is given to every engine session, the GA's rollouts
 included (`EngineSession.set_world_up`: the engine turns the frame). With no calibration
 (calib_seconds = 0) the up is +z of the ground-truth frame.
 
 Bias method: the GA (the paper's) unless the card's `training.calibration_method` says
-`closed-form` (the mean of measured − true rate over the segment, `baselines.closed_form_bias`, what
+`closed-form` (the mean of measured − true rate over the segment, `segment.closed_form_bias`, what
 calibrated integration uses). The `tilt` variant says so: on its training flights the GA's 2 s bias
 cost it 1.30° against 0.73° on MH_01_easy with everything else equal (the GA fits the orientation
 error over the segment, which the tilt feedback flattens); README "Decisions".
@@ -33,23 +33,20 @@ import numpy as np
 
 from service.calibration import CalibrationResult, CalibrationSegment, calibrate_many, ga_config
 from service.core.alignment import AlignedSequence
-from service.core.baselines import closed_form_bias, world_up_from_segment
+from service.core.catalogue import parse_method_name
 from service.core.engine import Engine
 from service.core.models import LoadedModel, load_model
+from service.core.segment import closed_form_bias, world_up_from_segment
 from service.core.streaming import Samples
 from service.errors import ConfigError, ModelError
-
-METHOD = "orinet"
 
 
 def model_name_of(method: str) -> str | None:
     """`orinet` → None (the default model), `orinet:NAME` → NAME; ConfigError otherwise."""
-    m = method.strip()
-    if m == METHOD:
-        return None
-    if m.startswith(METHOD + ":") and len(m) > len(METHOD) + 1:
-        return m.split(":", 1)[1]
-    raise ConfigError(f"method {method!r} is not a model method (use 'orinet' or 'orinet:NAME')")
+    parsed = parse_method_name(method)
+    if not parsed.is_model:
+        raise ConfigError(f"method {method!r} is not a model method (use 'orinet' or 'orinet:NAME')")
+    return parsed.model
 
 
 @dataclass

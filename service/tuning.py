@@ -4,7 +4,7 @@ Run: `.venv/bin/python -m service.tuning` (about 2–4 min on 2 cores). Options:
 default `$ORINET_EUROC` or `<repo>/../shared/data/euroc`), `--calib-seconds 2`, `--out FILE` (default
 `service/core/tuned_gains.json`), `--methods m1,m2` (a subset; the others keep their entries).
 
-For each tuned method (`sins-tilt` and every `<filter>-calibrated`) a small grid is tried on the six
+For each tuned method (a catalogue record with a `tuning_grid`: `sins-tilt` and every `<filter>-calibrated`) its grid is tried on the six
 training sequences of `split.json`; the score is θ_D mean (first-state aligned, every sample), averaged
 over the sequences, and the best point is kept. The file records the gains, the grid with every point's
 score, the training mean reached, the calibration length and the date. `orinet evaluate` only reads it.
@@ -16,36 +16,22 @@ import argparse
 import datetime as dt
 import itertools
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from service.core import baselines
+from service import paths
+from service.core import catalogue
 from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence, align_sequence
 from service.formats.euroc import load_sequence
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-TUNED_GAINS_PATH = Path(__file__).resolve().parent / "core" / "tuned_gains.json"
 
-# A few points per filter: each point costs one pass over ~150k training samples (~5 s for the
-# pure-Python ahrs filters, ~0.1 s for VQF).
-GRIDS: dict[str, dict[str, list]] = {
-    "sins-tilt": {"gain_rad_s": [0.01, 0.02, 0.03, 0.05, 0.1]},
-    "madgwick-calibrated": {"gain": [0.001, 0.003, 0.01, 0.033]},
-    "aqua-calibrated": {"alpha": [0.0001, 0.0003, 0.001, 0.003]},
-    "complementary-calibrated": {"gain": [0.9, 0.99, 0.995, 0.999, 0.9999]},
-    # ahrs' Mahony requires k_I > 0; 1e-9 is "no integral term" in practice.
-    "mahony-calibrated": {"k_P": [0.03, 0.1, 0.3, 1.0], "k_I": [1e-9, 0.003, 0.03]},
-    "vqf-calibrated": {"tauAcc": [1.0, 3.0, 10.0, 30.0], "motionBiasEstEnabled": [True, False]},
-}
-
-
-def default_data_root() -> Path:
-    return Path(os.environ.get("ORINET_EUROC", REPO_ROOT.parent / "shared" / "data" / "euroc"))
+def grids() -> dict[str, dict[str, list]]:
+    """{method: grid} of every tuned record in the catalogue (`MethodSpec.tuning_grid`)."""
+    return {s.name: dict(s.tuning_grid) for s in catalogue.specs() if s.tuned}
 
 
 def grid_points(grid: dict[str, list]) -> list[dict]:
@@ -58,13 +44,13 @@ def train_mean_deg(method: str, aligned: list[AlignedSequence], calib_seconds: f
     """θ_D mean of `method` with `gains`, averaged over the sequences."""
     means = []
     for a in aligned:
-        est = baselines.run_baseline(method, a, calib_seconds, gains)
+        est = catalogue.run_offline(method, a, calib_seconds, gains)
         means.append(float(np.mean(quat.distance_deg(est, a.quat_gt_wxyz))))
     return float(np.mean(means))
 
 
 def tune(method: str, aligned: list[AlignedSequence], calib_seconds: float) -> dict:
-    grid = GRIDS[method]
+    grid = grids()[method]
     results = []
     for gains in grid_points(grid):
         t0 = time.perf_counter()
@@ -84,15 +70,15 @@ def tune(method: str, aligned: list[AlignedSequence], calib_seconds: float) -> d
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m service.tuning", description=__doc__.splitlines()[0])
-    parser.add_argument("--data", type=Path, default=default_data_root(), help="EuRoC root with split.json")
+    parser.add_argument("--data", type=Path, default=paths.euroc_root(), help="EuRoC root with split.json")
     parser.add_argument("--calib-seconds", type=float, default=2.0)
-    parser.add_argument("--out", type=Path, default=TUNED_GAINS_PATH)
-    parser.add_argument("--methods", default=",".join(GRIDS), help=f"comma list, of: {', '.join(GRIDS)}")
+    parser.add_argument("--out", type=Path, default=paths.tuned_gains_path())
+    parser.add_argument("--methods", default=",".join(grids()), help=f"comma list, of: {', '.join(grids())}")
     args = parser.parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    unknown = [m for m in methods if m not in GRIDS]
+    unknown = [m for m in methods if m not in grids()]
     if unknown:
-        parser.error(f"unknown method(s) {unknown}; tunable: {', '.join(GRIDS)}")
+        parser.error(f"unknown method(s) {unknown}; tunable: {', '.join(grids())}")
     split = json.loads((args.data / "split.json").read_text())
     names = split["train"]
     print(f"loading {len(names)} training sequences from {args.data}", file=sys.stderr)

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from service.core import simulate as sim
-from service.formats.euroc import Sequence
+from service.core.types import Sequence
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -8,8 +8,8 @@ import pytest
 from service.core import quaternion as quat
 from service.core import simulate as sim
 from service.core.alignment import align_sequence, first_state_align, groundtruth_at
+from service.core.types import GroundTruth, Sequence
 from service.errors import DataFormatError
-from service.formats.euroc import GroundTruth, Sequence
 
 T0 = sim.DEFAULT_T0_NS
 TRAJ = sim.ConstantRate(rate_rad_s=(0.4, -0.9, 1.3), q0_wxyz=(0.3, -0.5, 0.1, 0.8))

@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 from server import close_code, recv_json, running_server, ws_connect
 
+from service import paths
 from service.api.settings import Settings
 from service.core import quaternion as quat
-from service.core.baselines import make_streamer
+from service.core.catalogue import make_streamer
 from service.core.streaming import Emitted, Samples
 from service.formats.euroc import GT_REL, IMU_REL, sequence_from_bytes
 
@@ -346,7 +347,7 @@ def test_evaluate_upload_rows_equal_the_function_api_and_plot_is_png(http, excer
     from service import evaluation
 
     imu_b, gt_b = excerpt
-    tuned = evaluation.TUNED_GAINS_PATH.is_file()  # sins-tilt's gain comes from it
+    tuned = paths.tuned_gains_path().is_file()  # sins-tilt's gain comes from it
     methods = "sins,sins-calibrated" + (",sins-tilt" if tuned else "")
     r = http.post("/evaluate", files={"imu": ("data.csv", imu_b), "groundtruth": ("gt.csv", gt_b)},
                   data={"methods": methods, "calib_seconds": "2", "name": "V1_01_first20s"})
@@ -378,10 +379,9 @@ def test_evaluate_upload_rows_equal_the_function_api_and_plot_is_png(http, excer
 
 @pytest.mark.slow
 def test_evaluate_archive_and_default_methods(srv, http, excerpt):
-    from service import evaluation
 
-    if not evaluation.TUNED_GAINS_PATH.is_file():
-        pytest.skip(f"{evaluation.TUNED_GAINS_PATH} is missing (sins-tilt, a default method, needs it)")
+    if not paths.tuned_gains_path().is_file():
+        pytest.skip(f"{paths.tuned_gains_path()} is missing (sins-tilt, a default method, needs it)")
     imu_b, gt_b = excerpt
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.core import baselines as bl
+from service.core import catalogue, geometry, integrators, library_filters, segment
 from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence, align_sequence
 from service.core.streaming import Emitted, Samples
@@ -64,17 +64,17 @@ def theta(est, a: AlignedSequence) -> np.ndarray:
 def test_closed_form_bias_recovers_a_known_bias_while_rotating():
     b = np.array([0.004, -0.021, 0.013])
     a = constant_rate_sequence([0.3, -0.2, 0.5], b)
-    np.testing.assert_allclose(bl.closed_form_bias(a, 2.0), b, atol=1e-9)
+    np.testing.assert_allclose(segment.closed_form_bias(a, 2.0), b, atol=1e-9)
     # calibrated integration then follows the truth; the raw one does not
-    assert theta(bl.run_baseline("sins-calibrated", a, 2.0), a).max() < 1e-5
-    assert theta(bl.run_baseline("sins", a, 2.0), a)[-1] > 5.0
+    assert theta(catalogue.run_offline("sins-calibrated", a, 2.0), a).max() < 1e-5
+    assert theta(catalogue.run_offline("sins", a, 2.0), a)[-1] > 5.0
 
 
 def test_raw_sins_error_is_bias_times_time_for_a_parallel_bias():
     # rate and bias both along body z: the error is a rotation about z by |b|·t, exactly
     b = np.array([0.0, 0.0, 0.01])
     a = constant_rate_sequence([0.0, 0.0, 0.4], b, duration_s=20.0)
-    th = theta(bl.run_baseline("sins", a, 2.0), a)
+    th = theta(catalogue.run_offline("sins", a, 2.0), a)
     t_s = (a.t_ns - a.t_ns[0]) * 1e-9
     np.testing.assert_allclose(th, np.degrees(0.01 * t_s), atol=1e-6)
 
@@ -84,17 +84,17 @@ def test_tilt_correction_settles_at_asin_of_bias_error_over_gain():
     # k·(â × v̂) = −k·sin(e)·x̂ balances it at e = asin(δb/k). Raw integration drifts δb·t.
     db, k = 0.002, 0.1
     a = constant_rate_sequence([0.0, 0.0, 0.0], [db, 0.0, 0.0], q0=np.array([1.0, 0.0, 0.0, 0.0]), duration_s=100)
-    s = bl.TiltCorrectedIntegrator(a.quat_gt_wxyz[0], np.zeros(3), world_up=[0, 0, 1],
-                                   params=bl.TiltParams(gain_rad_s=k))
+    s = integrators.TiltCorrectedIntegrator(a.quat_gt_wxyz[0], np.zeros(3), world_up=[0, 0, 1],
+                                   params=integrators.TiltParams(gain_rad_s=k))
     est = s.push(Samples(a.t_ns, a.gyro_rad_s, a.accel_m_s2)).quat_wxyz
     assert theta(est, a)[-1] == pytest.approx(math.degrees(math.asin(db / k)), abs=0.01)
-    raw = bl.GyroIntegrator(a.quat_gt_wxyz[0]).push(Samples(a.t_ns, a.gyro_rad_s)).quat_wxyz
+    raw = integrators.GyroIntegrator(a.quat_gt_wxyz[0]).push(Samples(a.t_ns, a.gyro_rad_s)).quat_wxyz
     assert theta(raw, a)[-1] == pytest.approx(math.degrees(db * 100.0), abs=1e-6)
 
 
 def test_live_tilt_world_up_comes_from_the_initial_quaternion_and_first_samples():
     a = constant_rate_sequence([0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
-    s = bl.make_streamer("sins-tilt", a.quat_gt_wxyz[0], np.zeros(3), up_window_s=0.5)
+    s = catalogue.make_streamer("sins-tilt", a.quat_gt_wxyz[0], np.zeros(3), up_window_s=0.5)
     assert s.world_up is None
     s.push(Samples(a.t_ns[:50], a.gyro_rad_s[:50], a.accel_m_s2[:50]))  # 0.245 s: not yet
     assert s.world_up is None
@@ -104,15 +104,15 @@ def test_live_tilt_world_up_comes_from_the_initial_quaternion_and_first_samples(
 
 def test_world_up_from_segment_is_the_gravity_direction():
     a = constant_rate_sequence([0.1, 0.2, -0.3], [0.0, 0.0, 0.0])
-    np.testing.assert_allclose(bl.world_up_from_segment(a, 2.0), [0.0, 0.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(segment.world_up_from_segment(a, 2.0), [0.0, 0.0, 1.0], atol=1e-12)
 
 
 @pytest.mark.parametrize("method", ["sins", "sins-calibrated", "sins-tilt"])
 def test_streaming_in_chunks_equals_one_pass_synthetic(method):
     a = constant_rate_sequence([0.3, -0.2, 0.5], [0.01, 0.02, -0.03], duration_s=5.0)
     kw = {"world_up": [0.0, 0.0, 1.0]} if method == "sins-tilt" else {}
-    one = _stream(bl.make_streamer(method, a.quat_gt_wxyz[0], [0.01, 0.02, -0.03], **kw), a, len(a))
-    seven = _stream(bl.make_streamer(method, a.quat_gt_wxyz[0], [0.01, 0.02, -0.03], **kw), a, 7)
+    one = _stream(catalogue.make_streamer(method, a.quat_gt_wxyz[0], [0.01, 0.02, -0.03], **kw), a, len(a))
+    seven = _stream(catalogue.make_streamer(method, a.quat_gt_wxyz[0], [0.01, 0.02, -0.03], **kw), a, 7)
     np.testing.assert_array_equal(one.t_ns, a.t_ns)
     assert np.abs(one.quat_wxyz - seven.quat_wxyz).max() <= 1e-12
 
@@ -129,7 +129,7 @@ def _stream(streamer, a: AlignedSequence, chunk: int) -> Emitted:
 
 def test_set_bias_applies_from_the_next_step():
     a = constant_rate_sequence([0.0, 0.0, 0.2], [0.0, 0.0, 0.05])
-    s = bl.GyroIntegrator(a.quat_gt_wxyz[0])
+    s = integrators.GyroIntegrator(a.quat_gt_wxyz[0])
     first = s.push(Samples(a.t_ns[:100], a.gyro_rad_s[:100]))
     s.set_bias([0.0, 0.0, 0.05])
     rest = s.push(Samples(a.t_ns[100:], a.gyro_rad_s[100:]))
@@ -140,30 +140,30 @@ def test_set_bias_applies_from_the_next_step():
 
 def test_streamer_contract_flags_and_misuse():
     q0 = np.array([1.0, 0.0, 0.0, 0.0])
-    assert bl.make_streamer("sins", q0, None).needs_accel is False
-    assert bl.make_streamer("sins-calibrated", q0, np.zeros(3)).lag_samples == 0
-    tilt = bl.make_streamer("sins-tilt", q0, np.zeros(3))
+    assert catalogue.make_streamer("sins", q0, None).needs_accel is False
+    assert catalogue.make_streamer("sins-calibrated", q0, np.zeros(3)).lag_samples == 0
+    tilt = catalogue.make_streamer("sins-tilt", q0, np.zeros(3))
     assert tilt.needs_accel is True and tilt.lag_samples == 0
-    with pytest.raises(SessionError, match="needs accel_m_s2"):
+    with pytest.raises(SessionError, match="needs the accelerometer"):
         tilt.push(Samples(np.array([1, 2], dtype=np.int64), np.zeros((2, 3))))
-    s = bl.make_streamer("sins", q0, None)
+    s = catalogue.make_streamer("sins", q0, None)
     s.push(Samples(np.array([10, 20], dtype=np.int64), np.zeros((2, 3))))
-    with pytest.raises(SessionError, match="increase strictly"):
+    with pytest.raises(SessionError, match="t_ns 20 is not after the previous sample's 20"):
         s.push(Samples(np.array([20, 30], dtype=np.int64), np.zeros((2, 3))))
     with pytest.raises(ConfigError, match="cannot stream"):
-        bl.make_streamer("vqf", q0, np.zeros(3))
+        catalogue.make_streamer("vqf", q0, np.zeros(3))
     with pytest.raises(ConfigError, match="unknown sins-tilt parameter"):
-        bl.make_streamer("sins-tilt", q0, np.zeros(3), gain=1.0)
+        catalogue.make_streamer("sins-tilt", q0, np.zeros(3), gain=1.0)
     with pytest.raises(ConfigError, match="valid names: sins, sins-calibrated"):
-        bl.parse_method("kalman")
+        catalogue.get("kalman")
 
 
 def test_calibration_segment_errors():
     a = constant_rate_sequence([0.0, 0.0, 0.0], [0.0, 0.0, 0.0], duration_s=1.0)
     with pytest.raises(CalibrationError, match="positive number of seconds"):
-        bl.closed_form_bias(a, 0.0)
+        segment.closed_form_bias(a, 0.0)
     with pytest.raises(CalibrationError, match="need at least 2"):
-        bl.closed_form_bias(a, 0.001)
+        segment.closed_form_bias(a, 0.001)
 
 
 def test_quat_to_rpy_inverts_ahrs_from_rpy():
@@ -171,12 +171,12 @@ def test_quat_to_rpy_inverts_ahrs_from_rpy():
 
     rpy = np.array([[0.3, -0.4, 2.0], [-2.5, 1.2, -0.7], [0.0, 0.0, 0.0]])
     q = np.asarray(QuaternionArray().from_rpy(rpy))
-    np.testing.assert_allclose(bl.quat_to_rpy(q), rpy, atol=1e-12)
+    np.testing.assert_allclose(geometry.quat_to_rpy(q), rpy, atol=1e-12)
 
 
 def test_rotation_between_maps_a_onto_b():
     for a_vec, b_vec in [([1, 0, 0], [0, 0, 1]), ([0.2, -3, 1], [0, 0, 5]), ([0, 0, -1], [0, 0, 1])]:
-        r = bl.rotation_between(np.array(a_vec, float), np.array(b_vec, float))
+        r = geometry.rotation_between(np.array(a_vec, float), np.array(b_vec, float))
         out = quat.rotate(r, np.array(a_vec, float) / np.linalg.norm(a_vec))
         np.testing.assert_allclose(out, np.array(b_vec) / np.linalg.norm(b_vec), atol=1e-12)
 
@@ -188,32 +188,44 @@ def test_rotation_between_maps_a_onto_b():
 @pytest.mark.parametrize("method", ["madgwick", "aqua", "complementary", "mahony", "vqf"])
 def test_library_filter_holds_a_tilted_rest(method):
     a = constant_rate_sequence([0.0, 0.0, 0.0], [0.0, 0.0, 0.0], duration_s=3.0)
-    assert theta(bl.run_baseline(method, a, 2.0), a).max() < 0.05
+    assert theta(catalogue.run_offline(method, a, 2.0), a).max() < 0.05
 
 
 @pytest.mark.parametrize("method", ["madgwick", "aqua", "mahony", "vqf"])
 def test_library_filter_follows_a_rotation(method):
     a = constant_rate_sequence([0.3, -0.2, 0.5], [0.0, 0.0, 0.0], duration_s=5.0)
-    assert theta(bl.run_baseline(method, a, 2.0), a).max() < 1.0
+    assert theta(catalogue.run_offline(method, a, 2.0), a).max() < 1.0
 
 
 def test_calibrated_filter_removes_the_bias_and_uses_gains():
     b = np.array([0.0, 0.0, 0.03])  # about body z, horizontal in the x-up mounting: drives tilt
     a = constant_rate_sequence([0.0, 0.0, 0.0], b, duration_s=10.0)
-    raw = theta(bl.run_baseline("madgwick", a, 2.0, {"gain": 0.003}), a)
-    cal = theta(bl.run_baseline("madgwick-calibrated", a, 2.0, {"gain": 0.003}), a)
+    raw = theta(catalogue.run_offline("madgwick", a, 2.0, {"gain": 0.003}), a)
+    cal = theta(catalogue.run_offline("madgwick-calibrated", a, 2.0, {"gain": 0.003}), a)
     assert cal.max() < 0.01
     assert raw[-1] > 1.0
     with pytest.raises(ConfigError, match="rejected the gains"):
-        bl.run_baseline("madgwick-calibrated", a, 2.0, {"gain": -1.0})
+        catalogue.run_offline("madgwick-calibrated", a, 2.0, {"gain": -1.0})
 
 
-def test_method_enum_groups():
-    assert {m.value for m in bl.Method if not m.calibrated} == {"sins", "madgwick", "aqua", "complementary",
-                                                               "mahony", "vqf"}
-    assert bl.Method.VQF_CALIBRATED.library == "vqf" and bl.Method.SINS_TILT.library is None
-    assert {m.value for m in bl.Method if m.tuned} == {"sins-tilt"} | {
+def test_catalogue_groups():
+    assert {s.name for s in catalogue.specs() if not s.calibrated} >= {"sins", "madgwick", "aqua", "complementary",
+                                                                       "mahony", "vqf"}
+    assert {s.name for s in catalogue.specs() if s.tuned} == {"sins-tilt"} | {
         f"{n}-calibrated" for n in ("madgwick", "aqua", "complementary", "mahony", "vqf")}
+    assert catalogue.streamable_names()[:5] == ["sins", "sins-calibrated", "sins-tilt", "madgwick",
+                                                "madgwick-calibrated"]
+
+
+def test_one_exception_per_misuse_set_bias_is_a_session_error():
+    """Issue 12 point 2: a bad bias is the same SessionError from every streamer (engine included)."""
+    q0 = np.array([1.0, 0.0, 0.0, 0.0])
+    for name in catalogue.streamable_names():
+        st = catalogue.make_streamer(name, q0, np.zeros(3))
+        with pytest.raises(SessionError, match=r"gyro bias must be 3 finite numbers \(rad/s\)"):
+            st.set_bias(np.array([0.0, np.nan, 0.0]))
+        with pytest.raises(SessionError, match=r"gyro bias must be 3 finite numbers"):
+            st.set_bias([1.0, 2.0])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -232,13 +244,13 @@ def test_calibrated_sins_reproduces_baselines_per_sequence(euroc_root):
     for name, ref in CALIBRATED_2S.items():
         a = _aligned(str(euroc_root), name)
         for c in CALIBRATED_MEAN:
-            est = bl.run_baseline("sins-calibrated", a, c)
+            est = catalogue.run_offline("sins-calibrated", a, c)
             means[c].append(float(np.mean(theta(est, a))))
         assert means[2.0][-1] == pytest.approx(ref, abs=0.02), name
         # the lead's convention: integrate_gyro(q_gt[0], gyro[:-1] − b, dt) with gyro[k] over k → k+1
-        b = bl.closed_form_bias(a, 2.0)
+        b = segment.closed_form_bias(a, 2.0)
         ref_est = quat.integrate_gyro(a.quat_gt_wxyz[0], a.gyro_rad_s[:-1] - b, a.dt_s)
-        assert np.abs(bl.run_baseline("sins-calibrated", a, 2.0) - ref_est).max() < 1e-12
+        assert np.abs(catalogue.run_offline("sins-calibrated", a, 2.0) - ref_est).max() < 1e-12
     for c, ref in CALIBRATED_MEAN.items():
         assert np.mean(means[c]) == pytest.approx(ref, abs=0.01), c
 
@@ -247,10 +259,10 @@ def test_calibrated_sins_reproduces_baselines_per_sequence(euroc_root):
 @pytest.mark.parametrize("method", ["sins", "sins-calibrated", "sins-tilt"])
 def test_streaming_in_chunks_of_7_equals_offline_on_euroc(euroc_root, method):
     a = _aligned(str(euroc_root), "V2_02_medium")
-    offline = bl.run_baseline(method, a, 2.0)
-    b = bl.closed_form_bias(a, 2.0)
-    kw = {"world_up": bl.world_up_from_segment(a, 2.0)} if method == "sins-tilt" else {}
-    chunked = _stream(bl.make_streamer(method, a.quat_gt_wxyz[0], b, **kw), a, 7)
+    offline = catalogue.run_offline(method, a, 2.0)
+    b = segment.closed_form_bias(a, 2.0)
+    kw = {"world_up": segment.world_up_from_segment(a, 2.0)} if method == "sins-tilt" else {}
+    chunked = _stream(catalogue.make_streamer(method, a.quat_gt_wxyz[0], b, **kw), a, 7)
     np.testing.assert_array_equal(chunked.t_ns, a.t_ns)
     assert np.abs(offline - chunked.quat_wxyz).max() <= 1e-12
 
@@ -259,12 +271,12 @@ def test_streaming_in_chunks_of_7_equals_offline_on_euroc(euroc_root, method):
 def test_sins_tilt_beats_calibrated_sins_on_euroc(euroc_root):
     # BASELINES.md: k = 0.03 rad/s gives 0.94° on V2_02 where calibrated integration gives 1.46°
     a = _aligned(str(euroc_root), "V2_02_medium")
-    tilt = float(np.mean(theta(bl.run_baseline("sins-tilt", a, 2.0, {"gain_rad_s": 0.03}), a)))
-    cal = float(np.mean(theta(bl.run_baseline("sins-calibrated", a, 2.0), a)))
+    tilt = float(np.mean(theta(catalogue.run_offline("sins-tilt", a, 2.0, {"gain_rad_s": 0.03}), a)))
+    cal = float(np.mean(theta(catalogue.run_offline("sins-calibrated", a, 2.0), a)))
     assert tilt == pytest.approx(TILT_003["V2_02_medium"], abs=0.02)
     assert tilt < cal - 0.4
     # the live variant (world up from its own first 0.5 s, no ground truth) also beats it here
-    live = bl.make_streamer("sins-tilt", a.quat_gt_wxyz[0], bl.closed_form_bias(a, 2.0), gain_rad_s=0.03)
+    live = catalogue.make_streamer("sins-tilt", a.quat_gt_wxyz[0], segment.closed_form_bias(a, 2.0), gain_rad_s=0.03)
     est = live.push(Samples(a.t_ns, a.gyro_rad_s, a.accel_m_s2)).quat_wxyz
     assert float(np.mean(theta(est, a))) < cal
 
@@ -274,7 +286,7 @@ def test_sins_tilt_reproduces_baselines_on_the_test_split(euroc_root):
     got = []
     for name, ref in TILT_003.items():
         a = _aligned(str(euroc_root), name)
-        got.append(float(np.mean(theta(bl.run_baseline("sins-tilt", a, 2.0, {"gain_rad_s": 0.03}), a))))
+        got.append(float(np.mean(theta(catalogue.run_offline("sins-tilt", a, 2.0, {"gain_rad_s": 0.03}), a))))
         assert got[-1] == pytest.approx(ref, abs=0.02), name
     assert np.mean(got) == pytest.approx(1.08, abs=0.01)
 
@@ -282,10 +294,10 @@ def test_sins_tilt_reproduces_baselines_on_the_test_split(euroc_root):
 def test_madgwick_streamer_in_chunks_equals_the_offline_library_run():
     a = constant_rate_sequence([0.3, -0.2, 0.5], [0.01, 0.02, -0.03], duration_s=3.0)
     b = np.array([0.01, 0.02, -0.03])
-    offline = bl.run_madgwick(a.t_ns, a.gyro_rad_s - b, a.accel_m_s2, a.quat_gt_wxyz[0], gain=0.003)
-    chunked = _stream(bl.make_streamer("madgwick-calibrated", a.quat_gt_wxyz[0], b, gain=0.003), a, 7)
+    offline = library_filters.run_madgwick(a.t_ns, a.gyro_rad_s - b, a.accel_m_s2, a.quat_gt_wxyz[0], gain=0.003)
+    chunked = _stream(catalogue.make_streamer("madgwick-calibrated", a.quat_gt_wxyz[0], b, gain=0.003), a, 7)
     np.testing.assert_array_equal(chunked.t_ns, a.t_ns)
     assert np.abs(offline - chunked.quat_wxyz).max() <= 1e-12
-    assert bl.make_streamer("madgwick", a.quat_gt_wxyz[0], b).bias_rad_s.tolist() == [0.0, 0.0, 0.0]
+    assert catalogue.make_streamer("madgwick", a.quat_gt_wxyz[0], b).bias_rad_s.tolist() == [0.0, 0.0, 0.0]
     with pytest.raises(ConfigError, match="unknown madgwick-calibrated parameter"):
-        bl.make_streamer("madgwick-calibrated", a.quat_gt_wxyz[0], b, k_P=1.0)
+        catalogue.make_streamer("madgwick-calibrated", a.quat_gt_wxyz[0], b, k_P=1.0)

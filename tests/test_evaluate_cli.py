@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import json
 import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from service import cli, evaluation
+from service.core import catalogue
 from service.core import quaternion as quat
 from service.core.alignment import align_sequence
 from service.errors import ConfigError, DataFormatError
@@ -99,7 +99,7 @@ def test_unknown_method_is_a_config_error_listing_the_names(tmp_sequence, capsys
 
 
 def test_all_expands_to_baselines_and_installed_models(tmp_path):
-    baselines = [m.value for m in evaluation.Method]
+    baselines = catalogue.names()
     assert evaluation.expand_methods(["all"], tmp_path / "none") == baselines
     for name in ("tiny", "paper"):
         (tmp_path / name).mkdir()
@@ -109,22 +109,14 @@ def test_all_expands_to_baselines_and_installed_models(tmp_path):
                                                                                "orinet:tiny"]
 
 
-def test_model_method_without_model_module_is_a_config_error(sim_sequence, monkeypatch):
-    monkeypatch.setitem(sys.modules, "service.model_eval", None)  # as if the module did not exist
-    with pytest.raises(ConfigError, match="model path is not available"):
-        evaluation.evaluate([sim_sequence], ["orinet"])
-
-
 def test_model_method_dispatches_to_run_model(sim_sequence, monkeypatch):
-    import types
-
     calls = []
 
     def run_model(method, aligned_sequences, calib_seconds):
         calls.append((method, [a.name for a in aligned_sequences], calib_seconds))
         return [a.quat_gt_wxyz for a in aligned_sequences]  # a perfect "model"
 
-    monkeypatch.setitem(sys.modules, "service.model_eval", types.SimpleNamespace(run_model=run_model))
+    monkeypatch.setattr(evaluation.model_eval, "run_model", run_model)
     res = evaluation.evaluate([sim_sequence], ["orinet:fake"], calib_seconds=1.5)
     assert calls == [("orinet:fake", [sim_sequence.name], 1.5)]
     assert res.row(sim_sequence.name, "orinet:fake")["theta_d_max_deg"] < 1e-5

@@ -14,8 +14,8 @@ from service.calibration import CalibrationSegment, calibrate, calibrate_many, c
 from service.core import ga
 from service.core import quaternion as quat
 from service.core.engine import ExactIntegrationModel
+from service.core.types import ImuData
 from service.errors import CalibrationError
-from service.formats.euroc import ImuData
 
 EUROC_LIKE_BIAS = np.array([-0.002, 0.021, 0.077])  # rad/s, about V1_01_easy's
 ADIS_SIGMA = 1.6968e-4 * np.sqrt(200.0)  # rad/s per sample: noise density × √f_s
@@ -146,7 +146,7 @@ def test_calibration_on_real_euroc_matches_the_closed_form_bias(euroc_root):
     # V1_01_easy, first 2 s with ground truth: the exact-physics rollout's best bias is close to the
     # closed-form one (mean of measured − true rate, BASELINES.md); they weigh the samples differently.
     from service.core.alignment import align_sequence
-    from service.core.baselines import closed_form_bias
+    from service.core.segment import closed_form_bias
     from service.formats.euroc import load_sequence
 
     aligned = align_sequence(load_sequence(euroc_root / "V1_01_easy"))

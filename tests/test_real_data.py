@@ -16,8 +16,9 @@ import pytest
 from service.core import metrics
 from service.core import quaternion as quat
 from service.core.alignment import align_sequence, first_state_align, groundtruth_at
+from service.core.types import Sequence
 from service.formats.estimates import read_estimate_csv
-from service.formats.euroc import Sequence, load_sequence
+from service.formats.euroc import load_sequence
 
 pytestmark = pytest.mark.slow
 

@@ -16,7 +16,7 @@ from server import close_code, recv_json, running_server, ws_connect
 
 from service.api.settings import Settings
 from service.core import quaternion as quat
-from service.core.baselines import make_streamer
+from service.core.catalogue import make_streamer
 from service.core.streaming import Emitted, Samples
 from service.formats.euroc import IMU_REL, ImuData, read_imu_csv
 
@@ -110,10 +110,9 @@ def replay(streamer, imu: ImuData, chunks: list[tuple[int, int]]) -> Emitted:
 
 def tuned(method: str) -> dict:
     """The training-split gains a session of `method` streams with (empty for untuned methods)."""
-    from service.core.baselines import parse_method
-    from service.evaluation import load_tuned_gains
+    from service.core.catalogue import gains_for, get, load_tuned_gains
 
-    return load_tuned_gains().get(method, {}) if parse_method(method).tuned else {}
+    return gains_for(get(method), load_tuned_gains())
 
 
 def offline_classical(method: str, imu: ImuData, stop: int) -> Emitted:

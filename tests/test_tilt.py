@@ -21,7 +21,7 @@ from service.cli import main as cli_main
 from service.core import quaternion as quat
 from service.core import simulate as sim
 from service.core.alignment import AlignedSequence, align_sequence
-from service.core.baselines import WORLD_UP, rotation_between
+from service.core.geometry import WORLD_UP, rotation_between
 from service.core.metrics import table_v
 from service.errors import ConfigError
 from service.model_eval import run_model_detailed

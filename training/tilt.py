@@ -37,12 +37,8 @@ from scipy.spatial.transform import Rotation
 
 from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence
-from service.core.baselines import (
-    TiltCorrectedIntegrator,
-    TiltParams,
-    closed_form_bias,
-    world_up_from_segment,
-)
+from service.core.integrators import TiltCorrectedIntegrator, TiltParams
+from service.core.segment import closed_form_bias, world_up_from_segment
 from service.core.streaming import Samples
 from service.errors import ConfigError
 from training.windows import Segment, WindowSet, fit_scaling, load_aligned, read_split
@@ -134,7 +130,7 @@ def tilt_filter(
     """The surrogate: closed-form bias and world up from the first `calib_seconds` (or the given
     `bias_rad_s`, `up`), then the tilt feedback per sample from q_gt[0]. Returns (K, 4).
 
-    It is `sins-tilt`'s loop (`baselines.TiltCorrectedIntegrator`) fed the window-mean corrected
+    It is `sins-tilt`'s loop (`integrators.TiltCorrectedIntegrator`) fed the window-mean corrected
     accelerometer ā, with no low-pass of its own (τ = 0) and the gate σ."""
     b = closed_form_bias(a, calib_seconds) if bias_rad_s is None else np.asarray(bias_rad_s, dtype=float)
     u = world_up_from_segment(a, calib_seconds, align_rotvec) if up is None else np.asarray(up, dtype=float)

@@ -160,7 +160,7 @@ def _card_says_closed_form(ctx: AppContext, session: Session) -> bool:
 
 def _world_up(ctx: AppContext, session: Session, segment: Segment) -> dict:
     """For a model that takes the world up (variant `tilt`): measure it over the segment (the mean of
-    q ⊗ (R_a·a) ⊗ q*, `baselines.world_up_from_segment`) and give it to the session, which accepts it
+    q ⊗ (R_a·a) ⊗ q*, `segment.world_up_from_segment`) and give it to the session, which accepts it
     only before its first sample. Returns the result fields `world_up` and `world_up_applied`."""
     if not session.method.is_network:
         return {}
@@ -168,7 +168,7 @@ def _world_up(ctx: AppContext, session: Session, segment: Segment) -> dict:
     if not getattr(card, "takes_world_up", False) or segment.accel_m_s2 is None:
         return {}
     from service.core.alignment import AlignedSequence
-    from service.core.baselines import world_up_from_segment
+    from service.core.segment import world_up_from_segment
 
     k = len(segment.t_ns)
     q = np.broadcast_to(quat.normalize(segment.quat_wxyz), (k, 4))

@@ -1,33 +1,29 @@
 """Method names the service accepts, and how each becomes a `Streamer`.
 
-Names: `orinet` (the default model: `Settings.model`, else the folder named in `models/DEFAULT`),
-`orinet:NAME` (model folder `models/NAME`), and the classical streamers `sins` (raw gyro
-integration), `sins-calibrated` (integration minus the session's gyro bias), `sins-tilt`
-(calibrated integration with an accelerometer tilt correction; needs `accel` in every sample) and
-`madgwick` / `madgwick-calibrated` (ahrs' Madgwick filter; needs `accel`; the calibrated one is the best
-classical method measured on EuRoC, see README). Tuned methods (`sins-tilt`, `madgwick-calibrated`)
-stream with the gains tuned on the training split (`service/core/tuned_gains.json`), the same gains
-`orinet evaluate` uses, so a session and an offline evaluation agree.
-
-The engine and model modules are imported when first needed, so the service starts (and the
-classical methods work) without them.
+Names (`catalogue.parse_method_name`): `orinet` (the default model: `Settings.model`, else the folder
+named in `models/DEFAULT`), `orinet:NAME` (model folder `models/NAME`), and every classical record of
+`service.core.catalogue` that streams (`MethodSpec.stream`; the others, such as RIANN, are refused with
+the list of those that do). Tuned methods stream with the gains tuned on the training split
+(`service/core/tuned_gains.json`), the same gains `orinet evaluate` uses, so a session and an offline
+evaluation agree.
 """
 
 from __future__ import annotations
 
-import importlib
 import threading
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from service.core import catalogue
+from service.core import models as model_store
+from service.core.engine import Engine
 from service.core.gates import Gate
 from service.core.streaming import Streamer
 from service.errors import ConfigError, ModelError
 
-ORINET = "orinet"
-CLASSICAL = ("sins", "sins-calibrated", "sins-tilt", "madgwick", "madgwick-calibrated")
+ORINET = catalogue.MODEL_METHOD
 
 
 @dataclass(frozen=True)
@@ -42,15 +38,6 @@ class ResolvedMethod:
         return self.model_name is not None
 
 
-def _optional_module(name: str):
-    try:
-        return importlib.import_module(name)
-    except ModuleNotFoundError as exc:
-        if exc.name == name:
-            return None
-        raise
-
-
 class MethodRegistry:
     """Resolves method names, loads each model once (thread-safe), builds streamers."""
 
@@ -63,12 +50,6 @@ class MethodRegistry:
 
     # ---- model catalogue ----
 
-    def models_module(self):
-        return _optional_module("service.core.models")
-
-    def engine_module(self):
-        return _optional_module("service.core.engine")
-
     def register_model(self, name: str, model: Any) -> None:
         """Serve an in-memory `engine.WindowModel` as `orinet:NAME` (no model folder needed)."""
         with self._lock:
@@ -76,30 +57,21 @@ class MethodRegistry:
             self._models[name] = model
 
     def model_names(self) -> list[str]:
-        mod = self.models_module()
-        if mod is None:
-            return sorted(self._registered)
         try:
-            names = mod.list_models()
+            names = model_store.list_models()
         except Exception:  # noqa: BLE001 - a broken models/ folder must not take the listing down
             names = []
         return sorted({*(n if isinstance(n, str) else n.name for n in names), *self._registered})
 
     def model_cards(self) -> list[dict]:
-        mod = self.models_module()
-        if mod is None:
-            return []
-        return [c.to_dict() for c in mod.list_models()]
+        return [c.to_dict() for c in model_store.list_models()]
 
     def default_model_name(self) -> str | None:
         """The model `orinet` means, or None when there is none (no engine, no models/DEFAULT)."""
         if self._default_model_override:
             return self._default_model_override
-        mod = self.models_module()
-        if mod is None:
-            return None
         try:
-            return mod.default_model_name()
+            return model_store.default_model_name()
         except Exception:  # noqa: BLE001 - missing DEFAULT is reported by resolve()
             return None
 
@@ -107,7 +79,7 @@ class MethodRegistry:
         """Every name `resolve` accepts now, for error messages and GET /models."""
         out = [ORINET] if self.default_model_name() else []
         out += [f"{ORINET}:{n}" for n in self.model_names()]
-        return out + list(CLASSICAL)
+        return out + catalogue.streamable_names()
 
     def _unknown(self, method: str) -> ConfigError:
         return ConfigError(f"unknown method {method!r}; valid methods: {', '.join(self.valid_methods())}")
@@ -115,9 +87,18 @@ class MethodRegistry:
     def resolve(self, method: str) -> ResolvedMethod:
         """Validate a method name (ConfigError listing the valid ones; ModelError if its model is missing)."""
         method = method.strip()
-        if method in CLASSICAL:
+        try:
+            parsed = catalogue.parse_method_name(method)
+        except ConfigError:
+            raise self._unknown(method) from None
+        if not parsed.is_model:
+            if not parsed.spec.streams:
+                raise ConfigError(
+                    f"method {method!r} cannot stream in a session (run it offline with POST /evaluate); "
+                    f"valid methods: {', '.join(self.valid_methods())}"
+                )
             return ResolvedMethod(method, None)
-        if method == ORINET:
+        if parsed.model is None:
             name = self.default_model_name()
             if not name:
                 raise ModelError(
@@ -125,22 +106,16 @@ class MethodRegistry:
                     "or ORINET_MODEL); use one of: " + ", ".join(self.valid_methods())
                 )
             return ResolvedMethod(method, name)
-        if method.startswith(ORINET + ":"):
-            name = method.split(":", 1)[1]
-            if not name or name not in self.model_names():
-                raise self._unknown(method)
-            return ResolvedMethod(method, name)
-        raise self._unknown(method)
+        if parsed.model not in self.model_names():
+            raise self._unknown(method)
+        return ResolvedMethod(method, parsed.model)
 
     def model(self, name: str):
         """The loaded model `name` (loaded on first use, then shared by every session)."""
         with self._lock:
             if name in self._models:
                 return self._models[name]
-        mod = self.models_module()
-        if mod is None:
-            raise ModelError("the network engine is not installed (service.core.models is missing)")
-        loaded = mod.load_model(name)
+        loaded = model_store.load_model(name)
         with self._lock:
             return self._models.setdefault(name, loaded)
 
@@ -152,10 +127,7 @@ class MethodRegistry:
         with self._lock:
             if key in self._engines:
                 return self._engines[key]
-        engine_mod = self.engine_module()
-        if engine_mod is None:
-            raise ModelError("the network engine is not installed (service.core.engine is missing)")
-        eng = engine_mod.Engine(model, gate_value)
+        eng = Engine(model, gate_value)
         with self._lock:
             return self._engines.setdefault(key, eng)
 
@@ -165,14 +137,11 @@ class MethodRegistry:
         self, resolved: ResolvedMethod, q0_wxyz: np.ndarray, gyro_bias_rad_s: np.ndarray, gate: Gate | None
     ) -> Streamer:
         if not resolved.is_network:
-            from service.core.baselines import make_streamer, parse_method
-            from service.evaluation import load_tuned_gains
-
             if gate is not None:
                 raise ConfigError(f"gate applies to the orinet methods only, not to {resolved.name!r}")
-            method = parse_method(resolved.name)
-            params = load_tuned_gains().get(method.value, {}) if method.tuned else {}
-            return make_streamer(resolved.name, q0_wxyz, gyro_bias_rad_s, **params)
+            spec = catalogue.get(resolved.name)
+            params = catalogue.gains_for(spec, catalogue.load_tuned_gains() if spec.tuned else None)
+            return catalogue.make_streamer(resolved.name, q0_wxyz, gyro_bias_rad_s, **params)
         return self.engine(resolved.model_name, gate).open(q0_wxyz, gyro_bias_rad_s)
 
     @staticmethod
@@ -182,8 +151,7 @@ class MethodRegistry:
 
     def batch_push(self, key: Any):
         """The batched push for streamers of one engine (one onnxruntime run per window step), or None."""
-        engine_mod = self.engine_module()
-        if engine_mod is None or key is None:
+        if key is None:
             return None
         return lambda streamers, samples: key.step_batch(list(zip(streamers, samples, strict=True)))
 

@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.core import quaternion as quat
+from service.core.types import Sequence
 from service.errors import DataFormatError
-from service.formats.euroc import Sequence
 
 
 @dataclass(frozen=True)

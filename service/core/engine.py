@@ -60,9 +60,9 @@ from typing import Protocol
 import numpy as np
 
 from service.core import quaternion as quat
-from service.core.baselines import WORLD_UP, rotation_between
 from service.core.gates import Gate
-from service.core.streaming import Emitted, Samples
+from service.core.geometry import WORLD_UP, rotation_between
+from service.core.streaming import Emitted, Samples, validate_bias, validate_samples
 from service.errors import ConfigError, ModelError, SessionError
 
 
@@ -173,10 +173,7 @@ class EngineSession:
         return self.engine.flush_batch([self])[0]
 
     def set_bias(self, gyro_bias_rad_s: np.ndarray) -> None:
-        b = np.asarray(gyro_bias_rad_s, dtype=float)
-        if b.shape != (3,) or not np.all(np.isfinite(b)):
-            raise SessionError(f"gyro bias must be 3 finite numbers (rad/s), got {gyro_bias_rad_s!r}")
-        self._bias = b.copy()
+        self._bias = validate_bias(gyro_bias_rad_s)
 
     @property
     def world_up(self) -> np.ndarray:
@@ -201,36 +198,8 @@ class EngineSession:
     def _check(self, samples: Samples) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         if self._flushed:
             raise SessionError("the session was flushed (end of stream); open a new one to continue")
-        t = np.asarray(samples.t_ns)
-        if t.ndim != 1 or (t.size and not np.issubdtype(t.dtype, np.integer)):
-            raise SessionError(f"t_ns must be a 1-D array of integer nanoseconds, got dtype {t.dtype}, shape {t.shape}")
-        t = t.astype(np.int64)
-        k = len(t)
-        g = np.asarray(samples.gyro_rad_s, dtype=float)
-        if g.shape != (k, 3):
-            raise SessionError(f"gyro_rad_s must have shape ({k}, 3) like t_ns, got {g.shape}")
-        if not np.all(np.isfinite(g)):
-            bad = int(np.nonzero(~np.all(np.isfinite(g), axis=1))[0][0])
-            raise SessionError(f"gyro sample at t_ns={t[bad]} is not finite")
-        a = None
-        if self.needs_accel:
-            if samples.accel_m_s2 is None:
-                raise SessionError("this model needs the accelerometer: send accel_m_s2 with every sample")
-            a = np.asarray(samples.accel_m_s2, dtype=float)
-            if a.shape != (k, 3):
-                raise SessionError(f"accel_m_s2 must have shape ({k}, 3) like t_ns, got {a.shape}")
-            if not np.all(np.isfinite(a)):
-                bad = int(np.nonzero(~np.all(np.isfinite(a), axis=1))[0][0])
-                raise SessionError(f"accel sample at t_ns={t[bad]} is not finite")
-        if k:
-            d = np.diff(t)
-            if np.any(d <= 0):
-                bad = int(np.nonzero(d <= 0)[0][0]) + 1
-                raise SessionError(f"t_ns must increase strictly: {t[bad]} after {t[bad - 1]}")
-            if len(self._tail_t) and t[0] <= self._tail_t[-1]:
-                raise SessionError(f"t_ns {t[0]} is not after the previous sample's {self._tail_t[-1]}")
-        return t, g, a
-
+        last = int(self._tail_t[-1]) if len(self._tail_t) else None
+        return validate_samples(samples, last, self.needs_accel)
 
 class Engine:
     """Runs sessions of one window model with one gate. Sessions are opened with `open(q0)`."""

@@ -162,7 +162,7 @@ def integrate_gyro(q0_wxyz: np.ndarray, gyro_rad_s: np.ndarray, dt_s: np.ndarray
 
     q0_wxyz: (4,) orientation at sample 0. gyro_rad_s: (K, 3) body rate used over each step.
     dt_s: (K,) step lengths in seconds. Returns (K+1, 4), row 0 = q0 (normalised).
-    The rate held over the step k → k+1 is the caller's choice (see `service.core.baselines`).
+    The rate held over the step k → k+1 is the caller's choice (see `service.core.integrators`).
     """
     dq = exp_rotvec(np.asarray(gyro_rad_s, dtype=float) * np.asarray(dt_s, dtype=float)[:, None])
     out = np.empty((len(dq) + 1, 4))

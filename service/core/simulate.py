@@ -2,7 +2,7 @@
 
 A trajectory gives, in closed form, the orientation q(t) (body → world, `[w, x, y, z]`), the true
 body rate ω(t) (rad/s, body frame) and the world-frame acceleration a(t) (m/s²); `simulate` samples it
-into a `service.formats.euroc.Sequence` like a real EuRoC recording.
+into a `service.core.types.Sequence` like a real EuRoC recording.
 
 Sampling conventions (what the numbers in a simulated sequence mean):
 - IMU instants: t_k = t0_ns + round(k · 1e9 / rate_hz) ns (int64), k = 0 … K−1 with
@@ -35,8 +35,8 @@ from pathlib import Path
 import numpy as np
 
 from service.core import quaternion as quat
+from service.core.types import GroundTruth, ImuData, Sequence
 from service.errors import ConfigError
-from service.formats.euroc import GroundTruth, ImuData, Sequence
 
 ADIS16448_GYRO_NOISE_DENSITY = 1.6968e-4  # rad/s/√Hz (EuRoC sensor.yaml)
 ADIS16448_GYRO_RANDOM_WALK = 1.9393e-5  # rad/s²/√Hz (written to sensor.yaml only; bias here is constant)

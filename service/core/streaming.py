@@ -6,6 +6,9 @@ quaternion (it is emitted by the first call that finalises it); that sample's gy
 next step. Outputs may lag inputs (the network lags by N−1 samples); `flush()` finalises the tail.
 
 Streaming sample by sample, in chunks, or all at once must give identical outputs (tested).
+
+Every streamer checks what it is given with the two functions here (`validate_samples`,
+`validate_bias`), so a misuse raises the same `SessionError` with the same message whatever the method.
 """
 
 from __future__ import annotations
@@ -14,6 +17,8 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+
+from service.errors import SessionError
 
 
 @dataclass(frozen=True)
@@ -67,3 +72,52 @@ class Streamer(Protocol):
     def set_bias(self, gyro_bias_rad_s: np.ndarray) -> None:
         """Use this gyro bias from now on (measured = true + b; the streamer subtracts b)."""
         ...
+
+
+def validate_samples(
+    samples: Samples, last_t_ns: int | None, needs_accel: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Check a push and return (t_ns int64 (K,), gyro_rad_s (K, 3), accel_m_s2 (K, 3) or None).
+
+    SessionError, naming the offending sample's t_ns, when: t_ns is not 1-D integer ns; gyro (or,
+    with `needs_accel`, accel) is not (K, 3) or holds a non-finite value; accel is missing although
+    needed; t_ns does not increase strictly, or does not come after `last_t_ns` (the previous push's
+    last sample). accel is returned only when `needs_accel`.
+    """
+    t = np.asarray(samples.t_ns)
+    if t.ndim != 1 or (t.size and not np.issubdtype(t.dtype, np.integer)):
+        raise SessionError(f"t_ns must be a 1-D array of integer nanoseconds, got dtype {t.dtype}, shape {t.shape}")
+    t = t.astype(np.int64)
+    k = len(t)
+    g = np.asarray(samples.gyro_rad_s, dtype=float)
+    if g.shape != (k, 3):
+        raise SessionError(f"gyro_rad_s must have shape ({k}, 3) like t_ns, got {g.shape}")
+    if not np.all(np.isfinite(g)):
+        bad = int(np.nonzero(~np.all(np.isfinite(g), axis=1))[0][0])
+        raise SessionError(f"gyro sample at t_ns={t[bad]} is not finite")
+    a = None
+    if needs_accel:
+        if samples.accel_m_s2 is None:
+            raise SessionError("this method needs the accelerometer: send accel_m_s2 with every sample")
+        a = np.asarray(samples.accel_m_s2, dtype=float)
+        if a.shape != (k, 3):
+            raise SessionError(f"accel_m_s2 must have shape ({k}, 3) like t_ns, got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            bad = int(np.nonzero(~np.all(np.isfinite(a), axis=1))[0][0])
+            raise SessionError(f"accel sample at t_ns={t[bad]} is not finite")
+    if k:
+        d = np.diff(t)
+        if np.any(d <= 0):
+            bad = int(np.nonzero(d <= 0)[0][0]) + 1
+            raise SessionError(f"t_ns must increase strictly: {t[bad]} after {t[bad - 1]}")
+        if last_t_ns is not None and t[0] <= last_t_ns:
+            raise SessionError(f"t_ns {t[0]} is not after the previous sample's {last_t_ns}")
+    return t, g, a
+
+
+def validate_bias(gyro_bias_rad_s) -> np.ndarray:
+    """The bias as a float (3,) array; SessionError unless it is 3 finite numbers (rad/s)."""
+    b = np.asarray(gyro_bias_rad_s, dtype=float).reshape(-1) if gyro_bias_rad_s is not None else np.zeros(0)
+    if b.shape != (3,) or not np.all(np.isfinite(b)):
+        raise SessionError(f"gyro bias must be 3 finite numbers (rad/s), got {gyro_bias_rad_s!r}")
+    return b.copy()

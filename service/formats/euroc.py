@@ -16,11 +16,11 @@ import math
 import os
 import zipfile
 import zlib
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from service.core.types import GroundTruth, ImuData, Sequence
 from service.errors import DataFormatError
 
 IMU_REL = "mav0/imu0/data.csv"
@@ -33,44 +33,6 @@ GAP_FACTOR = 1.5  # an interval above 1.5× the median interval is reported as a
 # what reading a corrupt, encrypted or oddly compressed zip member raises (deflate, bzip2, lzma)
 _MEMBER_READ_ERRORS = (zipfile.BadZipFile, zlib.error, lzma.LZMAError, OSError, EOFError, NotImplementedError,
                        RuntimeError, ValueError)
-
-
-@dataclass(frozen=True)
-class ImuData:
-    """IMU samples. t_ns: (K,) int64 ns; gyro_rad_s, accel_m_s2: (K, 3) float64, body frame."""
-
-    t_ns: np.ndarray
-    gyro_rad_s: np.ndarray
-    accel_m_s2: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.t_ns)
-
-    def slice(self, start: int, stop: int | None = None) -> ImuData:
-        s = np.s_[start:stop]
-        return ImuData(self.t_ns[s], self.gyro_rad_s[s], self.accel_m_s2[s])
-
-
-@dataclass(frozen=True)
-class GroundTruth:
-    """Ground-truth poses. t_ns: (K,) int64; quat_wxyz: (K, 4) unit, body→world; position_m: (K, 3)."""
-
-    t_ns: np.ndarray
-    quat_wxyz: np.ndarray
-    position_m: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.t_ns)
-
-
-@dataclass
-class Sequence:
-    """One recording: IMU, ground truth, and warnings found while reading (gaps, …)."""
-
-    name: str
-    imu: ImuData
-    groundtruth: GroundTruth
-    warnings: list[str] = field(default_factory=list)
 
 
 def _decode(data: bytes | str, source: str) -> str:

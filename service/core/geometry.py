@@ -1,0 +1,44 @@
+"""Small geometry on 3-vectors and quaternions that several layers share. Pure numpy.
+
+Conventions (`service.core.quaternion`): `[w, x, y, z]`, Hamilton, body→world.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from service.core import quaternion as quat
+from service.errors import CalibrationError
+
+WORLD_UP = np.array([0.0, 0.0, 1.0])  # the filters' world z axis ("up": the accelerometer at rest reads +g)
+
+
+def unit_vector(v: np.ndarray) -> np.ndarray:
+    """v / |v|; CalibrationError when v is zero or not finite (a direction that is undefined)."""
+    n = float(np.linalg.norm(v))
+    if not (n > 1e-12 and math.isfinite(n)):
+        raise CalibrationError("the accelerometer direction is undefined (zero or non-finite mean)")
+    return np.asarray(v, dtype=float) / n
+
+
+def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The shortest-arc unit quaternion r with r ⊗ a ⊗ r* ∥ b, for non-zero 3-vectors a, b."""
+    a = unit_vector(a)
+    b = unit_vector(b)
+    c = float(np.dot(a, b))
+    if c < -1.0 + 1e-12:  # opposite: half turn about any axis perpendicular to a
+        axis = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        return np.concatenate([[0.0], unit_vector(axis)])
+    return quat.normalize(np.concatenate([[1.0 + c], np.cross(a, b)]))
+
+
+def quat_to_rpy(q_wxyz: np.ndarray) -> np.ndarray:
+    """Roll, pitch, yaw (rad) of body→world quaternions, aerospace sequence q = q_Z(ψ)·q_Y(θ)·q_X(φ)
+    (the inverse of `ahrs.QuaternionArray.from_rpy`). (..., 4) → (..., 3)."""
+    w, x, y, z = np.moveaxis(quat.normalize(q_wxyz), -1, 0)
+    roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return np.stack([roll, pitch, yaw], axis=-1)

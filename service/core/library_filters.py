@@ -1,0 +1,150 @@
+"""Library filters, run through the libraries' own update functions (nothing re-implemented).
+
+`madgwick` (`ahrs.filters.Madgwick.updateIMU`), `aqua` (`ahrs.filters.AQUA.updateIMU`, Valenti et al.),
+`complementary` (`ahrs.filters.Complementary`, batch), `mahony` (`ahrs.filters.Mahony.updateIMU`) and
+`vqf` (`vqf.VQF.updateBatch`, 6D, no magnetometer). Each `run_*` takes (t_ns (K,), gyro_rad_s (K, 3),
+accel_m_s2 (K, 3), q0_wxyz (4,), **gains) and returns body→world quaternions (K, 4) in its own z-up
+world, out[0] = q0. They follow the libraries' convention: the sample-t gyro and accelerometer carry
+the state from t−1 to t. The caller removes any gyro bias first (`service.core.catalogue`).
+
+Frames of the libraries (checked in their source and on EuRoC): Madgwick, Mahony, Complementary and VQF
+return body→world quaternions in a z-up world (like ours); AQUA returns world→body (its eq. 39 is
+q̇ = ½·Ω(ω)·q with Ω of −ω), so its input is conjugated and its output conjugated back. ahrs'
+Complementary estimates no heading without a magnetometer (yaw stays at the initial heading).
+
+`MadgwickStreamer` is the Madgwick update as a `Streamer`, for sessions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from ahrs import QuaternionArray
+from ahrs.filters import AQUA, Complementary, Madgwick, Mahony
+from vqf import VQF
+
+from service.core import quaternion as quat
+from service.core.geometry import WORLD_UP, quat_to_rpy, rotation_between
+from service.core.streaming import Emitted, Samples, validate_bias, validate_samples
+
+NS_TO_S = 1e-9  # timestamps are ns
+
+
+class MadgwickStreamer:
+    """Streaming `ahrs.filters.Madgwick.updateIMU` (`madgwick`, `madgwick-calibrated`); lag 0, needs accel.
+
+    The same update calls as `run_madgwick` (sample t's gyro − b and accelerometer carry t−1 → t, with
+    the real Δt), so streaming equals the offline run started from the same quaternion. The filter's
+    world is z-up (at rest the accelerometer reads +g along world z): the initial quaternion must be
+    given in such a world (EuRoC's is). Offline evaluation additionally rotates the start into the
+    "up" measured on the calibration segment (`run_baseline`); a live session has no such segment.
+    """
+
+    needs_accel = True
+    lag_samples = 0
+
+    def __init__(self, q0_wxyz: np.ndarray, gyro_bias_rad_s: np.ndarray | None = None, gain: float = 0.033):
+        self._filter = Madgwick(gain=float(gain))
+        self._q = quat.normalize(np.asarray(q0_wxyz, dtype=float).reshape(4))
+        self._bias = validate_bias(np.zeros(3) if gyro_bias_rad_s is None else gyro_bias_rad_s)
+        self._last_t_ns: int | None = None
+
+    @property
+    def bias_rad_s(self) -> np.ndarray:
+        return self._bias.copy()
+
+    def set_bias(self, gyro_bias_rad_s: np.ndarray) -> None:
+        self._bias = validate_bias(gyro_bias_rad_s)
+
+    def push(self, samples: Samples) -> Emitted:
+        t, g, a = validate_samples(samples, self._last_t_ns, True)
+        out = np.empty((len(t), 4))
+        q = self._q
+        for i in range(len(t)):
+            if self._last_t_ns is not None:
+                dt_s = (int(t[i]) - self._last_t_ns) * NS_TO_S  # ns → s
+                q = self._filter.updateIMU(q, g[i] - self._bias, a[i], dt=dt_s)
+            self._last_t_ns = int(t[i])
+            out[i] = q
+        self._q = q
+        return Emitted(t.copy(), out)
+
+    def flush(self) -> Emitted:
+        return Emitted.empty()
+
+
+def _median_dt_s(t_ns: np.ndarray) -> float:
+    return float(np.median(np.diff(t_ns))) * NS_TO_S  # ns → s
+
+
+def run_madgwick(t_ns, gyro_rad_s, accel_m_s2, q0_wxyz, **gains) -> np.ndarray:
+    """`ahrs.filters.Madgwick.updateIMU` per sample with the real Δt. Gains: `gain` (default 0.033)."""
+    f = Madgwick(**gains)
+    return _ahrs_loop(f.updateIMU, t_ns, gyro_rad_s, accel_m_s2, q0_wxyz)
+
+
+def run_mahony(t_ns, gyro_rad_s, accel_m_s2, q0_wxyz, **gains) -> np.ndarray:
+    """`ahrs.filters.Mahony.updateIMU` per sample (its integral bias state lives in the instance).
+    Gains: `k_P` (default 1.0), `k_I` (default 0.3)."""
+    f = Mahony(**gains)
+    return _ahrs_loop(f.updateIMU, t_ns, gyro_rad_s, accel_m_s2, q0_wxyz)
+
+
+def run_aqua(t_ns, gyro_rad_s, accel_m_s2, q0_wxyz, **gains) -> np.ndarray:
+    """`ahrs.filters.AQUA.updateIMU` per sample. AQUA's quaternion is world→body: conjugated in and out.
+    Gains: `alpha` (default 0.01), `adaptive` (default False)."""
+    f = AQUA(**gains)
+    q = _ahrs_loop(f.updateIMU, t_ns, gyro_rad_s, accel_m_s2, quat.conjugate(q0_wxyz))
+    return quat.conjugate(q)
+
+
+def _ahrs_loop(update, t_ns, gyro_rad_s, accel_m_s2, q0_wxyz) -> np.ndarray:
+    # The libraries' own batch loop (`_compute_all`) is this loop with a fixed Dt; the per-step Δt
+    # from the timestamps keeps gaps right. Cost: ~35 µs per sample inside ahrs.
+    dt_s = np.diff(t_ns).astype(float) * NS_TO_S  # ns → s
+    out = np.empty((len(t_ns), 4))
+    out[0] = quat.normalize(np.asarray(q0_wxyz, dtype=float))
+    g = np.asarray(gyro_rad_s, dtype=float)
+    a = np.asarray(accel_m_s2, dtype=float)
+    for k in range(1, len(t_ns)):
+        out[k] = update(out[k - 1], g[k], a[k], dt=float(dt_s[k - 1]))
+    return out
+
+
+def run_complementary(t_ns, gyro_rad_s, accel_m_s2, q0_wxyz, **gains) -> np.ndarray:
+    """`ahrs.filters.Complementary` (batch, fixed Dt = median interval). Gains: `gain` (default 0.9).
+
+    That filter works on roll/pitch/yaw angles (it adds body rates to the angles), so it needs a
+    roughly level sensor; EuRoC's IMU is mounted x-up (pitch −90°, gimbal lock). The data are therefore
+    turned by one fixed mounting rotation m that takes the first accelerometer sample to +z (sensor S →
+    level body B): ω_B = m·ω_S, a_B = m·a_S, and the result is mapped back, q_WS = q_WB ⊗ m.
+    Without a magnetometer the library estimates no heading: every sample after the first gets yaw 0.
+    The initial state `w0` therefore gets yaw 0 too (roll and pitch from q0); first-state alignment
+    then supplies the initial heading, which stays fixed.
+    """
+    m = rotation_between(np.asarray(accel_m_s2[0], dtype=float), WORLD_UP)
+    g_b = quat.rotate(m, gyro_rad_s)
+    a_b = quat.rotate(m, accel_m_s2)
+    q0_wb = quat.multiply(quat.normalize(q0_wxyz), quat.conjugate(m))
+    w0 = quat_to_rpy(q0_wb) * np.array([1.0, 1.0, 0.0])  # IMU mode: the library's yaw is 0
+    f = Complementary(gyr=g_b, acc=a_b, Dt=_median_dt_s(t_ns), w0=w0, **gains)
+    q_wb = np.asarray(QuaternionArray().from_rpy(f.W))
+    return quat.multiply(q_wb, m)
+
+
+def run_vqf(t_ns, gyro_rad_s, accel_m_s2, q0_wxyz, **gains) -> np.ndarray:
+    """`vqf.VQF.updateBatch` (C++, 6D, fixed Ts = median interval), started at q0 by setting the
+    strapdown state `gyrQuat` (quat6D = accQuat ⊗ gyrQuat, accQuat starts at identity).
+    Gains: any `vqf.VQF` keyword parameter (`tauAcc`, `motionBiasEstEnabled`, …)."""
+    f = VQF(_median_dt_s(t_ns), **gains)
+    state = f.state
+    state["gyrQuat"] = quat.normalize(np.asarray(q0_wxyz, dtype=float))
+    f.state = state
+    out = np.empty((len(t_ns), 4))
+    out[0] = state["gyrQuat"]
+    if len(t_ns) > 1:
+        res = f.updateBatch(
+            np.ascontiguousarray(gyro_rad_s[1:], dtype=float), np.ascontiguousarray(accel_m_s2[1:], dtype=float)
+        )
+        out[1:] = res["quat6D"]
+    return out
+
