@@ -22,8 +22,8 @@ sys.path.insert(0, str(ROOT))
 
 from service.calibration import CalibrationSegment, calibrate_many, ga_config
 from service.core.alignment import align_sequence
-from service.core.segment import closed_form_bias
 from service.core.models import load_model
+from service.core.segment import closed_form_bias
 from service.formats.euroc import load_sequence
 
 

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from service.core import quaternion as quat
-from service.core.geometry import rotation_between
 from service.core.engine import Engine, ExactIntegrationModel, Gate, advance_many
+from service.core.geometry import rotation_between
 from service.core.streaming import Emitted, Samples
 from service.errors import ConfigError, ModelError, SessionError
 
