@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import tempfile
 import time
@@ -30,6 +29,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from service import paths
 from service.calibration import CalibrationSegment, calibrate
 from service.core.alignment import align_sequence
 from service.core.engine import Engine
@@ -41,7 +41,7 @@ TEST_SEQUENCES = ("MH_02_easy", "MH_04_difficult", "V1_03_difficult", "V2_02_med
 
 
 def euroc_root() -> Path:
-    return Path(os.environ.get("ORINET_EUROC", REPO.parent / "shared" / "data" / "euroc"))
+    return paths.euroc_root()
 
 
 def _windows(m: LoadedModel, b: int, rng: np.random.Generator) -> dict:

@@ -40,6 +40,8 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 
 import load_ws
 
+from service import paths
+
 
 def retry_note(s: dict) -> str:
     return f" (try {s['attempt']})" if s.get("attempt", 1) > 1 else ""
@@ -124,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     env: dict[str, str] = {}
     method = args.method
-    if method is None and not args.random_compact and (REPO / "models" / "DEFAULT").is_file():
+    if method is None and not args.random_compact and (paths.models_dir() / "DEFAULT").is_file():
         method = "orinet"
     if method is None or args.random_compact:
         root, name = load_ws.random_compact_models_dir()

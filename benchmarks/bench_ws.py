@@ -32,6 +32,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from service import paths
 from service.formats.euroc import IMU_REL, read_imu_csv
 
 
@@ -42,7 +43,7 @@ def free_port() -> int:
 
 
 def default_method() -> str:
-    models_dir = Path(os.environ.get("ORINET_MODELS_DIR", REPO / "models"))
+    models_dir = paths.models_dir()
     return "orinet" if (models_dir / "DEFAULT").is_file() else "sins-calibrated"
 
 
@@ -133,7 +134,7 @@ def main() -> int:
     ap.add_argument("--rate-hz", type=float, default=200.0, help="samples per second per session (0 = unpaced)")
     ap.add_argument("--batch", type=int, default=1, help="samples per frame (1 = a one-sample batch per sample)")
     ap.add_argument("--timeout", type=float, default=120.0, help="hard limit per level, s")
-    ap.add_argument("--euroc", default=os.environ.get("ORINET_EUROC", str(REPO.parent / "shared" / "data" / "euroc")))
+    ap.add_argument("--euroc", default=str(paths.euroc_root()))
     args = ap.parse_args()
     method = args.method or default_method()
     n = int(args.seconds * 200)

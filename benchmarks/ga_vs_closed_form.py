@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -20,6 +19,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from service import paths
 from service.calibration import CalibrationSegment, calibrate_many, ga_config
 from service.core.alignment import align_sequence
 from service.core.models import load_model
@@ -29,7 +29,7 @@ from service.formats.euroc import load_sequence
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, default=Path(os.environ.get("ORINET_EUROC", ROOT.parent / "shared/data/euroc")))
+    ap.add_argument("--data", type=Path, default=paths.euroc_root())
     ap.add_argument("--model", default=None, help="model name (default: models/DEFAULT)")
     ap.add_argument("--seconds", type=float, default=5.0)
     a = ap.parse_args()

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -23,6 +22,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from service import paths
 from service.core.alignment import align_sequence
 from service.core.types import GroundTruth, ImuData, Sequence
 from service.evaluation import evaluate
@@ -46,7 +46,7 @@ def validation_tails(seqs: list[Sequence], fraction: float = TrainConfig.validat
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, default=Path(os.environ.get("ORINET_EUROC", ROOT.parent / "shared/data/euroc")))
+    ap.add_argument("--data", type=Path, default=paths.euroc_root())
     ap.add_argument("--models", default="orinet:compact-paper,orinet:compact-residual")
     ap.add_argument("--classical", default="sins-calibrated,sins-tilt,madgwick-calibrated,aqua-calibrated")
     ap.add_argument("--json", type=Path)
