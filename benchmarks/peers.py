@@ -37,9 +37,10 @@ sys.path.insert(0, str(ROOT))
 
 from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence, align_sequence, first_state_align
-from service.core.baselines import WORLD_UP, closed_form_bias, rotation_between, world_up_from_segment
+from service.core.geometry import WORLD_UP, rotation_between
 from service.core.metrics import score
 from service.core.peers import run_fusion, run_riann
+from service.core.segment import closed_form_bias, world_up_from_segment
 from service.formats.euroc import load_sequence
 from service.paths import euroc_root
 

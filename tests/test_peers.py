@@ -17,9 +17,10 @@ import pytest
 from service.core import quaternion as quat
 from service.core import simulate as sim
 from service.core.alignment import AlignedSequence, align_sequence
-from service.core.baselines import GyroIntegrator, closed_form_bias
+from service.core.integrators import GyroIntegrator
 from service.core.metrics import tilt_heading_deg
 from service.core.peers import FusionStreamer, RiannStreamer, run_fusion, run_riann
+from service.core.segment import closed_form_bias
 from service.core.streaming import Emitted, Samples
 from service.errors import ConfigError, SessionError
 from service.formats.euroc import load_sequence
@@ -196,7 +197,7 @@ def test_bad_samples_and_bias_raise_session_error(streamer):
     good = _samples()
     with pytest.raises(SessionError, match="accel"):
         s.push(Samples(good.t_ns, good.gyro_rad_s, None))
-    with pytest.raises(SessionError, match="non-finite"):
+    with pytest.raises(SessionError, match="is not finite"):
         s.push(Samples(good.t_ns, np.full((5, 3), np.nan), good.accel_m_s2))
     with pytest.raises(SessionError, match="integer"):
         s.push(Samples(good.t_ns.astype(float), good.gyro_rad_s, good.accel_m_s2))
@@ -208,7 +209,7 @@ def test_bad_samples_and_bias_raise_session_error(streamer):
         with pytest.raises(SessionError, match="bias"):
             s.set_bias(bad)
     assert len(s.push(good)) == 5  # still usable after the refusals
-    with pytest.raises(SessionError, match="increase"):
+    with pytest.raises(SessionError, match="is not after the previous sample"):
         s.push(good)  # not after the earlier samples
 
 

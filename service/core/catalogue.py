@@ -51,6 +51,7 @@ from service.core.library_filters import (
     run_mahony,
     run_vqf,
 )
+from service.core.peers import FusionStreamer, run_fusion, run_riann
 from service.core.segment import closed_form_bias, world_up_from_segment
 from service.core.streaming import Emitted, Samples, Streamer
 from service.errors import ConfigError
@@ -188,7 +189,24 @@ def _madgwick(calibrated: bool) -> StreamFactory:
     return make
 
 
+def _fusion(calibrated: bool) -> StreamFactory:
+    name = "fusion-calibrated" if calibrated else "fusion"
+
+    def make(q0, bias, world_up=None, **gains) -> Streamer:
+        get(name).check_gains(gains)
+        return FusionStreamer(q0, bias if calibrated else None, **gains)
+
+    return make
+
+
+def _riann_offline(inputs: OfflineInputs, gains: dict) -> np.ndarray:
+    """RIANN's raw attitude (its own heading; referenced to gravity) on the gyro minus the bias."""
+    return run_riann(inputs.t_ns, inputs.gyro_rad_s - inputs.gyro_bias_rad_s, inputs.accel_m_s2, **gains)
+
+
 _TILT_FIELDS = tuple(TiltParams.__dataclass_fields__)
+_FUSION_FIELDS = ("gain", "gyroscope_range_dps", "acceleration_rejection_deg", "magnetic_rejection_deg",
+                  "recovery_trigger_period_s", "bias_corrector", "sample_rate_hz")
 
 # A few points per filter: each point costs one pass over ~150k training samples (~5 s for the
 # pure-Python ahrs filters, ~0.1 s for VQF). ahrs' Mahony requires k_I > 0; 1e-9 is "no integral term".
@@ -221,6 +239,18 @@ _RECORDS: list[MethodSpec] = [
     MethodSpec("vqf-calibrated", "VQF 6D on the calibrated gyro, tuned gains", True, True,
                _library(run_vqf, "vqf-calibrated"),
                tuning_grid={"tauAcc": [1.0, 3.0, 10.0, 30.0], "motionBiasEstEnabled": [True, False]}),
+    # Peers from PyPI (`service.core.peers`). Fusion: the issue's fixed settings (NWU, gain 0.5, 2000 °/s,
+    # acceleration rejection 10°, magnetic rejection 0, recovery 5 s, its own bias corrector), not tuned.
+    MethodSpec("fusion", "x-io Fusion AHRS (imufusion), 6-axis, its own gyro bias corrector", True, False,
+               _library(run_fusion, "fusion"), stream=_fusion(False), gain_names=_FUSION_FIELDS),
+    MethodSpec("fusion-calibrated", "x-io Fusion AHRS on the calibrated gyro", True, True,
+               _library(run_fusion, "fusion-calibrated"), stream=_fusion(True), gain_names=_FUSION_FIELDS),
+    # RIANN: attitude only, with a heading of its own, so it cannot honour a session's initial
+    # quaternion: offline only (`/sessions` refuses it). Zero-shot on EuRoC (trained on other data).
+    MethodSpec("riann", "RIANN, a GRU attitude network (attitude only; tilt of its raw output)", True, False,
+               _riann_offline, gain_names=(), attitude_only=True),
+    MethodSpec("riann-calibrated", "RIANN on the calibrated gyro (attitude only)", True, True,
+               _riann_offline, gain_names=(), attitude_only=True),
 ]
 
 

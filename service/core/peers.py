@@ -44,7 +44,7 @@ Can RIANN run sample by sample? Yes: `RIANN.predict_step` carries the GRU hidden
 does that (62 µs per sample against 17 µs for the batch call). It departs from the `Streamer` contract
 in one way: its first output is RIANN's, not an initial quaternion (it takes none).
 
-Samples are checked by `service.core.baselines._check_samples`, the streamers' one sample validation
+Samples are checked by `service.core.streaming.validate_samples`, the streamers' one sample validation
 (SessionError); bad options raise ConfigError. Measured with `benchmarks/peers.py`.
 
 riann 0.2.0's default model path is broken (it resolves `riann.onnx` with `importlib.resources.path`
@@ -60,8 +60,7 @@ import math
 import numpy as np
 
 from service.core import quaternion as quat
-from service.core.baselines import _check_samples
-from service.core.streaming import Emitted, Samples
+from service.core.streaming import Emitted, Samples, validate_bias, validate_samples
 from service.errors import ConfigError, SessionError
 
 NS_TO_S = 1e-9  # EuRoC timestamps are ns
@@ -96,13 +95,6 @@ def _check_q0(q0_wxyz: np.ndarray) -> np.ndarray:
     if q is None or np.linalg.norm(q) < 1e-9:
         raise SessionError(f"initial quaternion must be 4 finite values [w, x, y, z], not all zero; got {q0_wxyz!r}")
     return quat.normalize(q)
-
-
-def _check_bias(gyro_bias_rad_s: np.ndarray) -> np.ndarray:
-    b = _floats(gyro_bias_rad_s, 3)
-    if b is None:
-        raise SessionError(f"gyro bias must be 3 finite values in rad/s, got {gyro_bias_rad_s!r}")
-    return b
 
 
 # ----------------------------------------------------------------------------------------------
@@ -186,7 +178,7 @@ class FusionStreamer:
         return None if self._corrector is None else np.asarray(self._corrector.get_offset(), dtype=float)
 
     def set_bias(self, gyro_bias_rad_s: np.ndarray) -> None:
-        self._bias = _check_bias(gyro_bias_rad_s)
+        self._bias = validate_bias(gyro_bias_rad_s)
 
     def _configure(self, rate_hz: float) -> None:
         import imufusion
@@ -204,7 +196,7 @@ class FusionStreamer:
             self._corrector.update(self._first_gyro_dps)  # sample 0: the corrector sees every sample
 
     def push(self, samples: Samples) -> Emitted:
-        t, g, a = _check_samples(samples, self._last_t_ns, True)
+        t, g, a = validate_samples(samples, self._last_t_ns, True)
         out = np.empty((len(t), 4))
         gyro_dps = (g - self._bias) * RAD_TO_DEG  # rad/s → °/s, project bias removed first
         accel_g = a / STANDARD_GRAVITY_M_S2  # m/s² → g
@@ -315,10 +307,10 @@ class RiannStreamer:
         return self._bias.copy()
 
     def set_bias(self, gyro_bias_rad_s: np.ndarray) -> None:
-        self._bias = _check_bias(gyro_bias_rad_s)
+        self._bias = validate_bias(gyro_bias_rad_s)
 
     def push(self, samples: Samples) -> Emitted:
-        t, g, a = _check_samples(samples, self._last_t_ns, True)
+        t, g, a = validate_samples(samples, self._last_t_ns, True)
         g = g - self._bias
         out = np.empty((len(t), 4))
         for i in range(len(t)):
