@@ -271,3 +271,44 @@ def test_riann_needs_a_rate():
     with pytest.raises(ConfigError, match="rate"):
         run_riann(s.t_ns, s.gyro_rad_s, s.accel_m_s2)
     assert run_riann(s.t_ns, s.gyro_rad_s, s.accel_m_s2, sample_rate_hz=RATE_HZ).shape == (1, 4)
+
+
+# ---------------------------------------------------------------------------------------------
+# Through the service: fusion streams in a session exactly as offline; RIANN is refused there.
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_fusion_session_stream_equals_offline_and_riann_is_refused(euroc_root):
+    import json as _json
+
+    import httpx
+    from websockets.sync.client import connect
+
+    from service.api.settings import Settings
+    from service.core.catalogue import make_streamer
+    from tests.server import running_server
+
+    seq = load_sequence(euroc_root / "V1_01_easy")
+    n = 1500
+    t, g, a = seq.imu.t_ns[:n], seq.imu.gyro_rad_s[:n], seq.imu.accel_m_s2[:n]
+    q0 = quat.normalize(np.array([0.060514, -0.828459, -0.058956, -0.553641]))
+    bias = np.array([-0.002229, 0.020700, 0.076350])
+    offline = make_streamer("fusion-calibrated", q0, bias).push(Samples(t, g, a)).quat_wxyz
+    with running_server(Settings()) as srv, httpx.Client(base_url=srv.url, timeout=20) as http:
+        r = http.post("/sessions", json={"initial_quaternion": q0.tolist(), "method": "fusion-calibrated",
+                                         "gyro_bias": bias.tolist()})
+        assert r.status_code == 201, r.text
+        sid = r.json()["session_id"]
+        got = []
+        with connect(f"{srv.ws_url}/sessions/{sid}/stream", open_timeout=10) as ws:
+            _json.loads(ws.recv(timeout=10))
+            for i in range(0, n, 97):
+                ws.send(_json.dumps({"samples": [{"t_ns": int(t[k]), "gyro": g[k].tolist(), "accel": a[k].tolist()}
+                                                 for k in range(i, min(i + 97, n))]}))
+                got += _json.loads(ws.recv(timeout=10))["quaternions"]
+        assert [e["t_ns"] for e in got] == t.tolist()
+        np.testing.assert_allclose(np.array([e["q"] for e in got]), offline, rtol=0, atol=1e-12)
+        r = http.post("/sessions", json={"initial_quaternion": [1, 0, 0, 0], "method": "riann-calibrated"})
+        assert r.status_code == 422
+        assert "method 'riann-calibrated' cannot stream in a session (run it offline with POST /evaluate)" in r.text
