@@ -25,6 +25,7 @@ from service import model_eval, paths
 from service.core import catalogue, metrics
 from service.core.alignment import AlignedSequence, align_sequence, first_state_align, groundtruth_at
 from service.core.catalogue import is_model_method
+from service.core.segment import Protocol, calibrate
 from service.core.types import GroundTruth, ImuData, Sequence
 from service.errors import ConfigError, DataFormatError
 from service.formats import estimates as est_io
@@ -121,12 +122,13 @@ HEADING_DEPENDENT_FIELDS = (
 
 
 def _score_row(sequence: str, method: str, est: np.ndarray, gt: np.ndarray, calib_seconds: float | None,
-               warnings: list[str], attitude_only: bool = False) -> dict:
+               warnings: list[str], attitude_only: bool = False, protocol: Protocol | None = None) -> dict:
     row = {"sequence": sequence, "method": method}
     row.update(metrics.score(est, gt))
     if attitude_only:
         row.update(dict.fromkeys(HEADING_DEPENDENT_FIELDS))
     row["calib_seconds"] = calib_seconds
+    row["calibration"] = protocol.value if protocol is not None else None
     row["warnings"] = list(warnings)
     return row
 
@@ -144,13 +146,15 @@ def _mean_rows(rows: list[dict]) -> list[dict]:
         mean["samples"] = int(sum(r["samples"] for r in rs))
         mean["sequences"] = len(rs)
         mean["calib_seconds"] = rs[0]["calib_seconds"]
+        mean["calibration"] = rs[0].get("calibration")
         mean["warnings"] = []
         out.append(mean)
     return out
 
 
-def _run_models(method: str, aligned: list[AlignedSequence], calib_seconds: float) -> list[np.ndarray]:
-    out = model_eval.run_model(method, aligned, calib_seconds)
+def _run_models(method: str, aligned: list[AlignedSequence], calib_seconds: float,
+                protocol: Protocol) -> list[np.ndarray]:
+    out = model_eval.run_model(method, aligned, calib_seconds, protocol=protocol)
     if len(out) != len(aligned):
         raise ConfigError(f"method {method!r}: run_model returned {len(out)} estimates for {len(aligned)} sequences")
     return out
@@ -169,6 +173,7 @@ def evaluate(
     external: Mapping[str, Path] | None = None,
     tuned_gains: Mapping[str, dict] | None = None,
     progress: Callable[[str, str], None] | None = None,
+    calibration: Protocol | str = Protocol.GT,
     models_dir: Path | None = None,
 ) -> EvaluationResult:
     """Score `methods` on `sequences` (see the module docstring for names).
@@ -178,6 +183,10 @@ def evaluate(
     save_estimates: writes `DIR/<seq>/<method>.csv` for every method run here.
     tuned_gains: {method: gains}; read from `tuned_gains.json` when None and a tuned method is asked.
     progress(sequence, method) is called before each run.
+    calibration: the protocol (`segment.Protocol`): `gt` (the benchmark's: the first `calib_seconds` of
+    the ground-truth span, measured − true rate) or `rest` (the IMU alone: the rest found in the
+    recording; a recording without one is refused with CalibrationError). Every calibrated method, classical
+    or learned, gets the same calibration; rows say which in `calibration`.
     """
     names = expand_methods(methods, models_dir)
     if tuned_gains is None and any(not is_model_method(n) and catalogue.get(n).tuned for n in names):
@@ -194,10 +203,16 @@ def evaluate(
         result.aligned[seq.name] = a
         result.estimates[seq.name] = {}
     aligned = list(result.aligned.values())
+    protocol = Protocol(calibration)
+    # One calibration per sequence, shared by every classical calibrated method (the models compute
+    # the same one, with their accelerometer alignment, in `model_eval`).
+    cals: dict = {}
+    if any(not is_model_method(n) and catalogue.get(n).calibrated for n in names):
+        cals = {a.name: calibrate(a, protocol, calib_seconds) for a in aligned}
     rows: list[dict] = []
     for name in names:
         if is_model_method(name):
-            ests = _run_models(name, aligned, calib_seconds)
+            ests = _run_models(name, aligned, calib_seconds, protocol)
             for a, est in zip(aligned, ests):
                 if progress:
                     progress(a.name, name)
@@ -206,17 +221,20 @@ def evaluate(
                     raise ConfigError(f"{name}: estimate {est.shape} for {a.name}, expected {a.quat_gt_wxyz.shape}")
                 est = first_state_align(est, a.quat_gt_wxyz)
                 result.estimates[a.name][name] = est
-                rows.append(_score_row(a.name, name, est, a.quat_gt_wxyz, calib_seconds, a.warnings))
+                rows.append(_score_row(a.name, name, est, a.quat_gt_wxyz, calib_seconds, a.warnings,
+                                       protocol=protocol if calib_seconds > 0 else None))
             continue
         spec = catalogue.get(name)
         gains = catalogue.gains_for(spec, tuned_gains)
         for a in aligned:
             if progress:
                 progress(a.name, name)
-            est = catalogue.run_offline(spec, a, calib_seconds, gains)
+            est = catalogue.run_offline(spec, a, calib_seconds, gains, calibration=cals.get(a.name) if spec.calibrated else None,
+                                        protocol=protocol)
             result.estimates[a.name][name] = est
             rows.append(_score_row(a.name, name, est, a.quat_gt_wxyz, calib_seconds if spec.calibrated else None,
-                                   a.warnings, attitude_only=spec.attitude_only))
+                                   a.warnings, attitude_only=spec.attitude_only,
+                                   protocol=protocol if spec.calibrated else None))
     for ext_name, folder in (external or {}).items():
         for seq in sequences:
             path = Path(folder) / f"{seq.name}.csv"
@@ -228,6 +246,7 @@ def evaluate(
             row = {"sequence": seq.name, "method": ext_name}
             row.update(score_estimate(est_io.read_estimate_csv(path), seq))
             row["calib_seconds"] = None
+            row["calibration"] = None
             row["warnings"] = list(seq.warnings)
             rows.append(row)
     # Rows grouped by sequence (in the given order), methods in the order run.

@@ -36,7 +36,7 @@ from service.core.alignment import AlignedSequence
 from service.core.catalogue import parse_method_name
 from service.core.engine import Engine
 from service.core.models import LoadedModel, load_model
-from service.core.segment import closed_form_bias, world_up_from_segment
+from service.core.segment import Calibration, Protocol, calibrate
 from service.core.streaming import Samples
 from service.errors import ConfigError, ModelError
 
@@ -77,26 +77,35 @@ def run_model_detailed(
     seed: int = 0,
     narrow: bool = False,
     bias_method: str | None = None,
+    protocol: Protocol | str = Protocol.GT,
 ) -> ModelRun:
-    """`run_model` with everything it found (see the module docstring). `model` skips loading."""
+    """`run_model` with everything it found (see the module docstring). `model` skips loading.
+
+    `protocol` (`segment.Protocol`): `gt` calibrates on the first `calib_seconds` of the ground-truth
+    span; `rest` on the rest found in the recording (`segment.find_rest`): the closed-form bias is the
+    mean gyro there, the GA runs on the rest with the orientation held at `orientation_at_rest`, and the
+    world up is measured there."""
     if calib_seconds < 0:
         raise ConfigError(f"calib_seconds must be ≥ 0, got {calib_seconds}")
+    protocol = Protocol(protocol)
     if not aligned_sequences:
         return ModelRun(method, [], [], [], gate or "")
     lm = model if model is not None else load_model(model_name_of(method))
-    ups = None
-    if lm.card.takes_world_up and calib_seconds > 0:
-        rv = lm.card.accel_align_rotvec_rad()
-        ups = [world_up_from_segment(a, calib_seconds, rv) for a in aligned_sequences]
+    rv = lm.card.accel_align_rotvec_rad() if lm.card.takes_world_up else None
+    cals = [calibrate(a, protocol, calib_seconds, rv) for a in aligned_sequences] if calib_seconds > 0 else None
+    ups = [c.world_up for c in cals] if (cals is not None and lm.card.takes_world_up) else None
     calibs: list[CalibrationResult | None] = [None] * len(aligned_sequences)
     t0 = time.perf_counter()
     how = bias_method or lm.card.calibration_method
     if how not in ("ga", "closed-form"):
         raise ConfigError(f"bias method {how!r}: use 'ga' or 'closed-form'")
-    if calib_seconds > 0 and how == "closed-form":
-        biases = [closed_form_bias(a, calib_seconds) for a in aligned_sequences]
-    elif calib_seconds > 0:
-        segs = [CalibrationSegment.from_aligned(a, calib_seconds) for a in aligned_sequences]
+    if cals is not None and how == "closed-form":
+        biases = [c.gyro_bias_rad_s for c in cals]
+    elif cals is not None:
+        if protocol is Protocol.GT:
+            segs = [CalibrationSegment.from_aligned(a, calib_seconds) for a in aligned_sequences]
+        else:
+            segs = [_rest_segment(a, c) for a, c in zip(aligned_sequences, cals, strict=True)]
         calibs = list(calibrate_many(lm, segs, None, ga_config(narrow=narrow, seed=seed), world_ups=ups))
         biases = [c.gyro_bias_rad_s for c in calibs]
     else:
@@ -126,8 +135,17 @@ def run_model_detailed(
     )
 
 
+def _rest_segment(aligned: AlignedSequence, cal: Calibration) -> CalibrationSegment:
+    """The rest of `cal` as a GA segment: its samples with the orientation held at the rest's."""
+    imu = aligned.imu
+    i0 = int(np.searchsorted(imu.t_ns, cal.start_ns))
+    i1 = int(np.searchsorted(imu.t_ns, cal.stop_ns, side="right"))
+    return CalibrationSegment.at_rest(imu.slice(i0, i1), cal.quat_rest_wxyz, source=f"{aligned.name} rest")
+
+
 def run_model(
-    method: str, aligned_sequences: list[AlignedSequence], calib_seconds: float, gate: str | None = None
+    method: str, aligned_sequences: list[AlignedSequence], calib_seconds: float, gate: str | None = None,
+    protocol: Protocol | str = Protocol.GT,
 ) -> list[np.ndarray]:
     """One (K, 4) estimate per sequence, aligned with its samples; est[0] = q_gt[0]."""
-    return run_model_detailed(method, aligned_sequences, calib_seconds, gate).estimates
+    return run_model_detailed(method, aligned_sequences, calib_seconds, gate, protocol=protocol).estimates

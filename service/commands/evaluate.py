@@ -47,6 +47,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("sequences", nargs="+", type=Path, metavar="SEQ_DIR", help="ASL sequence folder or .zip")
     p.add_argument("--method", default="all", help="comma-separated method names, or 'all' (default)")
     p.add_argument("--calib-seconds", type=float, default=2.0, help="calibration segment length, s (default 2)")
+    p.add_argument("--calibration", choices=["gt", "rest"], default="gt",
+                   help="gt (default, the benchmark's): bias = measured − true rate over the first --calib-seconds "
+                        "of the ground-truth span; rest (the IMU alone): bias and up from a rest found in the "
+                        "recording's first 40 s (refused when there is none)")
     p.add_argument("--json", type=Path, metavar="FILE", help='write {"rows": [...]} here')
     p.add_argument("--plot", type=Path, metavar="FILE.png", help="quaternion components vs time, first sequence")
     p.add_argument("--plot-errors", type=Path, metavar="FILE.png",
@@ -119,14 +123,15 @@ def run(args: argparse.Namespace) -> int:
             bar.update(1)
 
     try:
-        result = evaluate(sequences, names, args.calib_seconds, args.save_estimates, external, progress=progress)
+        result = evaluate(sequences, names, args.calib_seconds, args.save_estimates, external, progress=progress,
+                          calibration=args.calibration)
     finally:
         if bar is not None:
             bar.close()
     per_seq = result.per_sequence()
     print(format_table(per_seq))
     print()
-    print(f"overall (mean over sequences; calibration segment {args.calib_seconds:g} s where used)")
+    print(f"overall (mean over sequences; calibration {args.calibration}, {args.calib_seconds:g} s where used)")
     print(format_table(result.means()))
     for r in per_seq:
         for w in r["warnings"]:

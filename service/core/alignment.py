@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.core import quaternion as quat
-from service.core.types import Sequence
+from service.core.types import ImuData, Sequence
 from service.errors import DataFormatError
 
 
@@ -21,6 +21,8 @@ class AlignedSequence:
     """IMU samples inside the ground-truth span with ground truth at the same instants.
 
     t_ns: (K,) int64; gyro_rad_s, accel_m_s2: (K, 3); quat_gt_wxyz: (K, 4), sign-continuous.
+    imu: the whole recording, inside the span or not (the rest protocol looks for a rest there); None
+    for a segment cut from another (`head`).
     """
 
     name: str
@@ -29,6 +31,7 @@ class AlignedSequence:
     accel_m_s2: np.ndarray
     quat_gt_wxyz: np.ndarray
     warnings: list[str] = field(default_factory=list)
+    imu: ImuData | None = None
 
     def __len__(self) -> int:
         return len(self.t_ns)
@@ -62,6 +65,7 @@ def align_sequence(seq: Sequence) -> AlignedSequence:
         accel_m_s2=imu.accel_m_s2[inside],
         quat_gt_wxyz=q,
         warnings=list(seq.warnings),
+        imu=imu,
     )
 
 

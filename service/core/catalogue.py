@@ -52,7 +52,7 @@ from service.core.library_filters import (
     run_vqf,
 )
 from service.core.peers import FusionStreamer, run_fusion, run_riann
-from service.core.segment import closed_form_bias, world_up_from_segment
+from service.core.segment import Calibration, Protocol, calibrate
 from service.core.streaming import Emitted, Samples, Streamer
 from service.errors import ConfigError
 
@@ -369,23 +369,29 @@ def run_offline(
     aligned: AlignedSequence,
     calib_seconds: float = 2.0,
     gains: Mapping[str, object] | None = None,
+    protocol: Protocol | str = Protocol.GT,
+    calibration: Calibration | None = None,
 ) -> np.ndarray:
     """Estimate (K, 4) of a classical method on every sample of `aligned`.
 
     First-state aligned (est[0] = q_gt[0]) unless the method is attitude-only (raw output). `gains`:
     the method's keyword parameters (for tuned methods, the entry of `tuned_gains.json`; for
-    `sins-tilt` the `TiltParams` fields); library defaults when None.
+    `sins-tilt` the `TiltParams` fields); library defaults when None. A calibrated method takes its
+    bias and world up from `calibration`, else from `segment.calibrate(aligned, protocol, calib_seconds)`.
     """
     spec = method if isinstance(method, MethodSpec) else get(str(method))
     gains = dict(gains or {})
     spec.check_gains(gains)
+    cal = None
+    if spec.calibrated:
+        cal = calibration if calibration is not None else calibrate(aligned, protocol, calib_seconds)
     inputs = OfflineInputs(
         t_ns=aligned.t_ns,
         gyro_rad_s=aligned.gyro_rad_s,
         accel_m_s2=aligned.accel_m_s2,
         q0_wxyz=aligned.quat_gt_wxyz[0],
-        gyro_bias_rad_s=closed_form_bias(aligned, calib_seconds) if spec.calibrated else np.zeros(3),
-        world_up=world_up_from_segment(aligned, calib_seconds) if spec.calibrated else None,
+        gyro_bias_rad_s=cal.gyro_bias_rad_s if cal is not None else np.zeros(3),
+        world_up=cal.world_up if cal is not None else None,
     )
     est = spec.run(inputs, gains)
     return est if spec.attitude_only else first_state_align(est, aligned.quat_gt_wxyz)

@@ -1,18 +1,22 @@
 """What a calibration segment (a short stretch with known orientation) tells: gyro bias and world up.
 
-Pure numpy. The benchmark's protocol (BASELINES.md): the first `calib_seconds` of the ground-truth
-span, the orientation known at every sample from the ground truth. Bias convention: measured = true + b.
+Pure numpy. Two protocols (`Protocol`): the benchmark's (`gt`, BASELINES.md: the first `calib_seconds`
+of the ground-truth span, the orientation known at every sample from the ground truth) and a deployed
+user's (`rest`: a rest found in the recording, the IMU alone). Bias convention: measured = true + b.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 
 from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence
 from service.core.geometry import unit_vector
+from service.core.types import ImuData
 from service.errors import CalibrationError
 
 
@@ -56,3 +60,149 @@ def world_up_from_segment(
     if accel_align_rotvec_rad is not None:
         acc = quat.rotate(quat.exp_rotvec(np.asarray(accel_align_rotvec_rad, dtype=float)), acc)
     return unit_vector(np.mean(quat.rotate(seg.quat_gt_wxyz, acc), axis=0))
+
+
+# ----------------------------------------------------------------------------------------------
+# The two calibration protocols
+# ----------------------------------------------------------------------------------------------
+
+
+class Protocol(StrEnum):
+    """Where the calibration's bias and world up come from.
+
+    `gt` (the benchmark's, BASELINES.md): the first `calib_seconds` of the ground-truth span, bias =
+    mean of measured − true rate there, up = mean of q_gt ⊗ a ⊗ q_gt*. It needs ground truth, and on
+    EuRoC the MAV often already flies there.
+    `rest` (what a deployed user has, the IMU alone): a rest found in the recording (`find_rest`),
+    bias = the mean gyro over it, up = the mean accelerometer there turned into the ground-truth world
+    by the orientation at the rest, which is the ground-truth quaternion at the first sample of the span
+    carried to the rest by integrating the rest-calibrated gyro (`orientation_at_rest`). Only the
+    initial state comes from ground truth, as in every protocol here.
+    """
+
+    GT = "gt"
+    REST = "rest"
+
+
+# A rest: the quietest `seconds`-long window in the first REST_SEARCH_S of the recording whose gyro
+# standard deviation (the norm over the axes) stays under REST_MAX_GYRO_STD_RAD_S and whose accelerometer
+# magnitude varies less than REST_MAX_ACCEL_STD_M_S2. Measured here on 2 s windows: EuRoC's rests are
+# 0.003–0.008 rad/s with the motors off and 0.021–0.028 rad/s while they idle (accel 0.23–0.28 m/s²);
+# TUM-VI's handheld recordings start in motion and their quietest 2 s in the first 40 s are
+# 0.056–0.128 rad/s, so they are refused. The search is limited to the start of the recording because a
+# deployed user calibrates before the motion (the quietest window later may be a hover or a landing).
+REST_SEARCH_S = 40.0
+REST_MAX_GYRO_STD_RAD_S = 0.04
+REST_MAX_ACCEL_STD_M_S2 = 0.5
+
+
+@dataclass(frozen=True)
+class Rest:
+    """A rest found in a recording: samples [start, stop) of the IMU, and the quietness measured."""
+
+    start: int
+    stop: int
+    gyro_std_rad_s: float
+    accel_std_m_s2: float
+
+
+def _window_std(x: np.ndarray, n: int) -> np.ndarray:
+    """Population standard deviation of every length-n window of x ((K,) or (K, D) → (K−n+1,) or (…, D))."""
+    c1 = np.cumsum(np.concatenate([np.zeros((1, *x.shape[1:])), x]), axis=0)
+    c2 = np.cumsum(np.concatenate([np.zeros((1, *x.shape[1:])), x * x]), axis=0)
+    mean = (c1[n:] - c1[:-n]) / n
+    var = (c2[n:] - c2[:-n]) / n - mean * mean
+    return np.sqrt(np.maximum(var, 0.0))
+
+
+def find_rest(imu: ImuData, seconds: float = 2.0, search_seconds: float = REST_SEARCH_S) -> Rest:
+    """The quietest `seconds` of the first `search_seconds` of `imu` that count as a rest (see the
+    thresholds above); CalibrationError, with the quietest window's figures, when there is none."""
+    if not (seconds > 0 and math.isfinite(seconds)):
+        raise CalibrationError(f"rest length must be a positive number of seconds, got {seconds}")
+    t = imu.t_ns
+    if len(t) < 3:
+        raise CalibrationError(f"the recording holds {len(t)} sample(s); a rest needs at least 3")
+    dt_s = float(np.median(np.diff(t))) * 1e-9  # ns → s
+    n = max(2, round(seconds / dt_s))
+    k_search = int(np.searchsorted(t, t[0] + round(search_seconds * 1e9), side="right"))
+    if k_search < n:
+        raise CalibrationError(f"the recording's first {search_seconds:g} s hold {k_search} samples; "
+                               f"a {seconds:g} s rest needs {n}")
+    g = imu.gyro_rad_s[:k_search]
+    a_norm = np.linalg.norm(imu.accel_m_s2[:k_search], axis=1)
+    g_std = np.linalg.norm(_window_std(g, n), axis=1)
+    a_std = _window_std(a_norm, n)
+    ok = (g_std < REST_MAX_GYRO_STD_RAD_S) & (a_std < REST_MAX_ACCEL_STD_M_S2)
+    if not np.any(ok):
+        i = int(np.argmin(g_std))
+        raise CalibrationError(
+            f"no rest of {seconds:g} s in the first {search_seconds:g} s of the recording: the quietest window "
+            f"(at {(t[i] - t[0]) * 1e-9:.1f} s) has gyro std {g_std[i]:.3f} rad/s and accel std {a_std[i]:.2f} m/s² "
+            f"(a rest needs < {REST_MAX_GYRO_STD_RAD_S} rad/s and < {REST_MAX_ACCEL_STD_M_S2} m/s²); "
+            f"use --calibration gt (with ground truth) or record a rest before the motion"
+        )
+    i = int(np.argmin(np.where(ok, g_std, np.inf)))
+    return Rest(i, i + n, float(g_std[i]), float(a_std[i]))
+
+
+def orientation_at_rest(imu: ImuData, rest: Rest, t0_ns: int, q0_wxyz: np.ndarray, gyro_bias_rad_s: np.ndarray
+                        ) -> np.ndarray:
+    """The body→world orientation during `rest`, from the orientation q0 at the IMU sample t0_ns,
+    carried to the rest's first sample by exact integration of gyro − b (forwards or backwards)."""
+    i0 = int(np.searchsorted(imu.t_ns, t0_ns))
+    if i0 >= len(imu.t_ns) or imu.t_ns[i0] != t0_ns:
+        raise CalibrationError(f"t0 {t0_ns} ns is not an IMU sample of the recording")
+    j = rest.start
+    lo, hi = min(i0, j), max(i0, j)
+    rates = imu.gyro_rad_s[lo:hi] - gyro_bias_rad_s
+    dt_s = np.diff(imu.t_ns[lo : hi + 1]).astype(float) * 1e-9  # ns → s
+    delta = quat.integrate_gyro(np.array([1.0, 0.0, 0.0, 0.0]), rates, dt_s)[-1]  # body(lo) → body(hi)
+    q0 = quat.normalize(np.asarray(q0_wxyz, dtype=float))
+    return quat.normalize(quat.multiply(q0, delta if j >= i0 else quat.conjugate(delta)))
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """What a protocol gives a method: gyro bias (rad/s, (3,)), world up (unit (3,), ground-truth
+    world), the segment's first and last t_ns, and, for `rest`, the orientation during the rest."""
+
+    protocol: Protocol
+    gyro_bias_rad_s: np.ndarray
+    world_up: np.ndarray
+    start_ns: int
+    stop_ns: int
+    quat_rest_wxyz: np.ndarray | None = None
+    samples: int = 0
+
+    def describe(self) -> str:
+        span = f"{(self.stop_ns - self.start_ns) * 1e-9:.2f} s"
+        return f"{self.protocol.value}: {self.samples} samples ({span}) from t_ns {self.start_ns}"
+
+
+def calibrate(aligned: AlignedSequence, protocol: Protocol | str, calib_seconds: float,
+              accel_align_rotvec_rad: np.ndarray | None = None) -> Calibration:
+    """Bias and world up of `aligned` under `protocol` (see `Protocol`), from `calib_seconds` of data.
+
+    `rest` needs the whole recording (`aligned.imu`, set by `align_sequence`) because the rest may lie
+    before the ground-truth span. `accel_align_rotvec_rad`: the `tilt` variant's R_a, applied to the
+    accelerometer before the up is measured.
+    """
+    protocol = Protocol(protocol)
+    if protocol is Protocol.GT:
+        seg = calibration_segment(aligned, calib_seconds)
+        return Calibration(protocol, closed_form_bias(aligned, calib_seconds),
+                           world_up_from_segment(aligned, calib_seconds, accel_align_rotvec_rad),
+                           int(seg.t_ns[0]), int(seg.t_ns[-1]), samples=len(seg))
+    imu = aligned.imu
+    if imu is None:
+        raise CalibrationError(f"{aligned.name}: the rest protocol needs the whole IMU recording")
+    rest = find_rest(imu, calib_seconds)
+    bias = np.mean(imu.gyro_rad_s[rest.start : rest.stop], axis=0)
+    q_rest = orientation_at_rest(imu, rest, int(aligned.t_ns[0]), aligned.quat_gt_wxyz[0], bias)
+    acc = imu.accel_m_s2[rest.start : rest.stop]
+    if accel_align_rotvec_rad is not None:
+        acc = quat.rotate(quat.exp_rotvec(np.asarray(accel_align_rotvec_rad, dtype=float)), acc)
+    up = unit_vector(quat.rotate(q_rest, np.mean(acc, axis=0)))
+    return Calibration(protocol, bias, up, int(imu.t_ns[rest.start]), int(imu.t_ns[rest.stop - 1]), q_rest,
+                       samples=rest.stop - rest.start)
