@@ -112,13 +112,13 @@ def test_all_expands_to_baselines_and_installed_models(tmp_path):
 def test_model_method_dispatches_to_run_model(sim_sequence, monkeypatch):
     calls = []
 
-    def run_model(method, aligned_sequences, calib_seconds):
-        calls.append((method, [a.name for a in aligned_sequences], calib_seconds))
+    def run_model(method, aligned_sequences, calib_seconds, protocol):
+        calls.append((method, [a.name for a in aligned_sequences], calib_seconds, protocol))
         return [a.quat_gt_wxyz for a in aligned_sequences]  # a perfect "model"
 
     monkeypatch.setattr(evaluation.model_eval, "run_model", run_model)
     res = evaluation.evaluate([sim_sequence], ["orinet:fake"], calib_seconds=1.5)
-    assert calls == [("orinet:fake", [sim_sequence.name], 1.5)]
+    assert calls == [("orinet:fake", [sim_sequence.name], 1.5, "gt")]
     assert res.row(sim_sequence.name, "orinet:fake")["theta_d_max_deg"] < 1e-5
 
 
