@@ -31,6 +31,7 @@ import torch
 from service.core import models as mdl
 from service.core import quaternion as quat
 from service.core.alignment import align_sequence
+from service.core.gates import Gate
 from service.errors import DataFormatError, ModelError
 from service.formats.euroc import load_sequence
 from training.model import DQNet, OriNet, load_checkpoint
@@ -272,7 +273,7 @@ def _card(
         variant=str(cfg.variant),
         window_n=int(cfg.window_n),
         inputs=input_names(cfg.use_accel),
-        gate_default=str(state.get("gate_default", "weighting")),
+        gate_default=str(state.get("gate_default", Gate.WEIGHTING.value)),
         gate_weights={"w1": float(gw["w1"]), "w2": float(gw["w2"])},
         scaling=cfg.scaling(),
         training=json.loads(json.dumps(card_training, default=str)),
@@ -384,7 +385,7 @@ def export_random_model(
     out_dir: str | os.PathLike,
     preset: str = "tiny",
     seed: int = 0,
-    gate_default: str = "weighting",
+    gate_default: Gate | str = Gate.WEIGHTING,
     gate_weights: tuple[float, float] = (0.4, 0.6),
     real_parity: bool = False,
     **overrides,
@@ -407,7 +408,7 @@ def export_random_model(
     run = out.parent / f"{out.name}.run"
     state = {
         "gate_weights": {"w1": float(gate_weights[0]), "w2": float(gate_weights[1])},
-        "gate_default": gate_default,
+        "gate_default": str(gate_default),
         "training": {"sequences": [], "validation": None, "epochs": 0, "minutes": 0.0, "seed": seed,
                      "noise_density": None, "note": "random weights, not trained"},
         "stage": "done",

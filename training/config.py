@@ -25,6 +25,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields, replace
 from enum import Enum
 
+from service.core.gates import Gate
 from service.errors import ConfigError
 
 WINDOW_N = 11
@@ -37,14 +38,6 @@ class Variant(str, Enum):
     PAPER = "paper"  # the LSTM stack regresses ΔQ_t directly (the paper)
     RESIDUAL = "residual"  # exact gyro-integration increment + learned correction (zero at init)
     TILT = "tilt"  # integration with accelerometer tilt feedback (learned alignment, gains) + learned correction
-
-
-class Gate(str, Enum):
-    """How the N estimates of one state are aggregated (the paper's Sec. III-A, eqs. 6–7)."""
-
-    AVERAGE = "average"
-    DQ_NET = "dq_net"
-    WEIGHTING = "weighting"
 
 
 @dataclass(frozen=True)

@@ -48,8 +48,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from service.core.gates import Gate
 from service.errors import ConfigError, ModelError
-from training.config import Gate, ModelConfig, Variant
+from training.config import ModelConfig, Variant
 
 CHECKPOINT_FORMAT = "orinet-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -290,22 +291,21 @@ def build_model(cfg: ModelConfig) -> tuple[OriNet, DQNet]:
 # gates
 
 
-def aggregate(dq_estimates, dq_net_out, gate: str, w1: float = 1.0, w2: float = 1.0):
+def aggregate(dq_estimates, dq_net_out, gate: Gate | str, w1: float = 1.0, w2: float = 1.0):
     """The final increment of a state from its N estimates (B, N, 4) and ΔQ_Net's output (B, 4).
 
     average: mean of the estimates (eq. 6 without ζ); dq_net: ΔQ_Net's output;
     weighting: (w1·ΔQ_avg + w2·ΔQ_net)/(w1 + w2) (eq. 7). Works on numpy arrays and tensors.
     """
+    gate = Gate.parse(gate)
     avg = dq_estimates.mean(1) if isinstance(dq_estimates, torch.Tensor) else np.mean(dq_estimates, axis=1)
-    if gate == Gate.AVERAGE.value:
+    if gate is Gate.AVERAGE:
         return avg
-    if gate == Gate.DQ_NET.value:
+    if gate is Gate.DQ_NET:
         return dq_net_out
-    if gate == Gate.WEIGHTING.value:
-        if w1 + w2 <= 0:
-            raise ConfigError(f"gate weights must have a positive sum, got w1={w1}, w2={w2}")
-        return (w1 * avg + w2 * dq_net_out) / (w1 + w2)
-    raise ConfigError(f"unknown gate {gate!r}; choose one of {[g.value for g in Gate]}")
+    if w1 + w2 <= 0:
+        raise ConfigError(f"gate weights must have a positive sum, got w1={w1}, w2={w2}")
+    return (w1 * avg + w2 * dq_net_out) / (w1 + w2)
 
 
 def fit_gate_weights(dq_avg: np.ndarray, dq_net: np.ndarray, dq_target: np.ndarray) -> tuple[float, float]:

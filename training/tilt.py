@@ -43,6 +43,7 @@ from service.core.baselines import (
     closed_form_bias,
     world_up_from_segment,
 )
+from service.core.gates import Gate
 from service.core.streaming import Samples
 from service.errors import ConfigError
 from training.windows import Segment, WindowSet, fit_scaling, load_aligned, read_split
@@ -269,7 +270,7 @@ def fit_run(
                     "accel_align_deg": float(np.degrees(np.linalg.norm(rotvec))),
                     **chosen["chosen"]},
     }
-    state = {"gate_weights": {"w1": 1.0, "w2": 0.0}, "gate_default": "average", "training": training,
+    state = {"gate_weights": {"w1": 1.0, "w2": 0.0}, "gate_default": Gate.AVERAGE.value, "training": training,
              "stage": "done", "epoch": 0, "minutes": minutes}
     save_checkpoint(out_dir / "best.pt", model, dqnet, mcfg, tcfg.to_dict(), state)
     report = {"run_dir": str(out_dir), "variant": "tilt", "preset": preset, "model_config": mcfg.to_dict(),

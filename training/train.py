@@ -45,6 +45,7 @@ from tqdm import tqdm
 
 from service.core import metrics
 from service.core.alignment import AlignedSequence
+from service.core.gates import Gate
 from service.errors import ConfigError
 from training.config import ModelConfig, TrainConfig, model_config
 from training.model import (
@@ -218,7 +219,7 @@ def teacher_forced_table_iv(model: OriNet, sequences: list[AlignedSequence], bat
     return (overall, per) if per_sequence else overall
 
 
-def gated_table_iv(model: OriNet, dqnet: DQNet, sequences: list[AlignedSequence], gate: str, w1: float,
+def gated_table_iv(model: OriNet, dqnet: DQNet, sequences: list[AlignedSequence], gate: Gate | str, w1: float,
                    w2: float) -> tuple[tuple[float, float], dict]:
     """Table IV of the gated per-state increments (teacher-forced windows, then the gate per state),
     windows of N consecutive states, via `metrics.table_iv_from_increments`. Pooled and per sequence."""
@@ -487,8 +488,7 @@ def train_run(
     state["gate_weights"] = {"w1": w1, "w2": w2}
     sc = np.asarray(mcfg.dq_scale, dtype=np.float32)
     net_va = predict_dqnet(dqnet, va_est)
-    val_gates = {g: _scaled_mse(aggregate(va_est, net_va, g, w1, w2), va_tgt, sc)
-                 for g in ("average", "dq_net", "weighting")}
+    val_gates = {g.value: _scaled_mse(aggregate(va_est, net_va, g, w1, w2), va_tgt, sc) for g in Gate}
     stage = "done"
     minutes = minutes_before + (time.time() - t_start) / 60.0
     print(f"ΔQ_Net trained in {(time.time() - t2) / 60:.1f} min; gate weights w1 {w1:.3f} w2 {w2:.3f}; "
