@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from service import paths
 from service.core import models as mdl
 from service.core import quaternion as quat
 from service.core.alignment import align_sequence
@@ -100,10 +101,10 @@ def find_checkpoint(run_dir: str | os.PathLike) -> Path:
 
 def code_version() -> str:
     """`git describe --always --dirty` of the repository, else the installed package version."""
-    root = Path(__file__).resolve().parents[1]
     try:
         out = subprocess.run(
-            ["git", "describe", "--always", "--dirty", "--tags"], check=False, cwd=root, capture_output=True, text=True, timeout=10
+            ["git", "describe", "--always", "--dirty", "--tags"], check=False, cwd=paths.repo_root(), capture_output=True,
+            text=True, timeout=10,
         )
         if out.returncode == 0 and out.stdout.strip():
             return "git:" + out.stdout.strip()
@@ -312,9 +313,7 @@ def export_run(
         )
     windows = {"random": random_windows(model, 64, seed=1)}
     if real_parity:
-        root = Path(euroc_root) if euroc_root else Path(
-            os.environ.get("ORINET_EUROC", Path(__file__).resolve().parents[1].parent / "shared" / "data" / "euroc")
-        )
+        root = Path(euroc_root) if euroc_root else paths.euroc_root()
         if not (root / parity_sequence).is_dir():
             raise ModelError(
                 f"parity on real data needs EuRoC sequence {root / parity_sequence} "

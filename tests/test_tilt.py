@@ -17,6 +17,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from export.onnx_export import export_random_model
+from service import paths
 from service.cli import main as cli_main
 from service.core import quaternion as quat
 from service.core import simulate as sim
@@ -183,10 +184,10 @@ def tilt_model(tmp_path_factory):
     return models
 
 
-EUROC = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc"
+EUROC = paths.euroc_root()
 
 
-@pytest.mark.skipif(not (EUROC / "MH_01_easy").is_dir(), reason="EuRoC data not beside the repository")
+@pytest.mark.skipif(not (EUROC / "MH_01_easy").is_dir(), reason=f"EuRoC data not found at {EUROC}")
 def test_shipped_tilt_model_in_the_engine_is_the_surrogate_filter_on_euroc():
     """models/tilt-accel through onnxruntime and the engine (N overlapping windows per step, fused) against
     the per-sample numpy surrogate used to choose its gains, on the first 30 s of MH_01_easy: same
@@ -231,7 +232,7 @@ def sim_load(path: Path):
     return load_sequence(path)
 
 
-@pytest.mark.skipif(not (EUROC / "MH_01_easy").is_dir(), reason="EuRoC data not beside the repository")
+@pytest.mark.skipif(not (EUROC / "MH_01_easy").is_dir(), reason=f"EuRoC data not found at {EUROC}")
 def test_shipped_tilt_model_needs_the_world_up_of_a_turned_frame():
     """The shipped model on 20 s of MH_01_easy in the ground truth's frame (up = +z), and in a frame turned
     by 25° about x: told the up (`open(..., world_up=)`), it gives the same orientations turned; not told,

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +10,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from service import paths
 from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence
 from service.errors import ConfigError, ModelError
@@ -35,7 +35,7 @@ from training.windows import (
 pytestmark = pytest.mark.torch
 torch.set_num_threads(1)  # the machine's cores are shared (a training may run beside the tests)
 N = 11
-EUROC = Path(os.environ.get("ORINET_EUROC", Path(__file__).resolve().parents[1].parent / "shared" / "data" / "euroc"))
+EUROC = paths.euroc_root()
 
 
 def synthetic_sequence(k: int = 400, seed: int = 0, name: str = "SYN") -> AlignedSequence:

@@ -12,16 +12,16 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from service import paths
 from service.errors import ConfigError
 from training.config import MODEL_PRESETS, TABLE_III, TrainConfig, Variant
-from training.windows import default_euroc_root
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", choices=sorted(MODEL_PRESETS), default=None,
                    help="network sizes: paper (Table II), compact (CPU-sized; the default), tiny (tests; the "
                         "default of --variant tilt, whose LSTM correction is zero)")
-    p.add_argument("--data", type=Path, default=None, help="EuRoC root holding split.json (default $ORINET_EUROC)")
+    p.add_argument("--data", type=Path, default=None, help="EuRoC root holding split.json (default: $ORINET_EUROC or ../shared/data/euroc)")
     p.add_argument("--out", type=Path, required=True, help="run directory (checkpoints, report)")
     p.add_argument("--sequences", default=None, help="comma-separated training sequences (default: split.json train)")
     p.add_argument("--epochs", type=int, default=None, help="maximum epochs of the LSTM stage")
@@ -47,7 +47,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    data = Path(args.data) if args.data is not None else default_euroc_root()
+    data = Path(args.data) if args.data is not None else paths.euroc_root()
     if not (data / "split.json").is_file():
         raise ConfigError(f"--data {data}: no split.json there (expected the EuRoC root)")
     if args.variant == Variant.TILT.value:

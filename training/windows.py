@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from service import paths
 from service.core.alignment import AlignedSequence, align_sequence
 from service.errors import ConfigError, DataFormatError
 from service.formats.euroc import load_sequence
@@ -43,9 +44,8 @@ from training.config import WINDOW_N
 
 
 def default_euroc_root() -> Path:
-    """`$ORINET_EUROC`, else `<repo>/../shared/data/euroc`."""
-    repo = Path(__file__).resolve().parents[1]
-    return Path(os.environ.get("ORINET_EUROC", repo.parent / "shared" / "data" / "euroc"))
+    """`$ORINET_EUROC`, else `<repo>/../shared/data/euroc` (`service.paths.euroc_root`)."""
+    return paths.euroc_root()
 
 
 def read_split(root: str | os.PathLike) -> dict:
