@@ -228,6 +228,8 @@ def test_checkpoint_reloads_to_identical_outputs(tmp_path):
     with torch.no_grad():
         assert torch.equal(model(*args), m2(*args))
         assert torch.equal(dqnet(model(*args)), d2(m2(*args)))
+    # a run written before `stop_when_schedule_done` was retired still loads (and so resumes)
+    assert TrainConfig.from_dict({**tc.to_dict(), "stop_when_schedule_done": True}) == tc
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ModelError, match="cannot be read"):
         load_checkpoint(tmp_path / "bad.pt")

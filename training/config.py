@@ -196,7 +196,6 @@ class TrainConfig:
     dropout_step: float = 0.05
     patience: int = 10  # epochs; why: see training.train
     min_rel_improvement: float = 1e-3
-    stop_when_schedule_done: bool = True
     noise_density: float = ADIS16448_GYRO_NOISE_DENSITY  # rad/s/√Hz
     noise_density_source: str = "default ADIS16448 datasheet value"
     sample_rate_hz: float = 0.0  # from the training timestamps (filled at run time)
@@ -226,7 +225,13 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> TrainConfig:
-        return cls(**_from_dict(cls, d))
+        """From a stored dict; keys of retired fields (`RETIRED_TRAIN_KEYS`, in older checkpoints) are dropped."""
+        return cls(**_from_dict(cls, {k: v for k, v in d.items() if k not in RETIRED_TRAIN_KEYS}))
+
+
+# fields older checkpoints carry and nothing reads (`stop_when_schedule_done`: the LSTM stage always ends
+# when the dropout schedule is done); dropped on load so that those runs still resume
+RETIRED_TRAIN_KEYS = frozenset({"stop_when_schedule_done"})
 
 
 def _jsonable(x):

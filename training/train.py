@@ -47,7 +47,7 @@ from service.core import metrics
 from service.core.alignment import AlignedSequence
 from service.core.gates import Gate
 from service.errors import ConfigError
-from training.config import ModelConfig, TrainConfig, model_config
+from training.config import TrainConfig, model_config
 from training.model import (
     DQNet,
     OriNet,
@@ -574,8 +574,3 @@ def train_dqnet(dqnet: DQNet, tr_est: np.ndarray, tr_tgt: np.ndarray, va_est: np
         dqnet.load_state_dict(best_state)
     dqnet.eval()
     return hist
-
-
-def model_config_for(preset: str, **kw) -> ModelConfig:
-    """Shortcut used by the CLI and tests."""
-    return model_config(preset, **kw)
