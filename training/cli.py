@@ -4,7 +4,7 @@
         --max-minutes 45 --seed 0
 
 Default sequences: the `train` list of EUROC_ROOT/split.json; the test list is refused for training.
-See `training.train` for the procedure and `training.config` for the presets and Table III variants.
+See `training.train` for the procedure and `training.config` for the presets and Table III rows.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--variant", choices=[v.value for v in Variant], default=Variant.PAPER.value,
                    help="paper | residual | tilt (tilt: fitted alignment and gains, implies the accelerometer)")
     p.add_argument("--table-iii", choices=sorted(TABLE_III), default="orinet5",
-                   help="Table III variant (gates, dropout schedule on/off); default orinet5")
+                   help="Table III row OriNet1–5 (gates, dropout schedule on/off); default orinet5")
     p.add_argument("--noise-density", type=float, default=None,
                    help="gyro noise density rad/s/√Hz (default: sensor.yaml, else ADIS16448 1.6968e-4)")
     p.add_argument("--use-accel", action="store_true", help="add the accelerometer as a fifth input channel")

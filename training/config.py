@@ -11,8 +11,10 @@ Presets (`MODEL_PRESETS`):
 - `compact`: the same code with small sizes that train on a 2-core CPU within an hour
   (24 units per channel, fused (32, 16)).
 
-Table III variants (`TABLE_III`): OriNet1–5 as switches (bias calibration, average gate, ΔQ_Net
-gate, weighting gate, the "large to small dropout" training approach). Bias calibration is a
+Table III rows (`TABLE_III`, `TableIIIRow`): OriNet1–5 of the paper's ablation as switches (bias
+calibration, average gate, ΔQ_Net gate, weighting gate, the "large to small dropout" training approach);
+a run picks one with `TrainConfig.table_iii`. Not to be confused with the model variant
+(`ModelConfig.variant`: how the increments are produced, `training.variants`). Bias calibration is a
 test-time GA step (done by the service), so here it is only recorded for the model card.
 
 Scaling constants (means/stds of the inputs, scale of the targets) are fields of `ModelConfig`; the
@@ -138,8 +140,8 @@ def model_config(preset: str, **overrides) -> ModelConfig:
 
 
 @dataclass(frozen=True)
-class TableIIIVariant:
-    """One row of the paper's Table III."""
+class TableIIIRow:
+    """One row of the paper's Table III (OriNet1–5)."""
 
     name: str
     bias_calibration: bool
@@ -157,14 +159,14 @@ class TableIIIVariant:
         return Gate.AVERAGE.value
 
 
-TABLE_III: dict[str, TableIIIVariant] = {
+TABLE_III: dict[str, TableIIIRow] = {
     v.name: v
     for v in (
-        TableIIIVariant("orinet1", True, False, True, False, True),
-        TableIIIVariant("orinet2", False, False, True, False, True),
-        TableIIIVariant("orinet3", False, True, False, False, True),
-        TableIIIVariant("orinet4", False, False, True, True, False),
-        TableIIIVariant("orinet5", True, True, True, True, True),
+        TableIIIRow("orinet1", True, False, True, False, True),
+        TableIIIRow("orinet2", False, False, True, False, True),
+        TableIIIRow("orinet3", False, True, False, False, True),
+        TableIIIRow("orinet4", False, False, True, True, False),
+        TableIIIRow("orinet5", True, True, True, True, True),
     )
 }
 
@@ -206,7 +208,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         if self.table_iii not in TABLE_III:
-            raise ConfigError(f"unknown Table III variant {self.table_iii!r}; choose one of {sorted(TABLE_III)}")
+            raise ConfigError(f"unknown Table III row {self.table_iii!r}; choose one of {sorted(TABLE_III)}")
         if not 0.0 < self.validation_fraction < 0.5:
             raise ConfigError(f"validation_fraction must lie in (0, 0.5), got {self.validation_fraction}")
         if self.batch_size < 1 or self.batches_per_epoch < 1 or self.epochs < 0:
@@ -217,7 +219,8 @@ class TrainConfig:
             raise ConfigError(f"noise density must be ≥ 0, got {self.noise_density}")
 
     @property
-    def variant(self) -> TableIIIVariant:
+    def table_iii_row(self) -> TableIIIRow:
+        """The Table III row named by `table_iii`."""
         return TABLE_III[self.table_iii]
 
     def to_dict(self) -> dict:

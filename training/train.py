@@ -336,7 +336,7 @@ def train_run(
         data = prepare_data(data_root, list(tcfg.sequences), tcfg, model_config(tcfg.preset).window_n,
                             use_accel, noise_density_flag)
         noise_std = data.noise_density * math.sqrt(data.sample_rate_hz)
-        start_dropout = tcfg.dropout_start if tcfg.variant.training_approach else 0.0
+        start_dropout = tcfg.dropout_start if tcfg.table_iii_row.training_approach else 0.0
         mcfg = model_config(tcfg.preset, variant=variant, use_accel=use_accel, noise_std_rad_s=noise_std,
                             dropout=start_dropout, **(model_overrides or {}))
         mcfg = mcfg.with_scaling(fit_scaling(data.train))
@@ -345,7 +345,7 @@ def train_run(
         model, dqnet = build_model(mcfg)
         state = {}
 
-    sched = DropoutScheduler(start=tcfg.dropout_start if tcfg.variant.training_approach else 0.0,
+    sched = DropoutScheduler(start=tcfg.dropout_start if tcfg.table_iii_row.training_approach else 0.0,
                              step=tcfg.dropout_step, patience=tcfg.patience,
                              min_rel_improvement=tcfg.min_rel_improvement)
     opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
@@ -390,13 +390,13 @@ def train_run(
             "noise_density_source": tcfg.noise_density_source,
             "noise_std_rad_s": mcfg.noise_std_rad_s,
             "sample_rate_hz": tcfg.sample_rate_hz,
-            "table_iii": tcfg.variant.__dict__,
+            "table_iii": tcfg.table_iii_row.__dict__,
         }
 
     def ckpt_state(minutes: float, extra: dict | None = None) -> dict:
         s = {
             "gate_weights": state.get("gate_weights", {"w1": 0.5, "w2": 0.5}),
-            "gate_default": tcfg.variant.gate_default,
+            "gate_default": tcfg.table_iii_row.gate_default,
             "training": training_info(minutes),
             "stage": stage,
             "epoch": epoch,
@@ -516,7 +516,7 @@ def train_run(
         "history": history,
         "dqnet_history": dqnet_history,
         "gate_weights": {"w1": w1, "w2": w2},
-        "gate_default": tcfg.variant.gate_default,
+        "gate_default": tcfg.table_iii_row.gate_default,
         "val_loss2_per_gate": val_gates,
         "checkpoints": {"best": str(best_path), "last": str(last_path)},
     }
@@ -525,10 +525,10 @@ def train_run(
         split = read_split(data_root)
         test_seqs = load_aligned(data_root, list(split["test"]))
         (mae, rmse), per = teacher_forced_table_iv(model, test_seqs, per_sequence=True)
-        (gmae, grmse), gper = gated_table_iv(model, dqnet, test_seqs, tcfg.variant.gate_default, w1, w2)
+        (gmae, grmse), gper = gated_table_iv(model, dqnet, test_seqs, tcfg.table_iii_row.gate_default, w1, w2)
         report["test_table_iv"] = {
             "teacher_forced_windows": {"mae": mae, "rmse": rmse, "per_sequence": per},
-            "teacher_forced_gated": {"gate": tcfg.variant.gate_default, "mae": gmae, "rmse": grmse,
+            "teacher_forced_gated": {"gate": tcfg.table_iii_row.gate_default, "mae": gmae, "rmse": grmse,
                                      "per_sequence": gper},
             "paper_orinet5": {"mae": 8.61e-05, "rmse": 1.54e-04},
         }
@@ -536,7 +536,7 @@ def train_run(
         save_checkpoint(best_path, model, dqnet, mcfg, tcfg.to_dict(),
                         ckpt_state(minutes, {**final_extra, **metrics_extra}))
         print(f"test split, teacher-forced Table IV: MAE {mae:.3e} RMSE {rmse:.3e} "
-              f"(gated {tcfg.variant.gate_default}: {gmae:.3e} / {grmse:.3e}; paper OriNet5 8.61e-05 / 1.54e-04)",
+              f"(gated {tcfg.table_iii_row.gate_default}: {gmae:.3e} / {grmse:.3e}; paper OriNet5 8.61e-05 / 1.54e-04)",
               flush=True)
     write_report(out_dir, report)
     return report
