@@ -5,7 +5,7 @@ lists), so a checkpoint carries its own configuration and `export/` can rebuild 
 checkpoint alone. Nothing here imports torch.
 
 Presets (`MODEL_PRESETS`):
-- `paper`: the sizes of the paper's Table II — one bidirectional LSTM of 100 units per input channel,
+- `paper`: the sizes of the paper's Table II (`TABLE_II_SIZES`, also `ModelConfig`'s defaults) — one bidirectional LSTM of 100 units per input channel,
   two bidirectional LSTMs (250, 100) after the slow fusion, time-distributed dense 20 → 4,
   ΔQ_Net dense 150 → 4.
 - `compact`: the same code with small sizes that train on a 2-core CPU within an hour
@@ -30,8 +30,17 @@ from enum import Enum
 from service.core.gates import Gate
 from service.errors import ConfigError
 
-WINDOW_N = 11
+WINDOW_N = 11  # N, the window length (steps) of the paper
 ADIS16448_GYRO_NOISE_DENSITY = 1.6968e-4  # rad/s/√Hz, EuRoC's sensor.yaml `gyroscope_noise_density`
+
+# The paper's figures, written once. Table II: units per input channel's bidirectional LSTM, of the two
+# fused bidirectional LSTMs, of the time-distributed dense layer (→ 4) and of ΔQ_Net's dense layer (→ 4).
+TABLE_II_SIZES: dict = {"lstm_in_units": 100, "lstm_fused_units": (250, 100), "fc_units": 20, "dqnet_units": 150}
+# Sec. III-B: the "large to small dropout" schedule starts at 0.25 and falls by 0.05 a plateau.
+PAPER_DROPOUT_START = 0.25
+PAPER_DROPOUT_STEP = 0.05
+# Table IV, OriNet5: MAE and RMSE of |ΔQ| over the test windows (for comparison in the training report).
+PAPER_TABLE_IV_ORINET5 = {"mae": 8.61e-05, "rmse": 1.54e-04}
 
 
 class Variant(str, Enum):
@@ -52,11 +61,11 @@ class ModelConfig:
     """
 
     window_n: int = WINDOW_N
-    lstm_in_units: int = 100
-    lstm_fused_units: tuple[int, int] = (250, 100)
-    fc_units: int = 20
-    dqnet_units: int = 150
-    dropout: float = 0.25
+    lstm_in_units: int = TABLE_II_SIZES["lstm_in_units"]
+    lstm_fused_units: tuple[int, int] = TABLE_II_SIZES["lstm_fused_units"]
+    fc_units: int = TABLE_II_SIZES["fc_units"]
+    dqnet_units: int = TABLE_II_SIZES["dqnet_units"]
+    dropout: float = PAPER_DROPOUT_START
     noise_std_rad_s: float = 0.0
     variant: str = Variant.PAPER.value
     use_accel: bool = False
@@ -121,7 +130,7 @@ class ModelConfig:
 
 
 MODEL_PRESETS: dict[str, dict] = {
-    "paper": {"lstm_in_units": 100, "lstm_fused_units": (250, 100), "fc_units": 20, "dqnet_units": 150},
+    "paper": dict(TABLE_II_SIZES),
     "compact": {"lstm_in_units": 24, "lstm_fused_units": (32, 16), "fc_units": 20, "dqnet_units": 150},
     # for tests only: trains in a second
     "tiny": {"lstm_in_units": 4, "lstm_fused_units": (6, 4), "fc_units": 6, "dqnet_units": 8},
@@ -194,8 +203,8 @@ class TrainConfig:
     lr_min_factor: float = 0.1  # lr falls linearly in log scale to lr·factor at the last dropout step
     weight_decay: float = 0.0
     grad_clip: float = 1.0
-    dropout_start: float = 0.25
-    dropout_step: float = 0.05
+    dropout_start: float = PAPER_DROPOUT_START
+    dropout_step: float = PAPER_DROPOUT_STEP
     patience: int = 10  # epochs; why: see training.train
     min_rel_improvement: float = 1e-3
     noise_density: float = ADIS16448_GYRO_NOISE_DENSITY  # rad/s/√Hz

@@ -47,7 +47,13 @@ from service.core import metrics
 from service.core.alignment import AlignedSequence
 from service.core.gates import Gate
 from service.errors import ConfigError
-from training.config import TrainConfig, model_config
+from training.config import (
+    PAPER_DROPOUT_START,
+    PAPER_DROPOUT_STEP,
+    PAPER_TABLE_IV_ORINET5,
+    TrainConfig,
+    model_config,
+)
 from training.model import (
     DQNet,
     OriNet,
@@ -68,6 +74,9 @@ from training.windows import (
 )
 
 STAGE2_RESERVE = 0.12  # fraction of max_minutes kept for the ΔQ_Net stage
+# states per Adam step of the ΔQ_Net stage (Loss2): ΔQ_Net is a small two-layer MLP, so a large batch is
+# cheap, and an epoch over EuRoC's ~120k training states is ~120 steps
+DQNET_BATCH_SIZE = 1024
 
 
 # ---------------------------------------------------------------------------------------------
@@ -84,8 +93,8 @@ class DropoutScheduler:
     `done`. `steps` records (epoch, new dropout).
     """
 
-    start: float = 0.25
-    step: float = 0.05
+    start: float = PAPER_DROPOUT_START
+    step: float = PAPER_DROPOUT_STEP
     patience: int = 6
     min_rel_improvement: float = 0.0
     minimum: float = 0.0
@@ -530,13 +539,14 @@ def train_run(
             "teacher_forced_windows": {"mae": mae, "rmse": rmse, "per_sequence": per},
             "teacher_forced_gated": {"gate": tcfg.table_iii_row.gate_default, "mae": gmae, "rmse": grmse,
                                      "per_sequence": gper},
-            "paper_orinet5": {"mae": 8.61e-05, "rmse": 1.54e-04},
+            "paper_orinet5": dict(PAPER_TABLE_IV_ORINET5),
         }
         metrics_extra = {"metrics": {"test_teacher_forced_table_iv": report["test_table_iv"]}}
         save_checkpoint(best_path, model, dqnet, mcfg, tcfg.to_dict(),
                         ckpt_state(minutes, {**final_extra, **metrics_extra}))
         print(f"test split, teacher-forced Table IV: MAE {mae:.3e} RMSE {rmse:.3e} "
-              f"(gated {tcfg.table_iii_row.gate_default}: {gmae:.3e} / {grmse:.3e}; paper OriNet5 8.61e-05 / 1.54e-04)",
+              f"(gated {tcfg.table_iii_row.gate_default}: {gmae:.3e} / {grmse:.3e}; paper OriNet5 "
+              f"{PAPER_TABLE_IV_ORINET5['mae']:.2e} / {PAPER_TABLE_IV_ORINET5['rmse']:.2e})",
               flush=True)
     write_report(out_dir, report)
     return report
@@ -550,13 +560,12 @@ def train_dqnet(dqnet: DQNet, tr_est: np.ndarray, tr_tgt: np.ndarray, va_est: np
     x_tr, y_tr = torch.from_numpy(tr_est), torch.from_numpy(tr_tgt)
     x_va, y_va = torch.from_numpy(va_est), torch.from_numpy(va_tgt)
     best, best_state, hist = math.inf, None, []
-    bs = 1024
     for ep in tqdm(range(tcfg.dqnet_epochs), disable=not progress, desc="ΔQ_Net", mininterval=5.0):
         dqnet.train()
         perm = rng.permutation(len(x_tr))
         losses = []
-        for lo in range(0, len(perm), bs):
-            i = torch.from_numpy(perm[lo:lo + bs])
+        for lo in range(0, len(perm), DQNET_BATCH_SIZE):
+            i = torch.from_numpy(perm[lo:lo + DQNET_BATCH_SIZE])
             sign = torch.where(torch.rand(len(i)) < 0.5, -1.0, 1.0)[:, None]  # Q → −Q flips the estimates too
             loss = torch.mean(((dqnet(x_tr[i] * sign[:, :, None]) - y_tr[i] * sign) / scale) ** 2)
             opt.zero_grad(set_to_none=True)
