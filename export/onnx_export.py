@@ -36,31 +36,19 @@ from service.core.gates import Gate
 from service.errors import DataFormatError, ModelError
 from service.formats.euroc import load_sequence
 from training.model import DQNet, OriNet, load_checkpoint
+from training.variants import ModelVariant
 
 OPSET = 17
 PARITY_TOL = 1e-5
 MAX_FILE_BYTES = 20 * 1024 * 1024
 CHECKPOINT_NAMES = ("best.pt",)
 DEFAULT_PARITY_SEQUENCE = "MH_01_easy"
-NOTES = (
-    "OriNet (Esfahani et al., RA-L 2020) exported from a PyTorch checkpoint. "
-    "The gyro goes in as recorded, so the network may have learned this IMU's typical bias; "
-    "the GA finds what remains."
-)
 
 
-TILT_NOTES = (
-    "OriNet graph, variant tilt: exact gyro integration with accelerometer tilt feedback inside the graph "
-    "(learned accelerometer alignment R_a and gains k, σ: model_config), plus the LSTM correction, which is "
-    "zero (not trained). The world up is +z of the state's frame: the engine turns a session's frame to "
-    "its up (EngineSession.set_world_up; the calibration measures it), else give the initial quaternion "
-    "in a frame whose z is up. The gyro goes in bias-corrected (GA or closed form)."
-)
-
-
-def card_notes(training: dict, variant: str = "paper") -> str:
-    """NOTES plus what the model was trained on, from the checkpoint's training info (rate from the
-    timestamps, gyro noise density and its source), never an assumed EuRoC/ADIS16448 200 Hz."""
+def card_notes(training: dict, variant: ModelVariant) -> str:
+    """The variant's notes (`training.variants`) plus what the model was trained on, from the checkpoint's
+    training info (rate from the timestamps, gyro noise density and its source), never an assumed
+    EuRoC/ADIS16448 200 Hz."""
     seqs = list(training.get("sequences") or [])
     rate = training.get("sample_rate_hz")
     density = training.get("noise_density")
@@ -70,8 +58,7 @@ def card_notes(training: dict, variant: str = "paper") -> str:
         what += f", gyro noise density {float(density):.4g} rad/s/√Hz"
         if training.get("noise_density_source"):
             what += f" ({training['noise_density_source']})"
-    base = TILT_NOTES if variant == "tilt" else NOTES
-    return f"{base} {what}: another IMU, rate or noise model is outside what it has seen."
+    return f"{variant.notes} {what}: another IMU, rate or noise model is outside what it has seen."
 
 
 @dataclass
@@ -114,10 +101,6 @@ def code_version() -> str:
         return "orinet-service " + importlib.metadata.version("orinet-service")
     except importlib.metadata.PackageNotFoundError:
         return "unknown"
-
-
-def input_names(use_accel: bool) -> list[str]:
-    return list(mdl.BASE_INPUTS) + ([mdl.ACCEL_INPUT] if use_accel else [])
 
 
 # -- windows for the parity checks ------------------------------------------------------------------
@@ -169,7 +152,7 @@ def euroc_windows(root: Path, sequence: str, n: int, batch: int, use_accel: bool
 
 def _torch_lstm(model: OriNet, feeds: dict[str, np.ndarray]) -> np.ndarray:
     with torch.no_grad():
-        args = [torch.from_numpy(feeds[k]) for k in input_names(model.use_accel)]
+        args = [torch.from_numpy(feeds[k]) for k in model.variant.export_inputs(model.cfg)]
         return model(*args).numpy().astype(np.float64)
 
 
@@ -187,7 +170,7 @@ def export_graphs(model: OriNet, dqnet: DQNet, folder: Path, opset: int = OPSET)
         raise ModelError(f"opset must be ≥ 17, got {opset}")
     model.eval()
     dqnet.eval()
-    names = input_names(model.use_accel)
+    names = model.variant.export_inputs(model.cfg)
     ex = random_windows(model, 2)
     args = tuple(torch.from_numpy(ex[k]) for k in names)
     est = torch.zeros(2, model.window_n, 4)
@@ -271,9 +254,8 @@ def _card(
     return mdl.ModelCard(
         name=name,
         preset=str(train_cfg.get("preset", "custom")),
-        variant=str(cfg.variant),
         window_n=int(cfg.window_n),
-        inputs=input_names(cfg.use_accel),
+        **model.variant.card_fields(cfg),
         gate_default=str(state.get("gate_default", Gate.WEIGHTING.value)),
         gate_weights={"w1": float(gw["w1"]), "w2": float(gw["w2"])},
         scaling=cfg.scaling(),
@@ -281,7 +263,7 @@ def _card(
         code_version=code_version(),
         files=files,
         metrics=metrics,
-        notes=card_notes(card_training, str(cfg.variant)),
+        notes=card_notes(card_training, model.variant),
         extra=json.loads(json.dumps(extra, default=str)),
     )
 
@@ -331,7 +313,7 @@ def export_run(
         so.log_severity_level = 3
         lstm = ort.InferenceSession(str(tmp / mdl.LSTM_FILE), so, providers=["CPUExecutionProvider"])
         dqs = ort.InferenceSession(str(tmp / mdl.DQNET_FILE), so, providers=["CPUExecutionProvider"])
-        names = input_names(cfg.use_accel)
+        names = model.variant.export_inputs(cfg)
         parity = check_parity(
             model,
             dqnet,
@@ -400,10 +382,7 @@ def export_random_model(
     torch.manual_seed(seed)
     cfg = model_config(preset, **overrides)
     model, dqnet = build_model(cfg)
-    if cfg.variant == "residual":  # zero-initialised last layers would make the learned part vanish
-        with torch.no_grad():
-            for layer in (model.fc2, dqnet.fc2):
-                layer.weight.normal_(0.0, 0.1)
+    model.variant.randomize_correction(model, dqnet)  # else a zero-initialised learned part would vanish
     run = out.parent / f"{out.name}.run"
     state = {
         "gate_weights": {"w1": float(gate_weights[0]), "w2": float(gate_weights[1])},

@@ -181,6 +181,41 @@ def test_model_folder_checks(models_root, tmp_path, monkeypatch):
         mdl.default_model_name(tmp_path)
 
 
+def test_every_variant_is_one_spec_and_one_class_that_agree():
+    from training.config import model_config
+    from training.model import build_model
+    from training.variants import VARIANTS
+
+    assert set(VARIANTS) == set(mdl.VARIANT_SPECS) == set(mdl.Variant)
+    for v in mdl.Variant:
+        variant, spec = VARIANTS[v], mdl.VARIANT_SPECS[v]
+        assert variant.name is v and variant.spec is spec and spec.name is v
+        for use_accel in (True,) if spec.requires_accel else (False, True):
+            cfg = model_config("tiny", variant=v.value, use_accel=use_accel)
+            model, _ = build_model(cfg)
+            assert model.variant is variant
+            assert variant.card_fields(cfg) == {"variant": v.value, "inputs": spec.inputs(use_accel)}
+            assert variant.export_inputs(cfg) == ["gyro_t", "gyro_prev", "dt_s", "q_prev"] + ["accel"] * use_accel
+            # a physics path: the LSTM's correction and ΔQ_Net's MLP start at zero
+            assert (float(model.fc2.weight.detach().abs().max()) == 0.0) == spec.physics_path == cfg.dqnet_residual
+            assert ("accel_align" in model.state_dict()) == (v is mdl.Variant.TILT)
+
+
+def test_card_checks_ask_the_variant(models_root):
+    card = json.loads((models_root / "tiny-accel" / "model.json").read_text())
+    assert not mdl.ModelCard.from_dict(card).takes_world_up
+    mc = card["model_config"]
+    assert mdl.ModelCard.from_dict({**card, "variant": "tilt"}).takes_world_up
+    with pytest.raises(ModelError, match="variant 'lstm9' is not one of paper, residual, tilt"):
+        mdl.ModelCard.from_dict({**card, "variant": "lstm9"})
+    with pytest.raises(ModelError, match="variant 'tilt' needs the input 'accel'"):
+        mdl.ModelCard.from_dict({**card, "variant": "tilt", "inputs": card["inputs"][:4]})
+    lacking = {k: v for k, v in mc.items() if k not in ("tilt_gain_rad_s", "tilt_sigma_m_s2")}
+    with pytest.raises(ModelError, match=r"variant 'tilt' needs model_config\.tilt_gain_rad_s, model_config\.tilt_sigma"):
+        mdl.ModelCard.from_dict({**card, "variant": "tilt", "model_config": lacking})
+    mdl.ModelCard.from_dict({**card, "model_config": lacking})  # the other variants need none of them
+
+
 def test_parity_failure_and_incomplete_checkpoint_are_refused(models_root, tmp_path):
     from export.onnx_export import _torch_dqnet, _torch_lstm, random_windows
 

@@ -28,7 +28,8 @@ from service.errors import ConfigError
 from service.model_eval import run_model_detailed
 from training import tilt
 from training.config import model_config
-from training.model import integration_increments, load_checkpoint, rotation_matrix, tilt_increments
+from training.model import load_checkpoint
+from training.variants import integration_increments, rotation_matrix, tilt_increments
 
 pytestmark = [pytest.mark.torch]
 

@@ -13,8 +13,9 @@ import argparse
 from pathlib import Path
 
 from service import paths
+from service.core.models import Variant
 from service.errors import ConfigError
-from training.config import MODEL_PRESETS, TABLE_III, TrainConfig, Variant
+from training.config import MODEL_PRESETS, TABLE_III, TrainConfig
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -50,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     data = Path(args.data) if args.data is not None else paths.euroc_root()
     if not (data / "split.json").is_file():
         raise ConfigError(f"--data {data}: no split.json there (expected the EuRoC root)")
-    if args.variant == Variant.TILT.value:
+    if args.variant == Variant.TILT:
         # no gradient training: alignment and gains fitted, chosen by leave-one-out (training.tilt)
         from training.tilt import fit_run
 

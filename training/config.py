@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from enum import Enum
 
 from service.core.gates import Gate
+from service.core.models import VARIANT_SPECS, Variant
 from service.errors import ConfigError
 
 WINDOW_N = 11  # N, the window length (steps) of the paper
@@ -41,14 +42,6 @@ PAPER_DROPOUT_START = 0.25
 PAPER_DROPOUT_STEP = 0.05
 # Table IV, OriNet5: MAE and RMSE of |ΔQ| over the test windows (for comparison in the training report).
 PAPER_TABLE_IV_ORINET5 = {"mae": 8.61e-05, "rmse": 1.54e-04}
-
-
-class Variant(str, Enum):
-    """How the per-step increments are produced."""
-
-    PAPER = "paper"  # the LSTM stack regresses ΔQ_t directly (the paper)
-    RESIDUAL = "residual"  # exact gyro-integration increment + learned correction (zero at init)
-    TILT = "tilt"  # integration with accelerometer tilt feedback (learned alignment, gains) + learned correction
 
 
 @dataclass(frozen=True)
@@ -91,7 +84,7 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.window_n < 1:
             raise ConfigError(f"window_n must be ≥ 1, got {self.window_n}")
-        if self.variant not in {v.value for v in Variant}:
+        if self.variant not in VARIANT_SPECS:
             raise ConfigError(f"unknown variant {self.variant!r}; choose one of {[v.value for v in Variant]}")
         if min(self.lstm_in_units, *self.lstm_fused_units, self.fc_units, self.dqnet_units) < 1:
             raise ConfigError("layer sizes must be ≥ 1")
@@ -106,8 +99,8 @@ class ModelConfig:
                 raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
         if self.dt_std_s <= 0:
             raise ConfigError(f"dt_std_s must be positive, got {self.dt_std_s}")
-        if self.variant == Variant.TILT.value and not self.use_accel:
-            raise ConfigError("variant 'tilt' needs the accelerometer (use_accel=True)")
+        if VARIANT_SPECS[self.variant].requires_accel and not self.use_accel:
+            raise ConfigError(f"variant {self.variant!r} needs the accelerometer (use_accel=True)")
         if self.tilt_gain_rad_s < 0 or self.tilt_sigma_m_s2 <= 0 or self.gravity_m_s2 <= 0:
             raise ConfigError("tilt_gain_rad_s must be ≥ 0, tilt_sigma_m_s2 and gravity_m_s2 positive")
 
@@ -143,8 +136,9 @@ def model_config(preset: str, **overrides) -> ModelConfig:
         raise ConfigError(f"unknown preset {preset!r}; choose one of {sorted(MODEL_PRESETS)}")
     kw = dict(MODEL_PRESETS[preset])
     kw.update(overrides)
-    if kw.get("variant") in (Variant.RESIDUAL.value, Variant.TILT.value) and "dqnet_residual" not in overrides:
-        kw["dqnet_residual"] = True
+    spec = VARIANT_SPECS.get(kw.get("variant"))
+    if spec is not None and spec.physics_path and "dqnet_residual" not in overrides:
+        kw["dqnet_residual"] = True  # with a physics path, ΔQ_Net too starts as the average gate
     return ModelConfig(**kw)
 
 

@@ -14,15 +14,10 @@ gyro noise layer and dropout act only in train mode):
     (ŵ_t, ŵ_{t−1}, T, Q_{s−1} repeated along the window; a fifth for accel), slow fusion by
     concatenation, two bidirectional LSTMs, time-distributed dense fc_units → 4 (tanh between),
     target un-scaling. Dropout after the channel stage and after each fused LSTM (`set_dropout`).
-    Variant `residual`: dq = exact gyro-integration increment + the LSTM output, the last dense layer
-    initialised at zero. The physics uses `gyro_prev` (the sample k is held over the step k → k+1,
-    as in `service.core.quaternion.integrate_gyro(q0, gyro[:-1], dt)`), unrolled over the N steps
-    from normalize(Q_{s−1}): q_t = normalize(q_{t−1} ⊗ exp(ŵ_{t−1}·T_t)), increment q_t − q_{t−1},
-    where the first increment is taken against the given Q_{s−1} itself (so a slightly non-unit
-    running state is pulled back to unit norm).
-    Variant `tilt`: as `residual`, with the accelerometer tilt feedback of `tilt_increments` added to
-    the rate of every step (learned accelerometer alignment R_a, gain k, gate σ: `training.tilt`); the
-    world up is +z of the state's frame (the engine's caller rotates the frame: `service.model_eval`).
+    Then the model variant (`cfg.variant`, a class of `training.variants`) turns that output into the
+    increments: `paper` returns it as is; `residual` adds the exact gyro-integration increments to it
+    (the last dense layer initialised at zero); `tilt` adds integration with accelerometer tilt
+    feedback (world up = +z of the state's frame). The variant also adds its own layers or buffers.
 
 `DQNet.forward(dq_estimates) -> dq`
     dq_estimates (B, N, 4): the N estimates one state collected; estimate i (index i−1) comes from the
@@ -50,102 +45,11 @@ from torch import nn
 
 from service.core.gates import Gate
 from service.errors import ConfigError, ModelError
-from training.config import ModelConfig, Variant
+from training.config import ModelConfig
+from training.variants import variant_for
 
 CHECKPOINT_FORMAT = "orinet-checkpoint"
 CHECKPOINT_VERSION = 1
-
-
-# ---------------------------------------------------------------------------------------------
-# quaternion maths in torch (same conventions as service.core.quaternion)
-
-
-def quat_multiply(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
-    """Hamilton product p ⊗ q, [..., 4] wxyz."""
-    pw, px, py, pz = p.unbind(-1)
-    qw, qx, qy, qz = q.unbind(-1)
-    return torch.stack(
-        [
-            pw * qw - px * qx - py * qy - pz * qz,
-            pw * qx + px * qw + py * qz - pz * qy,
-            pw * qy - px * qz + py * qw + pz * qx,
-            pw * qz + px * qy - py * qx + pz * qw,
-        ],
-        dim=-1,
-    )
-
-
-def quat_exp_rotvec(rotvec: torch.Tensor) -> torch.Tensor:
-    """exp of a rotation vector (rad) [..., 3] → unit quaternion [..., 4]; Taylor series near 0."""
-    angle = torch.sqrt((rotvec * rotvec).sum(-1, keepdim=True))
-    half = 0.5 * angle
-    small = angle < 1e-6
-    safe = torch.where(small, torch.ones_like(angle), angle)
-    k = torch.where(small, 0.5 - angle * angle / 48.0 + angle**4 / 3840.0, torch.sin(half) / safe)
-    return torch.cat([torch.cos(half), rotvec * k], dim=-1)
-
-
-def quat_normalize(q: torch.Tensor) -> torch.Tensor:
-    return q / torch.sqrt((q * q).sum(-1, keepdim=True))
-
-
-def integration_increments(gyro_rad_s: torch.Tensor, dt_s: torch.Tensor, q_prev: torch.Tensor) -> torch.Tensor:
-    """Exact strapdown increments over a window, unrolled: (B, N, 3), (B, N, 1), (B, 4) → (B, N, 4).
-
-    q_0 = normalize(q_prev); q_t = normalize(q_{t−1} ⊗ exp(gyro_t·dt_t)); increment_1 = q_1 − q_prev,
-    increment_t = q_t − q_{t−1}. `gyro_rad_s[:, t]` is the rate held over step t (the caller passes
-    ŵ_{t−1}).
-    """
-    dq_rot = quat_exp_rotvec(gyro_rad_s * dt_s)
-    q = quat_normalize(q_prev)
-    last = q_prev
-    out = []
-    for t in range(gyro_rad_s.shape[1]):
-        q = quat_normalize(quat_multiply(q, dq_rot[:, t]))
-        out.append(q - last)
-        last = q
-    return torch.stack(out, dim=1)
-
-
-def tilt_increments(
-    gyro_rad_s: torch.Tensor,
-    dt_s: torch.Tensor,
-    q_prev: torch.Tensor,
-    accel_m_s2: torch.Tensor,
-    align: torch.Tensor,
-    gain_rad_s: float,
-    sigma_m_s2: float,
-    gravity_m_s2: float,
-) -> torch.Tensor:
-    """`integration_increments` with accelerometer tilt feedback, world up = +z of the state's frame.
-
-    ā = mean over the window of align·accel (align (3, 3) the learned R_a), gate
-    k_eff = gain·exp(−((|ā| − g)/σ)²); per step ω_t = gyro_t + k_eff·(ā/|ā| × v̂_{t−1}) with
-    v̂ = R(q_{t−1})ᵀ·[0, 0, 1] the up seen from the body, then the exact increment as in
-    `integration_increments`. (B, N, 3), (B, N, 1), (B, 4), (B, N, 3) → (B, N, 4).
-    """
-    a = (accel_m_s2 @ align.T).mean(dim=1)  # (B, 3)
-    a_norm = torch.sqrt((a * a).sum(-1, keepdim=True)).clamp_min(1e-9)
-    k_eff = gain_rad_s * torch.exp(-(((a_norm - gravity_m_s2) / sigma_m_s2) ** 2))
-    a_dir = a / a_norm
-    q = quat_normalize(q_prev)
-    last = q_prev
-    out = []
-    for t in range(gyro_rad_s.shape[1]):
-        w, x, y, z = q.unbind(-1)
-        v = torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], dim=-1)
-        omega = gyro_rad_s[:, t] + k_eff * torch.linalg.cross(a_dir, v)
-        q = quat_normalize(quat_multiply(q, quat_exp_rotvec(omega * dt_s[:, t])))
-        out.append(q - last)
-        last = q
-    return torch.stack(out, dim=1)
-
-
-def rotation_matrix(rotvec) -> np.ndarray:
-    """Rotation vector (rad) → (3, 3) float32 matrix (scipy's `Rotation.from_rotvec`)."""
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_rotvec(np.asarray(rotvec, dtype=float)).as_matrix().astype(np.float32)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -164,8 +68,7 @@ class OriNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.window_n = cfg.window_n
-        self.residual = cfg.variant == Variant.RESIDUAL.value
-        self.tilt = cfg.variant == Variant.TILT.value
+        self.variant = variant_for(cfg.variant)
         self.use_accel = cfg.use_accel
         self.noise_std_rad_s = float(cfg.noise_std_rad_s)
         h = cfg.lstm_in_units
@@ -185,11 +88,7 @@ class OriNet(nn.Module):
         self.drop_fused2 = nn.Dropout(cfg.dropout)
         self.fc1 = nn.Linear(2 * h2, cfg.fc_units)
         self.fc2 = nn.Linear(cfg.fc_units, 4)
-        if self.residual or self.tilt:
-            nn.init.zeros_(self.fc2.weight)
-            nn.init.zeros_(self.fc2.bias)
-        if self.tilt:  # only here, so that checkpoints of the other variants keep their keys
-            self.register_buffer("accel_align", torch.from_numpy(rotation_matrix(cfg.accel_align_rotvec_rad)))
+        self.variant.build(self)
         self.register_buffer("gyro_mean", _as_buffer(cfg.gyro_mean_rad_s))
         self.register_buffer("gyro_std", _as_buffer(cfg.gyro_std_rad_s))
         self.register_buffer("dt_mean", _as_buffer([cfg.dt_mean_s]))
@@ -250,13 +149,7 @@ class OriNet(nn.Module):
         x = self.drop_fused1(self.lstm_fused1(x)[0])
         x = self.drop_fused2(self.lstm_fused2(x)[0])
         dq = self.fc2(torch.tanh(self.fc1(x))) * self.dq_scale
-        if self.residual:
-            dq = dq + integration_increments(gyro_prev, dt_s, q_prev)
-        elif self.tilt:
-            cfg = self.cfg
-            dq = dq + tilt_increments(gyro_prev, dt_s, q_prev, accel, self.accel_align, cfg.tilt_gain_rad_s,
-                                      cfg.tilt_sigma_m_s2, cfg.gravity_m_s2)
-        return dq
+        return self.variant.increments(self, dq, gyro_prev, dt_s, q_prev, accel)
 
 
 class DQNet(nn.Module):

@@ -44,6 +44,7 @@ from service.core.baselines import (
     world_up_from_segment,
 )
 from service.core.gates import Gate
+from service.core.models import Variant
 from service.core.streaming import Samples
 from service.errors import ConfigError
 from training.windows import Segment, WindowSet, fit_scaling, load_aligned, read_split
@@ -217,7 +218,7 @@ def fit_run(
     part of this variant is the alignment and the gains). Never reads the test list."""
     import torch  # here: the rest of this module is numpy and scipy
 
-    from training.config import TrainConfig, Variant, model_config
+    from training.config import TrainConfig, model_config
     from training.model import build_model, save_checkpoint
     from training.report import write_report
 
@@ -261,7 +262,7 @@ def fit_run(
                             for c, r in per_calib.items()},
     }
     tcfg = TrainConfig(preset=preset, sequences=tuple(names), seed=seed, epochs=0, sample_rate_hz=rate_hz,
-                       extra={"variant": "tilt"})
+                       extra={"variant": Variant.TILT.value})
     training = {
         "sequences": names, "validation": validation, "epochs": 0, "minutes": minutes, "seed": seed,
         "noise_density": None, "noise_density_source": "not used by this variant",
@@ -273,7 +274,7 @@ def fit_run(
     state = {"gate_weights": {"w1": 1.0, "w2": 0.0}, "gate_default": Gate.AVERAGE.value, "training": training,
              "stage": "done", "epoch": 0, "minutes": minutes}
     save_checkpoint(out_dir / "best.pt", model, dqnet, mcfg, tcfg.to_dict(), state)
-    report = {"run_dir": str(out_dir), "variant": "tilt", "preset": preset, "model_config": mcfg.to_dict(),
+    report = {"run_dir": str(out_dir), "variant": Variant.TILT.value, "preset": preset, "model_config": mcfg.to_dict(),
               "training": training, "leave_one_out": {f"{c:g}": r for c, r in per_calib.items()},
               "accel_up_offsets_rotvec_rad": {k: [float(x) for x in v] for k, v in accel_up_offsets(seqs).items()},
               "minutes": minutes, "checkpoints": {"best": str(out_dir / "best.pt")}}

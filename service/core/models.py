@@ -9,6 +9,11 @@ and outputs are those of the contract, then opens one onnxruntime session per gr
 `intra_op_num_threads` threads, default 1: the service runs many small requests side by side).
 The returned `LoadedModel` is the engine's `WindowModel`: float64 in, float32 to onnxruntime,
 float64 out.
+
+Model variants (`Variant`, `VARIANT_SPECS`): what this torch-free side knows of each variant a card
+may name — the inputs its lstm.onnx takes, whether it needs the accelerometer or the world up, and which
+fields the card's `model_config` must carry. The graphs themselves are built by the torch-side classes
+of `training.variants`, one per variant, which point at these specs.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ import json
 import os
 import re
 from dataclasses import MISSING, asdict, dataclass, field, fields
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +44,56 @@ GATES = tuple(g.value for g in Gate)
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 
 
+class Variant(StrEnum):
+    """How a model's lstm.onnx produces the increments (the card's `variant`)."""
+
+    PAPER = "paper"  # the LSTM stack regresses ΔQ_t directly (the paper)
+    RESIDUAL = "residual"  # exact gyro-integration increment + learned correction (zero at init)
+    TILT = "tilt"  # integration with accelerometer tilt feedback (learned alignment, gains) + learned correction
+
+
+@dataclass(frozen=True)
+class VariantSpec:
+    """The torch-free description of a model variant (its graph: `training.variants`).
+
+    requires_accel: lstm.onnx always takes `accel` (the other variants take it when built with it);
+    physics_path: the increment is exact gyro integration (for `tilt` with the accelerometer feedback)
+    plus the LSTM's correction, zero at init; takes_world_up: the graph takes +z of the state's frame as
+    the world up, so a session says where its up is; model_config_fields: the fields the card's
+    `model_config` must carry for this variant (checked when the card is read; the service reads
+    `accel_align_rotvec_rad` to measure the world up).
+    """
+
+    name: Variant
+    requires_accel: bool = False
+    physics_path: bool = False
+    takes_world_up: bool = False
+    model_config_fields: tuple[str, ...] = ()
+
+    def inputs(self, use_accel: bool) -> list[str]:
+        """The input names of this variant's lstm.onnx, in order (the card's `inputs`)."""
+        return list(BASE_INPUTS) + ([ACCEL_INPUT] if use_accel or self.requires_accel else [])
+
+
+VARIANT_SPECS: dict[Variant, VariantSpec] = {
+    s.name: s
+    for s in (
+        VariantSpec(Variant.PAPER),
+        VariantSpec(Variant.RESIDUAL, physics_path=True),
+        VariantSpec(Variant.TILT, requires_accel=True, physics_path=True, takes_world_up=True,
+                    model_config_fields=("accel_align_rotvec_rad", "tilt_gain_rad_s", "tilt_sigma_m_s2")),
+    )
+}
+
+
+def variant_spec(name: str) -> VariantSpec:
+    """The spec of the variant `name`; ModelError listing the known ones otherwise."""
+    try:
+        return VARIANT_SPECS[Variant(name)]
+    except ValueError:
+        raise ModelError(f"unknown model variant {name!r}; known: {', '.join(VARIANT_SPECS)}") from None
+
+
 def models_dir() -> Path:
     """`ORINET_MODELS_DIR` if set, else the repository's `models/` (`service.paths.models_dir`)."""
     return paths.models_dir()
@@ -55,12 +111,13 @@ def sha256_file(path: str | os.PathLike) -> str:
 class ModelCard:
     """The model card (`model.json`).
 
-    name: folder name; preset: network sizes (training.config presets); variant: paper | residual;
-    window_n: N; inputs: ONNX input names of lstm.onnx (`accel` only if used); gate_default:
-    average | dq_net | weighting; gate_weights: {w1, w2} of the weighting gate; scaling: the
-    constants applied inside the graph (for the record); training: {sequences, validation, epochs,
-    minutes, seed, noise_density}; code_version: `git describe` or the package version; files:
-    {file name: sha256 hex}; metrics: test-split results (filled by evaluation); notes: free text.
+    name: folder name; preset: network sizes (training.config presets); variant: a `Variant`
+    (paper | residual | tilt); window_n: N; inputs: ONNX input names of lstm.onnx (`accel` only if
+    used); gate_default: average | dq_net | weighting; gate_weights: {w1, w2} of the weighting gate;
+    scaling: the constants applied inside the graph (for the record); training: {sequences,
+    validation, epochs, minutes, seed, noise_density}; code_version: `git describe` or the package
+    version; files: {file name: sha256 hex}; metrics: test-split results (filled by evaluation);
+    notes: free text.
     """
 
     name: str
@@ -81,13 +138,18 @@ class ModelCard:
     extra: dict = field(default_factory=dict)  # any further keys of the file (e.g. opset, table_iii)
 
     @property
+    def spec(self) -> VariantSpec:
+        """What the service knows of this card's variant (`VARIANT_SPECS`)."""
+        return variant_spec(self.variant)
+
+    @property
     def needs_accel(self) -> bool:
         return ACCEL_INPUT in self.inputs
 
     @property
     def takes_world_up(self) -> bool:
         """The graph takes +z as the world up (variant `tilt`): sessions say where their up is."""
-        return self.variant == "tilt"
+        return self.spec.takes_world_up
 
     def accel_align_rotvec_rad(self) -> np.ndarray | None:
         """The `tilt` variant's accelerometer alignment R_a (rotation vector, rad), from `model_config`."""
@@ -135,10 +197,18 @@ class ModelCard:
             raise bad(f"name {self.name!r} must be 1–64 letters, digits, '.', '_' or '-'")
         if not isinstance(self.window_n, int) or self.window_n < 1:
             raise bad(f"window_n must be a positive integer, got {self.window_n!r}")
+        if not isinstance(self.variant, str) or self.variant not in VARIANT_SPECS:
+            raise bad(f"variant {self.variant!r} is not one of {', '.join(VARIANT_SPECS)}")
         if not isinstance(self.inputs, list) or list(self.inputs[:4]) != list(BASE_INPUTS):
             raise bad(f"inputs must start with {list(BASE_INPUTS)}, got {self.inputs!r}")
         if set(self.inputs[4:]) - {ACCEL_INPUT} or len(self.inputs) > 5:
             raise bad(f"inputs may only add {ACCEL_INPUT!r}, got {self.inputs!r}")
+        if self.spec.requires_accel and ACCEL_INPUT not in self.inputs:
+            raise bad(f"variant {self.variant!r} needs the input {ACCEL_INPUT!r}, got {self.inputs!r}")
+        mc = self.extra.get("model_config", {})
+        lacking = [k for k in self.spec.model_config_fields if not isinstance(mc, dict) or k not in mc]
+        if lacking:
+            raise bad(f"variant {self.variant!r} needs model_config.{', model_config.'.join(lacking)}")
         if self.gate_default not in GATES:
             raise bad(f"gate_default {self.gate_default!r} is not one of {', '.join(GATES)}")
         gw = self.gate_weights
