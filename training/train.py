@@ -4,6 +4,11 @@ weighting gate. Run from the CLI:
     .venv/bin/orinet train --preset compact --data ../shared/data/euroc --out runs/compact-paper \
         --max-minutes 45 --seed 0
 
+`train_run` reads top to bottom, one function per stage: `start_run` (or `resume_run`: the data, the
+gyro noise σ, the scaling constants, the networks), `lstm_stage`, `dqnet_stage`, `gate_stage`,
+`finish_run` (checkpoints and report) and, with `eval_test`, `score_test_split`. A `Run` carries what
+the stages share.
+
 Stages (documented choices):
 1. LSTM stage (Loss1 = MSE over all N steps of a window, in target-scaled units ΔQ/dq_scale).
    Adam; batches of windows drawn at random from the training windows with a random Q → −Q flip per
@@ -28,7 +33,9 @@ Stages (documented choices):
    (`training.model.fit_gate_weights`).
 Checkpoints `best.pt` (best validation Loss1, then completed with ΔQ_Net and the gate) and `last.pt`
 (every epoch, with optimizer/scheduler/RNG for `--resume`) live in the run directory, with
-`report.json` / `report.png` (`training.report`).
+`report.json` / `report.png` (`training.report`). A checkpoint's `stage` is `lstm` until stage 3 is
+done, then `done` (export refuses the former). After the choices are made, the test split's
+teacher-forced Table IV goes into the report (`--no-eval-test` skips it).
 """
 
 from __future__ import annotations
@@ -51,6 +58,7 @@ from training.config import (
     PAPER_DROPOUT_START,
     PAPER_DROPOUT_STEP,
     PAPER_TABLE_IV_ORINET5,
+    ModelConfig,
     TrainConfig,
     model_config,
 )
@@ -256,7 +264,7 @@ def _whole(seq: AlignedSequence):
 
 
 # ---------------------------------------------------------------------------------------------
-# the run
+# the run: train_run calls one function per stage, in this order
 
 
 @dataclass
@@ -309,6 +317,105 @@ def _rng_state(rng: np.random.Generator) -> dict:
     return {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()}
 
 
+@dataclass
+class Run:
+    """One run between its stages: the configs, the data, both networks, the LSTM stage's optimizer,
+    schedule, RNG and history (what `last.pt` keeps for `--resume`), and the gate weights."""
+
+    out_dir: Path
+    tcfg: TrainConfig
+    mcfg: ModelConfig
+    data: RunData
+    model: OriNet
+    dqnet: DQNet
+    t_start: float  # time.time() when this invocation began
+    sched: DropoutScheduler = field(init=False)
+    opt: torch.optim.Optimizer = field(init=False)
+    rng: np.random.Generator = field(init=False)
+    history: list[dict] = field(default_factory=list)
+    epoch: int = 0
+    minutes_before: float = 0.0  # minutes spent by the invocations this one resumes
+    best_val: float = math.inf
+    best_epoch: int = -1
+    gate_weights: dict = field(default_factory=lambda: {"w1": 0.5, "w2": 0.5})
+
+    def __post_init__(self) -> None:
+        tcfg = self.tcfg
+        self.sched = DropoutScheduler(start=tcfg.dropout_start if tcfg.table_iii_row.training_approach else 0.0,
+                                      step=tcfg.dropout_step, patience=tcfg.patience,
+                                      min_rel_improvement=tcfg.min_rel_improvement)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+        self.rng = np.random.default_rng(tcfg.seed)
+
+    @property
+    def best_path(self) -> Path:
+        return self.out_dir / "best.pt"
+
+    @property
+    def last_path(self) -> Path:
+        return self.out_dir / "last.pt"
+
+    def minutes(self) -> float:
+        """Minutes of training so far, over every invocation of this run."""
+        return self.minutes_before + (time.time() - self.t_start) / 60.0
+
+    def restore(self, state: dict) -> None:
+        """The LSTM stage's progress from a checkpoint's `state` (`--resume`)."""
+        self.sched.load_state_dict(state["scheduler"])
+        self.opt.load_state_dict(state["optimizer"])
+        self.rng.bit_generator.state = state["rng"]["numpy"]
+        torch.set_rng_state(state["rng"]["torch"])
+        self.history = list(state["history"])
+        self.epoch = int(state["epoch"])
+        self.minutes_before = float(state["minutes"])
+        self.best_val = float(state["best_val"])
+        self.best_epoch = int(state["best_epoch"])
+        self.gate_weights = state.get("gate_weights", self.gate_weights)
+
+    def training_info(self, minutes: float) -> dict:
+        """The checkpoint's and the report's `training` (the model card's, once exported)."""
+        tcfg, data = self.tcfg, self.data
+        return {
+            "sequences": list(tcfg.sequences),
+            "validation": {
+                "rule": f"last {tcfg.validation_fraction:.0%} of each training sequence (contiguous tail)",
+                "segments": {name: [int(lo), int(hi)] for name, (lo, hi) in zip(data.val.segment_names,
+                                                                              data.val.segments)},
+                "windows": len(data.val),
+            },
+            "epochs": self.epoch,
+            "minutes": minutes,
+            "seed": tcfg.seed,
+            "noise_density": tcfg.noise_density,
+            "noise_density_source": tcfg.noise_density_source,
+            "noise_std_rad_s": self.mcfg.noise_std_rad_s,
+            "sample_rate_hz": tcfg.sample_rate_hz,
+            "table_iii": tcfg.table_iii_row.__dict__,
+        }
+
+    def save(self, path: Path, stage: str, minutes: float, extra: dict | None = None) -> None:
+        """Write a checkpoint of both networks; `stage` is "lstm" while ΔQ_Net and the gate weights are
+        not trained yet (export refuses those), "done" after."""
+        state = {
+            "gate_weights": self.gate_weights,
+            "gate_default": self.tcfg.table_iii_row.gate_default,
+            "training": self.training_info(minutes),
+            "stage": stage,
+            "epoch": self.epoch,
+            "minutes": minutes,
+            "best_val": self.best_val,
+            "best_epoch": self.best_epoch,
+            "history": self.history,
+            "scheduler": self.sched.state_dict(),
+            "optimizer": self.opt.state_dict(),
+            "rng": _rng_state(self.rng),
+            "dropout_steps": [list(x) for x in self.sched.steps],
+        }
+        if extra:
+            state.update(extra)
+        save_checkpoint(path, self.model, self.dqnet, self.mcfg, self.tcfg.to_dict(), state)
+
+
 def train_run(
     out_dir: Path,
     data_root: Path,
@@ -328,228 +435,236 @@ def train_run(
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(max(1, int(tcfg.threads)))
     t_start = time.time()
-    last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
-
     if resume:
-        if not last_path.is_file():
-            raise ConfigError(f"--resume: no {last_path} to resume from")
-        model, dqnet, mcfg, tdict, state = load_checkpoint(last_path)
-        # keep the stored run's data choices; take this invocation's time budget, epochs and threads
-        stored = TrainConfig.from_dict(tdict)
-        tcfg = replace(stored, max_minutes=tcfg.max_minutes, epochs=max(tcfg.epochs, stored.epochs),
-                       threads=tcfg.threads)
-        data = prepare_data(data_root, list(stored.sequences), tcfg, mcfg.window_n, mcfg.use_accel,
-                            stored.noise_density)
+        run = resume_run(out_dir, data_root, tcfg, t_start)
     else:
-        torch.manual_seed(tcfg.seed)
-        data = prepare_data(data_root, list(tcfg.sequences), tcfg, model_config(tcfg.preset).window_n,
-                            use_accel, noise_density_flag)
-        noise_std = data.noise_density * math.sqrt(data.sample_rate_hz)
-        start_dropout = tcfg.dropout_start if tcfg.table_iii_row.training_approach else 0.0
-        mcfg = model_config(tcfg.preset, variant=variant, use_accel=use_accel, noise_std_rad_s=noise_std,
-                            dropout=start_dropout, **(model_overrides or {}))
-        mcfg = mcfg.with_scaling(fit_scaling(data.train))
-        tcfg = replace(tcfg, sequences=tuple(data.train_names), noise_density=data.noise_density,
-                       noise_density_source=data.noise_density_source, sample_rate_hz=data.sample_rate_hz)
-        model, dqnet = build_model(mcfg)
-        state = {}
-
-    sched = DropoutScheduler(start=tcfg.dropout_start if tcfg.table_iii_row.training_approach else 0.0,
-                             step=tcfg.dropout_step, patience=tcfg.patience,
-                             min_rel_improvement=tcfg.min_rel_improvement)
-    opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
-    rng = np.random.default_rng(tcfg.seed)
-    history: list[dict] = []
-    epoch = 0
-    minutes_before = 0.0
-    best_val = math.inf
-    best_epoch = -1
-    stage = "lstm"
-    if resume:
-        sched.load_state_dict(state["scheduler"])
-        opt.load_state_dict(state["optimizer"])
-        rng.bit_generator.state = state["rng"]["numpy"]
-        torch.set_rng_state(state["rng"]["torch"])
-        history = list(state["history"])
-        epoch = int(state["epoch"])
-        minutes_before = float(state["minutes"])
-        best_val = float(state["best_val"])
-        best_epoch = int(state["best_epoch"])
-        # a resumed run goes on with the LSTM stage while the epoch limit and the schedule allow,
-        # then redoes stage 2 (a run stopped by its time budget simply gets more time)
-        stage = "lstm"
-    model.set_dropout(sched.p)
-    _set_lr(opt, _lr_for(tcfg, sched))
-
-    scale = torch.tensor(mcfg.dq_scale, dtype=torch.float32)
-    val_name_info = {
-        "rule": f"last {tcfg.validation_fraction:.0%} of each training sequence (contiguous tail)",
-        "segments": {name: [int(lo), int(hi)] for name, (lo, hi) in zip(data.val.segment_names, data.val.segments)},
-        "windows": len(data.val),
-    }
-
-    def training_info(minutes: float) -> dict:
-        return {
-            "sequences": list(tcfg.sequences),
-            "validation": val_name_info,
-            "epochs": epoch,
-            "minutes": minutes,
-            "seed": tcfg.seed,
-            "noise_density": tcfg.noise_density,
-            "noise_density_source": tcfg.noise_density_source,
-            "noise_std_rad_s": mcfg.noise_std_rad_s,
-            "sample_rate_hz": tcfg.sample_rate_hz,
-            "table_iii": tcfg.table_iii_row.__dict__,
-        }
-
-    def ckpt_state(minutes: float, extra: dict | None = None) -> dict:
-        s = {
-            "gate_weights": state.get("gate_weights", {"w1": 0.5, "w2": 0.5}),
-            "gate_default": tcfg.table_iii_row.gate_default,
-            "training": training_info(minutes),
-            "stage": stage,
-            "epoch": epoch,
-            "minutes": minutes,
-            "best_val": best_val,
-            "best_epoch": best_epoch,
-            "history": history,
-            "scheduler": sched.state_dict(),
-            "optimizer": opt.state_dict(),
-            "rng": _rng_state(rng),
-            "dropout_steps": [list(x) for x in sched.steps],
-        }
-        if extra:
-            s.update(extra)
-        return s
-
-    lstm_budget_s = tcfg.max_minutes * 60.0 * (1.0 - STAGE2_RESERVE)
-    n_train = len(data.train)
-    print(f"orinet train: {len(data.train)} training windows, {len(data.val)} validation windows, "
-          f"f_s = {data.sample_rate_hz:.2f} Hz, gyro noise σ = {mcfg.noise_std_rad_s:.3e} rad/s "
-          f"(density {tcfg.noise_density:.4e} from {tcfg.noise_density_source}), "
-          f"{sum(p.numel() for p in model.parameters())} LSTM-part parameters", flush=True)
-
-    if stage == "lstm":
-        # the epoch count is open-ended (time budget, schedule); a log file gets a bar line a minute
-        bar = tqdm(total=tcfg.epochs if tcfg.epochs < 100000 else None, initial=epoch, disable=not progress,
-                   mininterval=5.0 if sys.stderr.isatty() else 60.0, unit="ep", dynamic_ncols=True)
-        while epoch < tcfg.epochs and not sched.done:
-            elapsed = time.time() - t_start
-            if elapsed >= lstm_budget_s:
-                tqdm.write(f"time budget reached after {elapsed / 60:.1f} min of this run; stopping the LSTM stage")
-                break
-            te = time.time()
-            model.train()
-            losses = []
-            for _ in range(tcfg.batches_per_epoch):
-                idx = rng.integers(0, n_train, size=tcfg.batch_size)
-                flip = rng.random(tcfg.batch_size) < 0.5
-                b = _tensors(data.train.gather(idx, flip))
-                pred = _forward(model, b)
-                loss = torch.mean(((pred - b["target"]) / scale) ** 2)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                if tcfg.grad_clip > 0:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), tcfg.grad_clip)
-                opt.step()
-                losses.append(loss.detach().item())
-            val = window_loss(model, data.val)
-            epoch += 1
-            dropout_used = sched.p
-            lr_used = opt.param_groups[0]["lr"]
-            changed = sched.update(val, epoch)
-            if changed:
-                model.set_dropout(sched.p)
-                _set_lr(opt, _lr_for(tcfg, sched))
-            ep_s = time.time() - te
-            history.append({"epoch": epoch, "train_loss": float(np.mean(losses)), "val_loss": val,
-                            "dropout": dropout_used, "lr": lr_used, "seconds": ep_s})
-            minutes = minutes_before + (time.time() - t_start) / 60.0
-            if val < best_val:
-                best_val, best_epoch = val, epoch
-                save_checkpoint(best_path, model, dqnet, mcfg, tcfg.to_dict(), ckpt_state(minutes))
-            save_checkpoint(last_path, model, dqnet, mcfg, tcfg.to_dict(), ckpt_state(minutes))
-            eta_min = max(0.0, (lstm_budget_s - (time.time() - t_start)) / 60.0)
-            bar.set_postfix(loss=f"{np.mean(losses):.4f}", val=f"{val:.4f}", best=f"{best_val:.4f}",
-                            dropout=f"{dropout_used:.2f}", ep_s=f"{ep_s:.1f}", eta_min=f"{eta_min:.1f}")
-            bar.update(1)
-            tqdm.write(f"epoch {epoch:4d}  train {np.mean(losses):.5f}  val {val:.5f}  best {best_val:.5f}"
-                       f"@{best_epoch}  dropout {dropout_used:.2f}  lr {lr_used:.2e}  {ep_s:.1f}s  "
-                       f"budget left {eta_min:.1f} min" + (f"  -> dropout {sched.p:.2f}" if changed else ""))
-        bar.close()
-        if sched.done:
-            print(f"dropout schedule finished at epoch {epoch}", flush=True)
-        stage = "dqnet"
-
-    # --- stage 2: ΔQ_Net on the best LSTM weights
-    if not best_path.is_file():
-        raise ConfigError("no epoch finished: raise --max-minutes or --epochs")
-    model, dqnet, _, _, best_state = load_checkpoint(best_path)
-    best_epoch = int(best_state["best_epoch"])
-    print(f"stage 2: ΔQ_Net on the LSTM of epoch {best_epoch} (val Loss1 {best_val:.5f})", flush=True)
-    t2 = time.time()
-    tr_est, tr_tgt = dqnet_pairs(predict_windows(model, data.train), data.train)
-    va_est, va_tgt = dqnet_pairs(predict_windows(model, data.val), data.val)
-    torch.manual_seed(tcfg.seed + 1)
-    dqnet_history = train_dqnet(dqnet, tr_est, tr_tgt, va_est, va_tgt, tcfg, rng, progress=progress)
-    net_tr = predict_dqnet(dqnet, tr_est)
-    w1, w2 = fit_gate_weights(tr_est.mean(1), net_tr, tr_tgt)
-    state["gate_weights"] = {"w1": w1, "w2": w2}
-    sc = np.asarray(mcfg.dq_scale, dtype=np.float32)
-    net_va = predict_dqnet(dqnet, va_est)
-    val_gates = {g.value: _scaled_mse(aggregate(va_est, net_va, g, w1, w2), va_tgt, sc) for g in Gate}
-    stage = "done"
-    minutes = minutes_before + (time.time() - t_start) / 60.0
-    print(f"ΔQ_Net trained in {(time.time() - t2) / 60:.1f} min; gate weights w1 {w1:.3f} w2 {w2:.3f}; "
-          f"validation Loss2 per gate {val_gates}", flush=True)
-
-    final_extra = {"dqnet_history": dqnet_history, "val_gates": val_gates}
-    # best.pt: best LSTM + ΔQ_Net + gate; the optimizer/scheduler state there is the one of the end
-    save_checkpoint(best_path, model, dqnet, mcfg, tcfg.to_dict(), ckpt_state(minutes, final_extra))
-    save_checkpoint(last_path, model, dqnet, mcfg, tcfg.to_dict(), ckpt_state(minutes, final_extra))
-
-    report = {
-        "run_dir": str(out_dir),
-        "preset": tcfg.preset,
-        "variant": mcfg.variant,
-        "table_iii": tcfg.table_iii,
-        "model_config": mcfg.to_dict(),
-        "train_config": tcfg.to_dict(),
-        "training": training_info(minutes),
-        "epochs": epoch,
-        "minutes": minutes,
-        "best_epoch": best_epoch,
-        "best_val_loss1": best_val,
-        "dropout_steps": [list(x) for x in sched.steps],
-        "schedule_done": sched.done,
-        "history": history,
-        "dqnet_history": dqnet_history,
-        "gate_weights": {"w1": w1, "w2": w2},
-        "gate_default": tcfg.table_iii_row.gate_default,
-        "val_loss2_per_gate": val_gates,
-        "checkpoints": {"best": str(best_path), "last": str(last_path)},
-    }
+        run = start_run(out_dir, data_root, tcfg, variant, use_accel, noise_density_flag, model_overrides, t_start)
+    lstm_stage(run, progress)
+    dq = dqnet_stage(run, progress)
+    gates = gate_stage(run, dq)
+    minutes = run.minutes()
+    report = finish_run(run, dq, gates, minutes)
     if eval_test:
-        # after every choice is made: the test split is read here for the report only
-        split = read_split(data_root)
-        test_seqs = load_aligned(data_root, list(split["test"]))
-        (mae, rmse), per = teacher_forced_table_iv(model, test_seqs, per_sequence=True)
-        (gmae, grmse), gper = gated_table_iv(model, dqnet, test_seqs, tcfg.table_iii_row.gate_default, w1, w2)
-        report["test_table_iv"] = {
-            "teacher_forced_windows": {"mae": mae, "rmse": rmse, "per_sequence": per},
-            "teacher_forced_gated": {"gate": tcfg.table_iii_row.gate_default, "mae": gmae, "rmse": grmse,
-                                     "per_sequence": gper},
-            "paper_orinet5": dict(PAPER_TABLE_IV_ORINET5),
-        }
-        metrics_extra = {"metrics": {"test_teacher_forced_table_iv": report["test_table_iv"]}}
-        save_checkpoint(best_path, model, dqnet, mcfg, tcfg.to_dict(),
-                        ckpt_state(minutes, {**final_extra, **metrics_extra}))
-        print(f"test split, teacher-forced Table IV: MAE {mae:.3e} RMSE {rmse:.3e} "
-              f"(gated {tcfg.table_iii_row.gate_default}: {gmae:.3e} / {grmse:.3e}; paper OriNet5 "
-              f"{PAPER_TABLE_IV_ORINET5['mae']:.2e} / {PAPER_TABLE_IV_ORINET5['rmse']:.2e})",
-              flush=True)
+        report["test_table_iv"] = score_test_split(run, data_root, dq, gates, minutes)
     write_report(out_dir, report)
     return report
+
+
+def start_run(out_dir: Path, data_root: Path, tcfg: TrainConfig, variant: str, use_accel: bool,
+              noise_density_flag: float | None, model_overrides: dict | None, t_start: float) -> Run:
+    """Data and scaling of a new run: the training and validation windows, the gyro noise σ = density·√f_s
+    (f_s from the timestamps), the scaling constants from the training windows, fresh networks."""
+    torch.manual_seed(tcfg.seed)
+    data = prepare_data(data_root, list(tcfg.sequences), tcfg, model_config(tcfg.preset).window_n,
+                        use_accel, noise_density_flag)
+    noise_std = data.noise_density * math.sqrt(data.sample_rate_hz)
+    start_dropout = tcfg.dropout_start if tcfg.table_iii_row.training_approach else 0.0
+    mcfg = model_config(tcfg.preset, variant=variant, use_accel=use_accel, noise_std_rad_s=noise_std,
+                        dropout=start_dropout, **(model_overrides or {}))
+    mcfg = mcfg.with_scaling(fit_scaling(data.train))
+    tcfg = replace(tcfg, sequences=tuple(data.train_names), noise_density=data.noise_density,
+                   noise_density_source=data.noise_density_source, sample_rate_hz=data.sample_rate_hz)
+    model, dqnet = build_model(mcfg)
+    return Run(out_dir, tcfg, mcfg, data, model, dqnet, t_start)
+
+
+def resume_run(out_dir: Path, data_root: Path, tcfg: TrainConfig, t_start: float) -> Run:
+    """Data and scaling of a resumed run, from `last.pt`: the stored run's data choices and networks, with
+    this invocation's time budget, epoch limit and threads. It goes on with the LSTM stage while the
+    epoch limit and the schedule allow, then redoes stage 2 (a run stopped by its time budget simply
+    gets more time)."""
+    last_path = out_dir / "last.pt"
+    if not last_path.is_file():
+        raise ConfigError(f"--resume: no {last_path} to resume from")
+    model, dqnet, mcfg, tdict, state = load_checkpoint(last_path)
+    stored = TrainConfig.from_dict(tdict)
+    tcfg = replace(stored, max_minutes=tcfg.max_minutes, epochs=max(tcfg.epochs, stored.epochs),
+                   threads=tcfg.threads)
+    data = prepare_data(data_root, list(stored.sequences), tcfg, mcfg.window_n, mcfg.use_accel,
+                        stored.noise_density)
+    run = Run(out_dir, tcfg, mcfg, data, model, dqnet, t_start)
+    run.restore(state)
+    return run
+
+
+def lstm_stage(run: Run, progress: bool) -> None:
+    """Stage 1, Loss1 with the dropout schedule (module docstring), until the epoch limit, the end of the
+    schedule or this stage's time budget; best.pt at each new best validation loss, last.pt every epoch."""
+    tcfg, data, model, opt, sched = run.tcfg, run.data, run.model, run.opt, run.sched
+    model.set_dropout(sched.p)
+    _set_lr(opt, _lr_for(tcfg, sched))
+    scale = torch.tensor(run.mcfg.dq_scale, dtype=torch.float32)
+    budget_s = tcfg.max_minutes * 60.0 * (1.0 - STAGE2_RESERVE)
+    print(f"orinet train: {len(data.train)} training windows, {len(data.val)} validation windows, "
+          f"f_s = {data.sample_rate_hz:.2f} Hz, gyro noise σ = {run.mcfg.noise_std_rad_s:.3e} rad/s "
+          f"(density {tcfg.noise_density:.4e} from {tcfg.noise_density_source}), "
+          f"{sum(p.numel() for p in model.parameters())} LSTM-part parameters", flush=True)
+    # the epoch count is open-ended (time budget, schedule); a log file gets a bar line a minute
+    bar = tqdm(total=tcfg.epochs if tcfg.epochs < 100000 else None, initial=run.epoch, disable=not progress,
+               mininterval=5.0 if sys.stderr.isatty() else 60.0, unit="ep", dynamic_ncols=True)
+    while run.epoch < tcfg.epochs and not sched.done:
+        elapsed = time.time() - run.t_start
+        if elapsed >= budget_s:
+            tqdm.write(f"time budget reached after {elapsed / 60:.1f} min of this run; stopping the LSTM stage")
+            break
+        te = time.time()
+        losses = _lstm_epoch(run, scale)
+        val = window_loss(model, data.val)
+        run.epoch += 1
+        dropout_used = sched.p
+        lr_used = opt.param_groups[0]["lr"]
+        changed = sched.update(val, run.epoch)
+        if changed:
+            model.set_dropout(sched.p)
+            _set_lr(opt, _lr_for(tcfg, sched))
+        ep_s = time.time() - te
+        run.history.append({"epoch": run.epoch, "train_loss": float(np.mean(losses)), "val_loss": val,
+                            "dropout": dropout_used, "lr": lr_used, "seconds": ep_s})
+        minutes = run.minutes()
+        if val < run.best_val:
+            run.best_val, run.best_epoch = val, run.epoch
+            run.save(run.best_path, "lstm", minutes)
+        run.save(run.last_path, "lstm", minutes)
+        eta_min = max(0.0, (budget_s - (time.time() - run.t_start)) / 60.0)
+        bar.set_postfix(loss=f"{np.mean(losses):.4f}", val=f"{val:.4f}", best=f"{run.best_val:.4f}",
+                        dropout=f"{dropout_used:.2f}", ep_s=f"{ep_s:.1f}", eta_min=f"{eta_min:.1f}")
+        bar.update(1)
+        tqdm.write(f"epoch {run.epoch:4d}  train {np.mean(losses):.5f}  val {val:.5f}  best {run.best_val:.5f}"
+                   f"@{run.best_epoch}  dropout {dropout_used:.2f}  lr {lr_used:.2e}  {ep_s:.1f}s  "
+                   f"budget left {eta_min:.1f} min" + (f"  -> dropout {sched.p:.2f}" if changed else ""))
+    bar.close()
+    if sched.done:
+        print(f"dropout schedule finished at epoch {run.epoch}", flush=True)
+
+
+def _lstm_epoch(run: Run, scale: torch.Tensor) -> list[float]:
+    """One epoch of Loss1 in train mode: `batches_per_epoch` batches of windows drawn at random, each
+    flipped Q → −Q with probability 1/2; returns the batches' losses."""
+    tcfg, model, opt = run.tcfg, run.model, run.opt
+    model.train()
+    losses = []
+    for _ in range(tcfg.batches_per_epoch):
+        idx = run.rng.integers(0, len(run.data.train), size=tcfg.batch_size)
+        flip = run.rng.random(tcfg.batch_size) < 0.5
+        b = _tensors(run.data.train.gather(idx, flip))
+        pred = _forward(model, b)
+        loss = torch.mean(((pred - b["target"]) / scale) ** 2)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if tcfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), tcfg.grad_clip)
+        opt.step()
+        losses.append(loss.detach().item())
+    return losses
+
+
+@dataclass
+class DQNetStage:
+    """What the ΔQ_Net stage hands on: the ΔQ_Net pairs (estimates (M, N, 4), targets (M, 4)) of the
+    training and validation windows, Loss2 per epoch, and when the stage began (time.time())."""
+
+    train_est: np.ndarray
+    train_target: np.ndarray
+    val_est: np.ndarray
+    val_target: np.ndarray
+    history: list[dict]
+    started: float
+
+
+def dqnet_stage(run: Run, progress: bool) -> DQNetStage:
+    """Stage 2: ΔQ_Net (Loss2) on the pairs of the best LSTM weights, which are reloaded from best.pt."""
+    if not run.best_path.is_file():
+        raise ConfigError("no epoch finished: raise --max-minutes or --epochs")
+    run.model, run.dqnet, _, _, best_state = load_checkpoint(run.best_path)
+    run.best_epoch = int(best_state["best_epoch"])
+    print(f"stage 2: ΔQ_Net on the LSTM of epoch {run.best_epoch} (val Loss1 {run.best_val:.5f})", flush=True)
+    started = time.time()
+    data = run.data
+    tr_est, tr_tgt = dqnet_pairs(predict_windows(run.model, data.train), data.train)
+    va_est, va_tgt = dqnet_pairs(predict_windows(run.model, data.val), data.val)
+    torch.manual_seed(run.tcfg.seed + 1)
+    history = train_dqnet(run.dqnet, tr_est, tr_tgt, va_est, va_tgt, run.tcfg, run.rng, progress=progress)
+    return DQNetStage(tr_est, tr_tgt, va_est, va_tgt, history, started)
+
+
+@dataclass
+class GateStage:
+    """The weighting gate's w1, w2 and the validation Loss2 of each gate (keyed by `Gate` value)."""
+
+    w1: float
+    w2: float
+    val_loss2: dict[str, float]
+
+
+def gate_stage(run: Run, dq: DQNetStage) -> GateStage:
+    """Stage 3: w1, w2 of the weighting gate by closed-form least squares on the training states
+    (`fit_gate_weights`), and each gate's Loss2 on the validation states."""
+    w1, w2 = fit_gate_weights(dq.train_est.mean(1), predict_dqnet(run.dqnet, dq.train_est), dq.train_target)
+    run.gate_weights = {"w1": w1, "w2": w2}
+    sc = np.asarray(run.mcfg.dq_scale, dtype=np.float32)
+    net_va = predict_dqnet(run.dqnet, dq.val_est)
+    val_gates = {g.value: _scaled_mse(aggregate(dq.val_est, net_va, g, w1, w2), dq.val_target, sc) for g in Gate}
+    print(f"ΔQ_Net trained in {(time.time() - dq.started) / 60:.1f} min; gate weights w1 {w1:.3f} w2 {w2:.3f}; "
+          f"validation Loss2 per gate {val_gates}", flush=True)
+    return GateStage(w1, w2, val_gates)
+
+
+def _final_extra(dq: DQNetStage, gates: GateStage) -> dict:
+    return {"dqnet_history": dq.history, "val_gates": gates.val_loss2}
+
+
+def finish_run(run: Run, dq: DQNetStage, gates: GateStage, minutes: float) -> dict:
+    """best.pt (best LSTM + ΔQ_Net + gate; its optimizer/scheduler state is the one of the end) and
+    last.pt, both at stage "done"; returns the report."""
+    run.save(run.best_path, "done", minutes, _final_extra(dq, gates))
+    run.save(run.last_path, "done", minutes, _final_extra(dq, gates))
+    tcfg = run.tcfg
+    return {
+        "run_dir": str(run.out_dir),
+        "preset": tcfg.preset,
+        "variant": run.mcfg.variant,
+        "table_iii": tcfg.table_iii,
+        "model_config": run.mcfg.to_dict(),
+        "train_config": tcfg.to_dict(),
+        "training": run.training_info(minutes),
+        "epochs": run.epoch,
+        "minutes": minutes,
+        "best_epoch": run.best_epoch,
+        "best_val_loss1": run.best_val,
+        "dropout_steps": [list(x) for x in run.sched.steps],
+        "schedule_done": run.sched.done,
+        "history": run.history,
+        "dqnet_history": dq.history,
+        "gate_weights": {"w1": gates.w1, "w2": gates.w2},
+        "gate_default": tcfg.table_iii_row.gate_default,
+        "val_loss2_per_gate": gates.val_loss2,
+        "checkpoints": {"best": str(run.best_path), "last": str(run.last_path)},
+    }
+
+
+def score_test_split(run: Run, data_root: Path, dq: DQNetStage, gates: GateStage, minutes: float) -> dict:
+    """After every choice is made, the test split is read for the report only: Table IV of its
+    teacher-forced windows, raw and through the run's default gate; best.pt gets it as its `metrics`."""
+    split = read_split(data_root)
+    test_seqs = load_aligned(data_root, list(split["test"]))
+    gate = run.tcfg.table_iii_row.gate_default
+    (mae, rmse), per = teacher_forced_table_iv(run.model, test_seqs, per_sequence=True)
+    (gmae, grmse), gper = gated_table_iv(run.model, run.dqnet, test_seqs, gate, gates.w1, gates.w2)
+    table = {
+        "teacher_forced_windows": {"mae": mae, "rmse": rmse, "per_sequence": per},
+        "teacher_forced_gated": {"gate": gate, "mae": gmae, "rmse": grmse, "per_sequence": gper},
+        "paper_orinet5": dict(PAPER_TABLE_IV_ORINET5),
+    }
+    run.save(run.best_path, "done", minutes,
+             {**_final_extra(dq, gates), "metrics": {"test_teacher_forced_table_iv": table}})
+    print(f"test split, teacher-forced Table IV: MAE {mae:.3e} RMSE {rmse:.3e} "
+          f"(gated {gate}: {gmae:.3e} / {grmse:.3e}; paper OriNet5 "
+          f"{PAPER_TABLE_IV_ORINET5['mae']:.2e} / {PAPER_TABLE_IV_ORINET5['rmse']:.2e})", flush=True)
+    return table
+
+
+# ---------------------------------------------------------------------------------------------
+# the ΔQ_Net stage's loop
 
 
 def train_dqnet(dqnet: DQNet, tr_est: np.ndarray, tr_tgt: np.ndarray, va_est: np.ndarray, va_tgt: np.ndarray,
