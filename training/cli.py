@@ -22,7 +22,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", choices=sorted(MODEL_PRESETS), default=None,
                    help="network sizes: paper (Table II), compact (CPU-sized; the default), tiny (tests; the "
                         "default of --variant tilt, whose LSTM correction is zero)")
-    p.add_argument("--data", type=Path, default=None, help="EuRoC root holding split.json (default: $ORINET_EUROC or ../shared/data/euroc)")
+    p.add_argument("--data", type=Path, default=None,
+                   help="EuRoC root holding split.json (default: $ORINET_EUROC, else ../shared/data/euroc)")
     p.add_argument("--out", type=Path, required=True, help="run directory (checkpoints, report)")
     p.add_argument("--sequences", default=None, help="comma-separated training sequences (default: split.json train)")
     p.add_argument("--epochs", type=int, default=None, help="maximum epochs of the LSTM stage")

@@ -5,9 +5,9 @@ lists), so a checkpoint carries its own configuration and `export/` can rebuild 
 checkpoint alone. Nothing here imports torch.
 
 Presets (`MODEL_PRESETS`):
-- `paper`: the sizes of the paper's Table II (`TABLE_II_SIZES`, also `ModelConfig`'s defaults) — one bidirectional LSTM of 100 units per input channel,
-  two bidirectional LSTMs (250, 100) after the slow fusion, time-distributed dense 20 → 4,
-  ΔQ_Net dense 150 → 4.
+- `paper`: the sizes of the paper's Table II (`TABLE_II_SIZES`, also `ModelConfig`'s defaults) — one
+  bidirectional LSTM of 100 units per input channel, two bidirectional LSTMs (250, 100) after the slow
+  fusion, time-distributed dense 20 → 4, ΔQ_Net dense 150 → 4.
 - `compact`: the same code with small sizes that train on a 2-core CPU within an hour
   (24 units per channel, fused (32, 16)).
 
@@ -34,8 +34,9 @@ from service.errors import ConfigError
 WINDOW_N = 11  # N, the window length (steps) of the paper
 ADIS16448_GYRO_NOISE_DENSITY = 1.6968e-4  # rad/s/√Hz, EuRoC's sensor.yaml `gyroscope_noise_density`
 
-# The paper's figures, written once. Table II: units per input channel's bidirectional LSTM, of the two
-# fused bidirectional LSTMs, of the time-distributed dense layer (→ 4) and of ΔQ_Net's dense layer (→ 4).
+# The paper's figures, written once. Table II: the units of each input channel's bidirectional LSTM, of
+# the two fused bidirectional LSTMs, of the time-distributed dense layer (then → 4) and of ΔQ_Net's dense
+# layer (then → 4).
 TABLE_II_SIZES: dict = {"lstm_in_units": 100, "lstm_fused_units": (250, 100), "fc_units": 20, "dqnet_units": 150}
 # Sec. III-B: the "large to small dropout" schedule starts at 0.25 and falls by 0.05 a plateau.
 PAPER_DROPOUT_START = 0.25
@@ -60,7 +61,7 @@ class ModelConfig:
     dqnet_units: int = TABLE_II_SIZES["dqnet_units"]
     dropout: float = PAPER_DROPOUT_START
     noise_std_rad_s: float = 0.0
-    variant: str = Variant.PAPER.value
+    variant: str = Variant.PAPER.value  # a `service.core.models.Variant`; its graph: `training.variants`
     use_accel: bool = False
     dqnet_residual: bool = False  # ΔQ_Net = average + learned correction (zero at init) instead of a plain MLP
     # input scaling: x_scaled = (x − mean) / std, per component

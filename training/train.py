@@ -53,6 +53,7 @@ from tqdm import tqdm
 from service.core import metrics
 from service.core.alignment import AlignedSequence
 from service.core.gates import Gate
+from service.core.models import Variant
 from service.errors import ConfigError
 from training.config import (
     PAPER_DROPOUT_START,
@@ -420,7 +421,7 @@ def train_run(
     out_dir: Path,
     data_root: Path,
     tcfg: TrainConfig,
-    variant: str = "paper",
+    variant: str = Variant.PAPER.value,
     noise_density_flag: float | None = None,
     resume: bool = False,
     use_accel: bool = False,

@@ -38,8 +38,9 @@ if TYPE_CHECKING:
     from training.config import ModelConfig
     from training.model import DQNet, OriNet
 
+
 # ---------------------------------------------------------------------------------------------
-# quaternion maths in torch (same conventions as service.core.quaternion)
+# the physics paths: quaternion maths in torch (same conventions as service.core.quaternion)
 
 
 def quat_multiply(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
@@ -128,7 +129,6 @@ def rotation_matrix(rotvec) -> np.ndarray:
     from scipy.spatial.transform import Rotation
 
     return Rotation.from_rotvec(np.asarray(rotvec, dtype=float)).as_matrix().astype(np.float32)
-
 
 
 # ---------------------------------------------------------------------------------------------

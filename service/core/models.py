@@ -49,7 +49,7 @@ class Variant(StrEnum):
 
     PAPER = "paper"  # the LSTM stack regresses ΔQ_t directly (the paper)
     RESIDUAL = "residual"  # exact gyro-integration increment + learned correction (zero at init)
-    TILT = "tilt"  # integration with accelerometer tilt feedback (learned alignment, gains) + learned correction
+    TILT = "tilt"  # integration with accelerometer tilt feedback (fitted alignment, gains) + LSTM correction (zero)
 
 
 @dataclass(frozen=True)
