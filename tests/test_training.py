@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +10,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from service import paths
 from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence
 from service.errors import ConfigError, ModelError
@@ -35,7 +35,7 @@ from training.windows import (
 pytestmark = pytest.mark.torch
 torch.set_num_threads(1)  # the machine's cores are shared (a training may run beside the tests)
 N = 11
-EUROC = Path(os.environ.get("ORINET_EUROC", Path(__file__).resolve().parents[1].parent / "shared" / "data" / "euroc"))
+EUROC = paths.euroc_root()
 
 
 def synthetic_sequence(k: int = 400, seed: int = 0, name: str = "SYN") -> AlignedSequence:
@@ -228,6 +228,8 @@ def test_checkpoint_reloads_to_identical_outputs(tmp_path):
     with torch.no_grad():
         assert torch.equal(model(*args), m2(*args))
         assert torch.equal(dqnet(model(*args)), d2(m2(*args)))
+    # a run written before `stop_when_schedule_done` was retired still loads (and so resumes)
+    assert TrainConfig.from_dict({**tc.to_dict(), "stop_when_schedule_done": True}) == tc
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ModelError, match="cannot be read"):
         load_checkpoint(tmp_path / "bad.pt")

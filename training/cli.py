@@ -4,7 +4,7 @@
         --max-minutes 45 --seed 0
 
 Default sequences: the `train` list of EUROC_ROOT/split.json; the test list is refused for training.
-See `training.train` for the procedure and `training.config` for the presets and Table III variants.
+See `training.train` for the procedure and `training.config` for the presets and Table III rows.
 """
 
 from __future__ import annotations
@@ -12,16 +12,18 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from service import paths
+from service.core.models import Variant
 from service.errors import ConfigError
-from training.config import MODEL_PRESETS, TABLE_III, TrainConfig, Variant
-from training.windows import default_euroc_root
+from training.config import MODEL_PRESETS, TABLE_III, TrainConfig
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", choices=sorted(MODEL_PRESETS), default=None,
                    help="network sizes: paper (Table II), compact (CPU-sized; the default), tiny (tests; the "
                         "default of --variant tilt, whose LSTM correction is zero)")
-    p.add_argument("--data", type=Path, default=None, help="EuRoC root holding split.json (default $ORINET_EUROC)")
+    p.add_argument("--data", type=Path, default=None,
+                   help="EuRoC root holding split.json (default: $ORINET_EUROC, else ../shared/data/euroc)")
     p.add_argument("--out", type=Path, required=True, help="run directory (checkpoints, report)")
     p.add_argument("--sequences", default=None, help="comma-separated training sequences (default: split.json train)")
     p.add_argument("--epochs", type=int, default=None, help="maximum epochs of the LSTM stage")
@@ -30,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--variant", choices=[v.value for v in Variant], default=Variant.PAPER.value,
                    help="paper | residual | tilt (tilt: fitted alignment and gains, implies the accelerometer)")
     p.add_argument("--table-iii", choices=sorted(TABLE_III), default="orinet5",
-                   help="Table III variant (gates, dropout schedule on/off); default orinet5")
+                   help="Table III row OriNet1–5 (gates, dropout schedule on/off); default orinet5")
     p.add_argument("--noise-density", type=float, default=None,
                    help="gyro noise density rad/s/√Hz (default: sensor.yaml, else ADIS16448 1.6968e-4)")
     p.add_argument("--use-accel", action="store_true", help="add the accelerometer as a fifth input channel")
@@ -47,10 +49,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    data = Path(args.data) if args.data is not None else default_euroc_root()
+    data = Path(args.data) if args.data is not None else paths.euroc_root()
     if not (data / "split.json").is_file():
         raise ConfigError(f"--data {data}: no split.json there (expected the EuRoC root)")
-    if args.variant == Variant.TILT.value:
+    if args.variant == Variant.TILT:
         # no gradient training: alignment and gains fitted, chosen by leave-one-out (training.tilt)
         from training.tilt import fit_run
 

@@ -5,14 +5,16 @@ lists), so a checkpoint carries its own configuration and `export/` can rebuild 
 checkpoint alone. Nothing here imports torch.
 
 Presets (`MODEL_PRESETS`):
-- `paper`: the sizes of the paper's Table II — one bidirectional LSTM of 100 units per input channel,
-  two bidirectional LSTMs (250, 100) after the slow fusion, time-distributed dense 20 → 4,
-  ΔQ_Net dense 150 → 4.
+- `paper`: the sizes of the paper's Table II (`TABLE_II_SIZES`, also `ModelConfig`'s defaults) — one
+  bidirectional LSTM of 100 units per input channel, two bidirectional LSTMs (250, 100) after the slow
+  fusion, time-distributed dense 20 → 4, ΔQ_Net dense 150 → 4.
 - `compact`: the same code with small sizes that train on a 2-core CPU within an hour
   (24 units per channel, fused (32, 16)).
 
-Table III variants (`TABLE_III`): OriNet1–5 as switches (bias calibration, average gate, ΔQ_Net
-gate, weighting gate, the "large to small dropout" training approach). Bias calibration is a
+Table III rows (`TABLE_III`, `TableIIIRow`): OriNet1–5 of the paper's ablation as switches (bias
+calibration, average gate, ΔQ_Net gate, weighting gate, the "large to small dropout" training approach);
+a run picks one with `TrainConfig.table_iii`. Not to be confused with the model variant
+(`ModelConfig.variant`: how the increments are produced, `training.variants`). Bias calibration is a
 test-time GA step (done by the service), so here it is only recorded for the model card.
 
 Scaling constants (means/stds of the inputs, scale of the targets) are fields of `ModelConfig`; the
@@ -25,26 +27,22 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields, replace
 from enum import Enum
 
+from service.core.gates import Gate
+from service.core.models import VARIANT_SPECS, Variant
 from service.errors import ConfigError
 
-WINDOW_N = 11
+WINDOW_N = 11  # N, the window length (steps) of the paper
 ADIS16448_GYRO_NOISE_DENSITY = 1.6968e-4  # rad/s/√Hz, EuRoC's sensor.yaml `gyroscope_noise_density`
 
-
-class Variant(str, Enum):
-    """How the per-step increments are produced."""
-
-    PAPER = "paper"  # the LSTM stack regresses ΔQ_t directly (the paper)
-    RESIDUAL = "residual"  # exact gyro-integration increment + learned correction (zero at init)
-    TILT = "tilt"  # integration with accelerometer tilt feedback (learned alignment, gains) + learned correction
-
-
-class Gate(str, Enum):
-    """How the N estimates of one state are aggregated (the paper's Sec. III-A, eqs. 6–7)."""
-
-    AVERAGE = "average"
-    DQ_NET = "dq_net"
-    WEIGHTING = "weighting"
+# The paper's figures, written once. Table II: the units of each input channel's bidirectional LSTM, of
+# the two fused bidirectional LSTMs, of the time-distributed dense layer (then → 4) and of ΔQ_Net's dense
+# layer (then → 4).
+TABLE_II_SIZES: dict = {"lstm_in_units": 100, "lstm_fused_units": (250, 100), "fc_units": 20, "dqnet_units": 150}
+# Sec. III-B: the "large to small dropout" schedule starts at 0.25 and falls by 0.05 a plateau.
+PAPER_DROPOUT_START = 0.25
+PAPER_DROPOUT_STEP = 0.05
+# Table IV, OriNet5: MAE and RMSE of |ΔQ| over the test windows (for comparison in the training report).
+PAPER_TABLE_IV_ORINET5 = {"mae": 8.61e-05, "rmse": 1.54e-04}
 
 
 @dataclass(frozen=True)
@@ -57,13 +55,13 @@ class ModelConfig:
     """
 
     window_n: int = WINDOW_N
-    lstm_in_units: int = 100
-    lstm_fused_units: tuple[int, int] = (250, 100)
-    fc_units: int = 20
-    dqnet_units: int = 150
-    dropout: float = 0.25
+    lstm_in_units: int = TABLE_II_SIZES["lstm_in_units"]
+    lstm_fused_units: tuple[int, int] = TABLE_II_SIZES["lstm_fused_units"]
+    fc_units: int = TABLE_II_SIZES["fc_units"]
+    dqnet_units: int = TABLE_II_SIZES["dqnet_units"]
+    dropout: float = PAPER_DROPOUT_START
     noise_std_rad_s: float = 0.0
-    variant: str = Variant.PAPER.value
+    variant: str = Variant.PAPER.value  # a `service.core.models.Variant`; its graph: `training.variants`
     use_accel: bool = False
     dqnet_residual: bool = False  # ΔQ_Net = average + learned correction (zero at init) instead of a plain MLP
     # input scaling: x_scaled = (x − mean) / std, per component
@@ -87,7 +85,7 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.window_n < 1:
             raise ConfigError(f"window_n must be ≥ 1, got {self.window_n}")
-        if self.variant not in {v.value for v in Variant}:
+        if self.variant not in VARIANT_SPECS:
             raise ConfigError(f"unknown variant {self.variant!r}; choose one of {[v.value for v in Variant]}")
         if min(self.lstm_in_units, *self.lstm_fused_units, self.fc_units, self.dqnet_units) < 1:
             raise ConfigError("layer sizes must be ≥ 1")
@@ -102,8 +100,8 @@ class ModelConfig:
                 raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
         if self.dt_std_s <= 0:
             raise ConfigError(f"dt_std_s must be positive, got {self.dt_std_s}")
-        if self.variant == Variant.TILT.value and not self.use_accel:
-            raise ConfigError("variant 'tilt' needs the accelerometer (use_accel=True)")
+        if VARIANT_SPECS[self.variant].requires_accel and not self.use_accel:
+            raise ConfigError(f"variant {self.variant!r} needs the accelerometer (use_accel=True)")
         if self.tilt_gain_rad_s < 0 or self.tilt_sigma_m_s2 <= 0 or self.gravity_m_s2 <= 0:
             raise ConfigError("tilt_gain_rad_s must be ≥ 0, tilt_sigma_m_s2 and gravity_m_s2 positive")
 
@@ -126,7 +124,7 @@ class ModelConfig:
 
 
 MODEL_PRESETS: dict[str, dict] = {
-    "paper": {"lstm_in_units": 100, "lstm_fused_units": (250, 100), "fc_units": 20, "dqnet_units": 150},
+    "paper": dict(TABLE_II_SIZES),
     "compact": {"lstm_in_units": 24, "lstm_fused_units": (32, 16), "fc_units": 20, "dqnet_units": 150},
     # for tests only: trains in a second
     "tiny": {"lstm_in_units": 4, "lstm_fused_units": (6, 4), "fc_units": 6, "dqnet_units": 8},
@@ -139,14 +137,15 @@ def model_config(preset: str, **overrides) -> ModelConfig:
         raise ConfigError(f"unknown preset {preset!r}; choose one of {sorted(MODEL_PRESETS)}")
     kw = dict(MODEL_PRESETS[preset])
     kw.update(overrides)
-    if kw.get("variant") in (Variant.RESIDUAL.value, Variant.TILT.value) and "dqnet_residual" not in overrides:
-        kw["dqnet_residual"] = True
+    spec = VARIANT_SPECS.get(kw.get("variant"))
+    if spec is not None and spec.physics_path and "dqnet_residual" not in overrides:
+        kw["dqnet_residual"] = True  # with a physics path, ΔQ_Net too starts as the average gate
     return ModelConfig(**kw)
 
 
 @dataclass(frozen=True)
-class TableIIIVariant:
-    """One row of the paper's Table III."""
+class TableIIIRow:
+    """One row of the paper's Table III (OriNet1–5)."""
 
     name: str
     bias_calibration: bool
@@ -164,14 +163,14 @@ class TableIIIVariant:
         return Gate.AVERAGE.value
 
 
-TABLE_III: dict[str, TableIIIVariant] = {
+TABLE_III: dict[str, TableIIIRow] = {
     v.name: v
     for v in (
-        TableIIIVariant("orinet1", True, False, True, False, True),
-        TableIIIVariant("orinet2", False, False, True, False, True),
-        TableIIIVariant("orinet3", False, True, False, False, True),
-        TableIIIVariant("orinet4", False, False, True, True, False),
-        TableIIIVariant("orinet5", True, True, True, True, True),
+        TableIIIRow("orinet1", True, False, True, False, True),
+        TableIIIRow("orinet2", False, False, True, False, True),
+        TableIIIRow("orinet3", False, True, False, False, True),
+        TableIIIRow("orinet4", False, False, True, True, False),
+        TableIIIRow("orinet5", True, True, True, True, True),
     )
 }
 
@@ -199,11 +198,10 @@ class TrainConfig:
     lr_min_factor: float = 0.1  # lr falls linearly in log scale to lr·factor at the last dropout step
     weight_decay: float = 0.0
     grad_clip: float = 1.0
-    dropout_start: float = 0.25
-    dropout_step: float = 0.05
+    dropout_start: float = PAPER_DROPOUT_START
+    dropout_step: float = PAPER_DROPOUT_STEP
     patience: int = 10  # epochs; why: see training.train
     min_rel_improvement: float = 1e-3
-    stop_when_schedule_done: bool = True
     noise_density: float = ADIS16448_GYRO_NOISE_DENSITY  # rad/s/√Hz
     noise_density_source: str = "default ADIS16448 datasheet value"
     sample_rate_hz: float = 0.0  # from the training timestamps (filled at run time)
@@ -214,7 +212,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         if self.table_iii not in TABLE_III:
-            raise ConfigError(f"unknown Table III variant {self.table_iii!r}; choose one of {sorted(TABLE_III)}")
+            raise ConfigError(f"unknown Table III row {self.table_iii!r}; choose one of {sorted(TABLE_III)}")
         if not 0.0 < self.validation_fraction < 0.5:
             raise ConfigError(f"validation_fraction must lie in (0, 0.5), got {self.validation_fraction}")
         if self.batch_size < 1 or self.batches_per_epoch < 1 or self.epochs < 0:
@@ -225,7 +223,8 @@ class TrainConfig:
             raise ConfigError(f"noise density must be ≥ 0, got {self.noise_density}")
 
     @property
-    def variant(self) -> TableIIIVariant:
+    def table_iii_row(self) -> TableIIIRow:
+        """The Table III row named by `table_iii`."""
         return TABLE_III[self.table_iii]
 
     def to_dict(self) -> dict:
@@ -233,7 +232,13 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> TrainConfig:
-        return cls(**_from_dict(cls, d))
+        """From a stored dict; keys of retired fields (`RETIRED_TRAIN_KEYS`, in older checkpoints) are dropped."""
+        return cls(**_from_dict(cls, {k: v for k, v in d.items() if k not in RETIRED_TRAIN_KEYS}))
+
+
+# fields older checkpoints carry and nothing reads (`stop_when_schedule_done`: the LSTM stage always ends
+# when the dropout schedule is done); dropped on load so that those runs still resume
+RETIRED_TRAIN_KEYS = frozenset({"stop_when_schedule_done"})
 
 
 def _jsonable(x):
