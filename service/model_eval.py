@@ -32,10 +32,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.calibration import CalibrationResult, CalibrationSegment, calibrate_many, ga_config
+from service.core import catalogue
 from service.core.alignment import AlignedSequence
 from service.core.catalogue import parse_method_name
 from service.core.engine import Engine
-from service.core.models import LoadedModel, load_model
+from service.core.models import LoadedModel, ModelCard, load_model, read_card, resolve_model_path
 from service.core.segment import Calibration, Protocol, calibrate
 from service.core.streaming import Samples
 from service.errors import ConfigError, ModelError
@@ -90,6 +91,10 @@ def run_model_detailed(
     protocol = Protocol(protocol)
     if not aligned_sequences:
         return ModelRun(method, [], [], [], gate or "")
+    if model is None:
+        card = read_card(resolve_model_path(model_name_of(method)))
+        if card.classical is not None:
+            return _run_classical_card(card, aligned_sequences, calib_seconds, protocol)
     lm = model if model is not None else load_model(model_name_of(method))
     rv = lm.card.accel_align_rotvec_rad() if lm.card.takes_world_up else None
     cals = [calibrate(a, protocol, calib_seconds, rv) for a in aligned_sequences] if calib_seconds > 0 else None
@@ -133,6 +138,24 @@ def run_model_detailed(
         engine_seconds_wall=t2 - t1,
         samples=sum(len(a) for a in aligned_sequences),
     )
+
+
+def _run_classical_card(card: ModelCard, aligned_sequences: Sequence[AlignedSequence], calib_seconds: float,
+                        protocol: Protocol) -> ModelRun:
+    """A `classical` model folder: its catalogue method with the gains on the card (the recipe's choice)."""
+    method, gains = card.classical
+    spec = catalogue.get(method)
+    if spec.calibrated and calib_seconds <= 0:
+        raise ConfigError(f"model {card.name!r} is {method!r}, which needs a calibration: give calib_seconds > 0")
+    t0 = time.perf_counter()
+    ests, biases = [], []
+    for a in aligned_sequences:
+        cal = calibrate(a, protocol, calib_seconds) if spec.calibrated else None
+        ests.append(catalogue.run_offline(spec, a, calib_seconds, gains, calibration=cal))
+        biases.append(cal.gyro_bias_rad_s if cal is not None else np.zeros(3))
+    return ModelRun(model=card.name, estimates=ests, gyro_biases_rad_s=biases, calibrations=[None] * len(ests),
+                    gate="", extra={"classical": method, "gains": gains},
+                    engine_seconds_wall=time.perf_counter() - t0, samples=sum(len(a) for a in aligned_sequences))
 
 
 def _rest_segment(aligned: AlignedSequence, cal: Calibration) -> CalibrationSegment:

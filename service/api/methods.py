@@ -110,6 +110,14 @@ class MethodRegistry:
             raise self._unknown(method)
         return ResolvedMethod(method, parsed.model)
 
+    def classical_of(self, name: str) -> tuple[str, dict] | None:
+        """(method, gains) when the model folder `name` is a `classical` card (the recipe's winner was
+        a classical method), else None. In-memory models are never classical."""
+        with self._lock:
+            if name in self._registered:
+                return None
+        return model_store.read_card(model_store.resolve_model_path(name)).classical
+
     def model(self, name: str):
         """The loaded model `name` (loaded on first use, then shared by every session)."""
         with self._lock:
@@ -142,6 +150,12 @@ class MethodRegistry:
             spec = catalogue.get(resolved.name)
             params = catalogue.gains_for(spec, catalogue.load_tuned_gains() if spec.tuned else None)
             return catalogue.make_streamer(resolved.name, q0_wxyz, gyro_bias_rad_s, **params)
+        classical = self.classical_of(resolved.model_name)
+        if classical is not None:
+            if gate is not None:
+                raise ConfigError(f"gate applies to network models only; {resolved.name!r} is the classical "
+                                  f"method {classical[0]!r}")
+            return catalogue.make_streamer(classical[0], q0_wxyz, gyro_bias_rad_s, **classical[1])
         return self.engine(resolved.model_name, gate).open(q0_wxyz, gyro_bias_rad_s)
 
     @staticmethod

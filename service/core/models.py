@@ -50,6 +50,7 @@ class Variant(StrEnum):
     PAPER = "paper"  # the LSTM stack regresses ΔQ_t directly (the paper)
     RESIDUAL = "residual"  # exact gyro-integration increment + learned correction (zero at init)
     TILT = "tilt"  # integration with accelerometer tilt feedback (fitted alignment, gains) + LSTM correction (zero)
+    CLASSICAL = "classical"  # no graphs: a catalogue method with gains tuned on the user's recordings (the recipe)
 
 
 @dataclass(frozen=True)
@@ -61,10 +62,13 @@ class VariantSpec:
     plus the LSTM's correction, zero at init; takes_world_up: the graph takes +z of the state's frame as
     the world up, so a session says where its up is; model_config_fields: the fields the card's
     `model_config` must carry for this variant (checked when the card is read; the service reads
-    `accel_align_rotvec_rad` to measure the world up).
+    `accel_align_rotvec_rad` to measure the world up). graphs: the folder holds lstm.onnx and dqnet.onnx
+    (False for `classical`: the card's `classical` = {method, gains} names a `service.core.catalogue`
+    method and the gains `orinet train`'s recipe chose; `orinet:NAME` then runs that method).
     """
 
     name: Variant
+    graphs: bool = True
     requires_accel: bool = False
     physics_path: bool = False
     takes_world_up: bool = False
@@ -82,6 +86,7 @@ VARIANT_SPECS: dict[Variant, VariantSpec] = {
         VariantSpec(Variant.RESIDUAL, physics_path=True),
         VariantSpec(Variant.TILT, requires_accel=True, physics_path=True, takes_world_up=True,
                     model_config_fields=("accel_align_rotvec_rad", "tilt_gain_rad_s", "tilt_sigma_m_s2")),
+        VariantSpec(Variant.CLASSICAL, graphs=False),
     )
 }
 
@@ -150,6 +155,14 @@ class ModelCard:
     def takes_world_up(self) -> bool:
         """The graph takes +z as the world up (variant `tilt`): sessions say where their up is."""
         return self.spec.takes_world_up
+
+    @property
+    def classical(self) -> tuple[str, dict] | None:
+        """(method, gains) of a `classical` card (a catalogue method with tuned gains), else None."""
+        if self.spec.graphs:
+            return None
+        c = self.extra["classical"]
+        return str(c["method"]), dict(c.get("gains", {}))
 
     def accel_align_rotvec_rad(self) -> np.ndarray | None:
         """The `tilt` variant's accelerometer alignment R_a (rotation vector, rad), from `model_config`."""
@@ -220,7 +233,17 @@ class ModelCard:
             raise bad(f"gate_weights must be numbers, got {gw!r}") from None
         if not (np.isfinite(w1) and np.isfinite(w2) and w1 >= 0 and w2 >= 0 and w1 + w2 > 0):
             raise bad(f"gate_weights must be ≥ 0 with a positive sum, got {gw!r}")
-        if not isinstance(self.files, dict) or not {LSTM_FILE, DQNET_FILE} <= set(self.files):
+        if not self.spec.graphs:
+            from service.core import catalogue  # the classical methods' names
+
+            c = self.extra.get("classical")
+            if not isinstance(c, dict) or c.get("method") not in catalogue.names() or not isinstance(
+                    c.get("gains", {}), dict):
+                raise bad(f"variant 'classical' needs classical = {{method: one of {', '.join(catalogue.names())}, "
+                          f"gains: {{…}}}}, got {c!r}")
+            if catalogue.get(c["method"]).attitude_only:
+                raise bad(f"classical method {c['method']!r} is attitude-only; a model must estimate the full attitude")
+        elif not isinstance(self.files, dict) or not {LSTM_FILE, DQNET_FILE} <= set(self.files):
             raise bad(f"files must list {LSTM_FILE} and {DQNET_FILE} with their sha256")
         for fname, digest in self.files.items():
             if not isinstance(digest, str) or not re.fullmatch(r"[0-9a-f]{64}", digest):
@@ -374,6 +397,10 @@ def load_model(
         raise ModelError(f"intra_op_num_threads must be ≥ 1, got {intra_op_num_threads}")
     path = resolve_model_path(name_or_path, directory)
     card = read_card(path)
+    if card.classical is not None:
+        method, gains = card.classical
+        raise ModelError(f"model {card.name!r} has no graphs: it is the classical method {method!r} with gains "
+                         f"{gains} (run it as orinet:{card.name}; `service.model_eval` and sessions do)")
     for fname, digest in card.files.items():
         f = path / fname
         if not f.is_file():
