@@ -198,6 +198,45 @@ def select_gains(
 CALIB_SECONDS_GRID = (2.0, 5.0)
 
 
+def write_tilt_checkpoint(out_dir, seqs: list[AlignedSequence], rotvec: np.ndarray, gain_rad_s: float,
+                          sigma_m_s2: float, preset: str, seed: int, training_extra: dict, t0: float) -> tuple:
+    """Build the `tilt` network (R_a, k, σ in its graph; LSTM correction at its zero initialisation)
+    and save RUN_DIR/best.pt with `training` = the record (`training_extra` merged in). Returns
+    (model config, training record)."""
+    import torch  # here: the rest of this module is numpy and scipy
+
+    from training.config import TrainConfig, model_config
+    from training.model import build_model, save_checkpoint
+
+    out_dir = Path(out_dir)
+    rate_hz = float(np.median([_rate_hz(a.t_ns) for a in seqs]))
+    torch.manual_seed(seed)
+    ws = WindowSet([(a, Segment(a.name, 0, len(a))) for a in seqs], with_accel=True)
+    mcfg = model_config(
+        preset, variant=Variant.TILT.value, use_accel=True, dropout=0.0,
+        accel_align_rotvec_rad=tuple(float(v) for v in rotvec),
+        tilt_gain_rad_s=float(gain_rad_s), tilt_sigma_m_s2=float(sigma_m_s2),
+    ).with_scaling(fit_scaling(ws))
+    model, dqnet = build_model(mcfg)
+    minutes = (time.time() - t0) / 60.0
+    names = [a.name for a in seqs]
+    tcfg = TrainConfig(preset=preset, sequences=tuple(names), seed=seed, epochs=0, sample_rate_hz=rate_hz,
+                       extra={"variant": Variant.TILT.value})
+    training = {
+        "sequences": names, "epochs": 0, "minutes": minutes, "seed": seed,
+        "noise_density": None, "noise_density_source": "not used by this variant",
+        "sample_rate_hz": rate_hz, "calibration_method": "closed-form",
+        "learned": {"accel_align_rotvec_rad": [float(v) for v in rotvec],
+                    "accel_align_deg": float(np.degrees(np.linalg.norm(rotvec))),
+                    "gain_rad_s": float(gain_rad_s), "sigma_m_s2": float(sigma_m_s2)},
+        **training_extra,
+    }
+    state = {"gate_weights": {"w1": 1.0, "w2": 0.0}, "gate_default": Gate.AVERAGE.value, "training": training,
+             "stage": "done", "epoch": 0, "minutes": minutes}
+    save_checkpoint(out_dir / "best.pt", model, dqnet, mcfg, tcfg.to_dict(), state)
+    return mcfg, training
+
+
 def fit_run(
     out_dir,
     data_root,
@@ -212,10 +251,6 @@ def fit_run(
     training sequences, and write RUN_DIR/best.pt (the checkpoint format of `training.model`) and
     RUN_DIR/report.json. The LSTM correction stays at its zero initialisation (see README: the learned
     part of this variant is the alignment and the gains). Never reads the test list."""
-    import torch  # here: the rest of this module is numpy and scipy
-
-    from training.config import TrainConfig, model_config
-    from training.model import build_model, save_checkpoint
     from training.report import write_report
 
     t0 = time.time()
@@ -226,7 +261,6 @@ def fit_run(
     if leak:
         raise ConfigError(f"training sequences {leak} are in split.json's test list; train on the train list only")
     seqs = load_aligned(data_root, names)
-    rate_hz = float(np.median([_rate_hz(a.t_ns) for a in seqs]))
     per_calib = {}
     for cs in calib_grid:
         def show(done, total, cs=cs):
@@ -238,16 +272,6 @@ def fit_run(
     best_cs = min(per_calib, key=lambda c: per_calib[c]["loo_mean_deg"])
     chosen = per_calib[best_cs]
     rotvec = accel_alignment(seqs)
-    torch.manual_seed(seed)
-    ws = WindowSet([(a, Segment(a.name, 0, len(a))) for a in seqs], with_accel=True)
-    mcfg = model_config(
-        preset, variant=Variant.TILT.value, use_accel=True, dropout=0.0,
-        accel_align_rotvec_rad=tuple(float(v) for v in rotvec),
-        tilt_gain_rad_s=float(chosen["chosen"]["gain_rad_s"]),
-        tilt_sigma_m_s2=float(chosen["chosen"]["sigma_m_s2"]),
-    ).with_scaling(fit_scaling(ws))
-    model, dqnet = build_model(mcfg)
-    minutes = (time.time() - t0) / 60.0
     validation = {
         "rule": "leave-one-sequence-out over the training sequences, whole held-out flights, mean θ_D "
                 "(surrogate filter training.tilt.tilt_filter, closed-form bias over the calibration segment)",
@@ -257,19 +281,10 @@ def fit_run(
         "per_calibration": {f"{c:g}": {"loo_mean_deg": r["loo_mean_deg"], "chosen": r["chosen"]}
                             for c, r in per_calib.items()},
     }
-    tcfg = TrainConfig(preset=preset, sequences=tuple(names), seed=seed, epochs=0, sample_rate_hz=rate_hz,
-                       extra={"variant": Variant.TILT.value})
-    training = {
-        "sequences": names, "validation": validation, "epochs": 0, "minutes": minutes, "seed": seed,
-        "noise_density": None, "noise_density_source": "not used by this variant",
-        "sample_rate_hz": rate_hz, "calibration_seconds": best_cs, "calibration_method": "closed-form",
-        "learned": {"accel_align_rotvec_rad": [float(v) for v in rotvec],
-                    "accel_align_deg": float(np.degrees(np.linalg.norm(rotvec))),
-                    **chosen["chosen"]},
-    }
-    state = {"gate_weights": {"w1": 1.0, "w2": 0.0}, "gate_default": Gate.AVERAGE.value, "training": training,
-             "stage": "done", "epoch": 0, "minutes": minutes}
-    save_checkpoint(out_dir / "best.pt", model, dqnet, mcfg, tcfg.to_dict(), state)
+    mcfg, training = write_tilt_checkpoint(
+        out_dir, seqs, rotvec, chosen["chosen"]["gain_rad_s"], chosen["chosen"]["sigma_m_s2"], preset, seed,
+        {"validation": validation, "calibration_seconds": best_cs}, t0)
+    minutes = training["minutes"]
     report = {"run_dir": str(out_dir), "variant": Variant.TILT.value, "preset": preset, "model_config": mcfg.to_dict(),
               "training": training, "leave_one_out": {f"{c:g}": r for c, r in per_calib.items()},
               "accel_up_offsets_rotvec_rad": {k: [float(x) for x in v] for k, v in accel_up_offsets(seqs).items()},

@@ -1,0 +1,192 @@
+"""The own-IMU recipe: what `orinet train` trains when no variant is named.
+
+    .venv/bin/orinet train --data ROOT --sequences A,B,C --out RUN --no-progress
+    .venv/bin/orinet export RUN --out models/NAME --euroc ROOT --parity-sequence A
+
+A user with a new IMU and a few recordings with ground truth gets the candidate that scores best on
+recordings it has not seen, and never something worse, on validation, than a classical filter tuned on
+the same folds. Candidates:
+
+- the classical methods of `service.core.catalogue` that use a calibration (`RECIPE_CLASSICAL`), each
+  with its gains chosen from its `tuning_grid` (not tuned: Fusion, with its fixed settings);
+- the learned `tilt` variant (`training.tilt`): a fitted accelerometer alignment R_a and the
+  tilt-feedback gains (k, σ) in the network's graph; and the same without the alignment (R_a = I),
+  so that a bad alignment fit cannot win unless it wins on held-out recordings.
+
+Validation (one rule for every candidate): leave one recording out; on the others choose the
+candidate's parameters (gains from the grid; for `tilt`, R_a fitted on them too), then score the held-out
+recording whole: mean θ_D over every IMU sample of its ground-truth span, first-state aligned, with
+the benchmark's calibration (`--calib-seconds`, default 2 s; measured − true rate at the start of the
+span, as `orinet evaluate --calibration gt` does). A candidate's figure is the mean over the folds. The
+calibration length is not chosen: `orinet evaluate` gives every method the same one.
+
+The winner is then fitted on all recordings. A learned winner is written as a checkpoint (`best.pt`)
+that `orinet export` turns into ONNX graphs; a classical winner as `classical.json`, which `orinet
+export` turns into a `classical` model folder (the method and its gains, no graphs) that `orinet:NAME`
+runs. Either way the card's `training.recipe` = {winner, learned, validation: {candidate: mean θ_D}}.
+
+Why the `tilt` fit went wrong on TUM-VI (README "Own IMU"): the alignment R_a is the mean shortest arc
+from the low-passed accelerometer direction to the ground-truth up; on handheld recordings the
+low-passed accelerometer still carries the hand's accelerations, so that arc is not a property of the
+sensor, and the fit (5.7° there) pulled every held-out room off. The `tilt-noalign` candidate and the
+classical candidates, compared fold by fold, are what stop such a fit from being shipped.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from service.core import catalogue
+from service.core import quaternion as quat
+from service.core.alignment import AlignedSequence
+from service.core.segment import Calibration, calibrate
+from service.errors import ConfigError
+from service.tuning import grid_points
+
+# The classical candidates: every calibrated full-attitude method except ahrs' complementary filter
+# (no heading without a magnetometer: 60° on EuRoC's training flights).
+RECIPE_CLASSICAL = ("sins-tilt", "madgwick-calibrated", "mahony-calibrated", "aqua-calibrated", "vqf-calibrated",
+                    "fusion-calibrated")
+TILT = "tilt"
+TILT_NOALIGN = "tilt-noalign"
+
+
+@dataclass
+class CandidateResult:
+    """One candidate's leave-one-out result. `folds`: held-out recording → θ_D mean (°); `chosen`:
+    held-out recording → the parameters chosen without it; `final`: the parameters on all recordings."""
+
+    name: str
+    learned: bool
+    folds: dict[str, float]
+    chosen: dict[str, dict]
+    final: dict
+    seconds: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def mean_deg(self) -> float:
+        return float(np.mean(list(self.folds.values())))
+
+    def to_dict(self) -> dict:
+        return {"learned": self.learned, "mean_deg": self.mean_deg, "folds_deg": self.folds,
+                "chosen_without_fold": self.chosen, "final": self.final, "seconds": self.seconds, **self.extra}
+
+
+def _theta_mean_deg(est: np.ndarray, a: AlignedSequence) -> float:
+    return float(np.mean(quat.distance_deg(est, a.quat_gt_wxyz)))
+
+
+def _leave_one_out(names: list[str], scores: np.ndarray, points: list[dict]) -> tuple[dict, dict, dict]:
+    """scores[p, i]: point p on recording i. Per fold i: the point best on the others, its score on i."""
+    folds, chosen = {}, {}
+    for i, name in enumerate(names):
+        others = [j for j in range(len(names)) if j != i]
+        p = int(np.argmin(scores[:, others].mean(axis=1)))
+        folds[name] = float(scores[p, i])
+        chosen[name] = points[p]
+    final = points[int(np.argmin(scores.mean(axis=1)))]
+    return folds, chosen, final
+
+
+def classical_candidate(method: str, seqs: list[AlignedSequence], cals: list[Calibration], calib_seconds: float,
+                        log: Callable[[str], None]) -> CandidateResult:
+    """A catalogue method with its gains chosen by leave-one-out over `seqs`."""
+    t0 = time.perf_counter()
+    spec = catalogue.get(method)
+    points = grid_points(dict(spec.tuning_grid)) if spec.tuned else [{}]
+    scores = np.array([[_theta_mean_deg(catalogue.run_offline(spec, a, calib_seconds, p, calibration=c), a)
+                        for a, c in zip(seqs, cals, strict=True)] for p in points])
+    folds, chosen, final = _leave_one_out([a.name for a in seqs], scores, points)
+    res = CandidateResult(method, False, folds, chosen, {"method": method, "gains": final},
+                          time.perf_counter() - t0)
+    log(f"  {method}: leave-one-out mean θ_D {res.mean_deg:.4f}° ({len(points)} gain points, {res.seconds:.0f} s)")
+    return res
+
+
+def tilt_candidate(seqs: list[AlignedSequence], calib_seconds: float, align: bool,
+                   log: Callable[[str], None]) -> CandidateResult:
+    """The learned `tilt` variant (`training.tilt`): per fold R_a fitted on the others (or R_a = I) and
+    (k, σ) chosen on them, the held-out recording scored with the surrogate filter of the graph."""
+    from training.tilt import GAIN_GRID_RAD_S, SIGMA_GRID_M_S2, TiltGains, accel_alignment, tilt_filter
+
+    t0 = time.perf_counter()
+    grid = [{"gain_rad_s": k, "sigma_m_s2": s} for k in GAIN_GRID_RAD_S for s in SIGMA_GRID_M_S2]
+    folds, chosen = {}, {}
+
+    def fit(train: list[AlignedSequence]) -> tuple[np.ndarray, np.ndarray]:
+        rv = accel_alignment(train) if align else np.zeros(3)
+        sc = np.array([[_theta_mean_deg(tilt_filter(a, rv, TiltGains(g["gain_rad_s"], g["sigma_m_s2"]),
+                                                     calib_seconds), a) for a in train] for g in grid])
+        return rv, sc.mean(axis=1)
+
+    for i, held in enumerate(seqs):
+        rv, means = fit([a for j, a in enumerate(seqs) if j != i])
+        g = grid[int(np.argmin(means))]
+        folds[held.name] = _theta_mean_deg(tilt_filter(held, rv, TiltGains(g["gain_rad_s"], g["sigma_m_s2"]),
+                                                       calib_seconds), held)
+        chosen[held.name] = {**g, "accel_align_deg": float(np.degrees(np.linalg.norm(rv)))}
+    rv, means = fit(seqs)
+    g = grid[int(np.argmin(means))]
+    final = {**g, "accel_align_rotvec_rad": [float(v) for v in rv],
+             "accel_align_deg": float(np.degrees(np.linalg.norm(rv)))}
+    name = TILT if align else TILT_NOALIGN
+    res = CandidateResult(name, True, folds, chosen, final, time.perf_counter() - t0)
+    log(f"  {name}: leave-one-out mean θ_D {res.mean_deg:.4f}° (R_a {final['accel_align_deg']:.2f}° on all, "
+        f"{res.seconds:.0f} s)")
+    return res
+
+
+def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classical=RECIPE_CLASSICAL,
+               log: Callable[[str], None] = print) -> dict:
+    """Every candidate by leave-one-recording-out; returns {"winner", "learned", "validation", "candidates"}."""
+    if len(seqs) < 2:
+        raise ConfigError(f"the recipe validates by leaving one recording out: give at least 2 recordings, "
+                          f"got {len(seqs)}")
+    t0 = time.perf_counter()
+    log(f"recipe: {len(seqs)} recordings, leave-one-out, {calib_seconds:g} s calibration (measured − true rate)")
+    cals = [calibrate(a, "gt", calib_seconds) for a in seqs]
+    results = [classical_candidate(m, seqs, cals, calib_seconds, log) for m in classical]
+    results += [tilt_candidate(seqs, calib_seconds, True, log), tilt_candidate(seqs, calib_seconds, False, log)]
+    best = min(results, key=lambda r: r.mean_deg)
+    log(f"recipe: winner {best.name} ({'learned' if best.learned else 'classical'}), "
+        f"{best.mean_deg:.4f}° leave-one-out mean θ_D ({time.perf_counter() - t0:.0f} s)")
+    return {
+        "winner": best.name,
+        "learned": best.learned,
+        "validation": {r.name: round(r.mean_deg, 4) for r in results},
+        "rule": "leave one recording out: parameters chosen on the others, the held-out recording scored "
+                "whole (mean θ_D, first-state aligned, every sample); mean over folds",
+        "calib_seconds": calib_seconds,
+        "recordings": [a.name for a in seqs],
+        "candidates": {r.name: r.to_dict() for r in results},
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def write_classical(out_dir: Path, recipe: dict, sample_rate_hz: float) -> Path:
+    """RUN/classical.json for a classical winner (`orinet export` turns it into a model folder)."""
+    final = recipe["candidates"][recipe["winner"]]["final"]
+    doc = {"format": "orinet-classical-run", "method": final["method"], "gains": final["gains"],
+           "recipe": recipe, "sample_rate_hz": sample_rate_hz}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / "classical.json"
+    path.write_text(json.dumps(doc, indent=1) + "\n")
+    return path
+
+
+def fold_table(recipe: dict) -> str:
+    """The leave-one-out table as Markdown: candidates × held-out recordings, and the mean."""
+    names = recipe["recordings"]
+    lines = ["| candidate | " + " | ".join(names) + " | mean |", "|---" * (len(names) + 2) + "|"]
+    for cand, r in sorted(recipe["candidates"].items(), key=lambda kv: kv[1]["mean_deg"]):
+        cells = [f"{r['folds_deg'][n]:.3f}" for n in names]
+        lines.append(f"| {cand}{' (learned)' if r['learned'] else ''} | " + " | ".join(cells)
+                     + f" | **{r['mean_deg']:.3f}** |")
+    return "\n".join(lines)
