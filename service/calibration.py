@@ -1,4 +1,5 @@
-"""GA gyro-bias calibration of a model on a segment with known orientation (the paper's Sec. III-C).
+"""Gyro-bias calibration on a segment with known orientation: the GA through a model (the paper's
+Sec. III-C), or closed-form for a segment at rest (no model).
 
 Fitness of a candidate bias b (rad/s, measured = true + b), eq. 8 with our sign (the paper adds its
 b_w; b = −b_w): the model's rollout over the segment through the engine, from the known quaternion
@@ -15,6 +16,11 @@ batched engine rollout per generation: population × segments sessions of the ba
     from service.core.models import load_model
     res = calibrate(load_model(), CalibrationSegment.at_rest(imu, q0), seconds=5)
     res.gyro_bias_rad_s, res.generations, res.best_fitness_history
+
+Without a model, a segment at rest gives the bias and the world up in closed form: `rest_bias`
+(the mean measured gyro) and `rest_world_up` (the mean accelerometer direction turned to the world).
+`calibration_method(model)` says which of the two a model asks for (its card's
+`training.calibration_method`, spelled `ga` or `closed-form`, as `CalibrationMethod`).
 """
 
 from __future__ import annotations
@@ -22,11 +28,13 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from enum import Enum
 
 import numpy as np
 
 from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence
+from service.core.baselines import world_up_from_segment
 from service.core.engine import Engine, Gate, WindowModel
 from service.core.ga import NARROW_RANGE_RAD_S, PAPER_RANGE_RAD_S, GaConfig, GaResult, minimise_batch
 from service.core.streaming import Samples
@@ -34,6 +42,14 @@ from service.errors import CalibrationError
 from service.formats.euroc import GroundTruth, ImuData
 
 DEFAULT_SECONDS = 5.0  # the paper calibrates on the first 5 s
+
+
+class CalibrationMethod(str, Enum):
+    """How a gyro bias is found, spelled as the model card's `training.calibration_method` and as the
+    service's calibration job result (`method`)."""
+
+    GA = "ga"  # the paper's GA through the model (`calibrate`)
+    CLOSED_FORM = "closed-form"  # no model: at rest `rest_bias`; along ground truth `baselines.closed_form_bias`
 
 
 @dataclass(frozen=True)
@@ -276,3 +292,49 @@ def calibrate_segment(
     else:
         raise CalibrationError(f"quat_wxyz must be (4,) or ({len(t)}, 4), got {q.shape}")
     return calibrate(model, seg, seconds=seconds, narrow=narrow, seed=seed, progress=progress)
+
+
+# ----------------------------------------------------------------------------------------------
+# Without a model: closed form, for a segment at rest
+# ----------------------------------------------------------------------------------------------
+
+
+def calibration_method(model: WindowModel) -> CalibrationMethod:
+    """The method `model`'s card asks for: `closed-form` when its `training.calibration_method` says so
+    (variant `tilt`: its physics path is calibrated integration, and the GA's bias was worse for it;
+    README "Decisions"), else the GA. In-memory models without a card get the GA."""
+    card = getattr(model, "card", None)
+    if getattr(card, "calibration_method", CalibrationMethod.GA.value) == CalibrationMethod.CLOSED_FORM.value:
+        return CalibrationMethod.CLOSED_FORM
+    return CalibrationMethod.GA
+
+
+def rest_bias(gyro_rad_s: np.ndarray) -> np.ndarray:
+    """The gyro bias of a segment recorded at rest, rad/s (3,), from gyro_rad_s (K, 3): the true rate
+    is 0, so measured = b + noise, and b is the mean measured gyro over all K samples.
+
+    Not `baselines.closed_form_bias`, which needs ground truth: the mean of (measured − true rate) over
+    the K − 1 steps of the first seconds of a recording, at rest or moving."""
+    g = np.asarray(gyro_rad_s, dtype=float)
+    if g.ndim != 2 or g.shape[1] != 3 or len(g) == 0:
+        raise CalibrationError(f"gyro_rad_s must be (K, 3) with K ≥ 1, got shape {g.shape}")
+    return np.mean(g, axis=0)
+
+
+def rest_world_up(
+    t_ns: np.ndarray,
+    accel_m_s2: np.ndarray,
+    quat_wxyz: np.ndarray,
+    accel_align_rotvec_rad: np.ndarray | None = None,
+) -> np.ndarray:
+    """World "up" (unit (3,)) of a segment at rest: t_ns (K,) int64, accel_m_s2 (K, 3), quat_wxyz (4,)
+    the orientation held at every sample (normalised here). The direction of the mean over the whole
+    segment of q ⊗ (R_a·a) ⊗ q*, with R_a the accelerometer alignment `accel_align_rotvec_rad`
+    (rotation vector, rad; the `tilt` model variant's), as `baselines.world_up_from_segment` measures it
+    along ground truth. CalibrationError when the mean is zero or not finite."""
+    t = np.asarray(t_ns, dtype=np.int64)
+    acc = np.asarray(accel_m_s2, dtype=float)
+    q = np.broadcast_to(quat.normalize(np.asarray(quat_wxyz, dtype=float)), (len(t), 4))
+    seg = AlignedSequence("upload", t, np.zeros_like(acc), acc, q)  # the gyro plays no part in the up
+    span_s = float(t[-1] - t[0]) * 1e-9  # ns → s: the whole segment
+    return world_up_from_segment(seg, span_s, accel_align_rotvec_rad)

@@ -220,8 +220,8 @@ def test_a_round_that_raises_fails_its_requests_and_the_worker_lives_on():
     """A batched call that breaks its contract (returns fewer results than sessions) used to end the
     inference thread, leaving every stream hanging; now its requests get the error and the next
     request is served. A stopped worker makes /health 503 `stopped`."""
-    from service.api.metrics import Metrics
-    from service.api.worker import InferenceWorker, Target
+    from service.api.runtime.metrics import Metrics
+    from service.api.runtime.worker import InferenceWorker, Target
 
     class Echo:
         def push(self, samples):

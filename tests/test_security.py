@@ -21,7 +21,7 @@ import httpx
 import pytest
 from server import close_code, recv_json, running_server, ws_connect
 
-from service.api.middleware import OPEN_PATHS, RateLimitMiddleware
+from service.api.runtime.middleware import OPEN_PATHS, RateLimitMiddleware
 from service.api.settings import Settings
 from service.formats import euroc
 
@@ -189,7 +189,11 @@ def test_a_browser_page_of_another_site_cannot_open_the_stream():
 def test_the_origin_rule_by_hand():
     """Same host:port (default ports optional on either side), listed origins, and the close reason
     kept ASCII and within a close frame's 123 bytes for any origin."""
-    from service.api.middleware import CLOSE_REASON_MAX_BYTES, WebSocketOriginMiddleware, origin_refusal
+    from service.api.runtime.middleware import (
+        CLOSE_REASON_MAX_BYTES,
+        WebSocketOriginMiddleware,
+        origin_refusal,
+    )
 
     mw = WebSocketOriginMiddleware(None, ["https://dash.example/"])
 
@@ -239,7 +243,7 @@ def test_the_log_filter_masks_headers_and_leaves_other_lines_alone():
     """The WebSocket library logs each handshake header at debug level as ("< %s: %s", name, value)."""
     import logging
 
-    from service.api.middleware import RedactTokenFilter, mask_secrets
+    from service.api.runtime.middleware import RedactTokenFilter, mask_secrets
 
     def through(msg, *args):
         rec = logging.LogRecord("uvicorn.error", logging.DEBUG, __file__, 1, msg, args, None)

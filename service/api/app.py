@@ -3,8 +3,10 @@
     uvicorn --factory service.api.app:create_app        # settings from ORINET_* environment variables
     orinet serve --host 127.0.0.1 --port 8000           # the same, via the CLI
 
-Routers (one per resource): sessions (+ calibration upload), stream (WebSocket), jobs, evaluate,
-models, health (+ metrics). Errors map to responses in `service.api.errors` only.
+Routers (one per resource, `service.api.routes.ROUTERS`): sessions, calibration (upload), stream
+(WebSocket), jobs, evaluate, models, health, metrics. What the app holds and runs between requests
+(sessions, jobs, the inference worker, middleware) is `service.api.runtime`. Errors map to responses
+in `service.api.errors` only.
 """
 
 from __future__ import annotations
@@ -18,9 +20,11 @@ from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.utils import get_openapi
 
-from service.api import evaluate, health, jobs, models, sessions, stream
 from service.api.errors import CloseCode, install_handlers
-from service.api.middleware import (
+from service.api.routes import ROUTERS
+from service.api.routes.health import service_version
+from service.api.runtime.context import AppContext
+from service.api.runtime.middleware import (
     BodyLimitMiddleware,
     RateLimitMiddleware,
     TokenAuthMiddleware,
@@ -29,7 +33,6 @@ from service.api.middleware import (
 )
 from service.api.schemas import CalibrationRequest
 from service.api.settings import Settings
-from service.api.state import AppContext
 
 log = logging.getLogger("orinet.api")
 
@@ -84,14 +87,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app = FastAPI(
         title="OriNet orientation service",
-        version=_version(),
+        version=service_version(),
         description=DESCRIPTION,
         lifespan=lifespan,
     )
     app.state.ctx = ctx
     install_handlers(app)
-    for r in (sessions.router, stream.router, jobs.router, evaluate.router, models.router, health.router):
-        app.include_router(r)
+    for router in ROUTERS:
+        app.include_router(router)
 
     # Outermost last: CORS (answers preflights) → rate limit → auth → WebSocket origin → body limit → routes.
     install_log_redaction()
@@ -126,7 +129,3 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app.openapi = openapi  # type: ignore[method-assign]
     return app
-
-
-def _version() -> str:
-    return health._version()

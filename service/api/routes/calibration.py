@@ -1,12 +1,15 @@
-"""Calibration uploads and the calibration job (`POST /sessions/{id}/calibration`).
+"""`POST /sessions/{session_id}/calibration`: a calibration upload, and the job that calibrates.
 
 The segment is recorded at rest: the true body rate is zero and the orientation is the known
-quaternion (default: the session's initial one).
+quaternion (default: the session's initial one). The job calls the typed function API
+`service.calibration`, which decides how (`calibration_method`) and computes:
 
-- Network sessions (`orinet…`): the paper's GA calibration (Sec. III-C) through the session's model,
-  `service.calibration` (progress: GA generation and best fitness).
-- Classical sessions: the closed-form bias b = mean over the segment of the measured gyro
-  (true rate 0 ⇒ measured = b + noise), progress reported as one step.
+- network sessions (`orinet…`): the paper's GA calibration (Sec. III-C) through the session's model,
+  `calibrate_segment` (progress: GA generation and best fitness); result `method: "ga"`;
+- classical sessions, and models whose card says `calibration_method: closed-form`: the bias at rest,
+  `rest_bias` (the mean measured gyro: true rate 0 ⇒ measured = b + noise), progress reported as one
+  step; result `method: "closed-form"`, spelled as on the model card;
+- models that take the world up (variant `tilt`): also the up over the segment, `rest_world_up`.
 
 When the job is done the bias goes to the session's streamer through the inference worker
 (`set_bias`), so it applies from the next sample on.
@@ -14,24 +17,35 @@ When the job is done the bias goes to the session's streamer through the inferen
 
 from __future__ import annotations
 
-import importlib
-import inspect
 import json
 from dataclasses import dataclass
 
 import numpy as np
-from fastapi import Request
+from fastapi import APIRouter, Request, status
 from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException
 from starlette.formparsers import MultiPartException
 
-from service.api.schemas import MAX_ABS_GYRO_RAD_S, CalibrationRequest
-from service.api.state import AppContext, Job, Session
+from service.api.routes.deps import CtxDep, SessionDep
+from service.api.routes.sessions import SESSION_ERRORS
+from service.api.runtime.context import AppContext
+from service.api.runtime.jobs import Job
+from service.api.runtime.sessions import Session
+from service.api.schemas import MAX_ABS_GYRO_RAD_S, CalibrationRequest, ErrorResponse, JobSubmittedResponse
+from service.calibration import (
+    CalibrationMethod,
+    calibrate_segment,
+    calibration_method,
+    rest_bias,
+    rest_world_up,
+)
 from service.core import quaternion as quat
-from service.errors import CalibrationError, DataFormatError, ModelError, SessionError
+from service.errors import CalibrationError, DataFormatError, SessionError
 from service.formats.euroc import read_imu_csv
+
+router = APIRouter(prefix="/sessions", tags=["sessions"])
 
 
 @dataclass(frozen=True)
@@ -118,62 +132,23 @@ async def read_upload(request: Request, session: Session) -> Segment:
     return Segment(t, g, a, q)
 
 
-def closed_form_bias(segment: Segment) -> np.ndarray:
-    """Bias at rest (true rate 0): the mean measured gyro, rad/s (3,)."""
-    return np.mean(segment.gyro_rad_s, axis=0)
-
-
-def _ga_bias(ctx: AppContext, session: Session, segment: Segment, progress) -> tuple[np.ndarray, dict]:
-    try:
-        cal = importlib.import_module("service.calibration")
-    except ModuleNotFoundError as exc:
-        if exc.name != "service.calibration":
-            raise
-        raise ModelError("GA calibration is not available (service.calibration is not installed)") from None
-    model = ctx.registry.model(session.method.model_name)
-    return cal_run(cal, model, segment, progress)
-
-
-def cal_run(cal, model, segment: Segment, progress) -> tuple[np.ndarray, dict]:
-    """Call `service.calibration`'s segment calibration; returns (bias (3,), extra result fields)."""
-    fn = cal.calibrate_segment
-    kwargs = {}
-    if "accel_m_s2" in inspect.signature(fn).parameters:
-        kwargs["accel_m_s2"] = segment.accel_m_s2
-    res = fn(model, segment.t_ns, segment.gyro_rad_s, segment.quat_wxyz, progress=progress, **kwargs)
-    bias = np.asarray(getattr(res, "gyro_bias_rad_s", res), dtype=float).reshape(3)
-    extra = {}
-    for k in ("best_fitness", "generations"):
-        if hasattr(res, k):
-            v = getattr(res, k)
-            extra[k] = float(v) if k == "best_fitness" else int(v)
-    return bias, extra
-
-
-def _card_says_closed_form(ctx: AppContext, session: Session) -> bool:
-    """A model whose card says `calibration_method` `closed-form` (variant `tilt`: its physics path is
-    calibrated integration, and the GA's bias was worse for it; README "Decisions"). In-memory models
-    without a card get the GA."""
-    card = getattr(ctx.registry.model(session.method.model_name), "card", None)
-    return getattr(card, "calibration_method", "ga") == "closed-form"
+def _ga_bias(model, segment: Segment, progress) -> tuple[np.ndarray, dict]:
+    """The GA bias through `model` (`service.calibration.calibrate_segment`) and its result fields."""
+    res = calibrate_segment(model, segment.t_ns, segment.gyro_rad_s, segment.quat_wxyz, progress=progress,
+                            accel_m_s2=segment.accel_m_s2)
+    return res.gyro_bias_rad_s, {"best_fitness": float(res.best_fitness), "generations": int(res.generations)}
 
 
 def _world_up(ctx: AppContext, session: Session, segment: Segment) -> dict:
-    """For a model that takes the world up (variant `tilt`): measure it over the segment (the mean of
-    q ⊗ (R_a·a) ⊗ q*, `baselines.world_up_from_segment`) and give it to the session, which accepts it
-    only before its first sample. Returns the result fields `world_up` and `world_up_applied`."""
+    """For a model that takes the world up (variant `tilt`): measure it over the segment
+    (`service.calibration.rest_world_up`) and give it to the session, which accepts it only before its
+    first sample. Returns the result fields `world_up` and `world_up_applied`."""
     if not session.method.is_network:
         return {}
     card = getattr(ctx.registry.model(session.method.model_name), "card", None)
     if not getattr(card, "takes_world_up", False) or segment.accel_m_s2 is None:
         return {}
-    from service.core.alignment import AlignedSequence
-    from service.core.baselines import world_up_from_segment
-
-    k = len(segment.t_ns)
-    q = np.broadcast_to(quat.normalize(segment.quat_wxyz), (k, 4))
-    seg = AlignedSequence("upload", segment.t_ns, segment.gyro_rad_s, segment.accel_m_s2, q)
-    up = world_up_from_segment(seg, float(segment.t_ns[-1] - segment.t_ns[0]) * 1e-9, card.accel_align_rotvec_rad())
+    up = rest_world_up(segment.t_ns, segment.accel_m_s2, segment.quat_wxyz, card.accel_align_rotvec_rad())
     try:
         ctx.worker.call(session.target, "set_world_up", up)
     except SessionError as exc:  # samples already streamed: the frame stays as it was
@@ -186,17 +161,17 @@ def submit(ctx: AppContext, session: Session, segment: Segment) -> Job:
 
     def run(job: Job, progress) -> dict:
         session.calibration = {**session.calibration, "status": "running"}
-        if session.method.is_network and not _card_says_closed_form(ctx, session):
+        model = ctx.registry.model(session.method.model_name) if session.method.is_network else None
+        how = CalibrationMethod.CLOSED_FORM if model is None else calibration_method(model)
+        if how is CalibrationMethod.GA:
 
             def on_generation(generation: int, best_fitness: float) -> None:
                 progress(generation=int(generation), best_fitness=float(best_fitness))
 
-            bias, extra = _ga_bias(ctx, session, segment, on_generation)
-            how = "ga"
+            bias, extra = _ga_bias(model, segment, on_generation)
         else:
-            bias, extra = closed_form_bias(segment), {}
+            bias, extra = rest_bias(segment.gyro_rad_s), {}
             progress(stage="closed_form", fraction=1.0)
-            how = "closed_form"
         if not np.all(np.isfinite(bias)) or np.any(np.abs(bias) > MAX_ABS_GYRO_RAD_S):
             raise CalibrationError(f"calibration produced the bias {bias.tolist()} rad/s (non-finite or beyond "
                                    f"±{MAX_ABS_GYRO_RAD_S:g}); is the segment really at rest, in rad/s?")
@@ -205,7 +180,7 @@ def submit(ctx: AppContext, session: Session, segment: Segment) -> Job:
         session.gyro_bias_rad_s = bias.copy()
         return {
             "session_id": session.session_id,
-            "method": how,
+            "method": "closed_form" if how is CalibrationMethod.CLOSED_FORM else how.value,
             "gyro_bias": [float(x) for x in bias],
             "samples": len(segment.t_ns),
             "quaternion": [float(x) for x in segment.quat_wxyz],
@@ -224,3 +199,53 @@ def submit(ctx: AppContext, session: Session, segment: Segment) -> Job:
         session.calibration = {**session.calibration, "status": "queued", "job_id": job.job_id, "error": None}
 
     return ctx.jobs.submit("calibration", run, on_done=done, on_queued=queued)
+
+
+@router.post(
+    "/{session_id}/calibration",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=JobSubmittedResponse,
+    responses={**SESSION_ERRORS, 413: {"model": ErrorResponse, "description": "upload over the size limit"}},
+    summary="Calibrate the session's gyro bias from a stationary segment",
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {
+                "application/json": {"schema": {"$ref": "#/components/schemas/CalibrationRequest"}},
+                "multipart/form-data": {
+                    "schema": {
+                        "type": "object",
+                        "required": ["imu"],
+                        "properties": {
+                            "imu": {"type": "string", "format": "binary", "description": "EuRoC imu0/data.csv"},
+                            "quaternion": {
+                                "type": "string",
+                                "description": "JSON list [w, x, y, z]; default the session's initial quaternion",
+                            },
+                        },
+                    }
+                },
+            },
+        }
+    },
+)
+async def calibrate_session(session: SessionDep, request: Request, ctx: CtxDep) -> JobSubmittedResponse:
+    """Upload a segment recorded at rest (true rate zero) with its known orientation → a job.
+
+    - network sessions: the paper's GA calibration (Sec. III-C) through the model; job progress is
+      the GA generation and the best fitness so far;
+    - classical sessions (and models whose card says `closed-form`): the closed-form bias at rest, the
+      mean gyro over the segment (true rate 0).
+
+    When the job is done the session uses the bias (`set_bias`) for every later sample.
+
+    ```
+    curl -X POST localhost:8000/sessions/$SID/calibration -F imu=@rest_imu.csv
+    curl -X POST localhost:8000/sessions/$SID/calibration -H 'content-type: application/json' \\
+         -d '{"samples": [{"t_ns": 0, "gyro": [0.001, 0, 0]}, {"t_ns": 5000000, "gyro": [0.001, 0, 0]}]}'
+    ```
+    """
+    segment = await read_upload(request, session)
+    job = submit(ctx, session, segment)
+    return JobSubmittedResponse(job_id=job.job_id, status_url=f"/jobs/{job.job_id}")
+

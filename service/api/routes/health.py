@@ -1,4 +1,4 @@
-"""`GET /health` (liveness + what is installed) and `GET /metrics` (Prometheus text)."""
+"""`GET /health`: liveness, the inference worker's state, and the methods the service accepts."""
 
 from __future__ import annotations
 
@@ -8,14 +8,14 @@ from importlib import metadata
 from fastapi import APIRouter, Response
 from starlette.concurrency import run_in_threadpool
 
-from service.api.deps import CtxDep
-from service.api.metrics import CONTENT_TYPE
+from service.api.routes.deps import CtxDep
 from service.api.schemas import HealthResponse
 
 router = APIRouter(tags=["health"])
 
 
-def _version() -> str:
+def service_version() -> str:
+    """The installed package's version (`orinet-service`), "unknown" when it runs uninstalled."""
     try:
         return metadata.version("orinet-service")
     except metadata.PackageNotFoundError:
@@ -47,7 +47,7 @@ async def health(ctx: CtxDep, response: Response) -> HealthResponse:
         response.status_code = 503
     return HealthResponse(
         status=status,
-        version=_version(),
+        version=service_version(),
         default_model=ctx.registry.default_model_name(),
         methods=methods,
         sessions=len(ctx.sessions),
@@ -55,14 +55,3 @@ async def health(ctx: CtxDep, response: Response) -> HealthResponse:
         inference_busy_s=round(busy_s, 3),
         inference_queue=ctx.worker.queue_depth(),
     )
-
-
-@router.get(
-    "/metrics",
-    response_class=Response,
-    responses={200: {"content": {CONTENT_TYPE: {}}, "description": "Prometheus text format"}},
-    summary="Prometheus metrics",
-)
-async def metrics(ctx: CtxDep) -> Response:
-    """Sessions gauge, samples counters, inference latency and batch-size histograms, jobs counter."""
-    return Response(ctx.metrics.render(), media_type=CONTENT_TYPE)

@@ -5,10 +5,10 @@ from __future__ import annotations
 from fastapi import APIRouter
 from starlette.concurrency import run_in_threadpool
 
-from service.api.deps import CtxDep
+from service.api.routes.deps import CtxDep
 from service.api.schemas import ModelsResponse
-from service.core.models import models_dir
 from service.leaderboard import recommend
+from service.paths import models_dir
 
 router = APIRouter(tags=["models"])
 

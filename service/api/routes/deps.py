@@ -6,8 +6,10 @@ from typing import Annotated
 
 from fastapi import Depends, Path, Request, WebSocket
 
+from service.api.runtime.context import AppContext
+from service.api.runtime.jobs import Job
+from service.api.runtime.sessions import Session
 from service.api.settings import Settings
-from service.api.state import AppContext, Job, Session
 
 
 def get_ctx(request: Request) -> AppContext:

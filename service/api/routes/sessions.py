@@ -1,30 +1,29 @@
-"""`/sessions`: create, inspect, delete streaming sessions; upload a calibration segment."""
+"""`/sessions`: create, inspect, delete streaming sessions (the calibration upload of a session:
+`routes/calibration.py`; its WebSocket stream: `routes/stream.py`)."""
 
 from __future__ import annotations
 
 import numpy as np
-from fastapi import APIRouter, Request, Response, status
+from fastapi import APIRouter, Response, status
 from starlette.concurrency import run_in_threadpool
 
-from service.api import calibration
-from service.api.deps import CtxDep, SessionDep
 from service.api.errors import CloseCode
+from service.api.routes.deps import CtxDep, SessionDep
+from service.api.runtime.sessions import Session
 from service.api.schemas import (
     CalibrationStatus,
     CreateSessionRequest,
     ErrorResponse,
-    JobSubmittedResponse,
     SessionCreatedResponse,
     SessionResponse,
     SessionsSummaryResponse,
 )
-from service.api.state import Session
-from service.core.models import models_dir
 from service.leaderboard import advisory
+from service.paths import models_dir
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
-_ERRORS = {
+SESSION_ERRORS = {
     404: {"model": ErrorResponse, "description": "unknown or expired session"},
     422: {"model": ErrorResponse, "description": "bad field (named in detail), unknown method, model missing"},
 }
@@ -59,7 +58,7 @@ def session_response(s: Session) -> SessionResponse:
     "",
     status_code=status.HTTP_201_CREATED,
     response_model=SessionCreatedResponse,
-    responses={**_ERRORS, 503: {"model": ErrorResponse, "description": "session limit reached"}},
+    responses={**SESSION_ERRORS, 503: {"model": ErrorResponse, "description": "session limit reached"}},
     summary="Create a streaming session",
 )
 async def create_session(body: CreateSessionRequest, ctx: CtxDep) -> SessionCreatedResponse:
@@ -95,13 +94,13 @@ async def list_sessions(ctx: CtxDep) -> SessionsSummaryResponse:
     )
 
 
-@router.get("/{session_id}", response_model=SessionResponse, responses=_ERRORS, summary="One session's state")
+@router.get("/{session_id}", response_model=SessionResponse, responses=SESSION_ERRORS, summary="One session's state")
 async def get_session(session: SessionDep) -> SessionResponse:
     return session_response(session)
 
 
 @router.delete(
-    "/{session_id}", status_code=status.HTTP_204_NO_CONTENT, responses=_ERRORS, summary="Delete a session"
+    "/{session_id}", status_code=status.HTTP_204_NO_CONTENT, responses=SESSION_ERRORS, summary="Delete a session"
 )
 async def delete_session(session: SessionDep, ctx: CtxDep) -> Response:
     """Delete the session; a live connection is closed with 4410."""
@@ -109,52 +108,3 @@ async def delete_session(session: SessionDep, ctx: CtxDep) -> Response:
     if session._connection is not None:
         session._connection(int(CloseCode.SESSION_GONE), "session deleted")
     return Response(status_code=status.HTTP_204_NO_CONTENT)
-
-
-@router.post(
-    "/{session_id}/calibration",
-    status_code=status.HTTP_202_ACCEPTED,
-    response_model=JobSubmittedResponse,
-    responses={**_ERRORS, 413: {"model": ErrorResponse, "description": "upload over the size limit"}},
-    summary="Calibrate the session's gyro bias from a stationary segment",
-    openapi_extra={
-        "requestBody": {
-            "required": True,
-            "content": {
-                "application/json": {"schema": {"$ref": "#/components/schemas/CalibrationRequest"}},
-                "multipart/form-data": {
-                    "schema": {
-                        "type": "object",
-                        "required": ["imu"],
-                        "properties": {
-                            "imu": {"type": "string", "format": "binary", "description": "EuRoC imu0/data.csv"},
-                            "quaternion": {
-                                "type": "string",
-                                "description": "JSON list [w, x, y, z]; default the session's initial quaternion",
-                            },
-                        },
-                    }
-                },
-            },
-        }
-    },
-)
-async def calibrate_session(session: SessionDep, request: Request, ctx: CtxDep) -> JobSubmittedResponse:
-    """Upload a segment recorded at rest (true rate zero) with its known orientation → a job.
-
-    - network sessions: the paper's GA calibration (Sec. III-C) through the model; job progress is
-      the GA generation and the best fitness so far;
-    - classical sessions: the closed-form bias, the mean gyro over the segment (true rate 0).
-
-    When the job is done the session uses the bias (`set_bias`) for every later sample.
-
-    ```
-    curl -X POST localhost:8000/sessions/$SID/calibration -F imu=@rest_imu.csv
-    curl -X POST localhost:8000/sessions/$SID/calibration -H 'content-type: application/json' \\
-         -d '{"samples": [{"t_ns": 0, "gyro": [0.001, 0, 0]}, {"t_ns": 5000000, "gyro": [0.001, 0, 0]}]}'
-    ```
-    """
-    segment = await calibration.read_upload(request, session)
-    job = calibration.submit(ctx, session, segment)
-    return JobSubmittedResponse(job_id=job.job_id, status_url=f"/jobs/{job.job_id}")
-

@@ -2,8 +2,9 @@
 
 WebSocket handlers and calibration jobs submit requests (push samples, flush, set a bias) and await
 a future. Each round the worker takes every request waiting (up to `max_batch`), advances the
-network sessions' pushes that share a model in ONE batched engine call (`engine.push_many`), and
-runs the rest (classical methods, flushes, bias changes) one by one. A session never has two
+network sessions' pushes that share an engine (one per model and gate) in ONE batched call
+(`Engine.step_batch`, handed over by `MethodRegistry.batch_push`), and runs the rest (classical
+methods, flushes, bias and world-up changes) one by one. A session never has two
 requests in one round, so each session sees its requests in submission order.
 
 Because only this thread touches streamers, a streamer needs no lock of its own.
@@ -29,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from service.api.metrics import Metrics
+from service.api.runtime.metrics import Metrics
 from service.core.streaming import Emitted, Samples, Streamer
 from service.errors import SessionError
 

@@ -3,18 +3,20 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 from typing import Annotated
 
 from fastapi import APIRouter, File, Form, UploadFile, status
 from starlette.concurrency import run_in_threadpool
 
-from service.api.deps import CtxDep
+from service import evaluation
 from service.api.methods import ORINET
+from service.api.routes.deps import CtxDep
+from service.api.runtime.context import AppContext
+from service.api.runtime.jobs import Job
 from service.api.schemas import ErrorResponse, JobSubmittedResponse
-from service.api.state import AppContext, Job
 from service.errors import ConfigError, DataFormatError
 from service.formats.euroc import Sequence, sequence_from_bytes, sequence_from_zip
+from service.paths import models_dir
 
 router = APIRouter(tags=["evaluate"])
 
@@ -22,19 +24,9 @@ DEFAULT_METHODS = "orinet,sins-calibrated,sins-tilt"
 MAX_CALIB_SECONDS = 60.0
 
 
-def _models_dir() -> Path | None:
-    try:
-        from service.core.models import models_dir
-    except ModuleNotFoundError:
-        return None
-    return models_dir()
-
-
 def plan_methods(ctx: AppContext, methods: str | None) -> tuple[list[str], list[str]]:
     """Validated method names and warnings. Without `methods`, the default list drops `orinet` when no
     default model is installed (with a warning); an explicit `orinet` then is a 422."""
-    from service import evaluation
-
     warnings: list[str] = []
     explicit = methods is not None and methods.strip() != ""
     names = [m.strip() for m in (methods if explicit else DEFAULT_METHODS).split(",") if m.strip()]
@@ -49,9 +41,7 @@ def plan_methods(ctx: AppContext, methods: str | None) -> tuple[list[str], list[
             if name == ORINET and ctx.settings.model:
                 name = f"{ORINET}:{resolved.model_name}"
         out.append(name)
-    md = _models_dir()
-    out = evaluation.expand_methods(out, md) if md is not None else evaluation.expand_methods(out)
-    return out, warnings
+    return evaluation.expand_methods(out, models_dir()), warnings
 
 
 async def _read(upload: UploadFile | None) -> bytes | None:
@@ -133,8 +123,6 @@ async def evaluate_upload(
 
 def submit(ctx: AppContext, seq: Sequence, names: list[str], calib_seconds: float, warnings: list[str]) -> Job:
     def run(job: Job, progress) -> dict:
-        from service import evaluation
-
         total = len(names)
         done_methods: list[str] = []
 
@@ -144,11 +132,7 @@ def submit(ctx: AppContext, seq: Sequence, names: list[str], calib_seconds: floa
             progress(method=method, done=len(done_methods) - 1, total=total)
 
         progress(done=0, total=total)
-        kwargs = {}
-        md = _models_dir()
-        if md is not None:
-            kwargs["models_dir"] = md
-        result = evaluation.evaluate([seq], names, calib_seconds, progress=on_step, **kwargs)
+        result = evaluation.evaluate([seq], names, calib_seconds, progress=on_step, models_dir=models_dir())
         progress(done=total, total=total, method=None)
         job.artifacts["aligned"] = result.aligned
         job.artifacts["estimates"] = result.estimates

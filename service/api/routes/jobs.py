@@ -10,10 +10,11 @@ import numpy as np
 from fastapi import APIRouter, Query, Response
 from starlette.concurrency import run_in_threadpool
 
-from service.api.deps import JobDep
 from service.api.errors import JobNotReady
+from service.api.routes.deps import JobDep
+from service.api.runtime.jobs import Job
 from service.api.schemas import ErrorResponse, JobResponse
-from service.api.state import Job
+from service.formats.plotting import plot_errors, plot_quaternions
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
@@ -66,8 +67,6 @@ PlotKind = Literal["quaternions", "errors"]
 
 
 def render_plot(job: Job, sequence: str | None, kind: PlotKind = "quaternions") -> bytes:
-    from service.formats.plotting import plot_errors, plot_quaternions
-
     aligned = job.artifacts["aligned"]
     estimates = job.artifacts["estimates"]
     name = sequence or next(iter(aligned))

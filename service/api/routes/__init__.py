@@ -1,0 +1,33 @@
+"""The HTTP and WebSocket routes, one router per resource. `ROUTERS` is what `create_app` includes, in
+this order (which is also the order of the paths in the API description):
+
+| module | routes |
+|---|---|
+| `sessions` | `POST /sessions`, `GET /sessions`, `GET /sessions/{id}`, `DELETE /sessions/{id}` |
+| `calibration` | `POST /sessions/{id}/calibration` (a job) |
+| `stream` | `WS /sessions/{id}/stream` |
+| `jobs` | `GET /jobs/{id}`, `GET /jobs/{id}/plot.png` |
+| `evaluate` | `POST /evaluate` (a job) |
+| `models` | `GET /models` |
+| `health` | `GET /health` |
+| `metrics` | `GET /metrics` |
+
+A route reaches what the service holds (`service.api.runtime`) through the `Annotated` dependencies of
+`routes.deps`, and does its work through the typed function API (`service.evaluation`,
+`service.calibration`, …); its errors are mapped in `service.api.errors`.
+"""
+
+from __future__ import annotations
+
+from service.api.routes import calibration, evaluate, health, jobs, metrics, models, sessions, stream
+
+ROUTERS = (
+    sessions.router,
+    calibration.router,
+    stream.router,
+    jobs.router,
+    evaluate.router,
+    models.router,
+    health.router,
+    metrics.router,
+)

@@ -1,0 +1,77 @@
+"""`WS /sessions/{session_id}/stream`: IMU samples in, quaternions out.
+
+Protocol (JSON text frames):
+
+- On connect the server sends `{"session_id", "last_emitted_t_ns", "last_t_ns", "method",
+  "window_size", "needs_accel"}`; `last_emitted_t_ns` / `last_t_ns` are null before any output /
+  input. A reconnecting client resends its samples after `last_t_ns`. Reply frames that a dropped
+  connection could not take are sent right after this first frame.
+- Client → server, one of:
+  - one sample `{"t_ns": int, "gyro": [x, y, z], "accel": [x, y, z]?}` (rad/s, m/s², int64 ns);
+    answered by one frame `{"t_ns", "q": [w, x, y, z]}` per quaternion it finalises — none while
+    the network's window fills (it lags window_size − 1 samples), exactly one per sample afterwards;
+  - a batch `{"samples": [sample, ...]}` → exactly one frame `{"quaternions": [{"t_ns", "q"}, ...]}`
+    (possibly empty), in order;
+  - `{"flush": true}` → one batch frame with the tail; the stream ends (later samples get
+    `session_flushed`).
+- A bad frame gets an error frame `{"error": CODE, "detail": MESSAGE, "sample_index"?, "field"?}`
+  (codes: `service.api.errors.ErrorCode`); the session and the connection carry on. A batch with
+  one bad sample is rejected whole: none of its samples is applied.
+- Backpressure: up to `Settings.queue_size` frames are read ahead per connection; when that queue
+  is full the server stops reading (TCP flow control then slows the client). Nothing is dropped.
+- One live connection per session: a second one waits up to `RECONNECT_GRACE_S` (1 s) for the
+  first to finish closing (a quick reconnect), else it is closed with 4409.
+- Close codes: `service.api.errors.CloseCode` (4404 unknown session, 4409 already connected,
+  4401 unauthorised, 4410 session deleted, 1011 internal error, 1012 server shutdown).
+- Disconnecting keeps the session (until it idles out); frames read but not yet applied when the
+  client went away are discarded, so `last_t_ns` tells exactly what was applied.
+
+The connection itself (frame parsing, reader, processor) is `service.api.runtime.connection`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+
+from fastapi import APIRouter, WebSocket
+
+from service.api.errors import AlreadyConnected, CloseCode, UnknownSession
+from service.api.routes.deps import WsCtxDep
+from service.api.runtime.connection import Connection
+
+router = APIRouter(tags=["stream"])
+
+RECONNECT_GRACE_S = 1.0  # a second connection waits this long for the first to finish closing
+
+
+@router.websocket("/sessions/{session_id}/stream")
+async def stream(websocket: WebSocket, session_id: str, ctx: WsCtxDep) -> None:
+    """Stream IMU samples and receive quaternions (see the module docstring for the protocol)."""
+    await websocket.accept()
+    try:
+        session = ctx.sessions.get(session_id)
+    except UnknownSession:
+        await websocket.close(int(CloseCode.UNKNOWN_SESSION), "unknown or expired session")
+        return
+    conn = Connection(websocket, session, ctx)
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + RECONNECT_GRACE_S
+    while True:
+        try:
+            ctx.sessions.attach(session, conn.request_close)
+            break
+        except AlreadyConnected:
+            # A client that reconnects at once may beat the server's handling of its own close.
+            if loop.time() >= deadline:
+                await websocket.close(int(CloseCode.ALREADY_CONNECTED), "session already has a live connection")
+                return
+            await asyncio.sleep(0.01)
+        except UnknownSession:
+            await websocket.close(int(CloseCode.UNKNOWN_SESSION), "unknown or expired session")
+            return
+    ctx.metrics.connections.inc()
+    try:
+        await conn.run()
+    finally:
+        ctx.sessions.detach(session, conn.request_close)
+        ctx.metrics.connections.dec()

@@ -1,0 +1,9 @@
+"""What the service runs and holds between requests, apart from the routes:
+
+- `context`: `AppContext`, everything one app owns (built once by `create_app`);
+- `sessions`: streaming sessions and their table; `jobs`: the job pool and table;
+- `worker`: the inference thread that owns every streamer call (micro-batched);
+- `connection`: one live WebSocket connection (frame parsing, backpressure, answers in order);
+- `middleware`: ASGI middleware (token auth, body limit, rate limit, WebSocket Origin, log redaction);
+- `metrics`: the Prometheus metrics of one app.
+"""

@@ -1,0 +1,125 @@
+"""Calibration and evaluation jobs: a thread pool, and the table of jobs with their status, progress
+and result (the routes poll it through `GET /jobs/{job_id}`).
+
+What a job does is the route's business (`routes/calibration.py`, `routes/evaluate.py`): it hands
+`JobStore.submit` a function `fn(job, progress) -> result`.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import logging
+import secrets
+import threading
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Any
+
+from service.api.errors import Busy, UnknownJob, message_of
+from service.api.runtime.metrics import Metrics
+from service.api.settings import Settings
+from service.errors import OriNetError
+
+log = logging.getLogger("orinet.api")
+
+
+def _now() -> datetime:
+    return datetime.now(UTC)
+
+
+@dataclass
+class Job:
+    job_id: str
+    kind: str  # "calibration" | "evaluation"
+    status: str = "queued"  # queued | running | done | failed
+    progress: dict = field(default_factory=dict)
+    result: dict | None = None
+    error: str | None = None
+    created_at: datetime = field(default_factory=_now)
+    finished_at: datetime | None = None
+    artifacts: dict = field(default_factory=dict)  # server-side only (e.g. the arrays behind plot.png)
+
+
+ProgressFn = Callable[..., None]
+
+
+class JobStore:
+    """Runs jobs in a thread pool; keeps the last `max_jobs_kept` finished ones."""
+
+    def __init__(self, settings: Settings, metrics: Metrics):
+        self._settings = settings
+        self._metrics = metrics
+        self._pool = concurrent.futures.ThreadPoolExecutor(settings.job_workers, thread_name_prefix="orinet-job")
+        self._jobs: OrderedDict[str, Job] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def pending(self) -> int:
+        with self._lock:
+            return sum(1 for j in self._jobs.values() if j.status in ("queued", "running"))
+
+    def submit(
+        self,
+        kind: str,
+        fn: Callable[[Job, ProgressFn], dict],
+        on_done: Callable[[Job], None] | None = None,
+        on_queued: Callable[[Job], None] | None = None,
+    ) -> Job:
+        """Queue `fn(job, progress)`; its return value becomes `job.result`, an exception `job.error`.
+
+        `on_queued(job)` runs before the job can start, `on_done(job)` after it ended."""
+        with self._lock:
+            busy = sum(1 for j in self._jobs.values() if j.status in ("queued", "running"))
+            if busy >= self._settings.max_pending_jobs:
+                raise Busy(
+                    f"{busy} jobs are queued or running (limit {self._settings.max_pending_jobs}); retry later"
+                )
+            job = Job(job_id=secrets.token_urlsafe(18), kind=kind)
+            self._jobs[job.job_id] = job
+            self._trim()
+        if on_queued is not None:
+            on_queued(job)
+        self._pool.submit(self._run, job, fn, on_done)
+        return job
+
+    def _trim(self) -> None:
+        finished = [k for k, j in self._jobs.items() if j.status in ("done", "failed")]
+        for k in finished[: max(0, len(self._jobs) - self._settings.max_jobs_kept)]:
+            del self._jobs[k]
+
+    def _run(self, job: Job, fn: Callable[[Job, ProgressFn], dict], on_done) -> None:
+        job.status = "running"
+
+        def progress(**fields: Any) -> None:
+            job.progress = {**job.progress, **fields}
+
+        try:
+            job.result = fn(job, progress)
+            job.status = "done"
+        except Exception as exc:
+            if isinstance(exc, OriNetError):
+                log.info("job %s (%s) failed: %s", job.job_id, job.kind, exc)
+            else:
+                log.exception("job %s (%s) failed", job.job_id, job.kind)
+            job.error = message_of(exc)
+            job.status = "failed"
+        job.finished_at = _now()
+        self._metrics.jobs.labels(job.kind, job.status).inc()
+        if on_done is not None:
+            try:
+                on_done(job)
+            except Exception:
+                log.exception("job %s: completion hook failed", job.job_id)
+
+    def get(self, job_id: str) -> Job:
+        j = self._jobs.get(job_id)
+        if j is None:
+            raise UnknownJob(
+                "unknown job id (never submitted, dropped from the finished-job history, or the service "
+                "restarted: jobs live in memory)"
+            )
+        return j
+
+    def shutdown(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)
