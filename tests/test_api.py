@@ -183,7 +183,7 @@ def test_classical_calibration_job_json_then_stream_uses_the_bias(srv, http):
     expected = np.mean(gyro, axis=0)  # at rest the true rate is 0: the bias is the mean measured rate
     np.testing.assert_allclose(job["result"]["gyro_bias"], expected, rtol=0, atol=1e-15)
     assert np.max(np.abs(expected - bias_true)) < 5e-4  # ~σ/√n = 1e-4
-    assert job["result"]["method"] == "closed_form" and job["progress"]["fraction"] == 1.0
+    assert job["result"]["method"] == "closed-form" and job["progress"] == {"stage": "closed-form", "fraction": 1.0}
     info = http.get(f"/sessions/{sid}").json()
     assert info["gyro_bias"] == job["result"]["gyro_bias"]
     assert info["calibration"] == {"status": "done", "job_id": sub["job_id"], "gyro_bias": job["result"]["gyro_bias"],
@@ -229,9 +229,27 @@ def test_closed_form_model_calibration_job_takes_the_mean_gyro(http):
                         for i in range(len(t))]}
     job = wait_job(http, http.post(f"/sessions/{sid}/calibration", json=body).json()["status_url"])
     assert job["status"] == "done", job
-    assert job["result"]["method"] == "closed_form"
+    assert job["result"]["method"] == "closed-form"
     np.testing.assert_allclose(job["result"]["gyro_bias"], np.mean(gyro, axis=0), rtol=0, atol=1e-15)
     assert http.get(f"/sessions/{sid}").json()["gyro_bias"] == job["result"]["gyro_bias"]
+
+
+def test_calibration_job_spells_closed_form_as_the_model_card_does(http):
+    """One spelling, `closed-form`: the job result and progress of a classical session and of a model
+    whose card says `training.calibration_method: closed-form` (it once said `closed_form`)."""
+    cards = {c["name"]: c for c in http.get("/models").json()["models"]}
+    by_card = [n for n, c in cards.items() if c.get("training", {}).get("calibration_method") == "closed-form"]
+    t, gyro, accel = rest_segment(50, np.array([0.001, 0.002, 0.003]), seed=9)
+    body = {"samples": [{"t_ns": int(t[i]), "gyro": gyro[i].tolist(), "accel": accel[i].tolist()}
+                        for i in range(len(t))]}
+    for method in ["sins", *(f"orinet:{n}" for n in by_card)]:
+        sid = create(http, method=method)["session_id"]
+        job = wait_job(http, http.post(f"/sessions/{sid}/calibration", json=body).json()["status_url"])
+        assert job["status"] == "done", (method, job)
+        assert job["result"]["method"] == "closed-form", method
+        assert job["progress"] == {"stage": "closed-form", "fraction": 1.0}, method
+    if not by_card:
+        pytest.skip("no installed model's card says calibration_method closed-form (models/tilt-accel does)")
 
 
 def test_tilt_model_calibration_measures_the_world_up_of_the_session_frame(srv, http):

@@ -171,7 +171,7 @@ def submit(ctx: AppContext, session: Session, segment: Segment) -> Job:
             bias, extra = _ga_bias(model, segment, on_generation)
         else:
             bias, extra = rest_bias(segment.gyro_rad_s), {}
-            progress(stage="closed_form", fraction=1.0)
+            progress(stage=how.value, fraction=1.0)
         if not np.all(np.isfinite(bias)) or np.any(np.abs(bias) > MAX_ABS_GYRO_RAD_S):
             raise CalibrationError(f"calibration produced the bias {bias.tolist()} rad/s (non-finite or beyond "
                                    f"±{MAX_ABS_GYRO_RAD_S:g}); is the segment really at rest, in rad/s?")
@@ -180,7 +180,7 @@ def submit(ctx: AppContext, session: Session, segment: Segment) -> Job:
         session.gyro_bias_rad_s = bias.copy()
         return {
             "session_id": session.session_id,
-            "method": "closed_form" if how is CalibrationMethod.CLOSED_FORM else how.value,
+            "method": how.value,
             "gyro_bias": [float(x) for x in bias],
             "samples": len(segment.t_ns),
             "quaternion": [float(x) for x in segment.quat_wxyz],
@@ -237,7 +237,8 @@ async def calibrate_session(session: SessionDep, request: Request, ctx: CtxDep) 
     - classical sessions (and models whose card says `closed-form`): the closed-form bias at rest, the
       mean gyro over the segment (true rate 0).
 
-    When the job is done the session uses the bias (`set_bias`) for every later sample.
+    The job result's `method` says which: `ga` or `closed-form` (the model card's spelling). When the
+    job is done the session uses the bias (`set_bias`) for every later sample.
 
     ```
     curl -X POST localhost:8000/sessions/$SID/calibration -F imu=@rest_imu.csv
