@@ -11,18 +11,23 @@ Errors map to exit codes here, in one place: 0 ok, 2 bad usage/option, 3 bad dat
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
+from types import ModuleType
 
+from service.commands import calibrate, evaluate, score, serve
 from service.errors import CalibrationError, ConfigError, DataFormatError, ModelError, OriNetError
 
-COMMANDS = {
-    "evaluate": ("service.commands.evaluate", "score EuRoC sequences with baselines and models (Tables IV and V)"),
-    "score": ("service.commands.score", "score an external estimate CSV against ground truth"),
-    "calibrate": ("service.commands.calibrate", "GA gyro-bias calibration of a model on a segment"),
-    "serve": ("service.commands.serve", "start the web service"),
-    "train": ("training.cli", "train an OriNet model (needs the train extra: torch)"),
-    "export": ("export.cli", "export a training run to ONNX + model card (needs the train extra)"),
+COMMANDS: dict[str, tuple[ModuleType, str]] = {
+    "evaluate": (evaluate, "score EuRoC sequences with baselines and models (Tables IV and V)"),
+    "score": (score, "score an external estimate CSV against ground truth"),
+    "calibrate": (calibrate, "GA gyro-bias calibration of a model on a segment"),
+    "serve": (serve, "start the web service"),
+}
+
+# Commands that need the `train` extra (torch): imported only when run, by `_torch_command`.
+TORCH_COMMANDS: dict[str, str] = {
+    "train": "train an OriNet model (needs the train extra: torch)",
+    "export": "export a training run to ONNX + model card (needs the train extra)",
 }
 
 EXIT_CODES: dict[type[OriNetError], int] = {
@@ -40,32 +45,43 @@ def _exit_code(exc: OriNetError) -> int:
     return 1
 
 
-def build_parser() -> tuple[argparse.ArgumentParser, dict]:
+def _torch_command(parser: argparse.ArgumentParser, name: str) -> ModuleType:
+    """`training.cli` or `export.cli`; without the train extra (or outside a full checkout, as in the
+    Docker image) a usage error that says what to install."""
+    try:
+        if name == "train":
+            from training import cli as mod
+        else:
+            from export import cli as mod
+    except ModuleNotFoundError as exc:
+        parser.error(f"'{name}' needs a module that is not installed ({exc.name}); "
+                     "install the extra: pip install -e '.[train]'")
+    return mod
+
+
+def build_parser(argv: list[str]) -> argparse.ArgumentParser:
+    """The parser; each subcommand's parser has its module's `run` as the default `handler`. A torch
+    command's module is imported only when `argv` runs it."""
     parser = argparse.ArgumentParser(prog="orinet", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    modules = {}
-    argv = sys.argv[1:]
-    for name, (modname, help_text) in COMMANDS.items():
+    for name, (mod, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text)
-        # Import only the module of the command being run (train/export pull in torch).
+        mod.add_arguments(p)
+        p.set_defaults(handler=mod.run)
+    for name, help_text in TORCH_COMMANDS.items():
+        p = sub.add_parser(name, help=help_text)
         if argv and argv[0] == name:
-            try:
-                mod = importlib.import_module(modname)
-            except ModuleNotFoundError as exc:
-                parser.error(f"'{name}' needs a module that is not installed ({exc.name}); "
-                             "install the extra: pip install -e '.[train]'")
+            mod = _torch_command(parser, name)
             mod.add_arguments(p)
-            modules[name] = mod
-    return parser, modules
+            p.set_defaults(handler=mod.run)
+    return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    if argv is not None:
-        sys.argv = [sys.argv[0], *argv]
-    parser, modules = build_parser()
-    args = parser.parse_args()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(argv).parse_args(argv)
     try:
-        return int(modules[args.command].run(args) or 0)
+        return int(args.handler(args) or 0)
     except OriNetError as exc:
         print(f"orinet {args.command}: error: {exc}", file=sys.stderr)
         return _exit_code(exc)

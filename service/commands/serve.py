@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 
+from service.core.models import load_model
 from service.errors import ConfigError
 
 
@@ -21,6 +22,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # The web stack (uvicorn, FastAPI, and matplotlib for the plots) is imported when the server starts,
+    # not by every `orinet` command: `orinet evaluate --help` takes 0.2 s so, 0.9 s with it at the top.
     import uvicorn
     from pydantic import ValidationError
 
@@ -51,6 +54,4 @@ def run(args: argparse.Namespace) -> int:
 
 def _check_model(name: str) -> None:
     """Fail at start, not at the first session, when --model names no loadable model."""
-    from service.core.models import load_model
-
     load_model(name)
