@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import io
 import json
+import shutil
 import time
 import zipfile
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -14,11 +16,13 @@ import pytest
 from server import close_code, recv_json, running_server, ws_connect
 
 from service.api.settings import Settings
+from service.core import engine
 from service.core import quaternion as quat
 from service.core.baselines import make_streamer
 from service.core.streaming import Emitted, Samples
 from service.formats.euroc import GT_REL, IMU_REL, sequence_from_bytes
 
+REPO = Path(__file__).resolve().parents[1]
 POLL_TIMEOUT_S = 60.0
 Q0 = [0.060514, -0.828459, -0.058956, -0.553641]
 IMU_HEADER = "#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]"
@@ -27,8 +31,19 @@ IMU_HEADER = "#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [
 @pytest.fixture(scope="module")
 def srv():
     with running_server(Settings()) as s:
-        engine = pytest.importorskip("service.core.engine", reason="network engine not installed")
         s.ctx.registry.register_model("exact", engine.ExactIntegrationModel(window_n=11))
+        yield s
+
+
+@pytest.fixture
+def no_default_srv(tmp_path, monkeypatch):
+    """A server whose models folder is one of its own (ORINET_MODELS_DIR, a temporary folder): the
+    shipped `tilt-accel` and no DEFAULT, so that method `orinet` names no model."""
+    models = tmp_path / "models"
+    shutil.copytree(REPO / "models" / "tilt-accel", models / "tilt-accel")
+    monkeypatch.setenv("ORINET_MODELS_DIR", str(models))
+    with running_server(Settings()) as s:
+        assert s.ctx.registry.default_model_name() is None
         yield s
 
 
@@ -120,15 +135,21 @@ def test_unknown_method_lists_the_valid_ones(srv, http):
     assert r.json() == {"detail": "gate applies to the orinet methods only, not to 'sins'", "code": "bad_option"}
 
 
-def test_orinet_without_a_default_model_is_a_clear_422(srv, http):
-    if srv.ctx.registry.default_model_name() is not None:
-        pytest.skip("a default model is installed (models/DEFAULT)")
-    r = http.post("/sessions", json={"initial_quaternion": [1, 0, 0, 0]})
-    assert r.status_code == 422 and r.json()["code"] == "model_error"
-    assert r.json()["detail"] == (
-        "method 'orinet' needs the default model, and none is installed (no models/DEFAULT or ORINET_MODEL); "
-        "use one of: " + ", ".join(srv.ctx.registry.valid_methods())
-    )
+def test_orinet_without_a_default_model_is_a_clear_422(no_default_srv):
+    with httpx.Client(base_url=no_default_srv.url, timeout=20) as c:
+        valid = ["orinet:tilt-accel", "sins", "sins-calibrated", "sins-tilt", "madgwick", "madgwick-calibrated"]
+        health = c.get("/health").json()
+        assert health["default_model"] is None and health["methods"] == valid  # no plain 'orinet'
+        models = c.get("/models").json()
+        assert models["default"] is None and [m["name"] for m in models["models"]] == ["tilt-accel"]
+        r = c.post("/sessions", json={"initial_quaternion": [1, 0, 0, 0]})  # method 'orinet', the default
+        assert r.status_code == 422 and r.json() == {
+            "detail": "method 'orinet' needs the default model, and none is installed (no models/DEFAULT or "
+                      "ORINET_MODEL); use one of: " + ", ".join(valid),
+            "code": "model_error"}
+        # the folder's model itself serves: only the default is missing
+        assert c.post("/sessions", json={"initial_quaternion": [1, 0, 0, 0], "method": "orinet:tilt-accel"}
+                      ).status_code == 201
 
 
 def test_network_session_reports_window_and_gate(http):
@@ -294,7 +315,6 @@ def test_tilt_model_calibration_measures_the_world_up_of_the_session_frame(srv, 
 @pytest.mark.slow
 def test_network_calibration_job_runs_the_ga(http):
     """`orinet:exact` (exact physics, so the GA's optimum is the true bias) on 1 s at rest."""
-    pytest.importorskip("service.calibration", reason="GA calibration not installed")
     bias_true = np.array([0.02, -0.01, 0.005])
     t, gyro, _ = rest_segment(200, bias_true, seed=11)
     r = http.post("/sessions", json={"initial_quaternion": [1, 0, 0, 0], "method": "orinet:exact"})
@@ -395,7 +415,9 @@ def test_evaluate_upload_rows_equal_the_function_api_and_plot_is_png(http, excer
 
 
 @pytest.mark.slow
-def test_evaluate_archive_and_default_methods(srv, http, excerpt):
+def test_evaluate_archive_and_default_methods(no_default_srv, excerpt):
+    """Without a default model the default methods (orinet, sins-calibrated, sins-tilt) leave `orinet`
+    out, with a warning; naming `orinet` then is a 422."""
     from service import evaluation
 
     if not evaluation.TUNED_GAINS_PATH.is_file():
@@ -405,16 +427,21 @@ def test_evaluate_archive_and_default_methods(srv, http, excerpt):
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
         zf.writestr("V1_cut/" + IMU_REL, imu_b)
         zf.writestr("V1_cut/" + GT_REL, gt_b)
-    if srv.ctx.registry.default_model_name() is not None:
-        pytest.skip("a default model is installed; the default list then includes orinet (slow GA)")
-    r = http.post("/evaluate", files={"archive": ("V1_cut.zip", buf.getvalue())}, data={"calib_seconds": "1"})
-    assert r.status_code == 202, r.text
-    job = wait_job(http, r.json()["status_url"])
-    assert job["status"] == "done", job
-    assert {(x["sequence"], x["method"]) for x in job["result"]["rows"]} == {
-        ("V1_cut", "sins-calibrated"), ("V1_cut", "sins-tilt"), ("mean", "sins-calibrated"), ("mean", "sins-tilt")}
-    assert job["result"]["warnings"][0] == (
-        "no default model is installed: 'orinet' was left out of the default methods")
+    archive = {"archive": ("V1_cut.zip", buf.getvalue())}
+    with httpx.Client(base_url=no_default_srv.url, timeout=20) as c:
+        r = c.post("/evaluate", files=archive, data={"calib_seconds": "1"})
+        assert r.status_code == 202, r.text
+        job = wait_job(c, r.json()["status_url"])
+        assert job["status"] == "done", job
+        assert [(x["sequence"], x["method"]) for x in job["result"]["rows"]] == [
+            ("V1_cut", "sins-calibrated"), ("V1_cut", "sins-tilt"), ("mean", "sins-calibrated"), ("mean", "sins-tilt")]
+        assert job["result"]["warnings"][0] == (
+            "no default model is installed: 'orinet' was left out of the default methods")
+        by = {x["method"]: x for x in job["result"]["rows"] if x["sequence"] == "V1_cut"}
+        assert by["sins-calibrated"]["theta_d_mean_deg"] < 3.0  # the first 20 s of V1_01 (measured 2.1°)
+        r = c.post("/evaluate", files=archive, data={"methods": "orinet", "calib_seconds": "1"})
+        assert r.status_code == 422 and r.json()["code"] == "model_error"
+        assert r.json()["detail"].startswith("method 'orinet' needs the default model, and none is installed")
 
 
 def test_evaluate_upload_errors(http, excerpt):

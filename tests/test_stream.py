@@ -15,6 +15,7 @@ import pytest
 from server import close_code, recv_json, running_server, ws_connect
 
 from service.api.settings import Settings
+from service.core import engine, models
 from service.core import quaternion as quat
 from service.core.baselines import make_streamer
 from service.core.streaming import Emitted, Samples
@@ -40,7 +41,6 @@ def imu(euroc_root) -> ImuData:
 def srv():
     settings = Settings(max_samples_per_frame=MAX_SAMPLES, max_frame_bytes=MAX_FRAME_BYTES, queue_size=4)
     with running_server(settings) as s:
-        engine = pytest.importorskip("service.core.engine", reason="network engine not installed")
         s.ctx.registry.register_model("exact", engine.ExactIntegrationModel(window_n=11))
         yield s
 
@@ -194,7 +194,6 @@ def test_madgwick_calibrated_streams_with_the_tuned_gain_like_offline(srv, http,
 @pytest.mark.slow
 def test_network_stream_equals_offline_engine(srv, http, imu):
     """`orinet:exact` (the engine's exact-physics reference model, N = 11) through the worker."""
-    engine = pytest.importorskip("service.core.engine")
     made = create(http, "orinet:exact")
     assert made["window_size"] == 11
     chunks: list = []
@@ -212,8 +211,6 @@ def test_network_stream_equals_offline_engine(srv, http, imu):
 @pytest.mark.slow
 def test_default_orinet_model_streams_like_offline(srv, http, imu):
     """With a model installed in models/ (models/DEFAULT), `orinet` streams what the engine gives offline."""
-    models = pytest.importorskip("service.core.models")
-    engine = pytest.importorskip("service.core.engine")
     try:
         name = models.default_model_name()
     except Exception as exc:  # noqa: BLE001
@@ -351,7 +348,6 @@ def test_pipelined_frames_are_all_answered_in_order(srv, http, imu):
 @pytest.mark.slow
 def test_concurrent_sessions_do_not_disturb_each_other(srv, http, imu):
     """Four sessions streamed at once from threads (two network sessions batched together)."""
-    engine = pytest.importorskip("service.core.engine")
     plans = [("orinet:exact", 0, 800), ("orinet:exact", 400, 1200), ("sins-calibrated", 200, 1000), ("sins", 700, 1500)]
     results: dict[int, list[dict]] = {}
     errors: list[BaseException] = []
@@ -389,7 +385,6 @@ def test_concurrent_sessions_do_not_disturb_each_other(srv, http, imu):
 
 
 def test_an_internal_error_sends_a_code_not_a_trace_and_closes_1011(srv, http, imu):
-    engine = pytest.importorskip("service.core.engine")
 
     class Broken(engine.ExactIntegrationModel):
         def run_windows(self, *args):
