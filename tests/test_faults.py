@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 from server import close_code, recv_json, running_server, ws_connect
 
+from service import paths
 from service.api.settings import Settings
 from service.core import engine
 from service.core.streaming import Samples
@@ -298,6 +299,28 @@ def test_a_client_killed_mid_stream_leaves_the_server_healthy(srv, http):
 # ---------------------------------------------------------------------------------------------
 
 
+# Every wait below is on a condition, bounded generously (a loaded machine is slow, not broken); the
+# normal case takes about 2 s in all (the job is not waited for: the process ends with it).
+WAIT_S = 60.0
+SHUTDOWN_BOUND_S = 10.0  # measured 0.2 s; well under what is left of the job, so a shutdown that waited for it fails
+
+
+def _ga_model() -> str | None:
+    """An installed model calibrated by the GA: its evaluation takes ~30 s on V1_01 (one would take ~1 s
+    with a classical method, short enough to be over before the SIGTERM on a loaded machine)."""
+    cards = sorted(paths.models_dir().glob("*/model.json"))  # the cards as read, without loading onnxruntime here
+    return next((p.parent.name for p in cards
+                 if json.loads(p.read_text()).get("training", {}).get("calibration_method", "ga") == "ga"), None)
+
+
+def _wait_until(what: str, ok, timeout_s: float = WAIT_S) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not ok():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"not within {timeout_s:g} s: {what}")
+        time.sleep(0.02)
+
+
 @pytest.mark.slow
 def test_sigterm_closes_streams_with_1012_after_answering_every_applied_frame(tmp_path, euroc_root):
     """SIGTERM to `orinet serve` with a stream in flight (500 frames pipelined) and an evaluation job
@@ -305,35 +328,45 @@ def test_sigterm_closes_streams_with_1012_after_answering_every_applied_frame(tm
     was answered first (the replies are an exact in-order prefix of the frames); frames still queued are
     not applied. The process finishes its shutdown ("Application shutdown complete") and exits by the
     re-raised SIGTERM (status −15) within seconds; jobs live in memory and end with the process."""
+    model = _ga_model()
+    if model is None:
+        pytest.skip("no installed model is calibrated by the GA (the long job this test needs)")
     log = tmp_path / "server.log"
     proc, base = start_server(log=log, log_level="info")
     try:
         d = euroc_root / "V1_01_easy"
-        r = httpx.post(base + "/evaluate", timeout=30, data={"methods": "madgwick-calibrated"},
+        r = httpx.post(base + "/evaluate", timeout=WAIT_S, data={"methods": f"orinet:{model}"},
                        files={"imu": ("imu.csv", (d / IMU_REL).read_bytes()),
                               "groundtruth": ("gt.csv", (d / GT_REL).read_bytes())})
-        assert r.status_code == 202
-        sid = httpx.post(base + "/sessions", json={"initial_quaternion": [1, 0, 0, 0], "method": "sins"}).json()["session_id"]
+        assert r.status_code == 202, r.text
+        status_url = base + r.json()["status_url"]
+
+        def job_status() -> str:
+            return httpx.get(status_url, timeout=WAIT_S).json()["status"]
+
+        _wait_until("the evaluation job runs", lambda: job_status() != "queued")
+        sid = httpx.post(base + "/sessions", timeout=WAIT_S,
+                         json={"initial_quaternion": [1, 0, 0, 0], "method": "sins"}).json()["session_id"]
         from websockets.exceptions import ConnectionClosed
         from websockets.sync.client import connect
 
         stream = imu_stream(5000)
-        with connect(f"{base.replace('http', 'ws')}/sessions/{sid}/stream", max_size=None) as ws:
-            json.loads(ws.recv(timeout=10))
+        with connect(f"{base.replace('http', 'ws')}/sessions/{sid}/stream", max_size=None, open_timeout=WAIT_S) as ws:
+            json.loads(ws.recv(timeout=WAIT_S))
             for f in range(500):
                 ws.send(batch(stream, f * 10, f * 10 + 10))
-            assert httpx.get(base + r.json()["status_url"]).json()["status"] == "running"
+            assert job_status() == "running"
             t0 = time.monotonic()
             proc.send_signal(signal.SIGTERM)
             got = []
             with pytest.raises(ConnectionClosed) as closed:
                 while True:
-                    reply = json.loads(ws.recv(timeout=10))
+                    reply = json.loads(ws.recv(timeout=WAIT_S))
                     assert set(reply) == {"quaternions"} and len(reply["quaternions"]) == 10, reply
                     got += reply["quaternions"]
         assert closed.value.rcvd is not None and closed.value.rcvd.code == 1012
         print(f"SIGTERM: {len(got) // 10} of 500 frames answered before the 1012 close")
-        rc = proc.wait(20)
+        rc = proc.wait(WAIT_S)
         shutdown_s = time.monotonic() - t0
     finally:
         if proc.poll() is None:
@@ -341,7 +374,7 @@ def test_sigterm_closes_streams_with_1012_after_answering_every_applied_frame(tm
             proc.wait(5)
     print(f"SIGTERM: exit status {rc} after {shutdown_s:.2f} s")
     assert rc in (0, -signal.SIGTERM), rc
-    assert shutdown_s < 10
+    assert shutdown_s < SHUTDOWN_BOUND_S
     text = log.read_text()
     assert "Application shutdown complete" in text and "Traceback" not in text, text[-2000:]
     assert [g["t_ns"] for g in got] == stream.t_ns[: len(got)].tolist()  # an exact prefix, whole frames
