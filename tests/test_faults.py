@@ -12,6 +12,7 @@ import json
 import signal
 import subprocess
 import sys
+import threading
 import time
 import zipfile
 from pathlib import Path
@@ -351,13 +352,22 @@ def test_sigterm_closes_streams_with_1012_after_answering_every_applied_frame(tm
         from websockets.sync.client import connect
 
         stream = imu_stream(5000)
-        with connect(f"{base.replace('http', 'ws')}/sessions/{sid}/stream", max_size=None, open_timeout=WAIT_S) as ws:
+        # max_queue=None: the client's reader thread takes every reply off the socket as it comes. With the
+        # default (16 frames), a consumer slowed by load stops reading, the replies and the 1012 close wait
+        # in the socket buffers, and uvicorn's close of a socket with unread client frames (the 500 sent
+        # ahead) resets the connection, dropping them: the client then sees no close frame at all (seen
+        # here with 10 ms per reply: ConnectionClosedError, rcvd None).
+        with connect(f"{base.replace('http', 'ws')}/sessions/{sid}/stream", max_size=None, max_queue=None,
+                     open_timeout=WAIT_S) as ws:
             json.loads(ws.recv(timeout=WAIT_S))
             for f in range(500):
                 ws.send(batch(stream, f * 10, f * 10 + 10))
             assert job_status() == "running"
             t0 = time.monotonic()
             proc.send_signal(signal.SIGTERM)
+            exited_at: list[float] = []  # the exit's own time, however slowly the replies below are read
+            waiter = threading.Thread(target=lambda: (proc.wait(), exited_at.append(time.monotonic())), daemon=True)
+            waiter.start()
             got = []
             with pytest.raises(ConnectionClosed) as closed:
                 while True:
@@ -366,8 +376,10 @@ def test_sigterm_closes_streams_with_1012_after_answering_every_applied_frame(tm
                     got += reply["quaternions"]
         assert closed.value.rcvd is not None and closed.value.rcvd.code == 1012
         print(f"SIGTERM: {len(got) // 10} of 500 frames answered before the 1012 close")
-        rc = proc.wait(WAIT_S)
-        shutdown_s = time.monotonic() - t0
+        waiter.join(WAIT_S)
+        assert exited_at, f"the server did not exit within {WAIT_S:g} s of the SIGTERM"
+        rc = proc.returncode
+        shutdown_s = exited_at[0] - t0
     finally:
         if proc.poll() is None:
             proc.kill()
