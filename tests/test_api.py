@@ -17,7 +17,7 @@ from server import close_code, recv_json, running_server, ws_connect
 
 from service import paths
 from service.api.settings import Settings
-from service.core import engine
+from service.core import catalogue, engine
 from service.core import quaternion as quat
 from service.core.catalogue import make_streamer
 from service.core.streaming import Emitted, Samples
@@ -138,7 +138,7 @@ def test_unknown_method_lists_the_valid_ones(srv, http):
 
 def test_orinet_without_a_default_model_is_a_clear_422(no_default_srv):
     with httpx.Client(base_url=no_default_srv.url, timeout=20) as c:
-        valid = ["orinet:tilt-accel", "sins", "sins-calibrated", "sins-tilt", "madgwick", "madgwick-calibrated"]
+        valid = ["orinet:tilt-accel", *catalogue.streamable_names()]
         health = c.get("/health").json()
         assert health["default_model"] is None and health["methods"] == valid  # no plain 'orinet'
         models = c.get("/models").json()

@@ -186,8 +186,9 @@ def test_every_variant_is_one_spec_and_one_class_that_agree():
     from training.model import build_model
     from training.variants import VARIANTS
 
-    assert set(VARIANTS) == set(mdl.VARIANT_SPECS) == set(mdl.Variant)
-    for v in mdl.Variant:
+    graph_variants = {v for v in mdl.Variant if mdl.VARIANT_SPECS[v].graphs}
+    assert set(VARIANTS) == graph_variants == set(mdl.Variant) - {mdl.Variant.CLASSICAL}
+    for v in graph_variants:
         variant, spec = VARIANTS[v], mdl.VARIANT_SPECS[v]
         assert variant.name is v and variant.spec is spec and spec.name is v
         for use_accel in (True,) if spec.requires_accel else (False, True):
@@ -206,7 +207,7 @@ def test_card_checks_ask_the_variant(models_root):
     assert not mdl.ModelCard.from_dict(card).takes_world_up
     mc = card["model_config"]
     assert mdl.ModelCard.from_dict({**card, "variant": "tilt"}).takes_world_up
-    with pytest.raises(ModelError, match="variant 'lstm9' is not one of paper, residual, tilt"):
+    with pytest.raises(ModelError, match="variant 'lstm9' is not one of paper, residual, tilt, classical"):
         mdl.ModelCard.from_dict({**card, "variant": "lstm9"})
     with pytest.raises(ModelError, match="variant 'tilt' needs the input 'accel'"):
         mdl.ModelCard.from_dict({**card, "variant": "tilt", "inputs": card["inputs"][:4]})

@@ -9,10 +9,10 @@ from fastapi import APIRouter, File, Form, UploadFile, status
 from starlette.concurrency import run_in_threadpool
 
 from service import evaluation
-from service.api.methods import ORINET
 from service.api.routes.deps import CtxDep
 from service.api.runtime.context import AppContext
 from service.api.runtime.jobs import Job
+from service.api.runtime.methods import ORINET
 from service.api.schemas import ErrorResponse, JobSubmittedResponse
 from service.errors import ConfigError, DataFormatError
 from service.formats.euroc import Sequence, sequence_from_bytes, sequence_from_zip

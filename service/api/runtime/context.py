@@ -12,8 +12,8 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
-from service.api.methods import MethodRegistry
 from service.api.runtime.jobs import JobStore
+from service.api.runtime.methods import MethodRegistry
 from service.api.runtime.metrics import Metrics
 from service.api.runtime.sessions import SessionStore
 from service.api.runtime.worker import InferenceWorker

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from service.api.errors import AlreadyConnected, SessionLimit, UnknownSession
-from service.api.methods import MethodRegistry, ResolvedMethod
+from service.api.runtime.methods import MethodRegistry, ResolvedMethod
 from service.api.runtime.metrics import Metrics
 from service.api.runtime.worker import Target
 from service.api.settings import Settings
