@@ -20,8 +20,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--name", help="model name in the card (default: the --out folder's name)")
     p.add_argument("--metrics-json", help="JSON file whose object goes into the card's metrics")
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (≥ 17; default 17)")
-    p.add_argument("--euroc", help="EuRoC root for the real-data parity check (default: $ORINET_EUROC or ../shared/data/euroc)")
-    p.add_argument("--parity-sequence", default="MH_01_easy", help="EuRoC sequence for the real-data parity check")
+    p.add_argument("--euroc", metavar="ROOT",
+                   help="root of ASL recordings for the real-data parity check (default: $ORINET_EUROC or "
+                        "../shared/data/euroc); any rate, no split.json or sensor.yaml needed")
+    p.add_argument("--parity-sequence", default="MH_01_easy", help="recording under ROOT for the real-data parity check")
     p.add_argument("--skip-real-parity", action="store_true", help="check parity on random windows only")
     p.add_argument("--force", action="store_true", help="replace an existing model folder")
     p.add_argument("--allow-incomplete", action="store_true",
@@ -52,6 +54,13 @@ def run(args: argparse.Namespace) -> int:
         allow_incomplete=args.allow_incomplete,
     )
     print(f"exported {res.checkpoint} → {res.out_dir} in {res.seconds:.1f} s")
+    if res.card.classical is not None:
+        method, gains = res.card.classical
+        print(f"  classical: {method} with gains {gains} (the recipe's winner; no graphs)")
+        if res.parity:
+            print(f"  the folder through service.model_eval equals {method} run directly: max |Δ| = "
+                  f"{res.parity['classical_vs_folder']:.1e}")
+        return 0
     for f, size in res.sizes.items():
         print(f"  {f}: {size / 1024:.0f} KiB, sha256 {res.card.files[f][:16]}…")
     worst = max(res.parity.values())

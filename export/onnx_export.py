@@ -280,8 +280,11 @@ def export_run(
     force: bool = False,
     allow_incomplete: bool = False,
 ) -> ExportResult:
-    """Export the best checkpoint of `run_dir` to `out_dir` (see the module docstring)."""
+    """Export the best checkpoint of `run_dir` to `out_dir` (see the module docstring). A recipe run whose
+    winner is a classical method (`RUN_DIR/classical.json`) becomes a `classical` model folder."""
     t0 = time.perf_counter()
+    if Path(run_dir).is_dir() and (Path(run_dir) / CLASSICAL_RUN_FILE).is_file():
+        return export_classical(run_dir, out_dir, name, metrics, euroc_root, parity_sequence, real_parity, force)
     ckpt = find_checkpoint(run_dir)
     out = Path(out_dir)
     name = name or out.name
@@ -360,6 +363,72 @@ def export_run(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return ExportResult(out, card, ckpt, parity, sizes, time.perf_counter() - t0)
+
+
+CLASSICAL_RUN_FILE = "classical.json"
+
+
+def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | None = None, euroc_root=None,
+                     parity_sequence: str = DEFAULT_PARITY_SEQUENCE, real_parity: bool = True,
+                     force: bool = False) -> ExportResult:
+    """`classical.json` (the recipe's classical winner) → a model folder with a `classical` card: no
+    graphs; `orinet:NAME` runs the catalogue method with the recipe's gains. The "parity" check runs
+    the folder through `service.model_eval` on the parity recording and compares it with the method run
+    directly (they must be the same numbers), so the folder is known to work before it is installed."""
+    from service import model_eval
+    from service.core import catalogue
+    from service.core.segment import calibrate
+
+    t0 = time.perf_counter()
+    src = Path(run_dir) / CLASSICAL_RUN_FILE
+    doc = json.loads(src.read_text(encoding="utf-8"))
+    out = Path(out_dir)
+    name = name or out.name
+    if (out / mdl.CARD_FILE).exists() and not force:
+        raise ModelError(f"{out} already holds a model; pass --force to replace it")
+    method, gains = doc["method"], dict(doc["gains"])
+    spec = catalogue.get(method)
+    recipe = doc["recipe"]
+    card = mdl.ModelCard(
+        name=name, preset="none", variant=mdl.Variant.CLASSICAL.value, window_n=1,
+        inputs=list(mdl.BASE_INPUTS) + ([mdl.ACCEL_INPUT] if spec.needs_accel else []),
+        gate_default=Gate.AVERAGE.value, gate_weights={"w1": 1.0, "w2": 0.0}, scaling={},
+        training={"sequences": recipe["recordings"], "recipe": recipe["record"],
+                  "calibration_method": "closed-form", "calibration_seconds": recipe["calib_seconds"],
+                  "sample_rate_hz": doc.get("sample_rate_hz"), "minutes": recipe["seconds"] / 60.0},
+        code_version=code_version(), files={}, metrics=dict(metrics or {}),
+        notes=f"classical: the recipe's winner on these recordings was {method!r} with gains {gains}; no network "
+              f"beat it on held-out recordings (training.recipe)",
+        extra={"classical": {"method": method, "gains": gains}, "source_run": str(src),
+               "exported_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
+    )
+    parity: dict[str, float] = {}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{name}.export-", dir=out.parent))
+    try:
+        mdl.write_card(tmp, card)
+        if real_parity:
+            root = Path(euroc_root) if euroc_root else paths.euroc_root()
+            if not (root / parity_sequence).is_dir():
+                raise ModelError(f"the check on real data needs the recording {root / parity_sequence} "
+                                 "(--euroc ROOT --parity-sequence NAME, or --skip-real-parity)")
+            aligned = align_sequence(load_sequence(root / parity_sequence))
+            cs = float(recipe["calib_seconds"])
+            direct = catalogue.run_offline(spec, aligned, cs, gains, calibration=calibrate(aligned, "gt", cs)
+                                           if spec.calibrated else None)
+            via = model_eval.run_model_detailed(f"orinet:{tmp}", [aligned], cs).estimates[0]  # the folder itself
+            parity["classical_vs_folder"] = float(np.max(np.abs(direct - via)))
+            if parity["classical_vs_folder"] > 1e-12:
+                raise ModelError(f"{tmp}: the folder's estimate differs from {method!r} run directly by "
+                                 f"{parity['classical_vs_folder']:.2e}")
+        os.chmod(tmp, 0o755)
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return ExportResult(out, card, src, parity, {}, time.perf_counter() - t0)
 
 
 def export_random_model(

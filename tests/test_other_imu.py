@@ -84,7 +84,8 @@ def orinet(argv: list[str]) -> int:
 
 
 def train_argv(root: Path, out: Path, epochs: int, *extra: str) -> list[str]:
-    return ["train", "--preset", "tiny", "--data", str(root), "--out", str(out), "--epochs", str(epochs),
+    return ["train", "--variant", "paper", "--preset", "tiny", "--data", str(root), "--out", str(out),
+            "--epochs", str(epochs),
             "--batch-size", "32", "--batches-per-epoch", "2", "--dqnet-epochs", "1", "--patience", "2",
             "--no-progress", *extra]
 

@@ -1,9 +1,13 @@
-"""`orinet train`: train an OriNet model on EuRoC (needs the train extra: torch).
+"""`orinet train`: train a model for one IMU (needs the train extra: torch).
 
-    .venv/bin/orinet train --preset compact --data ../shared/data/euroc --out runs/compact-paper \
+    .venv/bin/orinet train --data ROOT --sequences A,B,C --out RUN            # the recipe (no variant named)
+    .venv/bin/orinet train --variant paper --preset compact --data ../shared/data/euroc --out runs/compact-paper \
         --max-minutes 45 --seed 0
 
-Default sequences: the `train` list of EUROC_ROOT/split.json; the test list is refused for training.
+Without `--variant`, the own-IMU recipe (`training.recipe`): every candidate, classical (gains tuned
+on the same folds) and learned, by leave-one-recording-out over the recordings; the winner is written.
+Default recordings: the `train` list of ROOT/split.json; with `--sequences` no split.json is needed (a
+test list, when there is one, is refused for training).
 See `training.train` for the procedure and `training.config` for the presets and Table III rows.
 """
 
@@ -23,14 +27,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="network sizes: paper (Table II), compact (CPU-sized; the default), tiny (tests; the "
                         "default of --variant tilt, whose LSTM correction is zero)")
     p.add_argument("--data", type=Path, default=None,
-                   help="EuRoC root holding split.json (default: $ORINET_EUROC, else ../shared/data/euroc)")
+                   help="root of ASL recordings (default: $ORINET_EUROC, else ../shared/data/euroc)")
     p.add_argument("--out", type=Path, required=True, help="run directory (checkpoints, report)")
     p.add_argument("--sequences", default=None, help="comma-separated training sequences (default: split.json train)")
     p.add_argument("--epochs", type=int, default=None, help="maximum epochs of the LSTM stage")
     p.add_argument("--max-minutes", type=float, default=45.0, help="wall-clock budget of this run (default 45)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--variant", choices=[v.value for v in Variant], default=Variant.PAPER.value,
-                   help="paper | residual | tilt (tilt: fitted alignment and gains, implies the accelerometer)")
+    p.add_argument("--variant", choices=[v.value for v in Variant if v is not Variant.CLASSICAL], default=None,
+                   help="train this variant only: paper | residual | tilt (tilt: fitted alignment and gains, implies "
+                        "the accelerometer). Default: the recipe (the best of the classical and learned candidates "
+                        "by leave-one-recording-out)")
+    p.add_argument("--calib-seconds", type=float, default=2.0,
+                   help="the recipe's calibration length, s (the benchmark's: measured − true rate; default 2)")
     p.add_argument("--table-iii", choices=sorted(TABLE_III), default="orinet5",
                    help="Table III row OriNet1–5 (gates, dropout schedule on/off); default orinet5")
     p.add_argument("--noise-density", type=float, default=None,
@@ -50,13 +58,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     data = Path(args.data) if args.data is not None else paths.euroc_root()
-    if not (data / "split.json").is_file():
-        raise ConfigError(f"--data {data}: no split.json there (expected the EuRoC root)")
+    if not data.is_dir():
+        raise ConfigError(f"--data {data} is not a folder")
+    seqs = [s.strip() for s in args.sequences.split(",") if s.strip()] if args.sequences else None
+    if args.variant is None:
+        from training.recipe import recipe_run
+
+        recipe_run(Path(args.out), data, seqs, calib_seconds=args.calib_seconds, seed=args.seed,
+                   progress=not args.no_progress)
+        return 0
     if args.variant == Variant.TILT:
         # no gradient training: alignment and gains fitted, chosen by leave-one-out (training.tilt)
         from training.tilt import fit_run
 
-        seqs = [s.strip() for s in args.sequences.split(",") if s.strip()] if args.sequences else None
         report = fit_run(Path(args.out), data, seqs, preset=args.preset or "tiny", seed=args.seed, progress=not args.no_progress)
         print(f"checkpoint: {report['checkpoints']['best']}; report: {Path(args.out) / 'report.json'}")
         return 0

@@ -144,8 +144,9 @@ def tilt_candidate(seqs: list[AlignedSequence], calib_seconds: float, align: boo
 
 
 def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classical=RECIPE_CLASSICAL,
-               log: Callable[[str], None] = print) -> dict:
-    """Every candidate by leave-one-recording-out; returns {"winner", "learned", "validation", "candidates"}."""
+               log: Callable[[str], None] = print, learned: bool = True) -> dict:
+    """Every candidate by leave-one-recording-out; returns {"winner", "learned", "validation", "candidates"}.
+    `classical`: the classical candidates; `learned`: whether the learned ones run too."""
     if len(seqs) < 2:
         raise ConfigError(f"the recipe validates by leaving one recording out: give at least 2 recordings, "
                           f"got {len(seqs)}")
@@ -153,7 +154,8 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
     log(f"recipe: {len(seqs)} recordings, leave-one-out, {calib_seconds:g} s calibration (measured − true rate)")
     cals = [calibrate(a, "gt", calib_seconds) for a in seqs]
     results = [classical_candidate(m, seqs, cals, calib_seconds, log) for m in classical]
-    results += [tilt_candidate(seqs, calib_seconds, True, log), tilt_candidate(seqs, calib_seconds, False, log)]
+    if learned:
+        results += [tilt_candidate(seqs, calib_seconds, True, log), tilt_candidate(seqs, calib_seconds, False, log)]
     best = min(results, key=lambda r: r.mean_deg)
     log(f"recipe: winner {best.name} ({'learned' if best.learned else 'classical'}), "
         f"{best.mean_deg:.4f}° leave-one-out mean θ_D ({time.perf_counter() - t0:.0f} s)")
@@ -190,3 +192,44 @@ def fold_table(recipe: dict) -> str:
         lines.append(f"| {cand}{' (learned)' if r['learned'] else ''} | " + " | ".join(cells)
                      + f" | **{r['mean_deg']:.3f}** |")
     return "\n".join(lines)
+
+
+def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_seconds: float = 2.0, seed: int = 0,
+               progress: bool = True) -> dict:
+    """`orinet train` without a variant: run the recipe over the recordings and write its winner into
+    RUN_DIR (`best.pt` for a learned winner, `classical.json` for a classical one), `report.json` and
+    `recipe.md` (the leave-one-out table). Reads only the named recordings (`training_names`)."""
+    from training.report import write_report
+    from training.windows import load_aligned, training_names
+
+    t0 = time.time()
+    out_dir = Path(out_dir)
+    names = training_names(data_root, sequences)
+    log = print if progress else (lambda _msg: None)
+    seqs = load_aligned(data_root, names)
+    recipe = run_recipe(seqs, calib_seconds, log=log)
+    record = {"winner": recipe["winner"], "learned": recipe["learned"], "validation": recipe["validation"],
+              "rule": recipe["rule"], "calib_seconds": calib_seconds}
+    rate_hz = float(np.median([1e9 / float(np.median(np.diff(a.t_ns))) for a in seqs]))
+    final = recipe["candidates"][recipe["winner"]]["final"]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if recipe["learned"]:
+        from training.tilt import write_tilt_checkpoint
+
+        write_tilt_checkpoint(
+            out_dir, seqs, np.asarray(final["accel_align_rotvec_rad"]), final["gain_rad_s"], final["sigma_m_s2"],
+            "tiny", seed,
+            {"validation": {"rule": recipe["rule"], "loo_mean_deg": recipe["candidates"][recipe["winner"]]["mean_deg"],
+                            "loo_per_sequence_deg": recipe["candidates"][recipe["winner"]]["folds_deg"]},
+             "calibration_seconds": calib_seconds, "recipe": record}, t0)
+        artefact = out_dir / "best.pt"
+    else:
+        artefact = write_classical(out_dir, {**recipe, "record": record}, rate_hz)
+    minutes = (time.time() - t0) / 60.0
+    (out_dir / "recipe.md").write_text(fold_table(recipe) + "\n")
+    report = {"run_dir": str(out_dir), "recipe": recipe, "record": record, "minutes": minutes,
+              "sample_rate_hz": rate_hz, "checkpoints": {"best": str(artefact)}}
+    write_report(out_dir, report)
+    print(f"recipe: {recipe['winner']} ({'learned' if recipe['learned'] else 'classical'}) → {artefact} "
+          f"({minutes:.1f} min); table: {out_dir / 'recipe.md'}", flush=True)
+    return report

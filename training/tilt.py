@@ -43,7 +43,7 @@ from service.core.models import Variant
 from service.core.segment import closed_form_bias, world_up_from_segment
 from service.core.streaming import Samples
 from service.errors import ConfigError
-from training.windows import Segment, WindowSet, fit_scaling, load_aligned, read_split
+from training.windows import Segment, WindowSet, fit_scaling, load_aligned, training_names
 
 GRAVITY_M_S2 = 9.81
 LOWPASS_HZ = 0.5  # accelerometer low-pass for the alignment fit (gravity direction, not motion)
@@ -255,11 +255,7 @@ def fit_run(
 
     t0 = time.time()
     out_dir = Path(out_dir)
-    split = read_split(data_root)
-    names = list(sequences) if sequences else list(split["train"])
-    leak = sorted(set(names) & set(split["test"]))
-    if leak:
-        raise ConfigError(f"training sequences {leak} are in split.json's test list; train on the train list only")
+    names = training_names(data_root, sequences)
     seqs = load_aligned(data_root, names)
     per_calib = {}
     for cs in calib_grid:

@@ -80,6 +80,7 @@ from training.windows import (
     read_split,
     sensor_noise_density,
     split_train_validation,
+    training_names,
 )
 
 STAGE2_RESERVE = 0.12  # fraction of max_minutes kept for the ΔQ_Net stage
@@ -281,13 +282,7 @@ class RunData:
 def prepare_data(data_root: Path, names: list[str] | None, tcfg: TrainConfig, n: int, with_accel: bool,
                  noise_density_flag: float | None) -> RunData:
     """Load the training sequences (never the test list), split, and find the gyro noise density."""
-    split = read_split(data_root)
-    if not names:
-        names = list(split["train"])
-    test = set(split["test"])
-    leak = [s for s in names if s in test]
-    if leak:
-        raise ConfigError(f"training sequences {leak} are in split.json's test list; train on the train list only")
+    names = training_names(data_root, names)
     seqs = load_aligned(data_root, names)
     tr, va = split_train_validation(seqs, tcfg.validation_fraction)
     train = WindowSet(tr, n=n, with_accel=with_accel)
@@ -445,7 +440,7 @@ def train_run(
     gates = gate_stage(run, dq)
     minutes = run.minutes()
     report = finish_run(run, dq, gates, minutes)
-    if eval_test:
+    if eval_test and (Path(data_root) / "split.json").is_file() and read_split(data_root)["test"]:
         report["test_table_iv"] = score_test_split(run, data_root, dq, gates, minutes)
     write_report(out_dir, report)
     return report
@@ -647,7 +642,7 @@ def score_test_split(run: Run, data_root: Path, dq: DQNetStage, gates: GateStage
     """After every choice is made, the test split is read for the report only: Table IV of its
     teacher-forced windows, raw and through the run's default gate; best.pt gets it as its `metrics`."""
     split = read_split(data_root)
-    test_seqs = load_aligned(data_root, list(split["test"]))
+    test_seqs = load_aligned(data_root, list(split["test"]))  # only called when a split.json has a test list
     gate = run.tcfg.table_iii_row.gate_default
     (mae, rmse), per = teacher_forced_table_iv(run.model, test_seqs, per_sequence=True)
     (gmae, grmse), gper = gated_table_iv(run.model, run.dqnet, test_seqs, gate, gates.w1, gates.w2)

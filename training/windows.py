@@ -63,6 +63,29 @@ def read_split(root: str | os.PathLike) -> dict:
     return split
 
 
+def training_names(root: str | os.PathLike, sequences: list[str] | None) -> list[str]:
+    """The recordings to train on: `sequences` when given (each must exist under `root`; no split.json
+    needed), else `root/split.json`'s `train` list. Never one of split.json's `test` list, when there is one."""
+    root = Path(root)
+    has_split = (root / "split.json").is_file()
+    if not sequences:
+        if not has_split:
+            raise ConfigError(f"--data {root}: no split.json there; name the recordings to train on with "
+                              f"--sequences A,B,C")
+        return list(read_split(root)["train"])
+    names = list(sequences)
+    missing = [n for n in names if not (root / n).exists()]
+    if missing:
+        have = sorted(p.name for p in root.iterdir() if (p / "mav0").is_dir()) if root.is_dir() else []
+        raise DataFormatError(f"recording(s) {missing} not found under {root}; found: {', '.join(have) or 'none'}",
+                              source=str(root))
+    if has_split:
+        leak = sorted(set(names) & set(read_split(root)["test"]))
+        if leak:
+            raise ConfigError(f"training sequences {leak} are in split.json's test list; train on the train list only")
+    return names
+
+
 def load_aligned(root: str | os.PathLike, names: list[str]) -> list[AlignedSequence]:
     """Read and align the named sequences under the EuRoC root."""
     out = []

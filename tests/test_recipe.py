@@ -1,0 +1,127 @@
+"""The own-IMU recipe (`training.recipe`), run as a user runs it: the three commands of the README on a
+root of simulated recordings at 100 Hz, with no split.json and no sensor.yaml.
+
+    orinet train --data ROOT --sequences A,B,C --out RUN --no-progress
+    orinet export RUN --out models/NAME --euroc ROOT --parity-sequence A
+    orinet evaluate ROOT/X ROOT/Y --method orinet:NAME --calib-seconds 2 --quiet --json F
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.core import catalogue
+from service.core import simulate as sim
+from service.core.alignment import align_sequence
+from service.formats.euroc import load_sequence
+
+pytestmark = [pytest.mark.slow, pytest.mark.torch]
+RATE_HZ = 100.0
+
+
+def orinet(argv: list[str]) -> int:
+    from service.cli import main
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(sys, "argv", ["orinet"])
+        return main(argv)
+
+
+@pytest.fixture(scope="module")
+def user_root(tmp_path_factory) -> Path:
+    """Five recordings of one simulated IMU at 100 Hz: A, B, C to train on, X, Y to check."""
+    root = tmp_path_factory.mktemp("imu100")
+    for i, name in enumerate(["A", "B", "C", "X", "Y"]):
+        seq = sim.simulate(sim.SmoothMotion(rest_s=1.0), duration_s=20.0, rate_hz=RATE_HZ, seed=20 + i, name=name,
+                           accel_bias_m_s2=(0.05, -0.03, 0.0))
+        sim.write_asl(seq, root / name, gyro_bias_rad_s=sim.DEFAULT_GYRO_BIAS_RAD_S)
+        for f in (root / name).rglob("sensor.yaml"):
+            f.unlink()  # a new user's recordings carry no noise description
+    assert not (root / "split.json").exists() and not list(root.rglob("sensor.yaml"))
+    return root
+
+
+def test_the_three_commands_on_a_new_imu(user_root, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("ORINET_MODELS_DIR", str(tmp_path / "models"))
+    root, run = user_root, tmp_path / "RUN"
+    assert orinet(["train", "--data", str(root), "--sequences", "A,B,C", "--out", str(run), "--no-progress"]) == 0
+    assert orinet(["export", str(run), "--out", "models/mine", "--euroc", str(root), "--parity-sequence", "A"]) == 0
+    out = tmp_path / "F.json"
+    assert orinet(["evaluate", str(root / "X"), str(root / "Y"), "--method", "orinet:mine", "--calib-seconds", "2",
+                   "--quiet", "--json", str(out)]) == 0
+    capsys.readouterr()
+
+    card = json.loads((tmp_path / "models" / "mine" / "model.json").read_text())
+    recipe = card["training"]["recipe"]
+    assert set(recipe) >= {"winner", "learned", "validation"}
+    v = recipe["validation"]
+    # every classical candidate and both learned ones were validated; the winner is the best of them
+    assert set(v) == {*("sins-tilt", "madgwick-calibrated", "mahony-calibrated", "aqua-calibrated",
+                        "vqf-calibrated", "fusion-calibrated"), "tilt", "tilt-noalign"}
+    assert recipe["winner"] == min(v, key=v.get)
+    assert recipe["learned"] == (recipe["winner"] in ("tilt", "tilt-noalign"))
+    assert card["training"]["sequences"] == ["A", "B", "C"]  # only the named recordings were read
+    rows = {r["sequence"]: r for r in json.loads(out.read_text())["rows"]}
+    assert set(rows) == {"X", "Y", "mean"}
+    assert rows["mean"]["calib_seconds"] == 2.0
+
+    # the folder does what its card says: a classical winner is that method with those gains, exactly;
+    # a learned one is a `tilt` model folder with graphs
+    if not recipe["learned"]:
+        method, gains = card["classical"]["method"], card["classical"]["gains"]
+        x = align_sequence(load_sequence(root / "X"))
+        direct = catalogue.run_offline(method, x, 2.0, gains)
+        theta = float(np.mean(np.degrees(2 * np.arccos(np.clip(np.abs(np.sum(direct * x.quat_gt_wxyz, 1)), 0, 1)))))
+        assert rows["X"]["theta_d_mean_deg"] == pytest.approx(theta, abs=1e-9)
+    else:
+        assert card["variant"] == "tilt" and set(card["files"]) == {"lstm.onnx", "dqnet.onnx"}
+
+
+def test_a_classical_winner_exports_a_folder_that_runs_the_method(user_root, tmp_path, monkeypatch):
+    """Forced to the classical candidates only, the recipe's winner becomes a `classical` card; through
+    `orinet:NAME` (offline and in a session) it is that method with the recipe's gains, exactly."""
+    from export.onnx_export import export_run
+    from service import model_eval
+    from service.api.runtime.methods import MethodRegistry
+    from service.core.streaming import Samples
+    from training.recipe import run_recipe, write_classical
+    from training.windows import load_aligned
+
+    seqs = load_aligned(user_root, ["A", "B"])
+    recipe = run_recipe(seqs, 2.0, classical=("madgwick-calibrated", "sins-tilt"), log=lambda _m: None,
+                        learned=False)
+    run = tmp_path / "RUN"
+    write_classical(run, {**recipe, "record": {"winner": recipe["winner"], "learned": False,
+                                               "validation": recipe["validation"]}}, RATE_HZ)
+    monkeypatch.setenv("ORINET_MODELS_DIR", str(tmp_path / "models"))
+    res = export_run(run, tmp_path / "models" / "cl", euroc_root=user_root, parity_sequence="A")
+    assert res.parity["classical_vs_folder"] == 0.0
+    method, gains = res.card.classical
+    assert method == recipe["winner"] and gains == recipe["candidates"][method]["final"]["gains"]
+    x = align_sequence(load_sequence(user_root / "X"))
+    via = model_eval.run_model("orinet:cl", [x], 2.0)[0]
+    np.testing.assert_array_equal(via, catalogue.run_offline(method, x, 2.0, gains))
+    # a session of orinet:cl streams the same method with the same gains
+    reg = MethodRegistry()
+    st = reg.make_streamer(reg.resolve("orinet:cl"), x.quat_gt_wxyz[0], np.zeros(3), None)
+    ref = catalogue.make_streamer(method, x.quat_gt_wxyz[0], np.zeros(3), **gains)
+    s = Samples(x.t_ns[:300], x.gyro_rad_s[:300], x.accel_m_s2[:300])
+    np.testing.assert_array_equal(st.push(s).quat_wxyz, ref.push(s).quat_wxyz)
+
+
+def test_the_recipe_needs_two_recordings_and_names_missing_ones(user_root, tmp_path):
+    from service.errors import ConfigError, DataFormatError
+    from training.recipe import recipe_run
+
+    with pytest.raises(ConfigError, match="give at least 2 recordings, got 1"):
+        recipe_run(tmp_path / "r1", user_root, ["A"], progress=False)
+    with pytest.raises(DataFormatError, match=r"recording\(s\) \['Q'\] not found under .*; found: A, B, C, X, Y"):
+        recipe_run(tmp_path / "r2", user_root, ["A", "Q"], progress=False)
+    with pytest.raises(ConfigError, match="no split.json there; name the recordings to train on with --sequences"):
+        recipe_run(tmp_path / "r3", user_root, None, progress=False)
