@@ -54,7 +54,7 @@ from service.core.library_filters import (
 from service.core.peers import FusionStreamer, run_fusion, run_riann
 from service.core.segment import Calibration, Protocol, calibrate
 from service.core.streaming import Emitted, Samples, Streamer
-from service.errors import ConfigError
+from service.errors import ConfigError, SessionError
 
 MODEL_METHOD = "orinet"  # `orinet` = the default model; `orinet:NAME` = models/NAME
 
@@ -164,6 +164,53 @@ def _library(runner: Callable[..., np.ndarray], name: str) -> OfflineRun:
     return run
 
 
+class UpTurned:
+    """A library filter's streamer that can be started in the world whose z axis is a measured up, as
+    the offline run of a calibrated library filter is (`_library`): `set_world_up(u)` (before the first
+    sample) restarts the filter at r ⊗ q0, r = rotation_between(u, +z), and every output is turned back,
+    r* ⊗ q, which is exactly what first-state alignment does to the offline estimate. Without an up it
+    is the filter itself."""
+
+    def __init__(self, make: Callable[[np.ndarray], Streamer], q0_wxyz: np.ndarray):
+        self._make = make
+        self._q0 = quat.normalize(np.asarray(q0_wxyz, dtype=float).reshape(4))
+        self._inner = make(self._q0)
+        self._r: np.ndarray | None = None
+        self._started = False
+        self.needs_accel = self._inner.needs_accel
+        self.lag_samples = self._inner.lag_samples
+
+    @property
+    def bias_rad_s(self) -> np.ndarray:
+        return self._inner.bias_rad_s
+
+    def set_bias(self, gyro_bias_rad_s: np.ndarray) -> None:
+        self._inner.set_bias(gyro_bias_rad_s)
+
+    def set_world_up(self, up: np.ndarray) -> None:
+        u = np.asarray(up, dtype=float).reshape(-1)
+        if u.shape != (3,) or not np.all(np.isfinite(u)) or np.linalg.norm(u) < 1e-9:
+            raise SessionError(f"world up must be 3 finite numbers, not all zero, got {up!r}")
+        if self._started:
+            raise SessionError("the world up can only be set before the first sample of a session")
+        bias = self._inner.bias_rad_s
+        self._r = rotation_between(u, WORLD_UP)
+        self._inner = self._make(quat.multiply(self._r, self._q0))
+        self._inner.set_bias(bias)
+
+    def _back(self, e: Emitted) -> Emitted:
+        if self._r is None or not len(e):
+            return e
+        return Emitted(e.t_ns, quat.multiply(quat.conjugate(self._r)[None], e.quat_wxyz))
+
+    def push(self, samples: Samples) -> Emitted:
+        self._started = True
+        return self._back(self._inner.push(samples))
+
+    def flush(self) -> Emitted:
+        return self._back(self._inner.flush())
+
+
 def _sins(q0, bias, world_up=None, **gains) -> Streamer:
     get("sins").check_gains(gains)
     return GyroIntegrator(q0, None)  # raw gyro: a bias given here is ignored (a later set_bias applies)
@@ -184,7 +231,12 @@ def _madgwick(calibrated: bool) -> StreamFactory:
 
     def make(q0, bias, world_up=None, **gains) -> Streamer:
         get(name).check_gains(gains)
-        return MadgwickStreamer(q0, bias if calibrated else None, **gains)
+        if not calibrated:
+            return MadgwickStreamer(q0, None, **gains)
+        st = UpTurned(lambda q: MadgwickStreamer(q, bias, **gains), q0)
+        if world_up is not None:
+            st.set_world_up(world_up)
+        return st
 
     return make
 
@@ -194,7 +246,12 @@ def _fusion(calibrated: bool) -> StreamFactory:
 
     def make(q0, bias, world_up=None, **gains) -> Streamer:
         get(name).check_gains(gains)
-        return FusionStreamer(q0, bias if calibrated else None, **gains)
+        if not calibrated:
+            return FusionStreamer(q0, None, **gains)
+        st = UpTurned(lambda q: FusionStreamer(q, bias, **gains), q0)
+        if world_up is not None:
+            st.set_world_up(world_up)
+        return st
 
     return make
 
@@ -408,6 +465,6 @@ def make_streamer(method: str, q0_wxyz: np.ndarray, gyro_bias_rad_s: np.ndarray 
     if not spec.streams:
         raise ConfigError(f"method {spec.name!r} cannot stream; streamable methods: {', '.join(streamable_names())}")
     world_up = params.pop("world_up", None)
-    if world_up is not None and spec.name != "sins-tilt":
-        raise ConfigError(f"method {spec.name!r} takes no world_up")
+    if world_up is not None and not (spec.calibrated and spec.needs_accel):
+        raise ConfigError(f"method {spec.name!r} takes no world_up (it uses no accelerometer calibration)")
     return spec.stream(q0_wxyz, gyro_bias_rad_s, world_up, **params)

@@ -143,6 +143,15 @@ class TiltCorrectedIntegrator:
     def world_up(self) -> np.ndarray | None:
         return None if self._up is None else np.array(self._up)
 
+    def set_world_up(self, up: np.ndarray) -> None:
+        """The world up u (3 finite numbers, not all zero), as offline's `world_up`; before the first sample."""
+        u = np.asarray(up, dtype=float).reshape(-1)
+        if u.shape != (3,) or not np.all(np.isfinite(u)) or np.linalg.norm(u) < 1e-9:
+            raise SessionError(f"world up must be 3 finite numbers, not all zero, got {up!r}")
+        if self._last_t_ns is not None:
+            raise SessionError("the world up can only be set before the first sample of a session")
+        self._up = [float(v) for v in u / np.linalg.norm(u)]
+
     @property
     def bias_rad_s(self) -> np.ndarray:
         return np.array(self._bias)

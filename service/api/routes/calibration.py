@@ -9,7 +9,10 @@ quaternion (default: the session's initial one). The job calls the typed functio
 - classical sessions, and models whose card says `calibration_method: closed-form`: the bias at rest,
   `rest_bias` (the mean measured gyro: true rate 0 ⇒ measured = b + noise), progress reported as one
   step; result `method: "closed-form"`, spelled as on the model card;
-- models that take the world up (variant `tilt`): also the up over the segment, `rest_world_up`.
+- methods that use the world up (variant `tilt` models; calibrated classical methods that read the
+  accelerometer: `sins-tilt`, `madgwick-calibrated`, `fusion-calibrated`): also the up over the
+  segment, `rest_world_up`, given to the session before its first sample, as `orinet evaluate` gives it
+  (so a session calibrated from a rest reproduces `orinet evaluate --calibration rest`).
 
 When the job is done the bias goes to the session's streamer through the inference worker
 (`set_bias`), so it applies from the next sample on.
@@ -41,6 +44,7 @@ from service.calibration import (
     rest_bias,
     rest_world_up,
 )
+from service.core import catalogue
 from service.core import quaternion as quat
 from service.errors import CalibrationError, DataFormatError, SessionError
 from service.formats.euroc import read_imu_csv
@@ -139,16 +143,30 @@ def _ga_bias(model, segment: Segment, progress) -> tuple[np.ndarray, dict]:
     return res.gyro_bias_rad_s, {"best_fitness": float(res.best_fitness), "generations": int(res.generations)}
 
 
+def _up_alignment(ctx: AppContext, session: Session) -> tuple[bool, np.ndarray | None]:
+    """Whether the session's method uses a measured world up, and the accelerometer alignment R_a
+    (rotation vector) to measure it with: a model that takes the up (variant `tilt`, its card's R_a),
+    or a calibrated classical method that reads the accelerometer (`sins-tilt`, `madgwick-calibrated`,
+    `fusion-calibrated`, also as a `classical` model folder), as `orinet evaluate` gives them the up."""
+    name = session.method.name
+    if session.method.is_network:
+        classical = ctx.registry.classical_of(session.method.model_name)
+        if classical is None:
+            card = getattr(ctx.registry.model(session.method.model_name), "card", None)
+            return bool(getattr(card, "takes_world_up", False)), (card.accel_align_rotvec_rad() if card else None)
+        name = classical[0]
+    spec = catalogue.get(name)
+    return spec.calibrated and spec.needs_accel, None
+
+
 def _world_up(ctx: AppContext, session: Session, segment: Segment) -> dict:
-    """For a model that takes the world up (variant `tilt`): measure it over the segment
+    """For a method that uses the world up (`_up_alignment`): measure it over the segment
     (`service.calibration.rest_world_up`) and give it to the session, which accepts it only before its
     first sample. Returns the result fields `world_up` and `world_up_applied`."""
-    if not session.method.is_network:
+    uses_up, rotvec = _up_alignment(ctx, session)
+    if not uses_up or segment.accel_m_s2 is None:
         return {}
-    card = getattr(ctx.registry.model(session.method.model_name), "card", None)
-    if not getattr(card, "takes_world_up", False) or segment.accel_m_s2 is None:
-        return {}
-    up = rest_world_up(segment.t_ns, segment.accel_m_s2, segment.quat_wxyz, card.accel_align_rotvec_rad())
+    up = rest_world_up(segment.t_ns, segment.accel_m_s2, segment.quat_wxyz, rotvec)
     try:
         ctx.worker.call(session.target, "set_world_up", up)
     except SessionError as exc:  # samples already streamed: the frame stays as it was
@@ -161,7 +179,8 @@ def submit(ctx: AppContext, session: Session, segment: Segment) -> Job:
 
     def run(job: Job, progress) -> dict:
         session.calibration = {**session.calibration, "status": "running"}
-        model = ctx.registry.model(session.method.model_name) if session.method.is_network else None
+        network = session.method.is_network and ctx.registry.classical_of(session.method.model_name) is None
+        model = ctx.registry.model(session.method.model_name) if network else None
         how = CalibrationMethod.CLOSED_FORM if model is None else calibration_method(model)
         if how is CalibrationMethod.GA:
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Annotated
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, File, Form, UploadFile, status
 from starlette.concurrency import run_in_threadpool
@@ -93,6 +93,10 @@ async def evaluate_upload(
     archive: Annotated[UploadFile | None, File(description="a .zip of one sequence folder (instead of the two files)")] = None,
     methods: Annotated[str | None, Form(description=f"comma list; default {DEFAULT_METHODS}")] = None,
     calib_seconds: Annotated[float, Form(description="calibration segment at the start, s")] = 2.0,
+    calibration: Annotated[Literal["gt", "rest"], Form(
+        description="gt (the benchmark's: bias = measured − true rate over the first calib_seconds of the "
+                    "ground-truth span) or rest (the IMU alone: bias and up from a rest found in the first 40 s "
+                    "of the recording; a recording without one fails the job with the reason)")] = "gt",
     name: Annotated[str | None, Form(description="sequence name for the rows; default from the file name")] = None,
 ) -> JobSubmittedResponse:
     """Upload `imu` + `groundtruth` (or `archive`), get a job whose result is `{rows, warnings}` (the rows
@@ -117,11 +121,12 @@ async def evaluate_upload(
         name,
         ctx.settings.max_zip_unpacked_bytes,
     )
-    job = submit(ctx, seq, names, calib_seconds, warnings)
+    job = submit(ctx, seq, names, calib_seconds, warnings, calibration)
     return JobSubmittedResponse(job_id=job.job_id, status_url=f"/jobs/{job.job_id}")
 
 
-def submit(ctx: AppContext, seq: Sequence, names: list[str], calib_seconds: float, warnings: list[str]) -> Job:
+def submit(ctx: AppContext, seq: Sequence, names: list[str], calib_seconds: float, warnings: list[str],
+           calibration: str = "gt") -> Job:
     def run(job: Job, progress) -> dict:
         total = len(names)
         done_methods: list[str] = []
@@ -132,10 +137,12 @@ def submit(ctx: AppContext, seq: Sequence, names: list[str], calib_seconds: floa
             progress(method=method, done=len(done_methods) - 1, total=total)
 
         progress(done=0, total=total)
-        result = evaluation.evaluate([seq], names, calib_seconds, progress=on_step, models_dir=models_dir())
+        result = evaluation.evaluate([seq], names, calib_seconds, progress=on_step, models_dir=models_dir(),
+                                     calibration=calibration)
         progress(done=total, total=total, method=None)
         job.artifacts["aligned"] = result.aligned
         job.artifacts["estimates"] = result.estimates
-        return {"rows": result.rows, "warnings": [*warnings, *seq.warnings], "sequence": seq.name}
+        return {"rows": result.rows, "warnings": [*warnings, *seq.warnings], "sequence": seq.name,
+                "calibration": calibration}
 
     return ctx.jobs.submit("evaluation", run)

@@ -1,0 +1,82 @@
+"""A live session calibrated from a rest reproduces `orinet evaluate --calibration rest` (issue 13).
+
+The whole V1_01_easy flight (a test flight; nothing is chosen here) goes through a real uvicorn: the
+session starts at the ground-truth quaternion of the first sample of the span (as the offline protocol
+does), its calibration upload is the rest the offline protocol found (the same samples, with the
+orientation it carried there from that start), then every sample of the span is streamed. Its θ_D must
+equal the offline figure within 0.01° for each method that uses the calibration's bias and up.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import httpx
+import numpy as np
+import pytest
+from websockets.sync.client import connect
+
+from service import evaluation
+from service.api.settings import Settings
+from service.core import quaternion as quat
+from service.core.alignment import align_sequence
+from service.core.segment import calibrate
+from service.formats.euroc import load_sequence
+from tests.server import running_server
+
+FRAME = 500
+
+
+@pytest.fixture(scope="module")
+def flight(euroc_root):
+    seq = load_sequence(euroc_root / "V1_01_easy")
+    return seq, align_sequence(seq)
+
+
+def _stream_session(srv, http, method: str, aligned, cal) -> np.ndarray:
+    r = http.post("/sessions", json={"initial_quaternion": aligned.quat_gt_wxyz[0].tolist(), "method": method})
+    assert r.status_code == 201, r.text
+    sid = r.json()["session_id"]
+    imu = aligned.imu
+    i0 = int(np.searchsorted(imu.t_ns, cal.start_ns))
+    i1 = int(np.searchsorted(imu.t_ns, cal.stop_ns, side="right"))
+    rest = [{"t_ns": int(imu.t_ns[k]), "gyro": imu.gyro_rad_s[k].tolist(), "accel": imu.accel_m_s2[k].tolist()}
+            for k in range(i0, i1)]
+    r = http.post(f"/sessions/{sid}/calibration", json={"samples": rest, "quaternion": cal.quat_rest_wxyz.tolist()})
+    assert r.status_code == 202, r.text
+    deadline = time.monotonic() + 60
+    while (job := http.get(r.json()["status_url"]).json())["status"] in ("queued", "running"):
+        assert time.monotonic() < deadline, job
+        time.sleep(0.05)
+    assert job["status"] == "done", job
+    np.testing.assert_allclose(job["result"]["gyro_bias"], cal.gyro_bias_rad_s, rtol=0, atol=1e-15)
+    got: list[dict] = []
+    with connect(f"{srv.ws_url}/sessions/{sid}/stream", open_timeout=10, max_size=None) as ws:
+        json.loads(ws.recv(timeout=10))
+        for a in range(0, len(aligned), FRAME):
+            b = min(a + FRAME, len(aligned))
+            ws.send(json.dumps({"samples": [
+                {"t_ns": int(aligned.t_ns[k]), "gyro": aligned.gyro_rad_s[k].tolist(),
+                 "accel": aligned.accel_m_s2[k].tolist()} for k in range(a, b)]}))
+            got += json.loads(ws.recv(timeout=60))["quaternions"]
+        ws.send(json.dumps({"flush": True}))
+        got += json.loads(ws.recv(timeout=60))["quaternions"]
+    assert [e["t_ns"] for e in got] == aligned.t_ns.tolist()
+    return np.array([e["q"] for e in got])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["madgwick-calibrated", "sins-tilt", "fusion-calibrated", "orinet:tilt-accel"])
+def test_live_session_from_the_rest_equals_offline_rest(flight, method):
+    seq, aligned = flight
+    cal = calibrate(aligned, "rest", 2.0)
+    offline = evaluation.evaluate([seq], [method], 2.0, calibration="rest").row("V1_01_easy", method)
+    with running_server(Settings(max_samples_per_frame=FRAME)) as srv, \
+            httpx.Client(base_url=srv.url, timeout=30) as http:
+        live = _stream_session(srv, http, method, aligned, cal)
+    theta = float(np.mean(quat.distance_deg(live, aligned.quat_gt_wxyz)))
+    print(f"{method}: live {theta:.6f}°, offline rest {offline['theta_d_mean_deg']:.6f}°")
+    assert abs(theta - offline["theta_d_mean_deg"]) <= 0.01, (theta, offline["theta_d_mean_deg"])
+    # and it is the deployed figure, not the benchmark's: the rest costs integration-like drift
+    assert offline["calibration"] == "rest"
