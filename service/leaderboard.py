@@ -102,20 +102,40 @@ def write(results: list[Path], out: Path) -> dict:
     return doc
 
 
-def markdown_table(results: list[Path]) -> str:
-    """Per-sequence θ_D mean and the mean of each method, from `orinet evaluate --json` files, best first."""
-    per: dict[str, dict[str, float]] = {}
+def markdown_table(results: list[Path], breakdown: bool = False) -> str:
+    """Per-sequence θ_D mean and the mean of each method, from `orinet evaluate --json` files, best first.
+
+    breakdown: each cell is θ_D / tilt / heading (means, degrees; '–' where a figure does not apply,
+    e.g. an attitude-only method's θ_D and heading). Attitude-only methods sort last, by tilt."""
+    per: dict[str, dict[str, dict]] = {}
     seqs: list[str] = []
     for p in results:
         for r in json.loads(Path(p).read_text())["rows"]:
-            per.setdefault(r["method"], {})[r["sequence"]] = r["theta_d_mean_deg"]
+            per.setdefault(r["method"], {})[r["sequence"]] = r
             if r["sequence"] != "mean" and r["sequence"] not in seqs:
                 seqs.append(r["sequence"])
-    order = sorted(per, key=lambda m: per[m].get("mean", float("inf")))
+
+    def key(m: str) -> tuple:
+        mean = per[m].get("mean", {})
+        theta = mean.get("theta_d_mean_deg")
+        return (theta is None, theta if theta is not None else mean.get("theta_tilt_mean_deg") or float("inf"))
+
+    def f(v, digits: int) -> str:
+        return "–" if v is None else f"{v:.{digits}f}"
+
+    def cell(r: dict | None, bold: bool = False) -> str:
+        if r is None:
+            return "–"
+        theta = f(r.get("theta_d_mean_deg"), 2)
+        theta = f"**{theta}**" if bold else theta
+        if not breakdown:
+            return theta
+        return f"{theta} / {f(r.get('theta_tilt_mean_deg'), 2)} / {f(r.get('theta_heading_mean_deg'), 2)}"
+
     lines = ["| method | " + " | ".join(seqs) + " | mean |", "|---" * (len(seqs) + 2) + "|"]
-    for m in order:
-        cells = [f"{per[m][s]:.2f}" if s in per[m] else "–" for s in seqs]
-        lines.append(f"| `{m}` | " + " | ".join(cells) + f" | **{per[m].get('mean', float('nan')):.2f}** |")
+    for m in sorted(per, key=key):
+        cells = [cell(per[m].get(s)) for s in seqs]
+        lines.append(f"| `{m}` | " + " | ".join(cells) + f" | {cell(per[m].get('mean'), bold=True)} |")
     return "\n".join(lines)
 
 
@@ -127,9 +147,10 @@ if __name__ == "__main__":
     ap.add_argument("cmd", choices=["write", "table"])
     ap.add_argument("results", nargs="+", type=Path)
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "models" / RESULTS_NAME)
+    ap.add_argument("--breakdown", action="store_true", help="cells θ_D / tilt / heading")
     a = ap.parse_args()
     if a.cmd == "table":
-        print(markdown_table(a.results))
+        print(markdown_table(a.results, breakdown=a.breakdown))
     else:
         d = write(a.results, a.out)
         for r in d["rows"]:
