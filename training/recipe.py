@@ -198,16 +198,18 @@ def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_sec
                progress: bool = True) -> dict:
     """`orinet train` without a variant: run the recipe over the recordings and write its winner into
     RUN_DIR (`best.pt` for a learned winner, `classical.json` for a classical one), `report.json` and
-    `recipe.md` (the leave-one-out table). Reads only the named recordings (`training_names`)."""
+    `recipe.md` (the leave-one-out table). Reads only the named recordings (`training_names`).
+    `progress` is accepted for the CLI's `--no-progress`; the recipe prints one result line per candidate
+    either way."""
     from training.report import write_report
     from training.windows import load_aligned, training_names
 
     t0 = time.time()
     out_dir = Path(out_dir)
     names = training_names(data_root, sequences)
-    log = print if progress else (lambda _msg: None)
     seqs = load_aligned(data_root, names)
-    recipe = run_recipe(seqs, calib_seconds, log=log)
+    # One line per candidate with its result (there is no bar to hide): printed with --no-progress too.
+    recipe = run_recipe(seqs, calib_seconds, log=lambda msg: print(msg, flush=True))
     record = {"winner": recipe["winner"], "learned": recipe["learned"], "validation": recipe["validation"],
               "rule": recipe["rule"], "calib_seconds": calib_seconds}
     rate_hz = float(np.median([1e9 / float(np.median(np.diff(a.t_ns))) for a in seqs]))
