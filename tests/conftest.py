@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 
+from service import paths
 from service.core import simulate as sim
 from service.core.types import Sequence
 
@@ -25,7 +26,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def euroc_path() -> Path:
-    return Path(os.environ.get("ORINET_EUROC", REPO.parent / "shared" / "data" / "euroc"))
+    return paths.euroc_root()
 
 
 def published_path() -> Path:
