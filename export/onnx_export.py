@@ -394,6 +394,7 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
         inputs=list(mdl.BASE_INPUTS) + ([mdl.ACCEL_INPUT] if spec.needs_accel else []),
         gate_default=Gate.AVERAGE.value, gate_weights={"w1": 1.0, "w2": 0.0}, scaling={},
         training={"sequences": recipe["recordings"], "recipe": recipe["record"],
+                  "rest_bias_offset_rad_s": (recipe.get("rest_bias_offset") or {}).get("offset_rad_s"),
                   "calibration_method": "closed-form", "calibration_seconds": recipe["calib_seconds"],
                   "sample_rate_hz": doc.get("sample_rate_hz"), "minutes": recipe["seconds"] / 60.0},
         code_version=code_version(), files={}, metrics=dict(metrics or {}),

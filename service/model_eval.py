@@ -98,6 +98,7 @@ def run_model_detailed(
     lm = model if model is not None else load_model(model_name_of(method))
     rv = lm.card.accel_align_rotvec_rad() if lm.card.takes_world_up else None
     cals = [calibrate(a, protocol, calib_seconds, rv) for a in aligned_sequences] if calib_seconds > 0 else None
+    offset = lm.card.rest_bias_offset_rad_s if protocol is Protocol.REST else None
     ups = [c.world_up for c in cals] if (cals is not None and lm.card.takes_world_up) else None
     calibs: list[CalibrationResult | None] = [None] * len(aligned_sequences)
     t0 = time.perf_counter()
@@ -105,14 +106,14 @@ def run_model_detailed(
     if how not in ("ga", "closed-form"):
         raise ConfigError(f"bias method {how!r}: use 'ga' or 'closed-form'")
     if cals is not None and how == "closed-form":
-        biases = [c.gyro_bias_rad_s for c in cals]
+        biases = [c.with_bias_offset(offset).gyro_bias_rad_s for c in cals]
     elif cals is not None:
         if protocol is Protocol.GT:
             segs = [CalibrationSegment.from_aligned(a, calib_seconds) for a in aligned_sequences]
         else:
             segs = [_rest_segment(a, c) for a, c in zip(aligned_sequences, cals, strict=True)]
         calibs = list(calibrate_many(lm, segs, None, ga_config(narrow=narrow, seed=seed), world_ups=ups))
-        biases = [c.gyro_bias_rad_s for c in calibs]
+        biases = [c.gyro_bias_rad_s + (offset if offset is not None else 0.0) for c in calibs]
     else:
         biases = [np.zeros(3) for _ in aligned_sequences]
     t1 = time.perf_counter()
@@ -133,7 +134,8 @@ def run_model_detailed(
         gyro_biases_rad_s=biases,
         calibrations=calibs,
         gate=engine.gate.value,
-        extra={"bias_method": how if calib_seconds > 0 else None},
+        extra={"bias_method": how if calib_seconds > 0 else None,
+               "rest_bias_offset_rad_s": None if offset is None else [float(v) for v in offset]},
         calib_seconds_wall=t1 - t0,
         engine_seconds_wall=t2 - t1,
         samples=sum(len(a) for a in aligned_sequences),
@@ -149,8 +151,9 @@ def _run_classical_card(card: ModelCard, aligned_sequences: Sequence[AlignedSequ
         raise ConfigError(f"model {card.name!r} is {method!r}, which needs a calibration: give calib_seconds > 0")
     t0 = time.perf_counter()
     ests, biases = [], []
+    offset = card.rest_bias_offset_rad_s if protocol is Protocol.REST else None
     for a in aligned_sequences:
-        cal = calibrate(a, protocol, calib_seconds) if spec.calibrated else None
+        cal = calibrate(a, protocol, calib_seconds).with_bias_offset(offset) if spec.calibrated else None
         ests.append(catalogue.run_offline(spec, a, calib_seconds, gains, calibration=cal))
         biases.append(cal.gyro_bias_rad_s if cal is not None else np.zeros(3))
     return ModelRun(model=card.name, estimates=ests, gyro_biases_rad_s=biases, calibrations=[None] * len(ests),

@@ -131,7 +131,8 @@ def tilt_candidate(seqs: list[AlignedSequence], calib_seconds: float, align: boo
         g = grid[int(np.argmin(means))]
         folds[held.name] = _theta_mean_deg(tilt_filter(held, rv, TiltGains(g["gain_rad_s"], g["sigma_m_s2"]),
                                                        calib_seconds), held)
-        chosen[held.name] = {**g, "accel_align_deg": float(np.degrees(np.linalg.norm(rv)))}
+        chosen[held.name] = {**g, "accel_align_rotvec_rad": [float(v) for v in rv],
+                             "accel_align_deg": float(np.degrees(np.linalg.norm(rv)))}
     rv, means = fit(seqs)
     g = grid[int(np.argmin(means))]
     final = {**g, "accel_align_rotvec_rad": [float(v) for v in rv],
@@ -141,6 +142,55 @@ def tilt_candidate(seqs: list[AlignedSequence], calib_seconds: float, align: boo
     log(f"  {name}: leave-one-out mean θ_D {res.mean_deg:.4f}° (R_a {final['accel_align_deg']:.2f}° on all, "
         f"{res.seconds:.0f} s)")
     return res
+
+
+def _run_under(result: CandidateResult, params: dict, a: AlignedSequence, cal: Calibration,
+               calib_seconds: float) -> np.ndarray:
+    """The candidate with `params` on `a`, its bias and up from `cal` (any protocol)."""
+    if result.learned:
+        from training.tilt import TiltGains, tilt_filter
+
+        rv = np.asarray(params["accel_align_rotvec_rad"], dtype=float)
+        return tilt_filter(a, rv, TiltGains(params["gain_rad_s"], params["sigma_m_s2"]), calib_seconds,
+                           bias_rad_s=cal.gyro_bias_rad_s, up=cal.world_up)
+    return catalogue.run_offline(result.name, a, calib_seconds, params, calibration=cal)
+
+
+def rest_offset(result: CandidateResult, seqs: list[AlignedSequence], calib_seconds: float,
+                log: Callable[[str], None]) -> dict:
+    """The learned rest-to-flight gyro bias offset for the winner, validated by leaving one recording out.
+
+    A bias measured at rest is not the bias in motion (on EuRoC the flight's bias differs from the rest's
+    by about +1 mrad/s in y and −1.3 mrad/s in z, on every flight). Per recording d = flight_bias − rest
+    bias (`segment.flight_bias`: mean of measured − true rate over the whole span). Fold i: the mean d of
+    the other recordings is added to recording i's rest bias, and the winner (with its fold parameters)
+    is scored on i under the `rest` protocol, with and without it. The offset is kept only if it helps on
+    held-out recordings; it is the mean d over all. Recordings without a rest: not learned (the reason)."""
+    from service.core.segment import flight_bias
+    from service.errors import CalibrationError
+
+    try:
+        rv_of = {a.name: (np.asarray(result.chosen[a.name]["accel_align_rotvec_rad"]) if result.learned else None)
+                 for a in seqs}
+        rest = [calibrate(a, "rest", calib_seconds, rv_of[a.name]) for a in seqs]
+    except CalibrationError as exc:
+        log(f"  rest offset: not learned ({exc})")
+        return {"learned": False, "reason": str(exc)}
+    d = [flight_bias(a) - c.gyro_bias_rad_s for a, c in zip(seqs, rest, strict=True)]
+    without, with_ = {}, {}
+    for i, (a, c) in enumerate(zip(seqs, rest, strict=True)):
+        delta = np.mean([d[j] for j in range(len(seqs)) if j != i], axis=0)
+        params = result.chosen[a.name]
+        without[a.name] = _theta_mean_deg(_run_under(result, params, a, c, calib_seconds), a)
+        with_[a.name] = _theta_mean_deg(_run_under(result, params, a, c.with_bias_offset(delta), calib_seconds), a)
+    m0, m1 = float(np.mean(list(without.values()))), float(np.mean(list(with_.values())))
+    keep = m1 < m0
+    offset = np.mean(d, axis=0)
+    log(f"  rest offset for {result.name}: rest protocol leave-one-out mean θ_D {m0:.4f}° → {m1:.4f}° with it "
+        f"({'kept' if keep else 'not kept'}); offset {np.round(offset * 1e3, 3).tolist()} mrad/s")
+    return {"learned": keep, "offset_rad_s": [float(v) for v in offset] if keep else None,
+            "rest_validation_deg": {"without": m0, "with": m1, "folds_without": without, "folds_with": with_},
+            "per_recording_rad_s": {a.name: [float(v) for v in di] for a, di in zip(seqs, d, strict=True)}}
 
 
 def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classical=RECIPE_CLASSICAL,
@@ -159,7 +209,9 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
     best = min(results, key=lambda r: r.mean_deg)
     log(f"recipe: winner {best.name} ({'learned' if best.learned else 'classical'}), "
         f"{best.mean_deg:.4f}° leave-one-out mean θ_D ({time.perf_counter() - t0:.0f} s)")
+    offset = rest_offset(best, seqs, calib_seconds, log)
     return {
+        "rest_bias_offset": offset,
         "winner": best.name,
         "learned": best.learned,
         "validation": {r.name: round(r.mean_deg, 4) for r in results},
@@ -211,7 +263,10 @@ def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_sec
     # One line per candidate with its result (there is no bar to hide): printed with --no-progress too.
     recipe = run_recipe(seqs, calib_seconds, log=lambda msg: print(msg, flush=True))
     record = {"winner": recipe["winner"], "learned": recipe["learned"], "validation": recipe["validation"],
-              "rule": recipe["rule"], "calib_seconds": calib_seconds}
+              "rule": recipe["rule"], "calib_seconds": calib_seconds,
+              "rest_bias_offset": {k: v for k, v in recipe["rest_bias_offset"].items()
+                                   if k in ("learned", "offset_rad_s", "rest_validation_deg", "reason")}}
+    offset = recipe["rest_bias_offset"].get("offset_rad_s")
     rate_hz = float(np.median([1e9 / float(np.median(np.diff(a.t_ns))) for a in seqs]))
     final = recipe["candidates"][recipe["winner"]]["final"]
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -223,7 +278,7 @@ def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_sec
             "tiny", seed,
             {"validation": {"rule": recipe["rule"], "loo_mean_deg": recipe["candidates"][recipe["winner"]]["mean_deg"],
                             "loo_per_sequence_deg": recipe["candidates"][recipe["winner"]]["folds_deg"]},
-             "calibration_seconds": calib_seconds, "recipe": record}, t0)
+             "calibration_seconds": calib_seconds, "recipe": record, "rest_bias_offset_rad_s": offset}, t0)
         artefact = out_dir / "best.pt"
     else:
         artefact = write_classical(out_dir, {**recipe, "record": record}, rate_hz)

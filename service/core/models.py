@@ -157,6 +157,14 @@ class ModelCard:
         return self.spec.takes_world_up
 
     @property
+    def rest_bias_offset_rad_s(self) -> np.ndarray | None:
+        """The learned rest-to-flight gyro bias offset (rad/s, (3,)) from `training.rest_bias_offset_rad_s`:
+        added to a bias measured at rest (the `rest` protocol, a session's calibration upload), never to
+        the benchmark's in-flight bias. None when the card has none."""
+        v = self.training.get("rest_bias_offset_rad_s")
+        return None if v is None else np.asarray(v, dtype=float)
+
+    @property
     def classical(self) -> tuple[str, dict] | None:
         """(method, gains) of a `classical` card (a catalogue method with tuned gains), else None."""
         if self.spec.graphs:
@@ -253,6 +261,10 @@ class ModelCard:
         for name in ("scaling", "training", "metrics"):
             if not isinstance(getattr(self, name), dict):
                 raise bad(f"{name} must be an object")
+        rb = self.training.get("rest_bias_offset_rad_s")
+        if rb is not None and not (isinstance(rb, list) and len(rb) == 3
+                                   and all(isinstance(v, (int, float)) and np.isfinite(v) for v in rb)):
+            raise bad(f"training.rest_bias_offset_rad_s must be 3 finite numbers (rad/s), got {rb!r}")
         if self.calibration_method not in ("ga", "closed-form"):
             raise bad(f"training.calibration_method must be 'ga' or 'closed-form', got {self.calibration_method!r}")
 

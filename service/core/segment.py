@@ -175,9 +175,24 @@ class Calibration:
     quat_rest_wxyz: np.ndarray | None = None
     samples: int = 0
 
+    def with_bias_offset(self, offset_rad_s: np.ndarray | None) -> Calibration:
+        """The same calibration with `offset_rad_s` added to its bias (a model's learned rest-to-flight
+        offset, `ModelCard.rest_bias_offset_rad_s`); itself when the offset is None."""
+        if offset_rad_s is None:
+            return self
+        return Calibration(self.protocol, self.gyro_bias_rad_s + np.asarray(offset_rad_s, dtype=float),
+                           self.world_up, self.start_ns, self.stop_ns, self.quat_rest_wxyz, self.samples)
+
     def describe(self) -> str:
         span = f"{(self.stop_ns - self.start_ns) * 1e-9:.2f} s"
         return f"{self.protocol.value}: {self.samples} samples ({span}) from t_ns {self.start_ns}"
+
+
+def flight_bias(aligned: AlignedSequence) -> np.ndarray:
+    """The constant gyro bias (rad/s, (3,)) that best explains the whole ground-truth span: the mean of
+    measured − true rate over every step (what a rest's bias is compared with to learn its offset)."""
+    true_rate = quat.rate_from_quaternions(aligned.quat_gt_wxyz, aligned.dt_s)
+    return np.mean(aligned.gyro_rad_s[:-1] - true_rate, axis=0)
 
 
 def calibrate(aligned: AlignedSequence, protocol: Protocol | str, calib_seconds: float,

@@ -9,6 +9,9 @@ quaternion (default: the session's initial one). The job calls the typed functio
 - classical sessions, and models whose card says `calibration_method: closed-form`: the bias at rest,
   `rest_bias` (the mean measured gyro: true rate 0 ⇒ measured = b + noise), progress reported as one
   step; result `method: "closed-form"`, spelled as on the model card;
+- models whose card has a learned rest-to-flight offset (`training.rest_bias_offset_rad_s`): the bias
+  is the one at rest plus that offset (result fields `bias_at_rest`, `rest_bias_offset`), as
+  `orinet evaluate --calibration rest` applies it;
 - methods that use the world up (variant `tilt` models; calibrated classical methods that read the
   accelerometer: `sins-tilt`, `madgwick-calibrated`, `fusion-calibrated`): also the up over the
   segment, `rest_world_up`, given to the session before its first sample, as `orinet evaluate` gives it
@@ -194,6 +197,14 @@ def submit(ctx: AppContext, session: Session, segment: Segment) -> Job:
         if not np.all(np.isfinite(bias)) or np.any(np.abs(bias) > MAX_ABS_GYRO_RAD_S):
             raise CalibrationError(f"calibration produced the bias {bias.tolist()} rad/s (non-finite or beyond "
                                    f"±{MAX_ABS_GYRO_RAD_S:g}); is the segment really at rest, in rad/s?")
+        offset = None
+        if session.method.is_network:
+            card = ctx.registry.card_of(session.method.model_name)
+            offset = getattr(card, "rest_bias_offset_rad_s", None)
+        if offset is not None:
+            # the model learned how this IMU's bias in motion differs from its bias at rest
+            extra.update(bias_at_rest=[float(x) for x in bias], rest_bias_offset=[float(x) for x in offset])
+            bias = bias + offset
         extra.update(_world_up(ctx, session, segment))
         ctx.worker.call(session.target, "set_bias", bias)
         session.gyro_bias_rad_s = bias.copy()

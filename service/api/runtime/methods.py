@@ -118,6 +118,13 @@ class MethodRegistry:
                 return None
         return model_store.read_card(model_store.resolve_model_path(name)).classical
 
+    def card_of(self, name: str):
+        """The model card of `name` (a folder's `model.json`), or None for an in-memory model without one."""
+        with self._lock:
+            if name in self._registered:
+                return getattr(self._registered[name], "card", None)
+        return model_store.read_card(model_store.resolve_model_path(name))
+
     def model(self, name: str):
         """The loaded model `name` (loaded on first use, then shared by every session)."""
         with self._lock:
