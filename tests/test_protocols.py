@@ -10,6 +10,7 @@ recording that starts in motion is refused; on EuRoC every classical calibrated 
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -107,3 +108,69 @@ def test_euroc_rest_protocol_is_worse_than_gt_for_integration(euroc_root):
     rest = evaluation.evaluate([seq], ["sins-calibrated"], 2.0, calibration="rest").row("V1_01_easy", "sins-calibrated")
     assert gt["theta_d_mean_deg"] == pytest.approx(2.49, abs=0.01)  # BASELINES.md
     assert rest["theta_d_mean_deg"] > gt["theta_d_mean_deg"] + 1.0
+
+
+def _classical_card(folder, offset):
+    from service.core import models as mdl
+
+    card = mdl.ModelCard(
+        name=folder.name, preset="none", variant="classical", window_n=1,
+        inputs=list(mdl.BASE_INPUTS) + ["accel"], gate_default="average", gate_weights={"w1": 1.0, "w2": 0.0},
+        scaling={}, training={"calibration_method": "closed-form", "rest_bias_offset_rad_s": offset},
+        code_version="test", files={}, extra={"classical": {"method": "sins-calibrated", "gains": {}}})
+    folder.mkdir(parents=True)
+    mdl.write_card(folder, card)
+    return card
+
+
+def test_a_learned_rest_offset_is_added_under_rest_only(rested, tmp_path, monkeypatch):
+    """A card's `training.rest_bias_offset_rad_s` is added to a rest's bias (offline `rest`), and not to
+    the benchmark's in-flight bias (`gt`)."""
+    from service import model_eval
+    from service.core import catalogue
+
+    offset = [0.001, -0.002, 0.0005]
+    monkeypatch.setenv("ORINET_MODELS_DIR", str(tmp_path))
+    _classical_card(tmp_path / "withoff", offset)
+    a = align_sequence(rested)
+    rest = segment.calibrate(a, "rest", 2.0)
+    run = model_eval.run_model_detailed("orinet:withoff", [a], 2.0, protocol="rest")
+    np.testing.assert_allclose(run.gyro_biases_rad_s[0], rest.gyro_bias_rad_s + np.array(offset), rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(
+        run.estimates[0], catalogue.run_offline("sins-calibrated", a, 2.0, calibration=rest.with_bias_offset(offset)))
+    gt = model_eval.run_model_detailed("orinet:withoff", [a], 2.0, protocol="gt")
+    np.testing.assert_array_equal(gt.gyro_biases_rad_s[0], segment.closed_form_bias(a, 2.0))
+
+
+def test_a_session_calibration_adds_the_cards_rest_offset(rested, tmp_path, monkeypatch):
+    import httpx
+
+    from service.api.settings import Settings
+    from tests.server import running_server
+
+    offset = [0.001, -0.002, 0.0005]
+    monkeypatch.setenv("ORINET_MODELS_DIR", str(tmp_path))
+    _classical_card(tmp_path / "withoff", offset)
+    imu = rested.imu
+    samples = [{"t_ns": int(imu.t_ns[k]), "gyro": imu.gyro_rad_s[k].tolist(), "accel": imu.accel_m_s2[k].tolist()}
+               for k in range(400)]
+    with running_server(Settings()) as srv, httpx.Client(base_url=srv.url, timeout=20) as http:
+        sid = http.post("/sessions", json={"initial_quaternion": [1, 0, 0, 0], "method": "orinet:withoff"}).json()["session_id"]
+        job_url = http.post(f"/sessions/{sid}/calibration", json={"samples": samples}).json()["status_url"]
+        for _ in range(200):
+            job = http.get(job_url).json()
+            if job["status"] not in ("queued", "running"):
+                break
+            time.sleep(0.05)
+    assert job["status"] == "done", job
+    at_rest = imu.gyro_rad_s[:400].mean(axis=0)
+    np.testing.assert_allclose(job["result"]["bias_at_rest"], at_rest, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(job["result"]["gyro_bias"], at_rest + np.array(offset), rtol=0, atol=1e-15)
+    assert job["result"]["rest_bias_offset"] == offset
+
+
+def test_a_bad_rest_offset_on_a_card_is_refused(tmp_path):
+    from service.errors import ModelError
+
+    with pytest.raises(ModelError, match=r"training.rest_bias_offset_rad_s must be 3 finite numbers \(rad/s\)"):
+        _classical_card(tmp_path / "bad", [0.0, float("nan")])
