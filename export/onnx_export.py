@@ -355,14 +355,19 @@ def export_run(
             where=" (through service.core.models.load_model)",
         )
         parity.update({k + "_loaded": v for k, v in parity_loaded.items()})
-        os.chmod(tmp, 0o755)  # mkdtemp makes it private
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
+        _install(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return ExportResult(out, card, ckpt, parity, sizes, time.perf_counter() - t0)
+
+
+def _install(tmp: Path, out: Path) -> None:
+    """Put the checked folder `tmp` in place of `out` (a replace, so a reader never sees half a model)."""
+    os.chmod(tmp, 0o755)  # mkdtemp makes it private
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(tmp, out)
 
 
 CLASSICAL_RUN_FILE = "classical.json"
@@ -422,10 +427,7 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
             if parity["classical_vs_folder"] > 1e-12:
                 raise ModelError(f"{tmp}: the folder's estimate differs from {method!r} run directly by "
                                  f"{parity['classical_vs_folder']:.2e}")
-        os.chmod(tmp, 0o755)
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
+        _install(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -21,13 +21,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.core import quaternion as quat
-from service.core.streaming import Emitted, Samples, validate_bias, validate_samples
+from service.core.streaming import Emitted, HoldsBias, Samples, validate_bias, validate_samples
 from service.errors import ConfigError, SessionError
 
 NS_TO_S = 1e-9  # timestamps are ns
 
 
-class GyroIntegrator:
+class GyroIntegrator(HoldsBias):
     """Streaming exact gyro integration (`sins`, `sins-calibrated`); lag 0, no accelerometer.
 
     The first sample's orientation is `q0_wxyz`; sample k's gyro (minus the bias) drives k → k+1, so
@@ -43,13 +43,6 @@ class GyroIntegrator:
         self._bias = validate_bias(np.zeros(3) if gyro_bias_rad_s is None else gyro_bias_rad_s)
         self._last_t_ns: int | None = None
         self._last_gyro = np.zeros(3)  # raw rate of the last sample, held over the step after it
-
-    @property
-    def bias_rad_s(self) -> np.ndarray:
-        return self._bias.copy()
-
-    def set_bias(self, gyro_bias_rad_s: np.ndarray) -> None:
-        self._bias = validate_bias(gyro_bias_rad_s)
 
     def push(self, samples: Samples) -> Emitted:
         t, g, _ = validate_samples(samples, self._last_t_ns, False)

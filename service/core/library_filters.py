@@ -24,12 +24,12 @@ from vqf import VQF
 
 from service.core import quaternion as quat
 from service.core.geometry import WORLD_UP, quat_to_rpy, rotation_between
-from service.core.streaming import Emitted, Samples, validate_bias, validate_samples
+from service.core.streaming import Emitted, HoldsBias, Samples, validate_bias, validate_samples
 
 NS_TO_S = 1e-9  # timestamps are ns
 
 
-class MadgwickStreamer:
+class MadgwickStreamer(HoldsBias):
     """Streaming `ahrs.filters.Madgwick.updateIMU` (`madgwick`, `madgwick-calibrated`); lag 0, needs accel.
 
     The same update calls as `run_madgwick` (sample t's gyro − b and accelerometer carry t−1 → t, with
@@ -47,13 +47,6 @@ class MadgwickStreamer:
         self._q = quat.normalize(np.asarray(q0_wxyz, dtype=float).reshape(4))
         self._bias = validate_bias(np.zeros(3) if gyro_bias_rad_s is None else gyro_bias_rad_s)
         self._last_t_ns: int | None = None
-
-    @property
-    def bias_rad_s(self) -> np.ndarray:
-        return self._bias.copy()
-
-    def set_bias(self, gyro_bias_rad_s: np.ndarray) -> None:
-        self._bias = validate_bias(gyro_bias_rad_s)
 
     def push(self, samples: Samples) -> Emitted:
         t, g, a = validate_samples(samples, self._last_t_ns, True)

@@ -60,7 +60,7 @@ import math
 import numpy as np
 
 from service.core import quaternion as quat
-from service.core.streaming import Emitted, Samples, validate_bias, validate_samples
+from service.core.streaming import Emitted, HoldsBias, Samples, validate_samples
 from service.errors import ConfigError, SessionError
 
 NS_TO_S = 1e-9  # EuRoC timestamps are ns
@@ -102,7 +102,7 @@ def _check_q0(q0_wxyz: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 
 
-class FusionStreamer:
+class FusionStreamer(HoldsBias):
     """Streaming x-io Fusion AHRS (`imufusion.Ahrs` 6-axis + `imufusion.Bias`); lag 0, needs accel.
 
     `q0_wxyz`: the first sample's orientation, body→world in a z-up world. `gyro_bias_rad_s`: removed
@@ -163,10 +163,6 @@ class FusionStreamer:
         self._q = self._q0.copy()
 
     @property
-    def bias_rad_s(self) -> np.ndarray:
-        return self._bias.copy()
-
-    @property
     def sample_rate_hz(self) -> float | None:
         """The rate Fusion is configured with (None until known)."""
         return self._rate_hz
@@ -176,9 +172,6 @@ class FusionStreamer:
         """The gyro offset Fusion's bias corrector has learned so far (°/s, (3,)); None when it is off
         or not configured yet. It only moves while every axis reads below 3 °/s for 3 s."""
         return None if self._corrector is None else np.asarray(self._corrector.get_offset(), dtype=float)
-
-    def set_bias(self, gyro_bias_rad_s: np.ndarray) -> None:
-        self._bias = validate_bias(gyro_bias_rad_s)
 
     def _configure(self, rate_hz: float) -> None:
         import imufusion
@@ -279,7 +272,7 @@ def run_riann(t_ns, gyro_rad_s, accel_m_s2, sample_rate_hz: float | None = None)
     return quat.normalize(np.asarray(q, dtype=float))
 
 
-class RiannStreamer:
+class RiannStreamer(HoldsBias):
     """RIANN sample by sample (`RIANN.predict_step`, GRU state carried between calls); lag 0, needs accel.
 
     Emits RIANN's raw attitude for every sample, the first one included: there is no initial
@@ -301,13 +294,6 @@ class RiannStreamer:
         self._bias = np.zeros(3)
         self.set_bias(np.zeros(3) if gyro_bias_rad_s is None else gyro_bias_rad_s)
         self._last_t_ns: int | None = None
-
-    @property
-    def bias_rad_s(self) -> np.ndarray:
-        return self._bias.copy()
-
-    def set_bias(self, gyro_bias_rad_s: np.ndarray) -> None:
-        self._bias = validate_bias(gyro_bias_rad_s)
 
     def push(self, samples: Samples) -> Emitted:
         t, g, a = validate_samples(samples, self._last_t_ns, True)

@@ -74,6 +74,20 @@ class Streamer(Protocol):
         ...
 
 
+class HoldsBias:
+    """The gyro bias a streamer subtracts (measured = true + b): `bias_rad_s` and a validated `set_bias`
+    (SessionError unless 3 finite numbers). The streamers keep it in `self._bias`, a float (3,) array."""
+
+    _bias: np.ndarray
+
+    @property
+    def bias_rad_s(self) -> np.ndarray:
+        return self._bias.copy()
+
+    def set_bias(self, gyro_bias_rad_s: np.ndarray) -> None:
+        self._bias = validate_bias(gyro_bias_rad_s)
+
+
 def validate_samples(
     samples: Samples, last_t_ns: int | None, needs_accel: bool
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
