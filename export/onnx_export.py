@@ -58,7 +58,18 @@ def card_notes(training: dict, variant: ModelVariant) -> str:
         what += f", gyro noise density {float(density):.4g} rad/s/√Hz"
         if training.get("noise_density_source"):
             what += f" ({training['noise_density_source']})"
-    return f"{variant.notes} {what}: another IMU, rate or noise model is outside what it has seen."
+    notes = f"{variant.notes} {what}: another IMU, rate or noise model is outside what it has seen."
+    offset = training.get("rest_bias_offset_rad_s")
+    if offset is not None:
+        mrad = ", ".join(f"{1e3 * float(v):+.3f}" for v in offset)
+        notes += (f" Learned rest-to-flight gyro bias offset ({mrad}) mrad/s: added to a bias measured at rest "
+                  "(a session's calibration upload, `orinet evaluate --calibration rest`), not to the benchmark's "
+                  "in-flight bias.")
+    recipe = training.get("recipe")
+    if isinstance(recipe, dict) and recipe.get("winner"):
+        notes += (f" Chosen by the own-IMU recipe (training.recipe): {recipe['winner']} won by leave-one-recording-out "
+                  f"against the tuned classical candidates.")
+    return notes
 
 
 @dataclass
