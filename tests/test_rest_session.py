@@ -21,6 +21,7 @@ from service import evaluation
 from service.api.settings import Settings
 from service.core import quaternion as quat
 from service.core.alignment import align_sequence
+from service.core.models import read_card, resolve_model_path
 from service.core.segment import calibrate
 from service.formats.euroc import load_sequence
 from tests.server import running_server
@@ -50,7 +51,12 @@ def _stream_session(srv, http, method: str, aligned, cal) -> np.ndarray:
         assert time.monotonic() < deadline, job
         time.sleep(0.05)
     assert job["status"] == "done", job
-    np.testing.assert_allclose(job["result"]["gyro_bias"], cal.gyro_bias_rad_s, rtol=0, atol=1e-15)
+    # the rest's bias, plus the model's learned rest-to-flight offset when its card has one
+    offset = np.zeros(3)
+    if method.startswith("orinet:"):
+        learned = read_card(resolve_model_path(method.split(":", 1)[1])).rest_bias_offset_rad_s
+        offset = np.zeros(3) if learned is None else learned
+    np.testing.assert_allclose(job["result"]["gyro_bias"], cal.gyro_bias_rad_s + offset, rtol=0, atol=1e-15)
     got: list[dict] = []
     with connect(f"{srv.ws_url}/sessions/{sid}/stream", open_timeout=10, max_size=None) as ws:
         json.loads(ws.recv(timeout=10))
@@ -67,7 +73,8 @@ def _stream_session(srv, http, method: str, aligned, cal) -> np.ndarray:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("method", ["madgwick-calibrated", "sins-tilt", "fusion-calibrated", "orinet:tilt-accel"])
+@pytest.mark.parametrize("method", ["madgwick-calibrated", "sins-tilt", "fusion-calibrated", "orinet:tilt-accel",
+                                    "orinet:tilt-recipe"])
 def test_live_session_from_the_rest_equals_offline_rest(flight, method):
     seq, aligned = flight
     cal = calibrate(aligned, "rest", 2.0)
