@@ -8,6 +8,11 @@ no advice.
 The service uses it in two places: `GET /models` returns `recommendation` (the best streamable
 classical method and the default model, with their figures), and `POST /sessions` for a network method
 whose model is beaten returns an `advisory` naming the better method.
+
+Each mean row carries the calibration protocol it was measured under (`protocol`: `gt` or `rest`, from
+the rows' `calibration`; older files without it are `gt`). The advice uses the `rest` rows when the file
+has them: a session is calibrated by uploading a segment at rest, so the `rest` protocol is what a
+session gets; the `gt` figures are the benchmark's.
 """
 
 from __future__ import annotations
@@ -31,30 +36,50 @@ class Recommendation:
     model_is_better: bool | None
     split: str
     source: str
+    protocol: str = "gt"
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-def load_mean_rows(models_dir: Path) -> dict[str, dict] | None:
-    """{method: mean row} from `models_dir/RESULTS.json`, or None when there is no file."""
+PROTOCOL_SPLITS = {
+    "gt": "EuRoC test split (Table I), mean θ_D over 5 sequences",
+    "rest": "EuRoC test split (Table I), mean θ_D over 5 sequences, bias from a rest (as a session calibrated at rest)",
+}
+
+
+def _protocols(models_dir: Path) -> set[str]:
+    path = Path(models_dir) / RESULTS_NAME
+    if not path.is_file():
+        return set()
+    return {r.get("protocol", "gt") for r in json.loads(path.read_text()).get("rows", [])}
+
+
+def load_mean_rows(models_dir: Path, protocol: str = "gt") -> dict[str, dict] | None:
+    """{method: mean row} of `protocol` from `models_dir/RESULTS.json`, or None when there is no file."""
     path = Path(models_dir) / RESULTS_NAME
     if not path.is_file():
         return None
     try:
         doc = json.loads(path.read_text())
-        return {r["method"]: r for r in doc["rows"] if r.get("sequence") == "mean"}
+        return {r["method"]: r for r in doc["rows"]
+                if r.get("sequence") == "mean" and r.get("protocol", "gt") == protocol}
     except (ValueError, KeyError, TypeError) as exc:
         raise ConfigError(f"{path} is not a valid results file ({exc}); rewrite it: python -m service.leaderboard write") from None
 
 
-def recommend(models_dir: Path, model_name: str | None) -> Recommendation | None:
-    """The best streamable classical method vs `orinet:<model_name>` on the results file's split."""
-    rows = load_mean_rows(models_dir)
+def recommend(models_dir: Path, model_name: str | None, protocol: str | None = None) -> Recommendation | None:
+    """The best streamable classical method vs `orinet:<model_name>` on the results file's split, under
+    `protocol` (default: `rest` when the file has it, else `gt`; see the module docstring)."""
+    try:
+        protocol = protocol or ("rest" if "rest" in _protocols(models_dir) else "gt")
+    except (ValueError, AttributeError):
+        protocol = "gt"  # load_mean_rows reports the broken file
+    rows = load_mean_rows(models_dir, protocol)
     if not rows:
         return None
     streamable = set(catalogue.streamable_names())
-    classical = {m: r for m, r in rows.items() if m in streamable}
+    classical = {m: r for m, r in rows.items() if m in streamable and r.get("theta_d_mean_deg") is not None}
     if not classical:
         return None
     best = min(classical, key=lambda m: classical[m]["theta_d_mean_deg"])
@@ -67,8 +92,9 @@ def recommend(models_dir: Path, model_name: str | None) -> Recommendation | None
         model_method=model_key,
         model_theta_d_mean_deg=model_deg,
         model_is_better=None if model_deg is None else model_deg < best_deg,
-        split="EuRoC test split (Table I), mean θ_D over 5 sequences",
+        split=PROTOCOL_SPLITS[protocol],
         source=f"models/{RESULTS_NAME}",
+        protocol=protocol,
     )
 
 
@@ -86,17 +112,20 @@ def advisory(models_dir: Path, model_name: str) -> str | None:
 
 
 def write(results: list[Path], out: Path) -> dict:
-    """Merge the mean rows of several `orinet evaluate --json` files into `out` (later files win)."""
-    rows: dict[str, dict] = {}
+    """Merge the mean rows of several `orinet evaluate --json` files into `out` (later files win), each
+    with the `protocol` its file was measured under."""
+    rows: dict[tuple[str, str], dict] = {}
     sources = []
     for p in results:
         doc = json.loads(Path(p).read_text())
         sources.append(str(p))
+        protocol = next((r["calibration"] for r in doc["rows"] if r.get("calibration") in PROTOCOL_SPLITS), "gt")
         for r in doc["rows"]:
             if r.get("sequence") == "mean":
-                rows[r["method"]] = r
+                rows[(r["method"], protocol)] = {**r, "protocol": protocol}
     # Attitude-only methods (no θ_D) sort last.
-    by_theta = sorted(rows.values(), key=lambda r: (r["theta_d_mean_deg"] is None, r["theta_d_mean_deg"] or 0.0))
+    by_theta = sorted(rows.values(), key=lambda r: (r["protocol"], r["theta_d_mean_deg"] is None,
+                                                    r["theta_d_mean_deg"] or 0.0))
     doc = {"split": "test", "from": sources, "rows": by_theta}
     Path(out).write_text(json.dumps(doc, indent=1) + "\n")
     return doc

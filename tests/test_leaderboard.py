@@ -71,3 +71,20 @@ def test_markdown_table_orders_methods_by_mean_and_marks_missing_sequences(tmp_p
         "| `m2` | 1.00 | – | **1.00** |",
         "| `m1` | 2.00 | 4.00 | **3.00** |",
     ]
+
+
+def test_rest_rows_are_what_a_session_gets_and_decide_the_advice(tmp_path):
+    """Files measured under both protocols: each mean row keeps its protocol, and the advice uses the
+    rest figures (a session is calibrated from a rest), where the model is better."""
+    gt, rest = tmp_path / "gt.json", tmp_path / "rest.json"
+    gt.write_text(json.dumps({"rows": [{**r, "calibration": "gt"} for r in _rows(
+        **{"madgwick-calibrated": 1.063, "orinet:m": 1.073})]}))
+    rest.write_text(json.dumps({"rows": [{**r, "calibration": "rest"} for r in _rows(
+        **{"madgwick-calibrated": 2.46, "orinet:m": 1.68})]}))
+    doc = write([gt, rest], tmp_path / RESULTS_NAME)
+    assert {(r["method"], r["protocol"]) for r in doc["rows"]} >= {("orinet:m", "gt"), ("orinet:m", "rest")}
+    rec = recommend(tmp_path, "m")
+    assert rec.protocol == "rest" and rec.model_is_better is True and rec.model_theta_d_mean_deg == 1.68
+    assert "bias from a rest" in rec.split and advisory(tmp_path, "m") is None
+    bench = recommend(tmp_path, "m", protocol="gt")
+    assert bench.model_is_better is False and bench.best_classical_method == "madgwick-calibrated"

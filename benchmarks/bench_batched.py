@@ -1,0 +1,69 @@
+"""Per-sample cost of a model batched across many live sessions, and its offline samples/s.
+
+    .venv/bin/python benchmarks/bench_batched.py --model tilt-recipe --sessions 100 --rounds 1000
+
+Live: `--sessions` engine sessions of the model, each fed real EuRoC samples (V1_01_easy) one per round,
+all advanced in one `Engine.step_batch` call per round (what the service's inference worker does across
+sessions), on one thread (onnxruntime intra-op threads = 1). Cost = wall time / (sessions × rounds).
+Offline: `service.model_eval.run_model_detailed` over one whole sequence (calibration excluded).
+Also the same two figures for `madgwick-calibrated` and `vqf-calibrated` offline, from the catalogue.
+A script, not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from service import model_eval, paths
+from service.core import catalogue
+from service.core.alignment import align_sequence
+from service.core.engine import Engine
+from service.core.models import load_model
+from service.core.streaming import Samples
+from service.formats.euroc import load_sequence
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", default="tilt-recipe")
+    ap.add_argument("--sessions", type=int, default=100)
+    ap.add_argument("--rounds", type=int, default=1000)
+    ap.add_argument("--sequence", default="V1_01_easy")
+    a = ap.parse_args(argv)
+    aligned = align_sequence(load_sequence(paths.euroc_root() / a.sequence))
+    lm = load_model(a.model, intra_op_num_threads=1)
+    eng = Engine(lm)
+    sessions = [eng.open(aligned.quat_gt_wxyz[0], np.zeros(3)) for _ in range(a.sessions)]
+    warm = 20
+    t0 = 0.0
+    for r in range(warm + a.rounds):
+        if r == warm:
+            t0 = time.perf_counter()
+        k = r + 1
+        s = Samples(aligned.t_ns[k:k + 1], aligned.gyro_rad_s[k:k + 1], aligned.accel_m_s2[k:k + 1])
+        eng.step_batch([(sess, s) for sess in sessions])
+    live_us = (time.perf_counter() - t0) / (a.sessions * a.rounds) * 1e6
+    print(f"{a.model}: {live_us:.1f} µs per sample, {a.sessions} sessions batched, one thread "
+          f"({a.rounds} rounds after {warm} warm-up)")
+    run = model_eval.run_model_detailed(f"orinet:{a.model}", [aligned], 2.0, model=lm)
+    print(f"{a.model}: offline {run.samples_per_s:,.0f} samples/s on {a.sequence} ({run.samples} samples, "
+          f"engine {run.engine_seconds_wall:.2f} s)")
+    gains = catalogue.load_tuned_gains()
+    for m in ("madgwick-calibrated", "vqf-calibrated"):
+        t1 = time.perf_counter()
+        catalogue.run_offline(m, aligned, 2.0, catalogue.gains_for(catalogue.get(m), gains))
+        dt = time.perf_counter() - t1
+        print(f"{m}: offline {len(aligned) / dt:,.0f} samples/s on {a.sequence}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
