@@ -183,4 +183,5 @@ if __name__ == "__main__":
     else:
         d = write(a.results, a.out)
         for r in d["rows"]:
-            print(f"{r['method']:28s} {r['theta_d_mean_deg']:8.3f}")
+            theta = r['theta_d_mean_deg']
+            print(f"{r['protocol']:4s} {r['method']:28s} {'–' if theta is None else f'{theta:8.3f}'}")
