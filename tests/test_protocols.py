@@ -174,3 +174,46 @@ def test_a_bad_rest_offset_on_a_card_is_refused(tmp_path):
 
     with pytest.raises(ModelError, match=r"training.rest_bias_offset_rad_s must be 3 finite numbers \(rad/s\)"):
         _classical_card(tmp_path / "bad", [0.0, float("nan")])
+
+
+def test_evaluate_endpoint_takes_the_protocol(rested, tmp_path):
+    """`POST /evaluate` with `calibration=rest` gives `orinet evaluate --calibration rest`'s rows; a
+    recording without a rest fails the job with the reason."""
+    import httpx
+
+    from service.api.settings import Settings
+    from tests.server import running_server
+
+    folder = tmp_path / "SIM_REST"
+    sim.write_asl(rested, folder, gyro_bias_rad_s=sim.DEFAULT_GYRO_BIAS_RAD_S)
+    imu = (folder / "mav0/imu0/data.csv").read_bytes()
+    gt = (folder / "mav0/state_groundtruth_estimate0/data.csv").read_bytes()
+    ref = evaluation.evaluate([load_sequence(folder)], ["sins-calibrated", "madgwick-calibrated"], 2.0,
+                              calibration="rest")
+
+    def run(http, data) -> dict:
+        r = http.post("/evaluate", files={"imu": ("data.csv", data[0]), "groundtruth": ("gt.csv", data[1])},
+                      data={"methods": "sins-calibrated,madgwick-calibrated", "calib_seconds": "2",
+                            "calibration": "rest", "name": "SIM_REST"})
+        assert r.status_code == 202, r.text
+        for _ in range(600):
+            job = http.get(r.json()["status_url"]).json()
+            if job["status"] not in ("queued", "running"):
+                return job
+            time.sleep(0.05)
+        raise AssertionError(job)
+
+    moving = sim.simulate(sim.SmoothMotion(rest_s=0.0), duration_s=10.0, rate_hz=200.0, seed=1)
+    mfolder = tmp_path / "SIM_MOVING"
+    sim.write_asl(moving, mfolder, gyro_bias_rad_s=sim.DEFAULT_GYRO_BIAS_RAD_S)
+    mdata = ((mfolder / "mav0/imu0/data.csv").read_bytes(), (mfolder / "mav0/state_groundtruth_estimate0/data.csv").read_bytes())
+    with running_server(Settings()) as srv, httpx.Client(base_url=srv.url, timeout=20) as http:
+        job = run(http, (imu, gt))
+        bad = run(http, mdata)
+    assert job["status"] == "done" and job["result"]["calibration"] == "rest"
+    for row in job["result"]["rows"]:
+        want = ref.row("SIM_REST", row["method"]) if row["sequence"] != "mean" else None
+        if want is not None:
+            assert row["theta_d_mean_deg"] == pytest.approx(want["theta_d_mean_deg"], abs=1e-12)
+            assert row["calibration"] == "rest"
+    assert bad["status"] == "failed" and "no rest of 2 s" in json.dumps(bad)
