@@ -226,29 +226,15 @@ def _sins_tilt(q0, bias, world_up=None, **gains) -> Streamer:
     return TiltCorrectedIntegrator(q0, bias, world_up, TiltParams(**gains))
 
 
-def _madgwick(calibrated: bool) -> StreamFactory:
-    name = "madgwick-calibrated" if calibrated else "madgwick"
+def _library_stream(streamer: Callable[..., Streamer], name: str, calibrated: bool) -> StreamFactory:
+    """How a library filter (`MadgwickStreamer`, `FusionStreamer`) streams: the raw gyro when uncalibrated;
+    calibrated, the bias removed and, given an up, started in the measured-up world (`UpTurned`)."""
 
     def make(q0, bias, world_up=None, **gains) -> Streamer:
         get(name).check_gains(gains)
         if not calibrated:
-            return MadgwickStreamer(q0, None, **gains)
-        st = UpTurned(lambda q: MadgwickStreamer(q, bias, **gains), q0)
-        if world_up is not None:
-            st.set_world_up(world_up)
-        return st
-
-    return make
-
-
-def _fusion(calibrated: bool) -> StreamFactory:
-    name = "fusion-calibrated" if calibrated else "fusion"
-
-    def make(q0, bias, world_up=None, **gains) -> Streamer:
-        get(name).check_gains(gains)
-        if not calibrated:
-            return FusionStreamer(q0, None, **gains)
-        st = UpTurned(lambda q: FusionStreamer(q, bias, **gains), q0)
+            return streamer(q0, None, **gains)
+        st = UpTurned(lambda q: streamer(q, bias, **gains), q0)
         if world_up is not None:
             st.set_world_up(world_up)
         return st
@@ -276,14 +262,14 @@ _RECORDS: list[MethodSpec] = [
                _offline_from_stream("sins-tilt"), stream=_sins_tilt,
                tuning_grid={"gain_rad_s": [0.01, 0.02, 0.03, 0.05, 0.1]}, gain_names=_TILT_FIELDS),
     MethodSpec("madgwick", "ahrs' Madgwick filter, library defaults", True, False, _library(run_madgwick, "madgwick"),
-               stream=_madgwick(False), gain_names=("gain",)),
+               stream=_library_stream(MadgwickStreamer, "madgwick", False), gain_names=("gain",)),
     MethodSpec("aqua", "ahrs' AQUA (Valenti et al.), library defaults", True, False, _library(run_aqua, "aqua")),
     MethodSpec("complementary", "ahrs' complementary filter, library defaults (no heading)", True, False,
                _library(run_complementary, "complementary")),
     MethodSpec("mahony", "ahrs' Mahony filter, library defaults", True, False, _library(run_mahony, "mahony")),
     MethodSpec("vqf", "VQF 6D, library defaults", True, False, _library(run_vqf, "vqf")),
     MethodSpec("madgwick-calibrated", "Madgwick on the calibrated gyro, tuned gain", True, True,
-               _library(run_madgwick, "madgwick-calibrated"), stream=_madgwick(True),
+               _library(run_madgwick, "madgwick-calibrated"), stream=_library_stream(MadgwickStreamer, "madgwick-calibrated", True),
                tuning_grid={"gain": [0.001, 0.003, 0.01, 0.033]}, gain_names=("gain",)),
     MethodSpec("aqua-calibrated", "AQUA on the calibrated gyro, tuned gain", True, True,
                _library(run_aqua, "aqua-calibrated"), tuning_grid={"alpha": [0.0001, 0.0003, 0.001, 0.003]}),
@@ -299,9 +285,9 @@ _RECORDS: list[MethodSpec] = [
     # Peers from PyPI (`service.core.peers`). Fusion: the issue's fixed settings (NWU, gain 0.5, 2000 °/s,
     # acceleration rejection 10°, magnetic rejection 0, recovery 5 s, its own bias corrector), not tuned.
     MethodSpec("fusion", "x-io Fusion AHRS (imufusion), 6-axis, its own gyro bias corrector", True, False,
-               _library(run_fusion, "fusion"), stream=_fusion(False), gain_names=_FUSION_FIELDS),
+               _library(run_fusion, "fusion"), stream=_library_stream(FusionStreamer, "fusion", False), gain_names=_FUSION_FIELDS),
     MethodSpec("fusion-calibrated", "x-io Fusion AHRS on the calibrated gyro", True, True,
-               _library(run_fusion, "fusion-calibrated"), stream=_fusion(True), gain_names=_FUSION_FIELDS),
+               _library(run_fusion, "fusion-calibrated"), stream=_library_stream(FusionStreamer, "fusion-calibrated", True), gain_names=_FUSION_FIELDS),
     # RIANN: attitude only, with a heading of its own, so it cannot honour a session's initial
     # quaternion: offline only (`/sessions` refuses it). Zero-shot on EuRoC (trained on other data).
     MethodSpec("riann", "RIANN, a GRU attitude network (attitude only; tilt of its raw output)", True, False,
