@@ -1,0 +1,116 @@
+"""The in-process Python API: one estimator over arrays or sample by sample, like `vqf.PyVQF`.
+
+    from service import Estimator
+
+    est = Estimator("madgwick-calibrated", q0_wxyz=q0)          # or "orinet", "orinet:NAME", a model name
+    est.calibrate_rest(t_ns[:400], gyro[:400], accel[:400])     # optional: bias (and up) from a rest
+    q = est.run(t_ns, gyro_rad_s, accel_m_s2)                   # (K, 4) [w, x, y, z], one per sample
+
+    est = Estimator("tilt-recipe", q0_wxyz=q0)
+    for k in range(K):                                          # or chunks: the same numbers
+        out = est.update(t_ns[k:k + 1], gyro[k:k + 1], accel[k:k + 1])   # what got finalised (Emitted)
+    tail = est.flush()
+
+It is the same code a service session runs (`service.core.catalogue` streamers, the network `Engine`), so
+an estimator, `orinet evaluate` and a session agree: to rounding for the classical methods (same
+chunking), and within float32 rounding (≤ 1e-6) for the ONNX models across batch shapes. Conventions:
+quaternions `[w, x, y, z]` body→world, times int64 ns, gyro rad/s, accelerometer m/s², bias measured =
+true + b. A network model lags N−1 samples; `flush()` (or `run`) finalises the tail.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from service.calibration import rest_bias, rest_world_up
+from service.core import catalogue
+from service.core import models as model_store
+from service.core.engine import Engine
+from service.core.streaming import Emitted, Samples, Streamer
+from service.errors import ConfigError
+
+
+class Estimator:
+    """One orientation estimator. `method`: a catalogue method (`madgwick-calibrated`, …), `orinet` (the
+    default model), `orinet:NAME` or a model folder's NAME. `q0_wxyz`: the orientation at the first
+    sample. `gyro_bias_rad_s`: a known bias (else zero, or `calibrate_rest`). `gains`: a classical
+    method's gains (default: the tuned ones of `tuned_gains.json`, as sessions use). `world_up`: the up
+    (3,) in the frame of `q0_wxyz` for the methods that use one (`sins-tilt`, the calibrated library
+    filters, `tilt` models), as `orinet evaluate` measures it on its calibration segment; else +z, or
+    what `calibrate_rest` measures."""
+
+    def __init__(self, method: str = "orinet", q0_wxyz=(1.0, 0.0, 0.0, 0.0), gyro_bias_rad_s=None,
+                 gains: dict | None = None, world_up=None):
+        self.method = method
+        self._q0 = np.asarray(q0_wxyz, dtype=float).reshape(-1)
+        self._card = None
+        name = method.strip()
+        if name in catalogue.names():
+            spec = catalogue.get(name)
+            if not spec.streams:
+                raise ConfigError(f"method {name!r} cannot run sample by sample; use service.evaluation offline")
+            g = dict(gains) if gains is not None else catalogue.gains_for(
+                spec, catalogue.load_tuned_gains() if spec.tuned else None)
+            self._streamer: Streamer = catalogue.make_streamer(name, self._q0, gyro_bias_rad_s, **g)
+            self._uses_up = spec.calibrated and spec.needs_accel
+        else:
+            model = catalogue.parse_method_name(name).model if catalogue.is_model_method(name) else name
+            self._card = model_store.read_card(model_store.resolve_model_path(model))
+            if self._card.classical is not None:
+                cm, cg = self._card.classical
+                self._streamer = catalogue.make_streamer(cm, self._q0, gyro_bias_rad_s, **(gains or cg))
+                self._uses_up = catalogue.get(cm).calibrated and catalogue.get(cm).needs_accel
+            else:
+                self._engine = Engine(model_store.load_model(model))
+                self._streamer = self._engine.open(self._q0, gyro_bias_rad_s)
+                self._uses_up = self._card.takes_world_up
+        self.needs_accel = bool(self._streamer.needs_accel)
+        self.lag_samples = int(self._streamer.lag_samples)
+        if world_up is not None:
+            if not self._uses_up:
+                raise ConfigError(f"method {method!r} takes no world up")
+            self._streamer.set_world_up(np.asarray(world_up, dtype=float))
+
+    @property
+    def bias_rad_s(self) -> np.ndarray:
+        return np.asarray(self._streamer.bias_rad_s, dtype=float)
+
+    def set_bias(self, gyro_bias_rad_s) -> None:
+        """Use this gyro bias (rad/s, (3,)) from the next sample on."""
+        self._streamer.set_bias(gyro_bias_rad_s)
+
+    def calibrate_rest(self, t_ns, gyro_rad_s, accel_m_s2=None, quat_wxyz=None) -> np.ndarray:
+        """Bias from a segment at rest (the mean gyro, plus a model's learned rest-to-flight offset) and,
+        for the methods that use one, the world up from its accelerometer seen from `quat_wxyz` (default
+        the initial orientation); before the first sample, as a session's calibration upload does.
+        Returns the bias applied."""
+        g = np.asarray(gyro_rad_s, dtype=float)
+        if g.ndim != 2 or g.shape[1] != 3 or len(g) < 2:
+            raise ConfigError(f"calibrate_rest: gyro_rad_s must be (K ≥ 2, 3), got {g.shape}")
+        bias = rest_bias(g)
+        offset = None if self._card is None else self._card.rest_bias_offset_rad_s
+        if offset is not None:
+            bias = bias + offset
+        self._streamer.set_bias(bias)
+        if self._uses_up and accel_m_s2 is not None:
+            rv = self._card.accel_align_rotvec_rad() if self._card is not None and self._card.classical is None else None
+            q = self._q0 if quat_wxyz is None else np.asarray(quat_wxyz, dtype=float)
+            self._streamer.set_world_up(rest_world_up(np.asarray(t_ns), np.asarray(accel_m_s2, dtype=float), q, rv))
+        return bias
+
+    def update(self, t_ns, gyro_rad_s, accel_m_s2=None) -> Emitted:
+        """Push samples (t_ns (K,) int64 strictly increasing; gyro (K, 3); accel (K, 3) when the method
+        needs it) and get what got finalised (`Emitted`: t_ns, quat_wxyz)."""
+        t = np.atleast_1d(np.asarray(t_ns))
+        g = np.asarray(gyro_rad_s, dtype=float).reshape(len(t), 3)
+        a = None if accel_m_s2 is None else np.asarray(accel_m_s2, dtype=float).reshape(len(t), 3)
+        return self._streamer.push(Samples(t, g, a if self.needs_accel else None))
+
+    def flush(self) -> Emitted:
+        """Finalise what is still pending (a network model's last N−1 samples); the stream ends."""
+        return self._streamer.flush()
+
+    def run(self, t_ns, gyro_rad_s, accel_m_s2=None) -> np.ndarray:
+        """The whole recording at once: (K, 4) quaternions, one per sample (pushed, then flushed)."""
+        out = Emitted.concat([self.update(t_ns, gyro_rad_s, accel_m_s2), self.flush()])
+        return out.quat_wxyz
