@@ -4,7 +4,8 @@
     orinet serve --host 127.0.0.1 --port 8000           # the same, via the CLI
 
 Routers (one per resource, `service.api.routes.ROUTERS`): sessions, calibration (upload), stream
-(WebSocket), jobs, evaluate, models, health, metrics. What the app holds and runs between requests
+(WebSocket), jobs, evaluate, models, health, metrics; /docs and /redoc from local assets
+(`service.api.docs`). What the app holds and runs between requests
 (sessions, jobs, the inference worker, middleware) is `service.api.runtime`. Errors map to responses
 in `service.api.errors` only.
 """
@@ -20,6 +21,7 @@ from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.utils import get_openapi
 
+from service.api.docs import install_docs
 from service.api.errors import CloseCode, install_handlers
 from service.api.routes import ROUTERS
 from service.api.routes.health import service_version
@@ -55,7 +57,7 @@ Quaternions are `[w, x, y, z]` (Hamilton, body→world); gyro `[x, y, z]` rad/s;
   4429 rate limited, 1011 internal error, 1009 frame above the transport limit, 1012 server shutdown.
 
 **Auth** — when `ORINET_API_TOKEN` is set: `Authorization: Bearer TOKEN` (or `?token=TOKEN`) on every
-request and WebSocket; `/docs` and `/openapi.json` stay open. Both are masked in uvicorn's logs.
+request and WebSocket; `/docs`, `/redoc` and `/openapi.json` stay open. Both are masked in uvicorn's logs.
 """
 
 
@@ -90,9 +92,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version=service_version(),
         description=DESCRIPTION,
         lifespan=lifespan,
+        docs_url=None,  # /docs and /redoc from local assets instead (service.api.docs)
+        redoc_url=None,
     )
     app.state.ctx = ctx
     install_handlers(app)
+    install_docs(app)
     for router in ROUTERS:
         app.include_router(router)
 

@@ -15,8 +15,14 @@ from urllib.parse import parse_qs, unquote_plus, urlsplit
 
 from service.api.errors import CloseCode, ErrorCode
 
-# The API description carries no data; it stays readable without the token.
+# The API description carries no data; it stays readable without the token, and so do the docs pages'
+# own scripts, CSS and favicon (`service.api.docs`: a browser sends no bearer token for a <script src>).
 OPEN_PATHS = frozenset({"/docs", "/docs/oauth2-redirect", "/redoc", "/openapi.json"})
+OPEN_PREFIXES = ("/docs/static/",)
+
+
+def is_open(path: str | None) -> bool:
+    return path is not None and (path in OPEN_PATHS or path.startswith(OPEN_PREFIXES))
 
 
 async def _send_json(send, status: int, body: dict, headers: list[tuple[bytes, bytes]] | None = None) -> None:
@@ -54,7 +60,7 @@ class TokenAuthMiddleware:
 
     async def __call__(self, scope, receive, send):
         kind = scope["type"]
-        if kind not in ("http", "websocket") or scope.get("path") in OPEN_PATHS or self._ok(scope):
+        if kind not in ("http", "websocket") or is_open(scope.get("path")) or self._ok(scope):
             await self.app(scope, receive, send)
             return
         if kind == "http":
