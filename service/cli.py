@@ -16,6 +16,7 @@ from types import ModuleType
 
 from service.commands import calibrate, evaluate, score, serve
 from service.errors import CalibrationError, ConfigError, DataFormatError, ModelError, OriNetError
+from service.version import package_version
 
 COMMANDS: dict[str, tuple[ModuleType, str]] = {
     "evaluate": (evaluate, "score EuRoC sequences with baselines and models (Tables IV and V)"),
@@ -63,6 +64,7 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     """The parser; each subcommand's parser has its module's `run` as the default `handler`. A torch
     command's module is imported only when `argv` runs it."""
     parser = argparse.ArgumentParser(prog="orinet", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"orinet {package_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
     for name, (mod, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text)

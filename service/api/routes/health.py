@@ -3,23 +3,20 @@
 from __future__ import annotations
 
 import time
-from importlib import metadata
 
 from fastapi import APIRouter, Response
 from starlette.concurrency import run_in_threadpool
 
 from service.api.routes.deps import CtxDep
 from service.api.schemas import HealthResponse
+from service.version import package_version
 
 router = APIRouter(tags=["health"])
 
 
 def service_version() -> str:
-    """The installed package's version (`orinet-service`), "unknown" when it runs uninstalled."""
-    try:
-        return metadata.version("orinet-service")
-    except metadata.PackageNotFoundError:
-        return "unknown"
+    """The installed package's version (`orinet-service`), else pyproject's, else "unknown"."""
+    return package_version()
 
 
 @router.get(
