@@ -7,11 +7,19 @@ from importlib import metadata
 from pathlib import Path
 
 import pytest
+from server import running_server
 
 from service import cli, version
+from service.api.settings import Settings
 
 REPO = Path(__file__).resolve().parents[1]
 PYPROJECT_VERSION = tomllib.loads((REPO / "pyproject.toml").read_text(encoding="utf-8"))["project"]["version"]
+
+
+@pytest.fixture(scope="module")
+def srv():
+    with running_server(Settings()) as s:
+        yield s
 
 
 def test_cli_version_prints_the_version_and_exits_0(capsys, monkeypatch):
@@ -28,3 +36,16 @@ def test_cli_version_prints_the_version_and_exits_0(capsys, monkeypatch):
         cli.main(["--version"])
     assert exc.value.code == 0
     assert capsys.readouterr().out == f"orinet {PYPROJECT_VERSION}\n"
+
+
+def test_root_is_an_index_of_the_service(http):
+    r = http.get("/")
+    assert r.status_code == 200
+    assert r.json() == {
+        "service": "OriNet orientation service",
+        "version": metadata.version("orinet-service"),
+        "links": {"docs": "/docs", "redoc": "/redoc", "openapi": "/openapi.json", "health": "/health",
+                  "models": "/models"},
+    }
+    for path in r.json()["links"].values():
+        assert http.get(path).status_code == 200, path

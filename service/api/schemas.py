@@ -205,6 +205,20 @@ class HealthResponse(BaseModel):
     inference_queue: int = Field(description="requests waiting for the inference worker")
 
 
+class IndexLinks(BaseModel):
+    docs: str = Field(description="the interactive API documentation (Swagger UI)")
+    redoc: str = Field(description="the API reference (ReDoc)")
+    openapi: str = Field(description="the API description, OpenAPI JSON")
+    health: str = Field(description="liveness and the installed methods")
+    models: str = Field(description="the model cards and the valid method names")
+
+
+class IndexResponse(BaseModel):
+    service: str
+    version: str
+    links: IndexLinks
+
+
 class ModelsResponse(BaseModel):
     default: str | None
     methods: list[str]

@@ -3,6 +3,7 @@ this order (which is also the order of the paths in the API description):
 
 | module | routes |
 |---|---|
+| `index` | `GET /` |
 | `sessions` | `POST /sessions`, `GET /sessions`, `GET /sessions/{id}`, `DELETE /sessions/{id}` |
 | `calibration` | `POST /sessions/{id}/calibration` (a job) |
 | `stream` | `WS /sessions/{id}/stream` |
@@ -19,9 +20,10 @@ A route reaches what the service holds (`service.api.runtime`) through the `Anno
 
 from __future__ import annotations
 
-from service.api.routes import calibration, evaluate, health, jobs, metrics, models, sessions, stream
+from service.api.routes import calibration, evaluate, health, index, jobs, metrics, models, sessions, stream
 
 ROUTERS = (
+    index.router,
     sessions.router,
     calibration.router,
     stream.router,
