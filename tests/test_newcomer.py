@@ -11,8 +11,20 @@ from server import running_server
 
 from service import cli, version
 from service.api.settings import Settings
+from service.errors import DataFormatError
+from service.formats import euroc
 
 REPO = Path(__file__).resolve().parents[1]
+IMU_CSV = ("#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
+           "a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]\n"
+           + "".join(f"{1403715273262142976 + k * 5_000_000},-0.099134,0.142552,0.025831,8.1476,-0.37,-2.4" + "\n"
+                     for k in range(5)))
+GT_CSV = ("#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], q_RS_y [], q_RS_z [], "
+          "v_RS_R_x [m s^-1], v_RS_R_y [m s^-1], v_RS_R_z [m s^-1], b_w_RS_S_x [rad s^-1], b_w_RS_S_y [rad s^-1], "
+          "b_w_RS_S_z [rad s^-1], b_a_RS_S_x [m s^-2], b_a_RS_S_y [m s^-2], b_a_RS_S_z [m s^-2]\n"
+          + "".join(f"{1403715273262142976 + k * 5_000_000},0.878612,2.142470,0.947262,0.060514,-0.828459,-0.058956,"
+                    "-0.553641,0.009474,-0.014009,-0.002145,-0.002229,0.020700,0.076350,-0.012492,0.547666,0.069073\n"
+                    for k in range(5)))
 PYPROJECT_VERSION = tomllib.loads((REPO / "pyproject.toml").read_text(encoding="utf-8"))["project"]["version"]
 
 
@@ -49,3 +61,25 @@ def test_root_is_an_index_of_the_service(http):
     }
     for path in r.json()["links"].values():
         assert http.get(path).status_code == 200, path
+
+
+def test_swapped_euroc_files_say_they_look_swapped(http):
+    with pytest.raises(DataFormatError) as exc:
+        euroc.read_imu_csv(GT_CSV, source="imu.csv")
+    assert str(exc.value) == (
+        "imu.csv, line 2: expected 7 columns (t_ns, gyro xyz, accel xyz), found 17: this looks like a ground-truth "
+        "file (state_groundtruth_estimate0/data.csv); were the files swapped?")
+    with pytest.raises(DataFormatError) as exc:
+        euroc.read_groundtruth_csv(IMU_CSV, source="gt.csv")
+    assert str(exc.value) == (
+        "gt.csv, line 2: expected 8 or 17 columns (t_ns, p xyz, q wxyz, then optionally v xyz, gyro bias xyz, "
+        "accel bias xyz), found 7: this looks like an IMU file (imu0/data.csv); were the files swapped?")
+    with pytest.raises(DataFormatError) as exc:  # a count that is neither: the plain message, as before
+        euroc.read_imu_csv(IMU_CSV.replace(",-2.4\n", "\n"), source="imu.csv")
+    assert str(exc.value) == "imu.csv, line 2: expected 7 columns, found 6"
+    r = http.post("/evaluate", files={"imu": ("gt.csv", GT_CSV.encode()), "groundtruth": ("imu.csv", IMU_CSV.encode())},
+                  data={"methods": "sins"})
+    assert r.status_code == 422
+    assert r.json() == {"detail": "gt.csv, line 2: expected 7 columns (t_ns, gyro xyz, accel xyz), found 17: this looks "
+                                  "like a ground-truth file (state_groundtruth_estimate0/data.csv); were the files "
+                                  "swapped?", "code": "bad_data"}

@@ -27,6 +27,10 @@ IMU_REL = "mav0/imu0/data.csv"
 GT_REL = "mav0/state_groundtruth_estimate0/data.csv"
 IMU_COLUMNS = 7
 GT_COLUMNS = (8, 17)
+IMU_FIELDS = "t_ns, gyro xyz, accel xyz"
+GT_FIELDS = "t_ns, p xyz, q wxyz, then optionally v xyz, gyro bias xyz, accel bias xyz"
+IMU_LOOKS = "this looks like an IMU file (imu0/data.csv); were the files swapped?"
+GT_LOOKS = "this looks like a ground-truth file (state_groundtruth_estimate0/data.csv); were the files swapped?"
 MAX_ZIP_UNCOMPRESSED_BYTES = 512 * 1024 * 1024  # a zip bomb stops here
 INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
 GAP_FACTOR = 1.5  # an interval above 1.5× the median interval is reported as a gap
@@ -44,10 +48,14 @@ def _decode(data: bytes | str, source: str) -> str:
         raise DataFormatError(f"not UTF-8 text (byte {exc.start}); expected a CSV file", source=source) from None
 
 
-def _parse_rows(text: str, source: str, allowed_columns: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray, list[int]]:
+def _parse_rows(text: str, source: str, allowed_columns: tuple[int, ...],
+                swapped: tuple[str, tuple[int, ...], str] | None = None) -> tuple[np.ndarray, np.ndarray, list[int]]:
     """Parse numeric CSV rows. Returns (t_ns int64 (K,), values float64 (K, C-1), line numbers).
 
     Header lines start with '#' or contain a letter in the first cell; blank lines are skipped.
+    `swapped`: (this file's fields, the other file type's column counts, what such a file looks like): a
+    first data row with the other type's column count (an IMU CSV given as ground truth, or the reverse)
+    gets an error that spells out the fields and says so.
     """
     t_list: list[int] = []
     rows: list[list[float]] = []
@@ -69,6 +77,10 @@ def _parse_rows(text: str, source: str, allowed_columns: tuple[int, ...]) -> tup
         if ncols is None:
             if len(cells) not in allowed_columns:
                 want = " or ".join(str(c) for c in allowed_columns)
+                if swapped is not None and len(cells) in swapped[1]:
+                    fields, _, looks = swapped
+                    raise DataFormatError(f"expected {want} columns ({fields}), found {len(cells)}: {looks}",
+                                          source=source, line=lineno)
                 raise DataFormatError(
                     f"expected {want} columns, found {len(cells)}", source=source, line=lineno
                 )
@@ -129,14 +141,16 @@ def gap_warnings(t_ns: np.ndarray, source: str, lines: list[int] | None = None) 
 
 def read_imu_csv(data: bytes | str, source: str = "imu0/data.csv") -> tuple[ImuData, list[str]]:
     """Read an EuRoC `imu0/data.csv`. Returns the data and gap warnings."""
-    t, vals, lines = _parse_rows(_decode(data, source), source, (IMU_COLUMNS,))
+    t, vals, lines = _parse_rows(_decode(data, source), source, (IMU_COLUMNS,),
+                                 swapped=(IMU_FIELDS, GT_COLUMNS, GT_LOOKS))
     imu = ImuData(t_ns=t, gyro_rad_s=vals[:, 0:3].copy(), accel_m_s2=vals[:, 3:6].copy())
     return imu, gap_warnings(t, source, lines)
 
 
 def read_groundtruth_csv(data: bytes | str, source: str = "state_groundtruth_estimate0/data.csv") -> GroundTruth:
     """Read an EuRoC ground-truth CSV (8 or 17 columns). Quaternions are normalised; zero norm is an error."""
-    t, vals, lines = _parse_rows(_decode(data, source), source, GT_COLUMNS)
+    t, vals, lines = _parse_rows(_decode(data, source), source, GT_COLUMNS,
+                                 swapped=(GT_FIELDS, (IMU_COLUMNS,), IMU_LOOKS))
     q = vals[:, 3:7]
     with np.errstate(over="ignore"):
         n = np.linalg.norm(q, axis=1)
