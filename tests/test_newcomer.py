@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import tomllib
 from importlib import metadata
 from pathlib import Path
 
+import numpy as np
 import pytest
 from server import running_server
 
@@ -13,6 +15,7 @@ from service import cli, version
 from service.api.settings import Settings
 from service.errors import DataFormatError
 from service.formats import euroc
+from service.formats.estimates import read_estimate_csv, write_estimate_csv
 
 REPO = Path(__file__).resolve().parents[1]
 IMU_CSV = ("#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
@@ -83,3 +86,42 @@ def test_swapped_euroc_files_say_they_look_swapped(http):
     assert r.json() == {"detail": "gt.csv, line 2: expected 7 columns (t_ns, gyro xyz, accel xyz), found 17: this looks "
                                   "like a ground-truth file (state_groundtruth_estimate0/data.csv); were the files "
                                   "swapped?", "code": "bad_data"}
+
+
+def test_score_reads_a_tum_trajectory(tmp_sequence, tmp_path, capsys):
+    """`timestamp tx ty tz qx qy qz qw` in seconds, space-separated: read as t_ns (exact) and wxyz, and
+    scored as the same estimate in our CSV layout is."""
+    gt = euroc.load_sequence(tmp_sequence).groundtruth
+    t, q = gt.t_ns[::4], gt.quat_wxyz[::4].copy()
+    rng = np.random.default_rng(5)
+    q += rng.normal(0, 0.01, q.shape)  # an estimate that is off, so that the scores say something
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    tum = tmp_path / "est.tum"
+    with tum.open("w", encoding="utf-8") as fh:
+        fh.write("# timestamp tx ty tz qx qy qz qw\n")
+        for ts, (w, x, y, z) in zip(t.tolist(), q.tolist()):
+            fh.write(f"{ts // 10**9}.{ts % 10**9:09d} 0.1 -0.2 0.3 {x!r} {y!r} {z!r} {w!r}\n")
+    asl = tmp_path / "est.csv"
+    write_estimate_csv(asl, t, q)
+    est = read_estimate_csv(tum)
+    assert est.layout == "tum" and est.t_ns.dtype == np.int64
+    np.testing.assert_array_equal(est.t_ns, t)
+    np.testing.assert_allclose(est.quat_wxyz, q, rtol=0, atol=1e-15)
+    docs = []
+    for path in (tum, asl):
+        out = tmp_path / f"{path.name}.json"
+        assert cli.main(["score", str(path), "--groundtruth", str(tmp_sequence), "--json", str(out)]) == 0
+        docs.append(json.loads(out.read_text()))
+    capsys.readouterr()
+    assert docs[0]["layout"] == "tum" and docs[1]["layout"] == "asl"
+    assert docs[0]["samples"] == len(t) and docs[0]["theta_d_mean_deg"] > 0.1
+    for doc in docs:
+        del doc["layout"], doc["estimate"], doc["groundtruth"]
+    assert docs[0] == pytest.approx(docs[1], rel=1e-12, abs=1e-12)
+    bad = tmp_path / "bad.tum"
+    bad.write_text("1403715273.26 0 0 0 0 0 0 1\n1403715273.27 0 0 0 0 0 1\n", encoding="utf-8")
+    with pytest.raises(DataFormatError) as exc:
+        read_estimate_csv(bad)
+    assert str(exc.value) == (
+        f"{bad}, line 2: expected 8 space-separated (TUM: timestamp tx ty tz qx qy qz qw) columns, found 7")
+    assert cli.main(["score", str(bad), "--groundtruth", str(tmp_sequence)]) == 3

@@ -1,6 +1,7 @@
 """`orinet score EST.csv --groundtruth GT [--json FILE]`: Tables IV and V of one estimate file.
 
-EST.csv: `#timestamp [ns],qw,qx,qy,qz` or the OriNet published layout. GT: an EuRoC ground-truth CSV,
+EST.csv: `#timestamp [ns],qw,qx,qy,qz`, the OriNet published layout, or a TUM trajectory
+(`timestamp tx ty tz qx qy qz qw`, seconds). GT: an EuRoC ground-truth CSV,
 an ASL sequence folder, or a .zip of one. Ground truth is slerp-interpolated at the estimate's instants,
 the estimate first-state aligned, and every sample inside the ground-truth span scored.
 """

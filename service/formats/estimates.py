@@ -3,6 +3,10 @@
 OriNet published layout (`shared/data/orinet_published/*.csv`):
 `Time,,OriNet_Q0,OriNet_Q1,OriNet_Q2,OriNet_Q3,,GT_Q0,GT_Q1,GT_Q2,GT_Q3` with `Time` in ns written in
 floating point (≈10 µs resolution); Q0..Q3 are w, x, y, z.
+
+TUM trajectory layout (`timestamp tx ty tz qx qy qz qw`, whitespace-separated, timestamp in seconds,
+`#` comments): detected from the first data row (no comma, 8 cells); the seconds are converted to
+integer ns exactly (decimal, rounded to the nearest ns) and xyzw to wxyz; the position is ignored.
 """
 
 from __future__ import annotations
@@ -10,6 +14,7 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass
+from decimal import Decimal
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +29,20 @@ class Estimate:
     t_ns: np.ndarray
     quat_wxyz: np.ndarray
     quat_gt_wxyz: np.ndarray | None = None
-    layout: str = "asl"
+    layout: str = "asl"  # "asl", "orinet_published" or "tum"
+
+
+TUM_COLUMNS = 8  # timestamp tx ty tz qx qy qz qw
+
+
+def _is_header(line: str, lineno: int) -> bool:
+    return not line or line.startswith("#") or (lineno == 1 and any(c.isalpha() for c in line.split(",")[0]))
+
+
+def _seconds_to_ns(cell: str) -> int:
+    """A TUM timestamp (decimal seconds) as integer ns, exactly: `Decimal`, not float (whose spacing at
+    1.4e9 s is 238 ns). Raises ValueError/ArithmeticError for a cell that is not a finite number."""
+    return int((Decimal(cell) * 1_000_000_000).to_integral_value())
 
 
 def _read_text(data: bytes | str | os.PathLike, source: str | None) -> tuple[str, str]:
@@ -47,27 +65,35 @@ def _read_text(data: bytes | str | os.PathLike, source: str | None) -> tuple[str
 
 
 def read_estimate_csv(data: bytes | str | os.PathLike, source: str | None = None) -> Estimate:
-    """Read an estimate in our layout or the OriNet published layout (detected from the header)."""
+    """Read an estimate in our layout, the OriNet published layout (detected from the header) or the TUM
+    trajectory layout (detected from the first data row)."""
     text, src = _read_text(data, source)
     lines = text.splitlines()
     header = next((ln for ln in lines if ln.strip()), "")
     published = header.replace(" ", "").lower().startswith("time,,orinet_q0")
+    first = next((ln.strip() for k, ln in enumerate(lines, start=1) if not _is_header(ln.strip(), k)), "")
+    tum = not published and "," not in first and len(first.split()) == TUM_COLUMNS
     t: list[int] = []
     q: list[list[float]] = []
     g: list[list[float]] = []
-    want = 11 if published else 5
+    want = 11 if published else TUM_COLUMNS if tum else 5
     for lineno, raw in enumerate(lines, start=1):
         line = raw.strip()
-        if not line or line.startswith("#") or (lineno == 1 and any(c.isalpha() for c in line.split(",")[0])):
+        if _is_header(line, lineno):
             continue
-        cells = [c.strip() for c in line.split(",")]
+        cells = line.split() if tum else [c.strip() for c in line.split(",")]
         if len(cells) != want:
-            raise DataFormatError(f"expected {want} columns, found {len(cells)}", source=src, line=lineno)
+            what = " space-separated (TUM: timestamp tx ty tz qx qy qz qw)" if tum else ""
+            raise DataFormatError(f"expected {want}{what} columns, found {len(cells)}", source=src, line=lineno)
         try:
-            # published Time is float ns (e.g. 1.40363685954167E+018); ours is an integer
-            ts = round(float(cells[0])) if published else int(cells[0])
-            nums = [float(c) for c in (cells[2:6] + cells[7:11] if published else cells[1:5])]
-        except (ValueError, OverflowError):  # OverflowError: int(round(inf)) of a published Time
+            if tum:  # seconds; qx qy qz qw
+                ts = _seconds_to_ns(cells[0])
+                nums = [float(c) for c in (cells[7], *cells[4:7])]
+            else:
+                # published Time is float ns (e.g. 1.40363685954167E+018); ours is an integer
+                ts = round(float(cells[0])) if published else int(cells[0])
+                nums = [float(c) for c in (cells[2:6] + cells[7:11] if published else cells[1:5])]
+        except (ValueError, ArithmeticError):  # int(round(inf)) of a published Time; a bad TUM decimal
             raise DataFormatError("a cell is not a number", source=src, line=lineno) from None
         if not all(math.isfinite(v) for v in nums):
             raise DataFormatError("a value is not finite", source=src, line=lineno)
@@ -93,7 +119,7 @@ def read_estimate_csv(data: bytes | str | os.PathLike, source: str | None = None
     if published:
         ga = np.array(g)
         ga /= np.linalg.norm(ga, axis=1, keepdims=True)
-    return Estimate(np.array(t, dtype=np.int64), qa, ga, "orinet_published" if published else "asl")
+    return Estimate(np.array(t, dtype=np.int64), qa, ga, "orinet_published" if published else "tum" if tum else "asl")
 
 
 def write_estimate_csv(path: str | os.PathLike, t_ns: np.ndarray, quat_wxyz: np.ndarray) -> None:
