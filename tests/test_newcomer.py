@@ -13,6 +13,7 @@ from server import running_server
 
 from service import cli, version
 from service.api.settings import Settings
+from service.core import catalogue
 from service.errors import DataFormatError
 from service.formats import euroc
 from service.formats.estimates import read_estimate_csv, write_estimate_csv
@@ -125,3 +126,12 @@ def test_score_reads_a_tum_trajectory(tmp_sequence, tmp_path, capsys):
     assert str(exc.value) == (
         f"{bad}, line 2: expected 8 space-separated (TUM: timestamp tx ty tz qx qy qz qw) columns, found 7")
     assert cli.main(["score", str(bad), "--groundtruth", str(tmp_sequence)]) == 3
+
+
+def test_openapi_method_description_names_every_streamable_method(http):
+    r = http.get("/openapi.json")
+    assert r.status_code == 200
+    description = r.json()["components"]["schemas"]["CreateSessionRequest"]["properties"]["method"]["description"]
+    names = [m.strip().split(" ")[0] for m in description.split("|")]
+    assert names == ["orinet", "orinet:NAME", *catalogue.streamable_names()]
+    assert {"madgwick-calibrated", "fusion-calibrated"} <= set(names)

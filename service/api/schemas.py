@@ -12,7 +12,12 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from service.core.catalogue import streamable_names
 from service.core.gates import Gate
+
+# Every method a session can stream, from the catalogue (so that a method added there is documented here).
+METHOD_DESCRIPTION = ("orinet (the default model) | orinet:NAME (an installed model) | "
+                      + " | ".join(streamable_names()))
 
 Q_IDENTITY_EXAMPLE = [0.060514, -0.828459, -0.058956, -0.553641]  # V1_01_easy's first ground-truth pose
 
@@ -64,7 +69,7 @@ class CreateSessionRequest(BaseModel):
     initial_quaternion: list[float] = Field(
         description="orientation [w, x, y, z] at the first streamed sample's t_ns; normalised if not unit"
     )
-    method: str = Field("orinet", description="orinet | orinet:NAME | sins | sins-calibrated | sins-tilt")
+    method: str = Field("orinet", description=METHOD_DESCRIPTION)
     gyro_bias: list[float] | None = Field(None, description="gyro bias [x, y, z] rad/s; default zero")
     gate: Gate | None = Field(None, description="orinet only: average | dq_net | weighting; default the model card's")
 
