@@ -135,3 +135,12 @@ def test_openapi_method_description_names_every_streamable_method(http):
     names = [m.strip().split(" ")[0] for m in description.split("|")]
     assert names == ["orinet", "orinet:NAME", *catalogue.streamable_names()]
     assert {"madgwick-calibrated", "fusion-calibrated"} <= set(names)
+
+
+def test_post_sessions_documents_no_404(http):
+    r = http.get("/openapi.json")
+    assert r.status_code == 200
+    paths = r.json()["paths"]
+    assert sorted(paths["/sessions"]["post"]["responses"]) == ["201", "422", "503"]
+    for method in ("get", "delete"):  # the routes that take a session id keep theirs
+        assert paths["/sessions/{session_id}"][method]["responses"]["404"]["description"] == "unknown or expired session"

@@ -58,7 +58,8 @@ def session_response(s: Session) -> SessionResponse:
     "",
     status_code=status.HTTP_201_CREATED,
     response_model=SessionCreatedResponse,
-    responses={**SESSION_ERRORS, 503: {"model": ErrorResponse, "description": "session limit reached"}},
+    # no 404: creating names no session yet
+    responses={422: SESSION_ERRORS[422], 503: {"model": ErrorResponse, "description": "session limit reached"}},
     summary="Create a streaming session",
 )
 async def create_session(body: CreateSessionRequest, ctx: CtxDep) -> SessionCreatedResponse:
