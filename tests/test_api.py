@@ -73,7 +73,7 @@ def test_session_lifecycle(http):
     made = create(http, method="sins-calibrated", gyro_bias=[0.001, -0.002, 0.003])
     sid = made["session_id"]
     assert len(sid) >= 32 and made["method"] == "sins-calibrated" and made["window_size"] == 1
-    assert made["normalized"] is True  # Q0 has 6 digits: its norm is not exactly 1
+    assert made["normalized"] is False  # Q0 has 6 digits: its norm is 1 - 2e-7, not off noticeably
     np.testing.assert_allclose(made["initial_quaternion"], np.array(Q0) / np.linalg.norm(Q0), rtol=0, atol=1e-15)
     info = http.get(f"/sessions/{sid}").json()
     assert info["session_id"] == sid and info["gyro_bias"] == [0.001, -0.002, 0.003]

@@ -144,3 +144,23 @@ def test_post_sessions_documents_no_404(http):
     assert sorted(paths["/sessions"]["post"]["responses"]) == ["201", "422", "503"]
     for method in ("get", "delete"):  # the routes that take a session id keep theirs
         assert paths["/sessions/{session_id}"][method]["responses"]["404"]["description"] == "unknown or expired session"
+
+
+def test_euroc_first_quaternion_is_not_flagged_normalized(http):
+    q0 = [0.060514, -0.828459, -0.058956, -0.553641]  # V1_01_easy's first pose, 6 decimals: norm 1 - 2.1e-7
+    assert abs(float(np.linalg.norm(q0)) - 1.0) == pytest.approx(2.1e-7, rel=0.05)
+    cases = [(q0, False),
+             (np.asarray(q0, dtype=np.float32).tolist(), False),  # float32-rounded
+             ([1.0, 0.0, 0.0, 1e-3], False),  # norm 1 + 5e-7
+             ([1.0, 0.0, 0.0, 2e-3], True),  # norm 1 + 2e-6
+             ([2, 0, 0, 0], True)]
+    for q, flagged in cases:
+        r = http.post("/sessions", json={"initial_quaternion": q, "method": "sins"})
+        assert r.status_code == 201, r.text
+        made = r.json()
+        assert made["normalized"] is flagged, q
+        np.testing.assert_allclose(made["initial_quaternion"], np.asarray(q, float) / np.linalg.norm(q), rtol=0, atol=1e-15)
+        assert http.delete(f"/sessions/{made['session_id']}").status_code == 204
+    schema = http.get("/openapi.json").json()["components"]["schemas"]["SessionCreatedResponse"]
+    assert schema["properties"]["normalized"]["description"].startswith(
+        "true when the given initial quaternion's norm was more than 1e-6 from 1,")

@@ -15,6 +15,13 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from service.core.catalogue import streamable_names
 from service.core.gates import Gate
 
+# `normalized` means "the server had to normalise the initial quaternion noticeably": |‖q‖ − 1| above this.
+# The quaternion is divided by its norm either way; the flag is for a client that sent something that was
+# not meant to be unit (wrong order, degrees, a typo). A unit quaternion written with 6 decimals (EuRoC's
+# ground truth, V1_01's first pose: ‖q‖ ≈ 1 − 2e-7) or rounded to float32 (~6e-8) stays below it.
+NORMALIZED_TOLERANCE = 1e-6
+_TOL_TEXT = f"{NORMALIZED_TOLERANCE:g}".replace("e-0", "e-")  # 1e-6, not 1e-06
+
 # Every method a session can stream, from the catalogue (so that a method added there is documented here).
 METHOD_DESCRIPTION = ("orinet (the default model) | orinet:NAME (an installed model) | "
                       + " | ".join(streamable_names()))
@@ -90,7 +97,11 @@ class SessionCreatedResponse(BaseModel):
     window_size: int = Field(description="samples per window N (1 for classical methods); outputs lag N−1 samples")
     created_at: datetime
     initial_quaternion: list[float] = Field(description="the initial quaternion as used (unit)")
-    normalized: bool = Field(description="true when the given initial quaternion was not unit and was normalised")
+    normalized: bool = Field(
+        description=f"true when the given initial quaternion's norm was more than {_TOL_TEXT} from 1, so that the "
+        "server had to normalise it noticeably (a unit quaternion rounded to 6 decimals or to float32 is not "
+        "flagged); the quaternion is normalised either way"
+    )
     stream_url: str = Field(description="path of the WebSocket stream")
     advisory: str | None = Field(
         None, description="set when a classical method measured more accurate than this session's model "

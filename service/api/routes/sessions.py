@@ -11,6 +11,7 @@ from service.api.errors import CloseCode
 from service.api.routes.deps import CtxDep, SessionDep
 from service.api.runtime.sessions import Session
 from service.api.schemas import (
+    NORMALIZED_TOLERANCE,
     CalibrationStatus,
     CreateSessionRequest,
     ErrorResponse,
@@ -64,7 +65,7 @@ def session_response(s: Session) -> SessionResponse:
 )
 async def create_session(body: CreateSessionRequest, ctx: CtxDep) -> SessionCreatedResponse:
     """Create a session. `initial_quaternion` is the orientation at the first streamed sample's t_ns
-    (normalised when not unit; `normalized` says so). Then open `WS /sessions/{session_id}/stream`.
+    (always normalised; `normalized` says whether its norm was more than 1e-6 from 1). Then open `WS /sessions/{session_id}/stream`.
 
     ```
     curl -X POST localhost:8000/sessions -H 'content-type: application/json' \\
@@ -81,7 +82,8 @@ async def create_session(body: CreateSessionRequest, ctx: CtxDep) -> SessionCrea
         window_size=s.window_size,
         created_at=s.created_at,
         initial_quaternion=_as_list(s.initial_quaternion),
-        normalized=abs(norm - 1.0) > 1e-9,
+        # the tolerance and what the flag means: schemas.NORMALIZED_TOLERANCE
+        normalized=abs(norm - 1.0) > NORMALIZED_TOLERANCE,
         stream_url=f"/sessions/{s.session_id}/stream",
         advisory=advisory(models_dir(), s.method.model_name) if s.method.model_name else None,
     )
