@@ -417,11 +417,11 @@ def test_evaluate_upload_rows_equal_the_function_api_and_plot_is_png(http, excer
 
 @pytest.mark.slow
 def test_evaluate_archive_and_default_methods(no_default_srv, excerpt):
-    """Without a default model the default methods (orinet, sins-calibrated, sins-tilt) leave `orinet`
-    out, with a warning; naming `orinet` then is a 422."""
+    """Without a default model the default methods (orinet, madgwick-calibrated, sins-calibrated, sins-tilt)
+    leave `orinet` out, with a warning; naming `orinet` then is a 422."""
 
     if not paths.tuned_gains_path().is_file():
-        pytest.skip(f"{paths.tuned_gains_path()} is missing (sins-tilt, a default method, needs it)")
+        pytest.skip(f"{paths.tuned_gains_path()} is missing (sins-tilt and madgwick-calibrated, default methods, need it)")
     imu_b, gt_b = excerpt
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
@@ -434,7 +434,8 @@ def test_evaluate_archive_and_default_methods(no_default_srv, excerpt):
         job = wait_job(c, r.json()["status_url"])
         assert job["status"] == "done", job
         assert [(x["sequence"], x["method"]) for x in job["result"]["rows"]] == [
-            ("V1_cut", "sins-calibrated"), ("V1_cut", "sins-tilt"), ("mean", "sins-calibrated"), ("mean", "sins-tilt")]
+            ("V1_cut", "madgwick-calibrated"), ("V1_cut", "sins-calibrated"), ("V1_cut", "sins-tilt"),
+            ("mean", "madgwick-calibrated"), ("mean", "sins-calibrated"), ("mean", "sins-tilt")]
         assert job["result"]["warnings"][0] == (
             "no default model is installed: 'orinet' was left out of the default methods")
         by = {x["method"]: x for x in job["result"]["rows"] if x["sequence"] == "V1_cut"}

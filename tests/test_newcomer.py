@@ -164,3 +164,15 @@ def test_euroc_first_quaternion_is_not_flagged_normalized(http):
     schema = http.get("/openapi.json").json()["components"]["schemas"]["SessionCreatedResponse"]
     assert schema["properties"]["normalized"]["description"].startswith(
         "true when the given initial quaternion's norm was more than 1e-6 from 1,")
+
+
+def test_evaluate_default_methods_include_madgwick_calibrated(srv, http):
+    from service.api.routes.evaluate import plan_methods
+
+    assert plan_methods(srv.ctx, None) == (["orinet", "madgwick-calibrated", "sins-calibrated", "sins-tilt"], [])
+    r = http.get("/openapi.json")
+    assert r.status_code == 200
+    schema = r.json()
+    ref = schema["paths"]["/evaluate"]["post"]["requestBody"]["content"]["multipart/form-data"]["schema"]["$ref"]
+    form = schema["components"]["schemas"][ref.rsplit("/", 1)[1]]["properties"]["methods"]
+    assert form["description"] == "comma list; default orinet,madgwick-calibrated,sins-calibrated,sins-tilt"

@@ -20,7 +20,9 @@ from service.paths import models_dir
 
 router = APIRouter(tags=["evaluate"])
 
-DEFAULT_METHODS = "orinet,sins-calibrated,sins-tilt"
+# The default model and the classical methods the service can recommend over it (leaderboard.advisory
+# names madgwick-calibrated on EuRoC), so that a default evaluation shows what a session's advisory says.
+DEFAULT_METHODS = "orinet,madgwick-calibrated,sins-calibrated,sins-tilt"
 MAX_CALIB_SECONDS = 60.0
 
 
