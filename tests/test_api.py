@@ -73,7 +73,7 @@ def test_session_lifecycle(http):
     made = create(http, method="sins-calibrated", gyro_bias=[0.001, -0.002, 0.003])
     sid = made["session_id"]
     assert len(sid) >= 32 and made["method"] == "sins-calibrated" and made["window_size"] == 1
-    assert made["normalized"] is True  # Q0 has 6 digits: its norm is not exactly 1
+    assert made["normalized"] is False  # Q0 has 6 digits: its norm is 1 - 2e-7, not off noticeably
     np.testing.assert_allclose(made["initial_quaternion"], np.array(Q0) / np.linalg.norm(Q0), rtol=0, atol=1e-15)
     info = http.get(f"/sessions/{sid}").json()
     assert info["session_id"] == sid and info["gyro_bias"] == [0.001, -0.002, 0.003]
@@ -417,11 +417,11 @@ def test_evaluate_upload_rows_equal_the_function_api_and_plot_is_png(http, excer
 
 @pytest.mark.slow
 def test_evaluate_archive_and_default_methods(no_default_srv, excerpt):
-    """Without a default model the default methods (orinet, sins-calibrated, sins-tilt) leave `orinet`
-    out, with a warning; naming `orinet` then is a 422."""
+    """Without a default model the default methods (orinet, madgwick-calibrated, sins-calibrated, sins-tilt)
+    leave `orinet` out, with a warning; naming `orinet` then is a 422."""
 
     if not paths.tuned_gains_path().is_file():
-        pytest.skip(f"{paths.tuned_gains_path()} is missing (sins-tilt, a default method, needs it)")
+        pytest.skip(f"{paths.tuned_gains_path()} is missing (sins-tilt and madgwick-calibrated, default methods, need it)")
     imu_b, gt_b = excerpt
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
@@ -434,7 +434,8 @@ def test_evaluate_archive_and_default_methods(no_default_srv, excerpt):
         job = wait_job(c, r.json()["status_url"])
         assert job["status"] == "done", job
         assert [(x["sequence"], x["method"]) for x in job["result"]["rows"]] == [
-            ("V1_cut", "sins-calibrated"), ("V1_cut", "sins-tilt"), ("mean", "sins-calibrated"), ("mean", "sins-tilt")]
+            ("V1_cut", "madgwick-calibrated"), ("V1_cut", "sins-calibrated"), ("V1_cut", "sins-tilt"),
+            ("mean", "madgwick-calibrated"), ("mean", "sins-calibrated"), ("mean", "sins-tilt")]
         assert job["result"]["warnings"][0] == (
             "no default model is installed: 'orinet' was left out of the default methods")
         by = {x["method"]: x for x in job["result"]["rows"] if x["sequence"] == "V1_cut"}

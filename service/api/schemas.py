@@ -12,7 +12,19 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from service.core.catalogue import streamable_names
 from service.core.gates import Gate
+
+# `normalized` means "the server had to normalise the initial quaternion noticeably": |‖q‖ − 1| above this.
+# The quaternion is divided by its norm either way; the flag is for a client that sent something that was
+# not meant to be unit (wrong order, degrees, a typo). A unit quaternion written with 6 decimals (EuRoC's
+# ground truth, V1_01's first pose: ‖q‖ ≈ 1 − 2e-7) or rounded to float32 (~6e-8) stays below it.
+NORMALIZED_TOLERANCE = 1e-6
+_TOL_TEXT = f"{NORMALIZED_TOLERANCE:g}".replace("e-0", "e-")  # 1e-6, not 1e-06
+
+# Every method a session can stream, from the catalogue (so that a method added there is documented here).
+METHOD_DESCRIPTION = ("orinet (the default model) | orinet:NAME (an installed model) | "
+                      + " | ".join(streamable_names()))
 
 Q_IDENTITY_EXAMPLE = [0.060514, -0.828459, -0.058956, -0.553641]  # V1_01_easy's first ground-truth pose
 
@@ -64,7 +76,7 @@ class CreateSessionRequest(BaseModel):
     initial_quaternion: list[float] = Field(
         description="orientation [w, x, y, z] at the first streamed sample's t_ns; normalised if not unit"
     )
-    method: str = Field("orinet", description="orinet | orinet:NAME | sins | sins-calibrated | sins-tilt")
+    method: str = Field("orinet", description=METHOD_DESCRIPTION)
     gyro_bias: list[float] | None = Field(None, description="gyro bias [x, y, z] rad/s; default zero")
     gate: Gate | None = Field(None, description="orinet only: average | dq_net | weighting; default the model card's")
 
@@ -85,7 +97,11 @@ class SessionCreatedResponse(BaseModel):
     window_size: int = Field(description="samples per window N (1 for classical methods); outputs lag N−1 samples")
     created_at: datetime
     initial_quaternion: list[float] = Field(description="the initial quaternion as used (unit)")
-    normalized: bool = Field(description="true when the given initial quaternion was not unit and was normalised")
+    normalized: bool = Field(
+        description=f"true when the given initial quaternion's norm was more than {_TOL_TEXT} from 1, so that the "
+        "server had to normalise it noticeably (a unit quaternion rounded to 6 decimals or to float32 is not "
+        "flagged); the quaternion is normalised either way"
+    )
     stream_url: str = Field(description="path of the WebSocket stream")
     advisory: str | None = Field(
         None, description="set when a classical method measured more accurate than this session's model "
@@ -203,6 +219,20 @@ class HealthResponse(BaseModel):
     uptime_s: float
     inference_busy_s: float = Field(description="how long the inference round now running has taken; 0 when idle")
     inference_queue: int = Field(description="requests waiting for the inference worker")
+
+
+class IndexLinks(BaseModel):
+    docs: str = Field(description="the interactive API documentation (Swagger UI)")
+    redoc: str = Field(description="the API reference (ReDoc)")
+    openapi: str = Field(description="the API description, OpenAPI JSON")
+    health: str = Field(description="liveness and the installed methods")
+    models: str = Field(description="the model cards and the valid method names")
+
+
+class IndexResponse(BaseModel):
+    service: str
+    version: str
+    links: IndexLinks
 
 
 class ModelsResponse(BaseModel):
