@@ -142,7 +142,8 @@ def gap_warnings(t_ns: np.ndarray, source: str, lines: list[int] | None = None) 
 def read_imu_csv(data: bytes | str, source: str = "imu0/data.csv") -> tuple[ImuData, list[str]]:
     """Read an EuRoC `imu0/data.csv`. Returns the data and gap warnings."""
     t, vals, lines = _parse_rows(_decode(data, source), source, (IMU_COLUMNS,),
-                                 swapped=(IMU_FIELDS, GT_COLUMNS, GT_LOOKS))
+                                 # only EuRoC's 17 columns: 8 columns are too common (e.g. OXTS) to guess from
+                                 swapped=(IMU_FIELDS, (max(GT_COLUMNS),), GT_LOOKS))
     imu = ImuData(t_ns=t, gyro_rad_s=vals[:, 0:3].copy(), accel_m_s2=vals[:, 3:6].copy())
     return imu, gap_warnings(t, source, lines)
 
