@@ -1,4 +1,4 @@
-"""`orinet calibrate SEGMENT.csv (--q0 w,x,y,z | --groundtruth GT.csv)`: GA gyro bias through a model.
+"""`orinet calibrate SEGMENT.csv (--q0 w,x,y,z | --groundtruth GT.csv) [--method ga|closed-form]`: gyro bias.
 
     .venv/bin/orinet calibrate rest_imu.csv --q0 1,0,0,0 --seconds 5 --json bias.json --plot ga.png
     .venv/bin/orinet calibrate ../shared/data/euroc/V1_01_easy/mav0/imu0/data.csv \
@@ -10,6 +10,13 @@ from an EuRoC ground-truth CSV. The first `--seconds` (default 5, the paper's) a
 printed and, with `--json`, written as {bias [x, y, z] rad/s, generations, best_fitness,
 best_fitness and mean_fitness (per generation), seconds, ...}; `--plot` draws best and mean fitness per generation
 (the paper's Fig. 6). Sign: measured = true + bias.
+
+`--method`: default what the model card says (`training.calibration_method`: `tilt-accel` and
+`tilt-recipe` say `closed-form`, the others the GA). `closed-form` needs no model run: with `--q0`
+(at rest) it is `service.calibration.rest_bias` (the mean gyro) plus the card's
+`training.rest_bias_offset_rad_s` when it has one, as the service's calibration job computes it
+(the output names both, `bias_at_rest` and `rest_bias_offset`); with `--groundtruth` it is
+`service.core.segment.closed_form_bias` (the mean of measured − true rate), with no offset.
 """
 
 from __future__ import annotations
@@ -21,8 +28,18 @@ from pathlib import Path
 
 import numpy as np
 
-from service.calibration import DEFAULT_SECONDS, CalibrationSegment, calibrate_many, ga_config
+from service.calibration import (
+    DEFAULT_SECONDS,
+    CalibrationMethod,
+    CalibrationSegment,
+    calibrate_many,
+    calibration_method,
+    ga_config,
+    rest_bias,
+)
+from service.core.alignment import AlignedSequence
 from service.core.models import load_model
+from service.core.segment import closed_form_bias
 from service.errors import ConfigError, DataFormatError
 from service.formats.euroc import read_groundtruth_csv, read_imu_csv
 
@@ -43,6 +60,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     known.add_argument("--q0", help="segment at rest with this orientation w,x,y,z")
     known.add_argument("--groundtruth", type=Path, metavar="GT.csv", help="EuRoC ground-truth CSV of the segment")
     p.add_argument("--model", help="model folder name under models/ or a path (default: models/DEFAULT)")
+    p.add_argument("--method", choices=[m.value for m in CalibrationMethod],
+                   help="ga or closed-form (default: the model card's training.calibration_method)")
     p.add_argument("--seconds", type=float, default=DEFAULT_SECONDS,
                    help=f"use the first S seconds of the segment (default {DEFAULT_SECONDS:g})")
     p.add_argument("--narrow", action="store_true", help="initial population in [−0.005, 0.005] rad/s (default [−0.5, 0.5])")
@@ -74,18 +93,21 @@ def run(args: argparse.Namespace) -> int:
         print(f"note: the segment lasts {seg.duration_s:.2f} s, less than --seconds {args.seconds:g}; using all of it",
               file=sys.stderr)
     model = load_model(args.model, intra_op_num_threads=args.threads)
+    how = CalibrationMethod(args.method) if args.method else calibration_method(model)
+    if how is CalibrationMethod.CLOSED_FORM:
+        return _closed_form(args, model, seg)
     cfg = ga_config(narrow=args.narrow, seed=args.seed, generations=args.generations)
 
     tty = sys.stderr.isatty()
 
     def progress(gen: int, best: list[float]) -> None:
-        line = f"generation {gen:3d}  best fitness {best[0]:.4e}"
+        line = f"generation {gen:3d}/{cfg.generations}  best fitness {best[0]:.4e}"
         print("\r" + line if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
 
     res = calibrate_many(model, [seg], args.seconds, cfg, progress=progress)[0]
     if tty:
         print(file=sys.stderr)
-    out = res.to_dict()
+    out = {"method": how.value, **res.to_dict()}
     out["model"] = model.name
     out["segment"] = str(args.segment)
     b = res.gyro_bias_rad_s
@@ -102,4 +124,35 @@ def run(args: argparse.Namespace) -> int:
         args.plot.parent.mkdir(parents=True, exist_ok=True)
         plot_ga_fitness(res.best_fitness_history, res.mean_fitness_history, args.plot,
                         title=f"GA bias calibration, {model.name}, {args.segment.name}")
+    return 0
+
+
+def _closed_form(args: argparse.Namespace, model, seg: CalibrationSegment) -> int:
+    """The closed-form bias (module docstring): at rest as the service's calibration job, along
+    ground truth `closed_form_bias`."""
+    head = seg.head(args.seconds)
+    out: dict = {"method": CalibrationMethod.CLOSED_FORM.value}
+    if args.q0 is not None:
+        at_rest = rest_bias(head.gyro_rad_s)
+        offset = getattr(getattr(model, "card", None), "rest_bias_offset_rad_s", None)
+        bias = at_rest if offset is None else at_rest + offset
+        if offset is not None:
+            out.update(bias_at_rest=[float(v) for v in at_rest], rest_bias_offset=[float(v) for v in offset])
+    else:
+        acc = head.accel_m_s2 if head.accel_m_s2 is not None else np.zeros_like(head.gyro_rad_s)
+        aligned = AlignedSequence(seg.source, head.t_ns, head.gyro_rad_s, acc, head.quat_known_wxyz)
+        bias = closed_form_bias(aligned, args.seconds)
+    seconds = float(head.t_ns[-1] - head.t_ns[0]) * 1e-9 if len(head) else 0.0  # ns → s
+    out.update(bias=[float(v) for v in bias], samples=len(head), segment_seconds=seconds,
+               model=model.name, segment=str(args.segment))
+    print(f"gyro bias [rad/s] (measured = true + b): {bias[0]:+.6f} {bias[1]:+.6f} {bias[2]:+.6f}")
+    if "bias_at_rest" in out:
+        r, o = out["bias_at_rest"], out["rest_bias_offset"]
+        print(f"  = bias at rest (mean gyro) {r[0]:+.6f} {r[1]:+.6f} {r[2]:+.6f}"
+              f" + the card's rest_bias_offset_rad_s {o[0]:+.6f} {o[1]:+.6f} {o[2]:+.6f}")
+    print(f"closed-form ({'at rest' if args.q0 is not None else 'along ground truth'}), {len(head)} samples "
+          f"({seconds:.2f} s), model {model.name}")
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(out, indent=1) + "\n", encoding="utf-8")
     return 0

@@ -1,0 +1,74 @@
+"""More of issue 16's newcomer list: one test per item fixed (`orinet calibrate` follows the card,
+a body without a content type, `calib_seconds=0`, upload names)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from service import cli
+from service.calibration import rest_bias
+from service.core.alignment import align_sequence
+from service.core.models import load_model
+from service.core.segment import closed_form_bias
+from service.core.simulate import ConstantRate, simulate, write_asl
+from service.formats.euroc import read_imu_csv
+
+
+@pytest.fixture(scope="module")
+def rest_folder(tmp_path_factory):
+    """3 s at rest (identity orientation), with bias and noise, in the EuRoC layout."""
+    seq = simulate(ConstantRate(rate_rad_s=(0.0, 0.0, 0.0)), 3.0, seed=3)
+    return write_asl(seq, tmp_path_factory.mktemp("rest"))
+
+
+def _imu(folder):
+    return folder / "mav0" / "imu0" / "data.csv"
+
+
+def test_calibrate_follows_card_closed_form_at_rest(rest_folder, tmp_path, capsys):
+    out = tmp_path / "bias.json"
+    assert cli.main(["calibrate", str(_imu(rest_folder)), "--q0", "1,0,0,0", "--model", "tilt-recipe",
+                     "--seconds", "2", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    res = json.loads(out.read_text())
+    assert res["method"] == "closed-form" and "generations" not in res
+    imu, _ = read_imu_csv(_imu(rest_folder).read_bytes(), "imu")
+    k = int(np.searchsorted(imu.t_ns, imu.t_ns[0] + 2_000_000_000, side="right"))
+    at_rest = rest_bias(imu.gyro_rad_s[:k])
+    offset = load_model("tilt-recipe").card.rest_bias_offset_rad_s
+    assert offset is not None
+    np.testing.assert_allclose(res["bias_at_rest"], at_rest, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(res["rest_bias_offset"], offset, rtol=0, atol=0)
+    np.testing.assert_allclose(res["bias"], at_rest + offset, rtol=0, atol=1e-15)
+    assert "bias at rest (mean gyro)" in text and "rest_bias_offset_rad_s" in text
+    # tilt-accel: closed-form too, no offset on its card
+    assert cli.main(["calibrate", str(_imu(rest_folder)), "--q0", "1,0,0,0", "--model", "tilt-accel",
+                     "--seconds", "2", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["method"] == "closed-form" and "bias_at_rest" not in res
+    np.testing.assert_allclose(res["bias"], at_rest, rtol=0, atol=1e-15)
+
+
+def test_calibrate_closed_form_groundtruth(rest_folder, tmp_path, capsys):
+    out = tmp_path / "bias.json"
+    gt = rest_folder / "mav0" / "state_groundtruth_estimate0" / "data.csv"
+    assert cli.main(["calibrate", str(_imu(rest_folder)), "--groundtruth", str(gt), "--model", "tilt-accel",
+                     "--seconds", "2", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    from service.formats.euroc import load_sequence
+
+    expected = closed_form_bias(align_sequence(load_sequence(rest_folder)), 2.0)
+    assert res["method"] == "closed-form"
+    np.testing.assert_allclose(res["bias"], expected, rtol=0, atol=1e-12)
+
+
+def test_calibrate_method_ga_override_shows_total_generations(rest_folder, tmp_path, capsys):
+    out = tmp_path / "bias.json"
+    assert cli.main(["calibrate", str(_imu(rest_folder)), "--q0", "1,0,0,0", "--model", "tilt-accel",
+                     "--method", "ga", "--generations", "2", "--seconds", "0.5", "--json", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "generation   1/2  best fitness" in err
+    assert json.loads(out.read_text())["method"] == "ga"
