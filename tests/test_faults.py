@@ -431,8 +431,8 @@ def test_wrong_content_types_are_4xx_with_what_to_send(http):
     d = err(http.post(f"/sessions/{sid}/calibration", content=b"x"), 422, "bad_data")
     assert "content type 'none'" in d
     d = err(http.post("/sessions", content=b"initial_quaternion=1", headers={"content-type": "text/plain"}),
-            422, "validation_error")
-    assert d == "body: Input should be a valid dictionary or object to extract fields from"
+            422, "bad_data")
+    assert d.startswith("body: content type 'text/plain': send the JSON body with -H 'content-type: application/json'")
     d = err(http.post("/evaluate", json={"imu": "data"}), 422, "bad_data")
     assert d.startswith("upload: missing multipart file field(s) imu, groundtruth")
     d = err(http.post("/evaluate", content=b"x", headers={"content-type": "multipart/form-data"}), 400, "bad_request")

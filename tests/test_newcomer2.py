@@ -7,14 +7,22 @@ import json
 
 import numpy as np
 import pytest
+from server import running_server
 
 from service import cli
+from service.api.settings import Settings
 from service.calibration import rest_bias
 from service.core.alignment import align_sequence
 from service.core.models import load_model
 from service.core.segment import closed_form_bias
 from service.core.simulate import ConstantRate, simulate, write_asl
 from service.formats.euroc import read_imu_csv
+
+
+@pytest.fixture(scope="module")
+def srv():
+    with running_server(Settings()) as s:
+        yield s
 
 
 @pytest.fixture(scope="module")
@@ -72,3 +80,21 @@ def test_calibrate_method_ga_override_shows_total_generations(rest_folder, tmp_p
     err = capsys.readouterr().err
     assert "generation   1/2  best fitness" in err
     assert json.loads(out.read_text())["method"] == "ga"
+
+
+def test_create_session_without_json_content_type_says_what_to_send(http):
+    body = b'{"initial_quaternion": [1, 0, 0, 0], "method": "sins"}'
+    r = http.post("/sessions", content=body, headers={"content-type": "application/x-www-form-urlencoded"})
+    assert r.status_code == 422
+    assert r.json() == {
+        "code": "bad_data",
+        "detail": "body: content type 'application/x-www-form-urlencoded': send the JSON body with "
+                  "-H 'content-type: application/json' (curl -d sends application/x-www-form-urlencoded)",
+    }
+    r = http.post("/sessions", content=body)  # no content type at all
+    assert r.status_code == 422 and r.json()["detail"].startswith("body: content type 'none': send the JSON body")
+    r = http.post("/sessions", content=body, headers={"content-type": "application/json; charset=utf-8"})
+    assert r.status_code == 201 and r.json()["method"] == "sins"
+    assert http.post("/sessions", json=json.loads(body)).status_code == 201
+    r = http.post("/sessions", content=b'{"method": 3}', headers={"content-type": "application/json"})
+    assert r.status_code == 422 and r.json()["code"] == "validation_error"

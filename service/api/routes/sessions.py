@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import numpy as np
-from fastapi import APIRouter, Response, status
+from fastapi import APIRouter, Depends, Request, Response, status
 from starlette.concurrency import run_in_threadpool
 
 from service.api.errors import CloseCode
@@ -19,6 +19,7 @@ from service.api.schemas import (
     SessionResponse,
     SessionsSummaryResponse,
 )
+from service.errors import DataFormatError
 from service.leaderboard import advisory
 from service.paths import models_dir
 
@@ -55,8 +56,24 @@ def session_response(s: Session) -> SessionResponse:
     )
 
 
+def require_json(request: Request) -> None:
+    """Refuse a body that is not JSON before FastAPI validates it: without this, `curl -d '{...}'`
+    (which sends `application/x-www-form-urlencoded`) got only "Input should be a valid dictionary".
+    application/json and the `application/*+json` types pass."""
+    raw = request.headers.get("content-type", "")
+    ctype = raw.split(";")[0].strip().lower()
+    if ctype == "application/json" or (ctype.startswith("application/") and ctype.endswith("+json")):
+        return
+    raise DataFormatError(
+        f"content type {ctype or 'none'!r}: send the JSON body with -H 'content-type: application/json' "
+        "(curl -d sends application/x-www-form-urlencoded)",
+        source="body",
+    )
+
+
 @router.post(
     "",
+    dependencies=[Depends(require_json)],
     status_code=status.HTTP_201_CREATED,
     response_model=SessionCreatedResponse,
     # no 404: creating names no session yet
