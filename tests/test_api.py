@@ -466,7 +466,7 @@ def test_evaluate_upload_errors(http, excerpt):
     assert r.json()["detail"].startswith("unknown method 'warp-drive'; valid names: sins, sins-calibrated,")
     r = http.post("/evaluate", files={"imu": ("imu.csv", imu_b), "groundtruth": ("gt.csv", gt_b)},
                   data={"methods": "sins", "calib_seconds": "-1"})
-    assert r.status_code == 422 and r.json() == {"detail": "calib_seconds must be in (0, 60] s, got -1.0",
+    assert r.status_code == 422 and r.json() == {"detail": "calib_seconds must be in [0, 60] s (0 = no calibration), got -1.0",
                                                  "code": "bad_option"}
 
 

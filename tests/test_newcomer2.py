@@ -4,6 +4,7 @@ a body without a content type, `calib_seconds=0`, upload names)."""
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -98,3 +99,39 @@ def test_create_session_without_json_content_type_says_what_to_send(http):
     assert http.post("/sessions", json=json.loads(body)).status_code == 201
     r = http.post("/sessions", content=b'{"method": 3}', headers={"content-type": "application/json"})
     assert r.status_code == 422 and r.json()["code"] == "validation_error"
+
+
+def _wait_job(http, url: str) -> dict:
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        j = http.get(url).json()
+        if j["status"] in ("done", "failed"):
+            return j
+        time.sleep(0.05)
+    raise AssertionError(f"job {url} not finished")
+
+
+def _files(folder):
+    return {"imu": ("data.csv", _imu(folder).read_bytes()),
+            "groundtruth": ("data.csv", (folder / "mav0" / "state_groundtruth_estimate0" / "data.csv").read_bytes())}
+
+
+def test_evaluate_calib_seconds_zero_runs_uncalibrated_and_refuses_calibrated(http, rest_folder):
+    r = http.post("/evaluate", files=_files(rest_folder), data={"methods": "sins,madgwick", "calib_seconds": "0"})
+    assert r.status_code == 202
+    j = _wait_job(http, r.json()["status_url"])
+    assert j["status"] == "done", j
+    assert {row["method"] for row in j["result"]["rows"]} == {"sins", "madgwick"}
+    r = http.post("/evaluate", files=_files(rest_folder),
+                  data={"methods": "sins,sins-calibrated,sins-tilt", "calib_seconds": "0"})
+    assert r.status_code == 422
+    assert r.json() == {"code": "bad_option",
+                        "detail": "calib_seconds=0 means no calibration, and sins-calibrated, sins-tilt need(s) one: "
+                                  "give calib_seconds > 0 or leave them out"}
+    r = http.post("/evaluate", files=_files(rest_folder), data={"calib_seconds": "0"})  # the default list
+    assert r.status_code == 202
+    j = _wait_job(http, r.json()["status_url"])
+    assert j["status"] == "done", j
+    assert {row["method"] for row in j["result"]["rows"]} == {"orinet"}
+    assert ("calib_seconds=0 (no calibration): madgwick-calibrated, sins-calibrated, sins-tilt left out of the "
+            "default methods") in j["result"]["warnings"]

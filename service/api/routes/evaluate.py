@@ -14,6 +14,7 @@ from service.api.runtime.context import AppContext
 from service.api.runtime.jobs import Job
 from service.api.runtime.methods import ORINET
 from service.api.schemas import ErrorResponse, JobSubmittedResponse
+from service.core import catalogue
 from service.errors import ConfigError, DataFormatError
 from service.formats.euroc import Sequence, sequence_from_bytes, sequence_from_zip
 from service.paths import models_dir
@@ -44,6 +45,21 @@ def plan_methods(ctx: AppContext, methods: str | None) -> tuple[list[str], list[
                 name = f"{ORINET}:{resolved.model_name}"
         out.append(name)
     return evaluation.expand_methods(out, models_dir()), warnings
+
+
+def _without_calibration(names: list[str], warnings: list[str], explicit: bool) -> list[str]:
+    """For `calib_seconds=0`: the methods that need a calibration refused (explicit) or dropped with a
+    warning (the default list); ConfigError when none is left."""
+    needs = [n for n in names if not evaluation.is_model_method(n) and catalogue.get(n).calibrated]
+    if needs and explicit:
+        raise ConfigError(f"calib_seconds=0 means no calibration, and {', '.join(needs)} need(s) one: "
+                          "give calib_seconds > 0 or leave them out")
+    if needs:
+        warnings.append(f"calib_seconds=0 (no calibration): {', '.join(needs)} left out of the default methods")
+    left = [n for n in names if n not in needs]
+    if not left:
+        raise ConfigError("calib_seconds=0 leaves no method to run: give calib_seconds > 0 or uncalibrated methods")
+    return left
 
 
 async def _read(upload: UploadFile | None) -> bytes | None:
@@ -94,7 +110,8 @@ async def evaluate_upload(
     groundtruth: Annotated[UploadFile | None, File(description="EuRoC mav0/state_groundtruth_estimate0/data.csv")] = None,
     archive: Annotated[UploadFile | None, File(description="a .zip of one sequence folder (instead of the two files)")] = None,
     methods: Annotated[str | None, Form(description=f"comma list; default {DEFAULT_METHODS}")] = None,
-    calib_seconds: Annotated[float, Form(description="calibration segment at the start, s")] = 2.0,
+    calib_seconds: Annotated[float, Form(description="calibration segment at the start, s; 0 = no calibration "
+                                                     "(the uncalibrated methods and the models only)")] = 2.0,
     calibration: Annotated[Literal["gt", "rest"], Form(
         description="gt (the benchmark's: bias = measured − true rate over the first calib_seconds of the "
                     "ground-truth span) or rest (the IMU alone: bias and up from a rest found in the first 40 s "
@@ -110,10 +127,20 @@ async def evaluate_upload(
     curl -F imu=@$D/imu0/data.csv -F groundtruth=@$D/state_groundtruth_estimate0/data.csv \\
          -F methods=sins-calibrated,sins-tilt -F calib_seconds=2 localhost:8000/evaluate
     ```
+
+    `calib_seconds=0` means no calibration, as `orinet evaluate --calib-seconds 0`: the models run on
+    the gyro as recorded (no bias, up +z of the ground-truth frame) and the uncalibrated classical
+    methods run as always. The methods that need a calibration (`*-calibrated`, `sins-tilt`) cannot
+    run without one: named explicitly in `methods` they are refused here, before any upload is parsed
+    (422 `bad_option`, naming them); from the default list they are left out with a warning in the
+    job's `warnings`.
     """
-    if not (math.isfinite(calib_seconds) and 0 < calib_seconds <= MAX_CALIB_SECONDS):
-        raise ConfigError(f"calib_seconds must be in (0, {MAX_CALIB_SECONDS:g}] s, got {calib_seconds}")
+    if not (math.isfinite(calib_seconds) and 0 <= calib_seconds <= MAX_CALIB_SECONDS):
+        raise ConfigError(f"calib_seconds must be in [0, {MAX_CALIB_SECONDS:g}] s (0 = no calibration), "
+                          f"got {calib_seconds}")
     names, warnings = await run_in_threadpool(plan_methods, ctx, methods)
+    if calib_seconds == 0:
+        names = _without_calibration(names, warnings, explicit=methods is not None and methods.strip() != "")
     imu_b, gt_b, zip_b = await _read(imu), await _read(groundtruth), await _read(archive)
     seq = await run_in_threadpool(
         parse_sequence, imu_b, gt_b, zip_b,
