@@ -358,11 +358,11 @@ def test_write_asl_headers_and_round_trip(tmp_sequence: Path, sim_sequence):
     assert_same_sequence(back, sim_sequence)
 
 
-@pytest.mark.parametrize("prefix", ["", "SIM_01/", "outer/SIM_01/"])
-def test_zip_at_root_or_inside_folders(tmp_sequence: Path, sim_sequence, prefix):
+@pytest.mark.parametrize(("prefix", "expected"), [("", "sequence"), ("SIM_01/", "SIM_01"), ("outer/SIM_01/", "SIM_01")])
+def test_zip_at_root_or_inside_folders(tmp_sequence: Path, sim_sequence, prefix, expected):
     data = zip_folder(tmp_sequence, prefix)
-    seq = sequence_from_zip(data, name="upload.zip")
-    assert seq.name == "upload"
+    seq = sequence_from_zip(data, name="upload.zip")  # a generic archive name: the folder above mav0, else "sequence"
+    assert seq.name == expected
     assert_same_sequence(seq, sim_sequence)
 
 

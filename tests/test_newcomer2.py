@@ -3,8 +3,10 @@ a body without a content type, `calib_seconds=0`, upload names)."""
 
 from __future__ import annotations
 
+import io
 import json
 import time
+import zipfile
 
 import numpy as np
 import pytest
@@ -17,7 +19,7 @@ from service.core.alignment import align_sequence
 from service.core.models import load_model
 from service.core.segment import closed_form_bias
 from service.core.simulate import ConstantRate, simulate, write_asl
-from service.formats.euroc import read_imu_csv
+from service.formats.euroc import GT_REL, IMU_REL, read_imu_csv
 
 
 @pytest.fixture(scope="module")
@@ -135,3 +137,36 @@ def test_evaluate_calib_seconds_zero_runs_uncalibrated_and_refuses_calibrated(ht
     assert {row["method"] for row in j["result"]["rows"]} == {"orinet"}
     assert ("calib_seconds=0 (no calibration): madgwick-calibrated, sins-calibrated, sins-tilt left out of the "
             "default methods") in j["result"]["warnings"]
+
+
+def _zip(folder, prefix: str) -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+        for rel in (IMU_REL, GT_REL):
+            zf.writestr(prefix + rel, (folder / rel).read_bytes())
+    return buf.getvalue()
+
+
+@pytest.mark.parametrize(("files", "data", "expected"), [
+    ("pair:data.csv", {"name": "MY_RUN"}, "MY_RUN"),  # the form field wins
+    ("zip:upload.zip:V1_cut/", {}, "V1_cut"),  # the folder above mav0
+    ("zip:upload.zip:outer/V2_cut/", {}, "V2_cut"),
+    ("zip:mav0.zip:", {}, "sequence"),  # mav0 at the root and a generic archive name
+    ("zip:MH_99.zip:", {}, "MH_99"),  # … an archive named after the recording
+    ("pair:V2_03_imu.csv", {}, "V2_03_imu"),  # the IMU file's stem
+    ("pair:data.csv", {}, "sequence"),  # curl -F imu=@.../imu0/data.csv
+    ("pair:upload", {}, "sequence"),
+])
+def test_evaluate_sequence_name_is_derived_not_upload_or_mav0(http, rest_folder, files, data, expected):
+    kind, *rest = files.split(":")
+    if kind == "zip":
+        up = {"archive": (rest[0], _zip(rest_folder, rest[1]))}
+    else:
+        up = {"imu": (rest[0], _imu(rest_folder).read_bytes()),
+              "groundtruth": ("data.csv", (rest_folder / GT_REL).read_bytes())}
+    r = http.post("/evaluate", files=up, data={"methods": "sins", **data})
+    assert r.status_code == 202, r.text
+    j = _wait_job(http, r.json()["status_url"])
+    assert j["status"] == "done", j
+    assert j["result"]["sequence"] == expected
+    assert {row["sequence"] for row in j["result"]["rows"] if row["sequence"] != "mean"} <= {expected}

@@ -202,9 +202,33 @@ def _zip_member(zf: zipfile.ZipFile, rel: str, source: str) -> zipfile.ZipInfo:
     return hits[0]
 
 
+# Names that say nothing about the recording: an upload's default, the ASL folder, the CSV's stem.
+GENERIC_NAMES = frozenset({"", "upload", "mav0", "imu0", "data", "imu", "archive", "groundtruth"})
+DEFAULT_SEQUENCE_NAME = "sequence"
+
+
+def sequence_name(*candidates: str | None) -> str:
+    """The first candidate that names a recording (not empty, not one of `GENERIC_NAMES`, compared
+    case-insensitively), else `DEFAULT_SEQUENCE_NAME`."""
+    for c in candidates:
+        c = (c or "").strip()
+        if c and c.lower() not in GENERIC_NAMES:
+            return c
+    return DEFAULT_SEQUENCE_NAME
+
+
+def file_stem(filename: str | None) -> str:
+    """`V1_01.zip` → `V1_01`; `dir/imu.csv` → `imu` (either slash)."""
+    base = (filename or "").replace("\\", "/").rsplit("/", 1)[-1]
+    return base.rsplit(".", 1)[0] if "." in base else base
+
+
 def sequence_from_zip(data: bytes | str | os.PathLike, name: str | None = None,
                       max_unpacked_bytes: int | None = None) -> Sequence:
     """Read a `.zip` of a sequence folder (the folder itself or its `mav0` at any depth).
+
+    The sequence is named after the folder above `mav0` in the archive, else after `name` (the
+    archive's file name, `.zip` dropped) unless that is generic (`upload`, `mav0`, …), else `sequence`.
 
     Nothing is extracted to disk; the two CSVs are read into memory, each refused past
     `max_unpacked_bytes` (default `MAX_ZIP_UNCOMPRESSED_BYTES`; the service passes its own, smaller,
@@ -238,8 +262,10 @@ def sequence_from_zip(data: bytes | str | os.PathLike, name: str | None = None,
             if len(blob) > cap:
                 raise DataFormatError(f"'{info.filename}' unpacks past the size limit", source=source)
             parts.append((blob, f"{source}:{info.filename}"))
-    seq_name = name or "archive"
-    seq_name = seq_name.removesuffix(".zip")
+            if rel == IMU_REL:
+                imu_member = info.filename.replace("\\", "/").split("/")  # …/<seq>/mav0/imu0/data.csv
+    above_mav0 = imu_member[-4] if len(imu_member) >= 4 else None
+    seq_name = sequence_name(above_mav0, file_stem(name))
     return sequence_from_bytes(parts[0][0], parts[1][0], seq_name, parts[0][1], parts[1][1])
 
 

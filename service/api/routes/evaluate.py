@@ -16,7 +16,7 @@ from service.api.runtime.methods import ORINET
 from service.api.schemas import ErrorResponse, JobSubmittedResponse
 from service.core import catalogue
 from service.errors import ConfigError, DataFormatError
-from service.formats.euroc import Sequence, sequence_from_bytes, sequence_from_zip
+from service.formats.euroc import Sequence, file_stem, sequence_from_bytes, sequence_from_zip, sequence_name
 from service.paths import models_dir
 
 router = APIRouter(tags=["evaluate"])
@@ -74,7 +74,11 @@ async def _read(upload: UploadFile | None) -> bytes | None:
 def parse_sequence(imu: bytes | None, gt: bytes | None, archive: bytes | None,
                    imu_name: str, gt_name: str, archive_name: str, seq_name: str | None,
                    max_unpacked_bytes: int | None = None) -> Sequence:
-    """The uploaded sequence; DataFormatError (→ 422) names the file and line."""
+    """The uploaded sequence; DataFormatError (→ 422) names the file and line.
+
+    Its name: `seq_name` (the form field `name`), else for an archive the folder above `mav0` in it
+    (or the archive's file name when that is not generic), else the IMU file's stem when it is not
+    `data` (nor another generic name, `euroc.GENERIC_NAMES`), else `sequence`."""
     if archive is not None:
         if imu is not None or gt is not None:
             raise DataFormatError("send either 'archive' or the two files 'imu' and 'groundtruth', not both",
@@ -90,7 +94,8 @@ def parse_sequence(imu: bytes | None, gt: bytes | None, archive: bytes | None,
             "'groundtruth' (state_groundtruth_estimate0/data.csv), or 'archive' (a .zip of a sequence folder)",
             source="upload",
         )
-    return sequence_from_bytes(imu, gt, name=seq_name or "upload", imu_source=imu_name, gt_source=gt_name)
+    return sequence_from_bytes(imu, gt, name=sequence_name(seq_name, file_stem(imu_name)),
+                               imu_source=imu_name, gt_source=gt_name)
 
 
 @router.post(
