@@ -17,8 +17,10 @@ batched engine rollout per generation: population × segments sessions of the ba
     res = calibrate(load_model(), CalibrationSegment.at_rest(imu, q0), seconds=5)
     res.gyro_bias_rad_s, res.generations, res.best_fitness_history
 
-Without a model, a segment at rest gives the bias and the world up in closed form: `rest_bias`
-(the mean measured gyro) and `rest_world_up` (the mean accelerometer direction turned to the world).
+Without a model, a segment at rest gives the bias and the world up in closed form:
+`segment.rest_bias` (the mean measured gyro) and `segment.up_at_rest` (the mean accelerometer direction
+turned to the world); `method_calibration` says, per method, whether the up applies, with which
+accelerometer alignment, and which learned rest-to-flight offset is added to the bias.
 `calibration_method(model)` says which of the two a model asks for (its card's
 `training.calibration_method`, spelled `ga` or `closed-form`, as `CalibrationMethod`).
 """
@@ -32,11 +34,13 @@ from enum import Enum
 
 import numpy as np
 
+from service.core import catalogue
 from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence
-from service.core.engine import Engine, Gate, WindowModel
+from service.core.engine import Engine, WindowModel
 from service.core.ga import NARROW_RANGE_RAD_S, PAPER_RANGE_RAD_S, GaConfig, GaResult, minimise_batch
-from service.core.segment import world_up_from_segment
+from service.core.gates import Gate
+from service.core.segment import up_at_rest
 from service.core.streaming import Samples
 from service.core.types import GroundTruth, ImuData
 from service.errors import CalibrationError
@@ -49,7 +53,7 @@ class CalibrationMethod(str, Enum):
     service's calibration job result (`method`)."""
 
     GA = "ga"  # the paper's GA through the model (`calibrate`)
-    CLOSED_FORM = "closed-form"  # no model: at rest `rest_bias`; along ground truth `segment.closed_form_bias`
+    CLOSED_FORM = "closed-form"  # at rest `segment.rest_bias`; along ground truth `segment.closed_form_bias`
 
 
 @dataclass(frozen=True)
@@ -309,32 +313,49 @@ def calibration_method(model: WindowModel) -> CalibrationMethod:
     return CalibrationMethod.GA
 
 
-def rest_bias(gyro_rad_s: np.ndarray) -> np.ndarray:
-    """The gyro bias of a segment recorded at rest, rad/s (3,), from gyro_rad_s (K, 3): the true rate
-    is 0, so measured = b + noise, and b is the mean measured gyro over all K samples.
+@dataclass(frozen=True)
+class MethodCalibration:
+    """What a calibration at rest gives a method, besides its bias: whether it uses a measured world up
+    (variant `tilt` models; calibrated classical methods that read the accelerometer: `sins-tilt`,
+    `madgwick-calibrated`, `fusion-calibrated`, also as a `classical` model folder), the accelerometer
+    alignment R_a to measure it with, and a model's learned rest-to-flight bias offset. One answer for the
+    service's calibration job, `Estimator.calibrate_rest` and `orinet calibrate`, so they calibrate alike,
+    and alike with `orinet evaluate --calibration rest`."""
 
-    Not `segment.closed_form_bias`, which needs ground truth: the mean of (measured − true rate) over
-    the K − 1 steps of the first seconds of a recording, at rest or moving."""
-    g = np.asarray(gyro_rad_s, dtype=float)
-    if g.ndim != 2 or g.shape[1] != 3 or len(g) == 0:
-        raise CalibrationError(f"gyro_rad_s must be (K, 3) with K ≥ 1, got shape {g.shape}")
-    return np.mean(g, axis=0)
+    uses_world_up: bool = False
+    accel_align_rotvec_rad: np.ndarray | None = None
+    rest_bias_offset_rad_s: np.ndarray | None = None
+
+    def bias_from_rest(self, bias_at_rest: np.ndarray) -> np.ndarray:
+        """The bias to use, from the one measured at rest: plus the learned offset when there is one."""
+        b = np.asarray(bias_at_rest, dtype=float)
+        return b if self.rest_bias_offset_rad_s is None else b + self.rest_bias_offset_rad_s
+
+    def offset_fields(self, bias_at_rest: np.ndarray) -> dict:
+        """`bias_at_rest` and `rest_bias_offset` for a result, when an offset applies ({} otherwise)."""
+        if self.rest_bias_offset_rad_s is None:
+            return {}
+        return {"bias_at_rest": [float(v) for v in bias_at_rest],
+                "rest_bias_offset": [float(v) for v in self.rest_bias_offset_rad_s]}
+
+    def up(self, accel_m_s2: np.ndarray | None, quat_wxyz: np.ndarray) -> np.ndarray | None:
+        """The world up of a segment at rest held at `quat_wxyz` (`segment.up_at_rest`), or None when the
+        method uses none or the segment has no accelerometer."""
+        if not self.uses_world_up or accel_m_s2 is None:
+            return None
+        return up_at_rest(accel_m_s2, quat_wxyz, self.accel_align_rotvec_rad)
 
 
-def rest_world_up(
-    t_ns: np.ndarray,
-    accel_m_s2: np.ndarray,
-    quat_wxyz: np.ndarray,
-    accel_align_rotvec_rad: np.ndarray | None = None,
-) -> np.ndarray:
-    """World "up" (unit (3,)) of a segment at rest: t_ns (K,) int64, accel_m_s2 (K, 3), quat_wxyz (4,)
-    the orientation held at every sample (normalised here). The direction of the mean over the whole
-    segment of q ⊗ (R_a·a) ⊗ q*, with R_a the accelerometer alignment `accel_align_rotvec_rad`
-    (rotation vector, rad; the `tilt` model variant's), as `segment.world_up_from_segment` measures it
-    along ground truth. CalibrationError when the mean is zero or not finite."""
-    t = np.asarray(t_ns, dtype=np.int64)
-    acc = np.asarray(accel_m_s2, dtype=float)
-    q = np.broadcast_to(quat.normalize(np.asarray(quat_wxyz, dtype=float)), (len(t), 4))
-    seg = AlignedSequence("upload", t, np.zeros_like(acc), acc, q)  # the gyro plays no part in the up
-    span_s = float(t[-1] - t[0]) * 1e-9  # ns → s: the whole segment
-    return world_up_from_segment(seg, span_s, accel_align_rotvec_rad)
+def method_calibration(method: str, card=None) -> MethodCalibration:
+    """`MethodCalibration` of `method` (a catalogue name, or a model method whose folder's card is `card`;
+    an in-memory model without a card uses no up and has no offset)."""
+    if card is None:
+        if method not in catalogue.names():
+            return MethodCalibration()
+        spec = catalogue.get(method)
+        return MethodCalibration(spec.calibrated and spec.needs_accel)
+    offset = card.rest_bias_offset_rad_s
+    if card.classical is not None:
+        spec = catalogue.get(card.classical[0])
+        return MethodCalibration(spec.calibrated and spec.needs_accel, None, offset)
+    return MethodCalibration(card.takes_world_up, card.accel_align_rotvec_rad(), offset)

@@ -22,10 +22,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.calibration import rest_bias, rest_world_up
+from service.calibration import MethodCalibration, method_calibration
 from service.core import catalogue
 from service.core import models as model_store
 from service.core.engine import Engine
+from service.core.segment import rest_bias
 from service.core.streaming import Emitted, Samples, Streamer
 from service.errors import ConfigError
 
@@ -43,7 +44,7 @@ class Estimator:
                  gains: dict | None = None, world_up=None):
         self.method = method
         self._q0 = np.asarray(q0_wxyz, dtype=float).reshape(-1)
-        self._card = None
+        card = None
         name = method.strip()
         if name in catalogue.names():
             spec = catalogue.get(name)
@@ -52,22 +53,19 @@ class Estimator:
             g = dict(gains) if gains is not None else catalogue.gains_for(
                 spec, catalogue.load_tuned_gains() if spec.tuned else None)
             self._streamer: Streamer = catalogue.make_streamer(name, self._q0, gyro_bias_rad_s, **g)
-            self._uses_up = spec.calibrated and spec.needs_accel
         else:
             model = catalogue.parse_method_name(name).model if catalogue.is_model_method(name) else name
-            self._card = model_store.read_card(model_store.resolve_model_path(model))
-            if self._card.classical is not None:
-                cm, cg = self._card.classical
+            card = model_store.read_card(model_store.resolve_model_path(model))
+            if card.classical is not None:
+                cm, cg = card.classical
                 self._streamer = catalogue.make_streamer(cm, self._q0, gyro_bias_rad_s, **(gains or cg))
-                self._uses_up = catalogue.get(cm).calibrated and catalogue.get(cm).needs_accel
             else:
-                self._engine = Engine(model_store.load_model(model))
-                self._streamer = self._engine.open(self._q0, gyro_bias_rad_s)
-                self._uses_up = self._card.takes_world_up
+                self._streamer = Engine(model_store.load_model(model)).open(self._q0, gyro_bias_rad_s)
+        self._rest: MethodCalibration = method_calibration(name, card)
         self.needs_accel = bool(self._streamer.needs_accel)
         self.lag_samples = int(self._streamer.lag_samples)
         if world_up is not None:
-            if not self._uses_up:
+            if not self._rest.uses_world_up:
                 raise ConfigError(f"method {method!r} takes no world up")
             self._streamer.set_world_up(np.asarray(world_up, dtype=float))
 
@@ -85,17 +83,14 @@ class Estimator:
         the initial orientation); before the first sample, as a session's calibration upload does.
         Returns the bias applied."""
         g = np.asarray(gyro_rad_s, dtype=float)
-        if g.ndim != 2 or g.shape[1] != 3 or len(g) < 2:
-            raise ConfigError(f"calibrate_rest: gyro_rad_s must be (K ≥ 2, 3), got {g.shape}")
-        bias = rest_bias(g)
-        offset = None if self._card is None else self._card.rest_bias_offset_rad_s
-        if offset is not None:
-            bias = bias + offset
+        if g.ndim != 2 or g.shape[1] != 3 or len(g) < 2 or len(np.atleast_1d(t_ns)) != len(g):
+            raise ConfigError(f"calibrate_rest: gyro_rad_s must be (K ≥ 2, 3) like t_ns ({len(np.atleast_1d(t_ns))},), "
+                              f"got {g.shape}")
+        bias = self._rest.bias_from_rest(rest_bias(g))
         self._streamer.set_bias(bias)
-        if self._uses_up and accel_m_s2 is not None:
-            rv = self._card.accel_align_rotvec_rad() if self._card is not None and self._card.classical is None else None
-            q = self._q0 if quat_wxyz is None else np.asarray(quat_wxyz, dtype=float)
-            self._streamer.set_world_up(rest_world_up(np.asarray(t_ns), np.asarray(accel_m_s2, dtype=float), q, rv))
+        up = self._rest.up(accel_m_s2, self._q0 if quat_wxyz is None else quat_wxyz)
+        if up is not None:
+            self._streamer.set_world_up(up)
         return bias
 
     def update(self, t_ns, gyro_rad_s, accel_m_s2=None) -> Emitted:

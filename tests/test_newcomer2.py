@@ -14,10 +14,9 @@ from server import running_server
 
 from service import cli
 from service.api.settings import Settings
-from service.calibration import rest_bias
 from service.core.alignment import align_sequence
 from service.core.models import load_model
-from service.core.segment import closed_form_bias
+from service.core.segment import closed_form_bias, rest_bias
 from service.core.simulate import ConstantRate, simulate, write_asl
 from service.formats.euroc import GT_REL, IMU_REL, read_imu_csv
 

@@ -13,7 +13,7 @@ best_fitness and mean_fitness (per generation), seconds, ...}; `--plot` draws be
 
 `--method`: default what the model card says (`training.calibration_method`: `tilt-accel` and
 `tilt-recipe` say `closed-form`, the others the GA). `closed-form` needs no model run: with `--q0`
-(at rest) it is `service.calibration.rest_bias` (the mean gyro) plus the card's
+(at rest) it is `service.core.segment.rest_bias` (the mean gyro) plus the card's
 `training.rest_bias_offset_rad_s` when it has one, as the service's calibration job computes it
 (the output names both, `bias_at_rest` and `rest_bias_offset`); with `--groundtruth` it is
 `service.core.segment.closed_form_bias` (the mean of measured − true rate), with no offset.
@@ -35,11 +35,11 @@ from service.calibration import (
     calibrate_many,
     calibration_method,
     ga_config,
-    rest_bias,
+    method_calibration,
 )
 from service.core.alignment import AlignedSequence
 from service.core.models import load_model
-from service.core.segment import closed_form_bias
+from service.core.segment import closed_form_bias, rest_bias
 from service.errors import ConfigError, DataFormatError
 from service.formats.euroc import read_groundtruth_csv, read_imu_csv
 
@@ -134,10 +134,9 @@ def _closed_form(args: argparse.Namespace, model, seg: CalibrationSegment) -> in
     out: dict = {"method": CalibrationMethod.CLOSED_FORM.value}
     if args.q0 is not None:
         at_rest = rest_bias(head.gyro_rad_s)
-        offset = getattr(getattr(model, "card", None), "rest_bias_offset_rad_s", None)
-        bias = at_rest if offset is None else at_rest + offset
-        if offset is not None:
-            out.update(bias_at_rest=[float(v) for v in at_rest], rest_bias_offset=[float(v) for v in offset])
+        rest = method_calibration(f"orinet:{model.name}", getattr(model, "card", None))
+        bias = rest.bias_from_rest(at_rest)
+        out.update(rest.offset_fields(at_rest))
     else:
         acc = head.accel_m_s2 if head.accel_m_s2 is not None else np.zeros_like(head.gyro_rad_s)
         aligned = AlignedSequence(seg.source, head.t_ns, head.gyro_rad_s, acc, head.quat_known_wxyz)

@@ -188,6 +188,30 @@ class Calibration:
         return f"{self.protocol.value}: {self.samples} samples ({span}) from t_ns {self.start_ns}"
 
 
+def rest_bias(gyro_rad_s: np.ndarray) -> np.ndarray:
+    """The gyro bias of a segment recorded at rest, rad/s (3,), from gyro_rad_s (K, 3): the true rate
+    is 0, so measured = b + noise, and b is the mean measured gyro over all K samples.
+
+    Not `closed_form_bias`, which needs ground truth: the mean of (measured − true rate) over the K − 1
+    steps of the first seconds of a recording, at rest or moving."""
+    g = np.asarray(gyro_rad_s, dtype=float)
+    if g.ndim != 2 or g.shape[1] != 3 or len(g) == 0:
+        raise CalibrationError(f"gyro_rad_s must be (K, 3) with K ≥ 1, got shape {g.shape}")
+    return np.mean(g, axis=0)
+
+
+def up_at_rest(accel_m_s2: np.ndarray, quat_wxyz: np.ndarray,
+               accel_align_rotvec_rad: np.ndarray | None = None) -> np.ndarray:
+    """World "up" (unit (3,)) of a segment at rest held at the orientation `quat_wxyz` (4,): the direction
+    of q ⊗ mean(R_a·a) ⊗ q*, R_a the accelerometer alignment (rotation vector, rad; the `tilt`
+    variant's), as `world_up_from_segment` measures it along ground truth. CalibrationError when the
+    mean is zero or not finite."""
+    acc = np.asarray(accel_m_s2, dtype=float)
+    if accel_align_rotvec_rad is not None:
+        acc = quat.rotate(quat.exp_rotvec(np.asarray(accel_align_rotvec_rad, dtype=float)), acc)
+    return unit_vector(quat.rotate(quat.normalize(np.asarray(quat_wxyz, dtype=float)), np.mean(acc, axis=0)))
+
+
 def flight_bias(aligned: AlignedSequence) -> np.ndarray:
     """The constant gyro bias (rad/s, (3,)) that best explains the whole ground-truth span: the mean of
     measured − true rate over every step (what a rest's bias is compared with to learn its offset)."""
@@ -213,11 +237,8 @@ def calibrate(aligned: AlignedSequence, protocol: Protocol | str, calib_seconds:
     if imu is None:
         raise CalibrationError(f"{aligned.name}: the rest protocol needs the whole IMU recording")
     rest = find_rest(imu, calib_seconds)
-    bias = np.mean(imu.gyro_rad_s[rest.start : rest.stop], axis=0)
+    bias = rest_bias(imu.gyro_rad_s[rest.start : rest.stop])
     q_rest = orientation_at_rest(imu, rest, int(aligned.t_ns[0]), aligned.quat_gt_wxyz[0], bias)
-    acc = imu.accel_m_s2[rest.start : rest.stop]
-    if accel_align_rotvec_rad is not None:
-        acc = quat.rotate(quat.exp_rotvec(np.asarray(accel_align_rotvec_rad, dtype=float)), acc)
-    up = unit_vector(quat.rotate(q_rest, np.mean(acc, axis=0)))
+    up = up_at_rest(imu.accel_m_s2[rest.start : rest.stop], q_rest, accel_align_rotvec_rad)
     return Calibration(protocol, bias, up, int(imu.t_ns[rest.start]), int(imu.t_ns[rest.stop - 1]), q_rest,
                        samples=rest.stop - rest.start)

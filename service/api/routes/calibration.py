@@ -14,7 +14,7 @@ quaternion (default: the session's initial one). The job calls the typed functio
   `orinet evaluate --calibration rest` applies it;
 - methods that use the world up (variant `tilt` models; calibrated classical methods that read the
   accelerometer: `sins-tilt`, `madgwick-calibrated`, `fusion-calibrated`): also the up over the
-  segment, `rest_world_up`, given to the session before its first sample, as `orinet evaluate` gives it
+  segment, `segment.up_at_rest`, given to the session before its first sample, as `orinet evaluate` gives it
   (so a session calibrated from a rest reproduces `orinet evaluate --calibration rest`).
 
 When the job is done the bias goes to the session's streamer through the inference worker
@@ -42,13 +42,13 @@ from service.api.runtime.sessions import Session
 from service.api.schemas import MAX_ABS_GYRO_RAD_S, CalibrationRequest, ErrorResponse, JobSubmittedResponse
 from service.calibration import (
     CalibrationMethod,
+    MethodCalibration,
     calibrate_segment,
     calibration_method,
-    rest_bias,
-    rest_world_up,
+    method_calibration,
 )
-from service.core import catalogue
 from service.core import quaternion as quat
+from service.core.segment import rest_bias
 from service.errors import CalibrationError, DataFormatError, SessionError
 from service.formats.euroc import read_imu_csv
 
@@ -146,30 +146,18 @@ def _ga_bias(model, segment: Segment, progress) -> tuple[np.ndarray, dict]:
     return res.gyro_bias_rad_s, {"best_fitness": float(res.best_fitness), "generations": int(res.generations)}
 
 
-def _up_alignment(ctx: AppContext, session: Session) -> tuple[bool, np.ndarray | None]:
-    """Whether the session's method uses a measured world up, and the accelerometer alignment R_a
-    (rotation vector) to measure it with: a model that takes the up (variant `tilt`, its card's R_a),
-    or a calibrated classical method that reads the accelerometer (`sins-tilt`, `madgwick-calibrated`,
-    `fusion-calibrated`, also as a `classical` model folder), as `orinet evaluate` gives them the up."""
-    name = session.method.name
-    if session.method.is_network:
-        classical = ctx.registry.classical_of(session.method.model_name)
-        if classical is None:
-            card = getattr(ctx.registry.model(session.method.model_name), "card", None)
-            return bool(getattr(card, "takes_world_up", False)), (card.accel_align_rotvec_rad() if card else None)
-        name = classical[0]
-    spec = catalogue.get(name)
-    return spec.calibrated and spec.needs_accel, None
+def _method_calibration(ctx: AppContext, session: Session) -> MethodCalibration:
+    """What a rest gives this session's method (`service.calibration.method_calibration`)."""
+    card = ctx.registry.card_of(session.method.model_name) if session.method.is_network else None
+    return method_calibration(session.method.name, card)
 
 
-def _world_up(ctx: AppContext, session: Session, segment: Segment) -> dict:
-    """For a method that uses the world up (`_up_alignment`): measure it over the segment
-    (`service.calibration.rest_world_up`) and give it to the session, which accepts it only before its
-    first sample. Returns the result fields `world_up` and `world_up_applied`."""
-    uses_up, rotvec = _up_alignment(ctx, session)
-    if not uses_up or segment.accel_m_s2 is None:
+def _world_up(ctx: AppContext, session: Session, segment: Segment, how: MethodCalibration) -> dict:
+    """For a method that uses the world up: measure it over the segment and give it to the session, which
+    accepts it only before its first sample. Returns the result fields `world_up` and `world_up_applied`."""
+    up = how.up(segment.accel_m_s2, segment.quat_wxyz)
+    if up is None:
         return {}
-    up = rest_world_up(segment.t_ns, segment.accel_m_s2, segment.quat_wxyz, rotvec)
     try:
         ctx.worker.call(session.target, "set_world_up", up)
     except SessionError as exc:  # samples already streamed: the frame stays as it was
@@ -197,15 +185,11 @@ def submit(ctx: AppContext, session: Session, segment: Segment) -> Job:
         if not np.all(np.isfinite(bias)) or np.any(np.abs(bias) > MAX_ABS_GYRO_RAD_S):
             raise CalibrationError(f"calibration produced the bias {bias.tolist()} rad/s (non-finite or beyond "
                                    f"±{MAX_ABS_GYRO_RAD_S:g}); is the segment really at rest, in rad/s?")
-        offset = None
-        if session.method.is_network:
-            card = ctx.registry.card_of(session.method.model_name)
-            offset = getattr(card, "rest_bias_offset_rad_s", None)
-        if offset is not None:
-            # the model learned how this IMU's bias in motion differs from its bias at rest
-            extra.update(bias_at_rest=[float(x) for x in bias], rest_bias_offset=[float(x) for x in offset])
-            bias = bias + offset
-        extra.update(_world_up(ctx, session, segment))
+        # a model may have learned how this IMU's bias in motion differs from its bias at rest
+        rest = _method_calibration(ctx, session)
+        extra.update(rest.offset_fields(bias))
+        bias = rest.bias_from_rest(bias)
+        extra.update(_world_up(ctx, session, segment, rest))
         ctx.worker.call(session.target, "set_bias", bias)
         session.gyro_bias_rad_s = bias.copy()
         return {
