@@ -649,7 +649,7 @@ def random_compact_models_dir() -> tuple[Path, str]:
 
 def default_method() -> str:
     """`orinet` when a default model is installed, else `sins-calibrated`."""
-    from service.core.models import models_dir
+    from service.paths import models_dir
 
     return "orinet" if (models_dir() / "DEFAULT").is_file() else "sins-calibrated"
 

@@ -9,7 +9,7 @@ true rate over the first 2 s of the ground-truth span), metrics of `service.core
   acceleration rejection, no rejection timeout; NWU and gain 0.5 are its defaults too): BASELINES.md's
   95.12° row. With the settings above the raw row is worse: its tilt error soon exceeds 10°, so the
   accelerometer is rejected except during the recovery bursts the 5 s timeout allows.
-- `fusion-calibrated`: `fusion`'s settings on gyro − bias, started as `run_baseline` starts the calibrated
+- `fusion-calibrated`: `fusion`'s settings on gyro − bias, started as `catalogue.run_offline` starts the calibrated
   library filters: in the world whose z axis is the up measured on the segment,
   q_start = rotation_between(world_up_from_segment, +z) ⊗ q_gt[0]; then first-state aligned.
 - `fusion-calibrated, no turn`: started exactly at q_gt[0] (BASELINES.md's 1.86° row).

@@ -28,11 +28,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from service import paths
+from service import model_eval, paths
+from service.calibration import CalibrationMethod
+from service.core import catalogue
 from service.core import models as mdl
 from service.core import quaternion as quat
 from service.core.alignment import align_sequence
 from service.core.gates import Gate
+from service.core.segment import calibrate
 from service.errors import DataFormatError, ModelError
 from service.formats.euroc import load_sequence
 from training.model import DQNet, OriNet, load_checkpoint
@@ -391,10 +394,6 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
     graphs; `orinet:NAME` runs the catalogue method with the recipe's gains. The "parity" check runs
     the folder through `service.model_eval` on the parity recording and compares it with the method run
     directly (they must be the same numbers), so the folder is known to work before it is installed."""
-    from service import model_eval
-    from service.core import catalogue
-    from service.core.segment import calibrate
-
     t0 = time.perf_counter()
     src = Path(run_dir) / CLASSICAL_RUN_FILE
     doc = json.loads(src.read_text(encoding="utf-8"))
@@ -407,11 +406,11 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
     recipe = doc["recipe"]
     card = mdl.ModelCard(
         name=name, preset="none", variant=mdl.Variant.CLASSICAL.value, window_n=1,
-        inputs=list(mdl.BASE_INPUTS) + ([mdl.ACCEL_INPUT] if spec.needs_accel else []),
+        inputs=mdl.variant_spec(mdl.Variant.CLASSICAL).inputs(spec.needs_accel),
         gate_default=Gate.AVERAGE.value, gate_weights={"w1": 1.0, "w2": 0.0}, scaling={},
         training={"sequences": recipe["recordings"], "recipe": recipe["record"],
                   "rest_bias_offset_rad_s": (recipe.get("rest_bias_offset") or {}).get("offset_rad_s"),
-                  "calibration_method": "closed-form", "calibration_seconds": recipe["calib_seconds"],
+                  "calibration_method": CalibrationMethod.CLOSED_FORM.value, "calibration_seconds": recipe["calib_seconds"],
                   "sample_rate_hz": doc.get("sample_rate_hz"), "minutes": recipe["seconds"] / 60.0},
         code_version=code_version(), files={}, metrics=dict(metrics or {}),
         notes=f"classical: the recipe's winner on these recordings was {method!r} with gains {gains}; no network "

@@ -352,10 +352,8 @@ def method_calibration(method: str, card=None) -> MethodCalibration:
     if card is None:
         if method not in catalogue.names():
             return MethodCalibration()
-        spec = catalogue.get(method)
-        return MethodCalibration(spec.calibrated and spec.needs_accel)
+        return MethodCalibration(catalogue.get(method).takes_world_up)
     offset = card.rest_bias_offset_rad_s
     if card.classical is not None:
-        spec = catalogue.get(card.classical[0])
-        return MethodCalibration(spec.calibrated and spec.needs_accel, None, offset)
+        return MethodCalibration(catalogue.get(card.classical[0]).takes_world_up, None, offset)
     return MethodCalibration(card.takes_world_up, card.accel_align_rotvec_rad(), offset)

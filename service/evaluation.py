@@ -99,14 +99,13 @@ def expand_methods(methods: Iterable[str], models_dir: Path | None = None) -> li
             continue
         if name == "all":
             names = catalogue.names() + ([MODEL_METHOD] + [f"{MODEL_METHOD}:{n}" for n in models] if models else [])
+        elif is_model_method(name):
+            names = [catalogue.parse_method_name(name).name]  # ConfigError for a bare 'orinet:'
+        elif name in catalogue.names():
+            names = [name]
         else:
-            try:
-                names = [catalogue.parse_method_name(name).name]
-            except ConfigError as exc:
-                if "give a model name" in str(exc):
-                    raise
-                valid = catalogue.names() + [MODEL_METHOD] + [f"{MODEL_METHOD}:{n}" for n in models] + ["all"]
-                raise ConfigError(f"unknown method {name!r}; valid names: {', '.join(valid)}") from None
+            valid = catalogue.names() + [MODEL_METHOD] + [f"{MODEL_METHOD}:{n}" for n in models] + ["all"]
+            raise ConfigError(f"unknown method {name!r}; valid names: {', '.join(valid)}")
         out.extend(n for n in names if n not in out)
     if not out:
         raise ConfigError("no method given; use --method NAME[,NAME...] or --method all")

@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from service.core import catalogue
+from service.core.segment import Protocol
 from service.errors import ConfigError
 
 RESULTS_NAME = "RESULTS.json"
@@ -43,39 +44,40 @@ class Recommendation:
 
 
 PROTOCOL_SPLITS = {
-    "gt": "EuRoC test split (Table I), mean θ_D over 5 sequences",
-    "rest": "EuRoC test split (Table I), mean θ_D over 5 sequences, bias from a rest (as a session calibrated at rest)",
+    Protocol.GT.value: "EuRoC test split (Table I), mean θ_D over 5 sequences",
+    Protocol.REST.value: "EuRoC test split (Table I), mean θ_D over 5 sequences, bias from a rest (as a session calibrated at rest)",
 }
 
 
-def _protocols(models_dir: Path) -> set[str]:
-    path = Path(models_dir) / RESULTS_NAME
-    if not path.is_file():
-        return set()
-    return {r.get("protocol", "gt") for r in json.loads(path.read_text()).get("rows", [])}
-
-
-def load_mean_rows(models_dir: Path, protocol: str = "gt") -> dict[str, dict] | None:
-    """{method: mean row} of `protocol` from `models_dir/RESULTS.json`, or None when there is no file."""
+def _mean_rows_by_protocol(models_dir: Path) -> dict[str, dict[str, dict]] | None:
+    """{protocol: {method: mean row}} from `models_dir/RESULTS.json`, or None when there is no file."""
     path = Path(models_dir) / RESULTS_NAME
     if not path.is_file():
         return None
     try:
-        doc = json.loads(path.read_text())
-        return {r["method"]: r for r in doc["rows"]
-                if r.get("sequence") == "mean" and r.get("protocol", "gt") == protocol}
-    except (ValueError, KeyError, TypeError) as exc:
+        out: dict[str, dict[str, dict]] = {}
+        for r in json.loads(path.read_text())["rows"]:
+            if r.get("sequence") == "mean":
+                out.setdefault(r.get("protocol", Protocol.GT.value), {})[r["method"]] = r
+        return out
+    except (ValueError, KeyError, TypeError, AttributeError) as exc:
         raise ConfigError(f"{path} is not a valid results file ({exc}); rewrite it: python -m service.leaderboard write") from None
+
+
+def load_mean_rows(models_dir: Path, protocol: str = Protocol.GT.value) -> dict[str, dict] | None:
+    """{method: mean row} of `protocol` from `models_dir/RESULTS.json`, or None when there is no file."""
+    by_protocol = _mean_rows_by_protocol(models_dir)
+    return None if by_protocol is None else by_protocol.get(protocol, {})
 
 
 def recommend(models_dir: Path, model_name: str | None, protocol: str | None = None) -> Recommendation | None:
     """The best streamable classical method vs `orinet:<model_name>` on the results file's split, under
     `protocol` (default: `rest` when the file has it, else `gt`; see the module docstring)."""
-    try:
-        protocol = protocol or ("rest" if "rest" in _protocols(models_dir) else "gt")
-    except (ValueError, AttributeError):
-        protocol = "gt"  # load_mean_rows reports the broken file
-    rows = load_mean_rows(models_dir, protocol)
+    by_protocol = _mean_rows_by_protocol(models_dir)
+    if by_protocol is None:
+        return None
+    protocol = protocol or (Protocol.REST.value if Protocol.REST.value in by_protocol else Protocol.GT.value)
+    rows = by_protocol.get(protocol)
     if not rows:
         return None
     streamable = set(catalogue.streamable_names())

@@ -3,22 +3,24 @@
     run_model("orinet", aligned_sequences, calib_seconds=2.0)        # models/DEFAULT
     run_model("orinet:compact-paper", aligned_sequences, 0.0)         # models/compact-paper, no GA
 
-Per sequence: the GA bias calibration (`service.calibration`, ΔQ_Net gate, the paper's GA) on the
-first `calib_seconds` with the ground truth there (orientation known at every sample; 0 = no
-calibration, b = 0); every sequence's GA runs in lockstep, one batched rollout per generation. Then
+Per sequence, the calibration of the protocol (`segment.Protocol`): `gt`, the first `calib_seconds` of
+the ground-truth span (orientation known at every sample), or `rest`, the rest found in the recording
+(orientation held at `segment.orientation_at_rest`); 0 s = no calibration, b = 0. The bias is the GA's
+(`service.calibration`, ΔQ_Net gate, the paper's GA; every sequence's GA in lockstep, one batched
+rollout per generation) or closed-form (below); under `rest` a card's learned rest-to-flight offset
+(`training.rest_bias_offset_rad_s`) is added. A `classical` card runs its catalogue method instead. Then
 the engine over the whole sequence from q_gt[0] with that bias, every sequence in one batch (the batch
 API), with the model card's gate unless `gate` says otherwise. The engine emits every sample once
 flushed, so each estimate is (K, 4), aligned with the sequence's samples.
 
 World up (variant `tilt`, whose graph takes the world up as +z): the up comes from the calibration
-segment as for `sins-tilt` (the mean over it of q_gt ⊗ (R_a·a) ⊗ q_gt*, R_a the card's accelerometer
-alignment; `segment.world_up_from_segment`) and is given to every engine session, the GA's rollouts
+as for `sins-tilt` (`segment.calibrate` with R_a, the card's accelerometer alignment) and is given to every engine session, the GA's rollouts
 included (`EngineSession.set_world_up`: the engine turns the frame). With no calibration
 (calib_seconds = 0) the up is +z of the ground-truth frame.
 
 Bias method: the GA (the paper's) unless the card's `training.calibration_method` says
-`closed-form` (the mean of measured − true rate over the segment, `segment.closed_form_bias`, what
-calibrated integration uses). The `tilt` variant says so: on its training flights the GA's 2 s bias
+`closed-form` (under `gt` the mean of measured − true rate over the segment, `segment.closed_form_bias`,
+what calibrated integration uses; under `rest` the mean gyro there). The `tilt` variant says so: on its training flights the GA's 2 s bias
 cost it 1.30° against 0.73° on MH_01_easy with everything else equal (the GA fits the orientation
 error over the segment, which the tilt feedback flattens); README "Decisions".
 """
@@ -31,7 +33,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service.calibration import CalibrationResult, CalibrationSegment, calibrate_many, ga_config
+from service.calibration import (
+    CalibrationMethod,
+    CalibrationResult,
+    CalibrationSegment,
+    calibrate_many,
+    calibration_method,
+    ga_config,
+)
 from service.core import catalogue
 from service.core.alignment import AlignedSequence
 from service.core.catalogue import parse_method_name
@@ -102,20 +111,23 @@ def run_model_detailed(
     ups = [c.world_up for c in cals] if (cals is not None and lm.card.takes_world_up) else None
     calibs: list[CalibrationResult | None] = [None] * len(aligned_sequences)
     t0 = time.perf_counter()
-    how = bias_method or lm.card.calibration_method
-    if how not in ("ga", "closed-form"):
-        raise ConfigError(f"bias method {how!r}: use 'ga' or 'closed-form'")
-    if cals is not None and how == "closed-form":
-        biases = [c.with_bias_offset(offset).gyro_bias_rad_s for c in cals]
+    try:
+        how = CalibrationMethod(bias_method) if bias_method else calibration_method(lm)
+    except ValueError:
+        raise ConfigError(f"bias method {bias_method!r}: use 'ga' or 'closed-form'") from None
+    if cals is not None and how is CalibrationMethod.CLOSED_FORM:
+        biases = [c.gyro_bias_rad_s for c in cals]
     elif cals is not None:
         if protocol is Protocol.GT:
             segs = [CalibrationSegment.from_aligned(a, calib_seconds) for a in aligned_sequences]
         else:
             segs = [_rest_segment(a, c) for a, c in zip(aligned_sequences, cals, strict=True)]
         calibs = list(calibrate_many(lm, segs, None, ga_config(narrow=narrow, seed=seed), world_ups=ups))
-        biases = [c.gyro_bias_rad_s + (offset if offset is not None else 0.0) for c in calibs]
+        biases = [c.gyro_bias_rad_s for c in calibs]
     else:
         biases = [np.zeros(3) for _ in aligned_sequences]
+    if offset is not None:  # the model's learned rest-to-flight offset, on a bias measured at rest
+        biases = [b + offset for b in biases]
     t1 = time.perf_counter()
     engine = Engine(lm, gate)
     streams = [
@@ -134,7 +146,7 @@ def run_model_detailed(
         gyro_biases_rad_s=biases,
         calibrations=calibs,
         gate=engine.gate.value,
-        extra={"bias_method": how if calib_seconds > 0 else None,
+        extra={"bias_method": how.value if calib_seconds > 0 else None,
                "rest_bias_offset_rad_s": None if offset is None else [float(v) for v in offset]},
         calib_seconds_wall=t1 - t0,
         engine_seconds_wall=t2 - t1,

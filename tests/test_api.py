@@ -542,8 +542,8 @@ def test_cors_closed_by_default_and_open_when_configured():
 
 
 def test_the_service_says_when_a_classical_method_beats_the_model(srv, http):
-    from service.core.models import models_dir
     from service.leaderboard import load_mean_rows, recommend
+    from service.paths import models_dir
 
     name = srv.ctx.registry.default_model_name()
     rows = load_mean_rows(models_dir())

@@ -80,7 +80,7 @@ def test_one_record_reaches_the_cli(dummy_method, tmp_sequence, sim_sequence, tm
 
 
 def test_unknown_and_reserved_names():
-    with pytest.raises(ConfigError, match="unknown baseline method 'nope'; valid names: sins, sins-calibrated"):
+    with pytest.raises(ConfigError, match="unknown classical method 'nope'; valid names: sins, sins-calibrated"):
         catalogue.get("nope")
     for name in ("sins", "all", "orinet:x"):
         with pytest.raises(ConfigError, match="taken or reserved"):

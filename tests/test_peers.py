@@ -19,7 +19,7 @@ from service.core import simulate as sim
 from service.core.alignment import AlignedSequence, align_sequence
 from service.core.integrators import GyroIntegrator
 from service.core.metrics import tilt_heading_deg
-from service.core.peers import FusionStreamer, RiannStreamer, run_fusion, run_riann
+from service.core.peers import FusionStreamer, run_fusion, run_riann
 from service.core.segment import closed_form_bias
 from service.core.streaming import Emitted, Samples
 from service.errors import ConfigError, SessionError
@@ -182,7 +182,6 @@ def _samples(k: int = 5, t0: int = 1_000_000_000) -> Samples:
         lambda: FusionStreamer(np.zeros(4)),
         lambda: FusionStreamer(np.array([1.0, 0.0, np.inf, 0.0])),
         lambda: FusionStreamer(np.ones(3)),
-        lambda: RiannStreamer(RATE_HZ, np.array([0.0, 0.0, np.inf])),
     ],
 )
 def test_bad_construction_raises_session_error(make):
@@ -190,8 +189,7 @@ def test_bad_construction_raises_session_error(make):
         make()
 
 
-@pytest.mark.parametrize("streamer", [lambda: FusionStreamer(np.array([1.0, 0.0, 0.0, 0.0])),
-                                      lambda: RiannStreamer(RATE_HZ)])
+@pytest.mark.parametrize("streamer", [lambda: FusionStreamer(np.array([1.0, 0.0, 0.0, 0.0]))])
 def test_bad_samples_and_bias_raise_session_error(streamer):
     s = streamer()
     good = _samples()
@@ -254,19 +252,7 @@ def test_riann_at_rest_gives_the_levelled_attitude_body_to_world(tilted_rest):
     assert np.degrees(np.arccos(np.clip(up_world[200:, 2], -1.0, 1.0))).max() < 0.5
 
 
-def test_riann_streamer_chunkings_agree_and_equal_the_batch_run(tilted_rest):
-    a = tilted_rest
-    b = np.asarray(sim.DEFAULT_GYRO_BIAS_RAD_S)
-    runs = [_stream(RiannStreamer(RATE_HZ, b), a.t_ns, a.gyro_rad_s, a.accel_m_s2, c) for c in (1, 7, len(a))]
-    np.testing.assert_allclose(runs[1], runs[0], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(runs[2], runs[0], rtol=0, atol=1e-12)
-    batch = run_riann(a.t_ns, a.gyro_rad_s - b, a.accel_m_s2, sample_rate_hz=RATE_HZ)
-    np.testing.assert_allclose(runs[0], batch, rtol=0, atol=1e-5)  # float32 GRU, step vs sequence
-
-
 def test_riann_needs_a_rate():
-    with pytest.raises(ConfigError):
-        RiannStreamer(None)
     s = _samples(1)
     with pytest.raises(ConfigError, match="rate"):
         run_riann(s.t_ns, s.gyro_rad_s, s.accel_m_s2)

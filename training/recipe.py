@@ -45,9 +45,10 @@ import numpy as np
 from service.core import catalogue
 from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence
-from service.core.segment import Calibration, calibrate
-from service.errors import ConfigError
+from service.core.segment import Calibration, Protocol, calibrate, flight_bias
+from service.errors import CalibrationError, ConfigError
 from service.tuning import grid_points
+from training.tilt import GAIN_GRID_RAD_S, SIGMA_GRID_M_S2, TiltGains, accel_alignment, tilt_filter
 
 # The classical candidates: every calibrated full-attitude method except ahrs' complementary filter
 # (no heading without a magnetometer: 60° on EuRoC's training flights).
@@ -110,33 +111,37 @@ def classical_candidate(method: str, seqs: list[AlignedSequence], cals: list[Cal
     return res
 
 
+def _tilt_scores(rv: np.ndarray, seqs: list[AlignedSequence], grid: list[dict], calib_seconds: float) -> np.ndarray:
+    """scores[p, i]: the `tilt` surrogate filter with alignment `rv` and gains grid[p] on recording i."""
+    return np.array([[_theta_mean_deg(tilt_filter(a, rv, TiltGains(g["gain_rad_s"], g["sigma_m_s2"]), calib_seconds), a)
+                      for a in seqs] for g in grid])
+
+
+def _with_alignment(gains: dict, rv: np.ndarray) -> dict:
+    return {**gains, "accel_align_rotvec_rad": [float(v) for v in rv],
+            "accel_align_deg": float(np.degrees(np.linalg.norm(rv)))}
+
+
 def tilt_candidate(seqs: list[AlignedSequence], calib_seconds: float, align: bool,
                    log: Callable[[str], None]) -> CandidateResult:
     """The learned `tilt` variant (`training.tilt`): per fold R_a fitted on the others (or R_a = I) and
     (k, σ) chosen on them, the held-out recording scored with the surrogate filter of the graph."""
-    from training.tilt import GAIN_GRID_RAD_S, SIGMA_GRID_M_S2, TiltGains, accel_alignment, tilt_filter
-
     t0 = time.perf_counter()
+    names = [a.name for a in seqs]
     grid = [{"gain_rad_s": k, "sigma_m_s2": s} for k in GAIN_GRID_RAD_S for s in SIGMA_GRID_M_S2]
-    folds, chosen = {}, {}
-
-    def fit(train: list[AlignedSequence]) -> tuple[np.ndarray, np.ndarray]:
-        rv = accel_alignment(train) if align else np.zeros(3)
-        sc = np.array([[_theta_mean_deg(tilt_filter(a, rv, TiltGains(g["gain_rad_s"], g["sigma_m_s2"]),
-                                                     calib_seconds), a) for a in train] for g in grid])
-        return rv, sc.mean(axis=1)
-
-    for i, held in enumerate(seqs):
-        rv, means = fit([a for j, a in enumerate(seqs) if j != i])
-        g = grid[int(np.argmin(means))]
-        folds[held.name] = _theta_mean_deg(tilt_filter(held, rv, TiltGains(g["gain_rad_s"], g["sigma_m_s2"]),
-                                                       calib_seconds), held)
-        chosen[held.name] = {**g, "accel_align_rotvec_rad": [float(v) for v in rv],
-                             "accel_align_deg": float(np.degrees(np.linalg.norm(rv)))}
-    rv, means = fit(seqs)
-    g = grid[int(np.argmin(means))]
-    final = {**g, "accel_align_rotvec_rad": [float(v) for v in rv],
-             "accel_align_deg": float(np.degrees(np.linalg.norm(rv)))}
+    if not align:  # R_a = I in every fold: one score matrix serves them all
+        rv = np.zeros(3)
+        folds, chosen, final = _leave_one_out(names, _tilt_scores(rv, seqs, grid, calib_seconds), grid)
+        chosen = {n: _with_alignment(g, rv) for n, g in chosen.items()}
+    else:  # R_a is refitted without the held-out recording, so each fold scores with its own
+        folds, chosen = {}, {}
+        for i, held in enumerate(seqs):
+            rv = accel_alignment([a for j, a in enumerate(seqs) if j != i])
+            fold, pick, _ = _leave_one_out(names, _tilt_scores(rv, seqs, grid, calib_seconds), grid)
+            folds[held.name], chosen[held.name] = fold[held.name], _with_alignment(pick[held.name], rv)
+        rv = accel_alignment(seqs)
+        final = grid[int(np.argmin(_tilt_scores(rv, seqs, grid, calib_seconds).mean(axis=1)))]
+    final = _with_alignment(final, rv)
     name = TILT if align else TILT_NOALIGN
     res = CandidateResult(name, True, folds, chosen, final, time.perf_counter() - t0)
     log(f"  {name}: leave-one-out mean θ_D {res.mean_deg:.4f}° (R_a {final['accel_align_deg']:.2f}° on all, "
@@ -148,8 +153,6 @@ def _run_under(result: CandidateResult, params: dict, a: AlignedSequence, cal: C
                calib_seconds: float) -> np.ndarray:
     """The candidate with `params` on `a`, its bias and up from `cal` (any protocol)."""
     if result.learned:
-        from training.tilt import TiltGains, tilt_filter
-
         rv = np.asarray(params["accel_align_rotvec_rad"], dtype=float)
         return tilt_filter(a, rv, TiltGains(params["gain_rad_s"], params["sigma_m_s2"]), calib_seconds,
                            bias_rad_s=cal.gyro_bias_rad_s, up=cal.world_up)
@@ -166,13 +169,10 @@ def rest_offset(result: CandidateResult, seqs: list[AlignedSequence], calib_seco
     the other recordings is added to recording i's rest bias, and the winner (with its fold parameters)
     is scored on i under the `rest` protocol, with and without it. The offset is kept only if it helps on
     held-out recordings; it is the mean d over all. Recordings without a rest: not learned (the reason)."""
-    from service.core.segment import flight_bias
-    from service.errors import CalibrationError
-
     try:
         rv_of = {a.name: (np.asarray(result.chosen[a.name]["accel_align_rotvec_rad"]) if result.learned else None)
                  for a in seqs}
-        rest = [calibrate(a, "rest", calib_seconds, rv_of[a.name]) for a in seqs]
+        rest = [calibrate(a, Protocol.REST, calib_seconds, rv_of[a.name]) for a in seqs]
     except CalibrationError as exc:
         log(f"  rest offset: not learned ({exc})")
         return {"learned": False, "reason": str(exc)}
@@ -202,7 +202,7 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
                           f"got {len(seqs)}")
     t0 = time.perf_counter()
     log(f"recipe: {len(seqs)} recordings, leave-one-out, {calib_seconds:g} s calibration (measured − true rate)")
-    cals = [calibrate(a, "gt", calib_seconds) for a in seqs]
+    cals = [calibrate(a, Protocol.GT, calib_seconds) for a in seqs]
     results = [classical_candidate(m, seqs, cals, calib_seconds, log) for m in classical]
     if learned:
         results += [tilt_candidate(seqs, calib_seconds, True, log), tilt_candidate(seqs, calib_seconds, False, log)]

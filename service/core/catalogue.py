@@ -53,8 +53,8 @@ from service.core.library_filters import (
 )
 from service.core.peers import FusionStreamer, run_fusion, run_riann
 from service.core.segment import Calibration, Protocol, calibrate
-from service.core.streaming import Emitted, Samples, Streamer
-from service.errors import ConfigError, SessionError
+from service.core.streaming import Emitted, Samples, Streamer, validate_world_up
+from service.errors import ConfigError
 
 MODEL_METHOD = "orinet"  # `orinet` = the default model; `orinet:NAME` = models/NAME
 
@@ -113,6 +113,11 @@ class MethodSpec:
     @property
     def streams(self) -> bool:
         return self.stream is not None
+
+    @property
+    def takes_world_up(self) -> bool:
+        """It uses a measured world up (a calibrated method that reads the accelerometer)."""
+        return self.calibrated and self.needs_accel
 
     def check_gains(self, gains: Mapping[str, object]) -> None:
         """ConfigError when `gains` names a gain this method does not take (libraries check their own)."""
@@ -175,7 +180,7 @@ class UpTurned:
         self._make = make
         self._q0 = quat.normalize(np.asarray(q0_wxyz, dtype=float).reshape(4))
         self._inner = make(self._q0)
-        self._r: np.ndarray | None = None
+        self._r_back: np.ndarray | None = None
         self._started = False
         self.needs_accel = self._inner.needs_accel
         self.lag_samples = self._inner.lag_samples
@@ -188,20 +193,17 @@ class UpTurned:
         self._inner.set_bias(gyro_bias_rad_s)
 
     def set_world_up(self, up: np.ndarray) -> None:
-        u = np.asarray(up, dtype=float).reshape(-1)
-        if u.shape != (3,) or not np.all(np.isfinite(u)) or np.linalg.norm(u) < 1e-9:
-            raise SessionError(f"world up must be 3 finite numbers, not all zero, got {up!r}")
-        if self._started:
-            raise SessionError("the world up can only be set before the first sample of a session")
+        u = validate_world_up(up, self._started)
         bias = self._inner.bias_rad_s
-        self._r = rotation_between(u, WORLD_UP)
-        self._inner = self._make(quat.multiply(self._r, self._q0))
+        r = rotation_between(u, WORLD_UP)
+        self._inner = self._make(quat.multiply(r, self._q0))
         self._inner.set_bias(bias)
+        self._r_back = quat.conjugate(r)[None]  # r*, applied to every output
 
     def _back(self, e: Emitted) -> Emitted:
-        if self._r is None or not len(e):
+        if self._r_back is None or not len(e):
             return e
-        return Emitted(e.t_ns, quat.multiply(quat.conjugate(self._r)[None], e.quat_wxyz))
+        return Emitted(e.t_ns, quat.multiply(self._r_back, e.quat_wxyz))
 
     def push(self, samples: Samples) -> Emitted:
         self._started = True
@@ -337,7 +339,7 @@ def get(name: str) -> MethodSpec:
     try:
         return _BY_NAME[name]
     except KeyError:
-        raise ConfigError(f"unknown baseline method {name!r}; valid names: {', '.join(names())}") from None
+        raise ConfigError(f"unknown classical method {name!r}; valid names: {', '.join(names())}") from None
 
 
 @dataclass(frozen=True)
@@ -451,6 +453,6 @@ def make_streamer(method: str, q0_wxyz: np.ndarray, gyro_bias_rad_s: np.ndarray 
     if not spec.streams:
         raise ConfigError(f"method {spec.name!r} cannot stream; streamable methods: {', '.join(streamable_names())}")
     world_up = params.pop("world_up", None)
-    if world_up is not None and not (spec.calibrated and spec.needs_accel):
+    if world_up is not None and not spec.takes_world_up:
         raise ConfigError(f"method {spec.name!r} takes no world_up (it uses no accelerometer calibration)")
     return spec.stream(q0_wxyz, gyro_bias_rad_s, world_up, **params)

@@ -62,7 +62,7 @@ import numpy as np
 from service.core import quaternion as quat
 from service.core.gates import Gate
 from service.core.geometry import WORLD_UP, rotation_between
-from service.core.streaming import Emitted, Samples, validate_bias, validate_samples
+from service.core.streaming import Emitted, Samples, validate_bias, validate_samples, validate_world_up
 from service.errors import ConfigError, ModelError, SessionError
 
 
@@ -183,11 +183,7 @@ class EngineSession:
 
     def set_world_up(self, up: np.ndarray) -> None:
         """Where the session frame's up is (3 finite numbers, any norm > 0); before the first sample."""
-        u = np.asarray(up, dtype=float)
-        if u.shape != (3,) or not np.all(np.isfinite(u)) or np.linalg.norm(u) < 1e-9:
-            raise SessionError(f"world up must be 3 finite numbers, not all zero, got {up!r}")
-        if self._n_seen:
-            raise SessionError("the world up can only be set before the first sample of a session")
+        u = validate_world_up(up, self._n_seen > 0)
         self._frame = rotation_between(u, WORLD_UP)
         self._q = quat.normalize(quat.multiply(self._frame, self._q0))
 

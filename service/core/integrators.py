@@ -21,8 +21,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.core import quaternion as quat
-from service.core.streaming import Emitted, HoldsBias, Samples, validate_bias, validate_samples
-from service.errors import ConfigError, SessionError
+from service.core.streaming import (
+    Emitted,
+    HoldsBias,
+    Samples,
+    validate_bias,
+    validate_samples,
+    validate_world_up,
+)
+from service.errors import ConfigError
 
 NS_TO_S = 1e-9  # timestamps are ns
 
@@ -119,16 +126,12 @@ class TiltCorrectedIntegrator:
         q = quat.normalize(np.asarray(q0_wxyz, dtype=float).reshape(4))
         self._q = [float(v) for v in q]
         self._bias = [float(v) for v in validate_bias(np.zeros(3) if gyro_bias_rad_s is None else gyro_bias_rad_s)]
-        if world_up is not None:
-            u = np.asarray(world_up, dtype=float).reshape(-1)
-            if u.shape != (3,) or not np.all(np.isfinite(u)) or np.linalg.norm(u) < 1e-9:
-                raise SessionError(f"world_up must be a non-zero finite 3-vector, got {world_up!r}")
-            self._up: list[float] | None = [float(v) for v in u / np.linalg.norm(u)]
-        else:
-            self._up = None
+        self._up: list[float] | None = None
         self._up_sum = [0.0, 0.0, 0.0]
         self._t0_ns: int | None = None
         self._last_t_ns: int | None = None
+        if world_up is not None:
+            self.set_world_up(world_up)
         self._last_gyro = [0.0, 0.0, 0.0]  # raw rate of the last sample (bias subtracted when used)
         self._acc_lp = [0.0, 0.0, 0.0]
 
@@ -138,12 +141,7 @@ class TiltCorrectedIntegrator:
 
     def set_world_up(self, up: np.ndarray) -> None:
         """The world up u (3 finite numbers, not all zero), as offline's `world_up`; before the first sample."""
-        u = np.asarray(up, dtype=float).reshape(-1)
-        if u.shape != (3,) or not np.all(np.isfinite(u)) or np.linalg.norm(u) < 1e-9:
-            raise SessionError(f"world up must be 3 finite numbers, not all zero, got {up!r}")
-        if self._last_t_ns is not None:
-            raise SessionError("the world up can only be set before the first sample of a session")
-        self._up = [float(v) for v in u / np.linalg.norm(u)]
+        self._up = [float(v) for v in validate_world_up(up, self._last_t_ns is not None)]
 
     @property
     def bias_rad_s(self) -> np.ndarray:

@@ -36,7 +36,8 @@ class MadgwickStreamer(HoldsBias):
     the real Δt), so streaming equals the offline run started from the same quaternion. The filter's
     world is z-up (at rest the accelerometer reads +g along world z): the initial quaternion must be
     given in such a world (EuRoC's is). Offline evaluation additionally rotates the start into the
-    "up" measured on the calibration segment (`run_baseline`); a live session has no such segment.
+    "up" measured on the calibration segment (`catalogue.run_offline`); a session gets it from its
+    calibration upload, through `catalogue.UpTurned`.
     """
 
     needs_accel = True

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from service import paths
+from service.core import catalogue
 from service.core.gates import Gate
 from service.errors import ModelError
 
@@ -99,9 +100,6 @@ def variant_spec(name: str) -> VariantSpec:
         raise ModelError(f"unknown model variant {name!r}; known: {', '.join(VARIANT_SPECS)}") from None
 
 
-def models_dir() -> Path:
-    """`ORINET_MODELS_DIR` if set, else the repository's `models/` (`service.paths.models_dir`)."""
-    return paths.models_dir()
 
 
 def sha256_file(path: str | os.PathLike) -> str:
@@ -117,7 +115,7 @@ class ModelCard:
     """The model card (`model.json`).
 
     name: folder name; preset: network sizes (training.config presets); variant: a `Variant`
-    (paper | residual | tilt); window_n: N; inputs: ONNX input names of lstm.onnx (`accel` only if
+    (paper | residual | tilt | classical); window_n: N; inputs: ONNX input names of lstm.onnx (`accel` only if
     used); gate_default: average | dq_net | weighting; gate_weights: {w1, w2} of the weighting gate;
     scaling: the constants applied inside the graph (for the record); training: {sequences,
     validation, epochs, minutes, seed, noise_density}; code_version: `git describe` or the package
@@ -242,8 +240,6 @@ class ModelCard:
         if not (np.isfinite(w1) and np.isfinite(w2) and w1 >= 0 and w2 >= 0 and w1 + w2 > 0):
             raise bad(f"gate_weights must be ≥ 0 with a positive sum, got {gw!r}")
         if not self.spec.graphs:
-            from service.core import catalogue  # the classical methods' names
-
             c = self.extra.get("classical")
             if not isinstance(c, dict) or c.get("method") not in catalogue.names() or not isinstance(
                     c.get("gains", {}), dict):
@@ -290,7 +286,7 @@ def write_card(folder: str | os.PathLike, card: ModelCard) -> Path:
 
 def default_model_name(directory: str | os.PathLike | None = None) -> str:
     """The folder name written in `models/DEFAULT`."""
-    d = Path(directory) if directory is not None else models_dir()
+    d = Path(directory) if directory is not None else paths.models_dir()
     path = d / DEFAULT_FILE
     if not path.is_file():
         raise ModelError(f"no default model: {path} is missing (write the default model's folder name there)")
@@ -306,7 +302,7 @@ def list_models(directory: str | os.PathLike | None = None) -> list[ModelCard]:
     """Cards of every folder under `directory` that holds a model.json, sorted by name.
 
     A folder whose card is invalid raises `ModelError` (a broken shipped model should be seen)."""
-    d = Path(directory) if directory is not None else models_dir()
+    d = Path(directory) if directory is not None else paths.models_dir()
     if not d.is_dir():
         return []
     return [read_card(p) for p in sorted(d.iterdir()) if p.is_dir() and (p / CARD_FILE).is_file()]
@@ -314,7 +310,7 @@ def list_models(directory: str | os.PathLike | None = None) -> list[ModelCard]:
 
 def resolve_model_path(name_or_path: str | os.PathLike | None, directory: str | os.PathLike | None = None) -> Path:
     """A folder path from a model name (`models/NAME`), a path to a folder, or None (the default)."""
-    d = Path(directory) if directory is not None else models_dir()
+    d = Path(directory) if directory is not None else paths.models_dir()
     if name_or_path is None or str(name_or_path) in ("", "default"):
         return d / default_model_name(d)
     s = str(name_or_path)

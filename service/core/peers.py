@@ -38,11 +38,9 @@ and it has no initial-state input (its first output is its own guess, not the se
 trained on other datasets; on EuRoC it is zero-shot. Run as shipped, at one constant sampling rate
 (the median).
 
-Can RIANN run sample by sample? Yes: `RIANN.predict_step` carries the GRU hidden state (2 layers ×
-200 units, shape (2, 1, 1, 200)) from one call to the next, and the sequence of steps equals one
-`RIANN.predict` over the whole sequence to float32 rounding (2.4e-7 on 20 s of MH_01). `RiannStreamer`
-does that (62 µs per sample against 17 µs for the batch call). It departs from the `Streamer` contract
-in one way: its first output is RIANN's, not an initial quaternion (it takes none).
+RIANN could run sample by sample (`RIANN.predict_step` carries its GRU state), but its first output is
+its own attitude, not a session's initial quaternion, and its heading is its own: the service runs it
+offline only (the catalogue gives it no streamer), so no streamer is written for it.
 
 Samples are checked by `service.core.streaming.validate_samples`, the streamers' one sample validation
 (SessionError); bad options raise ConfigError. Measured with `benchmarks/peers.py`.
@@ -270,40 +268,3 @@ def run_riann(t_ns, gyro_rad_s, accel_m_s2, sample_rate_hz: float | None = None)
         return np.zeros((0, 4))
     q = _riann().predict(a, g, rate)  # (K, 4) float32, w x y z
     return quat.normalize(np.asarray(q, dtype=float))
-
-
-class RiannStreamer(HoldsBias):
-    """RIANN sample by sample (`RIANN.predict_step`, GRU state carried between calls); lag 0, needs accel.
-
-    Emits RIANN's raw attitude for every sample, the first one included: there is no initial
-    quaternion (RIANN takes none), which is where it departs from the `Streamer` contract. The sampling
-    rate must be given (`sample_rate_hz`): RIANN needs it for the first sample already. The bias
-    (rad/s) is removed from the gyro before RIANN sees it. Any chunking gives identical outputs; they
-    equal `run_riann` (one batch call) to float32 rounding (≈ 1e-7), not bit for bit.
-    """
-
-    needs_accel = True
-    lag_samples = 0
-
-    def __init__(self, sample_rate_hz: float, gyro_bias_rad_s: np.ndarray | None = None):
-        rate = _check_rate(sample_rate_hz)
-        if rate is None:
-            raise ConfigError("riann streaming needs sample_rate_hz")
-        self._net = _riann()
-        self._net.set_sampling_rate(rate)
-        self._bias = np.zeros(3)
-        self.set_bias(np.zeros(3) if gyro_bias_rad_s is None else gyro_bias_rad_s)
-        self._last_t_ns: int | None = None
-
-    def push(self, samples: Samples) -> Emitted:
-        t, g, a = validate_samples(samples, self._last_t_ns, True)
-        g = g - self._bias
-        out = np.empty((len(t), 4))
-        for i in range(len(t)):
-            out[i] = self._net.predict_step(a[i], g[i])  # float32 (4,), w x y z
-        if len(t):
-            self._last_t_ns = int(t[-1])
-        return Emitted(t.copy(), quat.normalize(out))
-
-    def flush(self) -> Emitted:
-        return Emitted.empty()

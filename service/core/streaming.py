@@ -88,6 +88,20 @@ class HoldsBias:
         self._bias = validate_bias(gyro_bias_rad_s)
 
 
+def validate_world_up(up, started: bool) -> np.ndarray:
+    """A session's world up as a unit float (3,) array; SessionError unless it is 3 finite numbers, not
+    all zero, given before the first sample (`started` False)."""
+    try:
+        u = np.asarray(up, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        u = np.zeros(0)
+    if u.shape != (3,) or not np.all(np.isfinite(u)) or np.linalg.norm(u) < 1e-9:
+        raise SessionError(f"world up must be 3 finite numbers, not all zero, got {up!r}")
+    if started:
+        raise SessionError("the world up can only be set before the first sample of a session")
+    return u / np.linalg.norm(u)
+
+
 def validate_samples(
     samples: Samples, last_t_ns: int | None, needs_accel: bool
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:

@@ -44,6 +44,7 @@ class MethodRegistry:
     def __init__(self, default_model: str | None = None):
         self._default_model_override = default_model
         self._models: dict[str, Any] = {}
+        self._cards: dict[str, Any] = {}  # model name → its card (model.json), read once
         self._engines: dict[tuple, Any] = {}
         self._registered: dict[str, Any] = {}  # in-memory models (embedding, tests): name → WindowModel
         self._lock = threading.Lock()
@@ -113,17 +114,20 @@ class MethodRegistry:
     def classical_of(self, name: str) -> tuple[str, dict] | None:
         """(method, gains) when the model folder `name` is a `classical` card (the recipe's winner was
         a classical method), else None. In-memory models are never classical."""
-        with self._lock:
-            if name in self._registered:
-                return None
-        return model_store.read_card(model_store.resolve_model_path(name)).classical
+        card = self.card_of(name)
+        return None if card is None else card.classical
 
     def card_of(self, name: str):
-        """The model card of `name` (a folder's `model.json`), or None for an in-memory model without one."""
+        """The model card of `name` (a folder's `model.json`, read once, then shared), or None for an
+        in-memory model without one."""
         with self._lock:
             if name in self._registered:
                 return getattr(self._registered[name], "card", None)
-        return model_store.read_card(model_store.resolve_model_path(name))
+            if name in self._cards:
+                return self._cards[name]
+        card = model_store.read_card(model_store.resolve_model_path(name))
+        with self._lock:
+            return self._cards.setdefault(name, card)
 
     def model(self, name: str):
         """The loaded model `name` (loaded on first use, then shared by every session)."""
