@@ -319,9 +319,9 @@ Reference = Callable[[SessionPlan, ImuStream], Emitted]
 
 def classical_reference(plan: SessionPlan, stream: ImuStream) -> Emitted:
     """What one offline push of the same samples gives, with the gains the service streams with."""
-    from service.core.catalogue import gains_for, get, load_tuned_gains, make_streamer
+    from service.core.catalogue import make_streamer, tuned_gains
 
-    params = gains_for(get(plan.method), load_tuned_gains())
+    params = tuned_gains(plan.method)
     st = make_streamer(plan.method, np.array(plan.q0), np.array(plan.gyro_bias), **params)
     return Emitted.concat([st.push(stream.samples(st.needs_accel)), st.flush()])
 

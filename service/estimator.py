@@ -50,8 +50,7 @@ class Estimator:
             spec = catalogue.get(name)
             if not spec.streams:
                 raise ConfigError(f"method {name!r} cannot run sample by sample; use service.evaluation offline")
-            g = dict(gains) if gains is not None else catalogue.gains_for(
-                spec, catalogue.load_tuned_gains() if spec.tuned else None)
+            g = dict(gains) if gains is not None else catalogue.tuned_gains(name)
             self._streamer: Streamer = catalogue.make_streamer(name, self._q0, gyro_bias_rad_s, **g)
         else:
             model = catalogue.parse_method_name(name).model if catalogue.is_model_method(name) else name

@@ -110,9 +110,9 @@ def replay(streamer, imu: ImuData, chunks: list[tuple[int, int]]) -> Emitted:
 
 def tuned(method: str) -> dict:
     """The training-split gains a session of `method` streams with (empty for untuned methods)."""
-    from service.core.catalogue import gains_for, get, load_tuned_gains
+    from service.core.catalogue import tuned_gains
 
-    return gains_for(get(method), load_tuned_gains())
+    return tuned_gains(method)
 
 
 def offline_classical(method: str, imu: ImuData, stop: int) -> Emitted:

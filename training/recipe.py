@@ -46,6 +46,7 @@ from service.core import catalogue
 from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence
 from service.core.segment import Calibration, Protocol, calibrate, flight_bias
+from service.core.types import median_dt_s
 from service.errors import CalibrationError, ConfigError
 from service.tuning import grid_points
 from training.tilt import GAIN_GRID_RAD_S, SIGMA_GRID_M_S2, TiltGains, accel_alignment, tilt_filter
@@ -267,7 +268,7 @@ def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_sec
               "rest_bias_offset": {k: v for k, v in recipe["rest_bias_offset"].items()
                                    if k in ("learned", "offset_rad_s", "rest_validation_deg", "reason")}}
     offset = recipe["rest_bias_offset"].get("offset_rad_s")
-    rate_hz = float(np.median([1e9 / float(np.median(np.diff(a.t_ns))) for a in seqs]))
+    rate_hz = float(np.median([1.0 / median_dt_s(a.t_ns) for a in seqs]))
     final = recipe["candidates"][recipe["winner"]]["final"]
     out_dir.mkdir(parents=True, exist_ok=True)
     if recipe["learned"]:

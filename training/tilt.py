@@ -42,6 +42,7 @@ from service.core.integrators import TiltCorrectedIntegrator, TiltParams
 from service.core.models import Variant
 from service.core.segment import closed_form_bias, world_up_from_segment
 from service.core.streaming import Samples
+from service.core.types import median_dt_s
 from service.errors import ConfigError
 from training.windows import Segment, WindowSet, fit_scaling, load_aligned, training_names
 
@@ -53,7 +54,7 @@ SIGMA_GRID_M_S2 = (0.25, 0.5, 1.0, 1e9)  # 1e9: no gate
 
 
 def _rate_hz(t_ns: np.ndarray) -> float:
-    return 1e9 / float(np.median(np.diff(t_ns)))
+    return 1.0 / median_dt_s(t_ns)
 
 
 def body_up_gt(a: AlignedSequence) -> np.ndarray:

@@ -409,6 +409,13 @@ def gains_for(spec: MethodSpec, tuned: Mapping[str, dict] | None) -> dict:
     return dict(tuned[spec.name])
 
 
+def tuned_gains(method: str) -> dict:
+    """The gains `method` runs with by default in a session, the estimator and `orinet evaluate`: its entry
+    of `tuned_gains.json` for a tuned method, {} otherwise."""
+    spec = get(method)
+    return gains_for(spec, load_tuned_gains() if spec.tuned else None)
+
+
 def run_offline(
     method: str | MethodSpec,
     aligned: AlignedSequence,

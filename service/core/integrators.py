@@ -29,9 +29,8 @@ from service.core.streaming import (
     validate_samples,
     validate_world_up,
 )
+from service.core.types import NS_TO_S
 from service.errors import ConfigError
-
-NS_TO_S = 1e-9  # timestamps are ns
 
 
 class GyroIntegrator(HoldsBias):

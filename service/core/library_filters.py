@@ -25,8 +25,7 @@ from vqf import VQF
 from service.core import quaternion as quat
 from service.core.geometry import WORLD_UP, quat_to_rpy, rotation_between
 from service.core.streaming import Emitted, HoldsBias, Samples, validate_bias, validate_samples
-
-NS_TO_S = 1e-9  # timestamps are ns
+from service.core.types import NS_TO_S, median_dt_s
 
 
 class MadgwickStreamer(HoldsBias):
@@ -64,10 +63,6 @@ class MadgwickStreamer(HoldsBias):
 
     def flush(self) -> Emitted:
         return Emitted.empty()
-
-
-def _median_dt_s(t_ns: np.ndarray) -> float:
-    return float(np.median(np.diff(t_ns))) * NS_TO_S  # ns → s
 
 
 def run_madgwick(t_ns, gyro_rad_s, accel_m_s2, q0_wxyz, **gains) -> np.ndarray:
@@ -120,7 +115,7 @@ def run_complementary(t_ns, gyro_rad_s, accel_m_s2, q0_wxyz, **gains) -> np.ndar
     a_b = quat.rotate(m, accel_m_s2)
     q0_wb = quat.multiply(quat.normalize(q0_wxyz), quat.conjugate(m))
     w0 = quat_to_rpy(q0_wb) * np.array([1.0, 1.0, 0.0])  # IMU mode: the library's yaw is 0
-    f = Complementary(gyr=g_b, acc=a_b, Dt=_median_dt_s(t_ns), w0=w0, **gains)
+    f = Complementary(gyr=g_b, acc=a_b, Dt=median_dt_s(t_ns), w0=w0, **gains)
     q_wb = np.asarray(QuaternionArray().from_rpy(f.W))
     return quat.multiply(q_wb, m)
 
@@ -129,7 +124,7 @@ def run_vqf(t_ns, gyro_rad_s, accel_m_s2, q0_wxyz, **gains) -> np.ndarray:
     """`vqf.VQF.updateBatch` (C++, 6D, fixed Ts = median interval), started at q0 by setting the
     strapdown state `gyrQuat` (quat6D = accQuat ⊗ gyrQuat, accQuat starts at identity).
     Gains: any `vqf.VQF` keyword parameter (`tauAcc`, `motionBiasEstEnabled`, …)."""
-    f = VQF(_median_dt_s(t_ns), **gains)
+    f = VQF(median_dt_s(t_ns), **gains)
     state = f.state
     state["gyrQuat"] = quat.normalize(np.asarray(q0_wxyz, dtype=float))
     f.state = state

@@ -59,16 +59,11 @@ import numpy as np
 
 from service.core import quaternion as quat
 from service.core.streaming import Emitted, HoldsBias, Samples, validate_samples
+from service.core.types import NS_TO_S, median_dt_s
 from service.errors import ConfigError, SessionError
 
-NS_TO_S = 1e-9  # EuRoC timestamps are ns
 RAD_TO_DEG = 180.0 / math.pi  # rad/s → °/s (Fusion's gyroscope unit)
 STANDARD_GRAVITY_M_S2 = 9.80665  # m/s² per g (Fusion's accelerometer unit; only the direction is used)
-
-
-def _median_rate_hz(t_ns: np.ndarray) -> float:
-    """1 / median interval, in Hz (ns → s: × 1e-9)."""
-    return 1.0 / (float(np.median(np.diff(np.asarray(t_ns, dtype=np.int64)))) * NS_TO_S)
 
 
 def _check_rate(sample_rate_hz: float | None) -> float | None:
@@ -230,7 +225,7 @@ def run_fusion(t_ns, gyro_rad_s, accel_m_s2, q0_wxyz, **gains) -> np.ndarray:
     if "sample_rate_hz" in gains:
         raise ConfigError("run_fusion takes the median sample rate of t_ns; sample_rate_hz is a streaming option")
     t = np.asarray(t_ns)
-    rate = _median_rate_hz(t) if len(t) > 1 else None
+    rate = 1.0 / median_dt_s(t) if len(t) > 1 else None
     streamer = FusionStreamer(q0_wxyz, None, sample_rate_hz=rate, **gains)
     return streamer.push(Samples(t, gyro_rad_s, accel_m_s2)).quat_wxyz
 
@@ -263,7 +258,7 @@ def run_riann(t_ns, gyro_rad_s, accel_m_s2, sample_rate_hz: float | None = None)
     if rate is None:
         if len(t) < 2:
             raise ConfigError("riann: need at least 2 samples (or sample_rate_hz) to know the sampling rate")
-        rate = _median_rate_hz(t)
+        rate = 1.0 / median_dt_s(t)
     if len(t) == 0:
         return np.zeros((0, 4))
     q = _riann().predict(a, g, rate)  # (K, 4) float32, w x y z

@@ -16,7 +16,7 @@ import numpy as np
 from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence
 from service.core.geometry import unit_vector
-from service.core.types import ImuData
+from service.core.types import ImuData, median_dt_s
 from service.errors import CalibrationError
 
 
@@ -123,7 +123,7 @@ def find_rest(imu: ImuData, seconds: float = 2.0, search_seconds: float = REST_S
     t = imu.t_ns
     if len(t) < 3:
         raise CalibrationError(f"the recording holds {len(t)} sample(s); a rest needs at least 3")
-    dt_s = float(np.median(np.diff(t))) * 1e-9  # ns → s
+    dt_s = median_dt_s(t)
     n = max(2, round(seconds / dt_s))
     k_search = int(np.searchsorted(t, t[0] + round(search_seconds * 1e9), side="right"))
     if k_search < n:

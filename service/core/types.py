@@ -13,6 +13,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+NS_TO_S = 1e-9  # timestamps are int64 ns; seconds only where computed
+
+
+def median_dt_s(t_ns: np.ndarray) -> float:
+    """The median interval (s) of strictly increasing timestamps t_ns (K ≥ 2,) int64: the nominal step."""
+    return float(np.median(np.diff(np.asarray(t_ns, dtype=np.int64)))) * NS_TO_S  # ns → s
+
 
 @dataclass(frozen=True)
 class ImuData:

@@ -158,9 +158,7 @@ class MethodRegistry:
         if not resolved.is_network:
             if gate is not None:
                 raise ConfigError(f"gate applies to the orinet methods only, not to {resolved.name!r}")
-            spec = catalogue.get(resolved.name)
-            params = catalogue.gains_for(spec, catalogue.load_tuned_gains() if spec.tuned else None)
-            return catalogue.make_streamer(resolved.name, q0_wxyz, gyro_bias_rad_s, **params)
+            return catalogue.make_streamer(resolved.name, q0_wxyz, gyro_bias_rad_s, **catalogue.tuned_gains(resolved.name))
         classical = self.classical_of(resolved.model_name)
         if classical is not None:
             if gate is not None:
