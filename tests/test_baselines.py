@@ -301,3 +301,18 @@ def test_madgwick_streamer_in_chunks_equals_the_offline_library_run():
     assert catalogue.make_streamer("madgwick", a.quat_gt_wxyz[0], b).bias_rad_s.tolist() == [0.0, 0.0, 0.0]
     with pytest.raises(ConfigError, match="unknown madgwick-calibrated parameter"):
         catalogue.make_streamer("madgwick-calibrated", a.quat_gt_wxyz[0], b, k_P=1.0)
+
+
+def test_level_from_accel_turns_the_mean_specific_force_onto_world_up():
+    from service.core.geometry import level_from_accel
+    from service.core import quaternion as quat
+    from service.errors import CalibrationError
+    # y axis up (a quarter turn about x, by hand): q = [cos 45°, sin 45°, 0, 0]
+    np.testing.assert_allclose(level_from_accel([0.0, 9.81, 0.0]), [0.5**0.5, 0.5**0.5, 0.0, 0.0], atol=1e-12)
+    # level IMU: identity; the mean of several samples is used
+    np.testing.assert_allclose(level_from_accel([[0.1, 0.0, 9.8], [-0.1, 0.0, 9.8]]), [1, 0, 0, 0], atol=1e-12)
+    tilted = np.array([1.0, -2.0, 9.0])
+    up = quat.rotate(level_from_accel(tilted), tilted / np.linalg.norm(tilted))
+    np.testing.assert_allclose(up, [0, 0, 1], atol=1e-12)
+    with pytest.raises(CalibrationError):
+        level_from_accel([0.0, 0.0, 0.0])

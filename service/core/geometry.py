@@ -42,3 +42,15 @@ def quat_to_rpy(q_wxyz: np.ndarray) -> np.ndarray:
     pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
     yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
     return np.stack([roll, pitch, yaw], axis=-1)
+
+
+def level_from_accel(accel_m_s2: np.ndarray) -> np.ndarray:
+    """The body→world quaternion [w, x, y, z] that levels the IMU from accelerometer samples at rest,
+    heading 0: the mean specific force (the reaction to gravity, pointing up in the body frame) is turned
+    onto world +z by the shortest arc, so yaw is whatever that arc leaves (0 when the IMU is level).
+
+    `accel_m_s2`: (3,) or (n, 3). CalibrationError when the mean is zero or not finite. This is the start
+    `orinet estimate --init accel` and a session without `initial_quaternion` use (Fusion, VQF and ROS's
+    imu_filter_madgwick start the same way)."""
+    a = np.asarray(accel_m_s2, dtype=float).reshape(-1, 3).mean(axis=0)
+    return rotation_between(a, np.array([0.0, 0.0, 1.0]))
