@@ -23,6 +23,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from service import model_eval, paths
+from service.api.runtime.methods import MethodRegistry
 from service.core import catalogue
 from service.core.alignment import align_sequence
 from service.core.engine import Engine
@@ -39,6 +40,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sequence", default="V1_01_easy")
     a = ap.parse_args(argv)
     aligned = align_sequence(load_sequence(paths.euroc_root() / a.sequence))
+    reg = MethodRegistry()
+    if reg.classical_of(a.model) is not None:
+        return _classical_card(a, reg, aligned)
     lm = load_model(a.model, intra_op_num_threads=1)
     eng = Engine(lm)
     sessions = [eng.open(aligned.quat_gt_wxyz[0], np.zeros(3)) for _ in range(a.sessions)]
@@ -62,6 +66,32 @@ def main(argv: list[str] | None = None) -> int:
         catalogue.run_offline(m, aligned, 2.0, catalogue.gains_for(catalogue.get(m), gains))
         dt = time.perf_counter() - t1
         print(f"{m}: offline {len(aligned) / dt:,.0f} samples/s on {a.sequence}")
+    return 0
+
+
+def _classical_card(a, reg: MethodRegistry, aligned) -> int:
+    """A `classical` card (the learned filter, or a classical recipe winner): no graphs, so no batching
+    to gain from; each session's streamer takes its sample in turn, as the service's worker pushes them."""
+    resolved = reg.resolve(f"orinet:{a.model}")
+    sessions = [reg.make_streamer(resolved, aligned.quat_gt_wxyz[0], np.zeros(3), None) for _ in range(a.sessions)]
+    for st in sessions:
+        st.set_world_up(np.array([0.0, 0.0, 1.0]))
+    warm = 20
+    t0 = 0.0
+    for r in range(warm + a.rounds):
+        if r == warm:
+            t0 = time.perf_counter()
+        k = r + 1
+        s = Samples(aligned.t_ns[k:k + 1], aligned.gyro_rad_s[k:k + 1], aligned.accel_m_s2[k:k + 1])
+        for st in sessions:
+            st.push(s)
+    live_us = (time.perf_counter() - t0) / (a.sessions * a.rounds) * 1e6
+    method, _gains = reg.classical_of(a.model)
+    print(f"{a.model} ({method} with the card's gains): {live_us:.1f} µs per sample, {a.sessions} sessions "
+          f"one sample each per round, one thread ({a.rounds} rounds after {warm} warm-up)")
+    run = model_eval.run_model_detailed(f"orinet:{a.model}", [aligned], 2.0)
+    print(f"{a.model}: offline {run.samples_per_s:,.0f} samples/s on {a.sequence} ({run.samples} samples, "
+          f"{run.engine_seconds_wall:.2f} s)")
     return 0
 
 

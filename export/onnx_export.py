@@ -35,7 +35,6 @@ from service.core import models as mdl
 from service.core import quaternion as quat
 from service.core.alignment import align_sequence
 from service.core.gates import Gate
-from service.core.segment import calibrate
 from service.errors import DataFormatError, ModelError
 from service.formats.euroc import load_sequence
 from training.model import DQNet, OriNet, load_checkpoint
@@ -404,6 +403,7 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
     method, gains = doc["method"], dict(doc["gains"])
     spec = catalogue.get(method)
     recipe = doc["recipe"]
+    learned = bool(recipe["record"].get("learned", False))
     card = mdl.ModelCard(
         name=name, preset="none", variant=mdl.Variant.CLASSICAL.value, window_n=1,
         inputs=mdl.variant_spec(mdl.Variant.CLASSICAL).inputs(spec.needs_accel),
@@ -413,9 +413,12 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
                   "calibration_method": CalibrationMethod.CLOSED_FORM.value, "calibration_seconds": recipe["calib_seconds"],
                   "sample_rate_hz": doc.get("sample_rate_hz"), "minutes": recipe["seconds"] / 60.0},
         code_version=code_version(), files={}, metrics=dict(metrics or {}),
-        notes=f"classical: the recipe's winner on these recordings was {method!r} with gains {gains}; no network "
-              f"beat it on held-out recordings (training.recipe)",
-        extra={"classical": {"method": method, "gains": gains}, "source_run": str(src),
+        notes=(f"learned filter: {method!r} with a gyro matrix, an accelerometer alignment and gains learned on these "
+               f"recordings through whole rollouts (training.learned); it won by leave-one-recording-out against "
+               f"the tuned classical candidates (training.recipe)" if learned else
+               f"classical: the recipe's winner on these recordings was {method!r} with gains {gains}; no network "
+               f"beat it on held-out recordings (training.recipe)"),
+        extra={"classical": {"method": method, "gains": gains}, "learned": learned, "source_run": str(src),
                "exported_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
     )
     parity: dict[str, float] = {}
@@ -430,8 +433,7 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
                                  "(--euroc ROOT --parity-sequence NAME, or --skip-real-parity)")
             aligned = align_sequence(load_sequence(root / parity_sequence))
             cs = float(recipe["calib_seconds"])
-            direct = catalogue.run_offline(spec, aligned, cs, gains, calibration=calibrate(aligned, "gt", cs)
-                                           if spec.calibrated else None)
+            direct = catalogue.run_offline(spec, aligned, cs, gains)  # its own calibration, R_a included
             via = model_eval.run_model_detailed(f"orinet:{tmp}", [aligned], cs).estimates[0]  # the folder itself
             parity["classical_vs_folder"] = float(np.max(np.abs(direct - via)))
             if parity["classical_vs_folder"] > 1e-12:

@@ -355,5 +355,5 @@ def method_calibration(method: str, card=None) -> MethodCalibration:
         return MethodCalibration(catalogue.get(method).takes_world_up)
     offset = card.rest_bias_offset_rad_s
     if card.classical is not None:
-        return MethodCalibration(catalogue.get(card.classical[0]).takes_world_up, None, offset)
+        return MethodCalibration(catalogue.get(card.classical[0]).takes_world_up, card.accel_align_rotvec_rad(), offset)
     return MethodCalibration(card.takes_world_up, card.accel_align_rotvec_rad(), offset)

@@ -165,7 +165,9 @@ def _run_classical_card(card: ModelCard, aligned_sequences: Sequence[AlignedSequ
     ests, biases = [], []
     offset = card.rest_bias_offset_rad_s if protocol is Protocol.REST else None
     for a in aligned_sequences:
-        cal = calibrate(a, protocol, calib_seconds).with_bias_offset(offset) if spec.calibrated else None
+        cal = (calibrate(a, protocol, calib_seconds, card.accel_align_rotvec_rad(), card.gyro_matrix())
+               .with_bias_offset(offset)
+               if spec.calibrated else None)
         ests.append(catalogue.run_offline(spec, a, calib_seconds, gains, calibration=cal))
         biases.append(cal.gyro_bias_rad_s if cal is not None else np.zeros(3))
     return ModelRun(model=card.name, estimates=ests, gyro_biases_rad_s=biases, calibrations=[None] * len(ests),

@@ -50,7 +50,8 @@ def test_the_three_commands_on_a_new_imu(user_root, tmp_path, monkeypatch, capsy
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("ORINET_MODELS_DIR", str(tmp_path / "models"))
     root, run = user_root, tmp_path / "RUN"
-    assert orinet(["train", "--data", str(root), "--sequences", "A,B,C", "--out", str(run), "--no-progress"]) == 0
+    assert orinet(["train", "--data", str(root), "--sequences", "A,B,C", "--out", str(run), "--no-progress",
+                   "--learned-steps", "6"]) == 0
     assert orinet(["export", str(run), "--out", "models/mine", "--euroc", str(root), "--parity-sequence", "A"]) == 0
     out = tmp_path / "F.json"
     assert orinet(["evaluate", str(root / "X"), str(root / "Y"), "--method", "orinet:mine", "--calib-seconds", "2",
@@ -61,19 +62,20 @@ def test_the_three_commands_on_a_new_imu(user_root, tmp_path, monkeypatch, capsy
     recipe = card["training"]["recipe"]
     assert set(recipe) >= {"winner", "learned", "validation"}
     v = recipe["validation"]
-    # every classical candidate and both learned ones were validated; the winner is the best of them
+    # every classical candidate and the three learned ones were validated; the winner is the best of them
     assert set(v) == {*("sins-tilt", "madgwick-calibrated", "mahony-calibrated", "aqua-calibrated",
-                        "vqf-calibrated", "fusion-calibrated"), "tilt", "tilt-noalign"}
+                        "vqf-calibrated", "fusion-calibrated"), "tilt", "tilt-noalign", "learned-filter"}
     assert recipe["winner"] == min(v, key=v.get)
-    assert recipe["learned"] == (recipe["winner"] in ("tilt", "tilt-noalign"))
+    assert recipe["learned"] == (recipe["winner"] in ("tilt", "tilt-noalign", "learned-filter"))
+    assert card.get("learned", card["variant"] != "classical") == recipe["learned"]
     assert card["training"]["sequences"] == ["A", "B", "C"]  # only the named recordings were read
     rows = {r["sequence"]: r for r in json.loads(out.read_text())["rows"]}
     assert set(rows) == {"X", "Y", "mean"}
     assert rows["mean"]["calib_seconds"] == 2.0
 
-    # the folder does what its card says: a classical winner is that method with those gains, exactly;
-    # a learned one is a `tilt` model folder with graphs
-    if not recipe["learned"]:
+    # the folder does what its card says: a classical winner (or the learned filter: sins-tilt with learned
+    # gains) is that method with those gains, exactly; a tilt winner is a `tilt` model folder with graphs
+    if card["variant"] == "classical":
         method, gains = card["classical"]["method"], card["classical"]["gains"]
         x = align_sequence(load_sequence(root / "X"))
         direct = catalogue.run_offline(method, x, 2.0, gains)

@@ -49,6 +49,7 @@ from service.core.segment import Calibration, Protocol, calibrate, flight_bias
 from service.core.types import median_dt_s
 from service.errors import CalibrationError, ConfigError
 from service.tuning import grid_points
+from training import learned
 from training.tilt import GAIN_GRID_RAD_S, SIGMA_GRID_M_S2, TiltGains, accel_alignment, tilt_filter
 
 # The classical candidates: every calibrated full-attitude method except ahrs' complementary filter
@@ -57,6 +58,8 @@ RECIPE_CLASSICAL = ("sins-tilt", "madgwick-calibrated", "mahony-calibrated", "aq
                     "fusion-calibrated")
 TILT = "tilt"
 TILT_NOALIGN = "tilt-noalign"
+LEARNED_FILTER = "learned-filter"  # `training.learned`: sins-tilt with M, R_a, k, σ learned through rollouts
+LEARNED_STEPS = 40
 
 
 @dataclass
@@ -150,9 +153,57 @@ def tilt_candidate(seqs: list[AlignedSequence], calib_seconds: float, align: boo
     return res
 
 
+def learned_filter_candidate(seqs: list[AlignedSequence], calib_seconds: float, log: Callable[[str], None],
+                             steps: int = LEARNED_STEPS) -> CandidateResult:
+    """The learned filter (`training.learned`): per fold M, R_a, k, σ learned on the others through whole
+    rollouts (the benchmark's calibration), the held-out recording scored with the service's own
+    `sins-tilt` streamer and those gains. Its ablation (the same filter with nothing learned: M = I,
+    R_a = I, the starting k and σ) is scored on every recording too, in `extra["ablation"]`."""
+    t0 = time.perf_counter()
+    init = learned.LearnedParams.initial()
+
+    def fit_on(group: list[AlignedSequence]) -> learned.LearnedParams:
+        rolls = [learned.prepare(a, learned.calibration(a, Protocol.GT, calib_seconds, init), calib_seconds)
+                 for a in group]
+        return learned.fit(rolls, init, steps=steps, log=lambda m: log("  " + m))
+
+    def score(a: AlignedSequence, p: learned.LearnedParams) -> float:
+        return _theta_mean_deg(learned.run(a, p, learned.calibration(a, Protocol.GT, calib_seconds, p), calib_seconds), a)
+
+    folds, chosen = {}, {}
+    for i, held in enumerate(seqs):
+        log(f"  {LEARNED_FILTER}: fold {i + 1}/{len(seqs)} (held out {held.name})")
+        p = fit_on([a for j, a in enumerate(seqs) if j != i])
+        folds[held.name] = score(held, p)
+        chosen[held.name] = {"method": "sins-tilt", "gains": p.gains()}
+        log(f"  {LEARNED_FILTER}: {held.name} {folds[held.name]:.4f}° ({p.describe()})")
+    log(f"  {LEARNED_FILTER}: the final fit on all {len(seqs)} recordings")
+    final = fit_on(seqs)
+    off = {a.name: score(a, init) for a in seqs}
+    res = CandidateResult(LEARNED_FILTER, True, folds, chosen, {"method": "sins-tilt", "gains": final.gains()},
+                          time.perf_counter() - t0,
+                          {"ablation": {"nothing_learned": {"gains": init.gains(), "folds_deg": off,
+                                                            "mean_deg": float(np.mean(list(off.values())))}},
+                           "steps": steps, "final_describe": final.describe()})
+    log(f"  {LEARNED_FILTER}: leave-one-out mean θ_D {res.mean_deg:.4f}° (nothing learned: "
+        f"{res.extra['ablation']['nothing_learned']['mean_deg']:.4f}°; {res.seconds:.0f} s)")
+    return res
+
+
+def _alignment_of(result: CandidateResult, params: dict) -> np.ndarray | None:
+    """The accelerometer alignment R_a a candidate's parameters carry (None: none)."""
+    if result.name == LEARNED_FILTER:
+        return np.asarray(params["gains"]["accel_rotvec_rad"], dtype=float)
+    if result.learned:
+        return np.asarray(params["accel_align_rotvec_rad"], dtype=float)
+    return None
+
+
 def _run_under(result: CandidateResult, params: dict, a: AlignedSequence, cal: Calibration,
                calib_seconds: float) -> np.ndarray:
     """The candidate with `params` on `a`, its bias and up from `cal` (any protocol)."""
+    if result.name == LEARNED_FILTER:
+        return catalogue.run_offline("sins-tilt", a, calib_seconds, params["gains"], calibration=cal)
     if result.learned:
         rv = np.asarray(params["accel_align_rotvec_rad"], dtype=float)
         return tilt_filter(a, rv, TiltGains(params["gain_rad_s"], params["sigma_m_s2"]), calib_seconds,
@@ -171,8 +222,7 @@ def rest_offset(result: CandidateResult, seqs: list[AlignedSequence], calib_seco
     is scored on i under the `rest` protocol, with and without it. The offset is kept only if it helps on
     held-out recordings; it is the mean d over all. Recordings without a rest: not learned (the reason)."""
     try:
-        rv_of = {a.name: (np.asarray(result.chosen[a.name]["accel_align_rotvec_rad"]) if result.learned else None)
-                 for a in seqs}
+        rv_of = {a.name: _alignment_of(result, result.chosen[a.name]) for a in seqs}
         rest = [calibrate(a, Protocol.REST, calib_seconds, rv_of[a.name]) for a in seqs]
     except CalibrationError as exc:
         log(f"  rest offset: not learned ({exc})")
@@ -195,9 +245,10 @@ def rest_offset(result: CandidateResult, seqs: list[AlignedSequence], calib_seco
 
 
 def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classical=RECIPE_CLASSICAL,
-               log: Callable[[str], None] = print, learned: bool = True) -> dict:
+               log: Callable[[str], None] = print, learned: bool = True, learned_steps: int = LEARNED_STEPS) -> dict:
     """Every candidate by leave-one-recording-out; returns {"winner", "learned", "validation", "candidates"}.
-    `classical`: the classical candidates; `learned`: whether the learned ones run too."""
+    `classical`: the classical candidates; `learned`: whether the learned ones run too (`learned_steps`:
+    the learned filter's Adam steps per fit; 0 leaves it out)."""
     if len(seqs) < 2:
         raise ConfigError(f"the recipe validates by leaving one recording out: give at least 2 recordings, "
                           f"got {len(seqs)}")
@@ -207,6 +258,8 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
     results = [classical_candidate(m, seqs, cals, calib_seconds, log) for m in classical]
     if learned:
         results += [tilt_candidate(seqs, calib_seconds, True, log), tilt_candidate(seqs, calib_seconds, False, log)]
+        if learned_steps > 0:
+            results.append(learned_filter_candidate(seqs, calib_seconds, log, learned_steps))
     best = min(results, key=lambda r: r.mean_deg)
     log(f"recipe: winner {best.name} ({'learned' if best.learned else 'classical'}), "
         f"{best.mean_deg:.4f}° leave-one-out mean θ_D ({time.perf_counter() - t0:.0f} s)")
@@ -248,7 +301,7 @@ def fold_table(recipe: dict) -> str:
 
 
 def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_seconds: float = 2.0, seed: int = 0,
-               progress: bool = True) -> dict:
+               progress: bool = True, learned_steps: int = LEARNED_STEPS) -> dict:
     """`orinet train` without a variant: run the recipe over the recordings and write its winner into
     RUN_DIR (`best.pt` for a learned winner, `classical.json` for a classical one), `report.json` and
     `recipe.md` (the leave-one-out table). Reads only the named recordings (`training_names`).
@@ -262,7 +315,7 @@ def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_sec
     names = training_names(data_root, sequences)
     seqs = load_aligned(data_root, names)
     # One line per candidate with its result (there is no bar to hide): printed with --no-progress too.
-    recipe = run_recipe(seqs, calib_seconds, log=lambda msg: print(msg, flush=True))
+    recipe = run_recipe(seqs, calib_seconds, log=lambda msg: print(msg, flush=True), learned_steps=learned_steps)
     record = {"winner": recipe["winner"], "learned": recipe["learned"], "validation": recipe["validation"],
               "rule": recipe["rule"], "calib_seconds": calib_seconds,
               "rest_bias_offset": {k: v for k, v in recipe["rest_bias_offset"].items()
@@ -271,7 +324,7 @@ def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_sec
     rate_hz = float(np.median([1.0 / median_dt_s(a.t_ns) for a in seqs]))
     final = recipe["candidates"][recipe["winner"]]["final"]
     out_dir.mkdir(parents=True, exist_ok=True)
-    if recipe["learned"]:
+    if recipe["learned"] and recipe["winner"] != LEARNED_FILTER:  # the tilt variant: a checkpoint with graphs
         from training.tilt import write_tilt_checkpoint
 
         write_tilt_checkpoint(

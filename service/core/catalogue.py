@@ -436,7 +436,11 @@ def run_offline(
     spec.check_gains(gains)
     cal = None
     if spec.calibrated:
-        cal = calibration if calibration is not None else calibrate(aligned, protocol, calib_seconds)
+        # the learned filter's R_a and M among the gains: the up is measured with R_a, the bias with M
+        rv, mat = gains.get("accel_rotvec_rad"), gains.get("gyro_matrix")
+        cal = calibration if calibration is not None else calibrate(
+            aligned, protocol, calib_seconds, None if rv is None else np.asarray(rv, dtype=float),
+            None if mat is None else np.asarray(mat, dtype=float))
     inputs = OfflineInputs(
         t_ns=aligned.t_ns,
         gyro_rad_s=aligned.gyro_rad_s,

@@ -19,6 +19,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from service.core import quaternion as quat
 from service.core.streaming import (
@@ -74,19 +75,38 @@ class GyroIntegrator(HoldsBias):
 
 @dataclass(frozen=True)
 class TiltParams:
-    """sins-tilt options. gain_rad_s: k of ω ← ω − b + k·g(|â|)·(â × v̂), rad/s; tau_s: accelerometer
+    """sins-tilt options. gain_rad_s: k of ω ← M·(ω − b) + k·g(|â|)·(â × v̂), rad/s; tau_s: accelerometer
     low-pass time constant, s (0: no low-pass, the sample itself); up_window_s: without a given world
     up, the seconds of samples it is averaged over (correction off meanwhile); gate_sigma_m_s2,
     gravity_m_s2: the gate g(|a|) = exp(−((|a| − gravity)/σ)²) on the low-passed magnitude (σ = ∞: no
-    gate, g = 1; the `tilt` model variant's surrogate, `training.tilt.tilt_filter`, uses it)."""
+    gate, g = 1; the `tilt` model variant's surrogate, `training.tilt.tilt_filter`, uses it).
+    gyro_matrix: M, 9 numbers row by row (None: the identity), the gyro's scale and misalignment;
+    accel_rotvec_rad: R_a as a rotation vector (None: none), â = unit(R_a·a_lp): the accelerometer's
+    alignment against the gyro frame. Both are what `training.learned` learns for one IMU; with both
+    None the filter is the classical `sins-tilt`, to the bit."""
 
     gain_rad_s: float = 0.03
     tau_s: float = 0.5
     up_window_s: float = 0.5
     gate_sigma_m_s2: float = math.inf
     gravity_m_s2: float = 9.81
+    gyro_matrix: tuple[float, ...] | None = None
+    accel_rotvec_rad: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
+        for name, size in (("gyro_matrix", 9), ("accel_rotvec_rad", 3)):
+            v = getattr(self, name)
+            if v is None:
+                continue
+            try:
+                arr = np.asarray(v, dtype=float).reshape(-1)
+            except (TypeError, ValueError):
+                arr = np.array([np.nan])
+            if arr.size != size or not np.all(np.isfinite(arr)):
+                raise ConfigError(f"sins-tilt option {name} must be {size} finite numbers"
+                                  f"{' (a 3×3 matrix, row by row)' if size == 9 else ' (a rotation vector, rad)'}, "
+                                  f"got {v!r}")
+            object.__setattr__(self, name, tuple(float(x) for x in arr))
         for name in ("gain_rad_s", "tau_s", "up_window_s", "gravity_m_s2"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
@@ -99,9 +119,9 @@ class TiltParams:
 class TiltCorrectedIntegrator:
     """Streaming `sins-tilt`: gyro integration with the Mahony-style accelerometer tilt correction.
 
-    Step k → k+1: ω = gyro_k − b + k_gain·g·(â_k × v̂_k), q_{k+1} = q_k ⊗ exp(ω·Δt_k), where â_k is the
+    Step k → k+1: ω = M·(gyro_k − b) + k_gain·g·(â_k × v̂_k), q_{k+1} = q_k ⊗ exp(ω·Δt_k), where â_k is the
     unit low-passed accelerometer through sample k (a_lp ← a_lp + (1 − e^{−Δt/τ})·(a − a_lp), started at
-    the first sample; τ = 0: a_lp = a), g the optional gate of `TiltParams` and v̂_k = R(q_k)ᵀ·u the world up u seen from the body. Lag 0.
+    the first sample; τ = 0: a_lp = a; turned by R_a when given), M the optional gyro matrix, g the optional gate of `TiltParams` and v̂_k = R(q_k)ᵀ·u the world up u seen from the body. Lag 0.
 
     `world_up`: u in world coordinates. Offline it comes from the ground truth over the calibration
     segment (`world_up_from_segment`). A live service has no ground truth: pass None and u is the mean
@@ -157,6 +177,11 @@ class TiltCorrectedIntegrator:
         sigma = float(self.params.gate_sigma_m_s2)
         gravity = float(self.params.gravity_m_s2)
         gated = math.isfinite(sigma)
+        mat = self.params.gyro_matrix
+        m00, m01, m02, m10, m11, m12, m20, m21, m22 = mat if mat is not None else (1, 0, 0, 0, 1, 0, 0, 0, 1)
+        rot = None
+        if self.params.accel_rotvec_rad is not None:
+            rot = Rotation.from_rotvec(self.params.accel_rotvec_rad).as_matrix().reshape(9).tolist()
         up_window_ns = round(self.params.up_window_s * 1e9)
         w, x, y, z = self._q
         bx, by, bz = self._bias
@@ -174,6 +199,9 @@ class TiltCorrectedIntegrator:
                 dt_s = (ti - self._last_t_ns) * NS_TO_S  # ns → s
                 ox, oy, oz = self._last_gyro
                 ox, oy, oz = ox - bx, oy - by, oz - bz
+                if mat is not None:
+                    ox, oy, oz = (m00 * ox + m01 * oy + m02 * oz, m10 * ox + m11 * oy + m12 * oz,
+                                  m20 * ox + m21 * oy + m22 * oz)
                 up = self._up
                 if up is not None and k_gain > 0.0:
                     ln = math.sqrt(lx * lx + ly * ly + lz * lz)
@@ -184,6 +212,10 @@ class TiltCorrectedIntegrator:
                         vy = 2 * (x * y - w * z) * ux + (1 - 2 * (x * x + z * z)) * uy + 2 * (y * z + w * x) * uz
                         vz = 2 * (x * z + w * y) * ux + 2 * (y * z - w * x) * uy + (1 - 2 * (x * x + y * y)) * uz
                         hx, hy, hz = lx / ln, ly / ln, lz / ln
+                        if rot is not None:  # â = R_a·a_lp / |a_lp| (a rotation keeps the norm)
+                            hx, hy, hz = (rot[0] * hx + rot[1] * hy + rot[2] * hz,
+                                          rot[3] * hx + rot[4] * hy + rot[5] * hz,
+                                          rot[6] * hx + rot[7] * hy + rot[8] * hz)
                         kg = k_gain * math.exp(-(((ln - gravity) / sigma) ** 2)) if gated else k_gain
                         ox += kg * (hy * vz - hz * vy)
                         oy += kg * (hz * vx - hx * vz)
@@ -208,7 +240,10 @@ class TiltCorrectedIntegrator:
                 ly += alpha * (ay - ly)
                 lz += alpha * (az - lz)
             if self._up is None:
-                # Live world up: accumulate q ⊗ a ⊗ q* over the first window (as offline), then fix it.
+                # Live world up: accumulate q ⊗ (R_a·a) ⊗ q* over the first window (as offline), then fix it.
+                if rot is not None:
+                    ax, ay, az = (rot[0] * ax + rot[1] * ay + rot[2] * az, rot[3] * ax + rot[4] * ay + rot[5] * az,
+                                  rot[6] * ax + rot[7] * ay + rot[8] * az)
                 self._up_sum[0] += (1 - 2 * (y * y + z * z)) * ax + 2 * (x * y - w * z) * ay + 2 * (x * z + w * y) * az
                 self._up_sum[1] += 2 * (x * y + w * z) * ax + (1 - 2 * (x * x + z * z)) * ay + 2 * (y * z - w * x) * az
                 self._up_sum[2] += 2 * (x * z - w * y) * ax + 2 * (y * z + w * x) * ay + (1 - 2 * (x * x + y * y)) * az

@@ -170,8 +170,27 @@ class ModelCard:
         c = self.extra["classical"]
         return str(c["method"]), dict(c.get("gains", {}))
 
+    @property
+    def learned(self) -> bool:
+        """Whether what runs was learned from data: every variant with graphs; a `classical` card when it
+        says `"learned": true` (the learned filter: a catalogue recursion with learned parameters)."""
+        return bool(self.extra.get("learned", self.spec.graphs))
+
+    def gyro_matrix(self) -> np.ndarray | None:
+        """A `classical` card's gyro matrix M ((3, 3), the learned filter's `gyro_matrix` gain), else None.
+        A bias along ground truth is measured with it (`segment.closed_form_bias`)."""
+        classical = self.classical
+        m = classical[1].get("gyro_matrix") if classical is not None else None
+        return None if m is None else np.asarray(m, dtype=float).reshape(3, 3)
+
     def accel_align_rotvec_rad(self) -> np.ndarray | None:
-        """The `tilt` variant's accelerometer alignment R_a (rotation vector, rad), from `model_config`."""
+        """The accelerometer alignment R_a (rotation vector, rad): the `tilt` variant's, from `model_config`;
+        a `classical` card's (the learned filter, `training.learned`), from its gains' `accel_rotvec_rad`.
+        None when the card has none. Calibrations measure the world up with it."""
+        classical = self.classical
+        if classical is not None:
+            rv = classical[1].get("accel_rotvec_rad")
+            return None if rv is None else np.asarray(rv, dtype=float)
         mc = self.extra.get("model_config")
         rv = mc.get("accel_align_rotvec_rad") if isinstance(mc, dict) else None
         return None if rv is None else np.asarray(rv, dtype=float)

@@ -33,14 +33,19 @@ def calibration_segment(aligned: AlignedSequence, calib_seconds: float) -> Align
     return seg
 
 
-def closed_form_bias(aligned: AlignedSequence, calib_seconds: float) -> np.ndarray:
+def closed_form_bias(aligned: AlignedSequence, calib_seconds: float,
+                     gyro_matrix: np.ndarray | None = None) -> np.ndarray:
     """Gyro bias (rad/s, (3,)) from the first `calib_seconds`: mean of (measured − true rate).
 
     The true rate over step k → k+1 is log(q_k* ⊗ q_{k+1})/Δt_k from the ground truth, compared with
     gyro[k] (the rate the integration holds over that step). Works while moving (BASELINES.md).
+    `gyro_matrix`: a filter that integrates M·(gyro − b) (the learned filter's M, (3, 3) or 9 numbers)
+    needs b = mean(gyro − M⁻¹·true rate): while moving, the plain mean would absorb M's scale error.
     """
     seg = calibration_segment(aligned, calib_seconds)
     true_rate = quat.rate_from_quaternions(seg.quat_gt_wxyz, seg.dt_s)
+    if gyro_matrix is not None:
+        true_rate = true_rate @ np.linalg.inv(np.asarray(gyro_matrix, dtype=float).reshape(3, 3)).T
     return np.mean(seg.gyro_rad_s[:-1] - true_rate, axis=0)
 
 
@@ -220,17 +225,18 @@ def flight_bias(aligned: AlignedSequence) -> np.ndarray:
 
 
 def calibrate(aligned: AlignedSequence, protocol: Protocol | str, calib_seconds: float,
-              accel_align_rotvec_rad: np.ndarray | None = None) -> Calibration:
+              accel_align_rotvec_rad: np.ndarray | None = None, gyro_matrix: np.ndarray | None = None) -> Calibration:
     """Bias and world up of `aligned` under `protocol` (see `Protocol`), from `calib_seconds` of data.
 
     `rest` needs the whole recording (`aligned.imu`, set by `align_sequence`) because the rest may lie
     before the ground-truth span. `accel_align_rotvec_rad`: the `tilt` variant's R_a, applied to the
-    accelerometer before the up is measured.
+    accelerometer before the up is measured. `gyro_matrix`: the learned filter's M, for the `gt` bias
+    (`closed_form_bias`; at rest the true rate is 0 and M does not enter).
     """
     protocol = Protocol(protocol)
     if protocol is Protocol.GT:
         seg = calibration_segment(aligned, calib_seconds)
-        return Calibration(protocol, closed_form_bias(aligned, calib_seconds),
+        return Calibration(protocol, closed_form_bias(aligned, calib_seconds, gyro_matrix),
                            world_up_from_segment(aligned, calib_seconds, accel_align_rotvec_rad),
                            int(seg.t_ns[0]), int(seg.t_ns[-1]), samples=len(seg))
     imu = aligned.imu
