@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml constraints.txt
 venv: $(STAMP)
 
 serve: $(STAMP)
-	$(VENV)/bin/orinet serve --host $${HOST:-127.0.0.1} --port $${PORT:-8000}
+	exec $(VENV)/bin/orinet serve --host $${HOST:-127.0.0.1} --port $${PORT:-8000}
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest -q

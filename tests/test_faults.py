@@ -327,8 +327,8 @@ def test_sigterm_closes_streams_with_1012_after_answering_every_applied_frame(tm
     """SIGTERM to `orinet serve` with a stream in flight (500 frames pipelined) and an evaluation job
     running: uvicorn stops accepting, closes the WebSocket with 1012; every frame the server applied
     was answered first (the replies are an exact in-order prefix of the frames); frames still queued are
-    not applied. The process finishes its shutdown ("Application shutdown complete") and exits by the
-    re-raised SIGTERM (status −15) within seconds; jobs live in memory and end with the process."""
+    not applied. The process finishes its shutdown ("Application shutdown complete") and exits 0
+    (`serve._stop_signals_exit_0`) within seconds; jobs live in memory and end with the process."""
     model = _ga_model()
     if model is None:
         pytest.skip("no installed model is calibrated by the GA (the long job this test needs)")
@@ -385,7 +385,7 @@ def test_sigterm_closes_streams_with_1012_after_answering_every_applied_frame(tm
             proc.kill()
             proc.wait(5)
     print(f"SIGTERM: exit status {rc} after {shutdown_s:.2f} s")
-    assert rc in (0, -signal.SIGTERM), rc
+    assert rc == 0, rc
     assert shutdown_s < SHUTDOWN_BOUND_S
     text = log.read_text()
     assert "Application shutdown complete" in text and "Traceback" not in text, text[-2000:]

@@ -4,11 +4,20 @@
 
 Every other setting comes from ORINET_* environment variables (`service.api.settings.Settings`),
 e.g. `ORINET_API_TOKEN=... ORINET_MAX_SESSIONS=16 orinet serve`.
+
+SIGTERM and SIGINT (Ctrl-C) stop the server gracefully and the command exits 0. Why this needs code:
+uvicorn (≥ 0.29) shuts down on those signals, then restores the handlers that were installed before it
+ran and raises the captured signal again, so that with Python's defaults the process died of SIGTERM
+(exit 143, `make: *** [Makefile:18: serve] Error 143`) or raised KeyboardInterrupt. `_stop_signals_exit_0`
+installs handlers that do nothing for the time uvicorn runs, so the re-raised signal ends nothing.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import signal
+from collections.abc import Iterator
 
 from service.core.models import load_model
 from service.errors import ConfigError
@@ -39,17 +48,38 @@ def run(args: argparse.Namespace) -> int:
     if args.model:
         _check_model(args.model)
     app = create_app(settings)
-    uvicorn.run(
-        app,
-        host=args.host,
-        port=args.port,
-        log_level=args.log_level,
-        ws="websockets-sansio",
-        ws_max_size=settings.ws_max_size_bytes(),
-        ws_per_message_deflate=settings.ws_compression,
-        proxy_headers=False,
-    )
+    with _stop_signals_exit_0():
+        uvicorn.run(
+            app,
+            host=args.host,
+            port=args.port,
+            log_level=args.log_level,
+            ws="websockets-sansio",
+            ws_max_size=settings.ws_max_size_bytes(),
+            ws_per_message_deflate=settings.ws_compression,
+            proxy_headers=False,
+        )
     return 0
+
+
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+@contextlib.contextmanager
+def _stop_signals_exit_0() -> Iterator[None]:
+    """While the server runs, SIGINT/SIGTERM re-raised by uvicorn after its graceful shutdown do nothing
+    (uvicorn installs its own handlers on top while it serves; these are what it restores and re-raises
+    to). The previous handlers come back afterwards."""
+    previous = {sig: signal.signal(sig, _ignore_after_shutdown) for sig in _STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _ignore_after_shutdown(signum: int, frame) -> None:  # noqa: ARG001 - a signal handler's signature
+    """uvicorn has already shut down when it re-raises the signal: nothing is left to do."""
 
 
 def _check_model(name: str) -> None:
