@@ -53,6 +53,18 @@ class SessionError(OriNetError):
     code = "session_error"
 
 
+class GapError(SessionError):
+    """A gap in a stream's t_ns longer than the session allows (`service.core.timeline`). `sample_index`:
+    the sample after the gap, in its frame; `gap_s`: the interval in seconds."""
+
+    code = "gap"
+
+    def __init__(self, message: str, *, sample_index: int, gap_s: float):
+        super().__init__(message)
+        self.sample_index = sample_index
+        self.gap_s = gap_s
+
+
 class ConfigError(OriNetError):
     """Bad options: unknown method name, out-of-range parameter."""
 

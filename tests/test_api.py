@@ -104,7 +104,8 @@ def test_unit_quaternion_is_kept_and_flagged_not_normalised(http):
     [
         ({"initial_quaternion": [1, 0, 0]}, "initial_quaternion: must have 4 elements [w, x, y, z], got 3"),
         ({"initial_quaternion": [0, 0, 0, 0]}, "initial_quaternion: has zero norm; a quaternion needs a direction"),
-        ({}, "initial_quaternion: Field required"),
+        ({"auto_calibrate": 0}, "auto_calibrate: Input should be greater than 0"),
+        ({"on_gap": "skip"}, "on_gap: Input should be 'error' or 'new_segment'"),
         ({"initial_quaternion": [1, 0, 0, 0], "gyro_bias": [1, 2]}, "gyro_bias: must have 3 elements [x, y, z] rad/s, got 2"),
         ({"initial_quaternion": [1, 0, 0, 0], "gate": "max"},
          "gate: Input should be 'average', 'dq_net' or 'weighting'"),

@@ -48,6 +48,7 @@ from service.errors import (
     CalibrationError,
     ConfigError,
     DataFormatError,
+    GapError,
     ModelError,
     OriNetError,
     SessionError,
@@ -89,6 +90,7 @@ class ErrorCode(str, Enum):
     NON_INCREASING_T_NS = "non_increasing_t_ns"  # t_ns not after the previous sample's
     MISSING_ACCEL = "missing_accel"  # the method needs accel and the sample has none
     SESSION_FLUSHED = "session_flushed"  # samples after {"flush": true}
+    GAP = "gap"  # a gap in t_ns over Settings.max_gap_periods sample periods (session option on_gap: error)
 
 
 class CloseCode(IntEnum):
@@ -170,6 +172,7 @@ HTTP_MAP: list[tuple[type[BaseException], int, ErrorCode]] = [
 
 # Error-frame codes for errors raised while a sample is being applied (not by the frame parser).
 WS_CODE_MAP: list[tuple[type[BaseException], ErrorCode]] = [
+    (GapError, ErrorCode.GAP),
     (DataFormatError, ErrorCode.BAD_SAMPLE),
     (ConfigError, ErrorCode.BAD_OPTION),
     (CalibrationError, ErrorCode.CALIBRATION_ERROR),
@@ -204,7 +207,12 @@ def error_frame(exc: BaseException) -> dict:
         return frame
     for cls, code in WS_CODE_MAP:
         if isinstance(exc, cls):
-            return {"error": code.value, "detail": str(exc)}
+            frame = {"error": code.value, "detail": str(exc)}
+            if isinstance(exc, GapError):  # which sample, and how long the gap was
+                if exc.sample_index is not None:
+                    frame["sample_index"] = exc.sample_index
+                frame["gap_s"] = exc.gap_s
+            return frame
     return {"error": ErrorCode.INTERNAL.value, "detail": message_of(exc)}
 
 

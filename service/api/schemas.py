@@ -12,8 +12,10 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from service.core.autostart import LEVEL_SECONDS
 from service.core.catalogue import streamable_names
 from service.core.gates import Gate
+from service.core.timeline import OnGap
 
 # `normalized` means "the server had to normalise the initial quaternion noticeably": |‖q‖ − 1| above this.
 # The quaternion is divided by its norm either way; the flag is for a client that sent something that was
@@ -69,16 +71,34 @@ class CreateSessionRequest(BaseModel):
             "examples": [
                 {"initial_quaternion": Q_IDENTITY_EXAMPLE, "method": "sins-calibrated", "gyro_bias": [-0.0021, 0.0206, 0.0757]},
                 {"initial_quaternion": [1, 0, 0, 0], "method": "orinet", "gate": "dq_net"},
+                {"method": "orinet", "auto_calibrate": 2.0, "on_gap": "new_segment"},
             ]
         },
     )
 
-    initial_quaternion: list[float] = Field(
-        description="orientation [w, x, y, z] at the first streamed sample's t_ns; normalised if not unit"
+    initial_quaternion: list[float] | None = Field(
+        None,
+        description="orientation [w, x, y, z] at the first streamed sample's t_ns; normalised if not unit. "
+        f"Absent: the session levels itself from the accelerometer (heading 0, `level_from_accel`) over the "
+        f"first {LEVEL_SECONDS:g} s of samples, or over the auto_calibrate rest; every sample then needs accel, "
+        "and the first quaternions come once that stretch is in (none is lost)",
     )
     method: str = Field("orinet", description=METHOD_DESCRIPTION)
     gyro_bias: list[float] | None = Field(None, description="gyro bias [x, y, z] rad/s; default zero")
     gate: Gate | None = Field(None, description="orinet only: average | dq_net | weighting; default the model card's")
+    auto_calibrate: float | None = Field(
+        None, gt=0, le=30,
+        description="seconds of rest at the start of the stream: the session buffers them, takes the gyro bias "
+        "there (the mean gyro, plus a model's learned rest-to-flight offset) and the world up for the methods "
+        "that use one, as the calibration upload does, then estimates every buffered sample (replies to them "
+        "come with the frame that completes the rest); overrides gyro_bias. Absent: no calibration",
+    )
+    on_gap: OnGap = Field(
+        OnGap.ERROR,
+        description="a gap in t_ns over ORINET_MAX_GAP_PERIODS (10) sample periods: `error` refuses the frame "
+        "(error frame `gap` with the sample index and the gap in s); `new_segment` carries on from the last "
+        "state without integrating the gap (the step over it counts as one sample period)",
+    )
 
     @field_validator("initial_quaternion")
     @classmethod
@@ -96,7 +116,18 @@ class SessionCreatedResponse(BaseModel):
     method: str
     window_size: int = Field(description="samples per window N (1 for classical methods); outputs lag N−1 samples")
     created_at: datetime
-    initial_quaternion: list[float] = Field(description="the initial quaternion as used (unit)")
+    initial_quaternion: list[float] | None = Field(
+        description="the initial quaternion as used (unit); null when the session levels itself from the accelerometer"
+    )
+    start: Literal["given", "accelerometer"] = Field(
+        "given", description="where the initial orientation comes from: the request, or the accelerometer"
+    )
+    auto_calibrate: float | None = Field(None, description="seconds of rest the session calibrates on, as asked")
+    on_gap: OnGap = OnGap.ERROR
+    training_rate_hz: float | None = Field(
+        None, description="the model card's training rate; a stream more than 20 % from it gets a warning"
+    )
+    warnings: list[str] = Field(default_factory=list, description="notes on the session as created")
     normalized: bool = Field(
         description=f"true when the given initial quaternion's norm was more than {_TOL_TEXT} from 1, so that the "
         "server had to normalise it noticeably (a unit quaternion rounded to 6 decimals or to float32 is not "
@@ -122,7 +153,12 @@ class SessionResponse(BaseModel):
     gate: str | None = Field(description="the gate in use (orinet methods), else null")
     window_size: int
     created_at: datetime
-    initial_quaternion: list[float]
+    initial_quaternion: list[float] | None = Field(
+        description="the initial orientation; for a session that levels itself, null until its start is known"
+    )
+    started: bool = Field(description="false while a session without a known start still buffers its first samples")
+    on_gap: OnGap
+    warnings: list[str] = Field(description="what the stream raised so far (rate, gaps bridged, auto-calibration)")
     connected: bool
     flushed: bool
     samples_in: int

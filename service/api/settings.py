@@ -62,6 +62,11 @@ class Settings(BaseSettings):
     job_workers: int = Field(2, ge=1, description="threads running calibration/evaluation jobs")
     max_jobs_kept: int = Field(64, ge=1, description="finished jobs kept for GET /jobs; the oldest go first")
     max_pending_jobs: int = Field(16, ge=1, description="queued + running jobs at once; one more → 503")
+    max_gap_periods: float = Field(
+        10.0, ge=1, description="an interval in a stream's t_ns longer than this many sample periods (the median "
+        "of its first 50 intervals) is a gap: refused with an error frame `gap`, or bridged when the session "
+        "asked on_gap: new_segment (service.core.timeline)",
+    )
     calibration_max_seconds: float = Field(
         30.0, gt=0, description="longest stationary calibration segment accepted, in seconds of samples"
     )

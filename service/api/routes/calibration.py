@@ -67,6 +67,9 @@ class Segment:
 
 def _quaternion(value, session: Session, source: str) -> np.ndarray:
     if value is None:
+        if session.initial_quaternion is None:
+            raise CalibrationError("this session levels itself from the accelerometer and has no initial "
+                                   "quaternion yet: send the orientation held during the segment as 'quaternion'")
         return session.initial_quaternion.copy()
     try:
         return quat.normalize(np.asarray(value, dtype=float).reshape(4))

@@ -43,6 +43,9 @@ def session_response(s: Session) -> SessionResponse:
         window_size=s.window_size,
         created_at=s.created_at,
         initial_quaternion=_as_list(s.initial_quaternion),
+        started=s.started,
+        on_gap=s.timeline.on_gap,
+        warnings=list(s.warnings),
         connected=s.connected,
         flushed=s.flushed,
         samples_in=s.samples_in,
@@ -84,21 +87,38 @@ async def create_session(body: CreateSessionRequest, ctx: CtxDep) -> SessionCrea
     """Create a session. `initial_quaternion` is the orientation at the first streamed sample's t_ns
     (always normalised; `normalized` says whether its norm was more than 1e-6 from 1). Then open `WS /sessions/{session_id}/stream`.
 
+    Without `initial_quaternion` the session levels itself from the accelerometer (heading 0: the mean
+    specific force over the first 0.5 s, or over the `auto_calibrate` rest, turned onto world +z by the
+    shortest arc, `geometry.level_from_accel`); `start` says `accelerometer`. With `auto_calibrate: T`
+    the first T seconds are taken as a rest: the gyro bias (the mean gyro, plus a model's learned
+    rest-to-flight offset) and, for the methods that use one, the world up are measured there, as the
+    calibration upload does. Either way the session buffers those first samples and answers them all
+    once the start is known: no sample is lost, the first replies lag by that stretch.
+    `on_gap` says what a gap in t_ns (over ORINET_MAX_GAP_PERIODS = 10 sample periods) does: `error`
+    (an error frame `gap`) or `new_segment` (carry on from the last state, the gap not integrated).
+    `training_rate_hz`: the model card's training rate; a stream more than 20 % from it gets a warning.
+
     ```
     curl -X POST localhost:8000/sessions -H 'content-type: application/json' \\
          -d '{"initial_quaternion": [1, 0, 0, 0], "method": "sins-calibrated", "gyro_bias": [0.001, 0, 0]}'
     ```
     """
-    q = np.asarray(body.initial_quaternion, dtype=float)
-    norm = float(np.linalg.norm(q))
+    q = None if body.initial_quaternion is None else np.asarray(body.initial_quaternion, dtype=float)
+    norm = 1.0 if q is None else float(np.linalg.norm(q))
     # Loading a model the first time reads ONNX files: keep that off the event loop.
-    s = await run_in_threadpool(ctx.sessions.create, body.method, q, body.gyro_bias, body.gate)
+    s = await run_in_threadpool(ctx.sessions.create, body.method, q, body.gyro_bias, body.gate,
+                                body.auto_calibrate, body.on_gap)
     return SessionCreatedResponse(
         session_id=s.session_id,
         method=s.method.name,
         window_size=s.window_size,
         created_at=s.created_at,
         initial_quaternion=_as_list(s.initial_quaternion),
+        start="given" if q is not None else "accelerometer",
+        auto_calibrate=s.auto_calibrate_s,
+        on_gap=s.timeline.on_gap,
+        training_rate_hz=s.training_rate_hz,
+        warnings=list(s.warnings),
         # the tolerance and what the flag means: schemas.NORMALIZED_TOLERANCE
         normalized=abs(norm - 1.0) > NORMALIZED_TOLERANCE,
         stream_url=f"/sessions/{s.session_id}/stream",

@@ -27,7 +27,7 @@ from service.api.runtime.sessions import Session
 from service.api.runtime.worker import WorkerStopped
 from service.api.schemas import MAX_ABS_ACCEL_M_S2, MAX_ABS_GYRO_RAD_S
 from service.core.streaming import Emitted, Samples
-from service.errors import OriNetError
+from service.errors import GapError, OriNetError
 
 log = logging.getLogger("orinet.stream")
 
@@ -211,6 +211,7 @@ class Connection:
         self.queue: asyncio.Queue = asyncio.Queue(maxsize=ctx.settings.queue_size)
         self.gone = asyncio.Event()  # client went away, or the server wants to close
         self.close_with: tuple[int, str] | None = None
+        self.pending_warnings: list[str] = []  # raised by a frame, sent with the next reply frame
 
     def request_close(self, code: int, reason: str) -> None:
         """Ask the connection to close (session deleted, server shutdown). Call on the event loop."""
@@ -259,8 +260,11 @@ class Connection:
             "method": s.method.name,
             "window_size": s.window_size,
             "needs_accel": s.needs_accel,
+            "started": s.started,
+            "warnings": list(s.warnings),
         }
         backlog, s.undelivered = s.undelivered, []
+        hello["backlog"] = len(backlog)  # how many reply frames follow this one before any new reply
         if not await self._send([_dumps(hello), *backlog]):
             return
         reader = asyncio.create_task(self._reader())
@@ -282,6 +286,15 @@ class Connection:
         if self.close_with is not None:
             with contextlib.suppress(Exception):
                 await self.ws.close(*self.close_with)
+
+    def _warn(self, warnings: list[str]) -> None:
+        """Keep warnings on the session (the next connection's first frame lists them) and send each once,
+        with the next reply frame (`warnings`: a batch reply, or the first quaternion frame of a sample)."""
+        if warnings:
+            self.session.warnings.extend(warnings)
+            self.pending_warnings.extend(warnings)
+            for w in warnings:
+                log.info("session %s…: %s", self.session.session_id[:6], w)
 
     def _error(self, exc: BaseException) -> str:
         frame = error_frame(exc)
@@ -318,19 +331,34 @@ class Connection:
             elif len(samples) == 0:
                 emitted = Emitted.empty()
             else:
-                emitted = await self.ctx.worker.run(s.target, "push", samples)
+                try:
+                    admitted = s.timeline.admit(samples.t_ns, s.last_t_ns)
+                except GapError as exc:
+                    if what == "sample":
+                        exc.sample_index = None  # a single-sample frame: the sample is the frame
+                    raise
+                internal = Samples(admitted.t_ns, samples.gyro_rad_s, samples.accel_m_s2)
+                emitted = await self.ctx.worker.run(s.target, "push", internal)
                 s.samples_in += len(samples)
                 s.last_t_ns = int(samples.t_ns[-1])
                 self.ctx.metrics.samples_in.labels(s.method.name).inc(len(samples))
+                self._warn(admitted.warnings)
+            self._warn(s.adopt_started(self.ctx.registry.batch_key))  # an AutoStart session that just started
             if len(emitted):
+                emitted = Emitted(s.timeline.to_original(emitted.t_ns), emitted.quat_wxyz)
                 s.samples_out += len(emitted)
                 s.last_emitted_t_ns = int(emitted.t_ns[-1])
                 s.last_quaternion = np.array(emitted.quat_wxyz[-1])
                 self.ctx.metrics.samples_out.labels(s.method.name).inc(len(emitted))
             items = _quat_items(emitted)
             if what == "sample":
+                if items and self.pending_warnings:
+                    items[0]["warnings"], self.pending_warnings = self.pending_warnings, []
                 return [_dumps(it) for it in items], None
-            return [_dumps({"quaternions": items})], None
+            reply: dict = {"quaternions": items}
+            if self.pending_warnings:
+                reply["warnings"], self.pending_warnings = self.pending_warnings, []
+            return [_dumps(reply)], None
         except WorkerStopped as exc:
             return [self._error(exc)], (int(CloseCode.SERVICE_RESTART), "server shutting down")
         except OriNetError as exc:

@@ -21,9 +21,12 @@ from service.api.runtime.methods import MethodRegistry, ResolvedMethod
 from service.api.runtime.metrics import Metrics
 from service.api.runtime.worker import Target
 from service.api.settings import Settings
+from service.calibration import method_calibration
 from service.core import quaternion as quat
+from service.core.autostart import LEVEL_SECONDS, AutoStart
 from service.core.gates import Gate
 from service.core.streaming import Streamer
+from service.core.timeline import OnGap, Timeline, card_rate_hz
 
 
 def _now() -> datetime:
@@ -40,8 +43,11 @@ class Session:
     streamer: Streamer
     target: Target
     window_size: int
-    initial_quaternion: np.ndarray
+    initial_quaternion: np.ndarray | None  # None while a session that levels itself has not started
     gyro_bias_rad_s: np.ndarray
+    timeline: Timeline = field(default_factory=Timeline)
+    auto_calibrate_s: float | None = None
+    warnings: list[str] = field(default_factory=list)  # rate, gaps bridged, auto-calibration notes, in order
     created_at: datetime = field(default_factory=_now)
     samples_in: int = 0
     samples_out: int = 0
@@ -57,6 +63,27 @@ class Session:
     @property
     def needs_accel(self) -> bool:
         return bool(getattr(self.streamer, "needs_accel", False))
+
+    @property
+    def started(self) -> bool:
+        """False while an `AutoStart` session still buffers its first samples."""
+        return bool(getattr(self.streamer, "started", True))
+
+    @property
+    def training_rate_hz(self) -> float | None:
+        return self.timeline.expected_rate_hz
+
+    def adopt_started(self, batch_key: Callable[[Streamer], Any]) -> list[str]:
+        """Once an `AutoStart` streamer has started: its start quaternion and bias become the session's, its
+        estimator the worker's target (so that network sessions batch again). Returns its warnings."""
+        auto = self.streamer
+        if not isinstance(auto, AutoStart) or not auto.started:
+            return []
+        self.initial_quaternion = auto.start_quaternion.copy()
+        self.gyro_bias_rad_s = auto.bias_rad_s
+        self.streamer = auto.inner
+        self.target = Target(auto.inner, batch_key(auto.inner))
+        return list(auto.warnings)
 
     @property
     def effective_gate(self) -> str | None:
@@ -95,15 +122,30 @@ class SessionStore:
         return len(self._sessions)
 
     def create(
-        self, method: str, initial_quaternion: np.ndarray, gyro_bias_rad_s: np.ndarray | None, gate: Gate | None
+        self, method: str, initial_quaternion: np.ndarray | None, gyro_bias_rad_s: np.ndarray | None, gate: Gate | None,
+        auto_calibrate_s: float | None = None, on_gap: OnGap | str = OnGap.ERROR,
     ) -> Session:
-        """Build a session (loads the model on first use: call from a thread, not the event loop)."""
+        """Build a session (loads the model on first use: call from a thread, not the event loop).
+
+        Without `initial_quaternion`, or with `auto_calibrate_s`, the streamer is an `AutoStart` that
+        buffers the first samples (0.5 s to level, or the rest) and then builds the method's estimator
+        from the start it found (`service.core.autostart`)."""
         if len(self._sessions) >= self._settings.max_sessions:
             raise self._limit_error()
         resolved = self._registry.resolve(method)
-        q0 = quat.normalize(np.asarray(initial_quaternion, dtype=float))
+        q0 = None if initial_quaternion is None else quat.normalize(np.asarray(initial_quaternion, dtype=float))
         bias = np.zeros(3) if gyro_bias_rad_s is None else np.asarray(gyro_bias_rad_s, dtype=float)
-        streamer = self._registry.make_streamer(resolved, q0, bias, gate)
+        # built at once even when the start is not known: checks the method and gate, gives lag and accel
+        streamer = self._registry.make_streamer(resolved, np.array([1.0, 0.0, 0.0, 0.0]) if q0 is None else q0, bias, gate)
+        card = self._registry.card_of(resolved.model_name) if resolved.is_network else None
+        if q0 is None or auto_calibrate_s is not None:
+            registry = self._registry
+            streamer = AutoStart(
+                lambda q, b: registry.make_streamer(resolved, q, b, gate),
+                q0_wxyz=q0, seconds=auto_calibrate_s or LEVEL_SECONDS, calibrate=auto_calibrate_s is not None,
+                rest=method_calibration(resolved.name, card), gyro_bias_rad_s=bias,
+                inner_needs_accel=bool(streamer.needs_accel), lag_samples=int(streamer.lag_samples),
+            )
         key = self._registry.batch_key(streamer)
         session = Session(
             session_id=secrets.token_urlsafe(24),
@@ -114,6 +156,8 @@ class SessionStore:
             window_size=self._registry.window_size(streamer),
             initial_quaternion=q0,
             gyro_bias_rad_s=bias,
+            timeline=Timeline(OnGap(on_gap), self._settings.max_gap_periods, card_rate_hz(card)),
+            auto_calibrate_s=auto_calibrate_s,
         )
         with self._lock:
             if len(self._sessions) >= self._settings.max_sessions:
