@@ -261,6 +261,7 @@ class Connection:
             "window_size": s.window_size,
             "needs_accel": s.needs_accel,
             "started": s.started,
+            "max_samples_per_frame": self.ctx.settings.max_samples_per_frame,
             "warnings": list(s.warnings),
         }
         backlog, s.undelivered = s.undelivered, []
