@@ -28,6 +28,7 @@ from service.core import models as model_store
 from service.core.engine import Engine
 from service.core.segment import rest_bias
 from service.core.streaming import Emitted, Samples, Streamer
+from service.core.timeline import OnGap, Timeline, card_rate_hz
 from service.errors import ConfigError
 
 
@@ -61,6 +62,10 @@ class Estimator:
             else:
                 self._streamer = Engine(model_store.load_model(model)).open(self._q0, gyro_bias_rad_s)
         self._rest: MethodCalibration = method_calibration(name, card)
+        # gaps over 10 sample periods and a rate more than 20 % from the model card's: noted in `warnings`
+        self._timeline = Timeline(OnGap.WARN, expected_rate_hz=card_rate_hz(card))
+        self._last_t: int | None = None
+        self.warnings: list[str] = []
         self.needs_accel = bool(self._streamer.needs_accel)
         self.lag_samples = int(self._streamer.lag_samples)
         if world_up is not None:
@@ -98,13 +103,19 @@ class Estimator:
         t = np.atleast_1d(np.asarray(t_ns))
         g = np.asarray(gyro_rad_s, dtype=float).reshape(len(t), 3)
         a = None if accel_m_s2 is None else np.asarray(accel_m_s2, dtype=float).reshape(len(t), 3)
-        return self._streamer.push(Samples(t, g, a if self.needs_accel else None))
+        out = self._streamer.push(Samples(t, g, a if self.needs_accel else None))
+        self.warnings += self._timeline.admit(t, self._last_t).warnings  # after the push: it validated t_ns
+        if len(t):
+            self._last_t = int(t[-1])
+        return out
 
     def flush(self) -> Emitted:
         """Finalise what is still pending (a network model's last N−1 samples); the stream ends."""
         return self._streamer.flush()
 
     def run(self, t_ns, gyro_rad_s, accel_m_s2=None) -> np.ndarray:
-        """The whole recording at once: (K, 4) quaternions, one per sample (pushed, then flushed)."""
+        """The whole recording at once: (K, 4) quaternions, one per sample (pushed, then flushed). What
+        was odd about the recording (a gap over 10 sample periods, a rate more than 20 % from the model
+        card's training rate) is in `warnings` afterwards; the estimate is computed as before."""
         out = Emitted.concat([self.update(t_ns, gyro_rad_s, accel_m_s2), self.flush()])
         return out.quat_wxyz

@@ -26,7 +26,9 @@ from service.core import catalogue, metrics
 from service.core.alignment import AlignedSequence, align_sequence, first_state_align, groundtruth_at
 from service.core.catalogue import is_model_method
 from service.core.segment import Protocol, calibrate
-from service.core.types import GroundTruth, ImuData, Sequence
+from service.core.models import read_card, resolve_model_path
+from service.core.timeline import card_rate_hz, rate_warning
+from service.core.types import GroundTruth, ImuData, Sequence, median_dt_s
 from service.errors import ConfigError, DataFormatError
 from service.formats import estimates as est_io
 
@@ -79,6 +81,14 @@ class EvaluationResult:
             if r["sequence"] == sequence and r["method"] == method:
                 return r
         raise KeyError((sequence, method))
+
+
+def _model_rate_hz(method: str, models_dir: Path | None) -> float | None:
+    """The training rate on the card of a model method's folder (None: not recorded, or no folder)."""
+    try:
+        return card_rate_hz(read_card(resolve_model_path(catalogue.parse_method_name(method).model, models_dir)))
+    except Exception:  # noqa: BLE001 - a card that cannot be read has no rate to compare with (the run reported it)
+        return None
 
 
 def available_models(models_dir: Path | None = None) -> list[str]:
@@ -212,7 +222,12 @@ def evaluate(
     for name in names:
         if is_model_method(name):
             ests = _run_models(name, aligned, calib_seconds, protocol)
+            rate_hz = _model_rate_hz(name, models_dir)
             for a, est in zip(aligned, ests):
+                warn = rate_warning(1.0 / median_dt_s(a.t_ns), rate_hz, f"{a.name}")
+                if warn is not None:
+                    warn = f"{name}: {warn}"
+                    result.warnings.append(warn)
                 if progress:
                     progress(a.name, name)
                 est = np.asarray(est, dtype=float)
@@ -220,7 +235,8 @@ def evaluate(
                     raise ConfigError(f"{name}: estimate {est.shape} for {a.name}, expected {a.quat_gt_wxyz.shape}")
                 est = first_state_align(est, a.quat_gt_wxyz)
                 result.estimates[a.name][name] = est
-                rows.append(_score_row(a.name, name, est, a.quat_gt_wxyz, calib_seconds, a.warnings,
+                rows.append(_score_row(a.name, name, est, a.quat_gt_wxyz, calib_seconds,
+                                       [*a.warnings, *([warn] if warn else [])],
                                        protocol=protocol if calib_seconds > 0 else None))
             continue
         spec = catalogue.get(name)

@@ -93,8 +93,8 @@ class CreateSessionRequest(BaseModel):
         "that use one, as the calibration upload does, then estimates every buffered sample (replies to them "
         "come with the frame that completes the rest); overrides gyro_bias. Absent: no calibration",
     )
-    on_gap: OnGap = Field(
-        OnGap.ERROR,
+    on_gap: Literal["error", "new_segment"] = Field(
+        OnGap.ERROR.value,
         description="a gap in t_ns over ORINET_MAX_GAP_PERIODS (10) sample periods: `error` refuses the frame "
         "(error frame `gap` with the sample index and the gap in s); `new_segment` carries on from the last "
         "state without integrating the gap (the step over it counts as one sample period)",

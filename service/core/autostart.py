@@ -3,8 +3,8 @@ optionally, the gyro bias from a rest at the start. Pure numpy (the estimator it
 factory the caller gives).
 
 `AutoStart` follows the `Streamer` protocol. Until its start is known it buffers the samples it is
-given and emits nothing; once the first `seconds` of samples are in (t − t₀ ≥ `seconds`, t₀ the first
-sample's t_ns) it
+given and emits nothing; once a sample with t − t₀ ≥ `seconds` arrives (t₀ the first sample's t_ns) it
+takes the stretch [t₀, t₀ + `seconds`) and
 
 - levels the IMU from their accelerometer: `geometry.level_from_accel` (the mean specific force turned
   onto world +z by the shortest arc, heading 0), unless an initial quaternion was given;
@@ -137,7 +137,8 @@ class AutoStart:
         a = None if self._buf[0].accel_m_s2 is None else np.concatenate([s.accel_m_s2 for s in self._buf])
         t0 = int(t[0])
         span = self.seconds if self._calibrate else min(self.seconds, LEVEL_SECONDS)
-        k = int(np.searchsorted(t, t0 + round(span / NS_TO_S), side="right"))  # samples of the stretch used
+        # the stretch is [t0, t0 + span): 200 samples for 1 s at 200 Hz; the sample that ends it is not in it
+        k = max(1, int(np.searchsorted(t, t0 + round(span / NS_TO_S), side="left")))
         q0 = self._q0
         if q0 is None:
             if a is None:

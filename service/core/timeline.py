@@ -18,6 +18,7 @@ Decisions (README "Gaps and rates"):
   gap. One period rather than zero because every method (and a network's `dt_s` input) expects steps of
   about the training period; a zero step is outside what a network saw. Outputs carry the original
   t_ns (`to_original`).
+- Offline (`Estimator`, `OnGap.WARN`) a gap is integrated over as before and reported in `warnings`.
 - **A rate warning** when the measured rate differs from the card's by more than `RATE_TOLERANCE` (20 %).
 """
 
@@ -41,6 +42,7 @@ class OnGap(StrEnum):
 
     ERROR = "error"
     NEW_SEGMENT = "new_segment"
+    WARN = "warn"  # offline (`Estimator`): integrate over the gap as before, and say so in its warnings
 
 
 def rate_warning(rate_hz: float, expected_hz: float | None, what: str = "the stream") -> str | None:
@@ -131,6 +133,10 @@ class Timeline:
                 warnings.append(w)
                 self.rate_warned = True
         out = t - self.shift_ns
+        if self.on_gap is OnGap.WARN:
+            warnings += [f"t_ns {ts[k]}: a gap of {gap_s:.3f} s (over {self.max_gap_periods:g} sample periods); it was "
+                         "integrated over as one step" for k, gap_s in gaps]
+            return Admitted(out, gaps, warnings)
         for k, gap_s in gaps:
             # on the internal axis the sample after the gap comes one nominal period after the one before it
             before = int(out[k - 1]) if k > 0 else int(last_t_ns) - self.shift_ns

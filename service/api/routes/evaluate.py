@@ -176,7 +176,7 @@ def submit(ctx: AppContext, seq: Sequence, names: list[str], calib_seconds: floa
         progress(done=total, total=total, method=None)
         job.artifacts["aligned"] = result.aligned
         job.artifacts["estimates"] = result.estimates
-        return {"rows": result.rows, "warnings": [*warnings, *seq.warnings], "sequence": seq.name,
+        return {"rows": result.rows, "warnings": [*warnings, *seq.warnings, *result.warnings], "sequence": seq.name,
                 "calibration": calibration}
 
     return ctx.jobs.submit("evaluation", run)
