@@ -9,7 +9,9 @@ fast as the replies come), --batch samples per frame as a batch `{"samples": [..
 by exactly one frame; default 1 sample per frame), and times send → reply of each frame. That is the
 service's processing latency (parse, queue, inference worker, JSON, loopback); a network method adds
 its algorithmic lag of window_size − 1 samples on top (sample k's quaternion comes with sample
-k + N − 1). frames/s is measured over the streaming phase (all sessions connected first).
+k + N − 1). frames/s is measured over the streaming phase (all sessions connected first). Each
+session is a `service.client.AsyncClient` stream with one frame in flight (one `send` per frame), so
+the time also holds the client's JSON encoding of the frame (a few µs per sample).
 Method default: `orinet` when models/DEFAULT exists, else `sins-calibrated`. Bounded in time
 (--seconds per run, plus a hard --timeout). Prints a markdown table. A script, not a test.
 """
@@ -18,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import math
 import os
 import socket
@@ -33,6 +34,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from service import paths
+from service.client import AsyncClient
 from service.formats.euroc import IMU_REL, read_imu_csv
 
 
@@ -69,39 +71,29 @@ def start_server(port: int) -> subprocess.Popen:
     raise SystemExit("the server did not answer /health within 30 s")
 
 
-async def one_session(base: str, method: str, q0: list[float], frames: list[str], rate_hz: float,
+async def one_session(base: str, method: str, q0: list[float], frames: list[slice], imu, rate_hz: float,
                       lat: list[float], spans: list[tuple[float, float]], start: asyncio.Event) -> None:
-    import httpx
-    from websockets.asyncio.client import connect
-
-    async with httpx.AsyncClient(base_url=base, timeout=10) as http:
-        r = await http.post("/sessions", json={"initial_quaternion": q0, "method": method})
-        r.raise_for_status()
-        sid = r.json()["session_id"]
-    ws_url = base.replace("http", "ws", 1) + f"/sessions/{sid}/stream"
-    async with connect(ws_url, max_size=None) as ws:
-        await ws.recv()  # hello
-        mine = len(spans)
-        spans.append((math.inf, -math.inf))
-        await start.wait()  # every session connected: stream together
-        t0 = time.perf_counter()
-        for k, frame in enumerate(frames):
-            if rate_hz > 0:
-                delay = t0 + k / rate_hz - time.perf_counter()
-                if delay > 0:
-                    await asyncio.sleep(delay)
-            sent = time.perf_counter()
-            await ws.send(frame)
-            reply = json.loads(await ws.recv())
-            lat.append(time.perf_counter() - sent)
-            if "error" in reply:
-                raise RuntimeError(f"error frame: {reply}")
-        spans[mine] = (t0, time.perf_counter())
-    async with httpx.AsyncClient(base_url=base, timeout=10) as http:
-        await http.delete(f"/sessions/{sid}")
+    """One session: `frames` are the slices of `imu` sent as one frame each (a StreamError ends the run)."""
+    async with AsyncClient(base, timeout_s=10) as client:
+        sid = (await client.create_session(method, initial_quaternion=q0)).session_id
+        async with client.stream(sid, frame_samples=max(f.stop - f.start for f in frames), in_flight=1) as stream:
+            mine = len(spans)
+            spans.append((math.inf, -math.inf))
+            await start.wait()  # every session connected: stream together
+            t0 = time.perf_counter()
+            for k, f in enumerate(frames):
+                if rate_hz > 0:
+                    delay = t0 + k / rate_hz - time.perf_counter()
+                    if delay > 0:
+                        await asyncio.sleep(delay)
+                sent = time.perf_counter()
+                await stream.send(imu.t_ns[f], imu.gyro_rad_s[f], imu.accel_m_s2[f])
+                lat.append(time.perf_counter() - sent)
+            spans[mine] = (t0, time.perf_counter())
+        await client.delete_session(sid)
 
 
-async def run_level(base: str, method: str, n_sessions: int, frames: list[str], q0, rate_hz: float,
+async def run_level(base: str, method: str, n_sessions: int, frames: list[slice], imu, q0, rate_hz: float,
                     timeout_s: float) -> dict:
     lat: list[float] = []
     spans: list[tuple[float, float]] = []
@@ -113,7 +105,7 @@ async def run_level(base: str, method: str, n_sessions: int, frames: list[str], 
         start.set()
 
     await asyncio.wait_for(
-        asyncio.gather(release(), *(one_session(base, method, q0, frames, rate_hz, lat, spans, start)
+        asyncio.gather(release(), *(one_session(base, method, q0, frames, imu, rate_hz, lat, spans, start)
                                     for _ in range(n_sessions))), timeout_s
     )
     wall = max(b for _, b in spans) - min(a for a, _ in spans)  # the streaming phase only
@@ -140,10 +132,8 @@ def main() -> int:
     n = int(args.seconds * 200)
     lines = (Path(args.euroc) / "V1_01_easy" / IMU_REL).read_text().splitlines()[: n + 1]
     imu, _ = read_imu_csv("\n".join(lines))
-    samples = [{"t_ns": int(imu.t_ns[i]), "gyro": imu.gyro_rad_s[i].tolist(), "accel": imu.accel_m_s2[i].tolist()}
-               for i in range(len(imu))]
     b = max(1, args.batch)
-    frames = [json.dumps({"samples": samples[i : i + b]}) for i in range(0, len(samples), b)]
+    frames = [slice(i, min(i + b, len(imu))) for i in range(0, len(imu), b)]
     q0 = [0.060514, -0.828459, -0.058956, -0.553641]
     proc = None
     base = args.url
@@ -152,13 +142,13 @@ def main() -> int:
         proc = start_server(port)
         base = f"http://127.0.0.1:{port}"
     try:
-        rows = [asyncio.run(run_level(base, method, int(c), frames, q0, args.rate_hz / b, args.timeout))
+        rows = [asyncio.run(run_level(base, method, int(c), frames, imu, q0, args.rate_hz / b, args.timeout))
                 for c in args.sessions.split(",")]
     finally:
         if proc is not None:
             proc.terminate()
             proc.wait(10)
-    print(f"\nmethod {method}, {len(samples)} samples per session, paced at {args.rate_hz:g} Hz, "
+    print(f"\nmethod {method}, {len(imu)} samples per session, paced at {args.rate_hz:g} Hz, "
           f"{b} sample(s) per frame; latency = send → reply of one frame\n")
     print("| sessions | frames | p50 ms | p99 ms | max ms | frames/s (offered) |")
     print("|---|---|---|---|---|---|")

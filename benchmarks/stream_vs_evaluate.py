@@ -4,8 +4,9 @@
    same span) into an ASL folder.
 2. `orinet evaluate CUT --method orinet --calib-seconds 0 --save-estimates DIR` (no calibration).
 3. Start `orinet serve`, create an `orinet` session with q0 = the ground truth at the first sample
-   and no bias, stream the same samples in frames of 10, flush, and compare every quaternion with the
-   saved CSV (max abs difference; the target is ≤ 1e-6).
+   and no bias, stream the same samples in frames of 10 with `service.client.Client` (one frame in
+   flight: a frame's round trip is one `send`), flush, and compare every quaternion with the saved CSV
+   (max abs difference; the target is ≤ 1e-6).
 
     .venv/bin/python benchmarks/stream_vs_evaluate.py [--seconds 60]
 """
@@ -13,7 +14,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys
@@ -29,6 +29,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from load_ws import start_server, stop_server
 
+from service.client import Client, Quaternions
 from service.core.alignment import align_sequence
 from service.formats.estimates import read_estimate_csv
 from service.formats.euroc import GT_REL, IMU_REL, load_sequence
@@ -58,8 +59,6 @@ def main() -> int:
     ap.add_argument("--data", type=Path, default=Path(os.environ.get("ORINET_EUROC", ROOT.parent / "shared/data/euroc")))
     ap.add_argument("--seconds", type=float, default=60.0)
     a = ap.parse_args()
-    import httpx
-    from websockets.sync.client import connect
 
     with tempfile.TemporaryDirectory() as tmp:
         cut = Path(tmp) / "V1_01_easy"
@@ -72,26 +71,20 @@ def main() -> int:
         imu = seq
         proc, base = start_server()
         try:
-            http = httpx.Client(base_url=base, timeout=30)
-            sid = http.post("/sessions", json={"initial_quaternion": seq.quat_gt_wxyz[0].tolist(),
-                                               "method": "orinet"}).json()["session_id"]
-            got: list[dict] = []
+            parts: list[Quaternions] = []
             lat_ms: list[float] = []
-            with connect(base.replace("http", "ws") + f"/sessions/{sid}/stream") as ws:
-                json.loads(ws.recv())
-                for i in range(0, len(imu), 10):
-                    frame = {"samples": [{"t_ns": int(imu.t_ns[k]), "gyro": imu.gyro_rad_s[k].tolist()}
-                                         for k in range(i, min(i + 10, len(imu)))]}
-                    t_send = time.perf_counter()
-                    ws.send(json.dumps(frame))
-                    got += json.loads(ws.recv())["quaternions"]
-                    lat_ms.append((time.perf_counter() - t_send) * 1e3)
-                ws.send(json.dumps({"flush": True}))
-                got += json.loads(ws.recv())["quaternions"]
+            with Client(base) as client:
+                sid = client.create_session("orinet", initial_quaternion=seq.quat_gt_wxyz[0]).session_id
+                with client.stream(sid, frame_samples=10, in_flight=1) as stream:
+                    for i in range(0, len(imu), 10):
+                        t_send = time.perf_counter()
+                        parts.append(stream.send(imu.t_ns[i : i + 10], imu.gyro_rad_s[i : i + 10]))
+                        lat_ms.append((time.perf_counter() - t_send) * 1e3)
+                    parts.append(stream.flush())
         finally:
             stop_server(proc)
-    t_stream = np.array([g["t_ns"] for g in got], dtype=np.int64)
-    q_stream = np.array([g["q"] for g in got])
+    got = Quaternions.concat(parts)
+    t_stream, q_stream = got.t_ns, got.quat_wxyz
     same_t = np.array_equal(t_stream, offline.t_ns) and np.array_equal(t_stream, t_ns)
     diff = float(np.abs(q_stream - offline.quat_wxyz).max()) if same_t else float("nan")
     print(f"{len(t_ns)} samples ({a.seconds:g} s of V1_01_easy), frames of 10: timestamps identical: {same_t}; "

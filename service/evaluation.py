@@ -25,8 +25,8 @@ from service import model_eval, paths
 from service.core import catalogue, metrics
 from service.core.alignment import AlignedSequence, align_sequence, first_state_align, groundtruth_at
 from service.core.catalogue import is_model_method
-from service.core.segment import Protocol, calibrate
 from service.core.models import read_card, resolve_model_path
+from service.core.segment import Protocol, calibrate
 from service.core.timeline import card_rate_hz, rate_warning
 from service.core.types import GroundTruth, ImuData, Sequence, median_dt_s
 from service.errors import ConfigError, DataFormatError

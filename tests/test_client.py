@@ -90,7 +90,7 @@ def test_client_imports_no_server_parts():
 
     code = ("import sys, service.client; bad = [m for m in sys.modules if m.startswith(('fastapi', 'starlette', "
             "'uvicorn', 'service.api', 'torch', 'onnxruntime'))]; print(bad); sys.exit(1 if bad else 0)")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    r = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stdout + r.stderr
 
 

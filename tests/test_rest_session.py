@@ -9,16 +9,15 @@ equal the offline figure within 0.01° for each method that uses the calibration
 
 from __future__ import annotations
 
-import json
 import time
 
 import httpx
 import numpy as np
 import pytest
-from websockets.sync.client import connect
 
 from service import evaluation
 from service.api.settings import Settings
+from service.client import Client, Quaternions
 from service.core import quaternion as quat
 from service.core.alignment import align_sequence
 from service.core.models import read_card, resolve_model_path
@@ -57,19 +56,10 @@ def _stream_session(srv, http, method: str, aligned, cal) -> np.ndarray:
         learned = read_card(resolve_model_path(method.split(":", 1)[1])).rest_bias_offset_rad_s
         offset = np.zeros(3) if learned is None else learned
     np.testing.assert_allclose(job["result"]["gyro_bias"], cal.gyro_bias_rad_s + offset, rtol=0, atol=1e-15)
-    got: list[dict] = []
-    with connect(f"{srv.ws_url}/sessions/{sid}/stream", open_timeout=10, max_size=None) as ws:
-        json.loads(ws.recv(timeout=10))
-        for a in range(0, len(aligned), FRAME):
-            b = min(a + FRAME, len(aligned))
-            ws.send(json.dumps({"samples": [
-                {"t_ns": int(aligned.t_ns[k]), "gyro": aligned.gyro_rad_s[k].tolist(),
-                 "accel": aligned.accel_m_s2[k].tolist()} for k in range(a, b)]}))
-            got += json.loads(ws.recv(timeout=60))["quaternions"]
-        ws.send(json.dumps({"flush": True}))
-        got += json.loads(ws.recv(timeout=60))["quaternions"]
-    assert [e["t_ns"] for e in got] == aligned.t_ns.tolist()
-    return np.array([e["q"] for e in got])
+    with Client(srv.url) as client, client.stream(sid, frame_samples=FRAME) as stream:
+        got = Quaternions.concat([stream.send(aligned.t_ns, aligned.gyro_rad_s, aligned.accel_m_s2), stream.flush()])
+    assert got.t_ns.tolist() == aligned.t_ns.tolist()
+    return got.quat_wxyz
 
 
 @pytest.mark.slow

@@ -3,6 +3,10 @@
 Data: the first 1,500 IMU samples (7.5 s) of EuRoC V1_01_easy. The offline reference is the same
 streamer (or engine) run over all samples in one push; what comes back over the socket, in single
 frames, batches, across a reconnect and a flush, must be the same numbers.
+
+The streams of whole arrays go through `service.client` (batches, reconnect and resume, flush); the
+tests of the protocol itself (single-sample frames, bad frames, close codes, pipelining) write frames by
+hand.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import pytest
 from server import close_code, recv_json, running_server, ws_connect
 
 from service.api.settings import Settings
+from service.client import Client, Quaternions
 from service.core import engine, models
 from service.core import quaternion as quat
 from service.core.catalogue import make_streamer
@@ -120,22 +125,30 @@ def offline_classical(method: str, imu: ImuData, stop: int) -> Emitted:
     return replay(make_streamer(method, Q0, BIAS, **tuned(method)), imu, [(0, stop)])
 
 
+def frames_of(start: int, stop: int, size: int) -> list[tuple[int, int]]:
+    """The (start, stop) of the batch frames the client cuts samples start..stop-1 into."""
+    return [(k, min(k + size, stop)) for k in range(start, stop, size)]
+
+
 def stream_with_reconnect(srv, sid: str, imu: ImuData, lag: int, chunks: list, accel=False) -> list[dict]:
-    """Singles + batches up to sample 700, disconnect, reconnect (checks the hello), rest, flush."""
-    with ws_connect(srv, sid) as ws:
-        hello = recv_json(ws)
-        assert hello["session_id"] == sid and hello["last_emitted_t_ns"] is None and hello["last_t_ns"] is None
-        got = send_plan(ws, imu, 0, 700, singles=40, batch=37, accel=accel, chunks=chunks)
-    with ws_connect(srv, sid) as ws:
-        hello = recv_json(ws)
-        assert hello["last_t_ns"] == int(imu.t_ns[699])
-        assert hello["last_emitted_t_ns"] == int(imu.t_ns[699 - lag])
-        got += send_plan(ws, imu, 700, N_SAMPLES, singles=5, batch=MAX_SAMPLES, accel=accel, chunks=chunks)
-        ws.send(json.dumps({"flush": True}))
-        tail = recv_json(ws)
-        got += tail["quaternions"]
-        assert len(tail["quaternions"]) == lag
-    return got
+    """With the client: samples 0..699 in frames of 37, disconnect, reconnect (checks the first frame),
+    resume with the whole recording (the client sends only what follows last_t_ns), flush."""
+    acc = imu.accel_m_s2 if accel else None
+    with Client(srv.url) as client:
+        with client.stream(sid, frame_samples=37) as stream:
+            assert stream.hello["session_id"] == sid and stream.hello["backlog"] == 0
+            assert stream.hello["last_emitted_t_ns"] is None and stream.last_t_ns is None
+            first = stream.send(imu.t_ns[:700], imu.gyro_rad_s[:700], None if acc is None else acc[:700])
+        chunks += frames_of(0, 700, 37)
+        with client.stream(sid, frame_samples=MAX_SAMPLES) as stream:
+            assert stream.last_t_ns == int(imu.t_ns[699])
+            assert stream.hello["last_emitted_t_ns"] == int(imu.t_ns[699 - lag])
+            rest = stream.resume(imu.t_ns, imu.gyro_rad_s, acc)
+            tail = stream.flush()
+        chunks += frames_of(700, N_SAMPLES, MAX_SAMPLES)
+        assert len(tail) == lag
+    got = Quaternions.concat([first, rest, tail])
+    return [{"t_ns": int(t), "q": q.tolist()} for t, q in zip(got.t_ns, got.quat_wxyz, strict=True)]
 
 
 @pytest.mark.slow
@@ -220,13 +233,11 @@ def test_default_orinet_model_streams_like_offline(srv, http, imu):
     n = made["window_size"]
     assert n == model.window_n
     sid = made["session_id"]
-    chunks: list = []
-    with ws_connect(srv, sid) as ws:
-        recv_json(ws)
-        got = send_plan(ws, imu, 0, 600, singles=30, batch=MAX_SAMPLES, accel=accel, chunks=chunks)
-        ws.send(json.dumps({"flush": True}))
-        got += recv_json(ws)["quaternions"]
-    t, q = as_arrays(got)
+    chunks = frames_of(0, 600, MAX_SAMPLES)
+    with Client(srv.url) as client, client.stream(sid) as stream:
+        out = Quaternions.concat([stream.send(imu.t_ns[:600], imu.gyro_rad_s[:600], imu.accel_m_s2[:600] if accel else None),
+                                  stream.flush()])
+    t, q = out.t_ns, out.quat_wxyz
     eng = engine.Engine(model)
     np.testing.assert_array_equal(t, imu.t_ns[:600])
     np.testing.assert_array_equal(q, replay(eng.open(Q0, BIAS), imu, chunks).quat_wxyz)
@@ -354,13 +365,12 @@ def test_concurrent_sessions_do_not_disturb_each_other(srv, http, imu):
     def run(k: int, method: str, start: int, stop: int) -> None:
         try:
             q0 = Q0 if k % 2 == 0 else np.array([1.0, 0.0, 0.0, 0.0])
-            sid = create(http, method, q0=q0)["session_id"]
-            with ws_connect(srv, sid) as ws:
-                recv_json(ws)
-                part = send_plan(ws, imu, start, stop, singles=20, batch=25)
-                ws.send(json.dumps({"flush": True}))
-                part += recv_json(ws)["quaternions"]
-            results[k] = part
+            with Client(srv.url) as client:
+                sid = client.create_session(method, initial_quaternion=q0, gyro_bias=BIAS).session_id
+                with client.stream(sid, frame_samples=25) as stream:
+                    out = Quaternions.concat([stream.send(imu.t_ns[start:stop], imu.gyro_rad_s[start:stop]),
+                                              stream.flush()])
+            results[k] = [{"t_ns": int(t), "q": q.tolist()} for t, q in zip(out.t_ns, out.quat_wxyz, strict=True)]
         except BaseException as exc:  # noqa: BLE001 - re-raised in the test thread
             errors.append(exc)
 

@@ -78,7 +78,7 @@ def _stop_signals_exit_0() -> Iterator[None]:
             signal.signal(sig, handler)
 
 
-def _ignore_after_shutdown(signum: int, frame) -> None:  # noqa: ARG001 - a signal handler's signature
+def _ignore_after_shutdown(signum: int, frame) -> None:
     """uvicorn has already shut down when it re-raises the signal: nothing is left to do."""
 
 

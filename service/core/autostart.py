@@ -32,9 +32,17 @@ import numpy as np
 
 from service.core.geometry import level_from_accel
 from service.core.segment import REST_MAX_ACCEL_STD_M_S2, REST_MAX_GYRO_STD_RAD_S, rest_bias
-from service.core.streaming import Emitted, Samples, Streamer, validate_bias, validate_samples, validate_world_up
+from service.core.streaming import (
+    Emitted,
+    Samples,
+    Streamer,
+    validate_bias,
+    validate_samples,
+    validate_world_up,
+)
 from service.core.types import NS_TO_S
 from service.errors import CalibrationError, SessionError
+
 
 class RestCalibration(Protocol):
     """What a rest gives a method (`service.calibration.MethodCalibration`, which the caller passes)."""
