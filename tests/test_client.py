@@ -180,6 +180,20 @@ def test_errors_raise_typed_exceptions_with_the_servers_message(srv, imu):
                 stream.send(imu.t_ns[250:251], imu.gyro_rad_s[250:251])
 
 
+def test_the_readme_client_example_runs(srv):
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    block = re.search(r"<!-- client-example -->\s*```python\n(.*?)```", text, re.DOTALL)
+    assert block, "README has no client example"
+    code = block.group(1).replace('URL = "http://127.0.0.1:8000"', f'URL = "{srv.url}"')
+    scope: dict = {}
+    exec(compile(code, "README.md (client example)", "exec"), scope)  # noqa: S102
+    assert scope["q"].shape == (2000, 4)
+    np.testing.assert_allclose(np.linalg.norm(scope["q"], axis=1), 1.0, atol=1e-9)
+
+
 # ---- asyncio ----
 
 
