@@ -3,9 +3,17 @@
 Protocol (JSON text frames):
 
 - On connect the server sends `{"session_id", "last_emitted_t_ns", "last_t_ns", "method",
-  "window_size", "needs_accel"}`; `last_emitted_t_ns` / `last_t_ns` are null before any output /
-  input. A reconnecting client resends its samples after `last_t_ns`. Reply frames that a dropped
-  connection could not take are sent right after this first frame.
+  "window_size", "needs_accel", "started", "max_samples_per_frame", "warnings", "backlog"}`;
+  `last_emitted_t_ns` / `last_t_ns` are null before any output / input. A reconnecting client resends
+  its samples after `last_t_ns`. `backlog` reply frames follow this first frame: the replies a dropped
+  connection could not take, in order, before any reply to a new frame (so a request/reply client
+  reads them first and stays in step). `started` is false while a session without a known start
+  buffers its first samples (`service.core.autostart`); `warnings`: what the stream raised so far.
+- A reply frame may carry `"warnings": [...]` (a rate far from the model card's, a gap bridged, an
+  auto-calibration that was not at rest): each warning is sent once, with the next reply frame.
+- A gap in t_ns over `ORINET_MAX_GAP_PERIODS` sample periods (`service.core.timeline`) gets an error
+  frame `{"error": "gap", "detail", "sample_index"?, "gap_s"}` unless the session asked
+  `on_gap: "new_segment"`.
 - Client → server, one of:
   - one sample `{"t_ns": int, "gyro": [x, y, z], "accel": [x, y, z]?}` (rad/s, m/s², int64 ns);
     answered by one frame `{"t_ns", "q": [w, x, y, z]}` per quaternion it finalises — none while
