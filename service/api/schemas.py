@@ -102,8 +102,8 @@ class CreateSessionRequest(BaseModel):
 
     @field_validator("initial_quaternion")
     @classmethod
-    def _q(cls, v: list[float]) -> list[float]:
-        return _quaternion(v)
+    def _q(cls, v: list[float] | None) -> list[float] | None:
+        return None if v is None else _quaternion(v)
 
     @field_validator("gyro_bias")
     @classmethod

@@ -9,14 +9,20 @@ SIGTERM and SIGINT (Ctrl-C) stop the server gracefully and the command exits 0. 
 uvicorn (≥ 0.29) shuts down on those signals, then restores the handlers that were installed before it
 ran and raises the captured signal again, so that with Python's defaults the process died of SIGTERM
 (exit 143, `make: *** [Makefile:18: serve] Error 143`) or raised KeyboardInterrupt. `_stop_signals_exit_0`
-installs handlers that do nothing for the time uvicorn runs, so the re-raised signal ends nothing.
+installs handlers that only note the signal for the time uvicorn runs, so the re-raised signal ends
+nothing; then the process ends at once with status 0 (`os._exit` after flushing the logs), without
+waiting for jobs still running in the job pool: jobs live in memory and end with the process, as they
+did when the signal killed it.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import logging
+import os
 import signal
+import sys
 from collections.abc import Iterator
 
 from service.core.models import load_model
@@ -48,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     if args.model:
         _check_model(args.model)
     app = create_app(settings)
-    with _stop_signals_exit_0():
+    with _stop_signals_exit_0() as stopped:
         uvicorn.run(
             app,
             host=args.host,
@@ -59,6 +65,12 @@ def run(args: argparse.Namespace) -> int:
             ws_per_message_deflate=settings.ws_compression,
             proxy_headers=False,
         )
+    if stopped:
+        # stopped by a signal after a graceful shutdown: end now, without joining the job pool's threads
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
     return 0
 
 
@@ -66,20 +78,21 @@ _STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 @contextlib.contextmanager
-def _stop_signals_exit_0() -> Iterator[None]:
-    """While the server runs, SIGINT/SIGTERM re-raised by uvicorn after its graceful shutdown do nothing
-    (uvicorn installs its own handlers on top while it serves; these are what it restores and re-raises
-    to). The previous handlers come back afterwards."""
-    previous = {sig: signal.signal(sig, _ignore_after_shutdown) for sig in _STOP_SIGNALS}
+def _stop_signals_exit_0() -> Iterator[list[int]]:
+    """While the server runs, SIGINT/SIGTERM re-raised by uvicorn after its graceful shutdown are only
+    noted in the list yielded (uvicorn installs its own handlers on top while it serves; these are what
+    it restores and re-raises to). The previous handlers come back afterwards."""
+    caught: list[int] = []
+
+    def note(signum: int, frame) -> None:  # uvicorn has already shut down: nothing is left to do
+        caught.append(signum)
+
+    previous = {sig: signal.signal(sig, note) for sig in _STOP_SIGNALS}
     try:
-        yield
+        yield caught
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-
-
-def _ignore_after_shutdown(signum: int, frame) -> None:
-    """uvicorn has already shut down when it re-raises the signal: nothing is left to do."""
 
 
 def _check_model(name: str) -> None:
