@@ -23,10 +23,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from service.core import catalogue  # noqa: E402
-from service.core import quaternion as quat  # noqa: E402
-from training.learned import LearnedParams  # noqa: E402
-from training.windows import load_aligned  # noqa: E402
+from service.core import catalogue
+from service.core import quaternion as quat
+from training.learned import LearnedParams
+from training.windows import load_aligned
 
 
 def variants(gains: dict) -> dict[str, dict]:

@@ -304,8 +304,8 @@ def test_madgwick_streamer_in_chunks_equals_the_offline_library_run():
 
 
 def test_level_from_accel_turns_the_mean_specific_force_onto_world_up():
-    from service.core.geometry import level_from_accel
     from service.core import quaternion as quat
+    from service.core.geometry import level_from_accel
     from service.errors import CalibrationError
     # y axis up (a quarter turn about x, by hand): q = [cos 45°, sin 45°, 0, 0]
     np.testing.assert_allclose(level_from_accel([0.0, 9.81, 0.0]), [0.5**0.5, 0.5**0.5, 0.0, 0.0], atol=1e-12)

@@ -64,9 +64,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--data {data} is not a folder")
     seqs = [s.strip() for s in args.sequences.split(",") if s.strip()] if args.sequences else None
     if args.variant is None:
-        from training.recipe import recipe_run
-
-        from training.recipe import LEARNED_STEPS
+        from training.recipe import LEARNED_STEPS, recipe_run
 
         steps = LEARNED_STEPS if args.learned_steps is None else args.learned_steps
         if steps < 0:
