@@ -113,11 +113,16 @@ def advisory(models_dir: Path, model_name: str) -> str | None:
     )
 
 
-def write(results: list[Path], out: Path) -> dict:
+def write(results: list[Path], out: Path, merge: bool = False) -> dict:
     """Merge the mean rows of several `orinet evaluate --json` files into `out` (later files win), each
-    with the `protocol` its file was measured under."""
+    with the `protocol` its file was measured under. `merge`: keep the rows already in `out` that the
+    files do not measure again (to add one method without rerunning every other)."""
     rows: dict[tuple[str, str], dict] = {}
     sources = []
+    if merge and Path(out).is_file():
+        old = json.loads(Path(out).read_text())
+        rows = {(r["method"], r["protocol"]): r for r in old.get("rows", [])}
+        sources = list(old.get("from", []))
     for p in results:
         doc = json.loads(Path(p).read_text())
         sources.append(str(p))
@@ -179,11 +184,12 @@ if __name__ == "__main__":
     ap.add_argument("results", nargs="+", type=Path)
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "models" / RESULTS_NAME)
     ap.add_argument("--breakdown", action="store_true", help="cells θ_D / tilt / heading")
+    ap.add_argument("--merge", action="store_true", help="write: keep the rows of --out that the files do not replace")
     a = ap.parse_args()
     if a.cmd == "table":
         print(markdown_table(a.results, breakdown=a.breakdown))
     else:
-        d = write(a.results, a.out)
+        d = write(a.results, a.out, merge=a.merge)
         for r in d["rows"]:
             theta = r['theta_d_mean_deg']
             print(f"{r['protocol']:4s} {r['method']:28s} {'–' if theta is None else f'{theta:8.3f}'}")

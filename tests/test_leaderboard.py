@@ -88,3 +88,16 @@ def test_rest_rows_are_what_a_session_gets_and_decide_the_advice(tmp_path):
     assert "bias from a rest" in rec.split and advisory(tmp_path, "m") is None
     bench = recommend(tmp_path, "m", protocol="gt")
     assert bench.model_is_better is False and bench.best_classical_method == "madgwick-calibrated"
+
+
+def test_write_merge_keeps_the_rows_a_new_file_does_not_measure(tmp_path):
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps({"rows": _rows(**{"sins-calibrated": 1.3, "orinet:x": 6.0})}))
+    write([a], tmp_path / RESULTS_NAME)
+    b.write_text(json.dumps({"rows": _rows(**{"orinet:x": 5.5, "orinet:y": 0.9})}))
+    doc = write([b], tmp_path / RESULTS_NAME, merge=True)
+    assert {(r["method"], r["theta_d_mean_deg"]) for r in doc["rows"]} == {
+        ("sins-calibrated", 1.3), ("orinet:x", 5.5), ("orinet:y", 0.9)}
+    assert doc["from"] == [str(a), str(b)]
+    # without merge the file holds only what was given
+    assert [r["method"] for r in write([b], tmp_path / RESULTS_NAME)["rows"]] == ["orinet:y", "orinet:x"]

@@ -51,7 +51,7 @@ def test_the_three_commands_on_a_new_imu(user_root, tmp_path, monkeypatch, capsy
     monkeypatch.setenv("ORINET_MODELS_DIR", str(tmp_path / "models"))
     root, run = user_root, tmp_path / "RUN"
     assert orinet(["train", "--data", str(root), "--sequences", "A,B,C", "--out", str(run), "--no-progress",
-                   "--learned-steps", "6"]) == 0
+                   "--learned-iterations", "3"]) == 0
     assert orinet(["export", str(run), "--out", "models/mine", "--euroc", str(root), "--parity-sequence", "A"]) == 0
     out = tmp_path / "F.json"
     assert orinet(["evaluate", str(root / "X"), str(root / "Y"), "--method", "orinet:mine", "--calib-seconds", "2",

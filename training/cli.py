@@ -49,8 +49,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--patience", type=int, default=None, help="dropout-schedule patience P in epochs")
     p.add_argument("--lr", type=float, default=None)
     p.add_argument("--dqnet-epochs", type=int, default=None)
-    p.add_argument("--learned-steps", type=int, default=None,
-                   help="the recipe's learned filter: Adam steps per fit (default 40; 0 leaves the candidate out)")
+    p.add_argument("--learned-iterations", type=int, default=None,
+                   help="the recipe's learned filter: Levenberg–Marquardt iterations per fit (default 8; 0 leaves it out)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: shared machine)")
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt")
     p.add_argument("--no-eval-test", action="store_true",
@@ -64,13 +64,13 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--data {data} is not a folder")
     seqs = [s.strip() for s in args.sequences.split(",") if s.strip()] if args.sequences else None
     if args.variant is None:
-        from training.recipe import LEARNED_STEPS, recipe_run
+        from training.recipe import LEARNED_ITERATIONS, recipe_run
 
-        steps = LEARNED_STEPS if args.learned_steps is None else args.learned_steps
-        if steps < 0:
-            raise ConfigError(f"--learned-steps must be ≥ 0, got {steps}")
+        iterations = LEARNED_ITERATIONS if args.learned_iterations is None else args.learned_iterations
+        if iterations < 0:
+            raise ConfigError(f"--learned-iterations must be ≥ 0, got {iterations}")
         recipe_run(Path(args.out), data, seqs, calib_seconds=args.calib_seconds, seed=args.seed,
-                   progress=not args.no_progress, learned_steps=steps)
+                   progress=not args.no_progress, learned_iterations=iterations)
         return 0
     if args.variant == Variant.TILT:
         # no gradient training: alignment and gains fitted, chosen by leave-one-out (training.tilt)

@@ -12,12 +12,13 @@ the user's recordings only:
 - R_a, the accelerometer's alignment against the gyro frame (a rotation vector, ~1e-2 rad);
 - k (rad/s) and σ (m/s²), the accelerometer trust and its gate on the specific force's magnitude.
 
-How: the loss is the mean angle between the rolled-out orientation and the ground truth over every
-sample of rollouts `horizon_s` long (10 s: long enough for a scale error to show in heading), all the
-windows of all recordings advancing together, each started at its ground-truth state turned by a random
-tilt so that the filter is trained on the states its errors lead to and learns how fast to correct them
-(not on teacher-forced one-step increments). Exact gradients through each window, Adam on the
-parameters in units of their expected size.
+How: every recording is rolled out whole, from its first ground-truth state with the protocol's
+bias, through the same recursion the service runs (so the filter is trained on the states its own
+errors lead to, over minutes, not on teacher-forced one-step increments), and the parameters descend
+the mean angle to the ground truth over every 10th sample: Levenberg–Marquardt, reweighted so that
+the sum of squares follows the mean angle, with forward-difference Jacobians whose 14 columns are
+rolled out together with every recording at once (`rollout_errors`: numpy, P parameter sets × B
+recordings per step).
 
 Why a recursion with a dozen parameters and not a network (measured, README "Learned filter"): the
 LSTM variants were 3–5× worse than calibrated integration on EuRoC, and the tilt variant's network
@@ -35,7 +36,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from service.core import catalogue
 from service.core import quaternion as quat
@@ -137,168 +137,167 @@ def prepare(a: AlignedSequence, cal: Calibration, calib_seconds: float, tau_s: f
 
 
 # ----------------------------------------------------------------------------------------------
-# The differentiable rollout (torch, float64)
+# The rollouts, many parameter sets × many recordings at once (numpy), and the fit
 # ----------------------------------------------------------------------------------------------
 
-
-def _qmul(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
-    pw, px, py, pz = p.unbind(-1)
-    qw, qx, qy, qz = q.unbind(-1)
-    return torch.stack((pw * qw - px * qx - py * qy - pz * qz, pw * qx + px * qw + py * qz - pz * qy,
-                        pw * qy - px * qz + py * qw + pz * qx, pw * qz + px * qy - py * qx + pz * qw), -1)
+PARAM_NAMES = tuple(f"E{r}{c}" for r in range(3) for c in range(3)) + ("rv_x", "rv_y", "rv_z", "log_k", "log_sigma")
+PART_SLICES = {"gyro_matrix": slice(0, 9), "accel_rotvec_rad": slice(9, 12), "gain_rad_s": slice(12, 13),
+               "gate_sigma_m_s2": slice(13, 14)}
+ALL_PARTS = frozenset(PART_SLICES)
 
 
-def _rotmat(q: torch.Tensor) -> torch.Tensor:
-    w, x, y, z = q.unbind(-1)
-    return torch.stack((
-        torch.stack((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)), -1),
-        torch.stack((2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)), -1),
-        torch.stack((2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)), -1)), -2)
+def to_vector(p: LearnedParams) -> np.ndarray:
+    """The optimiser's 14 numbers: E in 1e-3, R_a in 1e-2 rad, log k, log σ."""
+    sig = p.gate_sigma_m_s2 if math.isfinite(p.gate_sigma_m_s2) else 1e6
+    return np.concatenate([((np.asarray(p.gyro_matrix) - np.eye(3)) / E_SCALE).reshape(9),
+                           np.asarray(p.accel_rotvec_rad) / RV_SCALE, [math.log(p.gain_rad_s), math.log(sig)]])
 
 
-def _rodrigues(rv: torch.Tensor) -> torch.Tensor:
-    """3×3 rotation matrix of a rotation vector (differentiable at 0)."""
-    th2 = (rv * rv).sum() + 1e-24
-    th = torch.sqrt(th2)
-    kx = torch.zeros(3, 3, dtype=rv.dtype)
-    kx = torch.stack((torch.stack((kx[0, 0], -rv[2], rv[1])), torch.stack((rv[2], kx[1, 1], -rv[0])),
-                      torch.stack((-rv[1], rv[0], kx[2, 2]))))
-    return torch.eye(3, dtype=rv.dtype) + torch.sin(th) / th * kx + (1 - torch.cos(th)) / th2 * (kx @ kx)
+def from_vector(x: np.ndarray, tau_s: float = TAU_S) -> LearnedParams:
+    return LearnedParams(np.eye(3) + x[:9].reshape(3, 3) * E_SCALE, x[9:12] * RV_SCALE, float(math.exp(x[12])),
+                         float(math.exp(x[13])), tau_s)
 
 
-class _Model(torch.nn.Module):
-    def __init__(self, init: LearnedParams, learn: frozenset[str]):
-        super().__init__()
-        f64 = torch.float64
-        self.learn = learn
-        self.e = torch.nn.Parameter(torch.tensor((np.asarray(init.gyro_matrix) - np.eye(3)) / E_SCALE, dtype=f64),
-                                    requires_grad="gyro_matrix" in learn)
-        self.rv = torch.nn.Parameter(torch.tensor(np.asarray(init.accel_rotvec_rad) / RV_SCALE, dtype=f64),
-                                     requires_grad="accel_rotvec_rad" in learn)
-        self.log_k = torch.nn.Parameter(torch.tensor(math.log(init.gain_rad_s), dtype=f64),
-                                        requires_grad="gain_rad_s" in learn)
-        sig = init.gate_sigma_m_s2
-        self.log_sigma = torch.nn.Parameter(torch.tensor(math.log(sig if math.isfinite(sig) else 1e6), dtype=f64),
-                                            requires_grad="gate_sigma_m_s2" in learn)
-        self.tau_s = init.tau_s
+@dataclass
+class _Batch:
+    """Recordings padded to one length K (zero Δt past a recording's end: the state stays), for P × B rollouts."""
 
-    def params(self) -> LearnedParams:
-        with torch.no_grad():
-            return LearnedParams(np.eye(3) + self.e.numpy() * E_SCALE, self.rv.numpy() * RV_SCALE,
-                                 float(torch.exp(self.log_k)), float(torch.exp(self.log_sigma)), self.tau_s)
+    gyro: np.ndarray  # (B, K, 3) centred rates
+    w_mean: np.ndarray  # (B, 3)
+    dt: np.ndarray  # (B, K)
+    acc: np.ndarray  # (B, K, 3) low-passed accelerometer
+    acc_norm: np.ndarray  # (B, K)
+    q0: np.ndarray  # (B, 4)
+    qgt: np.ndarray  # (B, K, 4)
+    mask: np.ndarray  # (B, K) True on a recording's own samples
+    seg_accel: list[np.ndarray]
+    seg_quat: list[np.ndarray]
 
 
-def _world_up(m: _Model, ra: torch.Tensor, r: Rollout) -> torch.Tensor:
-    acc = torch.from_numpy(r.seg_accel) @ ra.T
-    world = torch.einsum("kij,kj->ki", _rotmat(torch.from_numpy(r.seg_quat_wxyz)), acc).mean(0)
-    return world / world.norm()
-
-
-def _roll(m: _Model, batch: dict, q: torch.Tensor, ra: torch.Tensor, up: torch.Tensor) -> torch.Tensor:
-    """Every rollout of the batch from its start state `q` (B, 4) over its T steps; the mean angle (rad) to
-    the ground truth over every step after the start."""
-    mmat = torch.eye(3, dtype=torch.float64) + m.e * E_SCALE
-    k = torch.exp(m.log_k)
-    sigma = torch.exp(m.log_sigma)
-    g = batch["gyro"] @ mmat.T + batch["w_mean"][:, None, :]  # M·(gyro − b_M), (B, T, 3)
-    acc = batch["acc"] @ ra.T
-    an = acc.norm(dim=-1, keepdim=True)
-    gate = k * torch.exp(-(((an - GRAVITY_M_S2) / sigma) ** 2))
-    ahat = acc / an
-    dt = batch["dt"]
-    qgt = batch["qgt"]
-    ux, uy, uz = up.unbind(-1)
-    total = torch.zeros(q.shape[0], dtype=torch.float64)
-    for j in range(g.shape[1]):
-        w, x, y, z = q.unbind(-1)
-        v = torch.stack((
-            (1 - 2 * (y * y + z * z)) * ux + 2 * (x * y + w * z) * uy + 2 * (x * z - w * y) * uz,
-            2 * (x * y - w * z) * ux + (1 - 2 * (x * x + z * z)) * uy + 2 * (y * z + w * x) * uz,
-            2 * (x * z + w * y) * ux + 2 * (y * z - w * x) * uy + (1 - 2 * (x * x + y * y)) * uz), -1)
-        om = g[:, j] + gate[:, j] * torch.cross(ahat[:, j], v, dim=-1)
-        rot = om * dt[:, j : j + 1]
-        ang = rot.norm(dim=-1, keepdim=True)
-        half = 0.5 * ang
-        s = torch.where(ang < 1e-8, 0.5 - ang * ang / 48.0, torch.sin(half) / (ang + 1e-30))
-        q = _qmul(q, torch.cat((torch.cos(half), rot * s), -1))
-        q = q / q.norm(dim=-1, keepdim=True)
-        # the angle to the ground truth, 2·asin|vec(q_gt* ⊗ q)| ≈ 2·√(1 − ⟨q, q_gt⟩²) (smooth at 0 by the eps)
-        d = (q * qgt[:, j + 1]).sum(-1)
-        total = total + 2.0 * torch.sqrt(torch.clamp(1.0 - d * d, min=0.0) + 1e-14)
-    return total.mean() / g.shape[1]
-
-
-def _windows(rollouts: list[Rollout], horizon: int, rng: np.random.Generator) -> tuple[list[int], list[int]]:
-    """(recording index, start) of the non-overlapping rollouts of `horizon` steps, at a random offset."""
-    idx, starts = [], []
+def _batch(rollouts: list[Rollout]) -> _Batch:
+    k = max(len(r.quat_gt_wxyz) for r in rollouts)
+    b = len(rollouts)
+    gyro, acc, dt = np.zeros((b, k, 3)), np.tile([0.0, 0.0, GRAVITY_M_S2], (b, k, 1)), np.zeros((b, k))
+    qgt, mask = np.tile([1.0, 0.0, 0.0, 0.0], (b, k, 1)), np.zeros((b, k), dtype=bool)
     for i, r in enumerate(rollouts):
-        k = len(r.quat_gt_wxyz)
-        off = int(rng.integers(0, horizon)) if k > 2 * horizon + 1 else 0
-        for s0 in range(off, k - horizon - 1, horizon):
-            idx.append(i)
-            starts.append(s0)
-    return idx, starts
+        n = len(r.quat_gt_wxyz)
+        gyro[i, :n], acc[i, :n], dt[i, : n - 1], qgt[i, :n], mask[i, :n] = (
+            r.gyro_centered, r.acc_lp, r.dt_s, r.quat_gt_wxyz, True)
+    return _Batch(gyro, np.stack([r.seg_true_rate for r in rollouts]), dt, acc, np.linalg.norm(acc, axis=-1),
+                  qgt[:, 0].copy(), qgt, mask, [r.seg_accel for r in rollouts], [r.seg_quat_wxyz for r in rollouts])
 
 
-def _perturbed_starts(rollouts: list[Rollout], idx: list[int], starts: list[int], ups: np.ndarray,
-                      tilt_sigma_rad: float, rng: np.random.Generator) -> np.ndarray:
-    """The ground-truth state at each start, turned by a random tilt (a rotation about a horizontal world
-    axis, normal with σ = tilt_sigma_rad): the filter is trained on states it must correct."""
-    q = np.stack([rollouts[i].quat_gt_wxyz[s0] for i, s0 in zip(idx, starts, strict=True)])
-    if tilt_sigma_rad <= 0:
-        return q
-    u = ups[idx]
-    axis = np.cross(u, rng.standard_normal((len(q), 3)))
-    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
-    delta = quat.exp_rotvec(axis * (tilt_sigma_rad * rng.standard_normal((len(q), 1))))
-    return quat.normalize(quat.multiply(delta, q))
+def _rotations(rv: np.ndarray) -> np.ndarray:
+    """(P, 3) rotation vectors → (P, 3, 3) matrices."""
+    return quat_matrices(quat.exp_rotvec(rv))
 
 
-ALL_PARTS = frozenset({"gyro_matrix", "accel_rotvec_rad", "gain_rad_s", "gate_sigma_m_s2"})
+def quat_matrices(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+                     np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+                     np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+
+
+def rollout_errors(xs: np.ndarray, b: _Batch, stride: int) -> np.ndarray:
+    """The rotation-vector error (rad, body frame: log(q_gtᵀ ⊗ q)) of P parameter sets `xs` (P, 14) on every
+    recording of `b`, every `stride`-th sample: (P, B, K // stride, 3). The same recursion as
+    `TiltCorrectedIntegrator` (to rounding), all P × B filters advancing together."""
+    p_n = len(xs)
+    mats = np.eye(3) + xs[:, :9].reshape(p_n, 3, 3) * E_SCALE
+    ras = _rotations(xs[:, 9:12] * RV_SCALE)
+    k_gain, sigma = np.exp(xs[:, 12]), np.exp(xs[:, 13])
+    ups = np.empty((p_n, len(b.q0), 3))
+    for i, (sa, sq) in enumerate(zip(b.seg_accel, b.seg_quat, strict=True)):
+        world = np.einsum("kij,pjl,kl->pi", quat_matrices(sq), ras, sa) / len(sa)
+        ups[:, i] = world / np.linalg.norm(world, axis=-1, keepdims=True)
+    om_g = np.einsum("pij,bkj->pbki", mats, b.gyro) + b.w_mean[None, :, None, :]  # M·(g − b_M), (P, B, K, 3)
+    ahat = np.einsum("pij,bkj->pbki", ras, b.acc / b.acc_norm[..., None])
+    gate = k_gain[:, None, None] * np.exp(-(((b.acc_norm[None] - GRAVITY_M_S2) / sigma[:, None, None]) ** 2))
+    cgain = ahat * gate[..., None]
+    q = np.broadcast_to(b.q0, (p_n, len(b.q0), 4)).copy()
+    ux, uy, uz = np.moveaxis(ups, -1, 0)
+    n_out = (b.gyro.shape[1] + stride - 1) // stride
+    out = np.empty((p_n, len(b.q0), n_out, 4))
+    for j in range(b.gyro.shape[1]):
+        if j % stride == 0:
+            out[:, :, j // stride] = q
+        w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+        vx = (1 - 2 * (y * y + z * z)) * ux + 2 * (x * y + w * z) * uy + 2 * (x * z - w * y) * uz
+        vy = 2 * (x * y - w * z) * ux + (1 - 2 * (x * x + z * z)) * uy + 2 * (y * z + w * x) * uz
+        vz = 2 * (x * z + w * y) * ux + 2 * (y * z - w * x) * uy + (1 - 2 * (x * x + y * y)) * uz
+        c = cgain[:, :, j]
+        om = om_g[:, :, j] + np.stack([c[..., 1] * vz - c[..., 2] * vy, c[..., 2] * vx - c[..., 0] * vz,
+                                       c[..., 0] * vy - c[..., 1] * vx], -1)
+        q = quat.normalize(quat.multiply(q, quat.exp_rotvec(om * b.dt[None, :, j, None])))
+    gt = b.qgt[:, ::stride]
+    return quat.log_rotvec(quat.multiply(quat.conjugate(gt)[None], out))
+
+
+E_PRIOR = 5e-5  # per (1e-3)² of each E entry, against the mean angle in rad: 5e-3 costs 0.07° of error
 
 
 def fit(rollouts: list[Rollout], init: LearnedParams | None = None, learn: frozenset[str] = ALL_PARTS,
-        steps: int = 40, horizon_s: float = 10.0, lr: float = 0.05, tilt_sigma_deg: float = 0.5,
-        log: Callable[[str], None] | None = None, seed: int = 0) -> LearnedParams:
-    """Learn the parts named in `learn` on `rollouts`.
+        iterations: int = 8, stride: int = 10, e_prior: float = E_PRIOR,
+        log: Callable[[str], None] | None = None) -> LearnedParams:
+    """Learn the parts named in `learn` on whole-recording rollouts: Levenberg–Marquardt on the rotation
+    error of every `stride`-th sample, reweighted each iteration by 1/√(|e| + 0.2°) so that the mean
+    of the squares follows the mean angle (θ_D, rad), the metric; the Jacobian by forward differences,
+    all its columns rolled out together (`rollout_errors`).
 
-    Each of the `steps` Adam steps rolls the filter out over every `horizon_s` window of every recording
-    at once (non-overlapping, at a random offset), each from its ground-truth state turned by a random
-    tilt (`tilt_sigma_deg`), and descends the mean angle to the ground truth over the windows (exact
-    gradients through the whole window: the error a window's states lead to is seen in that window)."""
-    torch.manual_seed(seed)
-    torch.set_num_threads(1)  # tiny tensors, one step after another: more threads only contend
-    rng = np.random.default_rng(seed)
+    `e_prior`: a Gaussian prior on the gyro matrix, e_prior·Σ E_ij² (E in 1e-3). Why: unpenalised, the
+    fit on EuRoC's training flights drove one scale entry to −3.4 % (in-sample mean θ 0.85° → 0.56°) and
+    the held-out flight to 1.32° (MH_03_medium; 0.62° without it): on a few flights heading errors can
+    be traded against a scale factor the motion barely excites. A real IMU's E is ~1e-3."""
     init = init or LearnedParams.initial()
-    m = _Model(init, learn)
-    if not learn:
-        return m.params()
-    opt = torch.optim.Adam([p for p in m.parameters() if p.requires_grad], lr=lr)
-    dt_med = float(np.median(np.concatenate([r.dt_s for r in rollouts])))
-    horizon = max(10, min(round(horizon_s / dt_med), min(len(r.quat_gt_wxyz) for r in rollouts) - 2))
+    x = to_vector(init)
+    free = np.concatenate([np.arange(14)[PART_SLICES[p]] for p in sorted(learn)]) if learn else np.array([], int)
+    if len(free) == 0:
+        return init
+    b = _batch(rollouts)
+    valid = b.mask[:, ::stride]
+    eps_rad = math.radians(0.2)
+    h = 1e-2  # forward-difference step in the optimiser's units
+
+    n_valid = float(valid.sum())
+    e_free = np.isin(free, np.arange(9))
+    prior_w = math.sqrt(e_prior)
+
+    def residual(err: np.ndarray, w: np.ndarray, xv: np.ndarray) -> np.ndarray:
+        data = (err * w[..., None])[valid].reshape(-1) / math.sqrt(n_valid)
+        return np.concatenate([data, prior_w * xv[free][e_free]])
+
+    def mean_deg(err: np.ndarray) -> float:
+        return float(np.degrees(np.linalg.norm(err, axis=-1)[valid].mean()))
+
+    lam = 1e-2
     t0 = time.perf_counter()
-    for step in range(steps):
-        idx, starts = _windows(rollouts, horizon, rng)
-        sel = [np.arange(s0, s0 + horizon) for s0 in starts]
-        batch = {
-            "gyro": torch.from_numpy(np.stack([rollouts[i].gyro_centered[w] for i, w in zip(idx, sel, strict=True)])),
-            "w_mean": torch.from_numpy(np.stack([rollouts[i].seg_true_rate for i in idx])),
-            "acc": torch.from_numpy(np.stack([rollouts[i].acc_lp[w] for i, w in zip(idx, sel, strict=True)])),
-            "dt": torch.from_numpy(np.stack([rollouts[i].dt_s[w] for i, w in zip(idx, sel, strict=True)])),
-            "qgt": torch.from_numpy(np.stack([rollouts[i].quat_gt_wxyz[np.append(w, w[-1] + 1)]
-                                              for i, w in zip(idx, sel, strict=True)])),
-        }
-        ra = _rodrigues(m.rv * RV_SCALE)
-        ups_t = torch.stack([_world_up(m, ra, r) for r in rollouts])
-        q0 = _perturbed_starts(rollouts, idx, starts, ups_t.detach().numpy(), math.radians(tilt_sigma_deg), rng)
-        loss = _roll(m, batch, torch.from_numpy(q0), ra, ups_t[idx])
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        if log and (step % 10 == 9 or step == steps - 1):
-            log(f"    step {step + 1}/{steps}: loss {math.degrees(float(loss.detach())):.4f}° over {len(idx)} windows "
-                f"of {horizon_s:g} s ({m.params().describe()}; {time.perf_counter() - t0:.0f} s)")
-    return m.params()
+    err0 = rollout_errors(x[None], b, stride)[0]
+    for it in range(iterations):
+        w = 1.0 / np.sqrt(np.linalg.norm(err0, axis=-1) + eps_rad)
+        r0 = residual(err0, w, x)
+        xs = np.repeat(x[None], len(free), axis=0)
+        xs[np.arange(len(free)), free] += h
+        errs = rollout_errors(xs, b, stride)
+        jac = np.stack([(residual(e, w, xi) - r0) / h for e, xi in zip(errs, xs, strict=True)], axis=1)
+        jtj, jtr = jac.T @ jac, jac.T @ r0
+        cost0 = float(r0 @ r0)
+        for _ in range(6):  # raise λ until the step lowers the weighted cost
+            step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj) + 1e-9), -jtr)
+            xn = x.copy()
+            xn[free] += step
+            errn = rollout_errors(xn[None], b, stride)[0]
+            rn = residual(errn, w, xn)
+            if float(rn @ rn) < cost0:
+                x, err0, lam = xn, errn, max(lam / 3.0, 1e-6)
+                break
+            lam *= 4.0
+        else:
+            break  # no step lowers the cost: converged
+        if log:
+            log(f"    iteration {it + 1}/{iterations}: mean θ {mean_deg(err0):.4f}° ({from_vector(x, init.tau_s).describe()}; "
+                f"{time.perf_counter() - t0:.0f} s)")
+    return from_vector(x, init.tau_s)
 
 
 def run(a: AlignedSequence, params: LearnedParams, cal: Calibration, calib_seconds: float) -> np.ndarray:

@@ -59,7 +59,7 @@ RECIPE_CLASSICAL = ("sins-tilt", "madgwick-calibrated", "mahony-calibrated", "aq
 TILT = "tilt"
 TILT_NOALIGN = "tilt-noalign"
 LEARNED_FILTER = "learned-filter"  # `training.learned`: sins-tilt with M, R_a, k, σ learned through rollouts
-LEARNED_STEPS = 40
+LEARNED_ITERATIONS = 8
 
 
 @dataclass
@@ -154,7 +154,7 @@ def tilt_candidate(seqs: list[AlignedSequence], calib_seconds: float, align: boo
 
 
 def learned_filter_candidate(seqs: list[AlignedSequence], calib_seconds: float, log: Callable[[str], None],
-                             steps: int = LEARNED_STEPS) -> CandidateResult:
+                             iterations: int = LEARNED_ITERATIONS) -> CandidateResult:
     """The learned filter (`training.learned`): per fold M, R_a, k, σ learned on the others through whole
     rollouts (the benchmark's calibration), the held-out recording scored with the service's own
     `sins-tilt` streamer and those gains. Its ablation (the same filter with nothing learned: M = I,
@@ -165,7 +165,7 @@ def learned_filter_candidate(seqs: list[AlignedSequence], calib_seconds: float, 
     def fit_on(group: list[AlignedSequence]) -> learned.LearnedParams:
         rolls = [learned.prepare(a, learned.calibration(a, Protocol.GT, calib_seconds, init), calib_seconds)
                  for a in group]
-        return learned.fit(rolls, init, steps=steps, log=lambda m: log("  " + m))
+        return learned.fit(rolls, init, iterations=iterations, log=lambda m: log("  " + m))
 
     def score(a: AlignedSequence, p: learned.LearnedParams) -> float:
         return _theta_mean_deg(learned.run(a, p, learned.calibration(a, Protocol.GT, calib_seconds, p), calib_seconds), a)
@@ -184,7 +184,7 @@ def learned_filter_candidate(seqs: list[AlignedSequence], calib_seconds: float, 
                           time.perf_counter() - t0,
                           {"ablation": {"nothing_learned": {"gains": init.gains(), "folds_deg": off,
                                                             "mean_deg": float(np.mean(list(off.values())))}},
-                           "steps": steps, "final_describe": final.describe()})
+                           "iterations": iterations, "final_describe": final.describe()})
     log(f"  {LEARNED_FILTER}: leave-one-out mean θ_D {res.mean_deg:.4f}° (nothing learned: "
         f"{res.extra['ablation']['nothing_learned']['mean_deg']:.4f}°; {res.seconds:.0f} s)")
     return res
@@ -245,10 +245,10 @@ def rest_offset(result: CandidateResult, seqs: list[AlignedSequence], calib_seco
 
 
 def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classical=RECIPE_CLASSICAL,
-               log: Callable[[str], None] = print, learned: bool = True, learned_steps: int = LEARNED_STEPS) -> dict:
+               log: Callable[[str], None] = print, learned: bool = True, learned_iterations: int = LEARNED_ITERATIONS) -> dict:
     """Every candidate by leave-one-recording-out; returns {"winner", "learned", "validation", "candidates"}.
-    `classical`: the classical candidates; `learned`: whether the learned ones run too (`learned_steps`:
-    the learned filter's Adam steps per fit; 0 leaves it out)."""
+    `classical`: the classical candidates; `learned`: whether the learned ones run too (`learned_iterations`:
+    the learned filter's Levenberg–Marquardt iterations per fit; 0 leaves it out)."""
     if len(seqs) < 2:
         raise ConfigError(f"the recipe validates by leaving one recording out: give at least 2 recordings, "
                           f"got {len(seqs)}")
@@ -258,8 +258,8 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
     results = [classical_candidate(m, seqs, cals, calib_seconds, log) for m in classical]
     if learned:
         results += [tilt_candidate(seqs, calib_seconds, True, log), tilt_candidate(seqs, calib_seconds, False, log)]
-        if learned_steps > 0:
-            results.append(learned_filter_candidate(seqs, calib_seconds, log, learned_steps))
+        if learned_iterations > 0:
+            results.append(learned_filter_candidate(seqs, calib_seconds, log, learned_iterations))
     best = min(results, key=lambda r: r.mean_deg)
     log(f"recipe: winner {best.name} ({'learned' if best.learned else 'classical'}), "
         f"{best.mean_deg:.4f}° leave-one-out mean θ_D ({time.perf_counter() - t0:.0f} s)")
@@ -301,7 +301,7 @@ def fold_table(recipe: dict) -> str:
 
 
 def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_seconds: float = 2.0, seed: int = 0,
-               progress: bool = True, learned_steps: int = LEARNED_STEPS) -> dict:
+               progress: bool = True, learned_iterations: int = LEARNED_ITERATIONS) -> dict:
     """`orinet train` without a variant: run the recipe over the recordings and write its winner into
     RUN_DIR (`best.pt` for a learned winner, `classical.json` for a classical one), `report.json` and
     `recipe.md` (the leave-one-out table). Reads only the named recordings (`training_names`).
@@ -315,7 +315,7 @@ def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_sec
     names = training_names(data_root, sequences)
     seqs = load_aligned(data_root, names)
     # One line per candidate with its result (there is no bar to hide): printed with --no-progress too.
-    recipe = run_recipe(seqs, calib_seconds, log=lambda msg: print(msg, flush=True), learned_steps=learned_steps)
+    recipe = run_recipe(seqs, calib_seconds, log=lambda msg: print(msg, flush=True), learned_iterations=learned_iterations)
     record = {"winner": recipe["winner"], "learned": recipe["learned"], "validation": recipe["validation"],
               "rule": recipe["rule"], "calib_seconds": calib_seconds,
               "rest_bias_offset": {k: v for k, v in recipe["rest_bias_offset"].items()
