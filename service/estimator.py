@@ -61,6 +61,7 @@ class Estimator:
             else:
                 self._streamer = Engine(model_store.load_model(model)).open(self._q0, gyro_bias_rad_s)
         self._rest: MethodCalibration = method_calibration(name, card)
+        self.world_up: np.ndarray | None = None if world_up is None else np.asarray(world_up, dtype=float)
         self.needs_accel = bool(self._streamer.needs_accel)
         self.lag_samples = int(self._streamer.lag_samples)
         if world_up is not None:
@@ -80,7 +81,7 @@ class Estimator:
         """Bias from a segment at rest (the mean gyro, plus a model's learned rest-to-flight offset) and,
         for the methods that use one, the world up from its accelerometer seen from `quat_wxyz` (default
         the initial orientation); before the first sample, as a session's calibration upload does.
-        Returns the bias applied."""
+        Returns the bias applied; the up given is `world_up` afterwards."""
         g = np.asarray(gyro_rad_s, dtype=float)
         if g.ndim != 2 or g.shape[1] != 3 or len(g) < 2 or len(np.atleast_1d(t_ns)) != len(g):
             raise ConfigError(f"calibrate_rest: gyro_rad_s must be (K ≥ 2, 3) like t_ns ({len(np.atleast_1d(t_ns))},), "
@@ -90,6 +91,7 @@ class Estimator:
         up = self._rest.up(accel_m_s2, self._q0 if quat_wxyz is None else quat_wxyz)
         if up is not None:
             self._streamer.set_world_up(up)
+            self.world_up = up
         return bias
 
     def update(self, t_ns, gyro_rad_s, accel_m_s2=None) -> Emitted:

@@ -15,10 +15,12 @@ import math
 import os
 from dataclasses import dataclass
 from decimal import Decimal
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
 
+from service.core.geometry import quat_to_rpy
 from service.errors import DataFormatError
 
 
@@ -39,7 +41,7 @@ def _is_header(line: str, lineno: int) -> bool:
     return not line or line.startswith("#") or (lineno == 1 and any(c.isalpha() for c in line.split(",")[0]))
 
 
-def _seconds_to_ns(cell: str) -> int:
+def seconds_to_ns(cell: str) -> int:
     """A TUM timestamp (decimal seconds) as integer ns, exactly: `Decimal`, not float (whose spacing at
     1.4e9 s is 238 ns). Raises ValueError/ArithmeticError for a cell that is not a finite number."""
     return int((Decimal(cell) * 1_000_000_000).to_integral_value())
@@ -87,7 +89,7 @@ def read_estimate_csv(data: bytes | str | os.PathLike, source: str | None = None
             raise DataFormatError(f"expected {want}{what} columns, found {len(cells)}", source=src, line=lineno)
         try:
             if tum:  # seconds; qx qy qz qw
-                ts = _seconds_to_ns(cells[0])
+                ts = seconds_to_ns(cells[0])
                 nums = [float(c) for c in (cells[7], *cells[4:7])]
             else:
                 # published Time is float ns (e.g. 1.40363685954167E+018); ours is an integer
@@ -130,3 +132,51 @@ def write_estimate_csv(path: str | os.PathLike, t_ns: np.ndarray, quat_wxyz: np.
         fh.write("#timestamp [ns],qw,qx,qy,qz\n")
         for ts, row in zip(np.asarray(t_ns).tolist(), np.asarray(quat_wxyz).tolist()):
             fh.write(f"{ts},{row[0]!r},{row[1]!r},{row[2]!r},{row[3]!r}\n")
+
+
+class OutputFormat(StrEnum):
+    """`orinet estimate --format` / `GET /jobs/{id}/estimate.csv?format=`: how an estimate is written."""
+
+    ASL = "asl"  # `#timestamp [ns],qw,qx,qy,qz` (this project's estimate CSV; `read_estimate_csv` reads it)
+    TUM = "tum"  # `timestamp tx ty tz qx qy qz qw`, seconds, space-separated (evo's TUM trajectory; position 0)
+    RPY = "rpy"  # `#timestamp [ns],roll [deg],pitch [deg],yaw [deg]` (aerospace sequence, `geometry.quat_to_rpy`)
+
+
+ASL_HEADER = "#timestamp [ns],qw,qx,qy,qz"
+TUM_HEADER = "# timestamp tx ty tz qx qy qz qw"
+RPY_HEADER = "#timestamp [ns],roll [deg],pitch [deg],yaw [deg]"
+
+
+def ns_to_seconds_text(t_ns: int) -> str:
+    """int ns → decimal seconds with 9 digits, exactly (integer arithmetic; `seconds_to_ns` reads it back)."""
+    sign = "-" if t_ns < 0 else ""
+    s, ns = divmod(abs(int(t_ns)), 1_000_000_000)
+    return f"{sign}{s}.{ns:09d}"
+
+
+def format_estimate(t_ns: np.ndarray, quat_wxyz: np.ndarray, fmt: OutputFormat | str = OutputFormat.ASL,
+                    header: list[str] | None = None) -> str:
+    """The text of an estimate in `fmt` (`OutputFormat`): the column line, then `header` as `# ` lines,
+    then one row per sample, full float64 precision (repr) so that a reread is exact. Every header line
+    starts with `#`."""
+    f = OutputFormat(fmt)
+    t = np.asarray(t_ns).tolist()
+    q = np.asarray(quat_wxyz, dtype=float)
+    out = [{OutputFormat.ASL: ASL_HEADER, OutputFormat.TUM: TUM_HEADER, OutputFormat.RPY: RPY_HEADER}[f]]
+    out += [f"# {line}" for line in (header or [])]
+    if f is OutputFormat.ASL:
+        out += [f"{ts},{r[0]!r},{r[1]!r},{r[2]!r},{r[3]!r}" for ts, r in zip(t, q.tolist())]
+    elif f is OutputFormat.TUM:
+        out += [f"{ns_to_seconds_text(ts)} 0 0 0 {r[1]!r} {r[2]!r} {r[3]!r} {r[0]!r}" for ts, r in zip(t, q.tolist())]
+    else:
+        rpy = np.degrees(quat_to_rpy(q)) if len(q) else np.zeros((0, 3))  # rad → deg
+        out += [f"{ts},{r[0]!r},{r[1]!r},{r[2]!r}" for ts, r in zip(t, rpy.tolist())]
+    return "\n".join(out) + "\n"
+
+
+def write_estimate(path: str | os.PathLike, t_ns: np.ndarray, quat_wxyz: np.ndarray,
+                   fmt: OutputFormat | str = OutputFormat.ASL, header: list[str] | None = None) -> None:
+    """`format_estimate` written to `path` (folders made)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(format_estimate(t_ns, quat_wxyz, fmt, header), encoding="utf-8")

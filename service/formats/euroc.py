@@ -223,6 +223,36 @@ def file_stem(filename: str | None) -> str:
     return base.rsplit(".", 1)[0] if "." in base else base
 
 
+def _open_zip(data: bytes | str | os.PathLike, source: str) -> zipfile.ZipFile:
+    try:
+        if isinstance(data, (bytes, bytearray)):
+            return zipfile.ZipFile(io.BytesIO(data))
+        return zipfile.ZipFile(data)
+    except zipfile.BadZipFile:
+        raise DataFormatError("not a zip archive", source=source) from None
+    except (NotImplementedError, EOFError, ValueError) as exc:  # a zip header that cannot be handled
+        raise DataFormatError(f"unreadable zip archive ({exc})", source=source) from None
+
+
+def _read_member(zf: zipfile.ZipFile, rel: str, source: str, cap: int) -> tuple[bytes, zipfile.ZipInfo]:
+    """The one member ending in `rel`, read into memory, refused past `cap` bytes (on the size the header
+    claims and again on what really unpacks)."""
+    info = _zip_member(zf, rel, source)
+    if info.file_size > cap:
+        raise DataFormatError(
+            f"'{info.filename}' unpacks to {info.file_size} bytes, over the {cap}-byte limit",
+            source=source,
+        )
+    try:
+        with zf.open(info) as fh:
+            blob = fh.read(cap + 1)
+    except _MEMBER_READ_ERRORS as exc:
+        raise DataFormatError(f"cannot read '{info.filename}' from the archive ({exc})", source=source) from None
+    if len(blob) > cap:
+        raise DataFormatError(f"'{info.filename}' unpacks past the size limit", source=source)
+    return blob, info
+
+
 def sequence_from_zip(data: bytes | str | os.PathLike, name: str | None = None,
                       max_unpacked_bytes: int | None = None) -> Sequence:
     """Read a `.zip` of a sequence folder (the folder itself or its `mav0` at any depth).
@@ -236,37 +266,27 @@ def sequence_from_zip(data: bytes | str | os.PathLike, name: str | None = None,
     """
     cap = MAX_ZIP_UNCOMPRESSED_BYTES if max_unpacked_bytes is None else int(max_unpacked_bytes)
     source = name or "archive.zip"
-    try:
-        if isinstance(data, (bytes, bytearray)):
-            zf = zipfile.ZipFile(io.BytesIO(data))
-        else:
-            zf = zipfile.ZipFile(data)
-    except zipfile.BadZipFile:
-        raise DataFormatError("not a zip archive", source=source) from None
-    except (NotImplementedError, EOFError, ValueError) as exc:  # a zip header that cannot be handled
-        raise DataFormatError(f"unreadable zip archive ({exc})", source=source) from None
-    with zf:
+    with _open_zip(data, source) as zf:
         parts = []
         for rel in (IMU_REL, GT_REL):
-            info = _zip_member(zf, rel, source)
-            if info.file_size > cap:
-                raise DataFormatError(
-                    f"'{info.filename}' unpacks to {info.file_size} bytes, over the {cap}-byte limit",
-                    source=source,
-                )
-            try:
-                with zf.open(info) as fh:
-                    blob = fh.read(cap + 1)
-            except _MEMBER_READ_ERRORS as exc:
-                raise DataFormatError(f"cannot read '{info.filename}' from the archive ({exc})", source=source) from None
-            if len(blob) > cap:
-                raise DataFormatError(f"'{info.filename}' unpacks past the size limit", source=source)
+            blob, info = _read_member(zf, rel, source, cap)
             parts.append((blob, f"{source}:{info.filename}"))
             if rel == IMU_REL:
                 imu_member = info.filename.replace("\\", "/").split("/")  # …/<seq>/mav0/imu0/data.csv
     above_mav0 = imu_member[-4] if len(imu_member) >= 4 else None
     seq_name = sequence_name(above_mav0, file_stem(name))
     return sequence_from_bytes(parts[0][0], parts[1][0], seq_name, parts[0][1], parts[1][1])
+
+
+def imu_from_zip(data: bytes | str | os.PathLike, name: str | None = None,
+                 max_unpacked_bytes: int | None = None) -> tuple[ImuData, list[str]]:
+    """The IMU alone of a `.zip` of a sequence folder (`…/mav0/imu0/data.csv`; no ground truth needed),
+    with the same size limits as `sequence_from_zip`. Returns the data and gap warnings."""
+    cap = MAX_ZIP_UNCOMPRESSED_BYTES if max_unpacked_bytes is None else int(max_unpacked_bytes)
+    source = name or "archive.zip"
+    with _open_zip(data, source) as zf:
+        blob, info = _read_member(zf, IMU_REL, source, cap)
+    return read_imu_csv(blob, f"{source}:{info.filename}")
 
 
 def load_sequence(path: str | os.PathLike) -> Sequence:

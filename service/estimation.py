@@ -1,0 +1,311 @@
+"""Orientation for a recording without ground truth: what `orinet estimate` and `POST /estimate` run.
+
+    imu = read_imu_input(Path("imu0/data.csv")).imu
+    res = estimate(imu, method="orinet", init="accel", rest="auto")
+    res.t_ns, res.quat_wxyz            # one [w, x, y, z] body→world per input sample
+    res.header_lines()                 # what was done, for the output's `#` header
+
+The steps, in order:
+1. The rest (`rest`): `auto` (the default) is the rest the `--calibration rest` protocol of
+   `orinet evaluate` finds (`segment.find_rest`: the quietest `REST_SECONDS` of the recording's first
+   40 s whose gyro std < 0.04 rad/s and accelerometer std < 0.5 m/s²; none there is a CalibrationError
+   that says to pass `none` or `SECONDS`); `SECONDS` (a number) declares the first SECONDS of the
+   recording a rest (a warning when they do not look like one); `none`: no rest.
+2. The gyro bias: the mean gyro over the rest (`segment.rest_bias`) plus the method's learned
+   rest-to-flight offset when its model card has one, and, for the methods that use a world up (`tilt`
+   models, `sins-tilt`, the calibrated library filters), the up from the mean accelerometer over the
+   rest seen from the orientation there: `Estimator.calibrate_rest`, i.e. `calibration.method_calibration`,
+   as the rest protocol computes them. Without a rest: bias 0, up +z.
+3. The start (`init`): `accel` (the default) levels the IMU from the mean accelerometer over the rest
+   (over the first `LEVEL_SECONDS` without one) with heading 0 (`geometry.level_from_accel`); that is
+   the orientation at the rest, carried back to the first sample by integrating gyro − bias
+   (`segment.orientation_at_rest`), so the heading is 0 at the rest, not necessarily at the first
+   sample. A quaternion `w,x,y,z` is the orientation at the first sample (as `initial_quaternion` of a
+   session); the orientation at the rest, for the up, is then carried forward from it, as the rest
+   protocol carries the ground truth's first state.
+4. The estimate: `Estimator(method, q0).update` over every sample from the first, in chunks of
+   `CHUNK_SAMPLES` (progress(done, total) in samples after each), then `flush`: one row per sample.
+
+The bias is always the closed form at rest: a model whose card asks for the GA
+(`training.calibration_method: ga`, the `compact-*` networks) gets the rest's mean gyro here, where
+`orinet evaluate --calibration rest` runs the GA on the rest.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from service import paths
+from service.core import catalogue
+from service.core import quaternion as quat
+from service.core.geometry import level_from_accel
+from service.core.models import default_model_name
+from service.core.segment import (
+    REST_MAX_ACCEL_STD_M_S2,
+    REST_MAX_GYRO_STD_RAD_S,
+    Rest,
+    find_rest,
+    orientation_at_rest,
+    rest_bias,
+)
+from service.core.streaming import Emitted
+from service.core.types import ImuData
+from service.errors import CalibrationError, ConfigError, DataFormatError
+from service.estimator import Estimator
+
+REST_SECONDS = 2.0  # the rest's length, as `orinet evaluate --calibration rest --calib-seconds 2` finds it
+LEVEL_SECONDS = 0.5  # with --rest none, --init accel levels from the first 0.5 s
+CHUNK_SAMPLES = 10_000  # samples pushed per update (and per progress report)
+INIT_ACCEL = "accel"
+REST_AUTO, REST_NONE = "auto", "none"
+
+ProgressFn = Callable[[int, int], None]  # (samples done, samples in all)
+
+
+@dataclass(frozen=True)
+class RestChoice:
+    """`--rest`: `auto`, `none`, or the first `seconds` of the recording."""
+
+    mode: str  # "auto" | "seconds" | "none"
+    seconds: float | None = None
+
+    @staticmethod
+    def parse(text: str | None) -> RestChoice:
+        t = (text or REST_AUTO).strip().lower()
+        if t in (REST_AUTO, REST_NONE):
+            return RestChoice(t)
+        try:
+            s = float(t)
+        except ValueError:
+            raise ConfigError(f"rest {text!r}: expected auto, none, or a number of seconds") from None
+        if not (math.isfinite(s) and s > 0):
+            raise ConfigError(f"rest {text!r}: the seconds must be a positive number")
+        return RestChoice("seconds", s)
+
+    def __str__(self) -> str:
+        return f"{self.seconds:g}" if self.mode == "seconds" else self.mode
+
+
+def parse_init(text: str | None) -> np.ndarray | None:
+    """`--init`: None for `accel` (the default), else the unit quaternion of `w,x,y,z`."""
+    t = (text or INIT_ACCEL).strip()
+    if t.lower() == INIT_ACCEL:
+        return None
+    try:
+        vals = [float(v) for v in t.split(",")]
+    except ValueError:
+        raise ConfigError(f"init {text!r}: expected 'accel' or four numbers w,x,y,z") from None
+    if len(vals) != 4 or not all(math.isfinite(v) for v in vals) or math.hypot(*vals) < 1e-6:
+        raise ConfigError(f"init {text!r}: expected 'accel' or four finite numbers w,x,y,z with a non-zero norm")
+    return quat.normalize(np.array(vals))
+
+
+@dataclass
+class EstimateResult:
+    """An orientation track for every input sample and what produced it.
+
+    t_ns (K,) int64; quat_wxyz (K, 4) unit, body→world; `quat_first_wxyz` the start at t_ns[0];
+    `rest` the rest used (None: none) with its t_ns span; `gyro_bias_rad_s` the bias applied (measured =
+    true + b), `bias_at_rest_rad_s` the rest's mean gyro before a learned offset; `world_up` the up
+    given to the method (None: it takes none, or +z)."""
+
+    t_ns: np.ndarray
+    quat_wxyz: np.ndarray
+    method: str
+    init: str  # "accel" or "w,x,y,z"
+    rest_choice: RestChoice
+    quat_first_wxyz: np.ndarray
+    rest: Rest | None = None
+    rest_span_ns: tuple[int, int] | None = None
+    gyro_bias_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    bias_at_rest_rad_s: np.ndarray | None = None
+    world_up: np.ndarray | None = None
+    warnings: list[str] = field(default_factory=list)
+
+    def metadata(self) -> dict:
+        """What was done, as JSON-ready fields (the job result, the CSV header)."""
+        out: dict = {
+            "method": self.method,
+            "init": self.init,
+            "rest": str(self.rest_choice),
+            "samples": int(len(self.t_ns)),
+            "quat_first_wxyz": [float(v) for v in self.quat_first_wxyz],
+            "gyro_bias_rad_s": [float(v) for v in self.gyro_bias_rad_s],
+            "warnings": list(self.warnings),
+        }
+        if self.rest_span_ns is not None:
+            out["rest_start_ns"], out["rest_stop_ns"] = (int(v) for v in self.rest_span_ns)
+        if self.bias_at_rest_rad_s is not None:
+            out["bias_at_rest_rad_s"] = [float(v) for v in self.bias_at_rest_rad_s]
+        if self.world_up is not None:
+            out["world_up"] = [float(v) for v in self.world_up]
+        return out
+
+    def header_lines(self) -> list[str]:
+        """`# key: value` lines (without the `#`) saying how the estimate was made."""
+        b = [float(v) for v in self.gyro_bias_rad_s]
+        lines = [f"method: {self.method}"]
+        if self.init == INIT_ACCEL:
+            where = ("the rest" if self.rest is not None
+                     else f"the first {LEVEL_SECONDS:g} s")
+            lines.append(f"init: accel (levelled from the mean accelerometer over {where}, heading 0 there"
+                         + (", carried back to the first sample by the gyro)" if self.rest is not None else ")"))
+        else:
+            lines.append(f"init: {self.init} (the orientation at the first sample)")
+        q0 = [float(v) for v in self.quat_first_wxyz]
+        lines.append(f"orientation at the first sample (w,x,y,z): {q0[0]!r},{q0[1]!r},{q0[2]!r},{q0[3]!r}")
+        if self.rest_span_ns is not None:
+            s0, s1 = self.rest_span_ns
+            lines.append(f"rest: {self.rest_choice} (t_ns {s0} to {s1}, {self.rest.stop - self.rest.start} samples)")
+        else:
+            lines.append("rest: none (no gyro bias)")
+        lines.append(f"gyro bias [rad/s] (measured = true + b): {b[0]!r},{b[1]!r},{b[2]!r}")
+        if self.bias_at_rest_rad_s is not None and not np.array_equal(self.bias_at_rest_rad_s, b):
+            r = [float(v) for v in self.bias_at_rest_rad_s]
+            lines.append(f"  = mean gyro at rest {r[0]!r},{r[1]!r},{r[2]!r} + the model's learned rest offset")
+        if self.world_up is not None:
+            u = [float(v) for v in self.world_up]
+            lines.append(f"world up: {u[0]!r},{u[1]!r},{u[2]!r}")
+        lines.append("quaternions: [w, x, y, z] Hamilton, body→world, one row per input sample")
+        lines += [f"warning: {w}" for w in self.warnings]
+        return lines
+
+
+def _std_norm(x: np.ndarray) -> float:
+    return float(np.linalg.norm(np.std(x, axis=0))) if x.ndim == 2 else float(np.std(x))
+
+
+def _declared_rest(imu: ImuData, seconds: float, warnings: list[str]) -> Rest:
+    k = int(np.searchsorted(imu.t_ns, imu.t_ns[0] + round(seconds * 1e9), side="right"))  # s → ns
+    if k < 2:
+        raise CalibrationError(f"rest {seconds:g}: the first {seconds:g} s hold {k} sample(s); a rest needs at least 2")
+    g_std = _std_norm(imu.gyro_rad_s[:k])
+    a_std = _std_norm(np.linalg.norm(imu.accel_m_s2[:k], axis=1))
+    if g_std >= REST_MAX_GYRO_STD_RAD_S or a_std >= REST_MAX_ACCEL_STD_M_S2:
+        warnings.append(f"the first {seconds:g} s given as the rest do not look like one: gyro std {g_std:.3f} rad/s, "
+                        f"accel std {a_std:.2f} m/s² (a rest found by --rest auto has < {REST_MAX_GYRO_STD_RAD_S} "
+                        f"and < {REST_MAX_ACCEL_STD_M_S2})")
+    return Rest(0, k, g_std, a_std)
+
+
+def _find_rest(imu: ImuData) -> Rest:
+    try:
+        return find_rest(imu, REST_SECONDS)
+    except CalibrationError as exc:
+        msg = str(exc).replace("use --calibration gt (with ground truth) or record a rest before the motion",
+                               "pass --rest none (no bias) or --rest SECONDS (the first SECONDS are a rest)")
+        raise CalibrationError(msg) from None
+
+
+def _check(imu: ImuData, needs_accel: bool, source: str) -> None:
+    if len(imu) < 2:
+        raise DataFormatError(f"the recording holds {len(imu)} sample(s); an estimate needs at least 2", source=source)
+    for name, arr in (("gyro", imu.gyro_rad_s), ("accel", imu.accel_m_s2)):
+        bad = np.nonzero(~np.all(np.isfinite(arr), axis=1))[0]
+        if bad.size:
+            raise DataFormatError(f"sample {int(bad[0])} (0-based): {name} is not finite", source=source)
+    if needs_accel and not np.any(imu.accel_m_s2):
+        raise DataFormatError("the accelerometer is zero throughout; this method needs it", source=source)
+
+
+def estimate(imu: ImuData, method: str = catalogue.MODEL_METHOD, init: str | None = INIT_ACCEL,
+             rest: str | RestChoice | None = REST_AUTO, progress: ProgressFn | None = None,
+             source: str = "input") -> EstimateResult:
+    """The orientation at every sample of `imu` (see the module docstring for the steps).
+
+    `method`: a streamable catalogue method, `orinet` (the default model) or `orinet:NAME`; `init`:
+    `accel` or `w,x,y,z`; `rest`: `auto`, `none` or seconds; `source`: the input's name, for errors.
+    ConfigError for a bad option, CalibrationError when `auto` finds no rest, DataFormatError for
+    unusable samples."""
+    q_init = parse_init(init)
+    choice = rest if isinstance(rest, RestChoice) else RestChoice.parse(rest)
+    warnings: list[str] = []
+    found: Rest | None
+    if choice.mode == REST_AUTO:
+        found = _find_rest(imu) if len(imu) >= 3 else None
+        if found is None:
+            raise CalibrationError(f"the recording holds {len(imu)} sample(s); too few to find a rest")
+    elif choice.mode == "seconds":
+        found = _declared_rest(imu, choice.seconds, warnings)
+    else:
+        found = None
+    t = imu.t_ns
+    bias_at_rest = None if found is None else rest_bias(imu.gyro_rad_s[found.start:found.stop])
+    if q_init is None:  # level from the accelerometer, heading 0 at the rest (or over the first 0.5 s)
+        if found is not None:
+            q_rest = level_from_accel(imu.accel_m_s2[found.start:found.stop])
+            # the orientation at the first sample: the rest's, carried back by the gyro − bias
+            q_first = orientation_at_rest(imu, Rest(0, 1, 0.0, 0.0), int(t[found.start]), q_rest, bias_at_rest)
+        else:
+            k = max(1, int(np.searchsorted(t, t[0] + round(LEVEL_SECONDS * 1e9), side="right")))  # s → ns
+            level = imu.accel_m_s2[:k]
+            a_std = _std_norm(np.linalg.norm(level, axis=1))
+            if a_std >= REST_MAX_ACCEL_STD_M_S2:
+                warnings.append(f"--init accel without a rest levels from the first {LEVEL_SECONDS:g} s, whose "
+                                f"accelerometer varies (std {a_std:.2f} m/s²); the start's tilt may be off")
+            q_first = level_from_accel(level)
+            q_rest = None
+        init_text = INIT_ACCEL
+    else:
+        q_first = q_init
+        q_rest = None if found is None else orientation_at_rest(imu, found, int(t[0]), q_first, bias_at_rest)
+        init_text = ",".join(repr(float(v)) for v in q_first)
+    est = Estimator(method, q0_wxyz=q_first)
+    _check(imu, est.needs_accel, source)
+    bias = np.zeros(3)
+    up = None
+    if found is not None:
+        seg = np.s_[found.start:found.stop]
+        bias = est.calibrate_rest(t[seg], imu.gyro_rad_s[seg], imu.accel_m_s2[seg], quat_wxyz=q_rest)
+        up = est.world_up
+    outs: list[Emitted] = []
+    total = len(t)
+    if progress is not None:
+        progress(0, total)
+    for i in range(0, total, CHUNK_SAMPLES):
+        j = min(total, i + CHUNK_SAMPLES)
+        outs.append(est.update(t[i:j], imu.gyro_rad_s[i:j], imu.accel_m_s2[i:j]))
+        if progress is not None:
+            progress(j, total)
+    outs.append(est.flush())
+    out = Emitted.concat(outs)
+    if len(out) != total or not np.array_equal(out.t_ns, t):
+        raise DataFormatError(f"the method emitted {len(out)} states for {total} samples", source=source)
+    return EstimateResult(
+        t_ns=t.copy(), quat_wxyz=np.asarray(out.quat_wxyz, dtype=float), method=method, init=init_text,
+        rest_choice=choice, quat_first_wxyz=q_first, rest=found,
+        rest_span_ns=None if found is None else (int(t[found.start]), int(t[found.stop - 1])),
+        gyro_bias_rad_s=np.asarray(bias, dtype=float), bias_at_rest_rad_s=bias_at_rest, world_up=up,
+        warnings=warnings)
+
+
+def orientation_covariance(method: str, stddev_deg: float | None = None) -> np.ndarray:
+    """sensor_msgs/Imu `orientation_covariance` (9,) rad², row-major, for a bag copy: diag(σ², σ², σ²).
+
+    σ = `stddev_deg` when given; else the method's θ_D RMSE under the rest protocol on the EuRoC test
+    split (`models/RESULTS.json`), split evenly over the three axes (σ = RMSE/√3); zeros ("unknown", as
+    imu_filter_madgwick's default orientation_stddev 0) when that is not measured."""
+    if stddev_deg is None:
+        from service import leaderboard
+
+        name = method
+        if name == catalogue.MODEL_METHOD:
+            try:
+                name = f"{catalogue.MODEL_METHOD}:{default_model_name()}"
+            except Exception:  # no models/DEFAULT: nothing measured to report
+                return np.zeros(9)
+        rows = leaderboard.load_mean_rows(paths.models_dir(), "rest") or {}
+        rmse = (rows.get(name) or {}).get("theta_d_rmse_deg")
+        if rmse is None or not math.isfinite(rmse):
+            return np.zeros(9)
+        sigma = math.radians(rmse) / math.sqrt(3.0)
+    else:
+        if not (math.isfinite(stddev_deg) and stddev_deg >= 0):
+            raise ConfigError(f"orientation stddev must be ≥ 0 degrees, got {stddev_deg}")
+        sigma = math.radians(stddev_deg)
+    return np.diag([sigma * sigma] * 3).reshape(9)
+
