@@ -1,7 +1,7 @@
 """`orinet` command line: a thin shell over the typed function API.
 
 Subcommands live in their own modules, each exposing `add_arguments(parser)` and `run(args) -> int`:
-evaluate, score, calibrate, serve (torch-free, under `service.commands`), train (`training.cli`,
+evaluate, estimate, score, calibrate, serve (torch-free, under `service.commands`), train (`training.cli`,
 needs the `train` extra) and export (`export.cli`, needs the `train` extra).
 
 Errors map to exit codes here, in one place: 0 ok, 2 bad usage/option, 3 bad data, 4 model,
@@ -14,12 +14,13 @@ import argparse
 import sys
 from types import ModuleType
 
-from service.commands import calibrate, evaluate, score, serve
+from service.commands import calibrate, estimate, evaluate, score, serve
 from service.errors import CalibrationError, ConfigError, DataFormatError, ModelError, OriNetError
 from service.version import package_version
 
 COMMANDS: dict[str, tuple[ModuleType, str]] = {
     "evaluate": (evaluate, "score EuRoC sequences with baselines and models (Tables IV and V)"),
+    "estimate": (estimate, "orientation of a recording without ground truth (IMU CSV, ASL folder/zip, ROS bag)"),
     "score": (score, "score an external estimate CSV against ground truth"),
     "calibrate": (calibrate, "GA gyro-bias calibration of a model on a segment"),
     "serve": (serve, "start the web service"),

@@ -17,12 +17,14 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
 
 from service import model_eval, paths
 from service.core import catalogue, metrics
+from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence, align_sequence, first_state_align, groundtruth_at
 from service.core.catalogue import is_model_method
 from service.core.segment import Protocol, calibrate
@@ -260,12 +262,28 @@ def evaluate(
     return result
 
 
-def score_estimate(estimate: est_io.Estimate, sequence: Sequence | GroundTruth) -> dict:
+class Align(StrEnum):
+    """How `score_estimate` puts an estimate into the ground truth's world before scoring.
+
+    `first-state` (the default, the protocol of every table here): one constant world rotation
+    R = q_gt(t0) ⊗ q_est(t0)*, applied on the left of every estimate (`alignment.first_state_align`),
+    t0 the estimate's first sample inside the ground-truth span (the ground truth slerp-interpolated
+    there), so an estimate that starts in its own heading (`orinet estimate --init accel`) is scored on
+    how it moves from there. `none`: scored as it is (an estimate already in the ground truth's world)."""
+
+    FIRST_STATE = "first-state"
+    NONE = "none"
+
+
+def score_estimate(estimate: est_io.Estimate, sequence: Sequence | GroundTruth,
+                   align: Align | str = Align.FIRST_STATE) -> dict:
     """Table IV and V metrics of an estimate file against ground truth (interpolated at its instants).
 
-    Only the estimate's samples inside the ground-truth span are scored; the estimate is first-state
-    aligned on the first of them. Adds `samples_outside_groundtruth`.
+    Only the estimate's samples inside the ground-truth span are scored; the estimate is aligned by
+    `align` (`Align`; default first-state, on the first of them). Adds `samples_outside_groundtruth`
+    and `align`.
     """
+    align = Align(align)
     seq = sequence
     if isinstance(sequence, GroundTruth):
         empty = ImuData(np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3)))
@@ -278,9 +296,11 @@ def score_estimate(estimate: est_io.Estimate, sequence: Sequence | GroundTruth) 
             f"[{seq.groundtruth.t_ns[0]}, {seq.groundtruth.t_ns[-1]}] ns; is it the right sequence?",
             source=seq.name,
         )
-    est = first_state_align(estimate.quat_wxyz[mask], q_gt)
+    est = estimate.quat_wxyz[mask]
+    est = first_state_align(est, q_gt) if align is Align.FIRST_STATE else quat.make_continuous(quat.normalize(est))
     out = metrics.score(est, q_gt)
     out["samples_outside_groundtruth"] = int(len(mask) - inside)
+    out["align"] = align.value
     return out
 
 

@@ -1,9 +1,15 @@
-"""`orinet score EST.csv --groundtruth GT [--json FILE]`: Tables IV and V of one estimate file.
+"""`orinet score EST.csv --groundtruth GT [--align first-state|none] [--json FILE]`: Tables IV and V of one estimate file.
 
 EST.csv: `#timestamp [ns],qw,qx,qy,qz`, the OriNet published layout, or a TUM trajectory
 (`timestamp tx ty tz qx qy qz qw`, seconds). GT: an EuRoC ground-truth CSV,
 an ASL sequence folder, or a .zip of one. Ground truth is slerp-interpolated at the estimate's instants,
-the estimate first-state aligned, and every sample inside the ground-truth span scored.
+the estimate aligned (`--align`, `service.evaluation.Align`): `first-state` (the default) turns it by one
+constant world rotation onto the ground truth at its first sample inside the ground-truth span, so an
+`orinet estimate` output, which starts in its own heading, can be scored; `none` scores it as it is.
+Every sample inside the ground-truth span is scored.
+
+    orinet estimate V1_01_easy/mav0/imu0/data.csv --out v1.csv
+    orinet score v1.csv --groundtruth V1_01_easy --align first-state
 """
 
 from __future__ import annotations
@@ -14,7 +20,7 @@ import math
 from pathlib import Path
 
 from service.errors import DataFormatError
-from service.evaluation import METRIC_FIELDS, score_estimate
+from service.evaluation import METRIC_FIELDS, Align, score_estimate
 from service.formats.estimates import read_estimate_csv
 from service.formats.euroc import load_sequence, read_groundtruth_csv
 
@@ -23,6 +29,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("estimate", type=Path, metavar="EST.csv")
     p.add_argument("--groundtruth", type=Path, required=True, metavar="GT",
                    help="ground-truth CSV, ASL sequence folder, or .zip")
+    p.add_argument("--align", choices=[a.value for a in Align], default=Align.FIRST_STATE.value,
+                   help="first-state (default): one world rotation onto the ground truth at the first sample inside "
+                        "its span; none: score the estimate as it is")
     p.add_argument("--json", type=Path, metavar="FILE", help="write the metrics as a JSON object")
 
 
@@ -37,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
                               source=str(gt_path))
     est = read_estimate_csv(args.estimate)
     out = {"estimate": str(args.estimate), "groundtruth": str(gt_path), "layout": est.layout}
-    out.update(score_estimate(est, target))
+    out.update(score_estimate(est, target, args.align))
     for f in (*METRIC_FIELDS, "samples", "samples_outside_groundtruth"):
         print(f"{f:28s} {out[f]}")
     if args.json is not None:
