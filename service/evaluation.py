@@ -161,6 +161,12 @@ def _run_models(method: str, aligned: list[AlignedSequence], calib_seconds: floa
     return out
 
 
+def scored_samples(seq: Sequence) -> int:
+    """How many IMU samples of `seq` one run scores: those inside the ground-truth span (`align_sequence`)."""
+    gt = seq.groundtruth
+    return int(np.count_nonzero((seq.imu.t_ns >= gt.t_ns[0]) & (seq.imu.t_ns <= gt.t_ns[-1])))
+
+
 def safe_file_stem(method: str) -> str:
     """File name for a method's estimate (`orinet:NAME` → `orinet_NAME`)."""
     return method.replace(":", "_").replace("/", "_")
@@ -173,7 +179,7 @@ def evaluate(
     save_estimates: Path | None = None,
     external: Mapping[str, Path] | None = None,
     tuned_gains: Mapping[str, dict] | None = None,
-    progress: Callable[[str, str], None] | None = None,
+    progress: Callable[[str, str, int, int], None] | None = None,
     calibration: Protocol | str = Protocol.GT,
     models_dir: Path | None = None,
 ) -> EvaluationResult:
@@ -183,7 +189,9 @@ def evaluate(
     layout), scored with `score_estimate`; a sequence without a file gets no row for that name.
     save_estimates: writes `DIR/<seq>/<method>.csv` for every method run here.
     tuned_gains: {method: gains}; read from `tuned_gains.json` when None and a tuned method is asked.
-    progress(sequence, method) is called before each run.
+    progress(sequence, method, done, total) is called after each (sequence, method) run, in samples:
+    `done` the samples scored so far, `total` = every run's samples (the sequence's ground-truth span
+    once per method and per external estimate).
     calibration: the protocol (`segment.Protocol`): `gt` (the benchmark's: the first `calib_seconds` of
     the ground-truth span, measured − true rate) or `rest` (the IMU alone: the rest found in the
     recording; a recording without one is refused with CalibrationError). Every calibrated method, classical
@@ -205,6 +213,16 @@ def evaluate(
         result.estimates[seq.name] = {}
     aligned = list(result.aligned.values())
     protocol = Protocol(calibration)
+    runs = len(names) + len(external or {})
+    total = runs * sum(len(a) for a in aligned)
+    done = 0
+
+    def report(seq_name: str, method: str) -> None:
+        nonlocal done
+        done += len(result.aligned[seq_name])
+        if progress:
+            progress(seq_name, method, done, total)
+
     # One calibration per sequence, shared by every classical calibrated method (the models compute
     # the same one, with their accelerometer alignment, in `model_eval`).
     cals: dict = {}
@@ -215,8 +233,7 @@ def evaluate(
         if is_model_method(name):
             ests = _run_models(name, aligned, calib_seconds, protocol)
             for a, est in zip(aligned, ests):
-                if progress:
-                    progress(a.name, name)
+                report(a.name, name)
                 est = np.asarray(est, dtype=float)
                 if est.shape != a.quat_gt_wxyz.shape:
                     raise ConfigError(f"{name}: estimate {est.shape} for {a.name}, expected {a.quat_gt_wxyz.shape}")
@@ -228,10 +245,9 @@ def evaluate(
         spec = catalogue.get(name)
         gains = catalogue.gains_for(spec, tuned_gains)
         for a in aligned:
-            if progress:
-                progress(a.name, name)
             est = catalogue.run_offline(spec, a, calib_seconds, gains, calibration=cals.get(a.name) if spec.calibrated else None,
                                         protocol=protocol)
+            report(a.name, name)
             result.estimates[a.name][name] = est
             rows.append(_score_row(a.name, name, est, a.quat_gt_wxyz, calib_seconds if spec.calibrated else None,
                                    a.warnings, attitude_only=spec.attitude_only,
@@ -241,9 +257,9 @@ def evaluate(
             path = Path(folder) / f"{seq.name}.csv"
             if not path.is_file():
                 result.warnings.append(f"{ext_name}: no {path.name} in {folder}; {seq.name} has no {ext_name} row")
+                report(seq.name, ext_name)
                 continue
-            if progress:
-                progress(seq.name, ext_name)
+            report(seq.name, ext_name)
             row = {"sequence": seq.name, "method": ext_name}
             row.update(score_estimate(est_io.read_estimate_csv(path), seq))
             row["calib_seconds"] = None

@@ -405,7 +405,10 @@ def test_evaluate_upload_rows_equal_the_function_api_and_plot_is_png(http, excer
     assert by["sins"]["theta_d_mean_deg"] > 10 * by["sins-calibrated"]["theta_d_mean_deg"]
     if tuned:
         assert by["sins-tilt"]["theta_d_mean_deg"] < 3.0  # measured 2.15°; whole sequence 2.41° (BASELINES.md)
-    assert job["progress"]["done"] == job["progress"]["total"] == len(methods.split(","))
+    # progress counts samples (issue 16): every method scores the ground-truth span's samples once
+    span = sum(r["samples"] for r in rows if r["sequence"] == "V1_01_first20s") // len(methods.split(","))
+    assert job["progress"]["done"] == job["progress"]["total"] == len(methods.split(",")) * span
+    assert job["progress"]["unit"] == "samples"
     png = http.get(f"/jobs/{job['job_id']}/plot.png")
     assert png.status_code == 200 and png.headers["content-type"] == "image/png"
     assert png.content[:8] == b"\x89PNG\r\n\x1a\n" and len(png.content) > 10_000

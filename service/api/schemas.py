@@ -110,7 +110,7 @@ class SessionCreatedResponse(BaseModel):
 
 
 class CalibrationStatus(BaseModel):
-    status: Literal["none", "queued", "running", "done", "failed"]
+    status: Literal["none", "queued", "running", "done", "failed", "cancelled"]
     job_id: str | None = None
     gyro_bias: list[float] | None = Field(None, description="the bias the last successful calibration found")
     error: str | None = None
@@ -149,11 +149,30 @@ class JobSubmittedResponse(BaseModel):
     status_url: str
 
 
+class JobSummary(BaseModel):
+    """A job in `GET /jobs`: its state without the result (`GET /jobs/{job_id}` has it)."""
+
+    job_id: str
+    kind: Literal["calibration", "evaluation", "estimate"]
+    status: Literal["queued", "running", "done", "failed", "cancelled"]
+    progress: dict[str, Any]
+    error: str | None = None
+    created_at: datetime
+    finished_at: datetime | None = None
+    status_url: str
+
+
+class JobsResponse(BaseModel):
+    jobs: list[JobSummary] = Field(description="every job kept (queued, running, and the last finished ones), "
+                                               "newest first")
+
+
 class JobResponse(BaseModel):
     job_id: str
-    kind: Literal["calibration", "evaluation"]
-    status: Literal["queued", "running", "done", "failed"]
-    progress: dict[str, Any] = Field(description="calibration: generation, best_fitness; evaluation: done, total")
+    kind: Literal["calibration", "evaluation", "estimate"]
+    status: Literal["queued", "running", "done", "failed", "cancelled"]
+    progress: dict[str, Any] = Field(description="calibration (GA): generation, generations (the most it runs), "
+                                                 "best_fitness; evaluation and estimate: done, total (in samples), unit")
     result: dict[str, Any] | None = None
     error: str | None = None
     created_at: datetime

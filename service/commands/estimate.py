@@ -23,7 +23,7 @@ from pathlib import Path
 from service.errors import ConfigError
 from service.estimation import INIT_ACCEL, REST_AUTO, RestChoice, estimate, orientation_covariance, parse_init
 from service.formats.estimates import OutputFormat, write_estimate
-from service.formats.imu_input import ImuInput, read_imu_input
+from service.formats.imu_input import read_imu_input
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -51,14 +51,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the bag copy's orientation standard deviation per axis (default: from the method's "
                         "measured θ_D RMSE, models/RESULTS.json; zeros when unmeasured)")
     p.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
-
-
-def input_header(inp: ImuInput) -> list[str]:
-    """The output header's lines about the input."""
-    lines = [f"input: {inp.source} ({inp.kind.value}, {len(inp.imu)} samples)"]
-    if inp.topic is not None:
-        lines.append(f"topic: {inp.topic}")
-    return lines
 
 
 def run(args: argparse.Namespace) -> int:
@@ -89,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     for w in res.warnings:
         print(f"warning: {w}", file=sys.stderr)
     if args.out is not None:
-        write_estimate(args.out, res.t_ns, res.quat_wxyz, args.format, input_header(inp) + res.header_lines())
+        write_estimate(args.out, res.t_ns, res.quat_wxyz, args.format, inp.header_lines() + res.header_lines())
         print(f"wrote {len(res.t_ns)} orientations ({args.format}) to {args.out}")
     if args.out_bag is not None:
         from service.formats import rosbag

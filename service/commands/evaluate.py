@@ -114,13 +114,14 @@ def run(args: argparse.Namespace) -> int:
     if not args.quiet:
         from tqdm import tqdm
 
-        total = len(sequences) * (len(names) + len(external))
-        bar = tqdm(total=total, file=sys.stderr, unit="run", desc="evaluate")
+        # samples, not runs: every (sequence, method) run counts its ground-truth span's samples
+        bar = tqdm(total=None, file=sys.stderr, unit="sample", unit_scale=True, desc="evaluate")
 
-    def progress(seq: str, method: str) -> None:
+    def progress(seq: str, method: str, done: int, total: int) -> None:
         if bar is not None:
+            bar.total = total
             bar.set_postfix_str(f"{seq} {method}")
-            bar.update(1)
+            bar.update(done - bar.n)
 
     try:
         result = evaluate(sequences, names, args.calib_seconds, args.save_estimates, external, progress=progress,

@@ -183,6 +183,13 @@ class ImuInput:
     warnings: list[str] = field(default_factory=list)
     topic: str | None = None
 
+    def header_lines(self) -> list[str]:
+        """What an estimate's `#` header says about its input."""
+        lines = [f"input: {self.source} ({self.kind.value}, {len(self.imu)} samples)"]
+        if self.topic is not None:
+            lines.append(f"topic: {self.topic}")
+        return lines
+
 
 ROSBAG1_MAGIC = b"#ROSBAG V2.0"
 

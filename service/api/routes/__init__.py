@@ -7,8 +7,9 @@ this order (which is also the order of the paths in the API description):
 | `sessions` | `POST /sessions`, `GET /sessions`, `GET /sessions/{id}`, `DELETE /sessions/{id}` |
 | `calibration` | `POST /sessions/{id}/calibration` (a job) |
 | `stream` | `WS /sessions/{id}/stream` |
-| `jobs` | `GET /jobs/{id}`, `GET /jobs/{id}/plot.png` |
+| `jobs` | `GET /jobs`, `GET /jobs/{id}`, `DELETE /jobs/{id}`, `GET /jobs/{id}/plot.png` |
 | `evaluate` | `POST /evaluate` (a job) |
+| `estimate` | `POST /estimate` (a job), `GET /jobs/{id}/estimate.csv` |
 | `models` | `GET /models` |
 | `health` | `GET /health` |
 | `metrics` | `GET /metrics` |
@@ -20,7 +21,18 @@ A route reaches what the service holds (`service.api.runtime`) through the `Anno
 
 from __future__ import annotations
 
-from service.api.routes import calibration, evaluate, health, index, jobs, metrics, models, sessions, stream
+from service.api.routes import (
+    calibration,
+    estimate,
+    evaluate,
+    health,
+    index,
+    jobs,
+    metrics,
+    models,
+    sessions,
+    stream,
+)
 
 ROUTERS = (
     index.router,
@@ -29,6 +41,7 @@ ROUTERS = (
     stream.router,
     jobs.router,
     evaluate.router,
+    estimate.router,
     models.router,
     health.router,
     metrics.router,

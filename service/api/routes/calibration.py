@@ -45,6 +45,7 @@ from service.calibration import (
     MethodCalibration,
     calibrate_segment,
     calibration_method,
+    ga_config,
     method_calibration,
 )
 from service.core import quaternion as quat
@@ -175,8 +176,10 @@ def submit(ctx: AppContext, session: Session, segment: Segment) -> Job:
         how = CalibrationMethod.CLOSED_FORM if model is None else calibration_method(model)
         if how is CalibrationMethod.GA:
 
+            generations = ga_config().generations  # what calibrate_segment runs at most
+
             def on_generation(generation: int, best_fitness: float) -> None:
-                progress(generation=int(generation), best_fitness=float(best_fitness))
+                progress(generation=int(generation), generations=generations, best_fitness=float(best_fitness))
 
             bias, extra = _ga_bias(model, segment, on_generation)
         else:

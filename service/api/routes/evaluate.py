@@ -162,15 +162,13 @@ async def evaluate_upload(
 def submit(ctx: AppContext, seq: Sequence, names: list[str], calib_seconds: float, warnings: list[str],
            calibration: str = "gt") -> Job:
     def run(job: Job, progress) -> dict:
-        total = len(names)
-        done_methods: list[str] = []
+        # in samples (every method scores the sequence's ground-truth span once), not in runs
+        total = len(names) * evaluation.scored_samples(seq)
 
-        def on_step(sequence: str, method: str) -> None:
-            if method not in done_methods:
-                done_methods.append(method)
-            progress(method=method, done=len(done_methods) - 1, total=total)
+        def on_step(sequence: str, method: str, done: int, all_samples: int) -> None:
+            progress(method=method, done=done, total=all_samples, unit="samples")
 
-        progress(done=0, total=total)
+        progress(done=0, total=total, unit="samples")
         result = evaluation.evaluate([seq], names, calib_seconds, progress=on_step, models_dir=models_dir(),
                                      calibration=calibration)
         progress(done=total, total=total, method=None)

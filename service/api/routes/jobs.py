@@ -1,4 +1,5 @@
-"""`/jobs/{job_id}`: status, progress and result of calibration and evaluation jobs; the evaluation plot."""
+"""`/jobs`: the jobs kept; `/jobs/{job_id}`: status, progress and result of calibration, evaluation and
+estimate jobs, and cancelling one; the evaluation plot. (An estimate job's CSV: `routes/estimate.py`.)"""
 
 from __future__ import annotations
 
@@ -11,9 +12,9 @@ from fastapi import APIRouter, Query, Response
 from starlette.concurrency import run_in_threadpool
 
 from service.api.errors import JobNotReady
-from service.api.routes.deps import JobDep
+from service.api.routes.deps import CtxDep, JobDep
 from service.api.runtime.jobs import Job
-from service.api.schemas import ErrorResponse, JobResponse
+from service.api.schemas import ErrorResponse, JobResponse, JobsResponse, JobSummary
 from service.formats.plotting import plot_errors, plot_quaternions
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
@@ -45,6 +46,39 @@ def job_response(job: Job) -> JobResponse:
         created_at=job.created_at,
         finished_at=job.finished_at,
     )
+
+
+@router.get("", response_model=JobsResponse, summary="Every job kept, newest first")
+async def list_jobs(ctx: CtxDep) -> JobsResponse:
+    """Queued and running jobs and the last finished ones (`ORINET_MAX_JOBS_KEPT`), without results.
+
+    ```
+    curl localhost:8000/jobs
+    ```
+    """
+    return JobsResponse(jobs=[
+        JobSummary(job_id=j.job_id, kind=j.kind, status=j.status, progress=json_safe(j.progress), error=j.error,
+                   created_at=j.created_at, finished_at=j.finished_at, status_url=f"/jobs/{j.job_id}")
+        for j in ctx.jobs.list()
+    ])
+
+
+@router.delete(
+    "/{job_id}",
+    response_model=JobResponse,
+    responses={404: {"model": ErrorResponse, "description": "unknown job"}},
+    summary="Cancel a queued or running job; forget a finished one",
+)
+async def delete_job(ctx: CtxDep, job: JobDep) -> JobResponse:
+    """A queued job never starts and a running one stops at its next progress report; either is
+    `cancelled` at once and is kept in the list. A finished job (done, failed, cancelled) is forgotten:
+    `GET /jobs/{job_id}` answers 404 afterwards. Answers the job's state.
+
+    ```
+    curl -X DELETE localhost:8000/jobs/$JOB
+    ```
+    """
+    return job_response(ctx.jobs.cancel(job.job_id))
 
 
 @router.get(
