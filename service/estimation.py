@@ -90,6 +90,23 @@ class RestChoice:
         return f"{self.seconds:g}" if self.mode == "seconds" else self.mode
 
 
+def check_method(name: str) -> str:
+    """`name` if it is a method `estimate` runs (a streamable catalogue method, `orinet` or
+    `orinet:NAME`), else a ConfigError naming them. (Whether orinet:NAME's folder exists is the
+    model store's ModelError, listing the installed models.)"""
+    n = name.strip()
+    if n in catalogue.names():
+        if not catalogue.get(n).streams:
+            raise ConfigError(f"method {n!r} runs offline only (orinet evaluate); estimate needs one that streams: "
+                              + ", ".join(m for m in catalogue.names() if catalogue.get(m).streams))
+        return n
+    if catalogue.is_model_method(n):
+        return n
+    raise ConfigError(f"unknown method {name!r}: use orinet (the default model), orinet:NAME (a folder of models/) "
+                      "or a classical method that streams: "
+                      + ", ".join(m for m in catalogue.names() if catalogue.get(m).streams))
+
+
 def parse_init(text: str | None) -> np.ndarray | None:
     """`--init`: None for `accel` (the default), else the unit quaternion of `w,x,y,z`."""
     t = (text or INIT_ACCEL).strip()
@@ -221,6 +238,7 @@ def estimate(imu: ImuData, method: str = catalogue.MODEL_METHOD, init: str | Non
     `accel` or `w,x,y,z`; `rest`: `auto`, `none` or seconds; `source`: the input's name, for errors.
     ConfigError for a bad option, CalibrationError when `auto` finds no rest, DataFormatError for
     unusable samples."""
+    method = check_method(method)
     q_init = parse_init(init)
     choice = rest if isinstance(rest, RestChoice) else RestChoice.parse(rest)
     warnings: list[str] = []

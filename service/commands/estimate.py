@@ -21,7 +21,15 @@ import sys
 from pathlib import Path
 
 from service.errors import ConfigError
-from service.estimation import INIT_ACCEL, REST_AUTO, RestChoice, estimate, orientation_covariance, parse_init
+from service.estimation import (
+    INIT_ACCEL,
+    REST_AUTO,
+    RestChoice,
+    check_method,
+    estimate,
+    orientation_covariance,
+    parse_init,
+)
 from service.formats.estimates import OutputFormat, write_estimate
 from service.formats.imu_input import read_imu_input
 
@@ -56,7 +64,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.out is None and args.out_bag is None:
         raise ConfigError("give --out FILE.csv (and/or --out-bag for a bag input)")
-    parse_init(args.init)  # bad options fail before any data is read
+    check_method(args.method)  # bad options fail before any data is read
+    parse_init(args.init)
     RestChoice.parse(args.rest)
     inp = read_imu_input(args.input, columns=args.columns, topic=args.topic)
     if args.out_bag is not None and not inp.kind.is_bag:
