@@ -2,12 +2,16 @@
 `orinet evaluate --calibration rest` for the same method (issue 15's acceptance figure).
 
     PYTHONPATH=. .venv/bin/python benchmarks/estimate_vs_evaluate.py --method orinet --json out/estimate_vs_evaluate.json
+    PYTHONPATH=. .venv/bin/python benchmarks/estimate_vs_evaluate.py --http-only   # POST /estimate = the CLI's rows?
 
 For each sequence of the EuRoC test split (`split.json`), `mav0/imu0/data.csv` is copied alone into a
 temporary folder (no ground truth beside it), `orinet estimate` runs on it with its defaults (through
 the CLI's `main`, as a user runs it), the output is scored with `orinet score --align first-state`, and
 `orinet evaluate SEQ --method M --calibration rest --calib-seconds 2` runs on the full sequence. Prints
 θ_D mean per sequence and the means; the issue asks estimate ≤ evaluate + 0.3° per sequence.
+With `--http` (or `--http-only`, which skips the scoring), the same IMU CSV also goes through
+`POST /estimate` of a real uvicorn on 127.0.0.1 (`tests/server.py`), and the job's `estimate.csv` rows
+are compared with the CLI's, character for character.
 """
 
 from __future__ import annotations
@@ -25,8 +29,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from service import paths  # noqa: E402
-from service.cli import main  # noqa: E402
+from service import paths
+from service.cli import main
 
 TOLERANCE_DEG = 0.3
 
@@ -39,12 +43,41 @@ def _json_of(argv: list[str], out: Path) -> dict:
     return json.loads(out.read_text())
 
 
+def _http_equal(url: str, imu: Path, cli_out: Path, method: str) -> bool:
+    import httpx
+
+    with httpx.Client(base_url=url, timeout=60) as c:
+        r = c.post("/estimate", files={"imu": ("data.csv", imu.read_bytes())}, data={"method": method})
+        r.raise_for_status()
+        while (job := c.get(r.json()["status_url"]).json())["status"] in ("queued", "running"):
+            time.sleep(0.5)
+        if job["status"] != "done":
+            raise SystemExit(f"POST /estimate: {job['status']}: {job['error']}")
+        text = c.get(job["result"]["estimate_url"]).text
+
+    def rows(t: str) -> list[str]:
+        return [ln for ln in t.splitlines() if not ln.startswith("#")]
+
+    return rows(text) == rows(cli_out.read_text())
+
+
 def main_(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--method", default="orinet")
     ap.add_argument("--sequences", nargs="*", help="default: the test split")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--http", action="store_true", help="also POST /estimate and compare its rows with the CLI's")
+    ap.add_argument("--http-only", action="store_true", help="only the POST /estimate comparison")
     args = ap.parse_args(argv)
+    server = None
+    if args.http or args.http_only:
+        sys.path.insert(0, str(ROOT / "tests"))
+        from server import running_server
+
+        from service.api.settings import Settings
+
+        server_cm = running_server(Settings())
+        server = server_cm.__enter__()
     root = paths.euroc_root()
     seqs = args.sequences or json.loads((root / "split.json").read_text())["test"]
     rows = []
@@ -61,12 +94,19 @@ def main_(argv: list[str] | None = None) -> int:
             if rc != 0:
                 raise SystemExit(f"estimate {name}: exit {rc}")
             t1 = time.perf_counter()
+            row: dict = {"sequence": name}
+            if server is not None:
+                row["http_rows_equal"] = _http_equal(server.url, imu, est, args.method)
+                print(f"{name:18s} POST /estimate rows equal the CLI's: {row['http_rows_equal']}", flush=True)
+                if args.http_only:
+                    rows.append(row)
+                    continue
             sc = _json_of(["score", str(est), "--groundtruth", str(root / name), "--align", "first-state"],
                           t / name / "score.json")
             ev = _json_of(["evaluate", str(root / name), "--method", args.method, "--calibration", "rest",
                            "--calib-seconds", "2", "--quiet"], t / name / "evaluate.json")
             ev_row = next(r for r in ev["rows"] if r["sequence"] == name)
-            row = {"sequence": name, "estimate_theta_d_mean_deg": sc["theta_d_mean_deg"],
+            row |= {"estimate_theta_d_mean_deg": sc["theta_d_mean_deg"],
                    "evaluate_rest_theta_d_mean_deg": ev_row["theta_d_mean_deg"],
                    "estimate_tilt_deg": sc["theta_tilt_mean_deg"], "evaluate_tilt_deg": ev_row["theta_tilt_mean_deg"],
                    "estimate_seconds": t1 - t0}
@@ -75,12 +115,18 @@ def main_(argv: list[str] | None = None) -> int:
             print(f"{name:18s} estimate {row['estimate_theta_d_mean_deg']:.3f}°  evaluate rest "
                   f"{row['evaluate_rest_theta_d_mean_deg']:.3f}°  Δ {row['difference_deg']:+.3f}°  "
                   f"({row['estimate_seconds']:.1f} s)", flush=True)
+    if server is not None:
+        server_cm.__exit__(None, None, None)
+        if args.http_only:
+            ok = all(r["http_rows_equal"] for r in rows)
+            print(f"every POST /estimate equal to the CLI: {ok}")
+            return 0 if ok else 1
     n = len(rows)
     mean = {k: sum(r[k] for r in rows) / n for k in ("estimate_theta_d_mean_deg", "evaluate_rest_theta_d_mean_deg",
                                                      "difference_deg")}
     print(f"{'mean':18s} estimate {mean['estimate_theta_d_mean_deg']:.3f}°  evaluate rest "
           f"{mean['evaluate_rest_theta_d_mean_deg']:.3f}°  Δ {mean['difference_deg']:+.3f}°")
-    ok = all(r["difference_deg"] <= TOLERANCE_DEG for r in rows)
+    ok = all(r["difference_deg"] <= TOLERANCE_DEG and r.get("http_rows_equal", True) for r in rows)
     print(f"every sequence within +{TOLERANCE_DEG}°: {ok}")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -54,7 +54,7 @@ from service.core.segment import (
 )
 from service.core.streaming import Emitted
 from service.core.types import ImuData
-from service.errors import CalibrationError, ConfigError, DataFormatError
+from service.errors import CalibrationError, ConfigError, DataFormatError, ModelError
 from service.estimator import Estimator
 
 REST_SECONDS = 2.0  # the rest's length, as `orinet evaluate --calibration rest --calib-seconds 2` finds it
@@ -149,7 +149,7 @@ class EstimateResult:
             "method": self.method,
             "init": self.init,
             "rest": str(self.rest_choice),
-            "samples": int(len(self.t_ns)),
+            "samples": len(self.t_ns),
             "quat_first_wxyz": [float(v) for v in self.quat_first_wxyz],
             "gyro_bias_rad_s": [float(v) for v in self.gyro_bias_rad_s],
             "warnings": list(self.warnings),
@@ -314,7 +314,7 @@ def orientation_covariance(method: str, stddev_deg: float | None = None) -> np.n
         if name == catalogue.MODEL_METHOD:
             try:
                 name = f"{catalogue.MODEL_METHOD}:{default_model_name()}"
-            except Exception:  # no models/DEFAULT: nothing measured to report
+            except ModelError:  # no models/DEFAULT: nothing measured to report
                 return np.zeros(9)
         rows = leaderboard.load_mean_rows(paths.models_dir(), "rest") or {}
         rmse = (rows.get(name) or {}).get("theta_d_rmse_deg")

@@ -112,14 +112,14 @@ def csv_estimate(v1, tmp_path_factory) -> np.ndarray:
 
 @pytest.mark.parametrize(("ros", "storage"), [(1, None), (2, StoragePlugin.SQLITE3), (2, StoragePlugin.MCAP)])
 def test_bag_gives_the_csv_paths_quaternions_and_the_copy_carries_them(v1, csv_estimate, tmp_path, ros, storage):
-    csv, imu = v1
+    _, imu = v1
     bag = write_bag(tmp_path / ("in.bag" if ros == 1 else "in_bag"), imu, ros, storage or StoragePlugin.SQLITE3)
     inp = read_imu_input(bag)
     assert inp.kind is (InputKind.ROSBAG1 if ros == 1 else InputKind.ROSBAG2) and inp.topic == TOPIC
     assert np.array_equal(inp.imu.t_ns, imu.t_ns) and np.array_equal(inp.imu.gyro_rad_s, imu.gyro_rad_s)
     assert np.array_equal(inp.imu.accel_m_s2, imu.accel_m_s2)
     out, copy = tmp_path / "est.csv", tmp_path / ("out.bag" if ros == 1 else "out_bag")
-    rc, stdout, err = run_cli("estimate", str(bag), "--out", str(out), "--out-bag", str(copy), "--method", METHOD,
+    rc, _, err = run_cli("estimate", str(bag), "--out", str(out), "--out-bag", str(copy), "--method", METHOD,
                               "--orientation-stddev", "2", "--quiet")
     assert rc == 0, err
     assert "# topic: /imu0" in out.read_text()

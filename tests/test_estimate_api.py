@@ -85,7 +85,7 @@ def test_post_estimate_defaults_equal_the_cli(http, v1, tmp_path):
     got = http.get(res["estimate_url"])
     assert got.status_code == 200 and got.headers["content-type"].startswith("text/csv")
     want = cli_text(str(csv), out=tmp_path / "cli.csv")
-    assert got.text.splitlines()[1] == "# input: data.csv (asl-csv, %d samples)" % len(imu)
+    assert got.text.splitlines()[1] == f"# input: data.csv (asl-csv, {len(imu)} samples)"
     assert body(got.text) == body(want)
     tum = http.get(res["estimate_url"], params={"format": "tum"})
     assert body(tum.text) == body(cli_text(str(csv), "--format", "tum", out=tmp_path / "cli.tum"))

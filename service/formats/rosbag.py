@@ -20,6 +20,7 @@ A ROS 2 bag is copied to a new folder with the same storage (sqlite3 or mcap), a
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -97,7 +98,7 @@ def read_imu(path: str | Path, topic: str | None = None, source: str | None = No
         for conn, log_t, raw in reader.messages(connections=conns):
             try:
                 msg = reader.deserialize(raw, conn.msgtype)
-            except Exception as exc:  # a corrupt message: rosbags raises several kinds
+            except (struct.error, IndexError, ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:  # corrupt
                 raise DataFormatError(f"{chosen}: message {len(vals)} cannot be decoded ({exc})", source=src) from None
             st = msg.header.stamp
             stamps.append(int(st.sec) * 1_000_000_000 + int(st.nanosec))  # (sec, nanosec) → ns
