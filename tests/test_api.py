@@ -327,6 +327,8 @@ def test_network_calibration_job_runs_the_ga(http):
     assert job["status"] == "done", job
     assert job["result"]["method"] == "ga"
     assert job["progress"]["generation"] >= 1 and job["progress"]["best_fitness"] >= 0
+    # the GA's progress says how far it may go (issue 16): the paper's 50 generations at most
+    assert job["progress"]["generations"] == 50 >= job["progress"]["generation"]
     assert job["result"]["best_fitness"] == pytest.approx(job["progress"]["best_fitness"])
     # the noise mean over the segment is what a perfect fit can see: compare with it
     np.testing.assert_allclose(job["result"]["gyro_bias"], np.mean(gyro[:-1], axis=0), rtol=0, atol=2e-3)
