@@ -41,7 +41,11 @@ from service.errors import ConfigError, DataFormatError
 
 IMU_MSGTYPE = "sensor_msgs/msg/Imu"  # rosbags names ROS 1's sensor_msgs/Imu the same way
 ROS2_VERSION = 8  # rosbag2 metadata version written (rosbags writes 8 or 9; 8 is read by Iron and later)
-_READ_ERRORS = (AnyReaderError, Reader1Error, Reader2Error, KeyError, ValueError, OSError)
+# What rosbags raises on a damaged bag, opening it or iterating its messages: its own errors, and, from
+# its parsers, KeyError (an unknown connection id), ValueError/UnicodeDecodeError, struct.error,
+# IndexError, EOFError and AssertionError (its parsers check with assert).
+_READ_ERRORS = (AnyReaderError, Reader1Error, Reader2Error, KeyError, ValueError, OSError, EOFError, struct.error,
+                IndexError, TypeError, AssertionError)
 
 
 @dataclass
@@ -95,16 +99,17 @@ def read_imu(path: str | Path, topic: str | None = None, source: str | None = No
         stamps: list[int] = []
         log_ns: list[int] = []
         vals: list[tuple[float, ...]] = []
-        for conn, log_t, raw in reader.messages(connections=conns):
-            try:
+        try:
+            for conn, log_t, raw in reader.messages(connections=conns):
                 msg = reader.deserialize(raw, conn.msgtype)
-            except (struct.error, IndexError, ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:  # corrupt
-                raise DataFormatError(f"{chosen}: message {len(vals)} cannot be decoded ({exc})", source=src) from None
-            st = msg.header.stamp
-            stamps.append(int(st.sec) * 1_000_000_000 + int(st.nanosec))  # (sec, nanosec) → ns
-            log_ns.append(int(log_t))
-            w, a = msg.angular_velocity, msg.linear_acceleration
-            vals.append((w.x, w.y, w.z, a.x, a.y, a.z))
+                st = msg.header.stamp
+                stamps.append(int(st.sec) * 1_000_000_000 + int(st.nanosec))  # (sec, nanosec) → ns
+                log_ns.append(int(log_t))
+                w, a = msg.angular_velocity, msg.linear_acceleration
+                vals.append((w.x, w.y, w.z, a.x, a.y, a.z))
+        except _READ_ERRORS as exc:  # a damaged bag
+            raise DataFormatError(f"{chosen}: message {len(vals)} (0-based) cannot be read ({exc or type(exc).__name__})",
+                                  source=src) from None
     finally:
         reader.close()
     if not vals:
@@ -180,6 +185,8 @@ def write_copy(src: str | Path, dst: str | Path, topic: str, quat_wxyz: np.ndarr
             raise DataFormatError(f"{topic}: {k} Imu messages for {len(q)} estimates", source=str(s))
     except (Writer1Error, Writer2Error) as exc:
         raise DataFormatError(f"cannot write the bag copy ({exc})", source=str(d)) from None
+    except _READ_ERRORS as exc:  # damaged after read_imu read it
+        raise DataFormatError(f"cannot read the ROS bag ({exc or type(exc).__name__})", source=str(s)) from None
     finally:
         reader.close()
     return k
