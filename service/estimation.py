@@ -98,13 +98,12 @@ def check_method(name: str) -> str:
     if n in catalogue.names():
         if not catalogue.get(n).streams:
             raise ConfigError(f"method {n!r} runs offline only (orinet evaluate); estimate needs one that streams: "
-                              + ", ".join(m for m in catalogue.names() if catalogue.get(m).streams))
+                              + ", ".join(catalogue.streamable_names()))
         return n
     if catalogue.is_model_method(n):
         return n
     raise ConfigError(f"unknown method {name!r}: use orinet (the default model), orinet:NAME (a folder of models/) "
-                      "or a classical method that streams: "
-                      + ", ".join(m for m in catalogue.names() if catalogue.get(m).streams))
+                      "or a classical method that streams: " + ", ".join(catalogue.streamable_names()))
 
 
 def parse_init(text: str | None) -> np.ndarray | None:

@@ -160,6 +160,10 @@ def test_bag_errors_name_the_message(v1, tmp_path):
     bag = write_bag(tmp_path / "rep.bag", ImuData(t, part.gyro_rad_s, part.accel_m_s2), 1)
     with pytest.raises(DataFormatError, match=r"/imu0: message 7 \(0-based, in bag order\): header.stamp .* repeats"):
         rosbag.read_imu(bag)
+    half = tmp_path / "half.bag"
+    half.write_bytes(bag.read_bytes()[: bag.stat().st_size // 2])
+    with pytest.raises(DataFormatError, match="half.bag: .*cannot be read|half.bag: cannot read the ROS bag"):
+        rosbag.read_imu(half)
     junk = tmp_path / "junk.bag"
     junk.write_bytes(b"#ROSBAG V2.0\n" + b"\0" * 64)
     with pytest.raises(DataFormatError, match="cannot read the ROS bag"):
