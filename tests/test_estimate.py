@@ -305,7 +305,7 @@ def test_score_cli_align_option(v1_csv, euroc_root, tmp_path):
                               "--align", "first-state")
     assert rc == 0, err
     theta = float(next(ln.split()[1] for ln in stdout.splitlines() if ln.startswith("theta_d_mean_deg")))
-    assert theta < 3.0  # measured 1.3° over the first 25 s (the ground truth starts after the rest)
+    assert theta < 3.0  # measured 2.33° over the first 25 s (the ground truth starts after the rest)
     rc, stdout, _ = run_cli("score", str(out), "--groundtruth", str(euroc_root / "V1_01_easy"), "--align", "none")
     none = float(next(ln.split()[1] for ln in stdout.splitlines() if ln.startswith("theta_d_mean_deg")))
-    assert none > 10 * theta  # its own heading is not the ground truth's
+    assert none > 10 * theta  # measured 172°: its own heading (and level) is not the ground truth frame
