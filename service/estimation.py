@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service import paths
+from service import leaderboard, paths
 from service.core import catalogue
 from service.core import quaternion as quat
 from service.core.geometry import level_from_accel
@@ -307,8 +307,6 @@ def orientation_covariance(method: str, stddev_deg: float | None = None) -> np.n
     split (`models/RESULTS.json`), split evenly over the three axes (σ = RMSE/√3); zeros ("unknown", as
     imu_filter_madgwick's default orientation_stddev 0) when that is not measured."""
     if stddev_deg is None:
-        from service import leaderboard
-
         name = method
         if name == catalogue.MODEL_METHOD:
             try:

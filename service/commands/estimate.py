@@ -93,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
         write_estimate(args.out, res.t_ns, res.quat_wxyz, args.format, inp.header_lines() + res.header_lines())
         print(f"wrote {len(res.t_ns)} orientations ({args.format}) to {args.out}")
     if args.out_bag is not None:
-        from service.formats import rosbag
+        from service.formats import rosbag  # for a bag only (0.3 s of imports)
 
         cov = orientation_covariance(args.method, args.orientation_stddev)
         n = rosbag.write_copy(args.input, args.out_bag, inp.topic, res.quat_wxyz, cov)

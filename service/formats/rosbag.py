@@ -38,6 +38,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from service.core.types import ImuData
 from service.errors import ConfigError, DataFormatError
+from service.formats.euroc import gap_warnings
 
 IMU_MSGTYPE = "sensor_msgs/msg/Imu"  # rosbags names ROS 1's sensor_msgs/Imu the same way
 ROS2_VERSION = 8  # rosbag2 metadata version written (rosbags writes 8 or 9; 8 is read by Iron and later)
@@ -130,8 +131,6 @@ def read_imu(path: str | Path, topic: str | None = None, source: str | None = No
     if nonfinite.size:
         raise DataFormatError(f"{chosen}: message {int(nonfinite[0])} has a non-finite angular_velocity or "
                               "linear_acceleration", source=src)
-    from service.formats.euroc import gap_warnings
-
     warnings += gap_warnings(t, f"{src} {chosen}")
     return BagImu(ImuData(t, v[:, 0:3].copy(), v[:, 3:6].copy()), chosen, warnings)
 
