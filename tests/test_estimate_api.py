@@ -187,7 +187,7 @@ def test_cancel_a_running_job_stops_it_at_its_next_progress_and_it_never_becomes
     while job.finished_at is None and time.monotonic() < deadline:
         time.sleep(0.01)
     assert job.status == "cancelled" and job.result is None and reports == [] and ended == ["cancelled"]
-    assert [j.job_id for j in store.list()] == [job.job_id]
+    assert [j.job_id for j in store.list_jobs()] == [job.job_id]
     store.shutdown()
 
 
@@ -205,5 +205,5 @@ def test_cancel_a_queued_job_never_starts_it():
         time.sleep(0.01)
     time.sleep(0.05)
     assert first.status == "done" and ran == [] and second.status == "cancelled"
-    assert [j.job_id for j in store.list()] == [second.job_id, first.job_id]  # newest first
+    assert [j.job_id for j in store.list_jobs()] == [second.job_id, first.job_id]  # newest first
     store.shutdown()

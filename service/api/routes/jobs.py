@@ -59,7 +59,7 @@ async def list_jobs(ctx: CtxDep) -> JobsResponse:
     return JobsResponse(jobs=[
         JobSummary(job_id=j.job_id, kind=j.kind, status=j.status, progress=json_safe(j.progress), error=j.error,
                    created_at=j.created_at, finished_at=j.finished_at, status_url=f"/jobs/{j.job_id}")
-        for j in ctx.jobs.list()
+        for j in ctx.jobs.list_jobs()
     ])
 
 

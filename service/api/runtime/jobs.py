@@ -75,7 +75,7 @@ class JobStore:
         with self._lock:
             return sum(1 for j in self._jobs.values() if j.status in ("queued", "running"))
 
-    def list(self) -> list[Job]:
+    def list_jobs(self) -> list[Job]:
         """Every job kept, newest first."""
         with self._lock:
             return list(reversed(self._jobs.values()))
