@@ -217,15 +217,17 @@ def _find_rest(imu: ImuData) -> Rest:
         raise CalibrationError(msg) from None
 
 
-def _check(imu: ImuData, needs_accel: bool, source: str) -> None:
+def _check_samples(imu: ImuData, source: str) -> None:
+    """What the readers already ensure, for callers that build `ImuData` themselves."""
     if len(imu) < 2:
         raise DataFormatError(f"the recording holds {len(imu)} sample(s); an estimate needs at least 2", source=source)
+    if np.any(np.diff(imu.t_ns) <= 0):
+        k = int(np.nonzero(np.diff(imu.t_ns) <= 0)[0][0]) + 1
+        raise DataFormatError(f"sample {k} (0-based): t_ns does not increase", source=source)
     for name, arr in (("gyro", imu.gyro_rad_s), ("accel", imu.accel_m_s2)):
         bad = np.nonzero(~np.all(np.isfinite(arr), axis=1))[0]
         if bad.size:
             raise DataFormatError(f"sample {int(bad[0])} (0-based): {name} is not finite", source=source)
-    if needs_accel and not np.any(imu.accel_m_s2):
-        raise DataFormatError("the accelerometer is zero throughout; this method needs it", source=source)
 
 
 def estimate(imu: ImuData, method: str = catalogue.MODEL_METHOD, init: str | None = INIT_ACCEL,
@@ -240,12 +242,11 @@ def estimate(imu: ImuData, method: str = catalogue.MODEL_METHOD, init: str | Non
     method = check_method(method)
     q_init = parse_init(init)
     choice = rest if isinstance(rest, RestChoice) else RestChoice.parse(rest)
+    _check_samples(imu, source)
     warnings: list[str] = []
     found: Rest | None
     if choice.mode == REST_AUTO:
-        found = _find_rest(imu) if len(imu) >= 3 else None
-        if found is None:
-            raise CalibrationError(f"the recording holds {len(imu)} sample(s); too few to find a rest")
+        found = _find_rest(imu)
     elif choice.mode == "seconds":
         found = _declared_rest(imu, choice.seconds, warnings)
     else:
@@ -272,7 +273,8 @@ def estimate(imu: ImuData, method: str = catalogue.MODEL_METHOD, init: str | Non
         q_rest = None if found is None else orientation_at_rest(imu, found, int(t[0]), q_first, bias_at_rest)
         init_text = ",".join(repr(float(v)) for v in q_first)
     est = Estimator(method, q0_wxyz=q_first)
-    _check(imu, est.needs_accel, source)
+    if est.needs_accel and not np.any(imu.accel_m_s2):
+        raise DataFormatError(f"the accelerometer is zero throughout; {method} needs it", source=source)
     bias = np.zeros(3)
     up = None
     if found is not None:

@@ -309,3 +309,15 @@ def test_score_cli_align_option(v1_csv, euroc_root, tmp_path):
     rc, stdout, _ = run_cli("score", str(out), "--groundtruth", str(euroc_root / "V1_01_easy"), "--align", "none")
     none = float(next(ln.split()[1] for ln in stdout.splitlines() if ln.startswith("theta_d_mean_deg")))
     assert none > 10 * theta  # measured 172°: its own heading (and level) is not the ground truth frame
+
+
+def test_samples_built_by_hand_are_checked(v1_imu):
+    g = v1_imu.gyro_rad_s[:500].copy()
+    g[3, 1] = np.nan
+    bad = ImuData(v1_imu.t_ns[:500], g, v1_imu.accel_m_s2[:500])
+    with pytest.raises(DataFormatError, match=r"sample 3 \(0-based\): gyro is not finite"):
+        estimation.estimate(bad, FAST, rest="none")
+    t = v1_imu.t_ns[:500].copy()
+    t[7] = t[6]
+    with pytest.raises(DataFormatError, match=r"sample 7 \(0-based\): t_ns does not increase"):
+        estimation.estimate(ImuData(t, v1_imu.gyro_rad_s[:500], v1_imu.accel_m_s2[:500]), FAST, rest="none")
