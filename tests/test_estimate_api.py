@@ -32,6 +32,14 @@ def srv():
         yield s
 
 
+@pytest.fixture
+def http(srv):
+    """No keep-alive: these tests run the CLI for seconds between requests, past uvicorn's 5 s keep-alive,
+    and a request on a connection the server is closing meets a reset."""
+    with httpx.Client(base_url=srv.url, timeout=20, limits=httpx.Limits(max_keepalive_connections=0)) as c:
+        yield c
+
+
 @pytest.fixture(scope="module")
 def v1(euroc_root: Path, tmp_path_factory):
     lines = (euroc_root / "V1_01_easy" / IMU_REL).read_text().splitlines()
