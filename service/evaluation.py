@@ -296,8 +296,7 @@ def score_estimate(estimate: est_io.Estimate, sequence: Sequence | GroundTruth,
     """Table IV and V metrics of an estimate file against ground truth (interpolated at its instants).
 
     Only the estimate's samples inside the ground-truth span are scored; the estimate is aligned by
-    `align` (`Align`; default first-state, on the first of them). Adds `samples_outside_groundtruth`
-    and `align`.
+    `align` (`Align`; default first-state, on the first of them). Adds `samples_outside_groundtruth`.
     """
     align = Align(align)
     seq = sequence
@@ -316,7 +315,6 @@ def score_estimate(estimate: est_io.Estimate, sequence: Sequence | GroundTruth,
     est = first_state_align(est, q_gt) if align is Align.FIRST_STATE else quat.make_continuous(quat.normalize(est))
     out = metrics.score(est, q_gt)
     out["samples_outside_groundtruth"] = int(len(mask) - inside)
-    out["align"] = align.value
     return out
 
 

@@ -295,7 +295,7 @@ def test_score_first_state_removes_a_constant_world_rotation_and_none_keeps_it()
     first = score_estimate(est, target, Align.FIRST_STATE)
     none = score_estimate(est, target, "none")
     assert first["theta_d_max_deg"] < 1e-6 and first["samples_outside_groundtruth"] == 1
-    assert none["theta_d_mean_deg"] == pytest.approx(30.0, abs=1e-6) and none["align"] == "none"
+    assert none["theta_d_mean_deg"] == pytest.approx(30.0, abs=1e-6)
 
 
 def test_score_cli_align_option(v1_csv, euroc_root, tmp_path):

@@ -117,7 +117,7 @@ def test_score_reads_a_tum_trajectory(tmp_sequence, tmp_path, capsys):
     assert docs[0]["layout"] == "tum" and docs[1]["layout"] == "asl"
     assert docs[0]["samples"] == len(t) and docs[0]["theta_d_mean_deg"] > 0.1
     for doc in docs:
-        del doc["layout"], doc["estimate"], doc["groundtruth"]
+        del doc["layout"], doc["estimate"], doc["groundtruth"], doc["align"]
     assert docs[0] == pytest.approx(docs[1], rel=1e-12, abs=1e-12)
     bad = tmp_path / "bad.tum"
     bad.write_text("1403715273.26 0 0 0 0 0 0 1\n1403715273.27 0 0 0 0 0 1\n", encoding="utf-8")

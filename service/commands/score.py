@@ -45,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
         raise DataFormatError("not found (expected a ground-truth CSV, a sequence folder or a .zip)",
                               source=str(gt_path))
     est = read_estimate_csv(args.estimate)
-    out = {"estimate": str(args.estimate), "groundtruth": str(gt_path), "layout": est.layout}
+    out = {"estimate": str(args.estimate), "groundtruth": str(gt_path), "layout": est.layout, "align": args.align}
     out.update(score_estimate(est, target, args.align))
     for f in (*METRIC_FIELDS, "samples", "samples_outside_groundtruth"):
         print(f"{f:28s} {out[f]}")
