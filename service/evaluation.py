@@ -17,12 +17,14 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
 
 from service import model_eval, paths
 from service.core import catalogue, metrics
+from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence, align_sequence, first_state_align, groundtruth_at
 from service.core.catalogue import is_model_method
 from service.core.models import read_card, resolve_model_path
@@ -169,6 +171,12 @@ def _run_models(method: str, aligned: list[AlignedSequence], calib_seconds: floa
     return out
 
 
+def scored_samples(seq: Sequence) -> int:
+    """How many IMU samples of `seq` one run scores: those inside the ground-truth span (`align_sequence`)."""
+    gt = seq.groundtruth
+    return int(np.count_nonzero((seq.imu.t_ns >= gt.t_ns[0]) & (seq.imu.t_ns <= gt.t_ns[-1])))
+
+
 def safe_file_stem(method: str) -> str:
     """File name for a method's estimate (`orinet:NAME` → `orinet_NAME`)."""
     return method.replace(":", "_").replace("/", "_")
@@ -181,7 +189,7 @@ def evaluate(
     save_estimates: Path | None = None,
     external: Mapping[str, Path] | None = None,
     tuned_gains: Mapping[str, dict] | None = None,
-    progress: Callable[[str, str], None] | None = None,
+    progress: Callable[[str, str, int, int], None] | None = None,
     calibration: Protocol | str = Protocol.GT,
     models_dir: Path | None = None,
 ) -> EvaluationResult:
@@ -191,7 +199,9 @@ def evaluate(
     layout), scored with `score_estimate`; a sequence without a file gets no row for that name.
     save_estimates: writes `DIR/<seq>/<method>.csv` for every method run here.
     tuned_gains: {method: gains}; read from `tuned_gains.json` when None and a tuned method is asked.
-    progress(sequence, method) is called before each run.
+    progress(sequence, method, done, total) is called after each (sequence, method) run, in samples:
+    `done` the samples scored so far, `total` = every run's samples (the sequence's ground-truth span
+    once per method and per external estimate).
     calibration: the protocol (`segment.Protocol`): `gt` (the benchmark's: the first `calib_seconds` of
     the ground-truth span, measured − true rate) or `rest` (the IMU alone: the rest found in the
     recording; a recording without one is refused with CalibrationError). Every calibrated method, classical
@@ -213,6 +223,16 @@ def evaluate(
         result.estimates[seq.name] = {}
     aligned = list(result.aligned.values())
     protocol = Protocol(calibration)
+    runs = len(names) + len(external or {})
+    total = runs * sum(len(a) for a in aligned)
+    done = 0
+
+    def report(seq_name: str, method: str) -> None:
+        nonlocal done
+        done += len(result.aligned[seq_name])
+        if progress:
+            progress(seq_name, method, done, total)
+
     # One calibration per sequence, shared by every classical calibrated method (the models compute
     # the same one, with their accelerometer alignment, in `model_eval`).
     cals: dict = {}
@@ -228,8 +248,7 @@ def evaluate(
                 if warn is not None:
                     warn = f"{name}: {warn}"
                     result.warnings.append(warn)
-                if progress:
-                    progress(a.name, name)
+                report(a.name, name)
                 est = np.asarray(est, dtype=float)
                 if est.shape != a.quat_gt_wxyz.shape:
                     raise ConfigError(f"{name}: estimate {est.shape} for {a.name}, expected {a.quat_gt_wxyz.shape}")
@@ -242,10 +261,9 @@ def evaluate(
         spec = catalogue.get(name)
         gains = catalogue.gains_for(spec, tuned_gains)
         for a in aligned:
-            if progress:
-                progress(a.name, name)
             est = catalogue.run_offline(spec, a, calib_seconds, gains, calibration=cals.get(a.name) if spec.calibrated else None,
                                         protocol=protocol)
+            report(a.name, name)
             result.estimates[a.name][name] = est
             rows.append(_score_row(a.name, name, est, a.quat_gt_wxyz, calib_seconds if spec.calibrated else None,
                                    a.warnings, attitude_only=spec.attitude_only,
@@ -255,9 +273,9 @@ def evaluate(
             path = Path(folder) / f"{seq.name}.csv"
             if not path.is_file():
                 result.warnings.append(f"{ext_name}: no {path.name} in {folder}; {seq.name} has no {ext_name} row")
+                report(seq.name, ext_name)
                 continue
-            if progress:
-                progress(seq.name, ext_name)
+            report(seq.name, ext_name)
             row = {"sequence": seq.name, "method": ext_name}
             row.update(score_estimate(est_io.read_estimate_csv(path), seq))
             row["calib_seconds"] = None
@@ -276,12 +294,27 @@ def evaluate(
     return result
 
 
-def score_estimate(estimate: est_io.Estimate, sequence: Sequence | GroundTruth) -> dict:
+class Align(StrEnum):
+    """How `score_estimate` puts an estimate into the ground truth's world before scoring.
+
+    `first-state` (the default, the protocol of every table here): one constant world rotation
+    R = q_gt(t0) ⊗ q_est(t0)*, applied on the left of every estimate (`alignment.first_state_align`),
+    t0 the estimate's first sample inside the ground-truth span (the ground truth slerp-interpolated
+    there), so an estimate that starts in its own heading (`orinet estimate --init accel`) is scored on
+    how it moves from there. `none`: scored as it is (an estimate already in the ground truth's world)."""
+
+    FIRST_STATE = "first-state"
+    NONE = "none"
+
+
+def score_estimate(estimate: est_io.Estimate, sequence: Sequence | GroundTruth,
+                   align: Align | str = Align.FIRST_STATE) -> dict:
     """Table IV and V metrics of an estimate file against ground truth (interpolated at its instants).
 
-    Only the estimate's samples inside the ground-truth span are scored; the estimate is first-state
-    aligned on the first of them. Adds `samples_outside_groundtruth`.
+    Only the estimate's samples inside the ground-truth span are scored; the estimate is aligned by
+    `align` (`Align`; default first-state, on the first of them). Adds `samples_outside_groundtruth`.
     """
+    align = Align(align)
     seq = sequence
     if isinstance(sequence, GroundTruth):
         empty = ImuData(np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3)))
@@ -294,7 +327,8 @@ def score_estimate(estimate: est_io.Estimate, sequence: Sequence | GroundTruth) 
             f"[{seq.groundtruth.t_ns[0]}, {seq.groundtruth.t_ns[-1]}] ns; is it the right sequence?",
             source=seq.name,
         )
-    est = first_state_align(estimate.quat_wxyz[mask], q_gt)
+    est = estimate.quat_wxyz[mask]
+    est = first_state_align(est, q_gt) if align is Align.FIRST_STATE else quat.make_continuous(quat.normalize(est))
     out = metrics.score(est, q_gt)
     out["samples_outside_groundtruth"] = int(len(mask) - inside)
     return out
