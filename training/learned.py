@@ -16,7 +16,7 @@ How: every recording is rolled out whole, from its first ground-truth state with
 bias, through the same recursion the service runs (so the filter is trained on the states its own
 errors lead to, over minutes, not on teacher-forced one-step increments), and the parameters descend
 the mean angle to the ground truth over every 10th sample: Levenberg–Marquardt, reweighted so that
-the sum of squares follows the mean angle, with forward-difference Jacobians whose 14 columns are
+the sum of squares follows the mean angle, with forward-difference Jacobians whose columns are
 rolled out together with every recording at once (`rollout_errors`: numpy, P parameter sets × B
 recordings per step).
 
@@ -33,7 +33,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -52,13 +52,15 @@ RV_SCALE = 1e-2
 @dataclass(frozen=True)
 class LearnedParams:
     """What the learned filter learned. gyro_matrix: M (3, 3); accel_rotvec_rad: R_a (3,); gain_rad_s: k;
-    gate_sigma_m_s2: σ (inf: no gate); tau_s: the low-pass (fixed, not learned)."""
+    gate_sigma_m_s2: σ (inf: no gate); tau_s: the low-pass (fixed, not learned); rest_bias_offset_rad_s:
+    Δb, added to a bias measured at rest (the card's `training.rest_bias_offset_rad_s`, not a gain)."""
 
     gyro_matrix: np.ndarray
     accel_rotvec_rad: np.ndarray
     gain_rad_s: float
     gate_sigma_m_s2: float
     tau_s: float = TAU_S
+    rest_bias_offset_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     @staticmethod
     def initial(gain_rad_s: float = 0.1, gate_sigma_m_s2: float = 1.0) -> LearnedParams:
@@ -75,7 +77,8 @@ class LearnedParams:
         e = (np.asarray(self.gyro_matrix) - np.eye(3)) * 1e3
         return (f"k {self.gain_rad_s:.4f} rad/s, σ {self.gate_sigma_m_s2:.3f} m/s², "
                 f"R_a {math.degrees(float(np.linalg.norm(self.accel_rotvec_rad))):.3f}°, "
-                f"E (1e-3) diag {np.round(np.diag(e), 3).tolist()} |E| {np.linalg.norm(e):.3f}")
+                f"E (1e-3) diag {np.round(np.diag(e), 3).tolist()} |E| {np.linalg.norm(e):.3f}, "
+                f"Δb {np.round(np.asarray(self.rest_bias_offset_rad_s) * 1e3, 3).tolist()} mrad/s")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -102,6 +105,7 @@ class Rollout:
     quat_gt_wxyz: np.ndarray  # (K, 4)
     seg_accel: np.ndarray  # (S, 3) the calibration segment's raw accelerometer
     seg_quat_wxyz: np.ndarray  # (S, 4) its orientation (ground truth, or the rest's)
+    rest: bool = False  # calibrated at a rest: the learned offset Δb applies
 
 
 def lowpass(t_ns: np.ndarray, accel_m_s2: np.ndarray, tau_s: float) -> np.ndarray:
@@ -133,29 +137,37 @@ def prepare(a: AlignedSequence, cal: Calibration, calib_seconds: float, tau_s: f
         seg_q = np.broadcast_to(cal.quat_rest_wxyz, (len(seg_acc), 4))
         g_mean, w_mean = np.asarray(cal.gyro_bias_rad_s, dtype=float), np.zeros(3)
     return Rollout(a.name, a.gyro_rad_s - g_mean, w_mean, a.dt_s, lowpass(a.t_ns, a.accel_m_s2, tau_s),
-                   a.quat_gt_wxyz, np.asarray(seg_acc, dtype=float), np.asarray(seg_q, dtype=float))
+                   a.quat_gt_wxyz, np.asarray(seg_acc, dtype=float), np.asarray(seg_q, dtype=float),
+                   cal.protocol is Protocol.REST)
 
 
 # ----------------------------------------------------------------------------------------------
 # The rollouts, many parameter sets × many recordings at once (numpy), and the fit
 # ----------------------------------------------------------------------------------------------
 
-PARAM_NAMES = tuple(f"E{r}{c}" for r in range(3) for c in range(3)) + ("rv_x", "rv_y", "rv_z", "log_k", "log_sigma")
+OFFSET_SCALE = 1e-3  # Δb in mrad/s
+PARAM_NAMES = (tuple(f"E{r}{c}" for r in range(3) for c in range(3)) + ("rv_x", "rv_y", "rv_z", "log_k", "log_sigma")
+               + ("db_x", "db_y", "db_z"))
 PART_SLICES = {"gyro_matrix": slice(0, 9), "accel_rotvec_rad": slice(9, 12), "gain_rad_s": slice(12, 13),
-               "gate_sigma_m_s2": slice(13, 14)}
+               "gate_sigma_m_s2": slice(13, 14), "rest_bias_offset_rad_s": slice(14, 17)}
 ALL_PARTS = frozenset(PART_SLICES)
+# What the recipe learns: M stays I. Decided on validation (EuRoC training flights, leave one out, the first
+# three folds): with M (and its prior) the held-out flights scored 0.804 / 0.958 / 0.347°, without it
+# 0.738 / 0.691 / 0.356°.
+RECIPE_PARTS = frozenset({"accel_rotvec_rad", "gain_rad_s", "gate_sigma_m_s2", "rest_bias_offset_rad_s"})
 
 
 def to_vector(p: LearnedParams) -> np.ndarray:
-    """The optimiser's 14 numbers: E in 1e-3, R_a in 1e-2 rad, log k, log σ."""
+    """The optimiser's 17 numbers: E in 1e-3, R_a in 1e-2 rad, log k, log σ, Δb in mrad/s."""
     sig = p.gate_sigma_m_s2 if math.isfinite(p.gate_sigma_m_s2) else 1e6
     return np.concatenate([((np.asarray(p.gyro_matrix) - np.eye(3)) / E_SCALE).reshape(9),
-                           np.asarray(p.accel_rotvec_rad) / RV_SCALE, [math.log(p.gain_rad_s), math.log(sig)]])
+                           np.asarray(p.accel_rotvec_rad) / RV_SCALE, [math.log(p.gain_rad_s), math.log(sig)],
+                           np.asarray(p.rest_bias_offset_rad_s) / OFFSET_SCALE])
 
 
 def from_vector(x: np.ndarray, tau_s: float = TAU_S) -> LearnedParams:
     return LearnedParams(np.eye(3) + x[:9].reshape(3, 3) * E_SCALE, x[9:12] * RV_SCALE, float(math.exp(x[12])),
-                         float(math.exp(x[13])), tau_s)
+                         float(math.exp(x[13])), tau_s, x[14:17] * OFFSET_SCALE)
 
 
 @dataclass
@@ -172,6 +184,7 @@ class _Batch:
     mask: np.ndarray  # (B, K) True on a recording's own samples
     seg_accel: list[np.ndarray]
     seg_quat: list[np.ndarray]
+    rest: np.ndarray  # (B,) 1.0 where the rollout was calibrated at a rest (Δb applies)
 
 
 def _batch(rollouts: list[Rollout]) -> _Batch:
@@ -184,7 +197,8 @@ def _batch(rollouts: list[Rollout]) -> _Batch:
         gyro[i, :n], acc[i, :n], dt[i, : n - 1], qgt[i, :n], mask[i, :n] = (
             r.gyro_centered, r.acc_lp, r.dt_s, r.quat_gt_wxyz, True)
     return _Batch(gyro, np.stack([r.seg_true_rate for r in rollouts]), dt, acc, np.linalg.norm(acc, axis=-1),
-                  qgt[:, 0].copy(), qgt, mask, [r.seg_accel for r in rollouts], [r.seg_quat_wxyz for r in rollouts])
+                  qgt[:, 0].copy(), qgt, mask, [r.seg_accel for r in rollouts], [r.seg_quat_wxyz for r in rollouts],
+                  np.array([1.0 if r.rest else 0.0 for r in rollouts]))
 
 
 def _rotations(rv: np.ndarray) -> np.ndarray:
@@ -200,7 +214,7 @@ def quat_matrices(q: np.ndarray) -> np.ndarray:
 
 
 def rollout_errors(xs: np.ndarray, b: _Batch, stride: int) -> np.ndarray:
-    """The rotation-vector error (rad, body frame: log(q_gtᵀ ⊗ q)) of P parameter sets `xs` (P, 14) on every
+    """The rotation-vector error (rad, body frame: log(q_gtᵀ ⊗ q)) of P parameter sets `xs` (P, 17) on every
     recording of `b`, every `stride`-th sample: (P, B, K // stride, 3). The same recursion as
     `TiltCorrectedIntegrator` (to rounding), all P × B filters advancing together."""
     p_n = len(xs)
@@ -212,6 +226,9 @@ def rollout_errors(xs: np.ndarray, b: _Batch, stride: int) -> np.ndarray:
         world = np.einsum("kij,pjl,kl->pi", quat_matrices(sq), ras, sa) / len(sa)
         ups[:, i] = world / np.linalg.norm(world, axis=-1, keepdims=True)
     om_g = np.einsum("pij,bkj->pbki", mats, b.gyro) + b.w_mean[None, :, None, :]  # M·(g − b_M), (P, B, K, 3)
+    if b.rest.any():  # at a rest the bias is b + Δb: M·(g − ḡ − Δb)
+        mdb = np.einsum("pij,pj->pi", mats, xs[:, 14:17] * OFFSET_SCALE)  # (P, 3)
+        om_g -= (b.rest[None, :, None] * mdb[:, None, :])[:, :, None, :]
     ahat = np.einsum("pij,bkj->pbki", ras, b.acc / b.acc_norm[..., None])
     gate = k_gain[:, None, None] * np.exp(-(((b.acc_norm[None] - GRAVITY_M_S2) / sigma[:, None, None]) ** 2))
     cgain = ahat * gate[..., None]
@@ -251,7 +268,7 @@ def fit(rollouts: list[Rollout], init: LearnedParams | None = None, learn: froze
     be traded against a scale factor the motion barely excites. A real IMU's E is ~1e-3."""
     init = init or LearnedParams.initial()
     x = to_vector(init)
-    free = np.concatenate([np.arange(14)[PART_SLICES[p]] for p in sorted(learn)]) if learn else np.array([], int)
+    free = np.concatenate([np.arange(17)[PART_SLICES[p]] for p in sorted(learn)]) if learn else np.array([], int)
     if len(free) == 0:
         return init
     b = _batch(rollouts)
@@ -307,8 +324,10 @@ def run(a: AlignedSequence, params: LearnedParams, cal: Calibration, calib_secon
 
 
 def calibration(a: AlignedSequence, protocol: Protocol | str, calib_seconds: float, params: LearnedParams) -> Calibration:
-    """The protocol's calibration for the learned filter: the up measured with R_a, a `gt` bias with M."""
-    return calibrate(a, protocol, calib_seconds, np.asarray(params.accel_rotvec_rad), np.asarray(params.gyro_matrix))
+    """The protocol's calibration for the learned filter: the up measured with R_a, a `gt` bias with M, a
+    `rest` bias plus the learned offset Δb."""
+    cal = calibrate(a, protocol, calib_seconds, np.asarray(params.accel_rotvec_rad), np.asarray(params.gyro_matrix))
+    return cal.with_bias_offset(params.rest_bias_offset_rad_s) if cal.protocol is Protocol.REST else cal
 
 
 def theta_mean_deg(est: np.ndarray, a: AlignedSequence) -> float:

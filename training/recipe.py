@@ -153,40 +153,67 @@ def tilt_candidate(seqs: list[AlignedSequence], calib_seconds: float, align: boo
     return res
 
 
+def _rest_calibrations(seqs: list[AlignedSequence], calib_seconds: float) -> dict[str, Calibration] | None:
+    """Each recording's rest calibration (R_a = I), or None when one of them has no rest."""
+    try:
+        return {a.name: calibrate(a, Protocol.REST, calib_seconds) for a in seqs}
+    except CalibrationError:
+        return None
+
+
 def learned_filter_candidate(seqs: list[AlignedSequence], calib_seconds: float, log: Callable[[str], None],
                              iterations: int = LEARNED_ITERATIONS) -> CandidateResult:
-    """The learned filter (`training.learned`): per fold M, R_a, k, σ learned on the others through whole
-    rollouts (the benchmark's calibration), the held-out recording scored with the service's own
-    `sins-tilt` streamer and those gains. Its ablation (the same filter with nothing learned: M = I,
-    R_a = I, the starting k and σ) is scored on every recording too, in `extra["ablation"]`."""
+    """The learned filter (`training.learned`): per fold R_a, k, σ and the rest-to-flight offset Δb learned
+    on the others through whole rollouts, each recording rolled out twice when it has a rest (with the
+    benchmark's calibration, and with its rest's bias + Δb), the held-out recording scored with the
+    service's own `sins-tilt` streamer and those gains under both. Its ablation (nothing learned:
+    R_a = I, the starting k and σ, Δb = 0) is scored on every recording too, in `extra["ablation"]`."""
     t0 = time.perf_counter()
     init = learned.LearnedParams.initial()
+    rests = _rest_calibrations(seqs, calib_seconds)
+    parts = learned.RECIPE_PARTS if rests else learned.RECIPE_PARTS - {"rest_bias_offset_rad_s"}
+    gt_rolls = {a.name: learned.prepare(a, learned.calibration(a, Protocol.GT, calib_seconds, init), calib_seconds)
+                for a in seqs}
+    rest_rolls = ({a.name: learned.prepare(a, rests[a.name], calib_seconds) for a in seqs} if rests else {})
 
     def fit_on(group: list[AlignedSequence]) -> learned.LearnedParams:
-        rolls = [learned.prepare(a, learned.calibration(a, Protocol.GT, calib_seconds, init), calib_seconds)
-                 for a in group]
-        return learned.fit(rolls, init, iterations=iterations, log=lambda m: log("  " + m))
+        rolls = [gt_rolls[a.name] for a in group] + [rest_rolls[a.name] for a in group if a.name in rest_rolls]
+        return learned.fit(rolls, init, learn=parts, iterations=iterations, log=lambda m: log("  " + m))
 
-    def score(a: AlignedSequence, p: learned.LearnedParams) -> float:
-        return _theta_mean_deg(learned.run(a, p, learned.calibration(a, Protocol.GT, calib_seconds, p), calib_seconds), a)
+    def score(a: AlignedSequence, p: learned.LearnedParams, protocol: Protocol) -> float:
+        return _theta_mean_deg(learned.run(a, p, learned.calibration(a, protocol, calib_seconds, p), calib_seconds), a)
 
-    folds, chosen = {}, {}
+    def no_offset(p: learned.LearnedParams) -> learned.LearnedParams:
+        return learned.LearnedParams(p.gyro_matrix, p.accel_rotvec_rad, p.gain_rad_s, p.gate_sigma_m_s2, p.tau_s)
+
+    folds, chosen, rest_with, rest_without = {}, {}, {}, {}
     for i, held in enumerate(seqs):
         log(f"  {LEARNED_FILTER}: fold {i + 1}/{len(seqs)} (held out {held.name})")
         p = fit_on([a for j, a in enumerate(seqs) if j != i])
-        folds[held.name] = score(held, p)
-        chosen[held.name] = {"method": "sins-tilt", "gains": p.gains()}
-        log(f"  {LEARNED_FILTER}: {held.name} {folds[held.name]:.4f}° ({p.describe()})")
+        folds[held.name] = score(held, p, Protocol.GT)
+        chosen[held.name] = {"method": "sins-tilt", "gains": p.gains(),
+                             "rest_bias_offset_rad_s": [float(v) for v in p.rest_bias_offset_rad_s]}
+        if rests:
+            rest_with[held.name] = score(held, p, Protocol.REST)
+            rest_without[held.name] = score(held, no_offset(p), Protocol.REST)
+        log(f"  {LEARNED_FILTER}: {held.name} {folds[held.name]:.4f}°"
+            + (f", rest {rest_with[held.name]:.4f}° ({rest_without[held.name]:.4f}° without Δb)" if rests else "")
+            + f" ({p.describe()})")
     log(f"  {LEARNED_FILTER}: the final fit on all {len(seqs)} recordings")
     final = fit_on(seqs)
-    off = {a.name: score(a, init) for a in seqs}
+    off = {a.name: score(a, init, Protocol.GT) for a in seqs}
+    extra = {"ablation": {"nothing_learned": {"gains": init.gains(), "folds_deg": off,
+                                              "mean_deg": float(np.mean(list(off.values())))}},
+             "iterations": iterations, "parts": sorted(parts), "final_describe": final.describe(),
+             "final_rest_bias_offset_rad_s": [float(v) for v in final.rest_bias_offset_rad_s] if rests else None}
+    if rests:
+        extra["rest_folds"] = {"with": rest_with, "without": rest_without}
+        extra["ablation"]["nothing_learned"]["rest_folds_deg"] = {a.name: score(a, init, Protocol.REST) for a in seqs}
     res = CandidateResult(LEARNED_FILTER, True, folds, chosen, {"method": "sins-tilt", "gains": final.gains()},
-                          time.perf_counter() - t0,
-                          {"ablation": {"nothing_learned": {"gains": init.gains(), "folds_deg": off,
-                                                            "mean_deg": float(np.mean(list(off.values())))}},
-                           "iterations": iterations, "final_describe": final.describe()})
+                          time.perf_counter() - t0, extra)
     log(f"  {LEARNED_FILTER}: leave-one-out mean θ_D {res.mean_deg:.4f}° (nothing learned: "
-        f"{res.extra['ablation']['nothing_learned']['mean_deg']:.4f}°; {res.seconds:.0f} s)")
+        f"{extra['ablation']['nothing_learned']['mean_deg']:.4f}°"
+        + (f"; rest {np.mean(list(rest_with.values())):.4f}°" if rests else "") + f"; {res.seconds:.0f} s)")
     return res
 
 
@@ -221,6 +248,19 @@ def rest_offset(result: CandidateResult, seqs: list[AlignedSequence], calib_seco
     the other recordings is added to recording i's rest bias, and the winner (with its fold parameters)
     is scored on i under the `rest` protocol, with and without it. The offset is kept only if it helps on
     held-out recordings; it is the mean d over all. Recordings without a rest: not learned (the reason)."""
+    if result.name == LEARNED_FILTER:  # Δb was learned with the rest of the filter, fold by fold
+        rf = result.extra.get("rest_folds")
+        if not rf:
+            log("  rest offset: not learned (a recording has no rest)")
+            return {"learned": False, "reason": "a recording has no rest"}
+        m0, m1 = float(np.mean(list(rf["without"].values()))), float(np.mean(list(rf["with"].values())))
+        keep = m1 < m0
+        offset = result.extra["final_rest_bias_offset_rad_s"]
+        log(f"  rest offset for {result.name}: rest protocol leave-one-out mean θ_D {m0:.4f}° → {m1:.4f}° with the "
+            f"learned Δb ({'kept' if keep else 'not kept'}); Δb {np.round(np.asarray(offset) * 1e3, 3).tolist()} mrad/s")
+        return {"learned": keep, "offset_rad_s": offset if keep else None,
+                "rest_validation_deg": {"without": m0, "with": m1, "folds_without": rf["without"],
+                                        "folds_with": rf["with"]}}
     try:
         rv_of = {a.name: _alignment_of(result, result.chosen[a.name]) for a in seqs}
         rest = [calibrate(a, Protocol.REST, calib_seconds, rv_of[a.name]) for a in seqs]
@@ -260,15 +300,39 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
         results += [tilt_candidate(seqs, calib_seconds, True, log), tilt_candidate(seqs, calib_seconds, False, log)]
         if learned_iterations > 0:
             results.append(learned_filter_candidate(seqs, calib_seconds, log, learned_iterations))
-    best = min(results, key=lambda r: r.mean_deg)
+    # The rank. With a rest in every recording, a deployed user's case counts as much as the benchmark's:
+    # candidates are ranked by the mean of their gt and rest leave-one-out figures (rest: with the offset
+    # each learns, when it helps on held-out recordings). Without rests, by the gt figure alone.
+    offsets: dict[str, dict] = {}
+    if _rest_calibrations(seqs, calib_seconds) is not None:
+        log("recipe: every recording has a rest: ranking by the mean of the gt and rest leave-one-out figures")
+        for r in results:
+            offsets[r.name] = rest_offset(r, seqs, calib_seconds, log)
+
+    def rest_deg(r: CandidateResult) -> float | None:
+        o = offsets.get(r.name)
+        if not o or "rest_validation_deg" not in o:
+            return None
+        v = o["rest_validation_deg"]
+        return v["with"] if o["learned"] else v["without"]
+
+    def rank(r: CandidateResult) -> float:
+        rd = rest_deg(r)
+        return r.mean_deg if rd is None or not offsets else 0.5 * (r.mean_deg + rd)
+
+    best = min(results, key=rank)
     log(f"recipe: winner {best.name} ({'learned' if best.learned else 'classical'}), "
-        f"{best.mean_deg:.4f}° leave-one-out mean θ_D ({time.perf_counter() - t0:.0f} s)")
-    offset = rest_offset(best, seqs, calib_seconds, log)
+        f"{best.mean_deg:.4f}° leave-one-out mean θ_D"
+        + (f", rest {rest_deg(best):.4f}°" if rest_deg(best) is not None else "")
+        + f" ({time.perf_counter() - t0:.0f} s)")
+    offset = offsets[best.name] if best.name in offsets else rest_offset(best, seqs, calib_seconds, log)
     return {
         "rest_bias_offset": offset,
         "winner": best.name,
         "learned": best.learned,
         "validation": {r.name: round(r.mean_deg, 4) for r in results},
+        "validation_rest": {r.name: round(rest_deg(r), 4) for r in results if rest_deg(r) is not None},
+        "rank": "mean of gt and rest" if offsets else "gt",
         "rule": "leave one recording out: parameters chosen on the others, the held-out recording scored "
                 "whole (mean θ_D, first-state aligned, every sample); mean over folds",
         "calib_seconds": calib_seconds,
@@ -292,11 +356,15 @@ def write_classical(out_dir: Path, recipe: dict, sample_rate_hz: float) -> Path:
 def fold_table(recipe: dict) -> str:
     """The leave-one-out table as Markdown: candidates × held-out recordings, and the mean."""
     names = recipe["recordings"]
-    lines = ["| candidate | " + " | ".join(names) + " | mean |", "|---" * (len(names) + 2) + "|"]
+    rest = recipe.get("validation_rest") or {}
+    lines = ["| candidate | " + " | ".join(names) + " | mean | rest mean |", "|---" * (len(names) + 3) + "|"]
     for cand, r in sorted(recipe["candidates"].items(), key=lambda kv: kv[1]["mean_deg"]):
         cells = [f"{r['folds_deg'][n]:.3f}" for n in names]
         lines.append(f"| {cand}{' (learned)' if r['learned'] else ''} | " + " | ".join(cells)
-                     + f" | **{r['mean_deg']:.3f}** |")
+                     + f" | **{r['mean_deg']:.3f}** | {rest[cand]:.3f} |" if cand in rest else
+                     f"| {cand}{' (learned)' if r['learned'] else ''} | " + " | ".join(cells)
+                     + f" | **{r['mean_deg']:.3f}** | – |")
+    lines.append(f"\nwinner: {recipe['winner']} (ranked by {recipe.get('rank', 'gt')})")
     return "\n".join(lines)
 
 
@@ -317,6 +385,7 @@ def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_sec
     # One line per candidate with its result (there is no bar to hide): printed with --no-progress too.
     recipe = run_recipe(seqs, calib_seconds, log=lambda msg: print(msg, flush=True), learned_iterations=learned_iterations)
     record = {"winner": recipe["winner"], "learned": recipe["learned"], "validation": recipe["validation"],
+              "validation_rest": recipe["validation_rest"], "rank": recipe["rank"],
               "rule": recipe["rule"], "calib_seconds": calib_seconds,
               "rest_bias_offset": {k: v for k, v in recipe["rest_bias_offset"].items()
                                    if k in ("learned", "offset_rad_s", "rest_validation_deg", "reason")}}
