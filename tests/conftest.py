@@ -24,6 +24,10 @@ from service.core.types import Sequence
 
 REPO = Path(__file__).resolve().parents[1]
 
+# The service keeps sessions and jobs in a SQLite file by default; tests that do not ask for a store
+# get one in memory per app (no file in the working tree, no state shared between tests).
+os.environ.setdefault("ORINET_STATE_BACKEND", "memory")
+
 
 def euroc_path() -> Path:
     return paths.euroc_root()

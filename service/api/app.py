@@ -26,6 +26,8 @@ from service.api.errors import CloseCode, install_handlers
 from service.api.routes import ROUTERS
 from service.api.routes.health import service_version
 from service.api.runtime.context import AppContext
+from service.api.runtime.durable import short_id
+from service.api.runtime.watchdog import stall_watchdog
 from service.api.runtime.middleware import (
     BodyLimitMiddleware,
     RateLimitMiddleware,
@@ -65,7 +67,7 @@ async def _expire_loop(ctx: AppContext) -> None:
     while True:
         await asyncio.sleep(ctx.settings.expiry_check_interval_s)
         for s in ctx.sessions.idle_expired():
-            log.info("session %s… expired after %.0f s idle", s.session_id[:6], s.idle_s())
+            log.info("session %s expired after %.0f s idle", short_id(s.session_id), s.idle_s())
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -76,16 +78,24 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         ctx.worker.start()
+        if ctx.durable is not None:
+            failed = ctx.durable.recover_jobs(ctx.jobs)
+            if failed:
+                log.warning("%d job(s) were queued or running when the server stopped: marked failed", failed)
         expiry = asyncio.create_task(_expire_loop(ctx))
+        watchdog = asyncio.create_task(stall_watchdog(ctx))
         try:
             yield
         finally:
             expiry.cancel()
+            watchdog.cancel()
             for s in ctx.sessions.all():
                 if s._connection is not None:
                     s._connection(int(CloseCode.SERVICE_RESTART), "server shutting down")
             ctx.worker.stop()
             ctx.jobs.shutdown()
+            if ctx.durable is not None:
+                ctx.durable.close()
 
     app = FastAPI(
         title="OriNet orientation service",

@@ -91,6 +91,7 @@ class ErrorCode(str, Enum):
     MISSING_ACCEL = "missing_accel"  # the method needs accel and the sample has none
     SESSION_FLUSHED = "session_flushed"  # samples after {"flush": true}
     GAP = "gap"  # a gap in t_ns over Settings.max_gap_periods sample periods (session option on_gap: error)
+    STALLED = "stalled"  # the frame's inference round ran over Settings.inference_stall_abort_s (runtime.watchdog)
 
 
 class CloseCode(IntEnum):

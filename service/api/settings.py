@@ -13,7 +13,9 @@ CORS is closed unless `ORINET_CORS_ORIGINS` lists origins. A per-client rate lim
 
 from __future__ import annotations
 
-from pydantic import Field, SecretStr
+from typing import Literal
+
+from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -59,6 +61,21 @@ class Settings(BaseSettings):
         30.0, gt=0, description="an inference round (every request taken at once, up to worker_max_batch pushes) "
                                 "running longer than this makes GET /health answer 503 (stalled)"
     )
+    inference_stall_abort_s: float = Field(
+        120.0, gt=0, description="an inference round running longer than this is given up (runtime.watchdog): its "
+        "sessions get an error frame `stalled` and are restored to their last saved state, the requests waiting "
+        "behind it go to a new inference thread"
+    )
+    state_backend: Literal["sqlite", "redis", "memory"] = Field(
+        "sqlite", description="where sessions and jobs are kept (runtime.store): a SQLite file (state_path), a Redis "
+        "shared by replicas (redis_url), or memory (lost on restart); redis is chosen when redis_url is set"
+    )
+    state_path: str = Field("orinet-state.sqlite", description="the SQLite state file (relative: to the working directory)")
+    redis_url: str | None = Field(None, description="redis://HOST:PORT/DB of the store replicas share")
+    replica_id: str = Field("local", description="this replica's name in the job table (its unfinished jobs fail on restart)")
+    durable_reply_frames: int = Field(
+        4, ge=0, description="reply frames kept with a session's snapshot, sent again as the backlog after a restore"
+    )
     job_workers: int = Field(2, ge=1, description="threads running calibration/evaluation jobs")
     max_jobs_kept: int = Field(64, ge=1, description="finished jobs kept for GET /jobs; the oldest go first")
     max_pending_jobs: int = Field(16, ge=1, description="queued + running jobs at once; one more → 503")
@@ -70,6 +87,12 @@ class Settings(BaseSettings):
     calibration_max_seconds: float = Field(
         30.0, gt=0, description="longest stationary calibration segment accepted, in seconds of samples"
     )
+
+    @model_validator(mode="after")
+    def _redis_when_url(self) -> Settings:
+        if self.redis_url and "state_backend" not in self.model_fields_set:
+            object.__setattr__(self, "state_backend", "redis")
+        return self
 
     def ws_max_size_bytes(self) -> int:
         """The transport's hard frame limit (uvicorn `ws_max_size`): above it the connection closes with 1009.

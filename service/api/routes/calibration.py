@@ -166,7 +166,14 @@ def _world_up(ctx: AppContext, session: Session, segment: Segment, how: MethodCa
         ctx.worker.call(session.target, "set_world_up", up)
     except SessionError as exc:  # samples already streamed: the frame stays as it was
         return {"world_up": [float(v) for v in up], "world_up_applied": False, "world_up_note": str(exc)}
+    _save(ctx, session, ("set_world_up", up))
     return {"world_up": [float(v) for v in up], "world_up_applied": True}
+
+
+def _save(ctx: AppContext, session: Session, op: tuple | None = None) -> None:
+    """The session's new state into the durable store (`runtime.durable`)."""
+    if ctx.durable is not None:
+        ctx.durable.save(session, op=op)
 
 
 def submit(ctx: AppContext, session: Session, segment: Segment) -> Job:
@@ -198,6 +205,7 @@ def submit(ctx: AppContext, session: Session, segment: Segment) -> Job:
         extra.update(_world_up(ctx, session, segment, rest))
         ctx.worker.call(session.target, "set_bias", bias)
         session.gyro_bias_rad_s = bias.copy()
+        _save(ctx, session, ("set_bias", bias))
         return {
             "session_id": session.session_id,
             "method": how.value,
@@ -214,6 +222,7 @@ def submit(ctx: AppContext, session: Session, segment: Segment) -> Job:
             "gyro_bias": (job.result or {}).get("gyro_bias") if job.status == "done" else session.calibration.get("gyro_bias"),
             "error": job.error,
         }
+        _save(ctx, session)
 
     def queued(job: Job) -> None:
         session.calibration = {**session.calibration, "status": "queued", "job_id": job.job_id, "error": None}

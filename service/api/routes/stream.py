@@ -31,6 +31,11 @@ Protocol (JSON text frames):
   first to finish closing (a quick reconnect), else it is closed with 4409.
 - Close codes: `service.api.errors.CloseCode` (4404 unknown session, 4409 already connected,
   4401 unauthorised, 4410 session deleted, 1011 internal error, 1012 server shutdown).
+- Sessions are durable (`service.api.runtime.durable`): each applied frame is saved before its reply
+  is sent; after a restart, a `kill -9` or on another replica the session is read back on connect,
+  and the first frame's `backlog` then repeats the last replies (`ORINET_DURABLE_REPLY_FRAMES`):
+  drop the quaternions whose `t_ns` you already hold. An error frame `stalled`: the frame's inference
+  round was given up (`service.api.runtime.watchdog`); nothing of it was applied, resend after `last_t_ns`.
 - Disconnecting keeps the session (until it idles out); frames read but not yet applied when the
   client went away are discarded, so `last_t_ns` tells exactly what was applied.
 
@@ -46,6 +51,7 @@ from fastapi import APIRouter, WebSocket
 from service.api.errors import AlreadyConnected, CloseCode, UnknownSession
 from service.api.routes.deps import WsCtxDep
 from service.api.runtime.connection import Connection
+from service.errors import OriNetError
 
 router = APIRouter(tags=["stream"])
 
@@ -56,10 +62,13 @@ RECONNECT_GRACE_S = 1.0  # a second connection waits this long for the first to 
 async def stream(websocket: WebSocket, session_id: str, ctx: WsCtxDep) -> None:
     """Stream IMU samples and receive quaternions (see the module docstring for the protocol)."""
     await websocket.accept()
-    try:
-        session = ctx.sessions.get(session_id)
+    try:  # in a thread: a session restored from the durable store may load its model
+        session = await asyncio.to_thread(ctx.sessions.get, session_id, True)
     except UnknownSession:
         await websocket.close(int(CloseCode.UNKNOWN_SESSION), "unknown or expired session")
+        return
+    except OriNetError as exc:  # stored, but not restorable here (its model is not installed, another version)
+        await websocket.close(int(CloseCode.INTERNAL), f"the stored session could not be restored: {exc}"[:120])
         return
     conn = Connection(websocket, session, ctx)
     loop = asyncio.get_running_loop()

@@ -24,7 +24,8 @@ from fastapi import WebSocket, WebSocketDisconnect
 from service.api.errors import CloseCode, ErrorCode, FrameError, error_frame
 from service.api.runtime.context import AppContext
 from service.api.runtime.sessions import Session
-from service.api.runtime.worker import WorkerStopped
+from service.api.runtime.durable import short_id
+from service.api.runtime.worker import RoundAbandoned, WorkerStopped
 from service.api.schemas import MAX_ABS_ACCEL_M_S2, MAX_ABS_GYRO_RAD_S
 from service.core.streaming import Emitted, Samples
 from service.errors import GapError, OriNetError
@@ -212,6 +213,7 @@ class Connection:
         self.gone = asyncio.Event()  # client went away, or the server wants to close
         self.close_with: tuple[int, str] | None = None
         self.pending_warnings: list[str] = []  # raised by a frame, sent with the next reply frame
+        self._applied: tuple | None = None  # (op, payload) the last frame gave the streamer, to save
 
     def request_close(self, code: int, reason: str) -> None:
         """Ask the connection to close (session deleted, server shutdown). Call on the event loop."""
@@ -275,6 +277,8 @@ class Connection:
                 if self.gone.is_set() or item is _DISCONNECT:
                     break
                 frames, fatal = await self._answer(item)
+                if self._applied is not None:  # durable before the reply leaves (runtime.durable)
+                    await self._save(frames)
                 if not await self._send(frames):
                     break
                 if fatal is not None:
@@ -288,6 +292,22 @@ class Connection:
             with contextlib.suppress(Exception):
                 await self.ws.close(*self.close_with)
 
+    async def _save(self, frames: list[str]) -> None:
+        op, self._applied = self._applied, None
+        if self.ctx.durable is None:
+            return
+        try:
+            await asyncio.to_thread(self.ctx.durable.save, self.session, frames, op)
+        except Exception:  # the stream goes on; a restore would resume from an older save
+            log.exception("session %s: could not save its state", short_id(self.session.session_id))
+
+    async def _stalled(self, exc: RoundAbandoned) -> str:
+        """The frame's round was given up (`runtime.watchdog`): back to the last saved state."""
+        s = self.session
+        if self.ctx.durable is not None:
+            await asyncio.to_thread(self.ctx.durable.reset, s, self.ctx.sessions)
+        return self._error(FrameError(ErrorCode.STALLED, f"{exc} (last_t_ns {s.last_t_ns})"))
+
     def _warn(self, warnings: list[str]) -> None:
         """Keep warnings on the session (the next connection's first frame lists them) and send each once,
         with the next reply frame (`warnings`: a batch reply, or the first quaternion frame of a sample)."""
@@ -295,7 +315,7 @@ class Connection:
             self.session.warnings.extend(warnings)
             self.pending_warnings.extend(warnings)
             for w in warnings:
-                log.info("session %s…: %s", self.session.session_id[:6], w)
+                log.info("session %s: %s", short_id(self.session.session_id), w)
 
     def _error(self, exc: BaseException) -> str:
         frame = error_frame(exc)
@@ -329,6 +349,7 @@ class Connection:
             if what == "flush":
                 emitted = await self.ctx.worker.run(s.target, "flush")
                 s.flushed = True
+                self._applied = ("flush", None)
             elif len(samples) == 0:
                 emitted = Emitted.empty()
             else:
@@ -340,6 +361,7 @@ class Connection:
                     raise
                 internal = Samples(admitted.t_ns, samples.gyro_rad_s, samples.accel_m_s2)
                 emitted = await self.ctx.worker.run(s.target, "push", internal)
+                self._applied = ("push", internal)
                 s.samples_in += len(samples)
                 s.last_t_ns = int(samples.t_ns[-1])
                 self.ctx.metrics.samples_in.labels(s.method.name).inc(len(samples))
@@ -360,10 +382,12 @@ class Connection:
             if self.pending_warnings:
                 reply["warnings"], self.pending_warnings = self.pending_warnings, []
             return [_dumps(reply)], None
+        except RoundAbandoned as exc:
+            return [await self._stalled(exc)], None
         except WorkerStopped as exc:
             return [self._error(exc)], (int(CloseCode.SERVICE_RESTART), "server shutting down")
         except OriNetError as exc:
             return [self._error(exc)], None
         except Exception as exc:
-            log.exception("session %s…: internal error while streaming", s.session_id[:6])
+            log.exception("session %s: internal error while streaming", short_id(s.session_id))
             return [self._error(exc)], (int(CloseCode.INTERNAL), "internal error; the server logged it")

@@ -12,6 +12,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+from service.api.runtime.durable import Durability
 from service.api.runtime.jobs import JobStore
 from service.api.runtime.methods import MethodRegistry
 from service.api.runtime.metrics import Metrics
@@ -28,6 +29,7 @@ class AppContext:
     worker: InferenceWorker
     sessions: SessionStore
     jobs: JobStore
+    durable: Durability | None = None
     started_s: float = field(default_factory=time.monotonic)
 
     @staticmethod
@@ -35,7 +37,7 @@ class AppContext:
         metrics = Metrics()
         registry = MethodRegistry(settings.model)
         worker = InferenceWorker(metrics, settings.worker_max_batch, batch_push=registry.batch_push)
-        return AppContext(
+        ctx = AppContext(
             settings=settings,
             metrics=metrics,
             registry=registry,
@@ -43,3 +45,5 @@ class AppContext:
             sessions=SessionStore(settings, registry, metrics),
             jobs=JobStore(settings, metrics),
         )
+        ctx.durable = ctx.sessions.durable = ctx.jobs.durable = Durability.open(settings)
+        return ctx

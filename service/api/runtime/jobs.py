@@ -70,6 +70,20 @@ class JobStore:
         self._pool = concurrent.futures.ThreadPoolExecutor(settings.job_workers, thread_name_prefix="orinet-job")
         self._jobs: OrderedDict[str, Job] = OrderedDict()
         self._lock = threading.Lock()
+        self.durable: Any = None  # runtime.durable.Durability, set by the app context; None: memory only
+
+    def _save(self, job: Job) -> None:
+        if self.durable is not None:
+            try:
+                self.durable.save_job(job)
+            except Exception:  # the job goes on; only its record after a restart is older
+                log.exception("job %s: could not save its state", job.job_id)
+
+    def adopt(self, job: Job) -> None:
+        """Keep a job read back from the durable store (`Durability.recover_jobs`)."""
+        with self._lock:
+            self._jobs[job.job_id] = job
+            self._trim()
 
     def pending(self) -> int:
         with self._lock:
@@ -87,12 +101,16 @@ class JobStore:
         with self._lock:
             if job.finished:
                 self._jobs.pop(job_id, None)
+                if self.durable is not None:
+                    self.durable.forget_job(job_id)
                 return job
             job.cancel_requested.set()
             job.status = "cancelled"
             never_started = job.future is not None and job.future.cancel()
         if never_started:
             self._finish(job)
+        else:
+            self._save(job)
         return job
 
     def submit(
@@ -114,6 +132,7 @@ class JobStore:
             job = Job(job_id=secrets.token_urlsafe(18), kind=kind, on_done=on_done)
             self._jobs[job.job_id] = job
             self._trim()
+        self._save(job)
         if on_queued is not None:
             on_queued(job)
         job.future = self._pool.submit(self._run, job, fn)
@@ -123,6 +142,8 @@ class JobStore:
         finished = [k for k, j in self._jobs.items() if j.finished]
         for k in finished[: max(0, len(self._jobs) - self._settings.max_jobs_kept)]:
             del self._jobs[k]
+            if self.durable is not None:
+                self.durable.forget_job(k)
 
     def _run(self, job: Job, fn: Callable[[Job, ProgressFn], dict]) -> None:
         with self._lock:
@@ -132,6 +153,7 @@ class JobStore:
         if cancelled:
             self._finish(job)
             return
+        self._save(job)
 
         def progress(**fields: Any) -> None:
             if job.cancel_requested.is_set():
@@ -161,6 +183,7 @@ class JobStore:
     def _finish(self, job: Job) -> None:
         """Stamp the end, count it, run the completion hook (never under the lock: it may call back)."""
         job.finished_at = _now()
+        self._save(job)
         self._metrics.jobs.labels(job.kind, job.status).inc()
         if job.on_done is not None:
             try:
@@ -170,10 +193,12 @@ class JobStore:
 
     def get(self, job_id: str) -> Job:
         j = self._jobs.get(job_id)
+        if j is None and self.durable is not None:
+            j = self.durable.load_job(job_id)  # another replica's job, in a shared store
         if j is None:
             raise UnknownJob(
-                "unknown job id (never submitted, dropped from the finished-job history, or the service "
-                "restarted: jobs live in memory)"
+                "unknown job id (never submitted, or dropped from the finished-job history; with "
+                "ORINET_STATE_BACKEND=memory also when the service restarted)"
             )
         return j
 

@@ -14,6 +14,7 @@ import time
 from urllib.parse import parse_qs, unquote_plus, urlsplit
 
 from service.api.errors import CloseCode, ErrorCode
+from service.api.runtime.durable import short_id
 
 # The API description carries no data; it stays readable without the token, and so do the docs pages'
 # own scripts, CSS and favicon (`service.api.docs`: a browser sends no bearer token for a <script src>).
@@ -145,15 +146,19 @@ class WebSocketOriginMiddleware:
 _QUERY_PARAM = re.compile(r"([?&])([^=&\s#]+)=([^&\s#]*)")
 _BEARER = re.compile(r"(authorization:\s*bearer\s+)\S+", re.IGNORECASE)
 _SECRET_HEADERS = frozenset({"authorization", "cookie", "proxy-authorization"})
+_SESSION_PATH = re.compile(r"(/sessions/)([A-Za-z0-9_-]{8,})")  # ids are secrets.token_urlsafe(24): 32 chars
 
 
 def mask_secrets(text: str) -> str:
     """`text` with the value of every query parameter whose decoded name is `token` (any case, so
-    `?%74oken=` too: the token check decodes names) and every `Authorization: Bearer …` replaced by ***."""
+    `?%74oken=` too: the token check decodes names) and every `Authorization: Bearer …` replaced by ***,
+    and every session id in a path (`/sessions/ID…`) by its short hash (`durable.short_id`: `s-` and 10
+    hex digits, the same in every log line of the session, so lines can still be followed)."""
 
     def param(m: re.Match) -> str:
         return f"{m[1]}{m[2]}=***" if unquote_plus(m[2]).lower() == "token" else m[0]
 
+    text = _SESSION_PATH.sub(lambda m: m[1] + short_id(m[2]), text)
     return _BEARER.sub(r"\1***", _QUERY_PARAM.sub(param, text))
 
 

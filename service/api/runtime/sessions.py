@@ -59,6 +59,8 @@ class Session:
     undelivered: list[str] = field(default_factory=list)  # reply frames a dropped connection did not take
     last_activity_s: float = field(default_factory=time.monotonic)
     _connection: Any = None  # the live connection's close callback (async fn(code, reason)) or None
+    spec: dict = field(default_factory=dict)  # what create() was given: rebuilds the session (runtime.durable)
+    durable: dict = field(default_factory=dict)  # the durable layer's bookkeeping (seq, replies kept)
 
     @property
     def needs_accel(self) -> bool:
@@ -103,8 +105,8 @@ class Session:
 
 
 UNKNOWN_SESSION = (
-    "unknown or expired session (it was never created, was deleted, expired, or the service restarted: "
-    "sessions live in memory)"
+    "unknown or expired session (it was never created, was deleted or expired; with ORINET_STATE_BACKEND=memory "
+    "also when the service restarted)"
 )
 
 
@@ -117,6 +119,11 @@ class SessionStore:
         self._metrics = metrics
         self._sessions: dict[str, Session] = {}
         self._lock = threading.Lock()
+        self.durable: Any = None  # runtime.durable.Durability, set by the app context; None: memory only
+
+    @property
+    def registry(self) -> MethodRegistry:
+        return self._registry
 
     def __len__(self) -> int:
         return len(self._sessions)
@@ -132,6 +139,23 @@ class SessionStore:
         from the start it found (`service.core.autostart`)."""
         if len(self._sessions) >= self._settings.max_sessions:
             raise self._limit_error()
+        session = self.build(method, initial_quaternion, gyro_bias_rad_s, gate, auto_calibrate_s, on_gap)
+        with self._lock:
+            if len(self._sessions) >= self._settings.max_sessions:
+                raise self._limit_error()
+            self._sessions[session.session_id] = session
+            self._metrics.sessions.set(len(self._sessions))
+        if self.durable is not None:
+            self.durable.save(session)
+        return session
+
+    def build(
+        self, method: str, initial_quaternion: np.ndarray | None, gyro_bias_rad_s: np.ndarray | None, gate: Gate | None,
+        auto_calibrate_s: float | None = None, on_gap: OnGap | str = OnGap.ERROR, session_id: str | None = None,
+    ) -> Session:
+        """A session as `create` makes it, not in the table (a restore builds one with its stored id)."""
+        spec = {"method": method, "initial_quaternion": initial_quaternion, "gyro_bias_rad_s": gyro_bias_rad_s,
+                "gate": gate, "auto_calibrate_s": auto_calibrate_s, "on_gap": str(OnGap(on_gap))}
         resolved = self._registry.resolve(method)
         q0 = None if initial_quaternion is None else quat.normalize(np.asarray(initial_quaternion, dtype=float))
         bias = np.zeros(3) if gyro_bias_rad_s is None else np.asarray(gyro_bias_rad_s, dtype=float)
@@ -147,8 +171,8 @@ class SessionStore:
                 inner_needs_accel=bool(streamer.needs_accel), lag_samples=int(streamer.lag_samples),
             )
         key = self._registry.batch_key(streamer)
-        session = Session(
-            session_id=secrets.token_urlsafe(24),
+        return Session(
+            session_id=session_id or secrets.token_urlsafe(24),
             method=resolved,
             gate=gate,
             streamer=streamer,
@@ -158,13 +182,8 @@ class SessionStore:
             gyro_bias_rad_s=bias,
             timeline=Timeline(OnGap(on_gap), self._settings.max_gap_periods, card_rate_hz(card)),
             auto_calibrate_s=auto_calibrate_s,
+            spec=spec,
         )
-        with self._lock:
-            if len(self._sessions) >= self._settings.max_sessions:
-                raise self._limit_error()
-            self._sessions[session.session_id] = session
-            self._metrics.sessions.set(len(self._sessions))
-        return session
 
     def _limit_error(self) -> SessionLimit:
         return SessionLimit(
@@ -172,16 +191,32 @@ class SessionStore:
             f"or wait until idle ones expire (after {self._settings.session_idle_expiry_s:g} s without use)"
         )
 
-    def get(self, session_id: str) -> Session:
+    def get(self, session_id: str, fresh: bool = False) -> Session:
+        """The session; one this process does not hold is read from the durable store (`fresh`: also
+        when the shared store has a newer save than the copy held, as a stream's connect asks)."""
         s = self._sessions.get(session_id)
-        if s is None:
-            raise UnknownSession(UNKNOWN_SESSION)
-        return s
+        if s is not None and not (fresh and self.durable is not None and s._connection is None
+                                  and self.durable.stale(s)):
+            return s
+        if self.durable is not None:
+            got = self.durable.restore(session_id, self)
+            if got is not None:
+                with self._lock:
+                    if s is None and session_id in self._sessions:  # restored at the same time elsewhere
+                        return self._sessions[session_id]
+                    self._sessions[session_id] = got
+                    self._metrics.sessions.set(len(self._sessions))
+                return got
+        if s is not None:
+            return s
+        raise UnknownSession(UNKNOWN_SESSION)
 
     def remove(self, session_id: str) -> Session:
         with self._lock:
             s = self._sessions.pop(session_id, None)
             self._metrics.sessions.set(len(self._sessions))
+        if self.durable is not None:
+            self.durable.forget(session_id)
         if s is None:
             raise UnknownSession(UNKNOWN_SESSION)
         return s
@@ -211,6 +246,9 @@ class SessionStore:
             for s in gone:
                 del self._sessions[s.session_id]
             self._metrics.sessions.set(len(self._sessions))
+        if self.durable is not None:
+            for s in gone:
+                self.durable.forget(s.session_id)
         return gone
 
     def summary(self) -> dict:

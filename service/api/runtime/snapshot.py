@@ -50,6 +50,8 @@ _STATEFUL_BASES: tuple[type, ...] = (Timeline,)
 _VALUE_CLASSES = {"service.core.streaming:Samples": Samples}
 # Objects whose state lives in C and cannot be read: the session is restored by replay.
 _OPAQUE_MODULES = ("imufusion",)
+# Streamers that come to hold such objects (made lazily, so a fresh one holds none yet).
+_REPLAY_CLASSES = frozenset({"service.core.peers:FusionStreamer"})
 # Attributes never stored (the fresh build's are kept): references and configuration.
 _SKIP_ATTRS = frozenset({"engine", "_factory", "_rest", "_make", "_filter", "params", "_options"})
 
@@ -109,6 +111,8 @@ class _Capture:
         return {"__skip": _name(v)}  # a reference or configuration: the fresh build has it
 
     def obj(self, o: Any) -> dict:
+        if _name(o) in _REPLAY_CLASSES:
+            self.replay = True
         attrs = {k: self.value(x) for k, x in vars(o).items() if k not in _SKIP_ATTRS}
         return {"__obj": _name(o), "a": attrs}
 
@@ -162,18 +166,21 @@ def overlay(fresh: Any, state: dict, build=None) -> Any:
     estimator, None in a fresh build); without it a missing one is an error."""
     if _name(fresh) != state["__obj"]:
         raise SnapshotError(f"the stored state is of {state['__obj']}, the fresh build is {_name(fresh)}")
-    for k, v in state["a"].items():
+    objects = []
+    for k, v in state["a"].items():  # plain values first: a missing object's builder may read them
         if isinstance(v, dict) and "__skip" in v:
             continue
         if isinstance(v, dict) and "__obj" in v:
-            cur = getattr(fresh, k, None)
-            if cur is None or _name(cur) != v["__obj"]:
-                if build is None:
-                    raise SnapshotError(f"{_name(fresh)}.{k}: no fresh {v['__obj']} to restore into")
-                cur = build(fresh, k, v["__obj"])
-            setattr(fresh, k, overlay(cur, v, build))
+            objects.append((k, v))
             continue
         setattr(fresh, k, decode_value(v))
+    for k, v in objects:
+        cur = getattr(fresh, k, None)
+        if cur is None or _name(cur) != v["__obj"]:
+            if build is None:
+                raise SnapshotError(f"{_name(fresh)}.{k}: no fresh {v['__obj']} to restore into")
+            cur = build(fresh, k, v["__obj"])
+        setattr(fresh, k, overlay(cur, v, build))
     return fresh
 
 

@@ -43,6 +43,10 @@ class WorkerStopped(SessionError):
     """The service is shutting down; the request was not run."""
 
 
+class RoundAbandoned(SessionError):
+    """The inference round this request was in ran past its bound and was given up (`runtime.watchdog`)."""
+
+
 @dataclass
 class Target:
     """What the worker needs of a session: its streamer and the batching key (the model, or None)."""
@@ -74,6 +78,9 @@ class InferenceWorker:
         self._stopped = threading.Event()
         self._busy_since: float | None = None  # time.monotonic() at the start of the running round
         self.rounds = 0
+        self._round: list[_Request] = []  # the requests of the running round
+        self._gen = 0  # bumped when a stalled round is abandoned: the old thread then ends
+        self.replaced = 0
 
     # ---- lifecycle ----
 
@@ -129,32 +136,59 @@ class InferenceWorker:
 
     # ---- the thread ----
 
-    def _take_round(self) -> list[_Request] | None:
-        first = self._queue.get()
+    def abandon_round(self, exc: BaseException) -> int:
+        """Give up the round now running (`runtime.watchdog`): its requests get `exc`, the requests
+        waiting behind it go to a new inference thread; the stuck thread ends when (if) it returns.
+        Returns how many requests were failed (0 when no round was running)."""
+        if self._busy_since is None or self._stopped.is_set():
+            return 0
+        stuck, old = self._round, self._queue
+        self._gen += 1
+        self._busy_since = None
+        self._queue = queue.SimpleQueue()
+        while True:
+            try:
+                r = old.get_nowait()
+            except queue.Empty:
+                break
+            if r is not _STOP:
+                self._queue.put(r)
+        old.put(_STOP)
+        for r in stuck:
+            _settle(r.future, exc=exc)
+        self.replaced += 1
+        self._thread = threading.Thread(target=self._run, name=f"orinet-inference-{self._gen}", daemon=True)
+        self._thread.start()
+        return len(stuck)
+
+    def _take_round(self, q: queue.SimpleQueue) -> list[_Request] | None:
+        first = q.get()
         if first is _STOP:
             return None
         reqs = [first]
         while len(reqs) < self._max_batch:
             try:
-                nxt = self._queue.get_nowait()
+                nxt = q.get_nowait()
             except queue.Empty:
                 break
             if nxt is _STOP:
-                self._queue.put(_STOP)
+                q.put(_STOP)
                 break
             reqs.append(nxt)
         return reqs
 
     def _run(self) -> None:
+        gen, q = self._gen, self._queue
         while True:
-            reqs = self._take_round()
-            if reqs is None:
+            reqs = self._take_round(q)
+            if reqs is None or gen != self._gen:
                 return
             t0 = time.perf_counter()
+            self._round = reqs
             self._busy_since = time.monotonic()
             try:
                 # Split into rounds where each streamer appears once (keeps per-session order).
-                while reqs:
+                while reqs and gen == self._gen:
                     seen: set[int] = set()
                     now, later = [], []
                     for r in reqs:
@@ -169,7 +203,10 @@ class InferenceWorker:
                             _settle(r.future, exc=exc)
                     reqs = later
             finally:
-                self._busy_since = None
+                if gen == self._gen:
+                    self._busy_since = None
+            if gen != self._gen:
+                return  # abandoned: a new thread serves the queue
             self.rounds += 1
             self._metrics.inference_latency.observe(time.perf_counter() - t0)
 

@@ -1,0 +1,211 @@
+"""Durable sessions and jobs: what the service writes to its state store (`runtime.store`) and how it
+reads a session or a job back after a restart, a `kill -9`, or on another replica.
+
+Sessions (`Durability.save`, called by the connection after each applied frame, BEFORE its reply is
+sent, and by the session routes after a change): the session's snapshot (`runtime.snapshot`) with its
+creation spec, counters, `last_t_ns`, timeline and streamer state, and the reply frames of the last
+`Settings.durable_reply_frames` frames. So a reply the client received always belongs to a committed
+snapshot: `kill -9` loses no acknowledged sample. A session the process does not hold is looked up in
+the store on first use (`restore`, lazily: nothing is read at start-up) and rebuilt from its spec with
+the stored state overlaid; the stored replies become the first frame's backlog (`hello.backlog`), so a
+client that did not get them (the process died between commit and send) gets them then. They may
+repeat replies it already has: the same `t_ns`, bit-equal quaternions; drop the ones with `t_ns` up to
+the last you hold. A replica that holds a session checks the shared store's `seq` when a connection
+opens (`stale`): a newer one (the session moved away and back) is restored over its copy.
+
+Jobs (`save_job` on each status change): id, kind, status, progress, result, error, times, and the
+replica that ran it (`Settings.replica_id`). Inputs are not kept (uploads can be large), so a job
+queued or running when its replica stopped cannot be re-run: on start-up (`recover_jobs`) the
+replica marks its own unfinished jobs `failed` with the error "the server restarted while the job was
+…; submit it again". Finished jobs stay readable (`GET /jobs/ID`); their server-side artifacts (the
+evaluation plot's arrays, an estimate's CSV) are not stored, and those routes answer 409 after a restart.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from datetime import datetime
+from typing import TYPE_CHECKING, Any
+
+from service.api.runtime import snapshot as snap
+from service.api.runtime.store import StateStore, StoredSession, open_store
+from service.api.runtime.worker import Target
+from service.core.autostart import AutoStart
+
+if TYPE_CHECKING:
+    from service.api.runtime.jobs import Job, JobStore
+    from service.api.runtime.sessions import Session, SessionStore
+    from service.api.settings import Settings
+
+log = logging.getLogger("orinet.durable")
+
+# Session attributes stored as they are (everything else is rebuilt from the spec or overlaid).
+_FIELDS = ("initial_quaternion", "gyro_bias_rad_s", "warnings", "created_at", "samples_in", "samples_out",
+           "last_t_ns", "last_emitted_t_ns", "last_quaternion", "flushed", "calibration", "undelivered")
+_JOB_FIELDS = ("job_id", "kind", "status", "progress", "result", "error", "created_at", "finished_at")
+RESTARTED = "the server restarted while the job was {status}; its inputs are not kept: submit it again"
+
+
+def _enc(v: Any) -> Any:
+    return snap._Capture().value(v)
+
+
+class Durability:
+    """The service's state store and the rules above. `save_s` / `saves`: time spent saving (figures)."""
+
+    def __init__(self, store: StateStore, settings: Settings):
+        self.store = store
+        self.settings = settings
+        self.saves = 0
+        self.save_s = 0.0
+
+    @staticmethod
+    def open(settings: Settings) -> Durability:
+        return Durability(open_store(settings.state_backend, settings.state_path, settings.redis_url), settings)
+
+    def close(self) -> None:
+        self.store.close()
+
+    # ---- sessions ----
+
+    def capture(self, s: Session) -> dict:
+        """The session's snapshot: its spec and fields, the timeline, and the streamer's base state
+        (`base_seq`: the save that took it; the ops logged after it are replayed over it)."""
+        return {
+            "version": snap.VERSION,
+            "session_id": s.session_id,
+            "spec": {k: _enc(v) for k, v in s.spec.items()},
+            "fields": {k: _enc(getattr(s, k)) for k in _FIELDS},
+            "timeline": snap.encode_state(s.timeline)[0],
+            "streamer": s.durable["base"],
+            "base_seq": s.durable["base_seq"],
+            "replies": list(s.durable.get("replies", [])),
+        }
+
+    def save(self, s: Session, replies: list[str] | None = None, op: tuple | None = None) -> None:
+        """Commit the session's snapshot. `replies`: the reply frames of the frame just applied (kept
+        with the last few, for the backlog after a restore). `op`: (name, payload) the streamer was just
+        given: logged when the streamer holds state that cannot be read (`runtime.snapshot`: replay)."""
+        t0 = time.perf_counter()
+        d = s.durable
+        if replies:
+            kept = d.setdefault("replies", [])
+            kept.extend(replies)
+            del kept[: max(0, len(kept) - self.settings.durable_reply_frames)]
+        seq = int(d.get("seq", 0)) + 1
+        state, opaque = snap.encode_state(s.streamer)
+        if not opaque or "base" not in d:  # every bit of the state was read: a new base, no replay
+            d["base"], d["base_seq"] = state, seq
+        elif op is not None:
+            name, payload = op
+            self.store.append_log(s.session_id, snap.dumps({"base": d["base_seq"], "op": name, "p": _enc(payload)}))
+        d["seq"] = seq
+        body = self.capture(s)
+        body["seq"] = seq
+        self.store.put_session(StoredSession(s.session_id, s.method.name, seq, s.last_t_ns, snap.dumps(body)))
+        self.saves += 1
+        self.save_s += time.perf_counter() - t0
+
+    def forget(self, session_id: str) -> None:
+        self.store.delete_session(session_id)
+
+    def stale(self, s: Session) -> bool:
+        """Whether a shared store holds a newer save of this session than this replica's copy."""
+        if not self.store.shared:
+            return False
+        seq = self.store.session_seq(s.session_id)
+        return seq is not None and seq > int(s.durable.get("seq", 0))
+
+    def restore(self, session_id: str, sessions: SessionStore) -> Session | None:
+        """Rebuild a stored session (None when the store has none). Loads the model when needed: call
+        from a thread, not the event loop."""
+        row = self.store.get_session(session_id)
+        if row is None:
+            return None
+        body = snap.loads(row.snapshot)
+        spec = {k: snap.decode_value(v) for k, v in body["spec"].items()}
+        s = sessions.build(**spec, session_id=session_id)
+        registry = sessions.registry
+        fields = {k: snap.decode_value(v) for k, v in body["fields"].items()}
+        st = body["streamer"]
+        fresh = s.streamer
+        if snap._name(fresh) != st["__obj"] and isinstance(fresh, AutoStart):  # it had started: its inner
+            fresh = fresh._factory(fields["initial_quaternion"], fields["gyro_bias_rad_s"])
+        s.streamer = snap.overlay(fresh, st, _build_inner)
+        s.target = Target(s.streamer, registry.batch_key(s.streamer))
+        base_seq = int(body["base_seq"])
+        for entry in self.store.read_log(session_id):  # ops after the base (a streamer that cannot be read)
+            e = json.loads(entry)
+            if e["base"] != base_seq:
+                continue
+            payload = snap.decode_value(e["p"])
+            getattr(s.streamer, e["op"])(*(() if payload is None else (payload,)))
+            s.adopt_started(registry.batch_key)
+        snap.overlay(s.timeline, body["timeline"])
+        for k, v in fields.items():
+            setattr(s, k, v)
+        replies = list(body.get("replies", []))
+        s.undelivered = [f for f in s.undelivered if f not in replies] + replies
+        s.durable.update(seq=int(body.get("seq", row.seq)), replies=replies, base=st, base_seq=base_seq)
+        log.info("session %s restored from the store (seq %d, last_t_ns %s)", short_id(session_id), row.seq, s.last_t_ns)
+        return s
+
+    def reset(self, s: Session, sessions: SessionStore) -> None:
+        """Put a live session back at its last save, in place (after a stalled round: `runtime.watchdog`)."""
+        got = self.restore(s.session_id, sessions)
+        if got is None:
+            raise snap.SnapshotError("the session has no saved state to go back to")
+        for k in ("streamer", "target", "timeline", "durable", *_FIELDS):
+            if k != "undelivered":
+                setattr(s, k, getattr(got, k))
+
+    # ---- jobs ----
+
+    def save_job(self, job: Job) -> None:
+        body = {k: _enc(getattr(job, k)) for k in _JOB_FIELDS}
+        self.store.put_job(job.job_id, self.settings.replica_id, snap.dumps(body))
+
+    def forget_job(self, job_id: str) -> None:
+        self.store.delete_job(job_id)
+
+    def load_job(self, job_id: str) -> Job | None:
+        text = self.store.get_job(job_id)
+        return None if text is None else _job_of(text)
+
+    def recover_jobs(self, jobs: JobStore) -> int:
+        """At start-up: load the kept jobs; fail this replica's unfinished ones. Returns how many failed."""
+        failed = 0
+        for owner, text in self.store.list_jobs():
+            job = _job_of(text)
+            if job.status in ("queued", "running") and owner == self.settings.replica_id:
+                job.error = RESTARTED.format(status=job.status)
+                job.status = "failed"
+                job.finished_at = datetime.now(job.created_at.tzinfo)
+                self.save_job(job)
+                failed += 1
+            jobs.adopt(job)
+        return failed
+
+
+def _job_of(text: str) -> Job:
+    from service.api.runtime.jobs import Job
+
+    body = json.loads(text)
+    return Job(**{k: snap.decode_value(body[k]) for k in _JOB_FIELDS})
+
+
+def _build_inner(owner: Any, attr: str, cls: str) -> Any:
+    """A missing stateful object in a fresh build: an `AutoStart`'s estimator, once it had started."""
+    if isinstance(owner, AutoStart) and attr == "inner":
+        return owner._factory(owner.start_quaternion, owner._bias)
+    raise snap.SnapshotError(f"cannot rebuild {cls} for {type(owner).__name__}.{attr}")
+
+
+def short_id(session_id: str) -> str:
+    """What logs show of a session id: a short hash, never the id (`middleware.SessionIdFilter`)."""
+    import hashlib
+
+    return "s-" + hashlib.sha256(session_id.encode()).hexdigest()[:10]
+

@@ -1,0 +1,130 @@
+"""Durable sessions (issue 18): a session saved after some frames and restored into a fresh session
+table (another process, another replica) continues with the very same quaternions as an uninterrupted
+stream, for every streamable method; the SQLite and memory stores; the access log's session ids.
+
+The restart / `kill -9` tests over real sockets are in `tests/test_restart.py`; the stall watchdog in
+`tests/test_watchdog.py`; replicas behind HAProxy with Redis in `tests/test_replicas.py`.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.api.runtime.durable import Durability, short_id
+from service.api.runtime.metrics import Metrics
+from service.api.runtime.methods import MethodRegistry
+from service.api.runtime.middleware import mask_secrets
+from service.api.runtime.sessions import SessionStore
+from service.api.runtime.store import MemoryStore, SqliteStore
+from service.api.settings import Settings
+from service.core.streaming import Emitted, Samples
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+from load_ws import imu_stream
+
+Q0 = np.array([0.06, -0.83, -0.02, -0.55])
+BIAS = np.array([-0.002229, 0.0207, 0.07635])
+
+
+def _table(store, settings: Settings | None = None) -> SessionStore:
+    settings = settings or Settings(state_backend="memory")
+    table = SessionStore(settings, MethodRegistry(settings.model), Metrics())
+    table.durable = Durability(store, settings)
+    return table
+
+
+def _push(s, samples: Samples) -> Emitted:
+    """What the connection does with a frame, without the socket: timeline, streamer, adoption, save."""
+    admitted = s.timeline.admit(samples.t_ns, s.last_t_ns)
+    internal = Samples(admitted.t_ns, samples.gyro_rad_s, samples.accel_m_s2 if s.needs_accel else None)
+    out = s.streamer.push(internal)
+    s.samples_in += len(samples)
+    s.last_t_ns = int(samples.t_ns[-1])
+    s.adopt_started(MethodRegistry.batch_key)
+    return out, ("push", internal)
+
+
+def _frames(n: int, size: int):
+    st = imu_stream(n)
+    for a in range(0, n, size):
+        yield Samples(st.t_ns[a:a + size], st.gyro_rad_s[a:a + size], st.accel_m_s2[a:a + size])
+
+
+def _run(table, sid_or_spec, frames, save=True):
+    s = table.create(**sid_or_spec) if isinstance(sid_or_spec, dict) else table.get(sid_or_spec)
+    outs = []
+    for f in frames:
+        out, op = _push(s, f)
+        outs.append(out)
+        if save:
+            table.durable.save(s, [], op)
+    return s, Emitted.concat(outs)
+
+
+METHODS = ["sins", "sins-calibrated", "sins-tilt", "madgwick", "madgwick-calibrated", "fusion", "fusion-calibrated"]
+
+
+def _specs():
+    for m in METHODS:
+        yield pytest.param({"method": m, "initial_quaternion": Q0, "gyro_bias_rad_s": BIAS, "gate": None}, id=m)
+        yield pytest.param({"method": m, "initial_quaternion": None, "gyro_bias_rad_s": None, "gate": None,
+                            "auto_calibrate_s": 0.3}, id=f"{m}-autostart")
+    if (REPO / "models" / "DEFAULT").is_file():
+        yield pytest.param({"method": "orinet", "initial_quaternion": Q0, "gyro_bias_rad_s": BIAS, "gate": None},
+                           id="orinet")
+        yield pytest.param({"method": "orinet", "initial_quaternion": None, "gyro_bias_rad_s": None, "gate": None},
+                           id="orinet-autostart")
+
+
+@pytest.mark.parametrize("spec", list(_specs()))
+def test_a_restored_session_continues_bit_for_bit(spec, tmp_path):
+    """Stream 600 samples in frames of 37; save after each; at sample 370 a fresh table (a new process)
+    reads the session back from the SQLite file and streams the rest: the quaternions equal one
+    uninterrupted stream's exactly (classical) or within 1e-12 (ONNX: the same batch shapes here)."""
+    frames = list(_frames(600, 37))
+    whole_table = _table(MemoryStore())
+    _, whole = _run(whole_table, spec, frames, save=False)
+    _, tail = _run(whole_table, whole_table.all()[0].session_id, [], save=False)
+
+    store = SqliteStore(tmp_path / "state.sqlite")
+    first, head = _run(_table(store), spec, frames[:10])
+    sid = first.session_id
+    store.close()
+    store2 = SqliteStore(tmp_path / "state.sqlite")
+    again = _table(store2)
+    restored, rest = _run(again, sid, frames[10:])
+    assert restored is not first and restored.last_t_ns == int(frames[-1].t_ns[-1])
+    got = Emitted.concat([head, rest])
+    assert got.t_ns.tolist() == whole.t_ns.tolist()
+    atol = 1e-12 if spec["method"].startswith("orinet") else 0.0
+    np.testing.assert_allclose(got.quat_wxyz, whole.quat_wxyz, rtol=0, atol=atol)
+    flushed = restored.streamer.flush()
+    ref = whole_table.all()[0].streamer.flush()
+    np.testing.assert_allclose(flushed.quat_wxyz, ref.quat_wxyz, rtol=0, atol=atol)
+    assert restored.samples_in == 600 and restored.durable["seq"] == len(frames) + 1  # + the save at create
+
+
+def test_unknown_and_deleted_sessions_are_not_restored(tmp_path):
+    store = SqliteStore(tmp_path / "s.sqlite")
+    table = _table(store)
+    s = table.create("sins", Q0, None, None)
+    assert store.get_session(s.session_id) is not None
+    table.remove(s.session_id)
+    assert store.get_session(s.session_id) is None
+    from service.api.errors import UnknownSession
+
+    with pytest.raises(UnknownSession):
+        _table(store).get(s.session_id)
+
+
+def test_session_ids_are_hashed_in_log_lines():
+    sid = "Qm9vb29vb29vb29vb29vb29vb29vb29vb29v"
+    line = mask_secrets(f'127.0.0.1:5 - "GET /sessions/{sid}/stream?token=abc HTTP/1.1" 101')
+    assert sid not in line and "abc" not in line
+    assert line == f'127.0.0.1:5 - "GET /sessions/{short_id(sid)}/stream?token=*** HTTP/1.1" 101'
+    assert mask_secrets("GET /sessions HTTP/1.1") == "GET /sessions HTTP/1.1"
