@@ -1,0 +1,57 @@
+"""The stall watchdog (issue 18, item 4): an inference round past `ORINET_INFERENCE_STALL_ABORT_S` is
+given up. The session whose frame was in it gets an error frame `stalled`, is put back at its last
+saved state (`last_t_ns` unchanged) and, once the client resends, ends exactly as an uninterrupted
+stream; a session queued behind the stall is served by the new inference thread at once, and
+`/health` is 200 again.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+from server import recv_json, running_server, ws_connect
+
+from service.api.settings import Settings
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from load_ws import imu_stream
+from test_faults import FlakyExact, batch, create, offline_exact
+
+
+def test_a_stalled_round_is_given_up_the_session_gets_stalled_and_resumes_exactly():
+    model = FlakyExact()
+    stream = imu_stream(40)
+    settings = Settings(inference_stall_s=0.3, inference_stall_abort_s=1.0)
+    with running_server(settings) as s, httpx.Client(base_url=s.url, timeout=10) as c:
+        s.ctx.registry.register_model("stall", model)
+        sid = create(c, "orinet:stall")
+        other = create(c, "sins")
+        with ws_connect(s, sid) as ws, ws_connect(s, other) as ws2:
+            recv_json(ws), recv_json(ws2)
+            ws.send(batch(stream, 0, 20))
+            got = recv_json(ws)["quaternions"]
+            model.delay_s = 6.0  # one window call hangs for 6 s: past the 1 s bound
+            t0 = time.monotonic()
+            ws.send(batch(stream, 20, 30))
+            time.sleep(0.2)
+            ws2.send(batch(stream, 0, 3))  # queued behind the stalled round
+            err = recv_json(ws, timeout_s=10)
+            waited = time.monotonic() - t0
+            assert err["error"] == "stalled", err
+            assert f"(last_t_ns {int(stream.t_ns[19])})" in err["detail"]
+            assert 1.0 <= waited < 3.0, waited
+            assert len(recv_json(ws2, timeout_s=3)["quaternions"]) == 3  # the new thread served it
+            assert s.ctx.worker.replaced == 1
+            assert c.get("/health").status_code == 200
+            assert c.get(f"/sessions/{sid}").json()["last_t_ns"] == int(stream.t_ns[19])
+            model.delay_s = 0.0
+            ws.send(batch(stream, 20, 40))  # the client resends after last_t_ns
+            got += recv_json(ws)["quaternions"]
+            ws.send('{"flush": true}')
+            got += recv_json(ws)["quaternions"]
+    assert [g["t_ns"] for g in got] == stream.t_ns.tolist()
+    np.testing.assert_allclose([g["q"] for g in got], offline_exact(stream, 40), rtol=0, atol=1e-12)
