@@ -4,7 +4,7 @@ PY ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed
 
-.PHONY: serve test lint venv bench clean
+.PHONY: serve test lint venv bench clean replicas
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(VENV)/bin/python || $(PY) -m venv $(VENV)
@@ -19,6 +19,10 @@ serve: $(STAMP)
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest -q
+
+# Three replicas behind HAProxy sharing a Redis, on loopback (needs the redis-server and haproxy packages).
+replicas: $(STAMP)
+	PYTHONPATH=. $(VENV)/bin/python benchmarks/replicas.py up --replicas $${REPLICAS:-3}
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check service training export tests benchmarks
