@@ -116,7 +116,8 @@ def stack(n: int = 3, env: dict[str, str] | None = None) -> Iterator[Stack]:
         _wait_port(rport)
         redis_url = f"redis://127.0.0.1:{rport}/0"
         for k in range(1, n + 1):
-            proc, base = start_server({"ORINET_REDIS_URL": redis_url, "ORINET_REPLICA_ID": f"r{k}", **(env or {})},
+            proc, base = start_server({"ORINET_STATE_BACKEND": "redis", "ORINET_REDIS_URL": redis_url,
+                                       "ORINET_REPLICA_ID": f"r{k}", **(env or {})},
                                       log=tmp / f"r{k}.log")
             replicas[f"r{k}"] = (proc, base)
         hport = free_port()
@@ -214,6 +215,11 @@ def failover(n_replicas: int = 3, n_sessions: int = 6, seconds: float = 4.0, met
         for t in threads:
             t.start()
         time.sleep(1.0)
+        deadline = time.monotonic() + 10
+        while sum(_connected(st).values()) < n_sessions:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the streams did not all connect: {_connected(st)}")
+            time.sleep(0.1)
         before = _connected(st)
         victim = max(before, key=before.get)  # the replica holding the most streams
         st.kill(victim)
