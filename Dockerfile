@@ -34,7 +34,10 @@ COPY . .
 RUN test -f README.md || touch README.md \
  && pip install --no-deps -e . \
  && python -c "import service.api.app" \
- && useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin orinet
+ && useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin orinet \
+ && mkdir -p /var/lib/orinet && chown orinet /var/lib/orinet
+# sessions and jobs survive a restart of the container when this folder is a volume (-v orinet:/var/lib/orinet)
+ENV ORINET_STATE_PATH=/var/lib/orinet/state.sqlite
 
 USER orinet
 EXPOSE 8000

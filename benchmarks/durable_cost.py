@@ -18,10 +18,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 sys.path.insert(0, str(REPO / "tests"))
-from load_ws import imu_stream  # noqa: E402
-from test_durable import BIAS, Q0, _push, _table  # noqa: E402
+from load_ws import imu_stream
+from test_durable import BIAS, Q0, _push, _table
 
-from service.api.runtime.store import SqliteStore  # noqa: E402
+from service.api.runtime.store import SqliteStore
 
 
 def measure(method: str, frame: int, n: int = 2000) -> tuple[float, float, int]:

@@ -38,7 +38,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
-from load_ws import free_port, imu_stream, start_server, stop_server  # noqa: E402
+from load_ws import free_port, imu_stream, start_server, stop_server
 
 MAX_WAIT_S = 5.0
 
@@ -208,7 +208,7 @@ def failover(n_replicas: int = 3, n_sessions: int = 6, seconds: float = 4.0, met
     with stack(n_replicas) as st:
         with Client(st.url) as c:
             sids = [c.create_session(method, initial_quaternion=Q0, gyro_bias=BIAS).session_id for _ in streams]
-        outs = [dict() for _ in sids]
+        outs: list[dict] = [{} for _ in sids]
         stop = threading.Event()
         threads = [threading.Thread(target=_client_loop, args=(st.url, sid, s, frame, rate, o, stop), daemon=True)
                    for sid, s, o in zip(sids, streams, outs, strict=True)]

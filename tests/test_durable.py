@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from service.api.runtime.durable import Durability, short_id
-from service.api.runtime.metrics import Metrics
 from service.api.runtime.methods import MethodRegistry
+from service.api.runtime.metrics import Metrics
 from service.api.runtime.middleware import mask_secrets
 from service.api.runtime.sessions import SessionStore
 from service.api.runtime.store import MemoryStore, SqliteStore
@@ -89,7 +89,6 @@ def test_a_restored_session_continues_bit_for_bit(spec, tmp_path):
     frames = list(_frames(600, 37))
     whole_table = _table(MemoryStore())
     _, whole = _run(whole_table, spec, frames, save=False)
-    _, tail = _run(whole_table, whole_table.all()[0].session_id, [], save=False)
 
     store = SqliteStore(tmp_path / "state.sqlite")
     first, head = _run(_table(store), spec, frames[:10])

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import replicas  # noqa: E402
+import replicas
 
 pytestmark = pytest.mark.skipif(
     bool(replicas.missing_tools()),

@@ -27,7 +27,6 @@ from service.api.routes import ROUTERS
 from service.api.routes.health import service_version
 from service.api.runtime.context import AppContext
 from service.api.runtime.durable import short_id
-from service.api.runtime.watchdog import stall_watchdog
 from service.api.runtime.middleware import (
     BodyLimitMiddleware,
     RateLimitMiddleware,
@@ -35,6 +34,7 @@ from service.api.runtime.middleware import (
     WebSocketOriginMiddleware,
     install_log_redaction,
 )
+from service.api.runtime.watchdog import stall_watchdog
 from service.api.schemas import CalibrationRequest
 from service.api.settings import Settings
 

@@ -23,8 +23,8 @@ from fastapi import WebSocket, WebSocketDisconnect
 
 from service.api.errors import CloseCode, ErrorCode, FrameError, error_frame
 from service.api.runtime.context import AppContext
-from service.api.runtime.sessions import Session
 from service.api.runtime.durable import short_id
+from service.api.runtime.sessions import Session
 from service.api.runtime.worker import RoundAbandoned, WorkerStopped
 from service.api.schemas import MAX_ABS_ACCEL_M_S2, MAX_ABS_GYRO_RAD_S
 from service.core.streaming import Emitted, Samples
