@@ -84,7 +84,7 @@ def test_session_lifecycle(http):
     assert summary.status_code == 200 and sid not in summary.text
     assert summary.json()["sessions"] >= 1 and summary.json()["by_method"]["sins-calibrated"] >= 1
     assert http.delete(f"/sessions/{sid}").status_code == 204
-    gone = {"detail": "unknown or expired session (it was never created, was deleted, expired, or the service restarted: sessions live in memory)",
+    gone = {"detail": "unknown or expired session (it was never created, was deleted or expired; with ORINET_STATE_BACKEND=memory also when the service restarted)",
             "code": "unknown_session"}
     for r in (http.get(f"/sessions/{sid}"), http.delete(f"/sessions/{sid}")):
         assert r.status_code == 404 and r.json() == gone
@@ -173,7 +173,7 @@ def test_health_models_metrics_and_unknown_job(http):
         assert name in text, name
     r = http.get("/jobs/nope")
     assert r.status_code == 404 and r.json() == {
-        "detail": "unknown job id (never submitted, dropped from the finished-job history, or the service restarted: jobs live in memory)", "code": "unknown_job"}
+        "detail": "unknown job id (never submitted, or dropped from the finished-job history; with ORINET_STATE_BACKEND=memory also when the service restarted)", "code": "unknown_job"}
     r = http.get("/no/such/route")
     assert r.status_code == 404 and r.json() == {"detail": "Not Found", "code": "not_found"}
 

@@ -11,8 +11,9 @@ ran and raises the captured signal again, so that with Python's defaults the pro
 (exit 143, `make: *** [Makefile:18: serve] Error 143`) or raised KeyboardInterrupt. `_stop_signals_exit_0`
 installs handlers that only note the signal for the time uvicorn runs, so the re-raised signal ends
 nothing; then the process ends at once with status 0 (`os._exit` after flushing the logs), without
-waiting for jobs still running in the job pool: jobs live in memory and end with the process, as they
-did when the signal killed it.
+waiting for jobs still running in the job pool: they end with the process, as they did when the signal
+killed it, and the next start marks them failed (`service.api.runtime.durable`); sessions are saved
+after every frame, so nothing of them is lost.
 """
 
 from __future__ import annotations
