@@ -227,6 +227,19 @@ def test_default_orinet_model_streams_like_offline(srv, http, imu):
         name = models.default_model_name()
     except Exception as exc:  # noqa: BLE001
         pytest.skip(f"no default model installed: {exc}")
+    card = models.read_card(models.resolve_model_path(name))
+    if card.classical is not None:  # the learned filter (or a classical winner): its catalogue streamer
+        method, gains = card.classical
+        made = create(http, "orinet")
+        assert made["window_size"] == 1
+        with Client(srv.url) as client, client.stream(made["session_id"]) as stream:
+            out = Quaternions.concat([stream.send(imu.t_ns[:600], imu.gyro_rad_s[:600], imu.accel_m_s2[:600]),
+                                      stream.flush()])
+        ref = make_streamer(method, Q0, BIAS, **gains).push(
+            Samples(imu.t_ns[:600], imu.gyro_rad_s[:600], imu.accel_m_s2[:600]))
+        np.testing.assert_array_equal(out.t_ns, imu.t_ns[:600])
+        np.testing.assert_array_equal(out.quat_wxyz, ref.quat_wxyz)  # the same streamer, bit for bit
+        return
     model = models.load_model(name)
     accel = bool(model.needs_accel)  # a model with an accelerometer channel gets accel in every sample
     made = create(http, "orinet")

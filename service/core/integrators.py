@@ -142,6 +142,8 @@ class TiltCorrectedIntegrator:
         params: TiltParams | None = None,
     ):
         self.params = params or TiltParams()
+        rv = self.params.accel_rotvec_rad  # R_a as 9 floats, once (the params are frozen)
+        self._accel_rot = None if rv is None else Rotation.from_rotvec(rv).as_matrix().reshape(9).tolist()
         q = quat.normalize(np.asarray(q0_wxyz, dtype=float).reshape(4))
         self._q = [float(v) for v in q]
         self._bias = [float(v) for v in validate_bias(np.zeros(3) if gyro_bias_rad_s is None else gyro_bias_rad_s)]
@@ -179,9 +181,7 @@ class TiltCorrectedIntegrator:
         gated = math.isfinite(sigma)
         mat = self.params.gyro_matrix
         m00, m01, m02, m10, m11, m12, m20, m21, m22 = mat if mat is not None else (1, 0, 0, 0, 1, 0, 0, 0, 1)
-        rot = None
-        if self.params.accel_rotvec_rad is not None:
-            rot = Rotation.from_rotvec(self.params.accel_rotvec_rad).as_matrix().reshape(9).tolist()
+        rot = self._accel_rot
         up_window_ns = round(self.params.up_window_s * 1e9)
         w, x, y, z = self._q
         bx, by, bz = self._bias

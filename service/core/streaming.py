@@ -120,7 +120,7 @@ def validate_samples(
     g = np.asarray(samples.gyro_rad_s, dtype=float)
     if g.shape != (k, 3):
         raise SessionError(f"gyro_rad_s must have shape ({k}, 3) like t_ns, got {g.shape}")
-    if not np.all(np.isfinite(g)):
+    if not np.isfinite(g).all():  # the method form: no wrapper dispatch (this runs once per push)
         bad = int(np.nonzero(~np.all(np.isfinite(g), axis=1))[0][0])
         raise SessionError(f"gyro sample at t_ns={t[bad]} is not finite")
     a = None
@@ -130,12 +130,12 @@ def validate_samples(
         a = np.asarray(samples.accel_m_s2, dtype=float)
         if a.shape != (k, 3):
             raise SessionError(f"accel_m_s2 must have shape ({k}, 3) like t_ns, got {a.shape}")
-        if not np.all(np.isfinite(a)):
+        if not np.isfinite(a).all():
             bad = int(np.nonzero(~np.all(np.isfinite(a), axis=1))[0][0])
             raise SessionError(f"accel sample at t_ns={t[bad]} is not finite")
     if k:
-        d = np.diff(t)
-        if np.any(d <= 0):
+        d = t[1:] - t[:-1]
+        if k > 1 and (d <= 0).any():
             bad = int(np.nonzero(d <= 0)[0][0]) + 1
             raise SessionError(f"t_ns must increase strictly: {t[bad]} after {t[bad - 1]}")
         if last_t_ns is not None and t[0] <= last_t_ns:
