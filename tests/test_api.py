@@ -494,8 +494,9 @@ def test_session_limit_upload_limit_and_idle_expiry():
         b = c.post("/sessions", json=body).json()["session_id"]
         r = c.post("/sessions", json=body)
         assert r.status_code == 503 and r.json() == {
-            "detail": "session limit reached (2 sessions); delete one (DELETE /sessions/ID) or wait until idle "
-                      "ones expire (after 0.4 s without use)", "code": "session_limit"}
+            "detail": "session limit reached (2 active sessions); delete one (DELETE /sessions/ID) or flush a "
+                      "finished stream, or wait: a session without a connection stops counting after 60 s and "
+                      "expires after 0.4 s without use", "code": "session_limit"}
         too_big = {"detail": "request body over the 2048-byte upload limit (ORINET_MAX_UPLOAD_BYTES)",
                    "code": "payload_too_large"}
         r = c.post("/evaluate", files={"imu": ("imu.csv", b"1" * 5000)})

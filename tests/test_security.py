@@ -300,7 +300,7 @@ def test_rate_limit_answers_429_with_retry_after_and_closes_websockets_with_4429
 def test_size_limits_are_settings_with_sane_defaults():
     d = Settings()
     assert d.max_upload_bytes == 64 * 2**20 and d.max_frame_bytes == 2**20 and d.max_samples_per_frame == 2000
-    assert d.ws_max_size_bytes() == 4 * d.max_frame_bytes + 4096 and d.max_sessions == 64
+    assert d.ws_max_size_bytes() == 4 * d.max_frame_bytes + 4096 and d.max_sessions == 256
     assert d.max_pending_jobs == 16 and d.queue_size == 32 and d.rate_limit_per_s == 0.0
     # an upload of 64 MiB may unpack to at most 2 × 128 MiB (a 4:1 CSV ratio), not the CLI's 2 × 512 MiB
     assert d.max_zip_unpacked_bytes == 128 * 2**20 < euroc.MAX_ZIP_UNCOMPRESSED_BYTES

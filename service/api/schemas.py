@@ -174,6 +174,7 @@ class SessionResponse(BaseModel):
 class SessionsSummaryResponse(BaseModel):
     sessions: int
     connected: int
+    active: int = Field(description="sessions that count against max_sessions (not flushed; connected or used lately)")
     max_sessions: int
     by_method: dict[str, int]
     worker_queue: int = Field(description="requests waiting for the inference worker")

@@ -36,7 +36,17 @@ class Settings(BaseSettings):
         0.0, ge=0, description="HTTP requests + WebSocket handshakes per second per client IP; 0 = no rate limit"
     )
     rate_limit_burst: int = Field(20, ge=1, description="requests a client may make at once before the rate applies")
-    max_sessions: int = Field(64, ge=1, description="sessions alive at once; one more → 503")
+    max_sessions: int = Field(
+        256, ge=1, description="active sessions at once; one more → 503. Active: not flushed, and connected or used "
+        "within session_inactive_s (finished and long-disconnected sessions stay resumable but do not count)",
+    )
+    session_inactive_s: float = Field(
+        60.0, gt=0, description="a session with no connection for this long no longer counts against max_sessions"
+    )
+    max_sessions_kept: int = Field(
+        4096, ge=1, description="sessions kept in memory, active or not; when full, the one idle longest among those "
+        "that do not count (flushed first) is deleted to admit a new one, else 503",
+    )
     session_idle_expiry_s: float = Field(
         1800.0, gt=0, description="a session with no connection and no request for this long is deleted"
     )
@@ -54,7 +64,23 @@ class Settings(BaseSettings):
     ws_compression: bool = Field(
         False, description="permessage-deflate on WebSockets (off: it costs more CPU than it saves on small frames)"
     )
-    worker_max_batch: int = Field(64, ge=1, description="requests the inference worker takes in one round")
+    worker_max_batch: int = Field(1024, ge=1, description="requests the inference worker takes in one round")
+    worker_round_samples: int = Field(
+        16, ge=1, description="samples one push puts into an inference round; a longer push is carried over to the "
+        "next rounds (fairness: a network round costs one model call per sample of its longest push)",
+    )
+    stream_rate_factor: float = Field(
+        2.0, ge=0, description="a streaming session is served at most this many times faster than its sensor time "
+        "(t_ns) advances, after a burst of stream_burst_s; faster frames wait (the server stops reading, TCP slows "
+        "the client); 0 = no cap. Bulk work belongs to POST /estimate and /evaluate",
+    )
+    stream_burst_s: float = Field(
+        10.0, ge=0, description="seconds of sensor time a session may send at once before stream_rate_factor applies"
+    )
+    stream_max_rate_hz: float = Field(
+        2000.0, gt=0, description="samples per second of sensor time a frame is charged at least (so that t_ns "
+        "packed closer than this cannot dodge the rate cap)",
+    )
     inference_stall_s: float = Field(
         30.0, gt=0, description="an inference round (every request taken at once, up to worker_max_batch pushes) "
                                 "running longer than this makes GET /health answer 503 (stalled)"

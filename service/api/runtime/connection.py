@@ -8,6 +8,15 @@
 - Disconnecting keeps the session; frames read but not yet applied when the client went away are
   discarded, so `last_t_ns` tells exactly what was applied. Reply frames a dropped connection could
   not take wait in `Session.undelivered` for the next connection.
+- Fairness: a frame waits for the session's rate cap (`runtime.throttle`, 2× sensor time after a
+  burst) before it goes to the worker, which puts at most `Settings.worker_round_samples` of it into
+  one inference round. A client that does not read its replies is stopped the same way: the reply
+  send waits while the transport's buffer is full (uvicorn pauses writing), so the processor stops
+  taking frames, the read-ahead queue fills, the reader stops reading, and TCP flow control holds
+  the client. What was read is applied and answered in order once the client reads again.
+- Speed: a well-formed batch frame is checked in one pass over lists and numpy (`_parse_fast`);
+  anything it does not accept goes through the sample-by-sample checks, which name the error. A
+  batch reply is formatted directly (`_batch_reply`), the same text `json.dumps` gives.
 """
 
 from __future__ import annotations
@@ -24,6 +33,7 @@ from fastapi import WebSocket, WebSocketDisconnect
 from service.api.errors import CloseCode, ErrorCode, FrameError, error_frame
 from service.api.runtime.context import AppContext
 from service.api.runtime.sessions import Session
+from service.api.runtime.throttle import SensorTimeBucket
 from service.api.runtime.worker import WorkerStopped
 from service.api.schemas import MAX_ABS_ACCEL_M_S2, MAX_ABS_GYRO_RAD_S
 from service.core.streaming import Emitted, Samples
@@ -119,6 +129,9 @@ def parse_frame(
                 field="samples",
             )
         kind = "batch"
+        fast = _parse_fast(items, last_t_ns, needs_accel)
+        if fast is not None:
+            return kind, fast
         tail = "; the batch was rejected whole, none of its samples was applied"
     elif "t_ns" in obj or "gyro" in obj:
         items = [obj]
@@ -190,6 +203,64 @@ def parse_frame(
     return kind, Samples(t, g, accel)
 
 
+_NUMBER_TYPES = frozenset({int, float})
+
+
+def _vectors_fast(vs: list, max_abs: float) -> np.ndarray | None:
+    """(n, 3) float64 from n lists of 3 plain numbers, finite and within ±max_abs; None if any is not."""
+    if not all(type(v) is list and len(v) == 3 for v in vs):
+        return None
+    if not {type(x) for v in vs for x in v} <= _NUMBER_TYPES:  # bool, str, None, … → the slow path names it
+        return None
+    try:
+        arr = np.array(vs, dtype=np.float64)
+    except (OverflowError, ValueError):
+        return None
+    if not (np.all(np.isfinite(arr)) and np.all(np.abs(arr) <= max_abs)):
+        return None
+    return arr
+
+
+def _parse_fast(items: list, last_t_ns: int | None, needs_accel: bool) -> Samples | None:
+    """The samples of a well-formed batch in one pass (lists and numpy), or None: then the sample-by-sample
+    checks of `parse_frame` run and name what is wrong. Accepts exactly what those checks accept, and gives
+    the same arrays."""
+    n = len(items)
+    if n == 0 or not all(type(s) is dict and "t_ns" in s and "gyro" in s and s.keys() <= _SAMPLE_FIELDS for s in items):
+        return None
+    ts = [s["t_ns"] for s in items]
+    if not all(type(x) is int for x in ts) or min(ts) < INT64_MIN or max(ts) > INT64_MAX:
+        return None
+    t = np.array(ts, dtype=np.int64)
+    if (last_t_ns is not None and ts[0] <= last_t_ns) or (n > 1 and not np.all(t[1:] > t[:-1])):
+        return None
+    g = _vectors_fast([s["gyro"] for s in items], MAX_ABS_GYRO_RAD_S)
+    if g is None:
+        return None
+    accs = [s.get("accel") for s in items]
+    n_acc = n - accs.count(None)
+    if n_acc == 0:
+        return None if needs_accel else Samples(t, g, None)
+    if n_acc != n:
+        return None
+    a = _vectors_fast(accs, MAX_ABS_ACCEL_M_S2)
+    if a is None:
+        return None
+    return Samples(t, g, a if needs_accel else None)
+
+
+def _batch_reply(emitted: Emitted) -> str:
+    """`_dumps({"quaternions": _quat_items(emitted)})`, formatted directly (`repr` of a float is what json writes)."""
+    q = emitted.quat_wxyz
+    if not np.all(np.isfinite(q)):
+        raise ValueError("Out of range float values are not JSON compliant")
+    body = ",".join(
+        f'{{"t_ns":{t},"q":[{w!r},{x!r},{y!r},{z!r}]}}'
+        for t, (w, x, y, z) in zip(emitted.t_ns.tolist(), q.tolist(), strict=True)
+    )
+    return '{"quaternions":[' + body + "]}"
+
+
 def _quat_items(emitted: Emitted) -> list[dict]:
     ts = emitted.t_ns.tolist()
     qs = emitted.quat_wxyz.tolist()
@@ -212,6 +283,10 @@ class Connection:
         self.gone = asyncio.Event()  # client went away, or the server wants to close
         self.close_with: tuple[int, str] | None = None
         self.pending_warnings: list[str] = []  # raised by a frame, sent with the next reply frame
+        st = ctx.settings
+        self.bucket = SensorTimeBucket(st.stream_rate_factor, st.stream_burst_s, st.stream_max_rate_hz)
+        self._samples_in = ctx.metrics.samples_in.labels(session.method.name)  # looked up once, not per frame
+        self._samples_out = ctx.metrics.samples_out.labels(session.method.name)
 
     def request_close(self, code: int, reason: str) -> None:
         """Ask the connection to close (session deleted, server shutdown). Call on the event loop."""
@@ -339,10 +414,14 @@ class Connection:
                         exc.sample_index = None  # a single-sample frame: the sample is the frame
                     raise
                 internal = Samples(admitted.t_ns, samples.gyro_rad_s, samples.accel_m_s2)
+                wait_s = self.bucket.charge(len(internal), int(internal.t_ns[0]), int(internal.t_ns[-1]))
+                if wait_s > 0:  # over the rate cap: the frame is applied later (and the reader stops meanwhile)
+                    self.ctx.metrics.throttled_s.inc(wait_s)
+                    await asyncio.sleep(wait_s)
                 emitted = await self.ctx.worker.run(s.target, "push", internal)
                 s.samples_in += len(samples)
                 s.last_t_ns = int(samples.t_ns[-1])
-                self.ctx.metrics.samples_in.labels(s.method.name).inc(len(samples))
+                self._samples_in.inc(len(samples))
                 self._warn(admitted.warnings)
             self._warn(s.adopt_started(self.ctx.registry.batch_key))  # an AutoStart session that just started
             if len(emitted):
@@ -350,7 +429,9 @@ class Connection:
                 s.samples_out += len(emitted)
                 s.last_emitted_t_ns = int(emitted.t_ns[-1])
                 s.last_quaternion = np.array(emitted.quat_wxyz[-1])
-                self.ctx.metrics.samples_out.labels(s.method.name).inc(len(emitted))
+                self._samples_out.inc(len(emitted))
+            if what == "batch" and not self.pending_warnings:
+                return [_batch_reply(emitted)], None
             items = _quat_items(emitted)
             if what == "sample":
                 if items and self.pending_warnings:

@@ -34,7 +34,8 @@ class AppContext:
     def build(settings: Settings) -> AppContext:
         metrics = Metrics()
         registry = MethodRegistry(settings.model)
-        worker = InferenceWorker(metrics, settings.worker_max_batch, batch_push=registry.batch_push)
+        worker = InferenceWorker(metrics, settings.worker_max_batch, batch_push=registry.batch_push,
+                                 round_samples=settings.worker_round_samples)
         return AppContext(
             settings=settings,
             metrics=metrics,

@@ -30,7 +30,12 @@ class Metrics:
         self.batch_size = Histogram(
             "orinet_batch_size",
             "Requests (one per session) advanced together in one inference-worker round",
-            buckets=(1, 2, 4, 8, 16, 32, 64, 128),
+            buckets=(1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024),
+            registry=self.registry,
+        )
+        self.throttled_s = Counter(
+            "orinet_stream_throttled_seconds",
+            "Seconds WebSocket frames waited for their session's rate cap (ORINET_STREAM_RATE_FACTOR)",
             registry=self.registry,
         )
         self.jobs = Counter("orinet_jobs", "Jobs finished", ["kind", "status"], registry=self.registry)

@@ -2,6 +2,12 @@
 
 A session's counters are updated on the event loop; its streamer only ever by the inference worker
 (`runtime.worker`), so a streamer needs no lock of its own. The table is guarded by a lock.
+
+Admission: `Settings.max_sessions` counts the *active* sessions only (`Session.active`): not flushed,
+and connected or used within `Settings.session_inactive_s`. A finished (flushed) session, or one whose
+client left a minute ago, stays in the table (its backlog, `GET /sessions/ID`, a resume) until it
+idles out, but does not keep a new one out. The table itself is bounded by `max_sessions_kept`:
+when it is full, the inactive session idle longest (flushed ones first) is deleted to make room.
 """
 
 from __future__ import annotations
@@ -101,6 +107,10 @@ class Session:
     def idle_s(self) -> float:
         return time.monotonic() - self.last_activity_s
 
+    def active(self, inactive_after_s: float) -> bool:
+        """Whether the session counts against `max_sessions`: not flushed, and connected or used lately."""
+        return not self.flushed and (self._connection is not None or self.idle_s() <= inactive_after_s)
+
 
 UNKNOWN_SESSION = (
     "unknown or expired session (it was never created, was deleted, expired, or the service restarted: "
@@ -130,8 +140,8 @@ class SessionStore:
         Without `initial_quaternion`, or with `auto_calibrate_s`, the streamer is an `AutoStart` that
         buffers the first samples (0.5 s to level, or the rest) and then builds the method's estimator
         from the start it found (`service.core.autostart`)."""
-        if len(self._sessions) >= self._settings.max_sessions:
-            raise self._limit_error()
+        with self._lock:
+            self._admit()
         resolved = self._registry.resolve(method)
         q0 = None if initial_quaternion is None else quat.normalize(np.asarray(initial_quaternion, dtype=float))
         bias = np.zeros(3) if gyro_bias_rad_s is None else np.asarray(gyro_bias_rad_s, dtype=float)
@@ -160,16 +170,35 @@ class SessionStore:
             auto_calibrate_s=auto_calibrate_s,
         )
         with self._lock:
-            if len(self._sessions) >= self._settings.max_sessions:
-                raise self._limit_error()
+            self._admit()
             self._sessions[session.session_id] = session
             self._metrics.sessions.set(len(self._sessions))
         return session
 
+    def active_count(self) -> int:
+        limit = self._settings.session_inactive_s
+        return sum(1 for s in self._sessions.values() if s.active(limit))
+
+    def _admit(self) -> None:
+        """Room for one more session, or SessionLimit (call with the lock held). Evicts one inactive session
+        when the table is at `max_sessions_kept`."""
+        st = self._settings
+        if self.active_count() >= st.max_sessions:
+            raise self._limit_error()
+        if len(self._sessions) >= st.max_sessions_kept:
+            idle = [s for s in self._sessions.values() if not s.active(st.session_inactive_s) and s._connection is None]
+            if not idle:
+                raise self._limit_error()
+            gone = max(idle, key=lambda s: (s.flushed, s.idle_s()))
+            del self._sessions[gone.session_id]
+            self._metrics.sessions.set(len(self._sessions))
+
     def _limit_error(self) -> SessionLimit:
+        st = self._settings
         return SessionLimit(
-            f"session limit reached ({self._settings.max_sessions} sessions); delete one (DELETE /sessions/ID) "
-            f"or wait until idle ones expire (after {self._settings.session_idle_expiry_s:g} s without use)"
+            f"session limit reached ({st.max_sessions} active sessions); delete one (DELETE /sessions/ID) or flush a "
+            f"finished stream, or wait: a session without a connection stops counting after {st.session_inactive_s:g} s "
+            f"and expires after {st.session_idle_expiry_s:g} s without use"
         )
 
     def get(self, session_id: str) -> Session:
@@ -222,6 +251,7 @@ class SessionStore:
         return {
             "sessions": len(sessions),
             "connected": sum(1 for s in sessions if s.connected),
+            "active": sum(1 for s in sessions if s.active(self._settings.session_inactive_s)),
             "max_sessions": self._settings.max_sessions,
             "by_method": by_method,
         }

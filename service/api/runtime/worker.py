@@ -7,6 +7,17 @@ network sessions' pushes that share an engine (one per model and gate) in ONE ba
 methods, flushes, bias and world-up changes) one by one. A session never has two
 requests in one round, so each session sees its requests in submission order.
 
+Fairness: a batched (network) push puts at most `round_samples` samples into one round (a network
+round costs one model call per sample of its longest push, so one session's 2,000-sample frame
+would otherwise make every other session wait for 2,000 calls). A longer push is carried over: its
+next `round_samples` go into the next round, ahead of that session's later requests, and its future
+is settled with all its quaternions, in order, once the last part has run. The engine gives the same
+output pushed whole or in parts (`service.core.engine`), bit for bit. A classical streamer's push
+runs whole: it costs a few µs per sample of its own, not a model call for every session in the
+round, and a vectorised filter's rounding may depend on where a push is cut. The samples were checked whole before they
+were submitted (`connection.parse_frame`); a part that fails after earlier parts ran (a model
+failure) fails the request, and the parts that ran stay applied.
+
 Because only this thread touches streamers, a streamer needs no lock of its own.
 
 `busy_s()` is how long the round now running has taken (0 when idle; a round is every request taken
@@ -57,6 +68,14 @@ class _Request:
     op: str  # "push" | "flush" | "set_bias" | "set_world_up"
     payload: Any
     future: concurrent.futures.Future
+    done: list[Emitted] | None = None  # a push carried over: the quaternions of its parts that ran
+    rest: Samples | None = None  # a push carried over: what it still has to push after this round's part
+
+
+def _part(samples: Samples, a: int, b: int) -> Samples:
+    """Samples a…b−1 of a push (views, no copy)."""
+    acc = samples.accel_m_s2
+    return Samples(samples.t_ns[a:b], samples.gyro_rad_s[a:b], None if acc is None else acc[a:b])
 
 
 BatchPush = Callable[[list[Streamer], list[Samples]], list[Emitted]]
@@ -65,9 +84,12 @@ BatchPush = Callable[[list[Streamer], list[Samples]], list[Emitted]]
 class InferenceWorker:
     """Single inference thread with micro-batching. `batch_push(key)` gives the batched call for a key."""
 
-    def __init__(self, metrics: Metrics, max_batch: int = 64, batch_push: Callable[[Any], BatchPush | None] | None = None):
+    def __init__(self, metrics: Metrics, max_batch: int = 1024, batch_push: Callable[[Any], BatchPush | None] | None = None,
+                 round_samples: int = 32):
         self._metrics = metrics
         self._max_batch = max_batch
+        self._round_samples = max(1, int(round_samples))
+        self._carried: list[_Request] = []  # requests of the last round that wait for the next (in order)
         self._batch_push = batch_push or (lambda key: None)
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
@@ -88,7 +110,9 @@ class InferenceWorker:
         if self._thread is not None:
             self._thread.join(timeout_s)
             self._thread = None
-        # fail whatever is still waiting
+        # fail whatever is still waiting (the inference thread has ended, or is stuck in a round)
+        for r in self._carried:
+            _settle(r.future, exc=WorkerStopped("the service is shutting down"))
         while True:
             try:
                 req = self._queue.get_nowait()
@@ -130,10 +154,14 @@ class InferenceWorker:
     # ---- the thread ----
 
     def _take_round(self) -> list[_Request] | None:
-        first = self._queue.get()
-        if first is _STOP:
-            return None
-        reqs = [first]
+        """What the next round considers: the requests carried over, in order, then those waiting."""
+        reqs = self._carried
+        self._carried = []
+        if not reqs:
+            first = self._queue.get()
+            if first is _STOP:
+                return None
+            reqs = [first]
         while len(reqs) < self._max_batch:
             try:
                 nxt = self._queue.get_nowait()
@@ -145,6 +173,39 @@ class InferenceWorker:
             reqs.append(nxt)
         return reqs
 
+    def _split_round(self, reqs: list[_Request]) -> list[_Request]:
+        """The requests this round runs: the first of each streamer, each push cut to `round_samples`
+        samples (the rest carried over, ahead of that session's later requests); the others carried."""
+        seen: set[int] = set()
+        now: list[_Request] = []
+        carried: list[_Request] = []
+        for r in reqs:
+            key = id(r.target.streamer)
+            if key in seen:
+                carried.append(r)
+                continue
+            seen.add(key)
+            if (r.op == "push" and r.target.batch_key is not None and isinstance(r.payload, Samples)
+                    and len(r.payload) > self._round_samples):
+                whole, k = r.payload, self._round_samples
+                r.payload, r.rest = _part(whole, 0, k), _part(whole, k, len(whole))
+                if r.done is None:
+                    r.done = []
+            now.append(r)
+        self._carried = carried
+        return now
+
+    def _finish(self, r: _Request, value: Any = None, exc: BaseException | None = None) -> None:
+        """Settle `r`, or, when a carried-over push has more to run and this part went well, carry it over."""
+        if exc is None and r.rest is not None:
+            r.done.append(value)
+            r.payload, r.rest = r.rest, None
+            self._carried.insert(0, r)  # before that session's later requests (the round's order is kept)
+            return
+        if exc is None and r.done:
+            value = Emitted.concat([*r.done, value])
+        _settle(r.future, value, exc)
+
     def _run(self) -> None:
         while True:
             reqs = self._take_round()
@@ -152,22 +213,15 @@ class InferenceWorker:
                 return
             t0 = time.perf_counter()
             self._busy_since = time.monotonic()
+            now = self._split_round(reqs)
             try:
-                # Split into rounds where each streamer appears once (keeps per-session order).
-                while reqs:
-                    seen: set[int] = set()
-                    now, later = [], []
-                    for r in reqs:
-                        key = id(r.target.streamer)
-                        (later if key in seen else now).append(r)
-                        seen.add(key)
-                    try:
-                        self._process(now)
-                    except Exception as exc:  # one bad round must not end the thread every stream waits on
-                        log.exception("inference round failed; its %d request(s) get the error", len(now))
-                        for r in now:
-                            _settle(r.future, exc=exc)
-                    reqs = later
+                self._process(now)
+            except Exception as exc:  # one bad round must not end the thread every stream waits on
+                log.exception("inference round failed; its %d request(s) get the error", len(now))
+                for r in now:
+                    r.rest = None
+                    _settle(r.future, exc=exc)
+                self._carried = [c for c in self._carried if not c.future.done()]
             finally:
                 self._busy_since = None
             self.rounds += 1
@@ -194,16 +248,16 @@ class InferenceWorker:
                 singles.extend(group)
                 continue
             for r, res in zip(group, results, strict=True):
-                _settle(r.future, res)
+                self._finish(r, res)
         if singles and not groups:
             self._metrics.batch_size.observe(len(singles))
         for r in singles:
             try:
                 res = _apply(r)
             except BaseException as exc:  # noqa: BLE001 - handed to the awaiting side, which maps it
-                _settle(r.future, exc=exc)
+                self._finish(r, exc=exc)
                 continue
-            _settle(r.future, res)
+            self._finish(r, res)
 
 
 def _settle(fut: concurrent.futures.Future, value: Any = None, exc: BaseException | None = None) -> None:
