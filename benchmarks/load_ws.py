@@ -141,6 +141,7 @@ class SessionPlan:
     offset: int = 0  # where in the recording this session starts
     q0: tuple[float, ...] = tuple(Q0)
     gyro_bias: tuple[float, float, float] = (-0.002229, 0.020700, 0.076350)  # about V1_01_easy's bias, rad/s
+    phase_s: float = 0.0  # where in the frame period this session's schedule starts (0: every session in step)
 
 
 @dataclass
@@ -233,7 +234,7 @@ async def _stream(ws, plan: SessionPlan, frames: list, res: SessionResult) -> No
     n_frames = len(frames)
     # the real-time slot of each frame: bad frames share the slot of the batch after them
     slot = np.array([first // plan.batch for _, _, first in frames])
-    t0 = time.perf_counter() + 0.05
+    t0 = time.perf_counter() + 0.05 + plan.phase_s
     sched = t0 + slot * frame_period_s
     sent_at = np.zeros(n_frames)
     recv_at = np.zeros(n_frames)

@@ -49,7 +49,7 @@ _RULES: list[tuple[str, tuple[str, ...]]] = [  # (bucket, substrings of one fram
                 "core/autostart.py", "core/engine.py", "core/quaternion.py", "advance_batch")),
     ("json decode", ("loads (", "decoder.py", "orjson")),
     ("frame checks", ("parse_frame", "parse_batch", "_vector3", "check_batch")),
-    ("json encode", ("dumps (", "encoder.py", "_quat_items", "encode_quaternions", "reply_frame")),
+    ("json encode", ("dumps (", "encoder.py", "_quat_items", "_batch_reply")),
     ("worker hand-off", ("runtime/worker.py", "concurrent/futures", "wrap_future", "_chain_future", "_copy_future_state",
                          "call_soon_threadsafe")),
     ("websocket", ("/websockets/", "uvicorn/protocols", "starlette/websockets.py", "selector_events", "starlette/_exception",
@@ -62,7 +62,11 @@ def classify(stack: str) -> str | None:
     """One collapsed py-spy stack ("thread;frame;frame…", outermost first) → its bucket (None: idle, a thread
     waiting for work). The innermost frame that a rule names decides."""
     frames = stack.split(";")
-    if frames and ("_take_round" in frames[-1] or frames[-1].startswith(("get (", "wait (", "select ("))):
+    leaf = frames[-1] if frames else ""
+    # waiting, not working: the worker's queue, the event loop in select (py-spy shows the Python frame
+    # that called into C: Runner.run / run_forever / _run_once), the thread pool's idle workers
+    if ("_take_round" in leaf or leaf.startswith(("get (", "wait (", "select (", "Runner.run", "run_forever", "_run_once (asyncio/base_events.py"))
+            or "Condition.wait" in leaf):
         return None
     for f in reversed(frames):
         for bucket, needles in _RULES:

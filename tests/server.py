@@ -39,11 +39,16 @@ class RunningServer:
 
 
 @contextlib.contextmanager
-def running_server(settings: Settings | None = None, log_level: str = "warning") -> Iterator[RunningServer]:
+def running_server(settings: Settings | None = None, log_level: str = "warning",
+                   socket_buffer_bytes: int | None = None) -> Iterator[RunningServer]:
+    """`socket_buffer_bytes`: SO_SNDBUF and SO_RCVBUF of the server's sockets (small: backpressure shows at once)."""
     settings = settings or Settings()
     app = create_app(settings)
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    if socket_buffer_bytes is not None:  # accepted connections inherit them (Linux)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, socket_buffer_bytes)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, socket_buffer_bytes)
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
     config = uvicorn.Config(

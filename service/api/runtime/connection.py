@@ -26,6 +26,7 @@ import contextlib
 import json
 import logging
 import math
+from itertools import chain
 
 import numpy as np
 from fastapi import WebSocket, WebSocketDisconnect
@@ -204,21 +205,26 @@ def parse_frame(
 
 
 _NUMBER_TYPES = frozenset({int, float})
+_INT_ONLY = {int}
 
 
 def _vectors_fast(vs: list, max_abs: float) -> np.ndarray | None:
     """(n, 3) float64 from n lists of 3 plain numbers, finite and within ±max_abs; None if any is not."""
-    if not all(type(v) is list and len(v) == 3 for v in vs):
+    if set(map(type, vs)) != _LIST_ONLY or set(map(len, vs)) != _THREE:
         return None
-    if not {type(x) for v in vs for x in v} <= _NUMBER_TYPES:  # bool, str, None, … → the slow path names it
+    if not set(map(type, chain.from_iterable(vs))) <= _NUMBER_TYPES:  # bool, str, None, … → the checks name it
         return None
     try:
         arr = np.array(vs, dtype=np.float64)
     except (OverflowError, ValueError):
         return None
-    if not (np.all(np.isfinite(arr)) and np.all(np.abs(arr) <= max_abs)):
+    if not np.abs(arr).max() <= max_abs:  # also False for NaN and ±inf
         return None
     return arr
+
+
+_LIST_ONLY = {list}
+_THREE = {3}
 
 
 def _parse_fast(items: list, last_t_ns: int | None, needs_accel: bool) -> Samples | None:
@@ -226,15 +232,21 @@ def _parse_fast(items: list, last_t_ns: int | None, needs_accel: bool) -> Sample
     checks of `parse_frame` run and name what is wrong. Accepts exactly what those checks accept, and gives
     the same arrays."""
     n = len(items)
-    if n == 0 or not all(type(s) is dict and "t_ns" in s and "gyro" in s and s.keys() <= _SAMPLE_FIELDS for s in items):
+    if n == 0 or set(map(type, items)) != _DICT_ONLY:
         return None
-    ts = [s["t_ns"] for s in items]
-    if not all(type(x) is int for x in ts) or min(ts) < INT64_MIN or max(ts) > INT64_MAX:
+    try:
+        ts = [s["t_ns"] for s in items]
+        gs = [s["gyro"] for s in items]
+    except KeyError:
+        return None
+    if not all(s.keys() <= _SAMPLE_FIELDS for s in items):
+        return None
+    if set(map(type, ts)) != _INT_ONLY or min(ts) < INT64_MIN or max(ts) > INT64_MAX:
         return None
     t = np.array(ts, dtype=np.int64)
-    if (last_t_ns is not None and ts[0] <= last_t_ns) or (n > 1 and not np.all(t[1:] > t[:-1])):
+    if (last_t_ns is not None and ts[0] <= last_t_ns) or (n > 1 and not (t[1:] > t[:-1]).all()):
         return None
-    g = _vectors_fast([s["gyro"] for s in items], MAX_ABS_GYRO_RAD_S)
+    g = _vectors_fast(gs, MAX_ABS_GYRO_RAD_S)
     if g is None:
         return None
     accs = [s.get("accel") for s in items]
@@ -247,6 +259,9 @@ def _parse_fast(items: list, last_t_ns: int | None, needs_accel: bool) -> Sample
     if a is None:
         return None
     return Samples(t, g, a if needs_accel else None)
+
+
+_DICT_ONLY = {dict}
 
 
 def _batch_reply(emitted: Emitted) -> str:

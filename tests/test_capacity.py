@@ -1,0 +1,253 @@
+"""Capacity and fairness (issue 17): the admission rule, the rate cap, the per-round bound, backpressure
+from a client that does not read, and the fast frame paths (they must accept and give exactly what the
+sample-by-sample checks do). The socket tests run a real uvicorn (`tests/server.py`); every wait is bounded."""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+
+import httpx
+import numpy as np
+import pytest
+from server import RECV_TIMEOUT_S, recv_json, running_server, ws_connect
+
+from service.api.runtime import connection
+from service.api.runtime.throttle import SensorTimeBucket
+from service.api.settings import Settings
+from service.core import engine
+from service.core.streaming import Emitted, Samples
+from service.errors import OriNetError
+
+PERIOD_NS = 5_000_000  # 200 Hz
+Q0 = [1.0, 0.0, 0.0, 0.0]
+
+
+def _frame(k0: int, n: int, accel: bool = True, t0_ns: int = 1_000_000_000) -> str:
+    """A batch frame of samples k0 … k0+n−1 at 200 Hz, a slow turn about a tilted axis."""
+    parts = []
+    for k in range(k0, k0 + n):
+        g = f"[{float(0.1 * np.sin(k * 0.01))!r},0.05,{float(-0.02 * np.cos(k * 0.003))!r}]"
+        a = ',"accel":[0.1,-0.2,9.81]' if accel else ""
+        parts.append(f'{{"t_ns":{t0_ns + k * PERIOD_NS},"gyro":{g}{a}}}')
+    return '{"samples":[' + ",".join(parts) + "]}"
+
+
+def _create(http: httpx.Client, method: str) -> str:
+    r = http.post("/sessions", json={"initial_quaternion": Q0, "method": method})
+    assert r.status_code == 201, r.text
+    return r.json()["session_id"]
+
+
+# ---------------------------------------------------------------------------------------------
+# Fast paths equal the checks they stand in for
+# ---------------------------------------------------------------------------------------------
+
+
+def _slow(text: str, last_t_ns, needs_accel: bool):
+    saved = connection._parse_fast
+    connection._parse_fast = lambda *a: None
+    try:
+        return connection.parse_frame(text, max_samples=5000, last_t_ns=last_t_ns, needs_accel=needs_accel, method="m")
+    finally:
+        connection._parse_fast = saved
+
+
+@pytest.mark.parametrize("needs_accel", [True, False])
+def test_fast_batch_parsing_gives_the_arrays_of_the_checks(needs_accel):
+    rng = np.random.default_rng(1)
+    for n in (1, 2, 10, 300):
+        items = [{"t_ns": 10**15 + 5_000_000 * k, "gyro": rng.normal(size=3).tolist(),
+                  "accel": (rng.normal(size=3) * 3).tolist()} for k in range(n)]
+        items[0]["gyro"][1] = 2  # an int among the floats
+        text = json.dumps({"samples": items})
+        kind, fast = connection.parse_frame(text, max_samples=5000, last_t_ns=None, needs_accel=needs_accel, method="m")
+        _, slow = _slow(text, None, needs_accel)
+        assert kind == "batch"
+        np.testing.assert_array_equal(fast.t_ns, slow.t_ns)
+        assert fast.t_ns.dtype == slow.t_ns.dtype == np.int64
+        np.testing.assert_array_equal(fast.gyro_rad_s, slow.gyro_rad_s)
+        assert (fast.accel_m_s2 is None) == (slow.accel_m_s2 is None) == (not needs_accel)
+        if needs_accel:
+            np.testing.assert_array_equal(fast.accel_m_s2, slow.accel_m_s2)
+
+
+@pytest.mark.parametrize("sample", [
+    {"t_ns": 5, "gyro": [True, 0, 0]}, {"t_ns": 5, "gyro": ["1", 0, 0]}, {"t_ns": 5, "gyro": [0, 0]},
+    {"t_ns": 5.0, "gyro": [0, 0, 0]}, {"t_ns": 2**63, "gyro": [0, 0, 0]}, {"t_ns": 5, "gyro": [1e9, 0, 0]},
+    {"t_ns": 5, "gyro": [0, 0, 0], "accel": [0, 0, 1e9]}, {"t_ns": 5, "gyro": [0, 0, 0], "x": 1},
+    {"t_ns": 5, "gyro": [0, 0, 10**400]}, {"t_ns": 1, "gyro": [0, 0, 0]},
+])
+def test_a_batch_the_fast_path_refuses_gets_the_error_of_the_checks(sample):
+    text = json.dumps({"samples": [{"t_ns": 2, "gyro": [0, 0, 0], "accel": [0, 0, 9.8]}, sample]})
+    assert connection._parse_fast(json.loads(text)["samples"], None, False) is None
+    with pytest.raises(OriNetError) as fast:
+        connection.parse_frame(text, max_samples=10, last_t_ns=None, needs_accel=False, method="m")
+    with pytest.raises(OriNetError) as slow:
+        _slow(text, None, False)
+    assert str(fast.value) == str(slow.value)
+
+
+def test_batch_reply_is_the_text_json_dumps_gives():
+    rng = np.random.default_rng(2)
+    for m in (0, 1, 7):
+        e = Emitted(np.arange(m, dtype=np.int64) * 5_000_000 + 2**62, rng.normal(size=(m, 4)))
+        assert connection._batch_reply(e) == connection._dumps({"quaternions": connection._quat_items(e)})
+    with pytest.raises(ValueError):
+        connection._batch_reply(Emitted(np.zeros(1, dtype=np.int64), np.full((1, 4), np.nan)))
+
+
+def test_sensor_time_bucket_serves_a_burst_then_twice_real_time():
+    now = [0.0]
+    b = SensorTimeBucket(rate_factor=2.0, burst_s=1.0, max_rate_hz=2000.0, clock=lambda: now[0])
+    # 1 s of sensor time at once: within the burst
+    assert b.charge(200, 0, 199 * PERIOD_NS) == 0.0
+    # 2 s more at once: 2 s of debt (less the 5 ms of the first interval) → wait ≈ 1 s at 2×
+    assert b.charge(400, 200 * PERIOD_NS, 599 * PERIOD_NS) == pytest.approx(1.0, abs=0.01)
+    now[0] = 10.0  # a pause refills the burst, not more
+    assert b.charge(200, 600 * PERIOD_NS, 799 * PERIOD_NS) == 0.0
+    # t_ns packed 1 ns apart are charged by count: 2,000 samples = 1 s at max_rate_hz
+    now[0] = 20.0
+    assert b.charge(2000, 800 * PERIOD_NS, 800 * PERIOD_NS + 1999) == 0.0
+    assert b.charge(2000, 800 * PERIOD_NS + 2000, 800 * PERIOD_NS + 3999) == pytest.approx(0.5, abs=0.01)
+    assert SensorTimeBucket(0.0, 1.0, 2000.0).charge(10**6, 0, 10**15) == 0.0  # 0 = off
+
+
+# ---------------------------------------------------------------------------------------------
+# Over a real socket
+# ---------------------------------------------------------------------------------------------
+
+
+def test_flushed_and_long_disconnected_sessions_do_not_count_against_max_sessions():
+    settings = Settings(max_sessions=2, session_inactive_s=0.3, max_sessions_kept=3)
+    with running_server(settings) as s, httpx.Client(base_url=s.url, timeout=10) as http:
+        a, b = _create(http, "sins"), _create(http, "sins")
+        assert http.post("/sessions", json={"initial_quaternion": Q0, "method": "sins"}).status_code == 503
+        with ws_connect(s, a) as ws:  # a streams and ends: it no longer counts
+            recv_json(ws)
+            ws.send(_frame(0, 20, accel=False))
+            assert len(recv_json(ws)["quaternions"]) == 20
+            ws.send('{"flush":true}')
+            recv_json(ws)
+        c = _create(http, "sins")
+        assert http.get(f"/sessions/{a}").status_code == 200  # still there (its results, a backlog)
+        summary = http.get("/sessions").json()
+        assert (summary["sessions"], summary["active"]) == (3, 2)
+        with ws_connect(s, b) as wb, ws_connect(s, c) as wc:  # connected sessions count however long they are quiet
+            recv_json(wb), recv_json(wc)
+            time.sleep(0.5)
+            r = http.post("/sessions", json={"initial_quaternion": Q0, "method": "sins"})
+            assert r.status_code == 503 and r.json()["code"] == "session_limit"
+        time.sleep(0.5)  # b and c have been disconnected longer than session_inactive_s
+        d = _create(http, "sins")  # table full (3 kept): the flushed a goes to make room
+        assert http.get(f"/sessions/{a}").status_code == 404
+        assert all(http.get(f"/sessions/{x}").status_code == 200 for x in (b, c, d))
+        with ws_connect(s, b) as ws:  # b is still resumable, and counts again once connected
+            assert recv_json(ws)["last_t_ns"] is None
+            assert http.get("/sessions").json()["active"] == 3  # b connected; c and d used just now (a GET is a use)
+
+
+def test_a_session_is_served_at_most_twice_its_sensor_rate_after_the_burst():
+    settings = Settings(stream_rate_factor=2.0, stream_burst_s=0.5, max_samples_per_frame=2000)
+    with running_server(settings) as s, httpx.Client(base_url=s.url, timeout=10) as http:
+        sid = _create(http, "sins")
+        got = []
+        with ws_connect(s, sid) as ws:
+            recv_json(ws)
+            t0 = time.perf_counter()
+            for f in range(4):  # 4 × 100 samples = 2 s of sensor time, as fast as replies come
+                ws.send(_frame(100 * f, 100, accel=False))
+                got += [q["t_ns"] for q in recv_json(ws)["quaternions"]]
+            elapsed = time.perf_counter() - t0
+        # 2 s of data, 0.5 s of it at once, the rest at 2×: ≥ 0.75 s (less the first frame's 5 ms)
+        assert 0.7 <= elapsed < 5.0, elapsed
+        assert got == [1_000_000_000 + k * PERIOD_NS for k in range(400)]
+        assert s.ctx.metrics.throttled_s._value.get() > 0.5
+    with running_server(Settings(stream_rate_factor=0.0)) as s, httpx.Client(base_url=s.url, timeout=10) as http:
+        sid = _create(http, "sins")
+        with ws_connect(s, sid) as ws:
+            recv_json(ws)
+            t0 = time.perf_counter()
+            ws.send(_frame(0, 2000, accel=False))  # 10 s of data
+            assert len(recv_json(ws)["quaternions"]) == 2000
+            assert time.perf_counter() - t0 < 5.0
+
+
+def test_one_sessions_long_frame_does_not_hold_a_round_and_equals_offline():
+    """A 2,000-sample push to a network model runs 16 samples per round: another session's frame sent after
+    it is answered first, and the long one gives bit for bit what one offline run gives."""
+    settings = Settings(stream_rate_factor=0.0, worker_round_samples=16, max_samples_per_frame=2000)
+    model = engine.ExactIntegrationModel(window_n=11)
+    with running_server(settings) as s, httpx.Client(base_url=s.url, timeout=10) as http:
+        s.ctx.registry.register_model("exact", model)
+        big, small = _create(http, "orinet:exact"), _create(http, "orinet:exact")
+        with ws_connect(s, big) as wb, ws_connect(s, small) as ws:
+            recv_json(wb), recv_json(ws)
+            ws.send(_frame(0, 20, accel=False))
+            recv_json(ws)  # the small session is past its first window
+            rounds0 = s.ctx.worker.rounds
+            wb.send(_frame(0, 2000, accel=False))
+            time.sleep(0.05)
+            ws.send(_frame(20, 10, accel=False))
+            small_reply = recv_json(ws)
+            t_small = time.perf_counter()
+            big_reply = recv_json(wb, timeout_s=60)
+            t_big = time.perf_counter()
+        assert len(small_reply["quaternions"]) == 10
+        assert t_small < t_big
+        assert s.ctx.worker.rounds - rounds0 >= 2000 // 16
+        q = np.array([x["q"] for x in big_reply["quaternions"]])
+        t = np.array([x["t_ns"] for x in big_reply["quaternions"]])
+        items = json.loads(_frame(0, 2000, accel=False))["samples"]
+        samples = Samples(np.array([x["t_ns"] for x in items], dtype=np.int64), np.array([x["gyro"] for x in items]))
+        eng = engine.Engine(model)
+        ref = eng.open(np.array(Q0)).push(samples)  # one push, as offline (the flush tail aside)
+        np.testing.assert_array_equal(t, ref.t_ns)
+        np.testing.assert_array_equal(q, ref.quat_wxyz)
+
+
+def test_the_server_stops_reading_from_a_client_that_does_not_read_and_answers_everything_later():
+    settings = Settings(stream_rate_factor=0.0, queue_size=2, max_samples_per_frame=2000)
+    n_frames, n = 200, 2000
+    frames = [_frame(f * n, n, accel=False) for f in range(n_frames)]
+    with running_server(settings, socket_buffer_bytes=32 * 1024) as s, httpx.Client(base_url=s.url, timeout=10) as http:
+        sid = _create(http, "sins")
+        from websockets.sync.client import connect
+
+        sock = socket.socket()
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 32 * 1024)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 32 * 1024)
+        sock.connect(("127.0.0.1", s.port))
+        with connect(f"{s.ws_url}/sessions/{sid}/stream", sock=sock, open_timeout=RECV_TIMEOUT_S, max_size=None) as ws:
+            recv_json(ws)
+            sent = [0]
+
+            def sender():
+                for fr in frames:
+                    ws.send(fr)
+                    sent[0] += 1
+
+            th = threading.Thread(target=sender, daemon=True)
+            th.start()
+            session = s.ctx.sessions.get(sid)
+            # the client reads nothing: sending stalls, and the server stops taking its frames
+            deadline, last, stable_since = time.monotonic() + 20, -1, time.monotonic()
+            while time.monotonic() < deadline:
+                now = (sent[0], session.samples_in)
+                if now != last:
+                    last, stable_since = now, time.monotonic()
+                elif time.monotonic() - stable_since > 1.0:
+                    break
+                time.sleep(0.05)
+            stalled_sent, stalled_in = last
+            assert stalled_sent < n_frames, "the client was never held back"
+            assert stalled_in < stalled_sent * n  # frames read ahead or in the buffers are not yet applied
+            # now it reads: every frame is answered, in order, nothing dropped
+            got: list[int] = []
+            for _ in range(n_frames):
+                got += [q["t_ns"] for q in recv_json(ws, timeout_s=30)["quaternions"]]
+            th.join(30)
+            assert not th.is_alive()
+        assert got == [1_000_000_000 + k * PERIOD_NS for k in range(n_frames * n)]
