@@ -154,7 +154,15 @@ def knee(a) -> int:
             cpu0 = load_ws._proc_cpu_s(proc.pid)
             t0 = time.perf_counter()
             ccpu0 = load_ws._cpu_s()
-            results = asyncio.run(_sessions(base, n, a.seconds, method, a.rate_hz, offset0=n, in_step=a.in_step))
+            try:
+                results = asyncio.run(_sessions(base, n, a.seconds, method, a.rate_hz, offset0=n, in_step=a.in_step))
+            except Exception as exc:  # noqa: BLE001 - a level far past the knee: recorded, and the run ends
+                rows.append({"sessions": n, "p50_ms": math.nan, "p99_ms": math.nan, "max_ms": math.nan, "samples_back": 0,
+                             "samples_sent": 0, "in_order": False, "verified": 0, "server_cpu": math.nan,
+                             "client_cpu": math.nan, "load_before": load0, "load_after": _load(),
+                             "problems": [f"the client gave up: {type(exc).__name__}: {str(exc)[:100]}"]})
+                print(json.dumps(rows[-1]), flush=True)
+                break
             client_cpu = (load_ws._cpu_s() - ccpu0) / (time.perf_counter() - t0)
             wall = time.perf_counter() - t0
             server_cpu = (load_ws._proc_cpu_s(proc.pid) - cpu0) / wall
@@ -168,6 +176,8 @@ def knee(a) -> int:
                    "server_cpu": server_cpu, "client_cpu": client_cpu, "load_before": load0, "load_after": _load(), "problems": problems[:3]}
             rows.append(row)
             print(json.dumps(row), flush=True)
+            if a.md:
+                a.md.write_text(knee_table(method, a, rows))
     finally:
         load_ws.stop_server(proc)
     md = knee_table(method, a, rows)

@@ -212,7 +212,7 @@ async def run_session(base_url: str, plan: SessionPlan, start: asyncio.Event, re
         stream = imu_stream(plan.n_samples, plan.offset)
         ws_url = base_url.replace("http", "ws", 1) + made["stream_url"]
         async with connect(ws_url, max_size=None, open_timeout=30, additional_headers=headers,
-                           compression=None) as ws:
+                           compression=None, ping_interval=None) as ws:  # a server far behind must not look dead
             hello = json.loads(await ws.recv())
             with_accel = bool(hello["needs_accel"]) or plan.method.startswith(("sins-tilt", "madgwick"))
             frames = _frames(plan, stream, with_accel)

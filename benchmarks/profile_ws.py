@@ -107,6 +107,19 @@ def profile(sessions: int, seconds: float, method: str, env: dict[str, str], rat
             "problems": report.problems[:5]}
 
 
+def reclassify(raw: Path) -> tuple[dict, int]:
+    """Bucket counts of a raw py-spy file (to re-read an earlier run with the rules above)."""
+    counts: Counter = Counter()
+    total = 0
+    for line in raw.read_text().splitlines():
+        stack, _, n = line.rpartition(" ")
+        bucket = classify(stack) if n.isdigit() else None
+        if bucket is not None:
+            counts[bucket] += int(n)
+            total += int(n)
+    return dict(counts), total
+
+
 def print_profile(p: dict) -> None:
     s = p["summary"]
     us = p["server_cpu_s"] / max(1, p["samples"]) * 1e6
@@ -129,7 +142,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=12.0)
     ap.add_argument("--method", default=None, help="default: orinet (models/DEFAULT)")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--server-repo", type=Path, default=None, help="serve another checkout (the code before a change)")
     a = ap.parse_args(argv)
+    if a.server_repo is not None:
+        load_ws.REPO = a.server_repo.resolve()
+        os.environ["PYTHONPATH"] = str(load_ws.REPO)
     method = a.method or load_ws.default_method()
     out = []
     for n in (int(x) for x in a.sessions.split(",")):

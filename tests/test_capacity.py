@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import socket
-import threading
 import time
 
 import httpx
@@ -209,45 +208,54 @@ def test_one_sessions_long_frame_does_not_hold_a_round_and_equals_offline():
 
 
 def test_the_server_stops_reading_from_a_client_that_does_not_read_and_answers_everything_later():
+    """asyncio client (its send waits on the transport, its reading is independent of it): the sync client's
+    send holds the connection's lock while blocked, so it could not read later."""
+    import asyncio
+
+    from websockets.asyncio.client import connect
+
     settings = Settings(stream_rate_factor=0.0, queue_size=2, max_samples_per_frame=2000)
     n_frames, n = 200, 2000
     frames = [_frame(f * n, n, accel=False) for f in range(n_frames)]
     with running_server(settings, socket_buffer_bytes=32 * 1024) as s, httpx.Client(base_url=s.url, timeout=10) as http:
         sid = _create(http, "sins")
-        from websockets.sync.client import connect
+        session = s.ctx.sessions.get(sid)
 
-        sock = socket.socket()
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 32 * 1024)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 32 * 1024)
-        sock.connect(("127.0.0.1", s.port))
-        with connect(f"{s.ws_url}/sessions/{sid}/stream", sock=sock, open_timeout=RECV_TIMEOUT_S, max_size=None) as ws:
-            recv_json(ws)
-            sent = [0]
+        async def scenario() -> tuple[int, int, list[int]]:
+            sock = socket.socket()
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 32 * 1024)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 32 * 1024)
+            sock.connect(("127.0.0.1", s.port))
+            sock.setblocking(False)
+            async with connect(f"{s.ws_url}/sessions/{sid}/stream", sock=sock, open_timeout=RECV_TIMEOUT_S,
+                               max_size=None, max_queue=2) as ws:
+                json.loads(await ws.recv())
+                sent = [0]
 
-            def sender():
-                for fr in frames:
-                    ws.send(fr)
-                    sent[0] += 1
+                async def sender() -> None:
+                    for fr in frames:
+                        await ws.send(fr)
+                        sent[0] += 1
 
-            th = threading.Thread(target=sender, daemon=True)
-            th.start()
-            session = s.ctx.sessions.get(sid)
-            # the client reads nothing: sending stalls, and the server stops taking its frames
-            deadline, last, stable_since = time.monotonic() + 20, -1, time.monotonic()
-            while time.monotonic() < deadline:
-                now = (sent[0], session.samples_in)
-                if now != last:
-                    last, stable_since = now, time.monotonic()
-                elif time.monotonic() - stable_since > 1.0:
-                    break
-                time.sleep(0.05)
-            stalled_sent, stalled_in = last
-            assert stalled_sent < n_frames, "the client was never held back"
-            assert stalled_in < stalled_sent * n  # frames read ahead or in the buffers are not yet applied
-            # now it reads: every frame is answered, in order, nothing dropped
-            got: list[int] = []
-            for _ in range(n_frames):
-                got += [q["t_ns"] for q in recv_json(ws, timeout_s=30)["quaternions"]]
-            th.join(30)
-            assert not th.is_alive()
-        assert got == [1_000_000_000 + k * PERIOD_NS for k in range(n_frames * n)]
+                task = asyncio.create_task(sender())
+                # the client reads nothing: sending stalls, and the server stops taking its frames
+                loop = asyncio.get_running_loop()
+                deadline, last, stable_since = loop.time() + 20, (-1, -1), loop.time()
+                while loop.time() < deadline:
+                    now = (sent[0], session.samples_in)
+                    if now != last:
+                        last, stable_since = now, loop.time()
+                    elif loop.time() - stable_since > 1.0:
+                        break
+                    await asyncio.sleep(0.05)
+                # now it reads: every frame is answered, in order, nothing dropped
+                got: list[int] = []
+                for _ in range(n_frames):
+                    got += [q["t_ns"] for q in json.loads(await asyncio.wait_for(ws.recv(), 30))["quaternions"]]
+                await asyncio.wait_for(task, 30)
+            return last[0], last[1], got
+
+        stalled_sent, stalled_in, got = asyncio.run(asyncio.wait_for(scenario(), 120))
+    assert stalled_sent < n_frames, "the client was never held back"
+    assert stalled_in < stalled_sent * n  # frames read ahead or still in the buffers are not applied yet
+    assert got == [1_000_000_000 + k * PERIOD_NS for k in range(n_frames * n)]

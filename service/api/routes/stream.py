@@ -27,6 +27,13 @@ Protocol (JSON text frames):
   one bad sample is rejected whole: none of its samples is applied.
 - Backpressure: up to `Settings.queue_size` frames are read ahead per connection; when that queue
   is full the server stops reading (TCP flow control then slows the client). Nothing is dropped.
+  A client that does not read its replies is held the same way: the reply waits while the
+  transport's buffer is full, so no more frames are taken, then none are read.
+- Rate cap: a session is served at most `ORINET_STREAM_RATE_FACTOR` (2) times faster than its
+  t_ns advance, after a burst of `ORINET_STREAM_BURST_S` (10) s of sensor time; faster frames wait
+  (and so, through backpressure, does the client). Bulk work belongs to `POST /estimate` / `/evaluate`.
+- Fairness: a network session's frame goes into the inference rounds `ORINET_WORKER_ROUND_SAMPLES`
+  (16) samples at a time, so one long frame cannot hold the others' rounds (same quaternions).
 - One live connection per session: a second one waits up to `RECONNECT_GRACE_S` (1 s) for the
   first to finish closing (a quick reconnect), else it is closed with 4409.
 - Close codes: `service.api.errors.CloseCode` (4404 unknown session, 4409 already connected,
