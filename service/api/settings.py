@@ -66,7 +66,7 @@ class Settings(BaseSettings):
     )
     worker_max_batch: int = Field(1024, ge=1, description="requests the inference worker takes in one round")
     worker_round_samples: int = Field(
-        16, ge=1, description="samples one push puts into an inference round; a longer push is carried over to the "
+        10, ge=1, description="samples one push puts into an inference round; a longer push is carried over to the "
         "next rounds (fairness: a network round costs one model call per sample of its longest push)",
     )
     stream_rate_factor: float = Field(

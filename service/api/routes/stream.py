@@ -33,7 +33,7 @@ Protocol (JSON text frames):
   t_ns advance, after a burst of `ORINET_STREAM_BURST_S` (10) s of sensor time; faster frames wait
   (and so, through backpressure, does the client). Bulk work belongs to `POST /estimate` / `/evaluate`.
 - Fairness: a network session's frame goes into the inference rounds `ORINET_WORKER_ROUND_SAMPLES`
-  (16) samples at a time, so one long frame cannot hold the others' rounds (same quaternions).
+  (10) samples at a time, so one long frame cannot hold the others' rounds (same quaternions).
 - One live connection per session: a second one waits up to `RECONNECT_GRACE_S` (1 s) for the
   first to finish closing (a quick reconnect), else it is closed with 4409.
 - Close codes: `service.api.errors.CloseCode` (4404 unknown session, 4409 already connected,

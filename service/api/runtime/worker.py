@@ -85,7 +85,7 @@ class InferenceWorker:
     """Single inference thread with micro-batching. `batch_push(key)` gives the batched call for a key."""
 
     def __init__(self, metrics: Metrics, max_batch: int = 1024, batch_push: Callable[[Any], BatchPush | None] | None = None,
-                 round_samples: int = 32):
+                 round_samples: int = 10):
         self._metrics = metrics
         self._max_batch = max_batch
         self._round_samples = max(1, int(round_samples))
