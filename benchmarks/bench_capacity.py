@@ -49,7 +49,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-import load_ws  # noqa: E402
+import load_ws
 
 FLOOD_BATCH = 2000
 WARMUP_S = 1.0  # the first second of each session is not counted
@@ -196,8 +196,8 @@ def _pct(x: np.ndarray, q: float) -> float:
 
 
 def knee_table(method: str, a, rows: list[dict]) -> str:
-    lines = [f"`{method}`, frames of 10 at {a.rate_hz:g} Hz, {a.seconds:g} s per session, default settings, "
-             f"training running: {load_ws.training_running()}", "",
+    lines = [(f"`{method}`, frames of 10 at {a.rate_hz:g} Hz, {a.seconds:g} s per session, default settings, "
+              f"training running: {load_ws.training_running()}"), "",
              "| sessions | p50 ms | p99 ms | max ms | samples back / sent, in order | verified offline | server CPU | client CPU | load (1/5/15 min) before → after |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -248,7 +248,7 @@ def flood(base: str, method: str, max_frames: int, rt_done: asyncio.Event, out: 
             stream = load_ws.imu_stream(max_frames * FLOOD_BATCH, 50_000)
             async with connect(base.replace("http", "ws", 1) + made["stream_url"], max_size=None, compression=None,
                                open_timeout=30) as ws:
-                hello = json.loads(await ws.recv())
+                json.loads(await ws.recv())  # the first frame
                 frames = load_ws._frames(res.plan, stream, True)
                 res.t_ns_sent = stream.t_ns
                 ready.append(res)
@@ -262,13 +262,11 @@ def flood(base: str, method: str, max_frames: int, rt_done: asyncio.Event, out: 
                     sent += 1
                 out.setdefault("sent", []).append((sent, time.perf_counter() - t0))
                 await rt_done.wait()
-                got = 0
                 for _ in range(sent):
                     reply = json.loads(await asyncio.wait_for(ws.recv(), 300))
                     for item in reply.get("quaternions", []):
                         res.t_ns_got.append(item["t_ns"])
                         res.quats.append(item["q"])
-                    got += 1
                 await ws.send('{"flush":true}')
                 tail = json.loads(await asyncio.wait_for(ws.recv(), 60))
                 for item in tail.get("quaternions", []):
@@ -382,7 +380,7 @@ def offline(a) -> int:
             load0 = _load()
             t0 = time.perf_counter()
             cmd = [sys.executable, "-m", "service.cli", "evaluate", str(seq_dir), "--method", r["method"], "--calib-seconds", "2"]
-            p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+            p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, check=False)
             r["process_s"] = time.perf_counter() - t0
             r["process_rc"] = p.returncode
             r["process_load"] = load0

@@ -38,7 +38,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-import load_ws  # noqa: E402
+import load_ws
 
 BUCKETS = ["onnx", "engine", "json decode", "frame checks", "json encode", "worker hand-off", "websocket",
            "bookkeeping", "event loop"]
