@@ -316,23 +316,12 @@ def fairness(a) -> int:
 
 async def _rt_then_signal(base, a, method, rt_done: asyncio.Event, floods):
     """The real-time sessions and the floods start together; the floods read once the real-time ones end."""
-    flood_results: list = []
-
-    async def flood_wrapper(f):
-        async def run(start, ready):
-            res = await f(start, ready)
-            flood_results.append(res)
-            return res
-        return run
-
-    wrapped = [await flood_wrapper(f) for f in floods]
-
     plans = plans_for(a.rt, a.seconds, method, a.rate_hz)
     start = asyncio.Event()
     ready: list = []
 
     async def release() -> None:
-        while len(ready) < len(plans) + len(wrapped):
+        while len(ready) < len(plans) + len(floods):
             await asyncio.sleep(0.01)
         start.set()
 
@@ -342,7 +331,7 @@ async def _rt_then_signal(base, a, method, rt_done: asyncio.Event, floods):
         return out
 
     rel = asyncio.create_task(release())
-    fl_tasks = [asyncio.create_task(w(start, ready)) for w in wrapped]
+    fl_tasks = [asyncio.create_task(f(start, ready)) for f in floods]
     rt = await asyncio.wait_for(rt_sessions(), a.seconds * 30 + 300)
     fl = await asyncio.wait_for(asyncio.gather(*fl_tasks), 900)
     await rel

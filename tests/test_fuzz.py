@@ -197,7 +197,11 @@ frames = st.one_of(
 
 
 def _non_finite_json(text: str) -> bool:
-    return any(tok in text for tok in ("NaN", "Infinity"))
+    """Whether `text` holds a NaN or ±Infinity *number* (not JSON); the word inside a string (an error detail
+    naming a client's field "NaN") is fine."""
+    found = []
+    json.loads(text, parse_constant=found.append)
+    return bool(found)
 
 
 @pytest.mark.slow
