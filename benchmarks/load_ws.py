@@ -141,6 +141,7 @@ class SessionPlan:
     offset: int = 0  # where in the recording this session starts
     q0: tuple[float, ...] = tuple(Q0)
     gyro_bias: tuple[float, float, float] = (-0.002229, 0.020700, 0.076350)  # about V1_01_easy's bias, rad/s
+    phase_s: float = 0.0  # where in the frame period this session's schedule starts (0: every session in step)
 
 
 @dataclass
@@ -211,7 +212,7 @@ async def run_session(base_url: str, plan: SessionPlan, start: asyncio.Event, re
         stream = imu_stream(plan.n_samples, plan.offset)
         ws_url = base_url.replace("http", "ws", 1) + made["stream_url"]
         async with connect(ws_url, max_size=None, open_timeout=30, additional_headers=headers,
-                           compression=None) as ws:
+                           compression=None, ping_interval=None) as ws:  # a server far behind must not look dead
             hello = json.loads(await ws.recv())
             with_accel = bool(hello["needs_accel"]) or plan.method.startswith(("sins-tilt", "madgwick"))
             frames = _frames(plan, stream, with_accel)
@@ -233,7 +234,7 @@ async def _stream(ws, plan: SessionPlan, frames: list, res: SessionResult) -> No
     n_frames = len(frames)
     # the real-time slot of each frame: bad frames share the slot of the batch after them
     slot = np.array([first // plan.batch for _, _, first in frames])
-    t0 = time.perf_counter() + 0.05
+    t0 = time.perf_counter() + 0.05 + plan.phase_s
     sched = t0 + slot * frame_period_s
     sent_at = np.zeros(n_frames)
     recv_at = np.zeros(n_frames)
