@@ -211,6 +211,9 @@ class SessionStore:
             gone = max(idle, key=lambda s: (s.flushed, s.idle_s()))
             del self._sessions[gone.session_id]
             self._metrics.sessions.set(len(self._sessions))
+            # an eviction is a delete: out of the durable store too, which the cap keeps bounded
+            if self.durable is not None:
+                self.durable.forget(gone.session_id)
 
     def _limit_error(self) -> SessionLimit:
         st = self._settings
