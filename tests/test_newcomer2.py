@@ -129,13 +129,19 @@ def test_evaluate_calib_seconds_zero_runs_uncalibrated_and_refuses_calibrated(ht
     assert r.json() == {"code": "bad_option",
                         "detail": "calib_seconds=0 means no calibration, and sins-calibrated, sins-tilt need(s) one: "
                                   "give calib_seconds > 0 or leave them out"}
-    r = http.post("/evaluate", files=_files(rest_folder), data={"calib_seconds": "0"})  # the default list
+    # the default list: the default model is the learned filter (a `sins-tilt` card), which needs a
+    # calibration too, so nothing is left, and the answer says so (a network default would run)
+    r = http.post("/evaluate", files=_files(rest_folder), data={"calib_seconds": "0"})
+    assert r.status_code == 422
+    assert r.json()["detail"] == ("calib_seconds=0 leaves no method to run: give calib_seconds > 0 or "
+                                  "uncalibrated methods")
+    r = http.post("/evaluate", files=_files(rest_folder), data={"methods": "orinet", "calib_seconds": "0"})
+    assert r.status_code == 422 and "orinet need(s) one" in r.json()["detail"]
+    r = http.post("/evaluate", files=_files(rest_folder), data={"methods": "orinet:tilt-recipe",
+                                                                 "calib_seconds": "0"})  # a network model runs
     assert r.status_code == 202
     j = _wait_job(http, r.json()["status_url"])
     assert j["status"] == "done", j
-    assert {row["method"] for row in j["result"]["rows"]} == {"orinet"}
-    assert ("calib_seconds=0 (no calibration): madgwick-calibrated, sins-calibrated, sins-tilt left out of the "
-            "default methods") in j["result"]["warnings"]
 
 
 def _zip(folder, prefix: str) -> bytes:

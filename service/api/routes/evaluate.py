@@ -47,10 +47,19 @@ def plan_methods(ctx: AppContext, methods: str | None) -> tuple[list[str], list[
     return evaluation.expand_methods(out, models_dir()), warnings
 
 
-def _without_calibration(names: list[str], warnings: list[str], explicit: bool) -> list[str]:
+def _needs_calibration(ctx: AppContext, name: str) -> bool:
+    """A calibrated catalogue method, or a model folder that is one (a `classical` card: the learned
+    filter is `sins-tilt` with learned gains). Network models run uncalibrated at calib_seconds=0."""
+    if not evaluation.is_model_method(name):
+        return catalogue.get(name).calibrated
+    classical = ctx.registry.classical_of(ctx.registry.resolve(name).model_name)
+    return classical is not None and catalogue.get(classical[0]).calibrated
+
+
+def _without_calibration(ctx: AppContext, names: list[str], warnings: list[str], explicit: bool) -> list[str]:
     """For `calib_seconds=0`: the methods that need a calibration refused (explicit) or dropped with a
     warning (the default list); ConfigError when none is left."""
-    needs = [n for n in names if not evaluation.is_model_method(n) and catalogue.get(n).calibrated]
+    needs = [n for n in names if _needs_calibration(ctx, n)]
     if needs and explicit:
         raise ConfigError(f"calib_seconds=0 means no calibration, and {', '.join(needs)} need(s) one: "
                           "give calib_seconds > 0 or leave them out")
@@ -145,7 +154,7 @@ async def evaluate_upload(
                           f"got {calib_seconds}")
     names, warnings = await run_in_threadpool(plan_methods, ctx, methods)
     if calib_seconds == 0:
-        names = _without_calibration(names, warnings, explicit=methods is not None and methods.strip() != "")
+        names = _without_calibration(ctx, names, warnings, explicit=methods is not None and methods.strip() != "")
     imu_b, gt_b, zip_b = await _read(imu), await _read(groundtruth), await _read(archive)
     seq = await run_in_threadpool(
         parse_sequence, imu_b, gt_b, zip_b,
