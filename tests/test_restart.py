@@ -18,9 +18,8 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-import pytest
 
-from service.client import Client
+from service.client import Client, reply_quaternions
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
@@ -114,14 +113,21 @@ def test_a_stream_killed_with_frames_in_flight_resumes_after_kill_9(tmp_path):
             ws.send(json.dumps({"samples": [{"t_ns": int(st.t_ns[i]), "gyro": st.gyro_rad_s[i].tolist(),
                                              "accel": st.accel_m_s2[i].tolist()} for i in range(a, a + 100)]}))
         first = json.loads(ws.recv(timeout=10))
-        from service.client import reply_quaternions
-
         got.append(reply_quaternions(first))
     finally:
         proc.kill()  # SIGKILL: no shutdown code runs
         proc.wait(10)
-    with pytest.raises(Exception):  # noqa: B017 - the connection is gone, whatever the library calls it
-        ws.recv(timeout=5)
+    # replies that reached the client before the kill are acknowledged too: read them, then the
+    # connection is gone (whatever the library calls it); at most the three other frames' replies
+    late = 0
+    while True:
+        try:
+            msg = ws.recv(timeout=5)
+        except Exception:  # noqa: BLE001
+            break
+        got.append(reply_quaternions(json.loads(msg)))
+        late += 1
+        assert late <= 3
     proc, base = start_server(env)
     try:
         with Client(base) as c:
