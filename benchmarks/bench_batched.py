@@ -31,6 +31,20 @@ from service.core.models import load_model
 from service.core.streaming import Samples
 from service.formats.euroc import load_sequence
 
+WARM_ROUNDS = 20
+
+
+def _us_per_sample(aligned, rounds: int, sessions: int, push_round) -> float:
+    """µs per sample of `push_round(samples)`, which gives one real sample to each of `sessions` sessions;
+    timed over `rounds` rounds after WARM_ROUNDS."""
+    t0 = 0.0
+    for r in range(WARM_ROUNDS + rounds):
+        if r == WARM_ROUNDS:
+            t0 = time.perf_counter()
+        k = r + 1
+        push_round(Samples(aligned.t_ns[k:k + 1], aligned.gyro_rad_s[k:k + 1], aligned.accel_m_s2[k:k + 1]))
+    return (time.perf_counter() - t0) / (sessions * rounds) * 1e6
+
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -46,17 +60,9 @@ def main(argv: list[str] | None = None) -> int:
     lm = load_model(a.model, intra_op_num_threads=1)
     eng = Engine(lm)
     sessions = [eng.open(aligned.quat_gt_wxyz[0], np.zeros(3)) for _ in range(a.sessions)]
-    warm = 20
-    t0 = 0.0
-    for r in range(warm + a.rounds):
-        if r == warm:
-            t0 = time.perf_counter()
-        k = r + 1
-        s = Samples(aligned.t_ns[k:k + 1], aligned.gyro_rad_s[k:k + 1], aligned.accel_m_s2[k:k + 1])
-        eng.step_batch([(sess, s) for sess in sessions])
-    live_us = (time.perf_counter() - t0) / (a.sessions * a.rounds) * 1e6
+    live_us = _us_per_sample(aligned, a.rounds, a.sessions, lambda s: eng.step_batch([(sess, s) for sess in sessions]))
     print(f"{a.model}: {live_us:.1f} µs per sample, {a.sessions} sessions batched, one thread "
-          f"({a.rounds} rounds after {warm} warm-up)")
+          f"({a.rounds} rounds after {WARM_ROUNDS} warm-up)")
     run = model_eval.run_model_detailed(f"orinet:{a.model}", [aligned], 2.0, model=lm)
     print(f"{a.model}: offline {run.samples_per_s:,.0f} samples/s on {a.sequence} ({run.samples} samples, "
           f"engine {run.engine_seconds_wall:.2f} s)")
@@ -76,19 +82,10 @@ def _classical_card(a, reg: MethodRegistry, aligned) -> int:
     sessions = [reg.make_streamer(resolved, aligned.quat_gt_wxyz[0], np.zeros(3), None) for _ in range(a.sessions)]
     for st in sessions:
         st.set_world_up(np.array([0.0, 0.0, 1.0]))
-    warm = 20
-    t0 = 0.0
-    for r in range(warm + a.rounds):
-        if r == warm:
-            t0 = time.perf_counter()
-        k = r + 1
-        s = Samples(aligned.t_ns[k:k + 1], aligned.gyro_rad_s[k:k + 1], aligned.accel_m_s2[k:k + 1])
-        for st in sessions:
-            st.push(s)
-    live_us = (time.perf_counter() - t0) / (a.sessions * a.rounds) * 1e6
+    live_us = _us_per_sample(aligned, a.rounds, a.sessions, lambda s: [st.push(s) for st in sessions])
     method, _gains = reg.classical_of(a.model)
     print(f"{a.model} ({method} with the card's gains): {live_us:.1f} µs per sample, {a.sessions} sessions "
-          f"one sample each per round, one thread ({a.rounds} rounds after {warm} warm-up)")
+          f"one sample each per round, one thread ({a.rounds} rounds after {WARM_ROUNDS} warm-up)")
     run = model_eval.run_model_detailed(f"orinet:{a.model}", [aligned], 2.0)
     print(f"{a.model}: offline {run.samples_per_s:,.0f} samples/s on {a.sequence} ({run.samples} samples, "
           f"{run.engine_seconds_wall:.2f} s)")

@@ -70,32 +70,10 @@ SERVER_ENV: dict[str, str] = {}  # --server-env KEY=VALUE: settings changed from
 
 
 def start_default_server() -> tuple[subprocess.Popen, str]:
-    """`orinet serve` with the default settings (load_ws.start_server sets ORINET_MAX_SESSIONS; undone here)."""
-    saved = dict(os.environ)
-    os.environ.clear()
-    os.environ.update({**_default_env(), **SERVER_ENV, "PYTHONPATH": str(SERVER_REPO)})
-    try:
-        import httpx
-
-        port = load_ws.free_port()
-        proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--log-level", "warning"],
-                                cwd=SERVER_REPO, env=dict(os.environ))
-        base = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline:
-            try:
-                if httpx.get(f"{base}/health", timeout=1).status_code == 200:
-                    return proc, base
-            except httpx.HTTPError:
-                pass
-            if proc.poll() is not None:
-                raise RuntimeError(f"the server exited with {proc.returncode}")
-            time.sleep(0.2)
-        load_ws.stop_server(proc)
-        raise RuntimeError("the server did not answer /health within 90 s")
-    finally:
-        os.environ.clear()
-        os.environ.update(saved)
+    """`orinet serve` with the default settings (this process's ORINET_* settings left out, but the data
+    and models paths), serving SERVER_REPO with SERVER_ENV."""
+    env = {**_default_env(), **SERVER_ENV, "PYTHONPATH": str(SERVER_REPO)}
+    return load_ws.start_server(env, timeout_s=90, cwd=SERVER_REPO, exact_env=True)
 
 
 def _latencies(results: list[load_ws.SessionResult], rate_hz: float) -> np.ndarray:

@@ -601,17 +601,19 @@ def free_port() -> int:
 
 
 def start_server(env: dict[str, str] | None = None, timeout_s: float = 60.0, log: Path | None = None,
-                 log_level: str = "warning") -> tuple[subprocess.Popen, str]:
+                 log_level: str = "warning", cwd: Path = REPO, exact_env: bool = False) -> tuple[subprocess.Popen, str]:
     """`orinet serve` on a free loopback port in a subprocess; returns (process, base URL) once /health answers.
 
-    `log`: a file for the server's stdout and stderr (default: inherited)."""
+    `log`: a file for the server's stdout and stderr (default: inherited). `env` is added to this
+    process's environment and ORINET_MAX_SESSIONS=256, or, with `exact_env`, is the whole environment
+    (the default settings, as `benchmarks/bench_capacity.py` measures them). `cwd`: the checkout served."""
     import httpx
 
     port = free_port()
-    full_env = {**os.environ, "ORINET_MAX_SESSIONS": "256", **(env or {})}
+    full_env = dict(env or {}) if exact_env else {**os.environ, "ORINET_MAX_SESSIONS": "256", **(env or {})}
     out = open(log, "w") if log is not None else None  # noqa: SIM115 - the child keeps it open
     proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--log-level", log_level],
-                            cwd=REPO, env=full_env, stdout=out, stderr=subprocess.STDOUT if out else None)
+                            cwd=cwd, env=full_env, stdout=out, stderr=subprocess.STDOUT if out else None)
     if out is not None:
         out.close()
     base = f"http://127.0.0.1:{port}"

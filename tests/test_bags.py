@@ -4,12 +4,11 @@ reads back with rosbags carrying them (and everything else of the bag as it was)
 
 from __future__ import annotations
 
-import io
-from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_files import imu_head_csv, run_cli
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin
@@ -17,11 +16,10 @@ from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_typestore
 
 from service import estimation
-from service.cli import main
 from service.errors import ConfigError, DataFormatError
 from service.formats import rosbag
 from service.formats.estimates import read_estimate_csv
-from service.formats.euroc import IMU_REL, read_imu_csv
+from service.formats.euroc import read_imu_csv
 from service.formats.imu_input import InputKind, read_imu_input
 
 SLICE_S = 20.0
@@ -30,20 +28,9 @@ TOPIC = "/imu0"
 NOTES = ["takeoff", "hover", "land"]
 
 
-def run_cli(*argv: str) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with redirect_stdout(out), redirect_stderr(err):
-        rc = main(list(argv))
-    return rc, out.getvalue(), err.getvalue()
-
-
 @pytest.fixture(scope="module")
 def v1(euroc_root: Path, tmp_path_factory) -> tuple[Path, object]:
-    lines = (euroc_root / "V1_01_easy" / IMU_REL).read_text().splitlines()
-    t0 = int(lines[1].split(",")[0])
-    rows = [r for r in lines[1:] if int(r.split(",")[0]) - t0 <= SLICE_S * 1e9]
-    p = tmp_path_factory.mktemp("v1") / "data.csv"
-    p.write_text("\n".join([lines[0], *rows]) + "\n")
+    p = imu_head_csv(euroc_root, "V1_01_easy", SLICE_S, tmp_path_factory.mktemp("v1"))
     return p, read_imu_csv(p.read_bytes(), str(p))[0]
 
 

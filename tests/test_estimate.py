@@ -3,17 +3,15 @@
 
 from __future__ import annotations
 
-import io
 import math
 import zipfile
-from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_files import imu_head_csv, run_cli
 
 from service import estimation
-from service.cli import main
 from service.core import quaternion as quat
 from service.core import simulate as sim
 from service.core.geometry import level_from_accel, quat_to_rpy
@@ -29,21 +27,10 @@ SLICE_S = 25.0
 FAST = "sins-tilt"  # a classical method that takes the rest's up: the plumbing, fast
 
 
-def run_cli(*argv: str) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with redirect_stdout(out), redirect_stderr(err):
-        rc = main(list(argv))
-    return rc, out.getvalue(), err.getvalue()
-
-
 @pytest.fixture(scope="module")
 def v1_csv(euroc_root: Path, tmp_path_factory) -> Path:
     """The first 25 s of V1_01_easy's imu0/data.csv, alone in a folder (no ground truth beside it)."""
-    lines = (euroc_root / "V1_01_easy" / IMU_REL).read_text().splitlines()
-    t0 = int(lines[1].split(",")[0])
-    rows = [r for r in lines[1:] if int(r.split(",")[0]) - t0 <= SLICE_S * 1e9]
-    p = tmp_path_factory.mktemp("v1") / "data.csv"
-    p.write_text("\n".join([lines[0], *rows]) + "\n")
+    p = imu_head_csv(euroc_root, "V1_01_easy", SLICE_S, tmp_path_factory.mktemp("v1"))
     return p
 
 

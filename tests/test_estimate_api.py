@@ -13,6 +13,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from cli_files import imu_head_csv
 from server import running_server
 from test_bags import METHOD, write_bag
 
@@ -20,7 +21,7 @@ from service.api.runtime.jobs import JobStore
 from service.api.runtime.metrics import Metrics
 from service.api.settings import Settings
 from service.cli import main
-from service.formats.euroc import IMU_REL, read_imu_csv
+from service.formats.euroc import read_imu_csv
 
 SLICE_S = 25.0
 POLL_TIMEOUT_S = 120.0
@@ -42,11 +43,7 @@ def http(srv):
 
 @pytest.fixture(scope="module")
 def v1(euroc_root: Path, tmp_path_factory):
-    lines = (euroc_root / "V1_01_easy" / IMU_REL).read_text().splitlines()
-    t0 = int(lines[1].split(",")[0])
-    rows = [r for r in lines[1:] if int(r.split(",")[0]) - t0 <= SLICE_S * 1e9]
-    p = tmp_path_factory.mktemp("v1") / "data.csv"
-    p.write_text("\n".join([lines[0], *rows]) + "\n")
+    p = imu_head_csv(euroc_root, "V1_01_easy", SLICE_S, tmp_path_factory.mktemp("v1"))
     return p, read_imu_csv(p.read_bytes(), str(p))[0]
 
 

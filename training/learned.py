@@ -36,6 +36,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from service.core import catalogue
 from service.core import quaternion as quat
@@ -146,8 +147,6 @@ def prepare(a: AlignedSequence, cal: Calibration, calib_seconds: float, tau_s: f
 # ----------------------------------------------------------------------------------------------
 
 OFFSET_SCALE = 1e-3  # Δb in mrad/s
-PARAM_NAMES = (tuple(f"E{r}{c}" for r in range(3) for c in range(3)) + ("rv_x", "rv_y", "rv_z", "log_k", "log_sigma")
-               + ("db_x", "db_y", "db_z"))
 PART_SLICES = {"gyro_matrix": slice(0, 9), "accel_rotvec_rad": slice(9, 12), "gain_rad_s": slice(12, 13),
                "gate_sigma_m_s2": slice(13, 14), "rest_bias_offset_rad_s": slice(14, 17)}
 ALL_PARTS = frozenset(PART_SLICES)
@@ -182,8 +181,7 @@ class _Batch:
     q0: np.ndarray  # (B, 4)
     qgt: np.ndarray  # (B, K, 4)
     mask: np.ndarray  # (B, K) True on a recording's own samples
-    seg_accel: list[np.ndarray]
-    seg_quat: list[np.ndarray]
+    seg_up: np.ndarray  # (B, 3, 3, 3): T[i, j, l] = mean_k R(q_k)[i, j]·a_k[l] over each calibration segment
     rest: np.ndarray  # (B,) 1.0 where the rollout was calibrated at a rest (Δb applies)
 
 
@@ -197,20 +195,14 @@ def _batch(rollouts: list[Rollout]) -> _Batch:
         gyro[i, :n], acc[i, :n], dt[i, : n - 1], qgt[i, :n], mask[i, :n] = (
             r.gyro_centered, r.acc_lp, r.dt_s, r.quat_gt_wxyz, True)
     return _Batch(gyro, np.stack([r.seg_true_rate for r in rollouts]), dt, acc, np.linalg.norm(acc, axis=-1),
-                  qgt[:, 0].copy(), qgt, mask, [r.seg_accel for r in rollouts], [r.seg_quat_wxyz for r in rollouts],
+                  qgt[:, 0].copy(), qgt, mask, np.stack([_segment_up_tensor(r) for r in rollouts]),
                   np.array([1.0 if r.rest else 0.0 for r in rollouts]))
 
 
-def _rotations(rv: np.ndarray) -> np.ndarray:
-    """(P, 3) rotation vectors → (P, 3, 3) matrices."""
-    return quat_matrices(quat.exp_rotvec(rv))
-
-
-def quat_matrices(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-                     np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-                     np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+def _segment_up_tensor(r: Rollout) -> np.ndarray:
+    """T with mean_k R(q_k)·R_a·a_k = Σ_jl T[:, j, l]·R_a[j, l]: the segment's world up for any R_a, once."""
+    mats = Rotation.from_quat(r.seg_quat_wxyz, scalar_first=True).as_matrix()  # (S, 3, 3)
+    return np.einsum("kij,kl->ijl", mats, r.seg_accel) / len(r.seg_accel)
 
 
 def rollout_errors(xs: np.ndarray, b: _Batch, stride: int) -> np.ndarray:
@@ -219,12 +211,10 @@ def rollout_errors(xs: np.ndarray, b: _Batch, stride: int) -> np.ndarray:
     `TiltCorrectedIntegrator` (to rounding), all P × B filters advancing together."""
     p_n = len(xs)
     mats = np.eye(3) + xs[:, :9].reshape(p_n, 3, 3) * E_SCALE
-    ras = _rotations(xs[:, 9:12] * RV_SCALE)
+    ras = Rotation.from_rotvec(xs[:, 9:12] * RV_SCALE).as_matrix()  # (P, 3, 3)
     k_gain, sigma = np.exp(xs[:, 12]), np.exp(xs[:, 13])
-    ups = np.empty((p_n, len(b.q0), 3))
-    for i, (sa, sq) in enumerate(zip(b.seg_accel, b.seg_quat, strict=True)):
-        world = np.einsum("kij,pjl,kl->pi", quat_matrices(sq), ras, sa) / len(sa)
-        ups[:, i] = world / np.linalg.norm(world, axis=-1, keepdims=True)
+    world = np.einsum("bijl,pjl->pbi", b.seg_up, ras)  # the world up each R_a gives (segment_up_tensor)
+    ups = world / np.linalg.norm(world, axis=-1, keepdims=True)
     om_g = np.einsum("pij,bkj->pbki", mats, b.gyro) + b.w_mean[None, :, None, :]  # M·(g − b_M), (P, B, K, 3)
     if b.rest.any():  # at a rest the bias is b + Δb: M·(g − ḡ − Δb)
         mdb = np.einsum("pij,pj->pi", mats, xs[:, 14:17] * OFFSET_SCALE)  # (P, 3)
@@ -331,4 +321,5 @@ def calibration(a: AlignedSequence, protocol: Protocol | str, calib_seconds: flo
 
 
 def theta_mean_deg(est: np.ndarray, a: AlignedSequence) -> float:
+    """Mean θ_D (°) of `est` against `a`'s ground truth, every sample: the recipe's validation figure."""
     return float(np.mean(quat.distance_deg(est, a.quat_gt_wxyz)))

@@ -34,6 +34,7 @@ classical candidates, compared fold by fold, are what stop such a fit from being
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections.abc import Callable
@@ -43,7 +44,6 @@ from pathlib import Path
 import numpy as np
 
 from service.core import catalogue
-from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence
 from service.core.segment import Calibration, Protocol, calibrate, flight_bias
 from service.core.types import median_dt_s
@@ -84,8 +84,7 @@ class CandidateResult:
                 "chosen_without_fold": self.chosen, "final": self.final, "seconds": self.seconds, **self.extra}
 
 
-def _theta_mean_deg(est: np.ndarray, a: AlignedSequence) -> float:
-    return float(np.mean(quat.distance_deg(est, a.quat_gt_wxyz)))
+_theta_mean_deg = learned.theta_mean_deg
 
 
 def _leave_one_out(names: list[str], scores: np.ndarray, points: list[dict]) -> tuple[dict, dict, dict]:
@@ -162,15 +161,16 @@ def _rest_calibrations(seqs: list[AlignedSequence], calib_seconds: float) -> dic
 
 
 def learned_filter_candidate(seqs: list[AlignedSequence], calib_seconds: float, log: Callable[[str], None],
-                             iterations: int = LEARNED_ITERATIONS) -> CandidateResult:
+                             iterations: int = LEARNED_ITERATIONS,
+                             rests: dict[str, Calibration] | None = None) -> CandidateResult:
     """The learned filter (`training.learned`): per fold R_a, k, σ and the rest-to-flight offset Δb learned
     on the others through whole rollouts, each recording rolled out twice when it has a rest (with the
     benchmark's calibration, and with its rest's bias + Δb), the held-out recording scored with the
-    service's own `sins-tilt` streamer and those gains under both. Its ablation (nothing learned:
+    service's own `sins-tilt` streamer and those gains under both (`rests`: each recording's rest
+    calibration, `_rest_calibrations`; None when one has no rest). Its ablation (nothing learned:
     R_a = I, the starting k and σ, Δb = 0) is scored on every recording too, in `extra["ablation"]`."""
     t0 = time.perf_counter()
     init = learned.LearnedParams.initial()
-    rests = _rest_calibrations(seqs, calib_seconds)
     parts = learned.RECIPE_PARTS if rests else learned.RECIPE_PARTS - {"rest_bias_offset_rad_s"}
     gt_rolls = {a.name: learned.prepare(a, learned.calibration(a, Protocol.GT, calib_seconds, init), calib_seconds)
                 for a in seqs}
@@ -184,7 +184,7 @@ def learned_filter_candidate(seqs: list[AlignedSequence], calib_seconds: float, 
         return _theta_mean_deg(learned.run(a, p, learned.calibration(a, protocol, calib_seconds, p), calib_seconds), a)
 
     def no_offset(p: learned.LearnedParams) -> learned.LearnedParams:
-        return learned.LearnedParams(p.gyro_matrix, p.accel_rotvec_rad, p.gain_rad_s, p.gate_sigma_m_s2, p.tau_s)
+        return dataclasses.replace(p, rest_bias_offset_rad_s=np.zeros(3))
 
     folds, chosen, rest_with, rest_without = {}, {}, {}, {}
     for i, held in enumerate(seqs):
@@ -295,16 +295,17 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
     t0 = time.perf_counter()
     log(f"recipe: {len(seqs)} recordings, leave-one-out, {calib_seconds:g} s calibration (measured − true rate)")
     cals = [calibrate(a, Protocol.GT, calib_seconds) for a in seqs]
+    rests = _rest_calibrations(seqs, calib_seconds)
     results = [classical_candidate(m, seqs, cals, calib_seconds, log) for m in classical]
     if learned:
         results += [tilt_candidate(seqs, calib_seconds, True, log), tilt_candidate(seqs, calib_seconds, False, log)]
         if learned_iterations > 0:
-            results.append(learned_filter_candidate(seqs, calib_seconds, log, learned_iterations))
+            results.append(learned_filter_candidate(seqs, calib_seconds, log, learned_iterations, rests))
     # The rank. With a rest in every recording, a deployed user's case counts as much as the benchmark's:
     # candidates are ranked by the mean of their gt and rest leave-one-out figures (rest: with the offset
     # each learns, when it helps on held-out recordings). Without rests, by the gt figure alone.
     offsets: dict[str, dict] = {}
-    if _rest_calibrations(seqs, calib_seconds) is not None:
+    if rests is not None:
         log("recipe: every recording has a rest: ranking by the mean of the gt and rest leave-one-out figures")
         for r in results:
             offsets[r.name] = rest_offset(r, seqs, calib_seconds, log)

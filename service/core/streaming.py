@@ -113,7 +113,7 @@ def validate_samples(
     last sample). accel is returned only when `needs_accel`.
     """
     t = np.asarray(samples.t_ns)
-    if t.ndim != 1 or (t.size and not np.issubdtype(t.dtype, np.integer)):
+    if t.ndim != 1 or (t.size and t.dtype.kind not in "iu"):  # signed or unsigned integers (np.integer)
         raise SessionError(f"t_ns must be a 1-D array of integer nanoseconds, got dtype {t.dtype}, shape {t.shape}")
     t = t.astype(np.int64)
     k = len(t)
@@ -133,13 +133,13 @@ def validate_samples(
         if not np.isfinite(a).all():
             bad = int(np.nonzero(~np.all(np.isfinite(a), axis=1))[0][0])
             raise SessionError(f"accel sample at t_ns={t[bad]} is not finite")
-    if k:
+    if k > 1:
         d = t[1:] - t[:-1]
-        if k > 1 and (d <= 0).any():
+        if (d <= 0).any():
             bad = int(np.nonzero(d <= 0)[0][0]) + 1
             raise SessionError(f"t_ns must increase strictly: {t[bad]} after {t[bad - 1]}")
-        if last_t_ns is not None and t[0] <= last_t_ns:
-            raise SessionError(f"t_ns {t[0]} is not after the previous sample's {last_t_ns}")
+    if k and last_t_ns is not None and t[0] <= last_t_ns:
+        raise SessionError(f"t_ns {t[0]} is not after the previous sample's {last_t_ns}")
     return t, g, a
 
 

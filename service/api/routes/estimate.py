@@ -13,13 +13,11 @@ from fastapi import APIRouter, File, Form, Query, Response, UploadFile, status
 from starlette.concurrency import run_in_threadpool
 
 from service import estimation
-from service.api.errors import JobNotReady
 from service.api.routes.deps import CtxDep, JobDep
+from service.api.routes.jobs import require_done
 from service.api.runtime.context import AppContext
 from service.api.runtime.jobs import Job
-from service.api.runtime.methods import ORINET
 from service.api.schemas import ErrorResponse, JobSubmittedResponse
-from service.core.catalogue import is_model_method
 from service.errors import DataFormatError
 from service.formats import euroc
 from service.formats.estimates import OutputFormat, format_estimate
@@ -86,16 +84,6 @@ def parse_upload(data: bytes, filename: str | None, columns: str | None, topic: 
                               source=source)
 
 
-def plan_method(ctx: AppContext, method: str) -> str:
-    """The validated method name (ConfigError/ModelError → 422 with the valid names). With ORINET_MODEL
-    set, `orinet` is named as that model, as `POST /evaluate` does."""
-    name = method.strip()
-    resolved = ctx.registry.resolve(name)
-    if is_model_method(name) and name == ORINET and ctx.settings.model:
-        return f"{ORINET}:{resolved.model_name}"
-    return name
-
-
 @router.post(
     "/estimate",
     status_code=status.HTTP_202_ACCEPTED,
@@ -134,7 +122,7 @@ async def estimate_upload(
     """
     estimation.parse_init(init)  # bad options are refused before the upload is parsed
     estimation.RestChoice.parse(rest)
-    name = await run_in_threadpool(plan_method, ctx, method)
+    name = await run_in_threadpool(ctx.registry.offline_name, method)
     try:
         data = await imu.read()
     finally:
@@ -179,10 +167,7 @@ async def get_estimate_csv(
     curl -o est.csv localhost:8000/jobs/$JOB/estimate.csv
     curl -o est.tum 'localhost:8000/jobs/$JOB/estimate.csv?format=tum'
     ```"""
-    if job.kind != "estimate":
-        raise JobNotReady("estimate.csv exists for estimate jobs only")
-    if job.status != "done":
-        raise JobNotReady(f"the job is {job.status}; the estimate exists once it is done")
+    require_done(job, "estimate", "estimate.csv files", "the estimate")
     res = job.artifacts["estimate"]
     text = await run_in_threadpool(format_estimate, res.t_ns, res.quat_wxyz, format, job.artifacts["header"])
     return Response(text, media_type="text/csv; charset=utf-8")

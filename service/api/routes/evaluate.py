@@ -14,7 +14,6 @@ from service.api.runtime.context import AppContext
 from service.api.runtime.jobs import Job
 from service.api.runtime.methods import ORINET
 from service.api.schemas import ErrorResponse, JobSubmittedResponse
-from service.core import catalogue
 from service.errors import ConfigError, DataFormatError
 from service.formats.euroc import Sequence, file_stem, sequence_from_bytes, sequence_from_zip, sequence_name
 from service.paths import models_dir
@@ -39,27 +38,15 @@ def plan_methods(ctx: AppContext, methods: str | None) -> tuple[list[str], list[
             if not explicit and name == ORINET and ctx.registry.default_model_name() is None:
                 warnings.append("no default model is installed: 'orinet' was left out of the default methods")
                 continue
-            resolved = ctx.registry.resolve(name)  # ModelError / ConfigError → 422 with the valid names
-            # ORINET_MODEL overrides models/DEFAULT: name the model explicitly for the evaluation.
-            if name == ORINET and ctx.settings.model:
-                name = f"{ORINET}:{resolved.model_name}"
+            name = ctx.registry.offline_name(name)  # ModelError / ConfigError → 422 with the valid names
         out.append(name)
     return evaluation.expand_methods(out, models_dir()), warnings
-
-
-def _needs_calibration(ctx: AppContext, name: str) -> bool:
-    """A calibrated catalogue method, or a model folder that is one (a `classical` card: the learned
-    filter is `sins-tilt` with learned gains). Network models run uncalibrated at calib_seconds=0."""
-    if not evaluation.is_model_method(name):
-        return catalogue.get(name).calibrated
-    classical = ctx.registry.classical_of(ctx.registry.resolve(name).model_name)
-    return classical is not None and catalogue.get(classical[0]).calibrated
 
 
 def _without_calibration(ctx: AppContext, names: list[str], warnings: list[str], explicit: bool) -> list[str]:
     """For `calib_seconds=0`: the methods that need a calibration refused (explicit) or dropped with a
     warning (the default list); ConfigError when none is left."""
-    needs = [n for n in names if _needs_calibration(ctx, n)]
+    needs = [n for n in names if ctx.registry.needs_calibration(n)]
     if needs and explicit:
         raise ConfigError(f"calib_seconds=0 means no calibration, and {', '.join(needs)} need(s) one: "
                           "give calib_seconds > 0 or leave them out")

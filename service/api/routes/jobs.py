@@ -48,6 +48,15 @@ def job_response(job: Job) -> JobResponse:
     )
 
 
+def require_done(job: Job, kind: str, artifacts: str, artifact: str) -> None:
+    """JobNotReady (409) unless `job` is a finished job of `kind`, whose `artifacts` ("plots") exist then
+    (`artifact`, "the plot", in the message for a job not done yet)."""
+    if job.kind != kind:
+        raise JobNotReady(f"{artifacts} exist for {kind} jobs only")
+    if job.status != "done":
+        raise JobNotReady(f"the job is {job.status}; {artifact} exists once it is done")
+
+
 @router.get("", response_model=JobsResponse, summary="Every job kept, newest first")
 async def list_jobs(ctx: CtxDep) -> JobsResponse:
     """Queued and running jobs and the last finished ones (`ORINET_MAX_JOBS_KEPT`), without results.
@@ -138,9 +147,6 @@ async def get_plot(
     curl -o plot.png localhost:8000/jobs/$JOB/plot.png
     curl -o errors.png 'localhost:8000/jobs/$JOB/plot.png?kind=errors'
     ```"""
-    if job.kind != "evaluation":
-        raise JobNotReady("plots exist for evaluation jobs only")
-    if job.status != "done":
-        raise JobNotReady(f"the job is {job.status}; the plot exists once it is done")
+    require_done(job, "evaluation", "plots", "the plot")
     png = await run_in_threadpool(render_plot, job, sequence, kind)
     return Response(png, media_type="image/png")

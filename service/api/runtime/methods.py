@@ -85,6 +85,24 @@ class MethodRegistry:
     def _unknown(self, method: str) -> ConfigError:
         return ConfigError(f"unknown method {method!r}; valid methods: {', '.join(self.valid_methods())}")
 
+    def needs_calibration(self, method: str) -> bool:
+        """Whether `method` needs a calibration segment: a calibrated catalogue method, or a model folder that
+        is one (a `classical` card: the learned filter is `sins-tilt` with learned gains). Network models run
+        on the raw gyro without one."""
+        parsed = catalogue.parse_method_name(method.strip())
+        if not parsed.is_model:
+            return parsed.spec.calibrated
+        classical = self.classical_of(self.resolve(method).model_name)
+        return classical is not None and catalogue.get(classical[0]).calibrated
+
+    def offline_name(self, method: str) -> str:
+        """The name an offline job runs `method` under, validated like `resolve`: with ORINET_MODEL set,
+        `orinet` becomes `orinet:MODEL` (the offline code reads models/DEFAULT, not this override)."""
+        resolved = self.resolve(method)
+        if resolved.name == ORINET and self._default_model_override:
+            return f"{ORINET}:{resolved.model_name}"
+        return resolved.name
+
     def resolve(self, method: str) -> ResolvedMethod:
         """Validate a method name (ConfigError listing the valid ones; ModelError if its model is missing)."""
         method = method.strip()
