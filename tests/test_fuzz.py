@@ -84,6 +84,11 @@ def _schemathesis_test(base_url: str, strategy, label: str, mode: str, outcomes:
     return run
 
 
+# schemathesis 4.32's negative-mode strategies draw from the `random` module, which hypothesis 6.170
+# reports as a HypothesisDeprecationWarning; our warnings-as-errors turned that into a FlakyFailure in CI
+# (it fires only on some generated cases). The warning is about schemathesis's internals, not our API.
+@pytest.mark.filterwarnings("ignore:Do not use the `random` module inside strategies"
+                            ":hypothesis.errors.HypothesisDeprecationWarning")
 @pytest.mark.slow
 def test_schemathesis_finds_no_5xx_and_every_error_is_clear(srv, http, capsys):
     """Every operation of /openapi.json, positive (schema-valid) and negative (schema-violating) data,
