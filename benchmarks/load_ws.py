@@ -347,9 +347,19 @@ def default_reference(method: str) -> Reference | None:
     if method in catalogue.streamable_names():
         return classical_reference
     if method == "orinet" or method.startswith("orinet:"):
+        from service.api.runtime.methods import MethodRegistry
         from service.core.models import load_model
 
-        return engine_reference(load_model(method.split(":", 1)[1] if ":" in method else None))
+        registry = MethodRegistry()
+        resolved = registry.resolve(method)
+        if registry.classical_of(resolved.model_name) is not None:  # a classical card (the learned default)
+
+            def ref(plan: SessionPlan, stream: ImuStream) -> Emitted:
+                st = registry.make_streamer(resolved, np.array(plan.q0), np.array(plan.gyro_bias), None)
+                return Emitted.concat([st.push(stream.samples(st.needs_accel)), st.flush()])
+
+            return ref
+        return engine_reference(load_model(resolved.model_name))
     return None
 
 

@@ -41,10 +41,11 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 import load_ws
 
 BUCKETS = ["onnx", "engine", "json decode", "frame checks", "json encode", "worker hand-off", "websocket",
-           "bookkeeping", "event loop"]
+           "bookkeeping", "durable save", "event loop"]
 
 _RULES: list[tuple[str, tuple[str, ...]]] = [  # (bucket, substrings of one frame "func (file:line)")
     ("onnx", ("onnxruntime",)),
+    ("durable save", ("runtime/durable.py", "runtime/store.py", "runtime/snapshot.py", "sqlite3")),
     ("engine", ("step_batch", "flush_batch", "core/integrators.py", "core/library_filters.py", "core/streaming.py",
                 "core/autostart.py", "core/engine.py", "core/quaternion.py", "advance_batch")),
     ("json decode", ("loads (", "decoder.py", "orjson")),

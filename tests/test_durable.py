@@ -127,3 +127,71 @@ def test_session_ids_are_hashed_in_log_lines():
     assert sid not in line and "abc" not in line
     assert line == f'127.0.0.1:5 - "GET /sessions/{short_id(sid)}/stream?token=*** HTTP/1.1" 101'
     assert mask_secrets("GET /sessions HTTP/1.1") == "GET /sessions HTTP/1.1"
+
+
+@pytest.mark.parametrize("method", ["sins-tilt", "madgwick", "fusion"])
+def test_frames_noted_between_saves_are_written_by_the_next_save(method, tmp_path):
+    """Write-behind (`Durability.note`, then one `save`): 16 frames of 37, a save after every 5th only; a
+    fresh table restores the last save (frame 15) and streams frames 16… : equal to one uninterrupted
+    stream, bit for bit (fusion's state cannot be read: its noted ops are all logged and replayed, in order)."""
+    spec = {"method": method, "initial_quaternion": Q0, "gyro_bias_rad_s": BIAS, "gate": None}
+    frames = list(_frames(600, 37))
+    _, whole = _run(_table(MemoryStore()), spec, frames, save=False)
+    store = SqliteStore(tmp_path / "state.sqlite")
+    table = _table(store)
+    s = table.create(**spec)
+    outs = []
+    for k, f in enumerate(frames[:16]):
+        out, op = _push(s, f)
+        outs.append(out)
+        table.durable.note(s, [], op)
+        assert table.durable.dirty(s)
+        if (k + 1) % 5 == 0:
+            table.durable.save(s)
+            assert not table.durable.dirty(s)
+    assert store.get_session(s.session_id).last_t_ns == int(frames[14].t_ns[-1])  # frame 15 is not written
+    store.close()
+    again = _table(SqliteStore(tmp_path / "state.sqlite"))
+    restored, rest = _run(again, s.session_id, frames[15:])
+    assert restored.durable["seq"] == 1 + 3 + (len(frames) - 15)
+    got = Emitted.concat([*outs[:15], rest])
+    assert got.t_ns.tolist() == whole.t_ns.tolist()
+    np.testing.assert_array_equal(got.quat_wxyz, whole.quat_wxyz)
+
+
+def test_write_behind_over_a_socket_saves_within_the_interval_at_disconnect_and_never_a_deleted_session(tmp_path):
+    """A real uvicorn, SQLite store, `durable_save_interval_s` 0.5: 20 frames sent back to back are one or
+    two saves, not 20; the save follows within the interval while the stream is idle; closing the
+    connection writes the last frame; a session deleted while connected is not written back."""
+    import time
+
+    from server import running_server
+
+    from service.client import Client
+
+    settings = Settings(state_backend="sqlite", state_path=str(tmp_path / "s.sqlite"), durable_save_interval_s=0.5)
+    st = imu_stream(400)
+    with running_server(settings) as srv, Client(srv.url) as c:
+        store = srv.ctx.durable.store
+        sid = c.create_session("sins-tilt", initial_quaternion=Q0.tolist(), gyro_bias=BIAS.tolist()).session_id
+        seq0 = store.get_session(sid).seq
+        with c.stream(sid, frame_samples=10) as s:
+            s.send(st.t_ns[:200], st.gyro_rad_s[:200], st.accel_m_s2[:200])
+            row = store.get_session(sid)
+            assert row.seq - seq0 <= 2, row.seq  # 20 frames, 20 replies read, at most two saves
+            deadline = time.monotonic() + 5.0
+            while store.get_session(sid).last_t_ns != int(st.t_ns[199]) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert store.get_session(sid).last_t_ns == int(st.t_ns[199])  # saved while idle, within ~0.5 s
+            s.send(st.t_ns[200:300], st.gyro_rad_s[200:300], st.accel_m_s2[200:300])
+        deadline = time.monotonic() + 5.0  # the connection's end is handled by the server after the close
+        while store.get_session(sid).last_t_ns != int(st.t_ns[299]) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert store.get_session(sid).last_t_ns == int(st.t_ns[299])
+
+        gone = c.create_session("sins-tilt", initial_quaternion=Q0.tolist(), gyro_bias=BIAS.tolist()).session_id
+        with c.stream(gone, frame_samples=10) as s:
+            s.send(st.t_ns[:50], st.gyro_rad_s[:50], st.accel_m_s2[:50])
+            c.delete_session(gone)
+        time.sleep(1.0)  # past the interval: a save still on its way would have landed
+        assert store.get_session(gone) is None

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+import pytest
 
 from service.client import Client, reply_quaternions
 
@@ -93,13 +94,19 @@ def test_sessions_resume_exactly_after_sigterm_and_a_restart(tmp_path):
         assert stop_server(proc) == 0
 
 
-def test_a_stream_killed_with_frames_in_flight_resumes_after_kill_9(tmp_path):
-    """kill -9 right after four frames were sent and one reply read: the session's last save is the last
-    frame the server applied (saved before its reply); nothing acknowledged is lost."""
+@pytest.mark.parametrize("interval_s", ["0", None], ids=["save-every-frame", "write-behind-default"])
+def test_a_stream_killed_with_frames_in_flight_resumes_after_kill_9(tmp_path, interval_s):
+    """kill -9 right after four frames were sent and one reply read. With `durable_save_interval_s` 0 the
+    session's last save is the last frame the server applied (saved before its reply): nothing
+    acknowledged is lost. With the default write-behind (0.25 s) the last save may be older (here: the
+    first connection's end, sample CUT − 1, or a later one): the client resends from `last_t_ns` and
+    the replies it gets again equal the first ones (`_merge` asserts it)."""
     from websockets.sync.client import connect
 
     st = imu_stream(N)
     env = _env(tmp_path)
+    if interval_s is not None:
+        env["ORINET_DURABLE_SAVE_INTERVAL_S"] = interval_s
     proc, base = start_server(env)
     got = []
     try:
@@ -133,7 +140,10 @@ def test_a_stream_killed_with_frames_in_flight_resumes_after_kill_9(tmp_path):
         with Client(base) as c:
             with c.stream(sid, frame_samples=100) as s:
                 applied = s.last_t_ns
-                assert applied >= int(st.t_ns[CUT + 99])  # at least the frame whose reply we read
+                if interval_s == "0":
+                    assert applied >= int(st.t_ns[CUT + 99])  # at least the frame whose reply we read
+                else:  # at least the first connection's end (it wrote its last frame)
+                    assert applied >= int(st.t_ns[CUT - 1])
                 got.append(s.backlog)
                 tail = s.resume(st.t_ns, st.gyro_rad_s, st.accel_m_s2)
                 got.append(tail.concat([tail, s.flush()]))

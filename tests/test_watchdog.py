@@ -13,6 +13,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+import pytest
 from server import recv_json, running_server, ws_connect
 
 from service.api.settings import Settings
@@ -22,10 +23,15 @@ from load_ws import imu_stream
 from test_faults import FlakyExact, batch, create, offline_exact
 
 
-def test_a_stalled_round_is_given_up_the_session_gets_stalled_and_resumes_exactly():
+@pytest.mark.parametrize("interval_s", [0.0, 30.0], ids=["save-every-frame", "write-behind"])
+def test_a_stalled_round_is_given_up_the_session_gets_stalled_and_resumes_exactly(interval_s):
+    """With saves before every reply the session goes back to the frame answered last (sample 19); with
+    write-behind (an interval longer than the test) to its last save, the session's creation
+    (`last_t_ns` null): the client resends everything after `last_t_ns` and the replies it gets again
+    equal the first ones."""
     model = FlakyExact()
     stream = imu_stream(40)
-    settings = Settings(inference_stall_s=0.3, inference_stall_abort_s=1.0)
+    settings = Settings(inference_stall_s=0.3, inference_stall_abort_s=1.0, durable_save_interval_s=interval_s)
     with running_server(settings) as s, httpx.Client(base_url=s.url, timeout=10) as c:
         s.ctx.registry.register_model("stall", model)
         sid = create(c, "orinet:stall")
@@ -42,16 +48,20 @@ def test_a_stalled_round_is_given_up_the_session_gets_stalled_and_resumes_exactl
             err = recv_json(ws, timeout_s=10)
             waited = time.monotonic() - t0
             assert err["error"] == "stalled", err
-            assert f"(last_t_ns {int(stream.t_ns[19])})" in err["detail"]
+            saved = int(stream.t_ns[19]) if interval_s == 0 else None
+            assert f"(last_t_ns {saved})" in err["detail"]
             assert 1.0 <= waited < 3.0, waited
             assert len(recv_json(ws2, timeout_s=3)["quaternions"]) == 3  # the new thread served it
             assert s.ctx.worker.replaced == 1
             assert c.get("/health").status_code == 200
-            assert c.get(f"/sessions/{sid}").json()["last_t_ns"] == int(stream.t_ns[19])
+            assert c.get(f"/sessions/{sid}").json()["last_t_ns"] == saved
             model.delay_s = 0.0
-            ws.send(batch(stream, 20, 40))  # the client resends after last_t_ns
-            got += recv_json(ws)["quaternions"]
+            ws.send(batch(stream, 20 if saved else 0, 40))  # the client resends after last_t_ns
+            again = recv_json(ws)["quaternions"]
             ws.send('{"flush": true}')
-            got += recv_json(ws)["quaternions"]
-    assert [g["t_ns"] for g in got] == stream.t_ns.tolist()
-    np.testing.assert_allclose([g["q"] for g in got], offline_exact(stream, 40), rtol=0, atol=1e-12)
+            again += recv_json(ws)["quaternions"]
+    by_t = {g["t_ns"]: g["q"] for g in again}
+    for g in got:  # a quaternion emitted twice is the same both times
+        assert by_t.setdefault(g["t_ns"], g["q"]) == g["q"]
+    assert sorted(by_t) == stream.t_ns.tolist()
+    np.testing.assert_allclose([by_t[t] for t in sorted(by_t)], offline_exact(stream, 40), rtol=0, atol=1e-12)

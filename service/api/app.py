@@ -95,6 +95,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             ctx.worker.stop()
             ctx.jobs.shutdown()
             if ctx.durable is not None:
+                for s in ctx.sessions.all():  # a write-behind save a connection had not written yet
+                    if ctx.durable.dirty(s):
+                        with contextlib.suppress(Exception):
+                            ctx.durable.save(s)
                 ctx.durable.close()
 
     app = FastAPI(

@@ -99,6 +99,11 @@ class Settings(BaseSettings):
     state_path: str = Field("orinet-state.sqlite", description="the SQLite state file (relative: to the working directory)")
     redis_url: str | None = Field(None, description="redis://HOST:PORT/DB of the store replicas share")
     replica_id: str = Field("local", description="this replica's name in the job table (its unfinished jobs fail on restart)")
+    durable_save_interval_s: float = Field(
+        0.25, ge=0, description="a streaming session's state is saved at most this often while frames are applied "
+        "(write-behind; and when its connection ends): after kill -9 up to this much of applied frames is lost and "
+        "the client resends from last_t_ns; 0: saved before every reply (~0.2–1 ms of server time per frame)"
+    )
     durable_reply_frames: int = Field(
         4, ge=0, description="reply frames kept with a session's snapshot, sent again as the backlog after a restore"
     )

@@ -26,6 +26,7 @@ import contextlib
 import json
 import logging
 import math
+import time
 from itertools import chain
 
 import numpy as np
@@ -46,6 +47,7 @@ log = logging.getLogger("orinet.stream")
 INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
 _SAMPLE_FIELDS = frozenset({"t_ns", "gyro", "accel"})
 _DISCONNECT = ("disconnect", None)
+_SAVE = ("save", None)  # a write-behind save is due (`runtime.durable`)
 
 
 def _dumps(obj) -> str:
@@ -300,6 +302,7 @@ class Connection:
         self.close_with: tuple[int, str] | None = None
         self.pending_warnings: list[str] = []  # raised by a frame, sent with the next reply frame
         self._applied: tuple | None = None  # (op, payload) the last frame gave the streamer, to save
+        self._save_due: float | None = None  # time.monotonic() a write-behind save is due; None: nothing unsaved
         st = ctx.settings
         self.bucket = SensorTimeBucket(st.stream_rate_factor, st.stream_burst_s, st.stream_max_rate_hz)
         self._samples_in = ctx.metrics.samples_in.labels(session.method.name)  # looked up once, not per frame
@@ -366,8 +369,12 @@ class Connection:
                 item = await self.queue.get()
                 if self.gone.is_set() or item is _DISCONNECT:
                     break
+                if item is _SAVE:
+                    if self._save_due is not None and time.monotonic() >= self._save_due:
+                        await self._write()
+                    continue
                 frames, fatal = await self._answer(item)
-                if self._applied is not None:  # durable before the reply leaves (runtime.durable)
+                if self._applied is not None:  # saved, or noted for the next save (runtime.durable)
                     await self._save(frames)
                 if not await self._send(frames):
                     break
@@ -378,16 +385,44 @@ class Connection:
             reader.cancel()
             with contextlib.suppress(BaseException):
                 await reader
+            if self._save_due is not None:  # the connection ends: what was noted is written now
+                await self._write()
         if self.close_with is not None:
             with contextlib.suppress(Exception):
                 await self.ws.close(*self.close_with)
 
     async def _save(self, frames: list[str]) -> None:
+        """After an applied frame: save now (`durable_save_interval_s` 0), or note it and make sure a save
+        follows within the interval (write-behind: a timer puts `_SAVE` in the queue; when the queue is
+        full, the next frame past the due time saves)."""
         op, self._applied = self._applied, None
-        if self.ctx.durable is None:
+        durable = self.ctx.durable
+        if durable is None:
             return
+        interval = self.ctx.settings.durable_save_interval_s
+        if interval <= 0:
+            await self._write(frames, op)
+            return
+        durable.note(self.session, frames, op)
+        now = time.monotonic()
+        if self._save_due is None:
+            self._save_due = now + interval
+            asyncio.get_running_loop().call_later(interval, self._wake)
+        elif now >= self._save_due:
+            await self._write()
+
+    def _wake(self) -> None:
+        with contextlib.suppress(asyncio.QueueFull):
+            self.queue.put_nowait(_SAVE)
+
+    async def _write(self, frames: list[str] | None = None, op: tuple | None = None) -> None:
+        self._save_due = None
         try:
             await asyncio.to_thread(self.ctx.durable.save, self.session, frames, op)
+        except asyncio.CancelledError:  # the task is being torn down: write in place, then go on cancelling
+            with contextlib.suppress(Exception):
+                self.ctx.durable.save(self.session)
+            raise
         except Exception:  # the stream goes on; a restore would resume from an older save
             log.exception("session %s: could not save its state", short_id(self.session.session_id))
 

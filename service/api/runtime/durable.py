@@ -1,11 +1,22 @@
 """Durable sessions and jobs: what the service writes to its state store (`runtime.store`) and how it
 reads a session or a job back after a restart, a `kill -9`, or on another replica.
 
-Sessions (`Durability.save`, called by the connection after each applied frame, BEFORE its reply is
-sent, and by the session routes after a change): the session's snapshot (`runtime.snapshot`) with its
-creation spec, counters, `last_t_ns`, timeline and streamer state, and the reply frames of the last
-`Settings.durable_reply_frames` frames. So a reply the client received always belongs to a committed
-snapshot: `kill -9` loses no acknowledged sample. A session the process does not hold is looked up in
+Sessions (`Durability.save`, by the session routes after a change, and by the connection: write-behind,
+at most every `Settings.durable_save_interval_s` while frames are applied, and when the connection ends):
+the session's snapshot (`runtime.snapshot`) with its creation spec, counters, `last_t_ns`, timeline and
+streamer state, and the reply frames of the last `Settings.durable_reply_frames` frames. Between two
+saves the connection only `note`s what each frame did (its replies, and the op when the streamer must be
+replayed), which costs nothing measurable; the save writes it all.
+
+The bound for `kill -9`: what was applied after the last save (at most `durable_save_interval_s` of
+frames, 0.25 s by default) is lost, replies the client may already hold. The restored session's
+`last_t_ns` (the first frame) says where it stands: the client resends the samples after it and gets
+the same quaternions again (bit-equal for classical methods; the protocol's rule: drop the replies with
+`t_ns` up to the last you hold). SIGTERM, a closed connection and a deleted session lose nothing. With
+`durable_save_interval_s = 0` every frame is saved before its reply is sent (a reply the client holds
+then always belongs to a committed snapshot), at ~0.2–1 ms of server time per frame (BENCHMARKS.md):
+that was the only mode before, and at 100 sessions × 20 frames/s the saves alone took more CPU than the
+machine had (`benchmarks/profile_ws.py`, "durable save" 66 % of the server's time at 30 sessions). A session the process does not hold is looked up in
 the store on first use (`restore`, lazily: nothing is read at start-up) and rebuilt from its spec with
 the stored state overlaid; the stored replies become the first frame's backlog (`hello.backlog`), so a
 client that did not get them (the process died between commit and send) gets them then. They may
@@ -25,6 +36,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 import time
 from datetime import datetime
 from typing import TYPE_CHECKING, Any
@@ -60,6 +72,7 @@ class Durability:
         self.settings = settings
         self.saves = 0
         self.save_s = 0.0
+        self._lock = threading.Lock()  # saves come from the connections' threads, the routes and shutdown
 
     @staticmethod
     def open(settings: Settings) -> Durability:
@@ -84,29 +97,57 @@ class Durability:
             "replies": list(s.durable.get("replies", [])),
         }
 
-    def save(self, s: Session, replies: list[str] | None = None, op: tuple | None = None) -> None:
-        """Commit the session's snapshot. `replies`: the reply frames of the frame just applied (kept
-        with the last few, for the backlog after a restore). `op`: (name, payload) the streamer was just
-        given: logged when the streamer holds state that cannot be read (`runtime.snapshot`: replay)."""
-        t0 = time.perf_counter()
+    def note(self, s: Session, replies: list[str] | None = None, op: tuple | None = None) -> None:
+        """Record what a frame did, for the next `save` (nothing is written; cheap, on the event loop).
+        `replies`: its reply frames (the last few are kept, for the backlog after a restore). `op`: (name,
+        payload) the streamer was given: logged when the streamer holds state that cannot be read
+        (`runtime.snapshot`: replay), so every op since the last base is kept until written."""
         d = s.durable
         if replies:
             kept = d.setdefault("replies", [])
             kept.extend(replies)
             del kept[: max(0, len(kept) - self.settings.durable_reply_frames)]
-        seq = int(d.get("seq", 0)) + 1
-        state, opaque = snap.encode_state(s.streamer)
-        if not opaque or "base" not in d:  # every bit of the state was read: a new base, no replay
-            d["base"], d["base_seq"] = state, seq
-        elif op is not None:
-            name, payload = op
-            self.store.append_log(s.session_id, snap.dumps({"base": d["base_seq"], "op": name, "p": _enc(payload)}))
-        d["seq"] = seq
-        body = self.capture(s)
-        body["seq"] = seq
-        self.store.put_session(StoredSession(s.session_id, s.method.name, seq, s.last_t_ns, snap.dumps(body)))
-        self.saves += 1
-        self.save_s += time.perf_counter() - t0
+        if op is not None:
+            d.setdefault("ops", []).append(op)
+        d["dirty"] = True
+
+    @staticmethod
+    def dirty(s: Session) -> bool:
+        """Whether the session holds changes `note`d and not yet saved."""
+        return bool(s.durable.get("dirty"))
+
+    def save(self, s: Session, replies: list[str] | None = None, op: tuple | None = None) -> None:
+        """Commit the session's snapshot, with what was `note`d since the last save (and `replies`, `op`
+        as `note` takes them). A removed session (`mark_removed`) is not written back."""
+        self.note(s, replies, op)
+        with self._lock:
+            t0 = time.perf_counter()
+            d = s.durable
+            if d.get("removed"):
+                return
+            d["dirty"] = False  # before reading: a note landing meanwhile makes it dirty again
+            ops = d.get("ops") or []
+            pending = ops[: len(ops)]
+            del ops[: len(pending)]
+            seq = int(d.get("seq", 0)) + 1
+            state, opaque = snap.encode_state(s.streamer)
+            if not opaque or "base" not in d:  # every bit of the state was read: a new base, no replay
+                d["base"], d["base_seq"] = state, seq
+            else:
+                for name, payload in pending:
+                    self.store.append_log(s.session_id,
+                                          snap.dumps({"base": d["base_seq"], "op": name, "p": _enc(payload)}))
+            d["seq"] = seq
+            body = self.capture(s)
+            body["seq"] = seq
+            self.store.put_session(StoredSession(s.session_id, s.method.name, seq, s.last_t_ns, snap.dumps(body)))
+            self.saves += 1
+            self.save_s += time.perf_counter() - t0
+
+    @staticmethod
+    def mark_removed(s: Session) -> None:
+        """The session was deleted (or evicted, or expired): a save still on its way must not write it back."""
+        s.durable["removed"] = True
 
     def forget(self, session_id: str) -> None:
         self.store.delete_session(session_id)

@@ -213,6 +213,7 @@ class SessionStore:
             self._metrics.sessions.set(len(self._sessions))
             # an eviction is a delete: out of the durable store too, which the cap keeps bounded
             if self.durable is not None:
+                self.durable.mark_removed(gone)
                 self.durable.forget(gone.session_id)
 
     def _limit_error(self) -> SessionLimit:
@@ -248,6 +249,8 @@ class SessionStore:
             s = self._sessions.pop(session_id, None)
             self._metrics.sessions.set(len(self._sessions))
         if self.durable is not None:
+            if s is not None:
+                self.durable.mark_removed(s)
             self.durable.forget(session_id)
         if s is None:
             raise UnknownSession(UNKNOWN_SESSION)
@@ -280,6 +283,7 @@ class SessionStore:
             self._metrics.sessions.set(len(self._sessions))
         if self.durable is not None:
             for s in gone:
+                self.durable.mark_removed(s)
                 self.durable.forget(s.session_id)
         return gone
 
