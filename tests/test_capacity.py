@@ -207,6 +207,36 @@ def test_one_sessions_long_frame_does_not_hold_a_round_and_equals_offline():
         np.testing.assert_array_equal(q, ref.quat_wxyz)
 
 
+@pytest.mark.parametrize("method", ["sins-tilt", "orinet:learned-recipe"])
+def test_small_classical_pushes_run_on_the_event_loop_large_ones_through_the_worker(method):
+    """`Target.inline`: frames of 10 to a light classical streamer (sins-tilt, the learned default's card)
+    never reach the inference thread (its round count stays); a 500-sample frame (over
+    `inline_push_samples` 100) does; the quaternions of both paths equal one offline push."""
+    from service.api.runtime.methods import MethodRegistry
+
+    settings = Settings(stream_rate_factor=0.0, inline_push_samples=100)
+    with running_server(settings) as s, httpx.Client(base_url=s.url, timeout=10) as http:
+        sid = _create(http, method)
+        with ws_connect(s, sid) as ws:
+            recv_json(ws)
+            rounds0 = s.ctx.worker.rounds
+            got = []
+            for k in range(0, 100, 10):
+                ws.send(_frame(k, 10))
+                got += recv_json(ws)["quaternions"]
+            assert s.ctx.worker.rounds == rounds0  # every push ran on the event loop
+            ws.send(_frame(100, 500))
+            got += recv_json(ws)["quaternions"]
+            assert s.ctx.worker.rounds > rounds0  # the long one went through the inference thread
+        items = json.loads(_frame(0, 600))["samples"]
+        samples = Samples(np.array([x["t_ns"] for x in items], dtype=np.int64), np.array([x["gyro"] for x in items]),
+                          np.array([x["accel"] for x in items]))
+        reg = MethodRegistry()
+        ref = reg.make_streamer(reg.resolve(method), np.array(Q0), np.zeros(3), None).push(samples)
+    assert [g["t_ns"] for g in got] == ref.t_ns.tolist()
+    np.testing.assert_array_equal(np.array([g["q"] for g in got]), ref.quat_wxyz)
+
+
 def test_the_server_stops_reading_from_a_client_that_does_not_read_and_answers_everything_later():
     """asyncio client (its send waits on the transport, its reading is independent of it): the sync client's
     send holds the connection's lock while blocked, so it could not read later."""

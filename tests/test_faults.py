@@ -144,9 +144,10 @@ def test_model_error_is_an_error_frame_and_the_connection_carries_on(srv, http):
 @pytest.mark.slow
 def test_a_stalled_model_delays_answers_but_drops_nothing_and_http_stays_up(srv, http):
     """There is no inference timeout (a round is not cut; /health reports a long one, next test): a
-    model that takes 0.3 s per window call holds the single
-    inference thread, so every session's frames wait (in order, nothing dropped, none wrong) while
-    HTTP (health, sessions) keeps answering at once."""
+    model that takes 0.3 s per window call holds the single inference thread, so every network
+    session's frames wait (in order, nothing dropped, none wrong) while HTTP (health, sessions) keeps
+    answering at once, and a classical session (the bystander, `sins-calibrated`: its small pushes run
+    on the event loop, `Target.inline`) does not wait at all."""
     model = FlakyExact()
     srv.ctx.registry.register_model("stall", model)
     stream = imu_stream(40)
@@ -175,7 +176,8 @@ def test_a_stalled_model_delays_answers_but_drops_nothing_and_http_stays_up(srv,
     assert [g["t_ns"] for g in got] == stream.t_ns.tolist()
     np.testing.assert_allclose([g["q"] for g in got], offline_exact(stream, 40), rtol=0, atol=1e-12)
     assert bystander.problems == [], bystander.problems
-    assert max(bystander.reply_ms) >= 200  # the bystander waited behind the stall (one inference thread)
+    assert bystander.samples_sent > 0
+    assert max(bystander.reply_ms) < 200  # not behind the stall (it waited ≥ 300 ms when it went through the thread)
 
 
 def test_health_turns_503_stalled_while_a_round_outlasts_the_limit_and_recovers():
@@ -184,7 +186,9 @@ def test_health_turns_503_stalled_while_a_round_outlasts_the_limit_and_recovers(
     every quaternion, exactly, once the round ends; then /health is 200 again."""
     model = FlakyExact()
     stream = imu_stream(16)
-    with running_server(Settings(inference_stall_s=0.5)) as s, httpx.Client(base_url=s.url, timeout=10) as c:
+    # inline_push_samples 0: the classical session's frame goes through the inference thread (the queue)
+    with (running_server(Settings(inference_stall_s=0.5, inline_push_samples=0)) as s,
+          httpx.Client(base_url=s.url, timeout=10) as c):
         s.ctx.registry.register_model("stall", model)
         h = c.get("/health")
         assert h.status_code == 200 and h.json()["status"] == "ok" and h.json()["inference_busy_s"] == 0.0

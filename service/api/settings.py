@@ -66,6 +66,11 @@ class Settings(BaseSettings):
     ws_compression: bool = Field(
         False, description="permessage-deflate on WebSockets (off: it costs more CPU than it saves on small frames)"
     )
+    inline_push_samples: int = Field(
+        100, ge=0, description="a push of at most this many samples to a light classical streamer (sins, sins-tilt, "
+        "the learned filter: a few µs a sample) runs on the event loop, not through the inference thread, whose "
+        "hand-off costs more than the push; 0: every push goes through the inference thread"
+    )
     worker_max_batch: int = Field(1024, ge=1, description="requests the inference worker takes in one round")
     worker_round_samples: int = Field(
         10, ge=1, description="samples one push puts into an inference round; a longer push is carried over to the "

@@ -44,6 +44,7 @@ class GyroIntegrator(HoldsBias):
 
     needs_accel = False
     lag_samples = 0
+    runs_inline = True  # plain float maths, ~1 µs a sample: the service runs small pushes on its event loop
 
     def __init__(self, q0_wxyz: np.ndarray, gyro_bias_rad_s: np.ndarray | None = None):
         self._q = quat.normalize(np.asarray(q0_wxyz, dtype=float).reshape(4))
@@ -133,6 +134,7 @@ class TiltCorrectedIntegrator:
 
     needs_accel = True
     lag_samples = 0
+    runs_inline = True  # plain float maths, a few µs a sample: the service runs small pushes on its event loop
 
     def __init__(
         self,

@@ -4,7 +4,9 @@
 - `parse_frame` checks a whole client frame before anything of it is applied (raises `FrameError`).
 - `Connection`: a reader task that fills a bounded queue (`Settings.queue_size`: when it is full the
   server stops reading, and TCP flow control slows the client; nothing is dropped), and a processor
-  that answers the frames in order, each through the inference worker (`runtime.worker`).
+  that answers the frames in order, each through the inference worker (`runtime.worker`), or, for a
+  light classical streamer and a push of at most `Settings.inline_push_samples`, on the event loop
+  itself (`Target.inline`: the thread hop costs more than the push).
 - Disconnecting keeps the session; frames read but not yet applied when the client went away are
   discarded, so `last_t_ns` tells exactly what was applied. Reply frames a dropped connection could
   not take wait in `Session.undelivered` for the next connection.
@@ -391,6 +393,14 @@ class Connection:
             with contextlib.suppress(Exception):
                 await self.ws.close(*self.close_with)
 
+    async def _run(self, target, op: str, payload, n_samples: int) -> Emitted:
+        """A push or flush: on the event loop for a light classical streamer and a small push (`Target.inline`,
+        `Settings.inline_push_samples`), else through the inference worker."""
+        if target.inline and n_samples <= self.ctx.settings.inline_push_samples:
+            with target.lock:
+                return target.streamer.push(payload) if op == "push" else target.streamer.flush()
+        return await self.ctx.worker.run(target, op, payload)
+
     async def _save(self, frames: list[str]) -> None:
         """After an applied frame: save now (`durable_save_interval_s` 0), or note it and make sure a save
         follows within the interval (write-behind: a timer puts `_SAVE` in the queue; when the queue is
@@ -472,7 +482,7 @@ class Connection:
                 )
             s.touch()
             if what == "flush":
-                emitted = await self.ctx.worker.run(s.target, "flush")
+                emitted = await self._run(s.target, "flush", None, 0)
                 s.flushed = True
                 self._applied = ("flush", None)
             elif len(samples) == 0:
@@ -489,7 +499,7 @@ class Connection:
                 if wait_s > 0:  # over the rate cap: the frame is applied later (and the reader stops meanwhile)
                     self.ctx.metrics.throttled_s.inc(wait_s)
                     await asyncio.sleep(wait_s)
-                emitted = await self.ctx.worker.run(s.target, "push", internal)
+                emitted = await self._run(s.target, "push", internal, len(internal))
                 self._applied = ("push", internal)
                 s.samples_in += len(samples)
                 s.last_t_ns = int(samples.t_ns[-1])

@@ -34,6 +34,7 @@ evaluation plot's arrays, an estimate's CSV) are not stored, and those routes an
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import threading
@@ -130,7 +131,9 @@ class Durability:
             pending = ops[: len(ops)]
             del ops[: len(pending)]
             seq = int(d.get("seq", 0)) + 1
-            state, opaque = snap.encode_state(s.streamer)
+            lock = getattr(s.target, "lock", None)
+            with lock if lock is not None else contextlib.nullcontext():  # not in the middle of a push
+                state, opaque = snap.encode_state(s.streamer)
             if not opaque or "base" not in d:  # every bit of the state was read: a new base, no replay
                 d["base"], d["base_seq"] = state, seq
             else:

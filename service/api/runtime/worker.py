@@ -18,7 +18,9 @@ round, and a vectorised filter's rounding may depend on where a push is cut. The
 were submitted (`connection.parse_frame`); a part that fails after earlier parts ran (a model
 failure) fails the request, and the parts that ran stay applied.
 
-Because only this thread touches streamers, a streamer needs no lock of its own.
+Every streamer call goes through this thread, except the small pushes of a light classical streamer,
+which the connection runs on the event loop (`Target.inline`); `Target.lock` keeps those and this
+thread's ops on the same streamer apart.
 
 `busy_s()` is how long the round now running has taken (0 when idle; a round is every request taken
 at once, up to `max_batch` pushes): `GET /health` reports a stall past `ORINET_INFERENCE_STALL_S`,
@@ -36,7 +38,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -60,10 +62,21 @@ class RoundAbandoned(SessionError):
 
 @dataclass
 class Target:
-    """What the worker needs of a session: its streamer and the batching key (the model, or None)."""
+    """What the worker needs of a session: its streamer and the batching key (the model, or None).
+
+    `inline`: a light classical streamer (`runs_inline`: sins, sins-tilt, the learned filter; a few µs a
+    sample of plain Python) whose small pushes the connection runs on the event loop instead of handing
+    them to this thread (`Settings.inline_push_samples`; the hop costs more than the push). `lock`:
+    held around every call into the streamer from any thread (the worker's ops, an inline push, a
+    snapshot), so a calibration job's `set_bias` or a save never interleaves with a push."""
 
     streamer: Streamer
     batch_key: Any = None  # sessions with the same non-None key may be advanced in one batched call
+    lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
+
+    @property
+    def inline(self) -> bool:
+        return self.batch_key is None and bool(getattr(self.streamer, "runs_inline", False))
 
 
 @dataclass
@@ -311,6 +324,11 @@ def _settle(fut: concurrent.futures.Future, value: Any = None, exc: BaseExceptio
 
 
 def _apply(r: _Request) -> Any:
+    with r.target.lock:
+        return _apply_locked(r)
+
+
+def _apply_locked(r: _Request) -> Any:
     s = r.target.streamer
     if r.op == "push":
         return s.push(r.payload)
