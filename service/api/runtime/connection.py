@@ -371,8 +371,8 @@ class Connection:
                 item = await self.queue.get()
                 if self.gone.is_set() or item is _DISCONNECT:
                     break
-                if item is _SAVE:
-                    if self._save_due is not None and time.monotonic() >= self._save_due:
+                if item is _SAVE:  # (asyncio's timers may fire a clock tick early: no due-time check here)
+                    if self._save_due is not None:
                         await self._write()
                     continue
                 frames, fatal = await self._answer(item)
