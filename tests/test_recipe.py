@@ -97,7 +97,7 @@ def test_a_classical_winner_exports_a_folder_that_runs_the_method(user_root, tmp
 
     seqs = load_aligned(user_root, ["A", "B"])
     recipe = run_recipe(seqs, 2.0, classical=("madgwick-calibrated", "sins-tilt"), log=lambda _m: None,
-                        learned=False)
+                        learned=False, uncalibrated={})
     run = tmp_path / "RUN"
     write_classical(run, {**recipe, "record": {"winner": recipe["winner"], "learned": False,
                                                "validation": recipe["validation"]}}, RATE_HZ)
@@ -127,3 +127,21 @@ def test_the_recipe_needs_two_recordings_and_names_missing_ones(user_root, tmp_p
         recipe_run(tmp_path / "r2", user_root, ["A", "Q"], progress=False)
     with pytest.raises(ConfigError, match="no split.json there; name the recordings to train on with --sequences"):
         recipe_run(tmp_path / "r3", user_root, None, progress=False)
+
+
+@pytest.mark.slow
+def test_on_tumvi_the_uncalibrated_vqf_wins():
+    """Real data, known result: on TUM-VI's three rooms (leave one room out, the benchmark's 2 s
+    calibration) VQF without the calibration beats VQF with it, 1.168° against 2.236° (measured here
+    with the same grid, 2026-12-17), so the recipe's classical winner is the uncalibrated `vqf`."""
+    from service import paths
+    from training.recipe import RECIPE_UNCALIBRATED, run_recipe
+    from training.windows import load_aligned
+
+    root = paths.euroc_root().parent / "tumvi"  # the shared data beside EuRoC
+    names = json.loads((root / "split.json").read_text())["train"]
+    recipe = run_recipe(load_aligned(root, names), 2.0, classical=("vqf-calibrated",), log=lambda _m: None,
+                        learned=False, uncalibrated=RECIPE_UNCALIBRATED)
+    assert recipe["winner"] == "vqf" and not recipe["learned"]
+    assert recipe["validation"]["vqf"] == pytest.approx(1.168, abs=2e-3)
+    assert recipe["validation"]["vqf-calibrated"] == pytest.approx(2.236, abs=2e-3)

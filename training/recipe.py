@@ -9,6 +9,8 @@ the same folds. Candidates:
 
 - the classical methods of `service.core.catalogue` that use a calibration (`RECIPE_CLASSICAL`), each
   with its gains chosen from its `tuning_grid` (not tuned: Fusion, with its fixed settings);
+- VQF without the calibration (`RECIPE_UNCALIBRATED`, its gains from the recipe's grid): where the
+  benchmark's bias is worse than none (TUM-VI), this is what a user should run;
 - the learned `tilt` variant (`training.tilt`): a fitted accelerometer alignment R_a and the
   tilt-feedback gains (k, σ) in the network's graph; and the same without the alignment (R_a = I),
   so that a bad alignment fit cannot win unless it wins on held-out recordings.
@@ -56,6 +58,16 @@ from training.tilt import GAIN_GRID_RAD_S, SIGMA_GRID_M_S2, TiltGains, accel_ali
 # (no heading without a magnetometer: 60° on EuRoC's training flights).
 RECIPE_CLASSICAL = ("sins-tilt", "madgwick-calibrated", "mahony-calibrated", "aqua-calibrated", "vqf-calibrated",
                     "fusion-calibrated")
+# Candidates that use no calibration, with the recipe's own grid (their catalogue records run library
+# defaults). Why: the benchmark's bias (measured − true rate over the first seconds) can be worse than
+# none. On TUM-VI's three rooms (BMI160 data that is bias-corrected already; the hand moves from the
+# first sample, so the true rate there is a noisy mocap derivative) VQF, leave one room out, scores
+# 1.168° without the calibration and 2.236° with it (same grid; measured 2026-12-17,
+# `tests/test_recipe.py::test_on_tumvi_the_uncalibrated_vqf_wins`). On EuRoC (raw gyro, z bias 4.4°/s) it
+# never wins. VQF only: it costs ~0.05 s a recording per point; the ahrs filters ~5 s.
+RECIPE_UNCALIBRATED: dict[str, dict[str, list]] = {
+    "vqf": {"tauAcc": [1.0, 3.0, 10.0, 30.0], "motionBiasEstEnabled": [True, False]},
+}
 TILT = "tilt"
 TILT_NOALIGN = "tilt-noalign"
 LEARNED_FILTER = "learned-filter"  # `training.learned`: sins-tilt with M, R_a, k, σ learned through rollouts
@@ -100,11 +112,12 @@ def _leave_one_out(names: list[str], scores: np.ndarray, points: list[dict]) -> 
 
 
 def classical_candidate(method: str, seqs: list[AlignedSequence], cals: list[Calibration], calib_seconds: float,
-                        log: Callable[[str], None]) -> CandidateResult:
-    """A catalogue method with its gains chosen by leave-one-out over `seqs`."""
+                        log: Callable[[str], None], grid: dict[str, list] | None = None) -> CandidateResult:
+    """A catalogue method with its gains chosen by leave-one-out over `seqs`, from `grid` (default: the
+    record's `tuning_grid`)."""
     t0 = time.perf_counter()
     spec = catalogue.get(method)
-    points = grid_points(dict(spec.tuning_grid)) if spec.tuned else [{}]
+    points = grid_points(dict(grid)) if grid else grid_points(dict(spec.tuning_grid)) if spec.tuned else [{}]
     scores = np.array([[_theta_mean_deg(catalogue.run_offline(spec, a, calib_seconds, p, calibration=c), a)
                         for a, c in zip(seqs, cals, strict=True)] for p in points])
     folds, chosen, final = _leave_one_out([a.name for a in seqs], scores, points)
@@ -285,10 +298,13 @@ def rest_offset(result: CandidateResult, seqs: list[AlignedSequence], calib_seco
 
 
 def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classical=RECIPE_CLASSICAL,
-               log: Callable[[str], None] = print, learned: bool = True, learned_iterations: int = LEARNED_ITERATIONS) -> dict:
+               log: Callable[[str], None] = print, learned: bool = True, learned_iterations: int = LEARNED_ITERATIONS,
+               uncalibrated: dict[str, dict[str, list]] | None = None) -> dict:
     """Every candidate by leave-one-recording-out; returns {"winner", "learned", "validation", "candidates"}.
-    `classical`: the classical candidates; `learned`: whether the learned ones run too (`learned_iterations`:
-    the learned filter's Levenberg–Marquardt iterations per fit; 0 leaves it out)."""
+    `classical`: the classical candidates; `uncalibrated`: methods without a calibration and their grids
+    (None: `RECIPE_UNCALIBRATED`; {} for none); `learned`: whether the learned ones run too
+    (`learned_iterations`: the learned filter's Levenberg–Marquardt iterations per fit; 0 leaves it out)."""
+    uncalibrated = RECIPE_UNCALIBRATED if uncalibrated is None else uncalibrated
     if len(seqs) < 2:
         raise ConfigError(f"the recipe validates by leaving one recording out: give at least 2 recordings, "
                           f"got {len(seqs)}")
@@ -297,6 +313,7 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
     cals = [calibrate(a, Protocol.GT, calib_seconds) for a in seqs]
     rests = _rest_calibrations(seqs, calib_seconds)
     results = [classical_candidate(m, seqs, cals, calib_seconds, log) for m in classical]
+    results += [classical_candidate(m, seqs, cals, calib_seconds, log, grid=g) for m, g in uncalibrated.items()]
     if learned:
         results += [tilt_candidate(seqs, calib_seconds, True, log), tilt_candidate(seqs, calib_seconds, False, log)]
         if learned_iterations > 0:
