@@ -34,16 +34,16 @@ from service.formats.euroc import load_sequence
 WARM_ROUNDS = 20
 
 
-def _us_per_sample(aligned, rounds: int, sessions: int, push_round) -> float:
-    """µs per sample of `push_round(samples)`, which gives one real sample to each of `sessions` sessions;
-    timed over `rounds` rounds after WARM_ROUNDS."""
+def _us_per_sample(aligned, rounds: int, sessions: int, push_round, frame: int = 1) -> float:
+    """µs per sample of `push_round(samples)`, which gives `frame` real samples to each of `sessions`
+    sessions; timed over `rounds` rounds after WARM_ROUNDS."""
     t0 = 0.0
     for r in range(WARM_ROUNDS + rounds):
         if r == WARM_ROUNDS:
             t0 = time.perf_counter()
-        k = r + 1
-        push_round(Samples(aligned.t_ns[k:k + 1], aligned.gyro_rad_s[k:k + 1], aligned.accel_m_s2[k:k + 1]))
-    return (time.perf_counter() - t0) / (sessions * rounds) * 1e6
+        k = 1 + r * frame
+        push_round(Samples(aligned.t_ns[k:k + frame], aligned.gyro_rad_s[k:k + frame], aligned.accel_m_s2[k:k + frame]))
+    return (time.perf_counter() - t0) / (sessions * rounds * frame) * 1e6
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -52,6 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sessions", type=int, default=100)
     ap.add_argument("--rounds", type=int, default=1000)
     ap.add_argument("--sequence", default="V1_01_easy")
+    ap.add_argument("--frame", type=int, default=1, help="samples per session per round (a classical card only; "
+                    "1: the issue's definition, 10: the service's frames of 10)")
     a = ap.parse_args(argv)
     aligned = align_sequence(load_sequence(paths.euroc_root() / a.sequence))
     reg = MethodRegistry()
@@ -82,10 +84,10 @@ def _classical_card(a, reg: MethodRegistry, aligned) -> int:
     sessions = [reg.make_streamer(resolved, aligned.quat_gt_wxyz[0], np.zeros(3), None) for _ in range(a.sessions)]
     for st in sessions:
         st.set_world_up(np.array([0.0, 0.0, 1.0]))
-    live_us = _us_per_sample(aligned, a.rounds, a.sessions, lambda s: [st.push(s) for st in sessions])
+    live_us = _us_per_sample(aligned, a.rounds, a.sessions, lambda s: [st.push(s) for st in sessions], a.frame)
     method, _gains = reg.classical_of(a.model)
     print(f"{a.model} ({method} with the card's gains): {live_us:.1f} µs per sample, {a.sessions} sessions "
-          f"one sample each per round, one thread ({a.rounds} rounds after {WARM_ROUNDS} warm-up)")
+          f"{a.frame} sample(s) each per round, one thread ({a.rounds} rounds after {WARM_ROUNDS} warm-up)")
     run = model_eval.run_model_detailed(f"orinet:{a.model}", [aligned], 2.0)
     print(f"{a.model}: offline {run.samples_per_s:,.0f} samples/s on {a.sequence} ({run.samples} samples, "
           f"{run.engine_seconds_wall:.2f} s)")
