@@ -149,7 +149,9 @@ def knee(a) -> int:
             problems = [p for r in results for p in r.problems]
             back = sum(len(r.t_ns_got) for r in results)
             sent = sum(len(r.t_ns_sent) for r in results if r.t_ns_sent is not None)
+            late = np.concatenate([r.send_late_ms for r in results if len(r.send_late_ms)] or [np.zeros(1)])
             row = {"sessions": n, "p50_ms": _pct(lat, 50), "p99_ms": _pct(lat, 99), "max_ms": float(lat.max()) if len(lat) else math.nan,
+                   "client_send_late_p99_ms": _pct(late, 99),
                    "samples_back": back, "samples_sent": sent, "in_order": not problems, "verified": verified,
                    "server_cpu": server_cpu, "client_cpu": client_cpu, "load_before": load0, "load_after": _load(), "problems": problems[:3]}
             rows.append(row)
@@ -176,11 +178,12 @@ def _pct(x: np.ndarray, q: float) -> float:
 def knee_table(method: str, a, rows: list[dict]) -> str:
     lines = [(f"`{method}`, frames of 10 at {a.rate_hz:g} Hz, {a.seconds:g} s per session, default settings, "
               f"training running: {load_ws.training_running()}"), "",
-             "| sessions | p50 ms | p99 ms | max ms | samples back / sent, in order | verified offline | server CPU | client CPU | load (1/5/15 min) before → after |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| sessions | p50 ms | p99 ms | max ms | client sent late, p99 ms | samples back / sent, in order | verified offline | server CPU | client CPU | load (1/5/15 min) before → after |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         ok = "yes" if r["in_order"] and r["samples_back"] == r["samples_sent"] else f"**no** ({'; '.join(r['problems'])[:80]})"
         lines.append(f"| {r['sessions']} | {r['p50_ms']:.1f} | {r['p99_ms']:.1f} | {r['max_ms']:.1f} | "
+                     f"{r.get('client_send_late_p99_ms', math.nan):.1f} | "
                      f"{r['samples_back']}/{r['samples_sent']} {ok} | {r['verified']} | {r['server_cpu']:.0%} | {r['client_cpu']:.0%} | "
                      f"{r['load_before']} → {r['load_after']} |")
     return "\n".join(lines) + "\n"

@@ -616,11 +616,17 @@ def start_server(env: dict[str, str] | None = None, timeout_s: float = 60.0, log
 
     `log`: a file for the server's stdout and stderr (default: inherited). `env` is added to this
     process's environment and ORINET_MAX_SESSIONS=256, or, with `exact_env`, is the whole environment
-    (the default settings, as `benchmarks/bench_capacity.py` measures them). `cwd`: the checkout served."""
+    (the default settings, as `benchmarks/bench_capacity.py` measures them). `cwd`: the checkout served.
+    The SQLite state file is a fresh one in a temporary folder unless `env` names ORINET_STATE_PATH."""
     import httpx
+
+    import tempfile
 
     port = free_port()
     full_env = dict(env or {}) if exact_env else {**os.environ, "ORINET_MAX_SESSIONS": "256", **(env or {})}
+    # A fresh state file per server (only its place differs from the default): a file kept from earlier
+    # runs (24 MB after a day of knees, every finished session kept) made each save several times slower.
+    full_env.setdefault("ORINET_STATE_PATH", str(Path(tempfile.mkdtemp(prefix="orinet-bench-")) / "state.sqlite"))
     out = open(log, "w") if log is not None else None  # noqa: SIM115 - the child keeps it open
     proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--log-level", log_level],
                             cwd=cwd, env=full_env, stdout=out, stderr=subprocess.STDOUT if out else None)

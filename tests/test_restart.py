@@ -98,7 +98,7 @@ def test_sessions_resume_exactly_after_sigterm_and_a_restart(tmp_path):
 def test_a_stream_killed_with_frames_in_flight_resumes_after_kill_9(tmp_path, interval_s):
     """kill -9 right after four frames were sent and one reply read. With `durable_save_interval_s` 0 the
     session's last save is the last frame the server applied (saved before its reply): nothing
-    acknowledged is lost. With the default write-behind (0.25 s) the last save may be older (here: the
+    acknowledged is lost. With the default write-behind (1 s) the last save may be older (here: the
     first connection's end, sample CUT − 1, or a later one): the client resends from `last_t_ns` and
     the replies it gets again equal the first ones (`_merge` asserts it)."""
     from websockets.sync.client import connect

@@ -105,7 +105,7 @@ class Settings(BaseSettings):
     redis_url: str | None = Field(None, description="redis://HOST:PORT/DB of the store replicas share")
     replica_id: str = Field("local", description="this replica's name in the job table (its unfinished jobs fail on restart)")
     durable_save_interval_s: float = Field(
-        0.25, ge=0, description="a streaming session's state is saved at most this often while frames are applied "
+        1.0, ge=0, description="a streaming session's state is saved at most this often while frames are applied "
         "(write-behind; and when its connection ends): after kill -9 up to this much of applied frames is lost and "
         "the client resends from last_t_ns; 0: saved before every reply (~0.2–1 ms of server time per frame)"
     )

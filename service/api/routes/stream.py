@@ -39,7 +39,7 @@ Protocol (JSON text frames):
 - Close codes: `service.api.errors.CloseCode` (4404 unknown session, 4409 already connected,
   4401 unauthorised, 4410 session deleted, 1011 internal error, 1012 server shutdown).
 - Sessions are durable (`service.api.runtime.durable`): saved at most every
-  `ORINET_DURABLE_SAVE_INTERVAL_S` (0.25 s; 0: before every reply) and when the connection ends; after a
+  `ORINET_DURABLE_SAVE_INTERVAL_S` (1 s; 0: before every reply) and when the connection ends; after a
   `kill -9` the last save may be older than the last reply (resend after the first frame's `last_t_ns`:
   the same quaternions come again). After a restart, a `kill -9` or on another replica the session is read back on connect,
   and the first frame's `backlog` then repeats the last replies (`ORINET_DURABLE_REPLY_FRAMES`):

@@ -426,6 +426,8 @@ class Connection:
             self.queue.put_nowait(_SAVE)
 
     async def _write(self, frames: list[str] | None = None, op: tuple | None = None) -> None:
+        """The save, in a thread (a Redis store is a network round trip; run on the event loop instead, the
+        write-behind saves measured no better: BENCHMARKS.md "Capacity", sixth session)."""
         self._save_due = None
         try:
             await asyncio.to_thread(self.ctx.durable.save, self.session, frames, op)

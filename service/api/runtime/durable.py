@@ -9,7 +9,7 @@ saves the connection only `note`s what each frame did (its replies, and the op w
 replayed), which costs nothing measurable; the save writes it all.
 
 The bound for `kill -9`: what was applied after the last save (at most `durable_save_interval_s` of
-frames, 0.25 s by default) is lost, replies the client may already hold. The restored session's
+frames, 1 s by default) is lost, replies the client may already hold. The restored session's
 `last_t_ns` (the first frame) says where it stands: the client resends the samples after it and gets
 the same quaternions again (bit-equal for classical methods; the protocol's rule: drop the replies with
 `t_ns` up to the last you hold). SIGTERM, a closed connection and a deleted session lose nothing. With
