@@ -618,9 +618,9 @@ def start_server(env: dict[str, str] | None = None, timeout_s: float = 60.0, log
     process's environment and ORINET_MAX_SESSIONS=256, or, with `exact_env`, is the whole environment
     (the default settings, as `benchmarks/bench_capacity.py` measures them). `cwd`: the checkout served.
     The SQLite state file is a fresh one in a temporary folder unless `env` names ORINET_STATE_PATH."""
-    import httpx
-
     import tempfile
+
+    import httpx
 
     port = free_port()
     full_env = dict(env or {}) if exact_env else {**os.environ, "ORINET_MAX_SESSIONS": "256", **(env or {})}
