@@ -195,3 +195,24 @@ def test_write_behind_over_a_socket_saves_within_the_interval_at_disconnect_and_
             c.delete_session(gone)
         time.sleep(1.0)  # past the interval: a save still on its way would have landed
         assert store.get_session(gone) is None
+
+
+def test_a_save_while_the_streamer_is_busy_is_skipped_and_what_was_noted_kept(monkeypatch):
+    """A round stuck in a push holds the streamer's lock (`worker.Target.lock`): a save gives up after
+    STREAMER_LOCK_TIMEOUT_S instead of waiting for ever (and holding every other save), keeps what was
+    noted, and the next save writes it."""
+    from service.api.runtime import durable
+
+    monkeypatch.setattr(durable, "STREAMER_LOCK_TIMEOUT_S", 0.05)
+    store = MemoryStore()
+    table = _table(store)
+    s = table.create("sins-tilt", Q0, BIAS, None)
+    seq0 = store.get_session(s.session_id).seq
+    (f,) = list(_frames(37, 37))
+    _, op = _push(s, f)
+    with s.target.lock:
+        table.durable.save(s, [], op)
+    assert store.get_session(s.session_id).seq == seq0 and table.durable.dirty(s)
+    table.durable.save(s)
+    row = store.get_session(s.session_id)
+    assert row.seq == seq0 + 1 and row.last_t_ns == int(f.t_ns[-1]) and not table.durable.dirty(s)

@@ -15,8 +15,8 @@ the same quaternions again (bit-equal for classical methods; the protocol's rule
 `t_ns` up to the last you hold). SIGTERM, a closed connection and a deleted session lose nothing. With
 `durable_save_interval_s = 0` every frame is saved before its reply is sent (a reply the client holds
 then always belongs to a committed snapshot), at ~0.2–1 ms of server time per frame (BENCHMARKS.md):
-that was the only mode before, and at 100 sessions × 20 frames/s the saves alone took more CPU than the
-machine had (`benchmarks/profile_ws.py`, "durable save" 66 % of the server's time at 30 sessions). A session the process does not hold is looked up in
+that was the only mode before, and at 30 sessions of 20 frames/s the saves took 66 % of the server's
+time (`benchmarks/profile_ws.py`, "durable save"). A session the process does not hold is looked up in
 the store on first use (`restore`, lazily: nothing is read at start-up) and rebuilt from its spec with
 the stored state overlaid; the stored replies become the first frame's backlog (`hello.backlog`), so a
 client that did not get them (the process died between commit and send) gets them then. They may
@@ -34,7 +34,6 @@ evaluation plot's arrays, an estimate's CSV) are not stored, and those routes an
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import threading
@@ -59,6 +58,7 @@ _FIELDS = ("initial_quaternion", "gyro_bias_rad_s", "warnings", "created_at", "s
            "last_t_ns", "last_emitted_t_ns", "last_quaternion", "flushed", "calibration", "undelivered")
 _JOB_FIELDS = ("job_id", "kind", "status", "progress", "result", "error", "created_at", "finished_at")
 RESTARTED = "the server restarted while the job was {status}; its inputs are not kept: submit it again"
+STREAMER_LOCK_TIMEOUT_S = 2.0  # a save waits this long for a push in progress, then is skipped
 
 
 def _enc(v: Any) -> Any:
@@ -126,14 +126,21 @@ class Durability:
             d = s.durable
             if d.get("removed"):
                 return
-            d["dirty"] = False  # before reading: a note landing meanwhile makes it dirty again
-            ops = d.get("ops") or []
-            pending = ops[: len(ops)]
-            del ops[: len(pending)]
-            seq = int(d.get("seq", 0)) + 1
-            lock = getattr(s.target, "lock", None)
-            with lock if lock is not None else contextlib.nullcontext():  # not in the middle of a push
+            lock = getattr(s.target, "lock", None)  # not in the middle of a push (`worker.Target.lock`)
+            if lock is not None and not lock.acquire(timeout=STREAMER_LOCK_TIMEOUT_S):
+                # a round stuck in this streamer (the watchdog will give it up): keep what was noted
+                log.warning("session %s: its streamer is busy; save skipped", short_id(s.session_id))
+                return
+            try:
+                d["dirty"] = False  # before reading: a note landing meanwhile makes it dirty again
+                ops = d.get("ops") or []
+                pending = ops[: len(ops)]
+                del ops[: len(pending)]
                 state, opaque = snap.encode_state(s.streamer)
+            finally:
+                if lock is not None:
+                    lock.release()
+            seq = int(d.get("seq", 0)) + 1
             if not opaque or "base" not in d:  # every bit of the state was read: a new base, no replay
                 d["base"], d["base_seq"] = state, seq
             else:
