@@ -250,31 +250,36 @@ async def _stream(ws, plan: SessionPlan, frames: list, res: SessionResult) -> No
             await ws.send(payload)
         await ws.send('{"flush":true}')
 
-    async def receiver() -> None:
-        for f, (kind, _, _) in enumerate(frames):
-            reply = json.loads(await ws.recv())
+    texts: list[str] = []
+
+    async def receiver() -> None:  # only the arrival time here: the replies are parsed after the run, so
+        for f in range(n_frames):  # that the client's own JSON work does not delay what it measures
+            texts.append(await ws.recv())
             recv_at[f] = time.perf_counter()
-            res.replies += 1
-            if kind == "batch":
-                if "quaternions" not in reply:
-                    res.problems.append(f"frame {f}: a batch was answered with {str(reply)[:160]}")
-                    continue
-                counts[f] = len(reply["quaternions"])
-                for item in reply["quaternions"]:
-                    res.t_ns_got.append(item["t_ns"])
-                    res.quats.append(item["q"])
-            else:
-                got = reply.get("error")
-                res.errors_got[got] += 1
-                if got != kind:
-                    res.problems.append(f"frame {f}: expected error {kind!r}, got {str(reply)[:160]}")
-        tail = json.loads(await ws.recv())
-        res.replies += 1
-        for item in tail.get("quaternions", []):
-            res.t_ns_got.append(item["t_ns"])
-            res.quats.append(item["q"])
+        texts.append(await ws.recv())
 
     await asyncio.gather(sender(), receiver())
+    for f, ((kind, _, _), text) in enumerate(zip(frames, texts, strict=False)):
+        reply = json.loads(text)
+        res.replies += 1
+        if kind == "batch":
+            if "quaternions" not in reply:
+                res.problems.append(f"frame {f}: a batch was answered with {str(reply)[:160]}")
+                continue
+            counts[f] = len(reply["quaternions"])
+            for item in reply["quaternions"]:
+                res.t_ns_got.append(item["t_ns"])
+                res.quats.append(item["q"])
+        else:
+            got = reply.get("error")
+            res.errors_got[got] += 1
+            if got != kind:
+                res.problems.append(f"frame {f}: expected error {kind!r}, got {str(reply)[:160]}")
+    tail = json.loads(texts[-1])
+    res.replies += 1
+    for item in tail.get("quaternions", []):
+        res.t_ns_got.append(item["t_ns"])
+        res.quats.append(item["q"])
     res.frames_sent = n_frames + 1
     res.stream_s = (t0, time.perf_counter())
     res.send_late_ms = (sent_at - sched) * 1e3
