@@ -6,7 +6,8 @@ with `RoundAbandoned` and starts a new inference thread for the requests waiting
 thread cannot be stopped; the stuck one ends when its call returns, and whatever it then computes is
 dropped). Each connection whose frame was in that round answers an error frame
 `{"error": "stalled", "detail"}` and puts its session back at its last saved state
-(`runtime.durable`: the state after the last frame it answered; the stuck thread may still be
+(`runtime.durable`: with write-behind saves, up to `durable_save_interval_s` before the last frame it
+answered, or that frame itself with the interval 0; the stuck thread may still be
 writing into the old streamer objects, which are dropped): `last_t_ns` says what was applied, the
 client resends the samples after it and the connection carries on. With `state_backend=memory` the
 session is restored from the in-memory store the same way.
