@@ -117,7 +117,8 @@ def classical_candidate(method: str, seqs: list[AlignedSequence], cals: list[Cal
     record's `tuning_grid`)."""
     t0 = time.perf_counter()
     spec = catalogue.get(method)
-    points = grid_points(dict(grid)) if grid else grid_points(dict(spec.tuning_grid)) if spec.tuned else [{}]
+    grid = grid or (spec.tuning_grid if spec.tuned else None)
+    points = grid_points(dict(grid)) if grid else [{}]
     scores = np.array([[_theta_mean_deg(catalogue.run_offline(spec, a, calib_seconds, p, calibration=c), a)
                         for a, c in zip(seqs, cals, strict=True)] for p in points])
     folds, chosen, final = _leave_one_out([a.name for a in seqs], scores, points)

@@ -97,8 +97,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             if ctx.durable is not None:
                 for s in ctx.sessions.all():  # a write-behind save a connection had not written yet
                     if ctx.durable.dirty(s):
-                        with contextlib.suppress(Exception):
+                        try:
                             ctx.durable.save(s)
+                        except Exception:  # the others are still written; this one restores from its last save
+                            log.exception("session %s: could not save its state at shutdown", short_id(s.session_id))
                 ctx.durable.close()
 
     app = FastAPI(

@@ -119,7 +119,7 @@ class Durability:
 
     def save(self, s: Session, replies: list[str] | None = None, op: tuple | None = None) -> None:
         """Commit the session's snapshot, with what was `note`d since the last save (and `replies`, `op`
-        as `note` takes them). A removed session (`mark_removed`) is not written back."""
+        as `note` takes them). A session `forget` was given is not written back."""
         self.note(s, replies, op)
         with self._lock:
             t0 = time.perf_counter()
@@ -154,12 +154,11 @@ class Durability:
             self.saves += 1
             self.save_s += time.perf_counter() - t0
 
-    @staticmethod
-    def mark_removed(s: Session) -> None:
-        """The session was deleted (or evicted, or expired): a save still on its way must not write it back."""
-        s.durable["removed"] = True
-
-    def forget(self, session_id: str) -> None:
+    def forget(self, session_id: str, session: Session | None = None) -> None:
+        """Delete a session from the store (deleted, evicted or expired). `session`: the object held, marked
+        so that a save still on its way does not write it back."""
+        if session is not None:
+            session.durable["removed"] = True
         self.store.delete_session(session_id)
 
     def stale(self, s: Session) -> bool:

@@ -213,8 +213,7 @@ class SessionStore:
             self._metrics.sessions.set(len(self._sessions))
             # an eviction is a delete: out of the durable store too, which the cap keeps bounded
             if self.durable is not None:
-                self.durable.mark_removed(gone)
-                self.durable.forget(gone.session_id)
+                self.durable.forget(gone.session_id, gone)
 
     def _limit_error(self) -> SessionLimit:
         st = self._settings
@@ -249,9 +248,7 @@ class SessionStore:
             s = self._sessions.pop(session_id, None)
             self._metrics.sessions.set(len(self._sessions))
         if self.durable is not None:
-            if s is not None:
-                self.durable.mark_removed(s)
-            self.durable.forget(session_id)
+            self.durable.forget(session_id, s)
         if s is None:
             raise UnknownSession(UNKNOWN_SESSION)
         return s
@@ -283,8 +280,7 @@ class SessionStore:
             self._metrics.sessions.set(len(self._sessions))
         if self.durable is not None:
             for s in gone:
-                self.durable.mark_removed(s)
-                self.durable.forget(s.session_id)
+                self.durable.forget(s.session_id, s)
         return gone
 
     def summary(self) -> dict:
