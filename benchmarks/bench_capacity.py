@@ -72,7 +72,7 @@ SERVER_ENV: dict[str, str] = {}  # --server-env KEY=VALUE: settings changed from
 def start_default_server() -> tuple[subprocess.Popen, str]:
     """`orinet serve` with the default settings (this process's ORINET_* settings left out, but the data
     and models paths), serving SERVER_REPO with SERVER_ENV."""
-    env = {**_default_env(), **SERVER_ENV, "PYTHONPATH": str(SERVER_REPO)}
+    env = {**_default_env(), **SERVER_ENV, "PYTHONPATH": str(SERVER_REPO) + os.pathsep + SERVER_ENV.get("PYTHONPATH", "")}
     return load_ws.start_server(env, timeout_s=90, cwd=SERVER_REPO, exact_env=True)
 
 
@@ -106,11 +106,11 @@ async def _sessions(base: str, n: int, seconds: float, method: str, rate_hz: flo
             await asyncio.sleep(0.01)
         start.set()
 
-    coros = [load_ws.run_session(base, p, start, ready, keep_session=True) for p in plans]
+    coros = [load_ws.run_session(base, p, start, ready, keep_session=True, defer=True) for p in plans]
     if extra:
         coros += [e(start, ready) for e in extra]
     out = await asyncio.wait_for(asyncio.gather(*coros, release()), seconds * 30 + 300)
-    return list(out[:-1])
+    return [load_ws.finish(r) if isinstance(r, load_ws.SessionResult) else r for r in out[:-1]]
 
 
 def _verify(results: list[load_ws.SessionResult], method: str, k: int) -> int:
@@ -133,7 +133,7 @@ def knee(a) -> int:
             t0 = time.perf_counter()
             ccpu0 = load_ws._cpu_s()
             try:
-                results = asyncio.run(_sessions(base, n, a.seconds, method, a.rate_hz, offset0=n, in_step=a.in_step))
+                results = load_ws.run_client(_sessions(base, n, a.seconds, method, a.rate_hz, offset0=n, in_step=a.in_step))
             except Exception as exc:  # noqa: BLE001 - a level far past the knee: recorded, and the run ends
                 rows.append({"sessions": n, "p50_ms": math.nan, "p99_ms": math.nan, "max_ms": math.nan, "samples_back": 0,
                              "samples_sent": 0, "in_order": False, "verified": 0, "server_cpu": math.nan,
@@ -276,7 +276,7 @@ def fairness(a) -> int:
             rt_task = asyncio.create_task(_rt_then_signal(base, a, method, rt_done, floods))
             return await rt_task
 
-        rt, fl = asyncio.run(both())
+        rt, fl = load_ws.run_client(both())
     finally:
         load_ws.stop_server(proc)
     lat = _latencies(rt, a.rate_hz)
@@ -307,9 +307,10 @@ async def _rt_then_signal(base, a, method, rt_done: asyncio.Event, floods):
         start.set()
 
     async def rt_sessions():
-        out = await asyncio.gather(*(load_ws.run_session(base, p, start, ready, keep_session=True) for p in plans))
+        out = await asyncio.gather(*(load_ws.run_session(base, p, start, ready, keep_session=True, defer=True)
+                                     for p in plans))
         rt_done.set()
-        return out
+        return [load_ws.finish(r) for r in out]
 
     rel = asyncio.create_task(release())
     fl_tasks = [asyncio.create_task(f(start, ready)) for f in floods]

@@ -161,6 +161,7 @@ class SessionResult:
     send_late_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))  # actual send − schedule
     stream_s: tuple[float, float] = (math.nan, math.nan)
     problems: list[str] = field(default_factory=list)
+    _pending: tuple | None = field(default=None, repr=False)  # what `finish` parses (`run_session(defer=True)`)
 
 
 def _frames(plan: SessionPlan, stream: ImuStream, with_accel: bool) -> list[tuple[str, object, int]]:
@@ -193,8 +194,11 @@ def _frames(plan: SessionPlan, stream: ImuStream, with_accel: bool) -> list[tupl
 
 
 async def run_session(base_url: str, plan: SessionPlan, start: asyncio.Event, ready: list,
-                      token: str | None = None, keep_session: bool = False) -> SessionResult:
-    """Create a session, wait for `start`, stream `plan` in real time, flush, check, delete."""
+                      token: str | None = None, keep_session: bool = False, defer: bool = False) -> SessionResult:
+    """Create a session, wait for `start`, stream `plan` in real time, flush, check, delete. With `defer`
+    the replies are parsed and checked only by `finish(res)`, which the caller runs once every session
+    has ended (parsing 400 replies takes a session ~20 ms of client CPU: done at its own end, it delayed the
+    last replies of the sessions still streaming, by up to a second at 100 sessions)."""
     import httpx
     from websockets.asyncio.client import connect
 
@@ -225,7 +229,17 @@ async def run_session(base_url: str, plan: SessionPlan, start: asyncio.Event, re
             d = await http.delete(f"/sessions/{res.session_id}")
             if d.status_code != 204:
                 res.problems.append(f"DELETE /sessions/ID → {d.status_code}")
-    _check(res)
+    if not defer:
+        finish(res)
+    return res
+
+
+def finish(res: SessionResult) -> SessionResult:
+    """Parse a streamed session's replies (kept as text by `_stream`), its latencies, and check it."""
+    if res._pending is not None:
+        _parse(res, *res._pending)
+        res._pending = None
+        _check(res)
     return res
 
 
@@ -238,7 +252,6 @@ async def _stream(ws, plan: SessionPlan, frames: list, res: SessionResult) -> No
     sched = t0 + slot * frame_period_s
     sent_at = np.zeros(n_frames)
     recv_at = np.zeros(n_frames)
-    counts = np.zeros(n_frames, dtype=np.int64)
     lag_s = (res.window_size - 1) / plan.rate_hz
 
     async def sender() -> None:
@@ -259,6 +272,15 @@ async def _stream(ws, plan: SessionPlan, frames: list, res: SessionResult) -> No
         texts.append(await ws.recv())
 
     await asyncio.gather(sender(), receiver())
+    res.stream_s = (t0, time.perf_counter())
+    res._pending = (frames, texts, sched, sent_at, recv_at, lag_s)
+
+
+def _parse(res: SessionResult, frames: list, texts: list[str], sched: np.ndarray, sent_at: np.ndarray,
+           recv_at: np.ndarray, lag_s: float) -> None:
+    plan = res.plan
+    n_frames = len(frames)
+    counts = np.zeros(n_frames, dtype=np.int64)
     for f, ((kind, _, _), text) in enumerate(zip(frames, texts, strict=False)):
         reply = json.loads(text)
         res.replies += 1
@@ -281,7 +303,6 @@ async def _stream(ws, plan: SessionPlan, frames: list, res: SessionResult) -> No
         res.t_ns_got.append(item["t_ns"])
         res.quats.append(item["q"])
     res.frames_sent = n_frames + 1
-    res.stream_s = (t0, time.perf_counter())
     res.send_late_ms = (sent_at - sched) * 1e3
     # per-sample latency from the batch replies (in order: the c-th quaternion is sample c)
     is_batch = np.array([k == "batch" for k, _, _ in frames])
@@ -585,9 +606,9 @@ async def run_load_async(base_url: str, sessions: int, seconds: float, method: s
     cpu0, wall0 = _cpu_s(), time.perf_counter()
     srv0 = {"cpu": _proc_cpu_s(server_pid), "rss": rss_kb(server_pid)} if server_pid else None
     results = await asyncio.wait_for(
-        asyncio.gather(*(run_session(base_url, p, start, ready, token) for p in plans), release()), timeout_s
+        asyncio.gather(*(run_session(base_url, p, start, ready, token, defer=True) for p in plans), release()), timeout_s
     )
-    report = LoadReport(sessions, method, seconds, batch, rate_hz, list(results[:-1]),
+    report = LoadReport(sessions, method, seconds, batch, rate_hz, [finish(r) for r in results[:-1]],
                         time.perf_counter() - wall0, _cpu_s() - cpu0)
     if srv0 is not None:
         report.server = {"server_cpu_share": (_proc_cpu_s(server_pid) - srv0["cpu"]) / report.wall_s,
@@ -595,10 +616,21 @@ async def run_load_async(base_url: str, sessions: int, seconds: float, method: s
     return report
 
 
+def run_client(coro):
+    """Run the load client's coroutine on a fresh event loop: uvloop's, as the server's (uvicorn[standard]),
+    where installed. On this 2-core machine the client shares the CPU with the server it measures: asyncio's
+    own loop cost the client about a third more CPU per frame, taken from the server."""
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.run(coro)
+    return uvloop.run(coro)
+
+
 def run_load(base_url: str, sessions: int, seconds: float, method: str, *, reference: Reference | None = None,
              atol: float = 1e-9, **kw) -> LoadReport:
     """Run the load (a fresh event loop), then verify against `reference` when given."""
-    report = asyncio.run(run_load_async(base_url, sessions, seconds, method, **kw))
+    report = run_client(run_load_async(base_url, sessions, seconds, method, **kw))
     if reference is not None:
         verify(report.results, reference, atol)
     return report

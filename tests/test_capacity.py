@@ -17,7 +17,7 @@ from service.api.runtime import connection
 from service.api.runtime.throttle import SensorTimeBucket
 from service.api.settings import Settings
 from service.core import engine
-from service.core.streaming import Emitted, Samples
+from service.core.streaming import CheckedSamples, Emitted, Samples, validate_samples
 from service.errors import OriNetError
 
 PERIOD_NS = 5_000_000  # 200 Hz
@@ -46,12 +46,12 @@ def _create(http: httpx.Client, method: str) -> str:
 
 
 def _slow(text: str, last_t_ns, needs_accel: bool):
-    saved = connection._parse_fast
-    connection._parse_fast = lambda *a: None
+    saved = connection._parse_batch_fast
+    connection._parse_batch_fast = lambda *a: None
     try:
         return connection.parse_frame(text, max_samples=5000, last_t_ns=last_t_ns, needs_accel=needs_accel, method="m")
     finally:
-        connection._parse_fast = saved
+        connection._parse_batch_fast = saved
 
 
 @pytest.mark.parametrize("needs_accel", [True, False])
@@ -78,10 +78,13 @@ def test_fast_batch_parsing_gives_the_arrays_of_the_checks(needs_accel):
     {"t_ns": 5.0, "gyro": [0, 0, 0]}, {"t_ns": 2**63, "gyro": [0, 0, 0]}, {"t_ns": 5, "gyro": [1e9, 0, 0]},
     {"t_ns": 5, "gyro": [0, 0, 0], "accel": [0, 0, 1e9]}, {"t_ns": 5, "gyro": [0, 0, 0], "x": 1},
     {"t_ns": 5, "gyro": [0, 0, 10**400]}, {"t_ns": 1, "gyro": [0, 0, 0]},
+    # orjson reads an integer beyond 64 bits as a float, and refuses NaN: the standard library's reading is checked
+    {"t_ns": 2**70, "gyro": [0, 0, 0]}, {"t_ns": 5, "gyro": [0, 10**30, 0]}, {"t_ns": 5, "gyro": [0, float("nan"), 0]},
+    {"t_ns": 5, "gyro": [0, 0, float("inf")]}, {"t_ns": 5, "gyro": None}, "not a sample", [5, [0, 0, 0]],
 ])
 def test_a_batch_the_fast_path_refuses_gets_the_error_of_the_checks(sample):
     text = json.dumps({"samples": [{"t_ns": 2, "gyro": [0, 0, 0], "accel": [0, 0, 9.8]}, sample]})
-    assert connection._parse_fast(json.loads(text)["samples"], None, False) is None
+    assert connection._parse_batch_fast(text, 10, None, False) is None
     with pytest.raises(OriNetError) as fast:
         connection.parse_frame(text, max_samples=10, last_t_ns=None, needs_accel=False, method="m")
     with pytest.raises(OriNetError) as slow:
@@ -89,11 +92,38 @@ def test_a_batch_the_fast_path_refuses_gets_the_error_of_the_checks(sample):
     assert str(fast.value) == str(slow.value)
 
 
-def test_batch_reply_is_the_text_json_dumps_gives():
+def test_checked_samples_skip_only_the_checks_their_maker_did():
+    """What the connection pushes (`CheckedSamples`, from `parse_frame`) gives the streamer the arrays plain
+    `Samples` give; the checks that depend on the streamer (after its last sample, accel present) stay."""
+    from service.core.integrators import TiltCorrectedIntegrator
+
+    _, frame = connection.parse_frame(_frame(0, 25), max_samples=100, last_t_ns=None,
+                                      needs_accel=True, method="m")
+    plain, checked = (TiltCorrectedIntegrator(np.array([1.0, 0, 0, 0])) for _ in range(2))
+    a = plain.push(frame)
+    b = checked.push(CheckedSamples(frame.t_ns, frame.gyro_rad_s, frame.accel_m_s2))
+    assert a.t_ns.tolist() == b.t_ns.tolist()
+    np.testing.assert_array_equal(a.quat_wxyz, b.quat_wxyz)
+    t, _, _ = validate_samples(CheckedSamples(frame.t_ns, frame.gyro_rad_s, frame.accel_m_s2), None, True)
+    assert t is not frame.t_ns and t.tolist() == frame.t_ns.tolist()  # a copy, as for Samples
+    last = int(frame.t_ns[-1])
+    for kind in (Samples, CheckedSamples):
+        with pytest.raises(OriNetError) as stale:
+            validate_samples(kind(frame.t_ns, frame.gyro_rad_s, frame.accel_m_s2), last, True)
+        assert str(stale.value) == f"t_ns {frame.t_ns[0]} is not after the previous sample's {last}"
+        with pytest.raises(OriNetError, match="needs the accelerometer"):
+            validate_samples(kind(frame.t_ns, frame.gyro_rad_s, None), None, True)
+
+
+def test_batch_reply_reads_back_to_the_numbers_json_dumps_writes():
     rng = np.random.default_rng(2)
-    for m in (0, 1, 7):
-        e = Emitted(np.arange(m, dtype=np.int64) * 5_000_000 + 2**62, rng.normal(size=(m, 4)))
-        assert connection._batch_reply(e) == connection._dumps({"quaternions": connection._quat_items(e)})
+    for m in (0, 1, 7, 200):
+        q = rng.normal(size=(m, 4)) * 10.0 ** rng.integers(-9, 3, size=(m, 4))  # 1e-05 is 0.00001 in orjson's text
+        e = Emitted(np.arange(m, dtype=np.int64) * 5_000_000 + 2**62, q)
+        fast = json.loads(connection._batch_reply(e))
+        assert fast == json.loads(connection._dumps({"quaternions": connection._quat_items(e)}))
+        assert [it["q"] for it in fast["quaternions"]] == q.tolist()  # every double, to the bit
+        assert [type(it["t_ns"]) for it in fast["quaternions"]] == [int] * m
     with pytest.raises(ValueError):
         connection._batch_reply(Emitted(np.zeros(1, dtype=np.int64), np.full((1, 4), np.nan)))
 

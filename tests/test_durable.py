@@ -216,3 +216,64 @@ def test_a_save_while_the_streamer_is_busy_is_skipped_and_what_was_noted_kept(mo
     table.durable.save(s)
     row = store.get_session(s.session_id)
     assert row.seq == seq0 + 1 and row.last_t_ns == int(f.t_ns[-1]) and not table.durable.dirty(s)
+
+
+def test_enqueued_saves_are_committed_in_order_and_a_removed_session_is_not_written_back(tmp_path):
+    """The connection's saves (`Durability.enqueue`: read on the caller's thread, committed by the writer
+    thread): three saves between frames land in order (the last one wins, seq + 3); a save already queued
+    when its session is removed (`forget` marks it first) is dropped by the writer."""
+    store = SqliteStore(tmp_path / "state.sqlite")
+    table = _table(store)
+    s = table.create("sins-tilt", Q0, BIAS, None)
+    seq0 = store.get_session(s.session_id).seq
+    futures = []
+    *first, last = list(_frames(120, 30))
+    for f in first:
+        _push(s, f)
+        futures.append(table.durable.enqueue(s))
+    for fut in futures:
+        fut.result(timeout=10)
+    row = store.get_session(s.session_id)
+    assert row.seq == seq0 + 3 and row.last_t_ns == s.last_t_ns
+    _push(s, last)
+    with table.durable._io_lock:  # the writer cannot commit yet
+        fut = table.durable.enqueue(s)
+        s.durable["removed"] = True  # what `forget` does before it deletes
+    fut.result(timeout=10)
+    assert store.get_session(s.session_id).seq == seq0 + 3  # not written back
+    table.durable.forget(s.session_id, s)
+    assert store.get_session(s.session_id) is None
+    table.durable.close()
+
+
+def test_an_enqueued_save_while_the_streamer_is_busy_is_skipped_and_what_was_noted_kept():
+    """On the event loop a save never waits for a streamer's lock: it gives up at once, and the session
+    stays dirty for the next one."""
+    store = MemoryStore()
+    table = _table(store)
+    s = table.create("sins-tilt", Q0, BIAS, None)
+    seq0 = store.get_session(s.session_id).seq
+    (f,) = list(_frames(37, 37))
+    _, op = _push(s, f)
+    table.durable.note(s, [], op)
+    with s.target.lock:
+        assert table.durable.enqueue(s) is None
+    assert table.durable.dirty(s)
+    table.durable.enqueue(s).result(timeout=10)
+    assert store.get_session(s.session_id).seq == seq0 + 1 and not table.durable.dirty(s)
+
+
+def test_sqlite_put_sessions_writes_every_row_in_one_transaction_or_none(tmp_path):
+    from service.api.runtime.store import StoredSession
+
+    store = SqliteStore(tmp_path / "state.sqlite")
+    rows = [StoredSession(f"id{k}", "sins", k, 10 * k, f'{{"k":{k}}}') for k in range(3)]
+    store.put_sessions(rows)
+    assert [store.get_session(f"id{k}") for k in range(3)] == rows
+    bad = [StoredSession("id0", "sins", 9, 0, "{}"), StoredSession("id1", "sins", 9, 0, object())]  # not bindable
+    with pytest.raises(Exception):  # noqa: B017 - sqlite3's own error for the value it cannot bind
+        store.put_sessions(bad)
+    assert store.get_session("id0") == rows[0]  # the first row of the failed batch was rolled back
+    store.put_session(StoredSession("id0", "sins", 4, None, "{}"))
+    assert store.get_session("id0").seq == 4
+    store.close()

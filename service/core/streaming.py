@@ -34,6 +34,14 @@ class Samples:
 
 
 @dataclass(frozen=True)
+class CheckedSamples(Samples):
+    """Samples whose arrays were built and checked by their maker as `validate_samples` checks them: t_ns
+    int64 (K,) strictly increasing, gyro (and accel when given) float64 (K, 3) and finite (the service's
+    frame parser, `service.api.runtime.connection`). `validate_samples` then checks only what depends on
+    the streamer: that t_ns starts after its last sample, and that accel is there when needed."""
+
+
+@dataclass(frozen=True)
 class Emitted:
     """Finalised orientations: t_ns (M,) int64; quat_wxyz (M, 4) unit."""
 
@@ -112,6 +120,13 @@ def validate_samples(
     needed; t_ns does not increase strictly, or does not come after `last_t_ns` (the previous push's
     last sample). accel is returned only when `needs_accel`.
     """
+    if type(samples) is CheckedSamples:  # the arrays are as checked below; what is left depends on the streamer
+        t, a = samples.t_ns, samples.accel_m_s2
+        if needs_accel and a is None:
+            raise SessionError("this method needs the accelerometer: send accel_m_s2 with every sample")
+        if len(t) and last_t_ns is not None and t[0] <= last_t_ns:
+            raise SessionError(f"t_ns {t[0]} is not after the previous sample's {last_t_ns}")
+        return t.copy(), samples.gyro_rad_s, a if needs_accel else None
     t = np.asarray(samples.t_ns)
     if t.ndim != 1 or (t.size and t.dtype.kind not in "iu"):  # signed or unsigned integers (np.integer)
         raise SessionError(f"t_ns must be a 1-D array of integer nanoseconds, got dtype {t.dtype}, shape {t.shape}")

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import StrEnum
+from itertools import pairwise
 
 import numpy as np
 
@@ -102,17 +103,21 @@ class Timeline:
         t = np.asarray(t_ns, dtype=np.int64)
         if len(t) == 0:
             return Admitted(t, [], [])
-        # (index in the frame of the sample after the interval, the interval in ns); Python ints: exact
+        # diffs[j]: the interval in ns before the frame's sample j + first (Python ints: exact)
         ts = t.tolist()
-        steps = [(i, ts[i] - ts[i - 1]) for i in range(1, len(ts))]
+        diffs = [b - a for a, b in pairwise(ts)]
+        first = 1
         if last_t_ns is not None:
-            steps.insert(0, (0, ts[0] - int(last_t_ns)))
-        intervals = self.intervals_ns + [d for _, d in steps][: max(0, RATE_INTERVALS - len(self.intervals_ns))]
+            diffs.insert(0, ts[0] - int(last_t_ns))
+            first = 0
+        need = RATE_INTERVALS - len(self.intervals_ns)
+        intervals = self.intervals_ns + diffs[:need] if need > 0 else self.intervals_ns
         period = self.nominal_period_ns(intervals)
         gaps: list[tuple[int, float]] = []
         if period is not None and period > 0:
             limit = self.max_gap_periods * period
-            gaps = [(i, d * NS_TO_S) for i, d in steps if d > limit]
+            if diffs and max(diffs) > limit:
+                gaps = [(j + first, d * NS_TO_S) for j, d in enumerate(diffs) if d > limit]
         if gaps and self.on_gap is OnGap.ERROR:
             k, gap_s = gaps[0]
             raise GapError(
@@ -132,7 +137,7 @@ class Timeline:
             if w is not None:
                 warnings.append(w)
                 self.rate_warned = True
-        out = t - self.shift_ns
+        out = t - self.shift_ns if (self.shift_ns or gaps) else t  # a copy where it will change
         if self.on_gap is OnGap.WARN:
             warnings += [f"t_ns {ts[k]}: a gap of {gap_s:.3f} s (over {self.max_gap_periods:g} sample periods); it was "
                          "integrated over as one step" for k, gap_s in gaps]

@@ -16,9 +16,10 @@
   send waits while the transport's buffer is full (uvicorn pauses writing), so the processor stops
   taking frames, the read-ahead queue fills, the reader stops reading, and TCP flow control holds
   the client. What was read is applied and answered in order once the client reads again.
-- Speed: a well-formed batch frame is checked in one pass over lists and numpy (`_parse_fast`);
-  anything it does not accept goes through the sample-by-sample checks, which name the error. A
-  batch reply is formatted directly (`_batch_reply`), the same text `json.dumps` gives.
+- Speed: a well-formed batch frame is parsed by orjson and checked in one pass over plain lists
+  (`_parse_batch_fast`); anything it does not accept is parsed again by the standard library and goes
+  through the sample-by-sample checks, which name the error. A batch reply is written by orjson
+  (`_batch_reply`): the numbers `json.dumps` writes, each read back to the same double.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ import time
 from itertools import chain
 
 import numpy as np
+import orjson
 from fastapi import WebSocket, WebSocketDisconnect
 
 from service.api.errors import CloseCode, ErrorCode, FrameError, error_frame
@@ -41,7 +43,7 @@ from service.api.runtime.sessions import Session
 from service.api.runtime.throttle import SensorTimeBucket
 from service.api.runtime.worker import RoundAbandoned, WorkerStopped
 from service.api.schemas import MAX_ABS_ACCEL_M_S2, MAX_ABS_GYRO_RAD_S
-from service.core.streaming import Emitted, Samples
+from service.core.streaming import CheckedSamples, Emitted, Samples
 from service.errors import GapError, OriNetError
 
 log = logging.getLogger("orinet.stream")
@@ -101,6 +103,9 @@ def parse_frame(
     `MAX_ABS_GYRO_RAD_S`, |accel| ≤ `MAX_ABS_ACCEL_M_S2`), t_ns strictly after
     `last_t_ns` and increasing within a batch, accel present when `needs_accel`.
     """
+    fast = _parse_batch_fast(text, max_samples, last_t_ns, needs_accel)
+    if fast is not None:
+        return "batch", fast
     try:
         obj = json.loads(text)
     except RecursionError:
@@ -135,9 +140,6 @@ def parse_frame(
                 field="samples",
             )
         kind = "batch"
-        fast = _parse_fast(items, last_t_ns, needs_accel)
-        if fast is not None:
-            return kind, fast
         tail = "; the batch was rejected whole, none of its samples was applied"
     elif "t_ns" in obj or "gyro" in obj:
         items = [obj]
@@ -210,75 +212,83 @@ def parse_frame(
 
 
 _NUMBER_TYPES = frozenset({int, float})
-_INT_ONLY = {int}
+
+
+def _parse_batch_fast(text: str, max_samples: int, last_t_ns: int | None, needs_accel: bool) -> Samples | None:
+    """The samples of a well-formed batch frame `{"samples": [...]}`, parsed by orjson and checked in one
+    pass over plain lists, or None: then `parse_frame` parses the text again with the standard library and
+    runs the sample-by-sample checks, which name what is wrong. So this accepts exactly what those checks
+    accept and gives the same arrays (orjson parses every float to the same double as `json`; where the two
+    differ, as for integers beyond 64 bits, which orjson reads as floats, this path gives up)."""
+    try:
+        obj = orjson.loads(text)
+    except orjson.JSONDecodeError:
+        return None
+    if type(obj) is not dict or len(obj) != 1:
+        return None
+    items = obj.get("samples")
+    if type(items) is not list or not 0 < len(items) <= max_samples:
+        return None
+    try:
+        ts = [s["t_ns"] for s in items]
+        gs = [s["gyro"] for s in items]
+        accs = [s.get("accel") for s in items]
+    except (KeyError, TypeError, AttributeError):  # not an object, or a field missing
+        return None
+    if set(map(type, items)) != _DICT_ONLY or not all(s.keys() <= _SAMPLE_FIELDS for s in items):
+        return None
+    if set(map(type, ts)) != _INT_ONLY or ts[0] < INT64_MIN or ts[-1] > INT64_MAX:
+        return None
+    if last_t_ns is not None and ts[0] <= last_t_ns:
+        return None
+    prev = ts[0]
+    for ti in ts[1:]:  # strictly increasing (so ts[0] and ts[-1] bound them all)
+        if ti <= prev:
+            return None
+        prev = ti
+    g = _vectors_fast(gs, MAX_ABS_GYRO_RAD_S)
+    if g is None:
+        return None
+    n_acc = len(accs) - accs.count(None)
+    if n_acc == 0:
+        return None if needs_accel else Samples(np.array(ts, dtype=np.int64), g, None)
+    if n_acc != len(accs):
+        return None
+    a = _vectors_fast(accs, MAX_ABS_ACCEL_M_S2)
+    if a is None:
+        return None
+    return Samples(np.array(ts, dtype=np.int64), g, a if needs_accel else None)
 
 
 def _vectors_fast(vs: list, max_abs: float) -> np.ndarray | None:
     """(n, 3) float64 from n lists of 3 plain numbers, finite and within ±max_abs; None if any is not."""
     if set(map(type, vs)) != _LIST_ONLY or set(map(len, vs)) != _THREE:
         return None
-    if not set(map(type, chain.from_iterable(vs))) <= _NUMBER_TYPES:  # bool, str, None, … → the checks name it
+    flat = list(chain.from_iterable(vs))
+    if not set(map(type, flat)) <= _NUMBER_TYPES:  # bool, str, None, … → the checks name it
         return None
-    try:
-        arr = np.array(vs, dtype=np.float64)
-    except (OverflowError, ValueError):
-        return None
-    if not np.abs(arr).max() <= max_abs:  # also False for NaN and ±inf
-        return None
-    return arr
+    lo = -max_abs
+    for x in flat:  # False for NaN and ±inf too
+        if not lo <= x <= max_abs:
+            return None
+    return np.array(flat, dtype=np.float64).reshape(-1, 3)
 
 
 _LIST_ONLY = {list}
 _THREE = {3}
-
-
-def _parse_fast(items: list, last_t_ns: int | None, needs_accel: bool) -> Samples | None:
-    """The samples of a well-formed batch in one pass (lists and numpy), or None: then the sample-by-sample
-    checks of `parse_frame` run and name what is wrong. Accepts exactly what those checks accept, and gives
-    the same arrays."""
-    n = len(items)
-    if n == 0 or set(map(type, items)) != _DICT_ONLY:
-        return None
-    try:
-        ts = [s["t_ns"] for s in items]
-        gs = [s["gyro"] for s in items]
-    except KeyError:
-        return None
-    if not all(s.keys() <= _SAMPLE_FIELDS for s in items):
-        return None
-    if set(map(type, ts)) != _INT_ONLY or min(ts) < INT64_MIN or max(ts) > INT64_MAX:
-        return None
-    t = np.array(ts, dtype=np.int64)
-    if (last_t_ns is not None and ts[0] <= last_t_ns) or (n > 1 and not (t[1:] > t[:-1]).all()):
-        return None
-    g = _vectors_fast(gs, MAX_ABS_GYRO_RAD_S)
-    if g is None:
-        return None
-    accs = [s.get("accel") for s in items]
-    n_acc = n - accs.count(None)
-    if n_acc == 0:
-        return None if needs_accel else Samples(t, g, None)
-    if n_acc != n:
-        return None
-    a = _vectors_fast(accs, MAX_ABS_ACCEL_M_S2)
-    if a is None:
-        return None
-    return Samples(t, g, a if needs_accel else None)
-
-
+_INT_ONLY = {int}
 _DICT_ONLY = {dict}
 
 
 def _batch_reply(emitted: Emitted) -> str:
-    """`_dumps({"quaternions": _quat_items(emitted)})`, formatted directly (`repr` of a float is what json writes)."""
+    """`{"quaternions": [{"t_ns", "q"}, ...]}` by orjson: the same numbers as `_dumps` of `_quat_items` (every
+    float written in a shortest form that reads back to the same double; the text may differ, e.g. `1e-5`
+    for `1e-05`), in a tenth of the time. NaN raises as in `_dumps` (orjson would write null)."""
     q = emitted.quat_wxyz
-    if not np.all(np.isfinite(q)):
+    if not np.isfinite(q).all():
         raise ValueError("Out of range float values are not JSON compliant")
-    body = ",".join(
-        f'{{"t_ns":{t},"q":[{w!r},{x!r},{y!r},{z!r}]}}'
-        for t, (w, x, y, z) in zip(emitted.t_ns.tolist(), q.tolist(), strict=True)
-    )
-    return '{"quaternions":[' + body + "]}"
+    items = [{"t_ns": t, "q": v} for t, v in zip(emitted.t_ns.tolist(), q.tolist(), strict=True)]
+    return orjson.dumps({"quaternions": items}).decode()
 
 
 def _quat_items(emitted: Emitted) -> list[dict]:
@@ -411,32 +421,37 @@ class Connection:
             return
         interval = self.ctx.settings.durable_save_interval_s
         if interval <= 0:
-            await self._write(frames, op)
+            await self._write(frames, op, wait=True)
             return
         durable.note(self.session, frames, op)
-        now = time.monotonic()
         if self._save_due is None:
-            self._save_due = now + interval
-            asyncio.get_running_loop().call_later(interval, self._wake)
-        elif now >= self._save_due:
+            self._arm(interval)
+        elif time.monotonic() >= self._save_due:
             await self._write()
+
+    def _arm(self, delay_s: float) -> None:
+        self._save_due = time.monotonic() + delay_s
+        asyncio.get_running_loop().call_later(delay_s, self._wake)
 
     def _wake(self) -> None:
         with contextlib.suppress(asyncio.QueueFull):
             self.queue.put_nowait(_SAVE)
 
-    async def _write(self, frames: list[str] | None = None, op: tuple | None = None) -> None:
-        """The save, in a thread (a Redis store is a network round trip; run on the event loop instead, the
-        write-behind saves measured no better: BENCHMARKS.md "Capacity", sixth session)."""
+    async def _write(self, frames: list[str] | None = None, op: tuple | None = None, wait: bool = False) -> None:
+        """The save: the snapshot is read here, on the event loop, between two frames (`Durability.enqueue`),
+        and committed by the store's writer thread; with `wait` (`durable_save_interval_s` 0), before the
+        reply is sent. Without it the processor goes on at once: a save never holds up a stream."""
         self._save_due = None
+        durable = self.ctx.durable
+        durable.note(self.session, frames, op)
         try:
-            await asyncio.to_thread(self.ctx.durable.save, self.session, frames, op)
-        except asyncio.CancelledError:  # the task is being torn down: write in place, then go on cancelling
-            with contextlib.suppress(Exception):
-                self.ctx.durable.save(self.session)
-            raise
-        except Exception:  # the stream goes on; a restore would resume from an older save
-            log.exception("session %s: could not save its state", short_id(self.session.session_id))
+            fut = durable.enqueue(self.session)
+            if fut is None and durable.dirty(self.session) and not self.session.durable.get("removed"):
+                self._arm(self.ctx.settings.durable_save_interval_s or 0.05)  # its streamer was busy: again soon
+            if wait and fut is not None:
+                await asyncio.wrap_future(fut)
+        except Exception:  # the stream goes on; a restore would resume from an older save (the writer logged it)
+            log.debug("session %s: a save failed", short_id(self.session.session_id), exc_info=True)
 
     async def _stalled(self, exc: RoundAbandoned) -> str:
         """The frame's round was given up (`runtime.watchdog`): back to the last saved state."""
@@ -496,7 +511,8 @@ class Connection:
                     if what == "sample":
                         exc.sample_index = None  # a single-sample frame: the sample is the frame
                     raise
-                internal = Samples(admitted.t_ns, samples.gyro_rad_s, samples.accel_m_s2)
+                # parse_frame checked these arrays as a streamer would (the gap bridging keeps t_ns increasing)
+                internal = CheckedSamples(admitted.t_ns, samples.gyro_rad_s, samples.accel_m_s2)
                 wait_s = self.bucket.charge(len(internal), int(internal.t_ns[0]), int(internal.t_ns[-1]))
                 if wait_s > 0:  # over the rate cap: the frame is applied later (and the reader stops meanwhile)
                     self.ctx.metrics.throttled_s.inc(wait_s)

@@ -6,7 +6,14 @@ at most every `Settings.durable_save_interval_s` while frames are applied, and w
 the session's snapshot (`runtime.snapshot`) with its creation spec, counters, `last_t_ns`, timeline and
 streamer state, and the reply frames of the last `Settings.durable_reply_frames` frames. Between two
 saves the connection only `note`s what each frame did (its replies, and the op when the streamer must be
-replayed), which costs nothing measurable; the save writes it all.
+replayed), which costs nothing measurable; the save writes it all. The connection's save reads the
+snapshot on the event loop, between two frames, where the streamer and the session's fields agree
+(`enqueue`, ~50 µs), and one writer thread commits what is waiting, in the order it was enqueued, a
+batch per transaction (`SqliteStore.put_sessions`; a Redis pipeline): no stream waits for a commit. The
+routes' `save` goes through the same writer and waits for its commit. Before this (sixth session) each
+save was read and committed in a thread of its own while the connection waited for it, under one lock:
+at 100 sessions the saves queued behind each other and held up every stream (BENCHMARKS.md, "Capacity,
+seventh session").
 
 The bound for `kill -9`: what was applied after the last save (at most `durable_save_interval_s` of
 frames, 1 s by default) is lost, replies the client may already hold. The restored session's
@@ -38,6 +45,8 @@ import json
 import logging
 import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from datetime import datetime
 from typing import TYPE_CHECKING, Any
 
@@ -65,6 +74,15 @@ def _enc(v: Any) -> Any:
     return snap._Capture().value(v)
 
 
+@dataclass(frozen=True)
+class _Write:
+    """One session's save, read and ready to commit: its row and the replay-log entries before it."""
+
+    session: Session
+    row: StoredSession
+    log: list[str]
+
+
 class Durability:
     """The service's state store and the rules above. `save_s` / `saves`: time spent saving (figures)."""
 
@@ -73,13 +91,20 @@ class Durability:
         self.settings = settings
         self.saves = 0
         self.save_s = 0.0
-        self._lock = threading.Lock()  # saves come from the connections' threads, the routes and shutdown
+        self._prep_lock = threading.Lock()  # snapshots are read on the event loop and in the routes' threads
+        self._io_lock = threading.Lock()  # store writes: the writer thread, and `forget`
+        self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="orinet-save")  # commits in order
+        self._queue: list[tuple[list[_Write], Future]] = []
+        self._queue_lock = threading.Lock()
+        self._draining = False
 
     @staticmethod
     def open(settings: Settings) -> Durability:
         return Durability(open_store(settings.state_backend, settings.state_path, settings.redis_url), settings)
 
     def close(self) -> None:
+        """Commit what is enqueued, then close the store."""
+        self._writer.shutdown(wait=True)
         self.store.close()
 
     # ---- sessions ----
@@ -87,10 +112,13 @@ class Durability:
     def capture(self, s: Session) -> dict:
         """The session's snapshot: its spec and fields, the timeline, and the streamer's base state
         (`base_seq`: the save that took it; the ops logged after it are replayed over it)."""
+        spec = s.durable.get("spec")
+        if spec is None:  # the creation spec never changes: encoded once
+            spec = s.durable["spec"] = {k: _enc(v) for k, v in s.spec.items()}
         return {
             "version": snap.VERSION,
             "session_id": s.session_id,
-            "spec": {k: _enc(v) for k, v in s.spec.items()},
+            "spec": spec,
             "fields": {k: _enc(getattr(s, k)) for k in _FIELDS},
             "timeline": snap.encode_state(s.timeline)[0],
             "streamer": s.durable["base"],
@@ -119,39 +147,102 @@ class Durability:
 
     def save(self, s: Session, replies: list[str] | None = None, op: tuple | None = None) -> None:
         """Commit the session's snapshot, with what was `note`d since the last save (and `replies`, `op`
-        as `note` takes them). A session `forget` was given is not written back."""
+        as `note` takes them), and return once it is written. From a thread, not the event loop (the
+        connection uses `enqueue`). A session `forget` was given is not written back."""
         self.note(s, replies, op)
-        with self._lock:
-            t0 = time.perf_counter()
+        lock = getattr(s.target, "lock", None)  # not in the middle of a push (`worker.Target.lock`)
+        if lock is not None and not lock.acquire(timeout=STREAMER_LOCK_TIMEOUT_S):
+            # a round stuck in this streamer (the watchdog will give it up): keep what was noted
+            log.warning("session %s: its streamer is busy; save skipped", short_id(s.session_id))
+            return
+        try:
+            write = self._prepare(s)
+        finally:
+            if lock is not None:
+                lock.release()
+        if write is not None:
+            self._submit([write]).result()
+
+    def enqueue(self, s: Session) -> Future | None:
+        """Read the session's snapshot now, on the event loop, between two of its frames (so the streamer
+        and the session's fields agree), and hand it to the writer thread; returns at once, with a future
+        that is done when it is committed (None: nothing to write, or its streamer is busy in a round:
+        what was noted stays for the next save). Writes are committed in the order they were enqueued,
+        each batch the writer finds waiting in one transaction."""
+        lock = getattr(s.target, "lock", None)
+        if lock is not None and not lock.acquire(blocking=False):
+            return None
+        try:
+            write = self._prepare(s)
+        finally:
+            if lock is not None:
+                lock.release()
+        return None if write is None else self._submit([write])
+
+    def flush(self) -> None:
+        """Wait until every write enqueued so far is committed."""
+        self._submit([]).result()
+
+    def _prepare(self, s: Session) -> _Write | None:
+        """What a save of `s` writes (its streamer's state read now); None for a removed session."""
+        with self._prep_lock:
             d = s.durable
             if d.get("removed"):
-                return
-            lock = getattr(s.target, "lock", None)  # not in the middle of a push (`worker.Target.lock`)
-            if lock is not None and not lock.acquire(timeout=STREAMER_LOCK_TIMEOUT_S):
-                # a round stuck in this streamer (the watchdog will give it up): keep what was noted
-                log.warning("session %s: its streamer is busy; save skipped", short_id(s.session_id))
-                return
-            try:
-                d["dirty"] = False  # before reading: a note landing meanwhile makes it dirty again
-                ops = d.get("ops") or []
-                pending = ops[: len(ops)]
-                del ops[: len(pending)]
-                state, opaque = snap.encode_state(s.streamer)
-            finally:
-                if lock is not None:
-                    lock.release()
+                return None
+            d["dirty"] = False  # before reading: a note landing meanwhile makes it dirty again
+            ops = d.get("ops") or []
+            pending = ops[: len(ops)]
+            del ops[: len(pending)]
+            state, opaque = snap.encode_state(s.streamer)
             seq = int(d.get("seq", 0)) + 1
+            entries: list[str] = []
             if not opaque or "base" not in d:  # every bit of the state was read: a new base, no replay
                 d["base"], d["base_seq"] = state, seq
             else:
-                for name, payload in pending:
-                    self.store.append_log(s.session_id,
-                                          snap.dumps({"base": d["base_seq"], "op": name, "p": _enc(payload)}))
+                entries = [snap.dumps({"base": d["base_seq"], "op": name, "p": _enc(payload)}) for name, payload in pending]
             d["seq"] = seq
             body = self.capture(s)
             body["seq"] = seq
-            self.store.put_session(StoredSession(s.session_id, s.method.name, seq, s.last_t_ns, snap.dumps(body)))
-            self.saves += 1
+            return _Write(s, StoredSession(s.session_id, s.method.name, seq, s.last_t_ns, snap.dumps(body)), entries)
+
+    def _submit(self, writes: list[_Write]) -> Future:
+        fut: Future = Future()
+        with self._queue_lock:
+            self._queue.append((writes, fut))
+            if not self._draining:
+                self._draining = True
+                self._writer.submit(self._drain)
+        return fut
+
+    def _drain(self) -> None:
+        """The writer thread: commit everything enqueued so far, in order, in one transaction."""
+        with self._queue_lock:
+            batch, self._queue = self._queue, []
+            self._draining = False  # a write enqueued from now on schedules the next drain (after this one)
+        writes = [w for ws, _ in batch for w in ws]
+        error: BaseException | None = None
+        if writes:
+            try:
+                self._commit(writes)
+            except Exception as exc:  # each session restores from its previous save; the stream goes on
+                error = exc
+                log.exception("could not save %d session(s) (%s)", len(writes),
+                              ", ".join(sorted({short_id(w.session.session_id) for w in writes})))
+        for _, fut in batch:
+            if error is None:
+                fut.set_result(None)
+            else:
+                fut.set_exception(error)
+
+    def _commit(self, writes: list[_Write]) -> None:
+        with self._io_lock:  # `forget` deletes under it: a write checked here is never resurrected after
+            t0 = time.perf_counter()
+            live = [w for w in writes if not w.session.durable.get("removed")]
+            for w in live:
+                for entry in w.log:
+                    self.store.append_log(w.row.session_id, entry)
+            self.store.put_sessions([w.row for w in live])
+            self.saves += len(live)
             self.save_s += time.perf_counter() - t0
 
     def forget(self, session_id: str, session: Session | None = None) -> None:
@@ -159,7 +250,8 @@ class Durability:
         so that a save still on its way does not write it back."""
         if session is not None:
             session.durable["removed"] = True
-        self.store.delete_session(session_id)
+        with self._io_lock:
+            self.store.delete_session(session_id)
 
     def stale(self, s: Session) -> bool:
         """Whether a shared store holds a newer save of this session than this replica's copy."""
@@ -204,6 +296,7 @@ class Durability:
 
     def reset(self, s: Session, sessions: SessionStore) -> None:
         """Put a live session back at its last save, in place (after a stalled round: `runtime.watchdog`)."""
+        self.flush()  # its last save may still be on its way to the store
         got = self.restore(s.session_id, sessions)
         if got is None:
             raise snap.SnapshotError("the session has no saved state to go back to")

@@ -37,6 +37,7 @@ from datetime import datetime
 from typing import Any
 
 import numpy as np
+import orjson
 
 from service.core.streaming import Samples
 from service.core.timeline import OnGap, Timeline
@@ -78,6 +79,11 @@ class _Capture:
         self.replay = False
 
     def value(self, v: Any) -> Any:
+        t = type(v)
+        if t is float:  # the most common value first (a streamer's state is mostly floats)
+            return v if math.isfinite(v) else {"__f": repr(v)}
+        if t is list:
+            return [self.value(x) for x in v]
         if v is None or isinstance(v, (bool, str)):
             return v
         if isinstance(v, enum.Enum):
@@ -185,7 +191,13 @@ def overlay(fresh: Any, state: dict, build=None) -> Any:
 
 
 def dumps(snap: dict) -> str:
-    return json.dumps(snap, separators=(",", ":"), allow_nan=False)
+    """JSON text of a snapshot. orjson writes every float in a shortest form that reads back to the same
+    double (as `json` does, 5–10× faster: a save is on the event loop); the standard library takes over for
+    what orjson refuses (an integer beyond 64 bits). NaN and ±inf were encoded by `_Capture` already."""
+    try:
+        return orjson.dumps(snap).decode()
+    except TypeError:
+        return json.dumps(snap, separators=(",", ":"), allow_nan=False)
 
 
 def loads(text: str | bytes) -> dict:

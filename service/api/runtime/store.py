@@ -38,6 +38,7 @@ class StateStore(Protocol):
     shared: bool  # whether other replicas may write the same sessions
 
     def put_session(self, s: StoredSession) -> None: ...
+    def put_sessions(self, rows: list[StoredSession]) -> None: ...  # several, at once (one transaction)
     def get_session(self, session_id: str) -> StoredSession | None: ...
     def session_seq(self, session_id: str) -> int | None: ...
     def delete_session(self, session_id: str) -> None: ...
@@ -61,6 +62,10 @@ class MemoryStore:
 
     def put_session(self, s: StoredSession) -> None:
         self._s[s.session_id] = s
+
+    def put_sessions(self, rows: list[StoredSession]) -> None:
+        for r in rows:
+            self._s[r.session_id] = r
 
     def get_session(self, session_id: str) -> StoredSession | None:
         return self._s.get(session_id)
@@ -127,11 +132,24 @@ class SqliteStore:
         with self._lock:
             return self._db.execute(sql, args).fetchall()
 
+    _PUT = ("INSERT INTO sessions (session_id, method, seq, last_t_ns, snapshot) VALUES (?, ?, ?, ?, ?) "
+            "ON CONFLICT(session_id) DO UPDATE SET method=excluded.method, seq=excluded.seq, "
+            "last_t_ns=excluded.last_t_ns, snapshot=excluded.snapshot, updated=julianday('now')")
+
     def put_session(self, s: StoredSession) -> None:
-        self._exec("INSERT INTO sessions (session_id, method, seq, last_t_ns, snapshot) VALUES (?, ?, ?, ?, ?) "
-                   "ON CONFLICT(session_id) DO UPDATE SET method=excluded.method, seq=excluded.seq, "
-                   "last_t_ns=excluded.last_t_ns, snapshot=excluded.snapshot, updated=julianday('now')",
-                   (s.session_id, s.method, s.seq, s.last_t_ns, s.snapshot))
+        self._exec(self._PUT, (s.session_id, s.method, s.seq, s.last_t_ns, s.snapshot))
+
+    def put_sessions(self, rows: list[StoredSession]) -> None:
+        if not rows:
+            return
+        with self._lock:
+            self._db.execute("BEGIN")
+            try:
+                self._db.executemany(self._PUT, [(r.session_id, r.method, r.seq, r.last_t_ns, r.snapshot) for r in rows])
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+            self._db.execute("COMMIT")
 
     def get_session(self, session_id: str) -> StoredSession | None:
         rows = self._exec("SELECT session_id, method, seq, last_t_ns, snapshot FROM sessions WHERE session_id = ?",
@@ -186,9 +204,17 @@ class RedisStore:
         self._r.ping()
 
     def put_session(self, s: StoredSession) -> None:
-        self._r.hset(self._p + "s:" + s.session_id, mapping={
-            "method": s.method, "seq": s.seq, "last_t_ns": "" if s.last_t_ns is None else s.last_t_ns,
-            "snap": s.snapshot})
+        self.put_sessions([s])
+
+    def put_sessions(self, rows: list[StoredSession]) -> None:
+        if not rows:
+            return
+        pipe = self._r.pipeline()  # one round trip (MULTI/EXEC: all or none)
+        for s in rows:
+            pipe.hset(self._p + "s:" + s.session_id, mapping={
+                "method": s.method, "seq": s.seq, "last_t_ns": "" if s.last_t_ns is None else s.last_t_ns,
+                "snap": s.snapshot})
+        pipe.execute()
 
     def get_session(self, session_id: str) -> StoredSession | None:
         h = self._r.hgetall(self._p + "s:" + session_id)
