@@ -72,7 +72,8 @@ SERVER_ENV: dict[str, str] = {}  # --server-env KEY=VALUE: settings changed from
 def start_default_server() -> tuple[subprocess.Popen, str]:
     """`orinet serve` with the default settings (this process's ORINET_* settings left out, but the data
     and models paths), serving SERVER_REPO with SERVER_ENV."""
-    env = {**_default_env(), **SERVER_ENV, "PYTHONPATH": str(SERVER_REPO) + os.pathsep + SERVER_ENV.get("PYTHONPATH", "")}
+    extra = SERVER_ENV.get("PYTHONPATH")  # e.g. a folder with a sitecustomize.py that traces the server
+    env = {**_default_env(), **SERVER_ENV, "PYTHONPATH": os.pathsep.join([str(SERVER_REPO), *([extra] if extra else [])])}
     return load_ws.start_server(env, timeout_s=90, cwd=SERVER_REPO, exact_env=True)
 
 
