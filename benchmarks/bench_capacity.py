@@ -204,7 +204,8 @@ def plot_knee(method: str, rows: list[dict], path: Path) -> None:
     ax.set_yscale("log")
     ax.set_xlabel("concurrent real-time sessions (200 Hz, frames of 10)")
     ax.set_ylabel("latency, ms")
-    ax.set_title(f"{method}: sessions knee (2-core VM, training running)")
+    busy = ", training running" if load_ws.training_running() else ""  # the machine's state, as the table says
+    ax.set_title(f"{method}: sessions knee (2-core VM, server and client on it{busy})")
     ax.legend()
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()

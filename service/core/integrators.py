@@ -175,6 +175,7 @@ class TiltCorrectedIntegrator:
 
     def push(self, samples: Samples) -> Emitted:
         t, g, a = validate_samples(samples, self._last_t_ns, True)
+        out = np.empty((len(t), 4))
         k_gain = float(self.params.gain_rad_s)
         tau_s = float(self.params.tau_s)
         sigma = float(self.params.gate_sigma_m_s2)
@@ -187,31 +188,27 @@ class TiltCorrectedIntegrator:
         w, x, y, z = self._q
         bx, by, bz = self._bias
         lx, ly, lz = self._acc_lp
-        last_t_ns, (gx, gy, gz) = self._last_t_ns, self._last_gyro
-        up = self._up  # None until the live world up is fixed (then it stays)
-        ux, uy, uz = up if up is not None else (0.0, 0.0, 0.0)
-        correct = up is not None and k_gain > 0.0
-        alpha_dt_ns, alpha = None, 1.0  # the low-pass step for the last interval seen (constant at a fixed rate)
-        rows = []
         t_list = t.tolist()
         g_list = g.tolist()
         a_list = a.tolist()
-        # Sequential by nature: plain float maths per sample (a few µs) keeps chunking exact. The state lives
-        # in locals for the loop (attribute lookups were a fifth of its time) and goes back at the end.
-        for ti, (ax, ay, az), g_i in zip(t_list, a_list, g_list, strict=True):
-            if last_t_ns is None:
+        # Sequential by nature: plain float maths per sample (a few µs) keeps chunking exact.
+        for i, ti in enumerate(t_list):
+            ax, ay, az = a_list[i]
+            if self._last_t_ns is None:
                 self._t0_ns = ti
                 lx, ly, lz = ax, ay, az
             else:
-                dt_ns = ti - last_t_ns
-                dt_s = dt_ns * NS_TO_S  # ns → s
-                ox, oy, oz = gx - bx, gy - by, gz - bz
+                dt_s = (ti - self._last_t_ns) * NS_TO_S  # ns → s
+                ox, oy, oz = self._last_gyro
+                ox, oy, oz = ox - bx, oy - by, oz - bz
                 if mat is not None:
                     ox, oy, oz = (m00 * ox + m01 * oy + m02 * oz, m10 * ox + m11 * oy + m12 * oz,
                                   m20 * ox + m21 * oy + m22 * oz)
-                if correct:
+                up = self._up
+                if up is not None and k_gain > 0.0:
                     ln = math.sqrt(lx * lx + ly * ly + lz * lz)
                     if ln > 1e-12:
+                        ux, uy, uz = up
                         # v̂ = R(q)ᵀ u: world up seen in the body frame
                         vx = (1 - 2 * (y * y + z * z)) * ux + 2 * (x * y + w * z) * uy + 2 * (x * z - w * y) * uz
                         vy = 2 * (x * y - w * z) * ux + (1 - 2 * (x * x + z * z)) * uy + 2 * (y * z + w * x) * uz
@@ -240,12 +237,11 @@ class TiltCorrectedIntegrator:
                 )
                 n = math.sqrt(w * w + x * x + y * y + z * z)
                 w, x, y, z = w / n, x / n, y / n, z / n
-                if dt_ns != alpha_dt_ns:
-                    alpha_dt_ns, alpha = dt_ns, (1.0 - math.exp(-dt_s / tau_s) if tau_s > 0 else 1.0)
+                alpha = 1.0 - math.exp(-dt_s / tau_s) if tau_s > 0 else 1.0
                 lx += alpha * (ax - lx)
                 ly += alpha * (ay - ly)
                 lz += alpha * (az - lz)
-            if up is None:
+            if self._up is None:
                 # Live world up: accumulate q ⊗ (R_a·a) ⊗ q* over the first window (as offline), then fix it.
                 if rot is not None:
                     ax, ay, az = (rot[0] * ax + rot[1] * ay + rot[2] * az, rot[3] * ax + rot[4] * ay + rot[5] * az,
@@ -256,15 +252,10 @@ class TiltCorrectedIntegrator:
                 if ti - self._t0_ns >= up_window_ns:
                     un = math.sqrt(sum(v * v for v in self._up_sum))
                     if un > 1e-12:
-                        up = self._up = [v / un for v in self._up_sum]
-                        ux, uy, uz = up
-                        correct = k_gain > 0.0
-            rows.append((w, x, y, z))
-            last_t_ns = ti
-            gx, gy, gz = g_i
-        out = np.array(rows, dtype=float).reshape(len(t_list), 4)
-        self._last_t_ns = last_t_ns
-        self._last_gyro = [gx, gy, gz]
+                        self._up = [v / un for v in self._up_sum]
+            out[i] = (w, x, y, z)
+            self._last_t_ns = ti
+            self._last_gyro = g_list[i]
         self._q = [w, x, y, z]
         self._acc_lp = [lx, ly, lz]
         return Emitted(t.copy(), out)
