@@ -274,6 +274,30 @@ def test_sqlite_put_sessions_writes_every_row_in_one_transaction_or_none(tmp_pat
     with pytest.raises(Exception):  # noqa: B017 - sqlite3's own error for the value it cannot bind
         store.put_sessions(bad)
     assert store.get_session("id0") == rows[0]  # the first row of the failed batch was rolled back
+    assert not store._db.in_transaction  # nothing left open to swallow later writes
     store.put_session(StoredSession("id0", "sins", 4, None, "{}"))
     assert store.get_session("id0").seq == 4
     store.close()
+
+
+def test_a_waiter_that_gave_up_strands_nobody_and_a_save_after_close_says_so():
+    """A cancelled commit future (a connection torn down while it waited) is skipped by the writer: its
+    write is committed and every other waiter of the batch is answered. After `close`, a save raises a
+    clear error at once instead of waiting for a writer that is gone."""
+    store = MemoryStore()
+    table = _table(store)
+    a, b = (table.create("sins-tilt", Q0, BIAS, None) for _ in range(2))
+    seq_a = store.get_session(a.session_id).seq
+    import threading
+
+    go = threading.Event()
+    table.durable._writer.submit(go.wait, 10)  # the writer thread is busy: both saves wait in one batch
+    fa, fb = table.durable.enqueue(a), table.durable.enqueue(b)
+    assert fa.cancel()
+    go.set()
+    fb.result(timeout=10)
+    table.durable.flush()
+    assert store.get_session(a.session_id).seq == seq_a + 1  # the cancelled waiter's write is in
+    table.durable.close()
+    with pytest.raises(RuntimeError, match="the state store is closed"):
+        table.durable.save(b)

@@ -398,7 +398,7 @@ class Connection:
             with contextlib.suppress(BaseException):
                 await reader
             if self._save_due is not None:  # the connection ends: what was noted is written now
-                await self._write()
+                await self._write(wait=True)
         if self.close_with is not None:
             with contextlib.suppress(Exception):
                 await self.ws.close(*self.close_with)
@@ -439,19 +439,29 @@ class Connection:
 
     async def _write(self, frames: list[str] | None = None, op: tuple | None = None, wait: bool = False) -> None:
         """The save: the snapshot is read here, on the event loop, between two frames (`Durability.enqueue`),
-        and committed by the store's writer thread; with `wait` (`durable_save_interval_s` 0), before the
-        reply is sent. Without it the processor goes on at once: a save never holds up a stream."""
+        and committed by the store's writer thread. With `wait` (`durable_save_interval_s` 0, and when the
+        connection ends) it returns once committed; else the processor goes on at once: a save never holds
+        up a stream. When the streamer's lock is busy (a calibration job's `set_bias` this very moment) the
+        save is retried within the interval, or, with `wait`, made in a thread that waits for the lock."""
         self._save_due = None
-        durable = self.ctx.durable
-        durable.note(self.session, frames, op)
+        durable, s = self.ctx.durable, self.session
+        durable.note(s, frames, op)
         try:
-            fut = durable.enqueue(self.session)
-            if fut is None and durable.dirty(self.session) and not self.session.durable.get("removed"):
-                self._arm(self.ctx.settings.durable_save_interval_s or 0.05)  # its streamer was busy: again soon
-            if wait and fut is not None:
-                await asyncio.wrap_future(fut)
-        except Exception:  # the stream goes on; a restore would resume from an older save (the writer logged it)
-            log.debug("session %s: a save failed", short_id(self.session.session_id), exc_info=True)
+            fut = durable.enqueue(s)
+        except Exception:  # a snapshot that cannot be read or a store that is closed: the stream goes on
+            log.exception("session %s: could not save its state", short_id(s.session_id))
+            return
+        try:
+            if fut is not None:
+                if wait:
+                    await asyncio.wrap_future(fut)
+            elif durable.dirty(s) and not s.durable.get("removed"):  # its streamer was busy
+                if wait:
+                    await asyncio.to_thread(durable.save, s)
+                else:
+                    self._arm(self.ctx.settings.durable_save_interval_s)
+        except Exception:  # the writer logged a failed commit; a restore resumes from the save before
+            log.debug("session %s: a save failed", short_id(s.session_id), exc_info=True)
 
     async def _stalled(self, exc: RoundAbandoned) -> str:
         """The frame's round was given up (`runtime.watchdog`): back to the last saved state."""

@@ -97,13 +97,16 @@ class Durability:
         self._queue: list[tuple[list[_Write], Future]] = []
         self._queue_lock = threading.Lock()
         self._draining = False
+        self._closed = False
 
     @staticmethod
     def open(settings: Settings) -> Durability:
         return Durability(open_store(settings.state_backend, settings.state_path, settings.redis_url), settings)
 
     def close(self) -> None:
-        """Commit what is enqueued, then close the store."""
+        """Commit what is enqueued, then close the store; a save after this raises (a job still running)."""
+        with self._queue_lock:
+            self._closed = True
         self._writer.shutdown(wait=True)
         self.store.close()
 
@@ -147,8 +150,9 @@ class Durability:
 
     def save(self, s: Session, replies: list[str] | None = None, op: tuple | None = None) -> None:
         """Commit the session's snapshot, with what was `note`d since the last save (and `replies`, `op`
-        as `note` takes them), and return once it is written. From a thread, not the event loop (the
-        connection uses `enqueue`). A session `forget` was given is not written back."""
+        as `note` takes them), and return once it is written. From a thread (and at shutdown), not the
+        event loop while it serves: the connection uses `enqueue`. A session `forget` was given is not
+        written back."""
         self.note(s, replies, op)
         lock = getattr(s.target, "lock", None)  # not in the middle of a push (`worker.Target.lock`)
         if lock is not None and not lock.acquire(timeout=STREAMER_LOCK_TIMEOUT_S):
@@ -156,35 +160,36 @@ class Durability:
             log.warning("session %s: its streamer is busy; save skipped", short_id(s.session_id))
             return
         try:
-            write = self._prepare(s)
+            fut = self._prepare_and_submit(s)
         finally:
             if lock is not None:
                 lock.release()
-        if write is not None:
-            self._submit([write]).result()
+        if fut is not None:
+            fut.result()
 
     def enqueue(self, s: Session) -> Future | None:
         """Read the session's snapshot now, on the event loop, between two of its frames (so the streamer
         and the session's fields agree), and hand it to the writer thread; returns at once, with a future
         that is done when it is committed (None: nothing to write, or its streamer is busy in a round:
         what was noted stays for the next save). Writes are committed in the order they were enqueued,
-        each batch the writer finds waiting in one transaction."""
+        the rows of each batch the writer finds waiting in one transaction."""
         lock = getattr(s.target, "lock", None)
         if lock is not None and not lock.acquire(blocking=False):
             return None
         try:
-            write = self._prepare(s)
+            return self._prepare_and_submit(s)
         finally:
             if lock is not None:
                 lock.release()
-        return None if write is None else self._submit([write])
 
     def flush(self) -> None:
         """Wait until every write enqueued so far is committed."""
         self._submit([]).result()
 
-    def _prepare(self, s: Session) -> _Write | None:
-        """What a save of `s` writes (its streamer's state read now); None for a removed session."""
+    def _prepare_and_submit(self, s: Session) -> Future | None:
+        """Read what a save of `s` writes (its streamer's state now) and queue it; None for a removed
+        session. Under `_prep_lock` from the read to the queueing, so two saves of one session from two
+        threads (a calibration job's, the connection's) reach the writer in the order of their `seq`."""
         with self._prep_lock:
             d = s.durable
             if d.get("removed"):
@@ -203,36 +208,50 @@ class Durability:
             d["seq"] = seq
             body = self.capture(s)
             body["seq"] = seq
-            return _Write(s, StoredSession(s.session_id, s.method.name, seq, s.last_t_ns, snap.dumps(body)), entries)
+            row = StoredSession(s.session_id, s.method.name, seq, s.last_t_ns, snap.dumps(body))
+            return self._submit([_Write(s, row, entries)])
 
     def _submit(self, writes: list[_Write]) -> Future:
         fut: Future = Future()
         with self._queue_lock:
+            if self._closed:
+                raise RuntimeError("the state store is closed (the server is stopping): nothing more is saved")
             self._queue.append((writes, fut))
             if not self._draining:
+                try:
+                    self._writer.submit(self._drain)
+                except BaseException:
+                    self._queue.pop()
+                    raise
                 self._draining = True
-                self._writer.submit(self._drain)
         return fut
 
     def _drain(self) -> None:
-        """The writer thread: commit everything enqueued so far, in order, in one transaction."""
+        """The writer thread: commit everything enqueued so far, in order (the rows in one transaction;
+        replay-log entries, for the few streamers that need them, just before). A waiter that gave up
+        (a cancelled future) is skipped; its write is committed all the same."""
         with self._queue_lock:
             batch, self._queue = self._queue, []
             self._draining = False  # a write enqueued from now on schedules the next drain (after this one)
         writes = [w for ws, _ in batch for w in ws]
+        waiting = [fut for _, fut in batch if fut.set_running_or_notify_cancel()]
         error: BaseException | None = None
-        if writes:
-            try:
+        try:
+            if writes:
                 self._commit(writes)
-            except Exception as exc:  # each session restores from its previous save; the stream goes on
-                error = exc
-                log.exception("could not save %d session(s) (%s)", len(writes),
-                              ", ".join(sorted({short_id(w.session.session_id) for w in writes})))
-        for _, fut in batch:
-            if error is None:
-                fut.set_result(None)
-            else:
-                fut.set_exception(error)
+        except Exception as exc:  # each session restores from its previous save; the stream goes on
+            error = exc
+            log.exception("could not save %d session(s) (%s)", len(writes),
+                          ", ".join(sorted({short_id(w.session.session_id) for w in writes})))
+        except BaseException as exc:
+            error = exc
+            raise
+        finally:
+            for fut in waiting:
+                if error is None:
+                    fut.set_result(None)
+                else:
+                    fut.set_exception(error)
 
     def _commit(self, writes: list[_Write]) -> None:
         with self._io_lock:  # `forget` deletes under it: a write checked here is never resurrected after
@@ -247,7 +266,8 @@ class Durability:
 
     def forget(self, session_id: str, session: Session | None = None) -> None:
         """Delete a session from the store (deleted, evicted or expired). `session`: the object held, marked
-        so that a save still on its way does not write it back."""
+        so that a save still on its way does not write it back. Waits for a batch being committed (a few
+        ms), also on the event loop."""
         if session is not None:
             session.durable["removed"] = True
         with self._io_lock:
@@ -300,9 +320,12 @@ class Durability:
         got = self.restore(s.session_id, sessions)
         if got is None:
             raise snap.SnapshotError("the session has no saved state to go back to")
+        removed = s.durable.get("removed")  # `forget` may have run meanwhile: the mark must stay
         for k in ("streamer", "target", "timeline", "durable", *_FIELDS):
             if k != "undelivered":
                 setattr(s, k, getattr(got, k))
+        if removed:
+            s.durable["removed"] = True
 
     # ---- jobs ----
 

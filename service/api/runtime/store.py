@@ -143,13 +143,20 @@ class SqliteStore:
         if not rows:
             return
         with self._lock:
-            self._db.execute("BEGIN")
-            try:
-                self._db.executemany(self._PUT, [(r.session_id, r.method, r.seq, r.last_t_ns, r.snapshot) for r in rows])
-            except BaseException:
-                self._db.execute("ROLLBACK")
-                raise
+            self._transaction([(self._PUT, [(r.session_id, r.method, r.seq, r.last_t_ns, r.snapshot) for r in rows])])
+
+    def _transaction(self, steps: list[tuple[str, list[tuple]]]) -> None:
+        """(SQL, rows of arguments) steps in one transaction, rolled back whole when any step or the commit
+        fails (a transaction left open would swallow every later autocommit write). Hold `_lock`."""
+        self._db.execute("BEGIN")
+        try:
+            for sql, rows in steps:
+                self._db.executemany(sql, rows)
             self._db.execute("COMMIT")
+        except BaseException:
+            if self._db.in_transaction:
+                self._db.execute("ROLLBACK")
+            raise
 
     def get_session(self, session_id: str) -> StoredSession | None:
         rows = self._exec("SELECT session_id, method, seq, last_t_ns, snapshot FROM sessions WHERE session_id = ?",
@@ -162,10 +169,8 @@ class SqliteStore:
 
     def delete_session(self, session_id: str) -> None:
         with self._lock:
-            self._db.execute("BEGIN")
-            self._db.execute("DELETE FROM sessions WHERE session_id = ?", (session_id,))
-            self._db.execute("DELETE FROM session_log WHERE session_id = ?", (session_id,))
-            self._db.execute("COMMIT")
+            self._transaction([("DELETE FROM sessions WHERE session_id = ?", [(session_id,)]),
+                               ("DELETE FROM session_log WHERE session_id = ?", [(session_id,)])])
 
     def append_log(self, session_id: str, entry: str) -> None:
         self._exec("INSERT INTO session_log (session_id, entry) VALUES (?, ?)", (session_id, entry))
