@@ -42,6 +42,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Self
 
 import numpy as np
 
@@ -123,6 +124,44 @@ def _verify(results: list[load_ws.SessionResult], method: str, k: int) -> int:
     return len(some)
 
 
+class LoopSampler:
+    """The server's event-loop thread (its main thread) CPU share, sampled every `period_s` from
+    /proc/PID/task/PID/stat while a level runs: the process's average hides a loop saturated for seconds
+    (session creation and the drain are in it too). `busiest` is the largest share of one period."""
+
+    def __init__(self, pid: int, period_s: float = 1.0):
+        import threading
+
+        self._path = f"/proc/{pid}/task/{pid}/stat"
+        self._hz = os.sysconf("SC_CLK_TCK")
+        self.shares: list[float] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(period_s,), daemon=True)
+
+    def _cpu_s(self) -> float:
+        fields = Path(self._path).read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / self._hz  # utime + stime, clock ticks → s
+
+    def _run(self, period_s: float) -> None:
+        c0, t0 = self._cpu_s(), time.perf_counter()
+        while not self._stop.wait(period_s):
+            c1, t1 = self._cpu_s(), time.perf_counter()
+            self.shares.append((c1 - c0) / (t1 - t0))
+            c0, t0 = c1, t1
+
+    def __enter__(self) -> Self:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+    @property
+    def busiest(self) -> float:
+        return max(self.shares) if self.shares else math.nan
+
+
 def knee(a) -> int:
     method = a.method or load_ws.default_method()
     proc, base = start_default_server()
@@ -134,7 +173,9 @@ def knee(a) -> int:
             t0 = time.perf_counter()
             ccpu0 = load_ws._cpu_s()
             try:
-                results = load_ws.run_client(_sessions(base, n, a.seconds, method, a.rate_hz, offset0=n, in_step=a.in_step))
+                with LoopSampler(proc.pid) as loop:
+                    results = load_ws.run_client(_sessions(base, n, a.seconds, method, a.rate_hz, offset0=n,
+                                                           in_step=a.in_step))
             except Exception as exc:  # noqa: BLE001 - a level far past the knee: recorded, and the run ends
                 rows.append({"sessions": n, "p50_ms": math.nan, "p99_ms": math.nan, "max_ms": math.nan, "samples_back": 0,
                              "samples_sent": 0, "in_order": False, "verified": 0, "server_cpu": math.nan,
@@ -154,7 +195,7 @@ def knee(a) -> int:
             row = {"sessions": n, "p50_ms": _pct(lat, 50), "p99_ms": _pct(lat, 99), "max_ms": float(lat.max()) if len(lat) else math.nan,
                    "client_send_late_p99_ms": _pct(late, 99),
                    "samples_back": back, "samples_sent": sent, "in_order": not problems, "verified": verified,
-                   "server_cpu": server_cpu, "client_cpu": client_cpu, "load_before": load0, "load_after": _load(), "problems": problems[:3]}
+                   "server_cpu": server_cpu, "loop_busiest_s": loop.busiest, "client_cpu": client_cpu, "load_before": load0, "load_after": _load(), "problems": problems[:3]}
             rows.append(row)
             print(json.dumps(row), flush=True)
             if a.md:
@@ -179,13 +220,14 @@ def _pct(x: np.ndarray, q: float) -> float:
 def knee_table(method: str, a, rows: list[dict]) -> str:
     lines = [(f"`{method}`, frames of 10 at {a.rate_hz:g} Hz, {a.seconds:g} s per session, default settings, "
               f"training running: {load_ws.training_running()}"), "",
-             "| sessions | p50 ms | p99 ms | max ms | client sent late, p99 ms | samples back / sent, in order | verified offline | server CPU | client CPU | load (1/5/15 min) before → after |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| sessions | p50 ms | p99 ms | max ms | client sent late, p99 ms | samples back / sent, in order | verified offline | server CPU | server loop thread, busiest second | client CPU | load (1/5/15 min) before → after |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         ok = "yes" if r["in_order"] and r["samples_back"] == r["samples_sent"] else f"**no** ({'; '.join(r['problems'])[:80]})"
         lines.append(f"| {r['sessions']} | {r['p50_ms']:.1f} | {r['p99_ms']:.1f} | {r['max_ms']:.1f} | "
                      f"{r.get('client_send_late_p99_ms', math.nan):.1f} | "
-                     f"{r['samples_back']}/{r['samples_sent']} {ok} | {r['verified']} | {r['server_cpu']:.0%} | {r['client_cpu']:.0%} | "
+                     f"{r['samples_back']}/{r['samples_sent']} {ok} | {r['verified']} | {r['server_cpu']:.0%} | "
+                     f"{r.get('loop_busiest_s', math.nan):.0%} | {r['client_cpu']:.0%} | "
                      f"{r['load_before']} → {r['load_after']} |")
     return "\n".join(lines) + "\n"
 
