@@ -132,20 +132,15 @@ class LoopSampler:
     def __init__(self, pid: int, period_s: float = 1.0):
         import threading
 
-        self._path = f"/proc/{pid}/task/{pid}/stat"
-        self._hz = os.sysconf("SC_CLK_TCK")
+        self._pid = pid
         self.shares: list[float] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, args=(period_s,), daemon=True)
 
-    def _cpu_s(self) -> float:
-        fields = Path(self._path).read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / self._hz  # utime + stime, clock ticks → s
-
     def _run(self, period_s: float) -> None:
-        c0, t0 = self._cpu_s(), time.perf_counter()
+        c0, t0 = load_ws._proc_cpu_s(self._pid, self._pid), time.perf_counter()  # the main thread's tid = pid
         while not self._stop.wait(period_s):
-            c1, t1 = self._cpu_s(), time.perf_counter()
+            c1, t1 = load_ws._proc_cpu_s(self._pid, self._pid), time.perf_counter()
             self.shares.append((c1 - c0) / (t1 - t0))
             c0, t0 = c1, t1
 

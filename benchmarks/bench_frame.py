@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import cProfile
-import json
 import pstats
 import sys
 import tempfile
@@ -35,13 +34,9 @@ from service.api.settings import Settings
 
 
 def _frames(n_frames: int) -> list[str]:
-    st = load_ws.imu_stream(10 * n_frames)
-    out = []
-    for k in range(n_frames):
-        sl = slice(10 * k, 10 * k + 10)
-        out.append(json.dumps({"samples": [{"t_ns": int(t), "gyro": g.tolist(), "accel": a.tolist()} for t, g, a in
-                                           zip(st.t_ns[sl], st.gyro_rad_s[sl], st.accel_m_s2[sl], strict=True)]}))
-    return out
+    """Batch frames of 10 samples with accel, as the load client sends them (`load_ws._frames`)."""
+    plan = load_ws.SessionPlan("orinet", 10 * n_frames)
+    return [text for _, text, _ in load_ws._frames(plan, load_ws.imu_stream(plan.n_samples), True)]
 
 
 class _NoSocket:  # `_answer` and `_save` never touch the socket

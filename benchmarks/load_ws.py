@@ -571,9 +571,10 @@ def _pct(x: np.ndarray, q: float) -> float:
     return float(np.percentile(x, q)) if len(x) else math.nan
 
 
-def _proc_cpu_s(pid: int) -> float:
-    """utime + stime of a process, s (from /proc/PID/stat)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+def _proc_cpu_s(pid: int, tid: int | None = None) -> float:
+    """utime + stime of a process, s (from /proc/PID/stat), or of one of its threads (/proc/PID/task/TID/stat)."""
+    path = f"/proc/{pid}/stat" if tid is None else f"/proc/{pid}/task/{tid}/stat"
+    fields = Path(path).read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
@@ -618,8 +619,9 @@ async def run_load_async(base_url: str, sessions: int, seconds: float, method: s
 
 def run_client(coro):
     """Run the load client's coroutine on a fresh event loop: uvloop's, as the server's (uvicorn[standard]),
-    where installed. On this 2-core machine the client shares the CPU with the server it measures: asyncio's
-    own loop cost the client about a third more CPU per frame, taken from the server."""
+    where installed. The client shares this 2-core machine with the server it measures, so its loop should be
+    cheap; measured at 100 sessions: 61 % of a core on uvloop, 66 % on asyncio's loop, one run each (within
+    the runs' noise: not a proven gain)."""
     try:
         import uvloop
     except ImportError:

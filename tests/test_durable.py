@@ -197,10 +197,11 @@ def test_write_behind_over_a_socket_saves_within_the_interval_at_disconnect_and_
         assert store.get_session(gone) is None
 
 
-def test_a_save_while_the_streamer_is_busy_is_skipped_and_what_was_noted_kept(monkeypatch):
-    """A round stuck in a push holds the streamer's lock (`worker.Target.lock`): a save gives up after
-    STREAMER_LOCK_TIMEOUT_S instead of waiting for ever (and holding every other save), keeps what was
-    noted, and the next save writes it."""
+@pytest.mark.parametrize("how", ["save", "enqueue"])
+def test_a_save_while_the_streamer_is_busy_is_skipped_and_what_was_noted_kept(how, monkeypatch):
+    """A round stuck in a push holds the streamer's lock (`worker.Target.lock`). A route's `save` gives up
+    after STREAMER_LOCK_TIMEOUT_S instead of waiting for ever; the connection's `enqueue`, on the event
+    loop, gives up at once. Either keeps what was noted, and the next save writes it."""
     from service.api.runtime import durable
 
     monkeypatch.setattr(durable, "STREAMER_LOCK_TIMEOUT_S", 0.05)
@@ -211,9 +212,16 @@ def test_a_save_while_the_streamer_is_busy_is_skipped_and_what_was_noted_kept(mo
     (f,) = list(_frames(37, 37))
     _, op = _push(s, f)
     with s.target.lock:
-        table.durable.save(s, [], op)
+        if how == "save":
+            table.durable.save(s, [], op)
+        else:
+            table.durable.note(s, [], op)
+            assert table.durable.enqueue(s) is None
     assert store.get_session(s.session_id).seq == seq0 and table.durable.dirty(s)
-    table.durable.save(s)
+    if how == "save":
+        table.durable.save(s)
+    else:
+        table.durable.enqueue(s).result(timeout=10)
     row = store.get_session(s.session_id)
     assert row.seq == seq0 + 1 and row.last_t_ns == int(f.t_ns[-1]) and not table.durable.dirty(s)
 
@@ -244,23 +252,6 @@ def test_enqueued_saves_are_committed_in_order_and_a_removed_session_is_not_writ
     table.durable.forget(s.session_id, s)
     assert store.get_session(s.session_id) is None
     table.durable.close()
-
-
-def test_an_enqueued_save_while_the_streamer_is_busy_is_skipped_and_what_was_noted_kept():
-    """On the event loop a save never waits for a streamer's lock: it gives up at once, and the session
-    stays dirty for the next one."""
-    store = MemoryStore()
-    table = _table(store)
-    s = table.create("sins-tilt", Q0, BIAS, None)
-    seq0 = store.get_session(s.session_id).seq
-    (f,) = list(_frames(37, 37))
-    _, op = _push(s, f)
-    table.durable.note(s, [], op)
-    with s.target.lock:
-        assert table.durable.enqueue(s) is None
-    assert table.durable.dirty(s)
-    table.durable.enqueue(s).result(timeout=10)
-    assert store.get_session(s.session_id).seq == seq0 + 1 and not table.durable.dirty(s)
 
 
 def test_sqlite_put_sessions_writes_every_row_in_one_transaction_or_none(tmp_path):

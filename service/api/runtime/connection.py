@@ -103,7 +103,8 @@ def parse_frame(
     `MAX_ABS_GYRO_RAD_S`, |accel| ≤ `MAX_ABS_ACCEL_M_S2`), t_ns strictly after
     `last_t_ns` and increasing within a batch, accel present when `needs_accel`.
     """
-    fast = _parse_batch_fast(text, max_samples, last_t_ns, needs_accel)
+    # only a batch frame can take the fast path: a sample or a flush frame is not parsed twice
+    fast = _parse_batch_fast(text, max_samples, last_t_ns, needs_accel) if '"samples"' in text else None
     if fast is not None:
         return "batch", fast
     try:

@@ -61,7 +61,7 @@ class MemoryStore:
         self._lock = threading.Lock()
 
     def put_session(self, s: StoredSession) -> None:
-        self._s[s.session_id] = s
+        self.put_sessions([s])
 
     def put_sessions(self, rows: list[StoredSession]) -> None:
         for r in rows:
@@ -137,7 +137,7 @@ class SqliteStore:
             "last_t_ns=excluded.last_t_ns, snapshot=excluded.snapshot, updated=julianday('now')")
 
     def put_session(self, s: StoredSession) -> None:
-        self._exec(self._PUT, (s.session_id, s.method, s.seq, s.last_t_ns, s.snapshot))
+        self.put_sessions([s])
 
     def put_sessions(self, rows: list[StoredSession]) -> None:
         if not rows:
