@@ -384,6 +384,11 @@ def _install(tmp: Path, out: Path) -> None:
 
 
 CLASSICAL_RUN_FILE = "classical.json"
+# What each learned candidate that exports as a `classical` card learned (the card's notes)
+_LEARNED_PARTS = {
+    "learned-filter": "a gyro matrix, an accelerometer alignment and gains (training.learned)",
+    "learned-vqf": "a gyro scale, a gyro offset and an output time shift around the library's VQF (training.learned_vqf)",
+}
 
 
 def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | None = None, euroc_root=None,
@@ -413,9 +418,9 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
                   "calibration_method": CalibrationMethod.CLOSED_FORM.value, "calibration_seconds": recipe["calib_seconds"],
                   "sample_rate_hz": doc.get("sample_rate_hz"), "minutes": recipe["seconds"] / 60.0},
         code_version=code_version(), files={}, metrics=dict(metrics or {}),
-        notes=(f"learned filter: {method!r} with a gyro matrix, an accelerometer alignment and gains learned on these "
-               f"recordings through whole rollouts (training.learned); it won by leave-one-recording-out against "
-               f"the tuned classical candidates (training.recipe)" if learned else
+        notes=(f"learned: {method!r} with {_LEARNED_PARTS.get(recipe['record'].get('winner'), 'parts')} learned on "
+               f"these recordings through whole rollouts; it won by leave-one-recording-out against the tuned "
+               f"classical candidates (training.recipe)" if learned else
                f"classical: the recipe's winner on these recordings was {method!r} with gains {gains}; no network "
                f"beat it on held-out recordings (training.recipe)"),
         extra={"classical": {"method": method, "gains": gains}, "learned": learned, "source_run": str(src),

@@ -66,7 +66,8 @@ def _run(table, sid_or_spec, frames, save=True):
     return s, Emitted.concat(outs)
 
 
-METHODS = ["sins", "sins-calibrated", "sins-tilt", "madgwick", "madgwick-calibrated", "fusion", "fusion-calibrated"]
+METHODS = ["sins", "sins-calibrated", "sins-tilt", "madgwick", "madgwick-calibrated", "fusion", "fusion-calibrated", "vqf",
+           "vqf-calibrated"]
 
 
 def _specs():

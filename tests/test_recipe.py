@@ -62,12 +62,13 @@ def test_the_three_commands_on_a_new_imu(user_root, tmp_path, monkeypatch, capsy
     recipe = card["training"]["recipe"]
     assert set(recipe) >= {"winner", "learned", "validation"}
     v = recipe["validation"]
-    # every classical candidate (and VQF without the calibration) and the three learned ones were validated;
+    # every classical candidate (and VQF without the calibration) and the four learned ones were validated;
     # the winner is the best of them
+    learned = ("tilt", "tilt-noalign", "learned-filter", "learned-vqf")
     assert set(v) == {*("sins-tilt", "madgwick-calibrated", "mahony-calibrated", "aqua-calibrated",
-                        "vqf-calibrated", "fusion-calibrated", "vqf"), "tilt", "tilt-noalign", "learned-filter"}
+                        "vqf-calibrated", "fusion-calibrated", "vqf"), *learned}
     assert recipe["winner"] == min(v, key=v.get)
-    assert recipe["learned"] == (recipe["winner"] in ("tilt", "tilt-noalign", "learned-filter"))
+    assert recipe["learned"] == (recipe["winner"] in learned)
     assert card.get("learned", card["variant"] != "classical") == recipe["learned"]
     assert card["training"]["sequences"] == ["A", "B", "C"]  # only the named recordings were read
     rows = {r["sequence"]: r for r in json.loads(out.read_text())["rows"]}

@@ -11,6 +11,9 @@ the same folds. Candidates:
   with its gains chosen from its `tuning_grid` (not tuned: Fusion, with its fixed settings);
 - VQF without the calibration (`RECIPE_UNCALIBRATED`, its gains from the recipe's grid): where the
   benchmark's bias is worse than none (TUM-VI), this is what a user should run;
+- the learned VQF (`training.learned_vqf`): the library's VQF (with or without the calibration, its
+  gains from the grids) inside a gyro scale, a gyro offset and an output time shift learned through
+  whole-recording rollouts; on TUM-VI it is the winner (0.902° against the uncalibrated VQF's 1.168°);
 - the learned `tilt` variant (`training.tilt`): a fitted accelerometer alignment R_a and the
   tilt-feedback gains (k, σ) in the network's graph; and the same without the alignment (R_a = I),
   so that a bad alignment fit cannot win unless it wins on held-out recordings.
@@ -51,7 +54,7 @@ from service.core.segment import Calibration, Protocol, calibrate, flight_bias
 from service.core.types import median_dt_s
 from service.errors import CalibrationError, ConfigError
 from service.tuning import grid_points
-from training import learned
+from training import learned, learned_vqf
 from training.tilt import GAIN_GRID_RAD_S, SIGMA_GRID_M_S2, TiltGains, accel_alignment, tilt_filter
 
 # The classical candidates: every calibrated full-attitude method except ahrs' complementary filter
@@ -71,6 +74,7 @@ RECIPE_UNCALIBRATED: dict[str, dict[str, list]] = {
 TILT = "tilt"
 TILT_NOALIGN = "tilt-noalign"
 LEARNED_FILTER = "learned-filter"  # `training.learned`: sins-tilt with M, R_a, k, σ learned through rollouts
+LEARNED_VQF = "learned-vqf"  # `training.learned_vqf`: VQF inside a gyro scale, offset and output shift learned through rollouts
 LEARNED_ITERATIONS = 8
 
 
@@ -231,10 +235,66 @@ def learned_filter_candidate(seqs: list[AlignedSequence], calib_seconds: float, 
     return res
 
 
+def learned_vqf_candidate(seqs: list[AlignedSequence], calib_seconds: float, log: Callable[[str], None],
+                          max_nfev: int = learned_vqf.MAX_NFEV,
+                          parts: tuple[str, ...] = learned_vqf.PARTS) -> CandidateResult:
+    """The learned VQF (`training.learned_vqf`): per fold, the base (VQF without or with the benchmark's
+    calibration, and its τ_acc, from `RECIPE_UNCALIBRATED["vqf"]` and vqf-calibrated's grid) chosen on the
+    other recordings, VQF's own motion bias estimation on (the learned offset is constant; VQF's estimate
+    follows what changes within a recording: with it free to be off, the fit on two TUM-VI rooms chose it
+    off and the held-out room3 got worse, 1.610° against 1.463° with nothing learned, where with it on the
+    three folds give 0.972 / 0.991 / 0.743°), the correction (gyro scale, offset b₀, output shift τ) fitted on them through whole
+    rollouts, the held-out recording scored whole. Its ablation (the same fold bases, nothing learned) is
+    in `extra["ablation"]`. `parts`: which of `learned_vqf.PARTS` are learned (the ablation's switch)."""
+    t0 = time.perf_counter()
+    bases = [learned_vqf.Base(m, p) for m, g in (("vqf", RECIPE_UNCALIBRATED["vqf"]),
+                                                 ("vqf-calibrated", catalogue.get("vqf-calibrated").tuning_grid))
+             for p in grid_points({**g, "motionBiasEstEnabled": [True]})]
+    scores = np.array([[float(np.mean(learned_vqf.theta_deg(b, {}, a, calib_seconds))) for a in seqs] for b in bases])
+    names = [a.name for a in seqs]
+    off, base_of, _ = _leave_one_out(names, scores, list(range(len(bases))))
+
+    def fit_on(group: list[AlignedSequence], k: int) -> tuple[learned_vqf.Base, dict]:
+        # The base best on `group` without a correction, the correction fitted, then the base chosen again on
+        # `group` with that correction in place (bases that were best uncorrected need not be best corrected:
+        # VQF's own bias estimation and the learned offset share the work); refitted if the base changed.
+        base = bases[k]
+        corr = learned_vqf.fit(base, group, calib_seconds, parts, max_nfev, log=log)
+        with_corr = [np.mean([np.mean(learned_vqf.theta_deg(b, corr, a, calib_seconds, learned_vqf.STRIDE))
+                              for a in group]) for b in bases]
+        k2 = int(np.argmin(with_corr))
+        if k2 != k:
+            base = bases[k2]
+            log(f"    {LEARNED_VQF}: with the correction the base {base.method} {base.gains} is better; refitted")
+            corr = learned_vqf.fit(base, group, calib_seconds, parts, max_nfev, log=log)
+        return base, corr
+
+    folds, chosen = {}, {}
+    for i, held in enumerate(seqs):
+        log(f"  {LEARNED_VQF}: fold {i + 1}/{len(seqs)} (held out {held.name}; base {bases[base_of[held.name]].method} "
+            f"{bases[base_of[held.name]].gains})")
+        base, corr = fit_on([a for j, a in enumerate(seqs) if j != i], base_of[held.name])
+        folds[held.name] = float(np.mean(learned_vqf.theta_deg(base, corr, held, calib_seconds)))
+        chosen[held.name] = {"method": base.method, "gains": {**base.gains, **corr}}
+        log(f"  {LEARNED_VQF}: {held.name} {folds[held.name]:.4f}° (nothing learned {off[held.name]:.4f}°)")
+    log(f"  {LEARNED_VQF}: the final fit on all {len(seqs)} recordings")
+    base, corr = fit_on(seqs, int(np.argmin(scores.mean(axis=1))))
+    extra = {"ablation": {"nothing_learned": {"folds_deg": off, "mean_deg": float(np.mean(list(off.values()))),
+                                              "bases": {n: {"method": bases[k].method, "gains": bases[k].gains}
+                                                        for n, k in base_of.items()}}},
+             "final_describe": learned_vqf.describe(corr)}
+    res = CandidateResult(LEARNED_VQF, True, folds, chosen, {"method": base.method, "gains": {**base.gains, **corr}},
+                          time.perf_counter() - t0, extra)
+    log(f"  {LEARNED_VQF}: leave-one-out mean θ_D {res.mean_deg:.4f}° (nothing learned: "
+        f"{extra['ablation']['nothing_learned']['mean_deg']:.4f}°; {res.seconds:.0f} s)")
+    return res
+
+
 def _alignment_of(result: CandidateResult, params: dict) -> np.ndarray | None:
     """The accelerometer alignment R_a a candidate's parameters carry (None: none)."""
-    if result.name == LEARNED_FILTER:
-        return np.asarray(params["gains"]["accel_rotvec_rad"], dtype=float)
+    if "method" in params:  # a catalogue method with learned gains (the learned filter, the learned VQF)
+        rv = params["gains"].get("accel_rotvec_rad")
+        return None if rv is None else np.asarray(rv, dtype=float)
     if result.learned:
         return np.asarray(params["accel_align_rotvec_rad"], dtype=float)
     return None
@@ -243,8 +303,8 @@ def _alignment_of(result: CandidateResult, params: dict) -> np.ndarray | None:
 def _run_under(result: CandidateResult, params: dict, a: AlignedSequence, cal: Calibration,
                calib_seconds: float) -> np.ndarray:
     """The candidate with `params` on `a`, its bias and up from `cal` (any protocol)."""
-    if result.name == LEARNED_FILTER:
-        return catalogue.run_offline("sins-tilt", a, calib_seconds, params["gains"], calibration=cal)
+    if "method" in params:
+        return catalogue.run_offline(params["method"], a, calib_seconds, params["gains"], calibration=cal)
     if result.learned:
         rv = np.asarray(params["accel_align_rotvec_rad"], dtype=float)
         return tilt_filter(a, rv, TiltGains(params["gain_rad_s"], params["sigma_m_s2"]), calib_seconds,
@@ -317,6 +377,7 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
     results += [classical_candidate(m, seqs, cals, calib_seconds, log, grid=g) for m, g in uncalibrated.items()]
     if learned:
         results += [tilt_candidate(seqs, calib_seconds, True, log), tilt_candidate(seqs, calib_seconds, False, log)]
+        results.append(learned_vqf_candidate(seqs, calib_seconds, log))
         if learned_iterations > 0:
             results.append(learned_filter_candidate(seqs, calib_seconds, log, learned_iterations, rests))
     # The rank. With a rest in every recording, a deployed user's case counts as much as the benchmark's:
@@ -412,7 +473,7 @@ def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_sec
     rate_hz = float(np.median([1.0 / median_dt_s(a.t_ns) for a in seqs]))
     final = recipe["candidates"][recipe["winner"]]["final"]
     out_dir.mkdir(parents=True, exist_ok=True)
-    if recipe["learned"] and recipe["winner"] != LEARNED_FILTER:  # the tilt variant: a checkpoint with graphs
+    if recipe["learned"] and recipe["winner"] not in (LEARNED_FILTER, LEARNED_VQF):  # tilt: a checkpoint with graphs
         from training.tilt import write_tilt_checkpoint
 
         write_tilt_checkpoint(

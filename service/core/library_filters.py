@@ -12,7 +12,7 @@ return body→world quaternions in a z-up world (like ours); AQUA returns world�
 q̇ = ½·Ω(ω)·q with Ω of −ω), so its input is conjugated and its output conjugated back. ahrs'
 Complementary estimates no heading without a magnetometer (yaw stays at the initial heading).
 
-`MadgwickStreamer` is the Madgwick update as a `Streamer`, for sessions.
+`MadgwickStreamer` and `VqfStreamer` are the Madgwick and VQF updates as `Streamer`s, for sessions.
 """
 
 from __future__ import annotations
@@ -24,8 +24,10 @@ from vqf import VQF
 
 from service.core import quaternion as quat
 from service.core.geometry import WORLD_UP, quat_to_rpy, rotation_between
+from service.core.gyro_correction import GyroCorrection
 from service.core.streaming import Emitted, HoldsBias, Samples, validate_bias, validate_samples
 from service.core.types import NS_TO_S, median_dt_s
+from service.errors import ConfigError
 
 
 class MadgwickStreamer(HoldsBias):
@@ -118,6 +120,73 @@ def run_complementary(t_ns, gyro_rad_s, accel_m_s2, q0_wxyz, **gains) -> np.ndar
     f = Complementary(gyr=g_b, acc=a_b, Dt=median_dt_s(t_ns), w0=w0, **gains)
     q_wb = np.asarray(QuaternionArray().from_rpy(f.W))
     return quat.multiply(q_wb, m)
+
+
+class VqfStreamer(HoldsBias):
+    """Streaming `vqf.VQF.updateBatch` (`vqf`, `vqf-calibrated` and the learned VQF); lag 0, needs accel.
+
+    The same calls as `run_vqf` followed by the learned correction of `service.core.gyro_correction`
+    (the gains `gyro_matrix`, `gyro_offset_rad_s`, `output_shift_s`, when given): the first sample emits
+    q0; each later chunk goes through one `updateBatch` of M·(ω − b − b₀), and each output is shifted by
+    τ. VQF's sampling time is fixed at construction: it is the first interval of the stream (`run_vqf`
+    takes the median interval of the whole recording; on a steady rate they are the same number, and
+    then streaming equals the offline run to the bit, `tests/test_learned_vqf.py`).
+
+    The filter's state lives in C++; the streamer keeps it as VQF's own `state` dict (plain lists and
+    numbers), read after every chunk and written back before the next, so a session's snapshot holds it
+    and a restored session continues with the same numbers (`service.api.runtime.snapshot`).
+    """
+
+    needs_accel = True
+    lag_samples = 0
+
+    def __init__(self, q0_wxyz: np.ndarray, gyro_bias_rad_s: np.ndarray | None = None, **gains):
+        self._correction, self._gains = GyroCorrection.split(gains)
+        self._q0 = quat.normalize(np.asarray(q0_wxyz, dtype=float).reshape(4))
+        self._bias = validate_bias(np.zeros(3) if gyro_bias_rad_s is None else gyro_bias_rad_s)
+        self._first_t_ns: int | None = None
+        self._last_t_ns: int | None = None
+        self._ts_s: float | None = None
+        self._state: dict | None = None
+        self._filter: VQF | None = None  # scratch: rebuilt from _ts_s and _state when missing (a restore)
+        try:
+            VQF(0.01, **self._gains)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"vqf: the library rejected the gains {self._gains}: {exc}") from None
+
+    def _vqf(self) -> VQF:
+        if self._filter is None:
+            self._filter = VQF(self._ts_s, **self._gains)
+        state = self._filter.state
+        state.update(self._state)
+        self._filter.state = state
+        return self._filter
+
+    def push(self, samples: Samples) -> Emitted:
+        t, g, a = validate_samples(samples, self._last_t_ns, True)
+        if not len(t):
+            return Emitted.empty()
+        gyro = self._correction.gyro(g - self._bias)
+        out = np.empty((len(t), 4))
+        start = 0
+        if self._first_t_ns is None:  # the initial state, as run_vqf's out[0]
+            self._first_t_ns = int(t[0])
+            out[0] = self._q0
+            start = 1
+        if start < len(t):
+            if self._ts_s is None:
+                prev = int(t[0]) if start == 1 else self._last_t_ns
+                self._ts_s = (int(t[start]) - prev) * NS_TO_S  # ns → s: the stream's first interval
+                self._state = {"gyrQuat": [float(v) for v in self._q0]}
+            f = self._vqf()
+            res = f.updateBatch(np.ascontiguousarray(gyro[start:]), np.ascontiguousarray(a[start:], dtype=float))
+            out[start:] = res["quat6D"]
+            self._state = f.state
+        self._last_t_ns = int(t[-1])
+        return Emitted(t.copy(), self._correction.output(out, gyro, first_is_initial=start == 1))
+
+    def flush(self) -> Emitted:
+        return Emitted.empty()
 
 
 def run_vqf(t_ns, gyro_rad_s, accel_m_s2, q0_wxyz, **gains) -> np.ndarray:

@@ -1,0 +1,85 @@
+"""A learned correction around a library filter (VQF): this IMU's gyro matrix, a gyro offset and an output
+time shift. Pure numpy.
+
+The learned VQF (`training.learned_vqf`) does not change the library's filter; it learns what the filter
+cannot know about one particular IMU and its reference, from recordings with ground truth:
+
+    ω' = M · (ω − b − b₀)          what the filter integrates (b: the calibration's bias, zero uncalibrated)
+    q_out(t) = q(t) ⊗ exp(ω'(t)·τ)   the orientation τ seconds later (τ < 0: earlier), at the current rate
+                                    (not at the first sample: that is the given initial state)
+
+- `gyro_matrix` M (9 numbers, row by row; the learned filter's gain of the same name, so the `gt`
+  calibration measures its bias with M, `segment.closed_form_bias`): the gyro's scale and misalignment.
+- `gyro_offset_rad_s` b₀ (3,): a bias the calibration does not see (on TUM-VI, whose data come
+  bias-corrected, a small residual bias common to the recordings of that IMU).
+- `output_shift_s` τ: the lag between the IMU's timestamps and the reference's (a sensor's internal
+  filter delays its samples by a few milliseconds; and the library applies sample k's rate over
+  (t_k−1, t_k], a zero-order hold half a sample late for a sensor that samples at t_k: on TUM-VI τ came
+  out at −2.3 to −2.7 ms, about half of its 5 ms interval).
+
+All unset (or M = I, b₀ = 0, τ = 0) is the library filter to the bit: nothing is computed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.core import quaternion as quat
+from service.errors import ConfigError
+
+CORRECTION_GAINS = ("gyro_matrix", "gyro_offset_rad_s", "output_shift_s")
+
+
+def _numbers(name: str, value: object, size: int) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise ConfigError(f"gain {name} must be {size} numbers, got {value!r}") from None
+    if arr.size != size or not np.all(np.isfinite(arr)):
+        raise ConfigError(f"gain {name} must be {size} finite numbers, got {value!r}")
+    return arr
+
+
+@dataclass(frozen=True)
+class GyroCorrection:
+    """M (3, 3) or None (the identity), b₀ (3,) or None (zero), τ in s (0: none)."""
+
+    gyro_matrix: np.ndarray | None = None
+    gyro_offset_rad_s: np.ndarray | None = None
+    output_shift_s: float = 0.0
+
+    @classmethod
+    def split(cls, gains: Mapping[str, object]) -> tuple[GyroCorrection, dict]:
+        """(the correction among `gains`, the other gains for the library). ConfigError on a bad value."""
+        rest = {k: v for k, v in gains.items() if k not in CORRECTION_GAINS}
+        mat = gains.get("gyro_matrix")
+        off = gains.get("gyro_offset_rad_s")
+        shift = gains.get("output_shift_s", 0.0)
+        shift_s = float(_numbers("output_shift_s", shift, 1)[0]) if shift is not None else 0.0
+        if abs(shift_s) > 1.0:
+            raise ConfigError(f"gain output_shift_s must be within ±1 s, got {shift_s}")
+        return cls(None if mat is None else _numbers("gyro_matrix", mat, 9).reshape(3, 3),
+                   None if off is None else _numbers("gyro_offset_rad_s", off, 3), shift_s), rest
+
+    def gyro(self, gyro_rad_s: np.ndarray) -> np.ndarray:
+        """M · (ω − b₀) for (K, 3) rates (already less the calibration's bias)."""
+        g = gyro_rad_s
+        if self.gyro_offset_rad_s is not None:
+            g = g - self.gyro_offset_rad_s
+        if self.gyro_matrix is not None:
+            g = g @ self.gyro_matrix.T
+        return g
+
+    def output(self, quat_wxyz: np.ndarray, gyro_rad_s: np.ndarray, first_is_initial: bool = False) -> np.ndarray:
+        """q ⊗ exp(ω'·τ) per sample ((K, 4), (K, 3) corrected rates); q itself when τ = 0.
+        `first_is_initial`: row 0 is the given initial state (a recording's or a stream's first sample,
+        before any rate was integrated) and stays as it is, so an estimate still starts where it was told."""
+        if self.output_shift_s == 0.0:
+            return quat_wxyz
+        out = quat.normalize(quat.multiply(quat_wxyz, quat.exp_rotvec(gyro_rad_s * self.output_shift_s)))
+        if first_is_initial and len(out):
+            out[0] = quat_wxyz[0]
+        return out

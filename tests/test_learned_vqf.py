@@ -1,0 +1,128 @@
+"""The learned VQF (`training.learned_vqf`, `service.core.gyro_correction`): VQF inside a learned gyro scale,
+offset and output time shift.
+
+Hand-computed cases for the correction, "nothing learned" equal to the library's VQF to the bit, clear
+errors for bad gains, the fit finding a known scale and offset on a simulated IMU, and on real data (TUM-VI's
+three rooms, leave one room out) the figures measured for the README.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from service.core import catalogue
+from service.core import simulate as sim
+from service.core.alignment import align_sequence
+from service.core.gyro_correction import GyroCorrection
+from service.core.types import GroundTruth, ImuData, Sequence
+from service.errors import ConfigError
+
+
+def test_the_correction_by_hand():
+    c, rest = GyroCorrection.split({"tauAcc": 3.0, "gyro_matrix": [2, 0, 0, 0, 1, 0, 0, 0, 1],
+                                    "gyro_offset_rad_s": [0.5, 0.0, -1.0], "output_shift_s": 0.01})
+    assert rest == {"tauAcc": 3.0}
+    # M·(ω − b₀): (2·(1 − 0.5), 2 − 0, 3 + 1)
+    np.testing.assert_allclose(c.gyro(np.array([[1.0, 2.0, 3.0]])), [[1.0, 2.0, 4.0]], rtol=0, atol=0)
+    # q ⊗ exp(ω'·τ): 1 rad/s about z for 10 ms from the identity = a turn of 0.01 rad about z
+    out = c.output(np.array([[1.0, 0.0, 0.0, 0.0]]), np.array([[0.0, 0.0, 1.0]]))
+    np.testing.assert_allclose(out, [[math.cos(0.005), 0.0, 0.0, math.sin(0.005)]], atol=1e-15)
+
+
+@pytest.mark.parametrize("gains, field", [
+    ({"gyro_offset_rad_s": [0.1, 0.2]}, "gyro_offset_rad_s"),
+    ({"gyro_matrix": [1, 0, 0, 0, 1, 0, 0, 0, float("nan")]}, "gyro_matrix"),
+    ({"output_shift_s": "soon"}, "output_shift_s"),
+    ({"output_shift_s": 5.0}, "output_shift_s"),
+])
+def test_bad_correction_gains_are_refused_by_name(gains, field):
+    seq = sim.simulate(sim.SmoothMotion(rest_s=1.0), duration_s=3.0, rate_hz=100.0, seed=1)
+    with pytest.raises(ConfigError, match=field):
+        catalogue.run_offline("vqf", align_sequence(seq), 2.0, gains)
+
+
+def test_nothing_learned_is_the_library_vqf_to_the_bit():
+    a = align_sequence(sim.simulate(sim.SmoothMotion(rest_s=1.0), duration_s=8.0, rate_hz=200.0, seed=3))
+    for method in ("vqf", "vqf-calibrated"):
+        plain = catalogue.run_offline(method, a, 2.0, {"tauAcc": 3.0})
+        same = catalogue.run_offline(method, a, 2.0, {"tauAcc": 3.0, "gyro_matrix": list(np.eye(3).ravel()),
+                                                      "gyro_offset_rad_s": [0.0, 0.0, 0.0], "output_shift_s": 0.0})
+        np.testing.assert_array_equal(plain, same)
+
+
+def _miscalibrated(seed: int, m_true: np.ndarray, offset_rad_s: np.ndarray) -> Sequence:
+    """A simulated IMU whose gyro reads M⁻¹·ω + b₀ (so M·(gyro − b₀) = ω), noise-free."""
+    phases = ((0.0, 1.0, 2.0), (0.5, 1.5, 2.5)) if seed == 1 else ((0.4, 2.1, 1.3), (1.1, 0.2, 2.9))
+    seq = sim.simulate(sim.SmoothMotion(rest_s=1.0, phase_rad=phases), duration_s=20.0, rate_hz=100.0, seed=seed,
+                       noise_density=0.0, accel_noise_density=0.0, gyro_bias_rad_s=(0.0, 0.0, 0.0))
+    imu = seq.imu
+    gyro = imu.gyro_rad_s @ np.linalg.inv(m_true).T + offset_rad_s
+    return Sequence(seq.name, ImuData(imu.t_ns, gyro, imu.accel_m_s2),
+                    GroundTruth(seq.groundtruth.t_ns, seq.groundtruth.quat_wxyz, seq.groundtruth.position_m), [])
+
+
+def test_the_fit_finds_a_known_scale_and_offset():
+    from training import learned_vqf
+
+    m_true = np.diag([1.0, 0.996, 1.005])
+    b_true = np.array([0.0, 1.0e-3, -2.0e-3])
+    seqs = [align_sequence(_miscalibrated(s, m_true, b_true)) for s in (1, 2)]
+    # VQF's own bias estimation off, so that the offset is the correction's to find
+    base = learned_vqf.Base("vqf", {"motionBiasEstEnabled": False, "restBiasEstEnabled": False})
+    gains = learned_vqf.fit(base, seqs, 2.0)
+
+    def score(g):
+        return np.mean([np.mean(learned_vqf.theta_deg(base, g, a, 2.0)) for a in seqs])
+
+    before, after = score({}), score(gains)
+    assert after < 0.2 * before, (before, after)
+    np.testing.assert_allclose(np.diag(np.reshape(gains["gyro_matrix"], (3, 3))), np.diag(m_true), atol=1e-3)
+    np.testing.assert_allclose(gains["gyro_offset_rad_s"], b_true, atol=2e-4)
+    # No delay was put in, but the simulator's gyro sample k is the mean rate over [t_k, t_k+1] while the
+    # library applies it over (t_k−1, t_k]: VQF runs one sample ahead, and τ = −1 sample undoes exactly that
+    assert gains["output_shift_s"] == pytest.approx(-0.01, abs=1e-3)
+
+
+@pytest.mark.slow
+def test_on_tumvi_the_learned_vqf_beats_every_tuned_classical_method():
+    """Real data, known result (measured 2026-12-17): leave one room out over TUM-VI's three rooms, the
+    learned VQF scores 0.902° against 1.102° with nothing learned (the same fold bases) and 1.168° for the
+    best tuned classical candidate (`vqf`, without the calibration; `test_recipe`)."""
+    from service import paths
+    from training.recipe import learned_vqf_candidate
+    from training.windows import load_aligned
+
+    root = paths.euroc_root().parent / "tumvi"
+    names = json.loads((root / "split.json").read_text())["train"]
+    res = learned_vqf_candidate(load_aligned(root, names), 2.0, log=lambda _m: None)
+    off = res.extra["ablation"]["nothing_learned"]["mean_deg"]
+    assert res.mean_deg == pytest.approx(0.902, abs=3e-3)
+    assert off == pytest.approx(1.102, abs=3e-3)
+    assert off - res.mean_deg >= 0.03  # the issue's bar for learning that earns its place
+    assert res.final["method"] == "vqf" and res.final["gains"]["output_shift_s"] < 0
+
+
+@pytest.mark.parametrize("method", ["vqf", "vqf-calibrated"])
+def test_a_session_streams_what_the_offline_run_gives(method):
+    """VqfStreamer with the correction, pushed in uneven chunks (1, 6, 493, the rest), equals the offline
+    run of the catalogue (first-state aligned) to rounding; the first sample is the initial state."""
+    from service.core.segment import calibrate
+    from service.core.streaming import Emitted, Samples
+
+    a = align_sequence(sim.simulate(sim.SmoothMotion(rest_s=1.0), duration_s=8.0, rate_hz=200.0, seed=3))
+    gains = {"tauAcc": 3.0, "gyro_matrix": [1.001, 0, 0, 0, 0.999, 0, 0, 0, 1.002],
+             "gyro_offset_rad_s": [1e-3, -2e-3, 5e-4], "output_shift_s": -0.0025}
+    offline = catalogue.run_offline(method, a, 2.0, gains)
+    cal = calibrate(a, "gt", 2.0, gyro_matrix=np.asarray(gains["gyro_matrix"]))
+    calibrated = method == "vqf-calibrated"
+    st = catalogue.make_streamer(method, a.quat_gt_wxyz[0], cal.gyro_bias_rad_s if calibrated else None,
+                                 **({"world_up": cal.world_up} if calibrated else {}), **gains)
+    out = Emitted.concat([st.push(Samples(a.t_ns[i:j], a.gyro_rad_s[i:j], a.accel_m_s2[i:j]))
+                          for i, j in [(0, 1), (1, 7), (7, 500), (500, len(a))]])
+    assert out.t_ns.tolist() == a.t_ns.tolist()
+    np.testing.assert_allclose(out.quat_wxyz, offline, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(out.quat_wxyz[0], a.quat_gt_wxyz[0], rtol=0, atol=1e-15)

@@ -1,0 +1,103 @@
+"""The learned VQF: VQF 6D, unchanged, inside a correction learned for one IMU through whole rollouts.
+
+What is learned (`service.core.gyro_correction`): the gyro's per-axis scale (the diagonal of M), a gyro
+offset b₀ and the output time shift τ; seven numbers, fitted on recordings with ground truth by
+Levenberg–Marquardt on the orientation error of whole-recording rollouts of the library's own VQF. The
+residuals are √θ_k (every `stride`-th sample, each recording weighted by 1/its length), so the sum of
+squares LM minimises is the mean θ_D the recipe validates on. Jacobians by finite differences: one VQF
+rollout (C++, ~17 ms for a 2-minute 200 Hz recording) per parameter.
+
+Why these parts (TUM-VI's three rooms, leave one room out as the recipe runs it, each subset refitted:
+`benchmarks/ablation_learned_vqf.py --data ../shared/data/tumvi`, 2026-12-17): nothing learned 1.102°;
+b₀ alone 1.050°; τ alone 1.106°; the scale alone 1.211°; b₀ + τ 1.066°; all seven 0.902°. The scale only
+helps together with the offset (alone it absorbs the bias and misfits).
+
+Why VQF: it is the best classical filter on TUM-VI (1.168°, leave one room out; the benchmark's 2 s
+calibration there is worse than none), and its C++ batch update makes a rollout cheap. The base (VQF with
+or without the calibration, and its gains) is chosen per fold on the training recordings from the
+recipe's grids, so nothing is chosen on the held-out recording.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from service.core import catalogue
+from service.core import quaternion as quat
+from service.core.alignment import AlignedSequence
+from service.core.segment import Calibration
+
+# Units of the fitted vector: b₀ in mrad/s, scale − 1 in ‰, τ in ms (all O(1) at the optimum).
+_UNITS = np.array([1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3])
+PARTS = ("offset", "scale", "shift")
+_SLICES = {"offset": slice(0, 3), "scale": slice(3, 6), "shift": slice(6, 7)}
+STRIDE = 10
+MAX_NFEV = 200  # LM function evaluations per fit (each: one rollout per recording); ~8 s on 2 TUM-VI rooms
+
+
+@dataclass(frozen=True)
+class Base:
+    """The filter the correction wraps: a catalogue VQF method and its gains (from the recipe's grid)."""
+
+    method: str
+    gains: dict
+
+
+def correction_gains(x: np.ndarray) -> dict:
+    """The fitted vector (units `_UNITS`) as the catalogue's correction gains."""
+    v = np.asarray(x, dtype=float) * _UNITS
+    return {"gyro_offset_rad_s": [float(u) for u in v[0:3]],
+            "gyro_matrix": [float(u) for u in np.diag(1.0 + v[3:6]).ravel()],
+            "output_shift_s": float(v[6])}
+
+
+def describe(gains: dict) -> str:
+    off = np.asarray(gains.get("gyro_offset_rad_s", [0, 0, 0])) * 1e3
+    scale = (np.diag(np.asarray(gains.get("gyro_matrix", np.eye(3).ravel())).reshape(3, 3)) - 1.0) * 1e3
+    return (f"b₀ {np.round(off, 3).tolist()} mrad/s, scale−1 {np.round(scale, 2).tolist()} ‰, "
+            f"τ {gains.get('output_shift_s', 0.0) * 1e3:.2f} ms")
+
+
+def theta_deg(base: Base, gains: dict, a: AlignedSequence, calib_seconds: float, stride: int = 1,
+              calibration: Calibration | None = None) -> np.ndarray:
+    """θ_D (°) of the corrected VQF on `a`, every `stride`-th sample: the catalogue's own offline run, with
+    the benchmark's calibration measured with M (as `orinet evaluate` runs the model) unless `calibration`
+    is given (a rest's)."""
+    est = catalogue.run_offline(base.method, a, calib_seconds, {**base.gains, **gains}, calibration=calibration)
+    return quat.distance_deg(est[::stride], a.quat_gt_wxyz[::stride])
+
+
+def fit(base: Base, seqs: list[AlignedSequence], calib_seconds: float, parts: tuple[str, ...] = PARTS, max_nfev: int = MAX_NFEV, stride: int = STRIDE,
+        log: Callable[[str], None] | None = None) -> dict:
+    """The correction's gains fitted on `seqs` under the benchmark's calibration (an uncalibrated base
+    uses none). `parts`: which of PARTS are learned (the others stay at the identity)."""
+    mask = np.zeros(7, dtype=bool)
+    for p in parts:
+        mask[_SLICES[p]] = True
+    t0 = time.perf_counter()
+
+    def residuals(y: np.ndarray) -> np.ndarray:
+        x = np.zeros(7)
+        x[mask] = y
+        g = correction_gains(x)
+        out = []
+        for a in seqs:
+            th = theta_deg(base, g, a, calib_seconds, stride)
+            out.append(np.sqrt(th / (len(th) * len(seqs))))
+        return np.concatenate(out)
+
+    y0 = np.zeros(int(mask.sum()))
+    r0 = residuals(y0)
+    res = least_squares(residuals, y0, method="lm", diff_step=1e-3, max_nfev=max_nfev)
+    x = np.zeros(7)
+    x[mask] = res.x
+    gains = correction_gains(x)
+    if log:
+        log(f"    learned-vqf fit on {len(seqs)} recordings: mean θ {float(r0 @ r0):.4f}° → {float(res.fun @ res.fun):.4f}° "
+            f"({describe(gains)}; {res.nfev} evaluations, {time.perf_counter() - t0:.0f} s)")
+    return gains
