@@ -83,7 +83,8 @@ def _classical_card(a, reg: MethodRegistry, aligned) -> int:
     resolved = reg.resolve(f"orinet:{a.model}")
     sessions = [reg.make_streamer(resolved, aligned.quat_gt_wxyz[0], np.zeros(3), None) for _ in range(a.sessions)]
     for st in sessions:
-        st.set_world_up(np.array([0.0, 0.0, 1.0]))
+        if hasattr(st, "set_world_up"):  # a calibrated method (an uncalibrated one, e.g. `vqf`, takes no up)
+            st.set_world_up(np.array([0.0, 0.0, 1.0]))
     live_us = _us_per_sample(aligned, a.rounds, a.sessions, lambda s: [st.push(s) for st in sessions], a.frame)
     method, _gains = reg.classical_of(a.model)
     print(f"{a.model} ({method} with the card's gains): {live_us:.1f} µs per sample, {a.sessions} sessions "

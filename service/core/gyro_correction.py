@@ -22,6 +22,7 @@ All unset (or M = I, b₀ = 0, τ = 0) is the library filter to the bit: nothing
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -79,7 +80,31 @@ class GyroCorrection:
         before any rate was integrated) and stays as it is, so an estimate still starts where it was told."""
         if self.output_shift_s == 0.0:
             return quat_wxyz
-        out = quat.normalize(quat.multiply(quat_wxyz, quat.exp_rotvec(gyro_rad_s * self.output_shift_s)))
+        if len(quat_wxyz) <= _SMALL:
+            out = np.array([_shifted(q, g, self.output_shift_s) for q, g in zip(quat_wxyz.tolist(), gyro_rad_s.tolist())])
+        else:
+            out = quat.normalize(quat.multiply(quat_wxyz, quat.exp_rotvec(gyro_rad_s * self.output_shift_s)))
         if first_is_initial and len(out):
             out[0] = quat_wxyz[0]
         return out
+
+
+# A session's frames are a few samples: numpy's per-call cost (~150 µs for one sample through
+# multiply/exp/normalize) is then most of a push, so small chunks take the same formula in floats.
+_SMALL = 16
+
+
+def _shifted(q: list[float], g: list[float], tau_s: float) -> list[float]:
+    """q ⊗ exp(g·τ), normalised, for one sample (the formula of `quat.exp_rotvec` and `quat.multiply`)."""
+    vx, vy, vz = g[0] * tau_s, g[1] * tau_s, g[2] * tau_s
+    angle = math.sqrt(vx * vx + vy * vy + vz * vz)
+    half = 0.5 * angle
+    k = 0.5 - angle**2 / 48.0 + angle**4 / 3840.0 if angle < 1e-6 else math.sin(half) / angle
+    dw, dx, dy, dz = math.cos(half), vx * k, vy * k, vz * k
+    pw, px, py, pz = q
+    w = pw * dw - px * dx - py * dy - pz * dz
+    x = pw * dx + px * dw + py * dz - pz * dy
+    y = pw * dy - px * dz + py * dw + pz * dx
+    z = pw * dz + px * dy - py * dx + pz * dw
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    return [w / n, x / n, y / n, z / n]

@@ -132,9 +132,9 @@ class VqfStreamer(HoldsBias):
     takes the median interval of the whole recording; on a steady rate they are the same number, and
     then streaming equals the offline run to the bit, `tests/test_learned_vqf.py`).
 
-    The filter's state lives in C++; the streamer keeps it as VQF's own `state` dict (plain lists and
-    numbers), read after every chunk and written back before the next, so a session's snapshot holds it
-    and a restored session continues with the same numbers (`service.api.runtime.snapshot`).
+    The filter's state lives in C++; a snapshot asks for it (`sync_state`: VQF's own `state` dict, plain
+    lists and numbers, into `_state`), and a restored streamer rebuilds the filter from it at its next
+    push, so a restored session continues with the same numbers (`service.api.runtime.snapshot`).
     """
 
     needs_accel = True
@@ -154,13 +154,20 @@ class VqfStreamer(HoldsBias):
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"vqf: the library rejected the gains {self._gains}: {exc}") from None
 
-    def _vqf(self) -> VQF:
-        if self._filter is None:
-            self._filter = VQF(self._ts_s, **self._gains)
-        state = self._filter.state
+    def _rebuild(self) -> VQF:
+        """The C++ filter from `_ts_s` and `_state` (at the first samples, and after a restore)."""
+        f = VQF(self._ts_s, **self._gains)
+        state = f.state
         state.update(self._state)
-        self._filter.state = state
-        return self._filter
+        f.state = state
+        self._filter = f
+        return f
+
+    def sync_state(self) -> None:
+        """Copy the C++ filter's state into `_state` (plain lists and numbers): the snapshot calls this
+        before it reads the streamer (`service.api.runtime.snapshot`), so a push does not pay for it."""
+        if self._filter is not None:
+            self._state = self._filter.state
 
     def push(self, samples: Samples) -> Emitted:
         t, g, a = validate_samples(samples, self._last_t_ns, True)
@@ -178,10 +185,9 @@ class VqfStreamer(HoldsBias):
                 prev = int(t[0]) if start == 1 else self._last_t_ns
                 self._ts_s = (int(t[start]) - prev) * NS_TO_S  # ns → s: the stream's first interval
                 self._state = {"gyrQuat": [float(v) for v in self._q0]}
-            f = self._vqf()
+            f = self._filter if self._filter is not None else self._rebuild()
             res = f.updateBatch(np.ascontiguousarray(gyro[start:]), np.ascontiguousarray(a[start:], dtype=float))
             out[start:] = res["quat6D"]
-            self._state = f.state
         self._last_t_ns = int(t[-1])
         return Emitted(t.copy(), self._correction.output(out, gyro, first_is_initial=start == 1))
 

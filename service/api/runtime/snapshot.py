@@ -14,6 +14,9 @@ stateless instance, gains, factories) are not stored: the fresh build has them. 
 stored as their bytes, floats as `repr` (shortest round-trip), so the restored stream continues with
 the very same numbers.
 
+A streamer whose state lives in C but can be read as plain values (VQF's `state` dict: `VqfStreamer`)
+has a `sync_state()` that copies it into its attributes; capture calls it first.
+
 A streamer holding state that Python cannot read (imufusion's C `Ahrs` and `Bias`: `fusion`,
 `fusion-calibrated`) is marked `replay`: its snapshot has no streamer state, and the durable layer
 (`runtime.durable`) keeps the samples it was pushed instead and replays them into a fresh build on
@@ -119,6 +122,9 @@ class _Capture:
     def obj(self, o: Any) -> dict:
         if _name(o) in _REPLAY_CLASSES:
             self.replay = True
+        sync = getattr(o, "sync_state", None)
+        if sync is not None:  # state kept in C (VQF's) copied into plain attributes first
+            sync()
         attrs = {k: self.value(x) for k, x in vars(o).items() if k not in _SKIP_ATTRS}
         return {"__obj": _name(o), "a": attrs}
 
