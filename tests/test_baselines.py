@@ -151,7 +151,7 @@ def test_streamer_contract_flags_and_misuse():
     with pytest.raises(SessionError, match="t_ns 20 is not after the previous sample's 20"):
         s.push(Samples(np.array([20, 30], dtype=np.int64), np.zeros((2, 3))))
     with pytest.raises(ConfigError, match="cannot stream"):
-        catalogue.make_streamer("vqf", q0, np.zeros(3))
+        catalogue.make_streamer("aqua", q0, np.zeros(3))
     with pytest.raises(ConfigError, match="unknown sins-tilt parameter"):
         catalogue.make_streamer("sins-tilt", q0, np.zeros(3), gain=1.0)
     with pytest.raises(ConfigError, match="valid names: sins, sins-calibrated"):
@@ -213,8 +213,8 @@ def test_catalogue_groups():
                                                                        "mahony", "vqf"}
     assert {s.name for s in catalogue.specs() if s.tuned} == {"sins-tilt"} | {
         f"{n}-calibrated" for n in ("madgwick", "aqua", "complementary", "mahony", "vqf")}
-    assert catalogue.streamable_names()[:5] == ["sins", "sins-calibrated", "sins-tilt", "madgwick",
-                                                "madgwick-calibrated"]
+    assert catalogue.streamable_names()[:7] == ["sins", "sins-calibrated", "sins-tilt", "madgwick", "vqf",
+                                                "madgwick-calibrated", "vqf-calibrated"]
 
 
 def test_one_exception_per_misuse_set_bias_is_a_session_error():
