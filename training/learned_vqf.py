@@ -37,7 +37,9 @@ _UNITS = np.array([1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3])
 PARTS = ("offset", "scale", "shift")
 _SLICES = {"offset": slice(0, 3), "scale": slice(3, 6), "shift": slice(6, 7)}
 STRIDE = 10
-MAX_NFEV = 200  # LM function evaluations per fit (each: one rollout per recording); ~8 s on 2 TUM-VI rooms
+MAX_NFEV = 80  # LM evaluations per fit (each: one rollout per recording). TUM-VI converges in 30–46 (7–17 s); on EuRoC
+# the fits reach the cap (48 s on 5 flights; the candidate 409 s beside a test run), and the held-out mean is
+# 1.355° against 1.352° with a cap of 200 (1,012 s)
 
 
 @dataclass(frozen=True)
