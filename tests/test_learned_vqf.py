@@ -8,6 +8,7 @@ three rooms, leave one room out) the figures measured for the README.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -38,11 +39,17 @@ def test_the_correction_by_hand():
     ({"gyro_matrix": [1, 0, 0, 0, 1, 0, 0, 0, float("nan")]}, "gyro_matrix"),
     ({"output_shift_s": "soon"}, "output_shift_s"),
     ({"output_shift_s": 5.0}, "output_shift_s"),
+    ({"gyro_matrix": [1, 0, 0, 0, 1, 0, 0, 0, 0]}, "gyro_matrix must be invertible"),
+    ({"tauAcc": 0.0}, "tauAcc must be > 0"),  # the C++ library would abort the process
+    ({"tauAcc": float("nan")}, "tauAcc must be a finite number"),
+    ({"sample_period_s": -0.005}, "sample_period_s must be > 0"),
 ])
 def test_bad_correction_gains_are_refused_by_name(gains, field):
     seq = sim.simulate(sim.SmoothMotion(rest_s=1.0), duration_s=3.0, rate_hz=100.0, seed=1)
     with pytest.raises(ConfigError, match=field):
         catalogue.run_offline("vqf", align_sequence(seq), 2.0, gains)
+    with pytest.raises(ConfigError, match=field):  # a session is refused the same way, before any sample
+        catalogue.make_streamer("vqf-calibrated", np.array([1.0, 0, 0, 0]), np.zeros(3), **gains)
 
 
 def test_nothing_learned_is_the_library_vqf_to_the_bit():
@@ -90,8 +97,9 @@ def test_the_fit_finds_a_known_scale_and_offset():
 @pytest.mark.slow
 def test_on_tumvi_the_learned_vqf_beats_every_tuned_classical_method():
     """Real data, known result (measured 2026-12-17): leave one room out over TUM-VI's three rooms, the
-    learned VQF scores 0.902° against 1.102° with nothing learned (the same fold bases) and 1.168° for the
-    best tuned classical candidate (`vqf`, without the calibration; `test_recipe`)."""
+    learned VQF scores 0.877° against 1.120° with nothing learned (the same fold bases, at the card's
+    sampling period) and 1.168° for the best tuned classical candidate (`vqf`, without the calibration;
+    `test_recipe`)."""
     from service import paths
     from training.recipe import learned_vqf_candidate
     from training.windows import load_aligned
@@ -100,10 +108,11 @@ def test_on_tumvi_the_learned_vqf_beats_every_tuned_classical_method():
     names = json.loads((root / "split.json").read_text())["train"]
     res = learned_vqf_candidate(load_aligned(root, names), 2.0, log=lambda _m: None)
     off = res.extra["ablation"]["nothing_learned"]["mean_deg"]
-    assert res.mean_deg == pytest.approx(0.902, abs=3e-3)
-    assert off == pytest.approx(1.102, abs=3e-3)
+    assert res.mean_deg == pytest.approx(0.877, abs=3e-3)
+    assert off == pytest.approx(1.120, abs=3e-3)
     assert off - res.mean_deg >= 0.03  # the issue's bar for learning that earns its place
     assert res.final["method"] == "vqf" and res.final["gains"]["output_shift_s"] < 0
+    assert res.final["gains"]["sample_period_s"] == pytest.approx(0.005016, abs=1e-6)  # TUM-VI's 200 Hz clock
 
 
 @pytest.mark.parametrize("method", ["vqf", "vqf-calibrated"])
@@ -126,3 +135,21 @@ def test_a_session_streams_what_the_offline_run_gives(method):
     assert out.t_ns.tolist() == a.t_ns.tolist()
     np.testing.assert_allclose(out.quat_wxyz, offline, rtol=0, atol=1e-15)
     np.testing.assert_allclose(out.quat_wxyz[0], a.quat_gt_wxyz[0], rtol=0, atol=1e-15)
+
+
+def test_on_a_jittered_clock_the_cards_period_keeps_stream_and_offline_equal():
+    """VQF integrates over one fixed Ts. Offline it is the median interval, a session's the first interval,
+    unless the gains carry `sample_period_s` (a learned VQF's card does): with it both agree."""
+    from service.core.streaming import Emitted, Samples
+
+    a = align_sequence(sim.simulate(sim.SmoothMotion(rest_s=1.0), duration_s=8.0, rate_hz=200.0, seed=3))
+    t = a.t_ns.copy()
+    t[1:] += 200_000  # the first interval 5.2 ms, every other 5 ms
+    a = dataclasses.replace(a, t_ns=t)
+    for gains, same in (({"tauAcc": 3.0}, False), ({"tauAcc": 3.0, "sample_period_s": 0.005}, True)):
+        offline = catalogue.run_offline("vqf", a, 2.0, gains)
+        st = catalogue.make_streamer("vqf", a.quat_gt_wxyz[0], None, **gains)
+        out = Emitted.concat([st.push(Samples(t[i:i + 10], a.gyro_rad_s[i:i + 10], a.accel_m_s2[i:i + 10]))
+                              for i in range(0, len(t), 10)]).quat_wxyz
+        gap = float(np.max(np.abs(out - offline)))
+        assert (gap < 1e-15) == same, (gains, gap)

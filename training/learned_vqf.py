@@ -31,6 +31,7 @@ from service.core import catalogue
 from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence
 from service.core.segment import Calibration
+from service.errors import ConfigError
 
 # Units of the fitted vector: b₀ in mrad/s, scale − 1 in ‰, τ in ms (all O(1) at the optimum).
 _UNITS = np.array([1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3])
@@ -89,7 +90,10 @@ def fit(base: Base, seqs: list[AlignedSequence], calib_seconds: float, parts: tu
         g = correction_gains(x)
         out = []
         for a in seqs:
-            th = theta_deg(base, g, a, calib_seconds, stride)
+            try:
+                th = theta_deg(base, g, a, calib_seconds, stride)
+            except ConfigError:  # a trial point the correction refuses (a singular M): as bad as can be
+                th = np.full(len(a.t_ns[::stride]), 180.0)
             out.append(np.sqrt(th / (len(th) * len(seqs))))
         return np.concatenate(out)
 

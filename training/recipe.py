@@ -247,9 +247,17 @@ def learned_vqf_candidate(seqs: list[AlignedSequence], calib_seconds: float, log
     rollouts, the held-out recording scored whole. Its ablation (the same fold bases, nothing learned) is
     in `extra["ablation"]`. `parts`: which of `learned_vqf.PARTS` are learned (the ablation's switch)."""
     t0 = time.perf_counter()
-    bases = [learned_vqf.Base(m, p) for m, g in (("vqf", RECIPE_UNCALIBRATED["vqf"]),
-                                                 ("vqf-calibrated", catalogue.get("vqf-calibrated").tuning_grid))
-             for p in grid_points({**g, "motionBiasEstEnabled": [True]})]
+    # VQF integrates over one fixed sampling time: the card carries it (`sample_period_s`, the median
+    # interval of the training recordings), so that a session runs what was validated; every fit and
+    # score here uses the period of the recordings it was fitted on.
+    def bases_for(group: list[AlignedSequence]) -> list[learned_vqf.Base]:
+        period = float(np.median([median_dt_s(a.t_ns) for a in group]))
+        return [learned_vqf.Base(m, {**p, "sample_period_s": period})
+                for m, g in (("vqf", RECIPE_UNCALIBRATED["vqf"]),
+                             ("vqf-calibrated", catalogue.get("vqf-calibrated").tuning_grid))
+                for p in grid_points({**g, "motionBiasEstEnabled": [True]})]
+
+    bases = bases_for(seqs)
     scores = np.array([[float(np.mean(learned_vqf.theta_deg(b, {}, a, calib_seconds))) for a in seqs] for b in bases])
     names = [a.name for a in seqs]
     off, base_of, _ = _leave_one_out(names, scores, list(range(len(bases))))
@@ -258,6 +266,7 @@ def learned_vqf_candidate(seqs: list[AlignedSequence], calib_seconds: float, log
         # The base best on `group` without a correction, the correction fitted, then the base chosen again on
         # `group` with that correction in place (bases that were best uncorrected need not be best corrected:
         # VQF's own bias estimation and the learned offset share the work); refitted if the base changed.
+        bases = bases_for(group)
         base = bases[k]
         corr = learned_vqf.fit(base, group, calib_seconds, parts, max_nfev, log=log)
         with_corr = [np.mean([np.mean(learned_vqf.theta_deg(b, corr, a, calib_seconds, learned_vqf.STRIDE))

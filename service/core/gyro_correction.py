@@ -14,8 +14,9 @@ cannot know about one particular IMU and its reference, from recordings with gro
   bias-corrected, a small residual bias common to the recordings of that IMU).
 - `output_shift_s` τ: the lag between the IMU's timestamps and the reference's (a sensor's internal
   filter delays its samples by a few milliseconds; and the library applies sample k's rate over
-  (t_k−1, t_k], a zero-order hold half a sample late for a sensor that samples at t_k: on TUM-VI τ came
-  out at −2.3 to −2.7 ms, about half of its 5 ms interval).
+  (t_k−1, t_k], so for a sensor whose sample k is the rate around t_k, or over [t_k, t_k+1], the filter's
+  orientation runs ahead of the reference by up to a sample, which a negative τ takes back: on TUM-VI τ
+  came out at −2.3 to −2.7 ms, about half of its 5 ms interval).
 
 All unset (or M = I, b₀ = 0, τ = 0) is the library filter to the bit: nothing is computed.
 """
@@ -31,7 +32,7 @@ import numpy as np
 from service.core import quaternion as quat
 from service.errors import ConfigError
 
-CORRECTION_GAINS = ("gyro_matrix", "gyro_offset_rad_s", "output_shift_s")
+CORRECTION_GAINS = ("gyro_matrix", "gyro_offset_rad_s", "output_shift_s")  # `sample_period_s`: VQF's Ts, library_filters
 
 
 def _numbers(name: str, value: object, size: int) -> np.ndarray:
@@ -62,8 +63,10 @@ class GyroCorrection:
         shift_s = float(_numbers("output_shift_s", shift, 1)[0]) if shift is not None else 0.0
         if abs(shift_s) > 1.0:
             raise ConfigError(f"gain output_shift_s must be within ±1 s, got {shift_s}")
-        return cls(None if mat is None else _numbers("gyro_matrix", mat, 9).reshape(3, 3),
-                   None if off is None else _numbers("gyro_offset_rad_s", off, 3), shift_s), rest
+        m = None if mat is None else _numbers("gyro_matrix", mat, 9).reshape(3, 3)
+        if m is not None and not np.linalg.cond(m) < 1e8:
+            raise ConfigError(f"gain gyro_matrix must be invertible (condition number < 1e8), got {mat!r}")
+        return cls(m, None if off is None else _numbers("gyro_offset_rad_s", off, 3), shift_s), rest
 
     def gyro(self, gyro_rad_s: np.ndarray) -> np.ndarray:
         """M · (ω − b₀) for (K, 3) rates (already less the calibration's bias)."""

@@ -128,9 +128,11 @@ class VqfStreamer(HoldsBias):
     The same calls as `run_vqf` followed by the learned correction of `service.core.gyro_correction`
     (the gains `gyro_matrix`, `gyro_offset_rad_s`, `output_shift_s`, when given): the first sample emits
     q0; each later chunk goes through one `updateBatch` of M·(ω − b − b₀), and each output is shifted by
-    τ. VQF's sampling time is fixed at construction: it is the first interval of the stream (`run_vqf`
-    takes the median interval of the whole recording; on a steady rate they are the same number, and
-    then streaming equals the offline run to the bit, `tests/test_learned_vqf.py`).
+    τ. VQF integrates every sample over one fixed sampling time Ts: the gain `sample_period_s` when given
+    (the recipe writes it into a learned VQF's card; then streaming equals the offline run to rounding,
+    `tests/test_learned_vqf.py`), else the stream's first interval, where `run_vqf` takes the median
+    interval of the whole recording. Those differ on a jittered clock, and VQF is sensitive to it: on
+    TUM-VI room1 (first interval 5.0150 ms, median 5.0161 ms) the two runs differ by up to 0.56°.
 
     The filter's state lives in C++; a snapshot asks for it (`sync_state`: VQF's own `state` dict, plain
     lists and numbers, into `_state`), and a restored streamer rebuilds the filter from it at its next
@@ -141,7 +143,8 @@ class VqfStreamer(HoldsBias):
     lag_samples = 0
 
     def __init__(self, q0_wxyz: np.ndarray, gyro_bias_rad_s: np.ndarray | None = None, **gains):
-        self._correction, self._gains = GyroCorrection.split(gains)
+        self._correction, lib = GyroCorrection.split(gains)
+        self._period_s, self._gains = vqf_gains(lib)
         self._q0 = quat.normalize(np.asarray(q0_wxyz, dtype=float).reshape(4))
         self._bias = validate_bias(np.zeros(3) if gyro_bias_rad_s is None else gyro_bias_rad_s)
         self._first_t_ns: int | None = None
@@ -183,7 +186,8 @@ class VqfStreamer(HoldsBias):
         if start < len(t):
             if self._ts_s is None:
                 prev = int(t[0]) if start == 1 else self._last_t_ns
-                self._ts_s = (int(t[start]) - prev) * NS_TO_S  # ns → s: the stream's first interval
+                # the card's period, else the stream's first interval (ns → s)
+                self._ts_s = self._period_s or (int(t[start]) - prev) * NS_TO_S
                 self._state = {"gyrQuat": [float(v) for v in self._q0]}
             f = self._filter if self._filter is not None else self._rebuild()
             res = f.updateBatch(np.ascontiguousarray(gyro[start:]), np.ascontiguousarray(a[start:], dtype=float))
@@ -195,11 +199,29 @@ class VqfStreamer(HoldsBias):
         return Emitted.empty()
 
 
+def vqf_gains(gains: dict) -> tuple[float | None, dict]:
+    """(VQF's sampling period `sample_period_s` when given, the library's own keyword gains), checked in
+    Python: the C++ library aborts the whole process on a non-positive time constant (`assert tau > 0`),
+    so a bad card must be a ConfigError first. Numbers must be finite; `tau*`/`*Tau` and the period > 0."""
+    lib = {k: v for k, v in gains.items() if k != "sample_period_s"}
+    period = gains.get("sample_period_s")
+    for k, v in [*lib.items(), *([("sample_period_s", period)] if period is not None else [])]:
+        if isinstance(v, bool):
+            continue
+        if not isinstance(v, (int, float)) or not np.isfinite(v):
+            raise ConfigError(f"vqf: gain {k} must be a finite number or a bool, got {v!r}")
+        if (k.startswith("tau") or k.endswith("Tau") or k == "sample_period_s") and v <= 0:
+            raise ConfigError(f"vqf: gain {k} must be > 0, got {v!r}")
+    return (None if period is None else float(period)), lib
+
+
 def run_vqf(t_ns, gyro_rad_s, accel_m_s2, q0_wxyz, **gains) -> np.ndarray:
-    """`vqf.VQF.updateBatch` (C++, 6D, fixed Ts = median interval), started at q0 by setting the
-    strapdown state `gyrQuat` (quat6D = accQuat ⊗ gyrQuat, accQuat starts at identity).
+    """`vqf.VQF.updateBatch` (C++, 6D, fixed Ts), started at q0 by setting the strapdown state `gyrQuat`
+    (quat6D = accQuat ⊗ gyrQuat, accQuat starts at identity). Ts: the gain `sample_period_s` when given
+    (a learned VQF's card carries it, so that a session uses the same one), else the median interval.
     Gains: any `vqf.VQF` keyword parameter (`tauAcc`, `motionBiasEstEnabled`, …)."""
-    f = VQF(median_dt_s(t_ns), **gains)
+    period, gains = vqf_gains(gains)
+    f = VQF(period or median_dt_s(t_ns), **gains)
     state = f.state
     state["gyrQuat"] = quat.normalize(np.asarray(q0_wxyz, dtype=float))
     f.state = state

@@ -13,7 +13,7 @@ quaternion (default: the session's initial one). The job calls the typed functio
   is the one at rest plus that offset (result fields `bias_at_rest`, `rest_bias_offset`), as
   `orinet evaluate --calibration rest` applies it;
 - methods that use the world up (variant `tilt` models; calibrated classical methods that read the
-  accelerometer: `sins-tilt`, `madgwick-calibrated`, `fusion-calibrated`): also the up over the
+  accelerometer: `sins-tilt`, `madgwick-calibrated`, `vqf-calibrated`, `fusion-calibrated`): also the up over the
   segment, `segment.up_at_rest`, given to the session before its first sample, as `orinet evaluate` gives it
   (so a session calibrated from a rest reproduces `orinet evaluate --calibration rest`).
 
