@@ -21,9 +21,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--metrics-json", help="JSON file whose object goes into the card's metrics")
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (≥ 17; default 17)")
     p.add_argument("--euroc", metavar="ROOT",
-                   help="root of ASL recordings for the real-data parity check (default: $ORINET_EUROC or "
-                        "../shared/data/euroc); any rate, no split.json or sensor.yaml needed")
-    p.add_argument("--parity-sequence", default="MH_01_easy", help="recording under ROOT for the real-data parity check")
+                   help="root of ASL recordings for the real-data parity check (default: the root a classical "
+                        "recipe run read, else $ORINET_EUROC or ../shared/data/euroc); any rate, no split.json or "
+                        "sensor.yaml needed")
+    p.add_argument("--parity-sequence", default=None,
+                   help="recording under ROOT for the real-data parity check (default: MH_01_easy; for a recipe run "
+                        "whose winner is classical, the first recording it trained on, under the root it read)")
     p.add_argument("--skip-real-parity", action="store_true", help="check parity on random windows only")
     p.add_argument("--force", action="store_true", help="replace an existing model folder")
     p.add_argument("--allow-incomplete", action="store_true",

@@ -288,7 +288,7 @@ def export_run(
     metrics: dict | None = None,
     opset: int = OPSET,
     euroc_root: str | os.PathLike | None = None,
-    parity_sequence: str = DEFAULT_PARITY_SEQUENCE,
+    parity_sequence: str | None = None,
     real_parity: bool = True,
     force: bool = False,
     allow_incomplete: bool = False,
@@ -298,6 +298,7 @@ def export_run(
     t0 = time.perf_counter()
     if Path(run_dir).is_dir() and (Path(run_dir) / CLASSICAL_RUN_FILE).is_file():
         return export_classical(run_dir, out_dir, name, metrics, euroc_root, parity_sequence, real_parity, force)
+    parity_sequence = parity_sequence or DEFAULT_PARITY_SEQUENCE
     ckpt = find_checkpoint(run_dir)
     out = Path(out_dir)
     name = name or out.name
@@ -392,7 +393,7 @@ _LEARNED_PARTS = {
 
 
 def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | None = None, euroc_root=None,
-                     parity_sequence: str = DEFAULT_PARITY_SEQUENCE, real_parity: bool = True,
+                     parity_sequence: str | None = None, real_parity: bool = True,
                      force: bool = False) -> ExportResult:
     """`classical.json` (the recipe's classical winner) → a model folder with a `classical` card: no
     graphs; `orinet:NAME` runs the catalogue method with the recipe's gains. The "parity" check runs
@@ -432,7 +433,9 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
     try:
         mdl.write_card(tmp, card)
         if real_parity:
-            root = Path(euroc_root) if euroc_root else paths.euroc_root()
+            # default: the recordings the recipe ran on (the run notes their root) and the first of them
+            root = Path(euroc_root or doc.get("data_root") or paths.euroc_root())
+            parity_sequence = parity_sequence or recipe["recordings"][0]
             if not (root / parity_sequence).is_dir():
                 raise ModelError(f"the check on real data needs the recording {root / parity_sequence} "
                                  "(--euroc ROOT --parity-sequence NAME, or --skip-real-parity)")

@@ -102,9 +102,10 @@ def test_a_classical_winner_exports_a_folder_that_runs_the_method(user_root, tmp
                         learned=False, uncalibrated={})
     run = tmp_path / "RUN"
     write_classical(run, {**recipe, "record": {"winner": recipe["winner"], "learned": False,
-                                               "validation": recipe["validation"]}}, RATE_HZ)
+                                               "validation": recipe["validation"]}}, RATE_HZ, user_root)
     monkeypatch.setenv("ORINET_MODELS_DIR", str(tmp_path / "models"))
-    res = export_run(run, tmp_path / "models" / "cl", euroc_root=user_root, parity_sequence="A")
+    # no root and no recording named: the parity check runs on the run's own first recording (A)
+    res = export_run(run, tmp_path / "models" / "cl")
     assert res.parity["classical_vs_folder"] == 0.0
     method, gains = res.card.classical
     assert method == recipe["winner"] and gains == recipe["candidates"][method]["final"]["gains"]
@@ -127,8 +128,19 @@ def test_the_recipe_needs_two_recordings_and_names_missing_ones(user_root, tmp_p
         recipe_run(tmp_path / "r1", user_root, ["A"], progress=False)
     with pytest.raises(DataFormatError, match=r"recording\(s\) \['Q'\] not found under .*; found: A, B, C, X, Y"):
         recipe_run(tmp_path / "r2", user_root, ["A", "Q"], progress=False)
-    with pytest.raises(ConfigError, match="no split.json there; name the recordings to train on with --sequences"):
-        recipe_run(tmp_path / "r3", user_root, None, progress=False)
+    with pytest.raises(ConfigError, match="no split.json there and no recording .* under it; name the recordings"):
+        recipe_run(tmp_path / "r3", tmp_path, None, progress=False)
+
+
+def test_without_split_json_or_sequences_every_recording_under_the_root_is_trained_on(user_root, tmp_path):
+    """`orinet train --data ROOT --out RUN` on a root of one's own recordings: no list needed."""
+    from training.windows import training_names
+
+    assert training_names(user_root, None) == ["A", "B", "C", "X", "Y"]
+    (tmp_path / "notes").mkdir()  # a folder that is not a recording is not one
+    for n in ("B", "A"):
+        (tmp_path / n / "mav0").mkdir(parents=True)
+    assert training_names(tmp_path, None) == ["A", "B"]
 
 
 @pytest.mark.slow

@@ -6,8 +6,8 @@
 
 Without `--variant`, the own-IMU recipe (`training.recipe`): every candidate, classical (gains tuned
 on the same folds) and learned, by leave-one-recording-out over the recordings; the winner is written.
-Default recordings: the `train` list of ROOT/split.json; with `--sequences` no split.json is needed (a
-test list, when there is one, is refused for training).
+Default recordings: the `train` list of ROOT/split.json, or without one every recording under ROOT; with
+`--sequences` no split.json is needed (a test list, when there is one, is refused for training).
 See `training.train` for the procedure and `training.config` for the presets and Table III rows.
 """
 
@@ -29,7 +29,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", type=Path, default=None,
                    help="root of ASL recordings (default: $ORINET_EUROC, else ../shared/data/euroc)")
     p.add_argument("--out", type=Path, required=True, help="run directory (checkpoints, report)")
-    p.add_argument("--sequences", default=None, help="comma-separated training sequences (default: split.json train)")
+    p.add_argument("--sequences", default=None, help="comma-separated training sequences (default: split.json's train list, or every "
+                   "recording under --data when it has no split.json)")
     p.add_argument("--epochs", type=int, default=None, help="maximum epochs of the LSTM stage")
     p.add_argument("--max-minutes", type=float, default=45.0, help="wall-clock budget of this run (default 45)")
     p.add_argument("--seed", type=int, default=0)

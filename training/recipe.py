@@ -379,7 +379,8 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
         raise ConfigError(f"the recipe validates by leaving one recording out: give at least 2 recordings, "
                           f"got {len(seqs)}")
     t0 = time.perf_counter()
-    log(f"recipe: {len(seqs)} recordings, leave-one-out, {calib_seconds:g} s calibration (measured − true rate)")
+    log(f"recipe: {len(seqs)} recordings ({', '.join(a.name for a in seqs)}), leave-one-out, {calib_seconds:g} s "
+        f"calibration (measured − true rate)")
     cals = [calibrate(a, Protocol.GT, calib_seconds) for a in seqs]
     rests = _rest_calibrations(seqs, calib_seconds)
     results = [classical_candidate(m, seqs, cals, calib_seconds, log) for m in classical]
@@ -431,11 +432,14 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
     }
 
 
-def write_classical(out_dir: Path, recipe: dict, sample_rate_hz: float) -> Path:
-    """RUN/classical.json for a classical winner (`orinet export` turns it into a model folder)."""
+def write_classical(out_dir: Path, recipe: dict, sample_rate_hz: float, data_root: Path | None = None) -> Path:
+    """RUN/classical.json for a classical winner (`orinet export` turns it into a model folder; `data_root`,
+    the root the recordings were read from, is its default for the parity check)."""
     final = recipe["candidates"][recipe["winner"]]["final"]
     doc = {"format": "orinet-classical-run", "method": final["method"], "gains": final["gains"],
            "recipe": recipe, "sample_rate_hz": sample_rate_hz}
+    if data_root is not None:
+        doc["data_root"] = str(Path(data_root).resolve())
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / "classical.json"
     path.write_text(json.dumps(doc, indent=1) + "\n")
@@ -493,7 +497,7 @@ def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_sec
              "calibration_seconds": calib_seconds, "recipe": record, "rest_bias_offset_rad_s": offset}, t0)
         artefact = out_dir / "best.pt"
     else:
-        artefact = write_classical(out_dir, {**recipe, "record": record}, rate_hz)
+        artefact = write_classical(out_dir, {**recipe, "record": record}, rate_hz, Path(data_root))
     minutes = (time.time() - t0) / 60.0
     (out_dir / "recipe.md").write_text(fold_table(recipe) + "\n")
     report = {"run_dir": str(out_dir), "recipe": recipe, "record": record, "minutes": minutes,

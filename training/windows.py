@@ -65,14 +65,19 @@ def read_split(root: str | os.PathLike) -> dict:
 
 def training_names(root: str | os.PathLike, sequences: list[str] | None) -> list[str]:
     """The recordings to train on: `sequences` when given (each must exist under `root`; no split.json
-    needed), else `root/split.json`'s `train` list. Never one of split.json's `test` list, when there is one."""
+    needed), else `root/split.json`'s `train` list, else (no split.json) every recording under `root` (a
+    folder holding `mav0/`), sorted by name: a root of one's own recordings needs no list. Never one of
+    split.json's `test` list, when there is one."""
     root = Path(root)
     has_split = (root / "split.json").is_file()
     if not sequences:
-        if not has_split:
-            raise ConfigError(f"--data {root}: no split.json there; name the recordings to train on with "
-                              f"--sequences A,B,C")
-        return list(read_split(root)["train"])
+        if has_split:
+            return list(read_split(root)["train"])
+        found = sorted(p.name for p in root.iterdir() if (p / "mav0").is_dir()) if root.is_dir() else []
+        if not found:
+            raise ConfigError(f"--data {root}: no split.json there and no recording (a folder holding mav0/) under "
+                              f"it; name the recordings to train on with --sequences A,B,C")
+        return found
     names = list(sequences)
     missing = [n for n in names if not (root / n).exists()]
     if missing:
