@@ -8,8 +8,8 @@ squares LM minimises is the mean θ_D the recipe validates on. Jacobians by fini
 rollout (C++, ~17 ms for a 2-minute 200 Hz recording) per parameter.
 
 Why these parts (TUM-VI's three rooms, leave one room out as the recipe runs it, each subset refitted:
-`benchmarks/ablation_learned_vqf.py --data ../shared/data/tumvi`, 2026-12-17): nothing learned 1.102°;
-b₀ alone 1.050°; τ alone 1.106°; the scale alone 1.211°; b₀ + τ 1.066°; all seven 0.902°. The scale only
+`benchmarks/ablation_learned_vqf.py --data ../shared/data/tumvi`, 2026-12-17): nothing learned 1.120°;
+b₀ alone 1.064°; τ alone 1.120°; the scale alone 1.239°; b₀ + τ 1.081°; all seven 0.877°. The scale only
 helps together with the offset (alone it absorbs the bias and misfits).
 
 Why VQF: it is the best classical filter on TUM-VI (1.168°, leave one room out; the benchmark's 2 s
@@ -30,11 +30,10 @@ from scipy.optimize import least_squares
 from service.core import catalogue
 from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence
-from service.core.segment import Calibration
 from service.errors import ConfigError
 
-# Units of the fitted vector: b₀ in mrad/s, scale − 1 in ‰, τ in ms (all O(1) at the optimum).
-_UNITS = np.array([1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3])
+# Unit of the fitted vector: b₀ in mrad/s, scale − 1 in ‰, τ in ms (all O(1) at the optimum).
+_UNIT = 1e-3
 PARTS = ("offset", "scale", "shift")
 _SLICES = {"offset": slice(0, 3), "scale": slice(3, 6), "shift": slice(6, 7)}
 STRIDE = 10
@@ -52,8 +51,8 @@ class Base:
 
 
 def correction_gains(x: np.ndarray) -> dict:
-    """The fitted vector (units `_UNITS`) as the catalogue's correction gains."""
-    v = np.asarray(x, dtype=float) * _UNITS
+    """The fitted vector (in `_UNIT`s) as the catalogue's correction gains."""
+    v = np.asarray(x, dtype=float) * _UNIT
     return {"gyro_offset_rad_s": [float(u) for u in v[0:3]],
             "gyro_matrix": [float(u) for u in np.diag(1.0 + v[3:6]).ravel()],
             "output_shift_s": float(v[6])}
@@ -66,17 +65,15 @@ def describe(gains: dict) -> str:
             f"τ {gains.get('output_shift_s', 0.0) * 1e3:.2f} ms")
 
 
-def theta_deg(base: Base, gains: dict, a: AlignedSequence, calib_seconds: float, stride: int = 1,
-              calibration: Calibration | None = None) -> np.ndarray:
+def theta_deg(base: Base, gains: dict, a: AlignedSequence, calib_seconds: float, stride: int = 1) -> np.ndarray:
     """θ_D (°) of the corrected VQF on `a`, every `stride`-th sample: the catalogue's own offline run, with
-    the benchmark's calibration measured with M (as `orinet evaluate` runs the model) unless `calibration`
-    is given (a rest's)."""
-    est = catalogue.run_offline(base.method, a, calib_seconds, {**base.gains, **gains}, calibration=calibration)
+    the benchmark's calibration measured with M (as `orinet evaluate` runs the model)."""
+    est = catalogue.run_offline(base.method, a, calib_seconds, {**base.gains, **gains})
     return quat.distance_deg(est[::stride], a.quat_gt_wxyz[::stride])
 
 
-def fit(base: Base, seqs: list[AlignedSequence], calib_seconds: float, parts: tuple[str, ...] = PARTS, max_nfev: int = MAX_NFEV, stride: int = STRIDE,
-        log: Callable[[str], None] | None = None) -> dict:
+def fit(base: Base, seqs: list[AlignedSequence], calib_seconds: float, parts: tuple[str, ...] = PARTS,
+        max_nfev: int = MAX_NFEV, stride: int = STRIDE, log: Callable[[str], None] | None = None) -> dict:
     """The correction's gains fitted on `seqs` under the benchmark's calibration (an uncalibrated base
     uses none). `parts`: which of PARTS are learned (the others stay at the identity)."""
     mask = np.zeros(7, dtype=bool)

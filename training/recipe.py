@@ -263,20 +263,9 @@ def learned_vqf_candidate(seqs: list[AlignedSequence], calib_seconds: float, log
     off, base_of, _ = _leave_one_out(names, scores, list(range(len(bases))))
 
     def fit_on(group: list[AlignedSequence], k: int) -> tuple[learned_vqf.Base, dict]:
-        # The base best on `group` without a correction, the correction fitted, then the base chosen again on
-        # `group` with that correction in place (bases that were best uncorrected need not be best corrected:
-        # VQF's own bias estimation and the learned offset share the work); refitted if the base changed.
-        bases = bases_for(group)
-        base = bases[k]
-        corr = learned_vqf.fit(base, group, calib_seconds, parts, max_nfev, log=log)
-        with_corr = [np.mean([np.mean(learned_vqf.theta_deg(b, corr, a, calib_seconds, learned_vqf.STRIDE))
-                              for a in group]) for b in bases]
-        k2 = int(np.argmin(with_corr))
-        if k2 != k:
-            base = bases[k2]
-            log(f"    {LEARNED_VQF}: with the correction the base {base.method} {base.gains} is better; refitted")
-            corr = learned_vqf.fit(base, group, calib_seconds, parts, max_nfev, log=log)
-        return base, corr
+        # base k (the best on `group` without a correction), at `group`'s period, and its correction
+        base = bases_for(group)[k]
+        return base, learned_vqf.fit(base, group, calib_seconds, parts, max_nfev, log=log)
 
     folds, chosen = {}, {}
     for i, held in enumerate(seqs):

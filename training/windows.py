@@ -63,6 +63,11 @@ def read_split(root: str | os.PathLike) -> dict:
     return split
 
 
+def _recordings(root: Path) -> list[str]:
+    """The recordings under `root` (folders holding `mav0/`), sorted by name."""
+    return sorted(p.name for p in root.iterdir() if (p / "mav0").is_dir()) if root.is_dir() else []
+
+
 def training_names(root: str | os.PathLike, sequences: list[str] | None) -> list[str]:
     """The recordings to train on: `sequences` when given (each must exist under `root`; no split.json
     needed), else `root/split.json`'s `train` list, else (no split.json) every recording under `root` (a
@@ -73,7 +78,7 @@ def training_names(root: str | os.PathLike, sequences: list[str] | None) -> list
     if not sequences:
         if has_split:
             return list(read_split(root)["train"])
-        found = sorted(p.name for p in root.iterdir() if (p / "mav0").is_dir()) if root.is_dir() else []
+        found = _recordings(root)
         if not found:
             raise ConfigError(f"--data {root}: no split.json there and no recording (a folder holding mav0/) under "
                               f"it; name the recordings to train on with --sequences A,B,C")
@@ -81,8 +86,7 @@ def training_names(root: str | os.PathLike, sequences: list[str] | None) -> list
     names = list(sequences)
     missing = [n for n in names if not (root / n).exists()]
     if missing:
-        have = sorted(p.name for p in root.iterdir() if (p / "mav0").is_dir()) if root.is_dir() else []
-        raise DataFormatError(f"recording(s) {missing} not found under {root}; found: {', '.join(have) or 'none'}",
+        raise DataFormatError(f"recording(s) {missing} not found under {root}; found: {', '.join(_recordings(root)) or 'none'}",
                               source=str(root))
     if has_split:
         leak = sorted(set(names) & set(read_split(root)["test"]))

@@ -42,7 +42,6 @@ from service import paths
 from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence, first_state_align
 from service.core.geometry import WORLD_UP, rotation_between
-from service.core.gyro_correction import GyroCorrection
 from service.core.integrators import GyroIntegrator, TiltCorrectedIntegrator, TiltParams
 from service.core.library_filters import (
     MadgwickStreamer,
@@ -51,11 +50,11 @@ from service.core.library_filters import (
     run_complementary,
     run_madgwick,
     run_mahony,
-    run_vqf,
 )
 from service.core.peers import FusionStreamer, run_fusion, run_riann
 from service.core.segment import Calibration, Protocol, calibrate
 from service.core.streaming import Emitted, Samples, Streamer, validate_world_up
+from service.core.types import median_dt_s
 from service.errors import ConfigError
 
 MODEL_METHOD = "orinet"  # `orinet` = the default model; `orinet:NAME` = models/NAME
@@ -155,23 +154,30 @@ def _offline_from_stream(spec_name: str) -> OfflineRun:
     return run
 
 
-def _library(runner: Callable[..., np.ndarray], name: str, corrected: bool = False) -> OfflineRun:
-    """Offline run of a library filter: gyro − bias; a calibrated one starts in the measured-up world.
-    `corrected`: it takes the learned correction's gains too (`gyro_correction.CORRECTION_GAINS`: the
-    learned VQF, `training.learned_vqf`), applied around the library's own run."""
+def _vqf_offline(spec_name: str) -> OfflineRun:
+    """Offline VQF: its streamer over the whole recording (so a session runs the same code, the learned
+    correction included), with VQF's fixed sampling time the recording's median interval unless the
+    gains name one (`sample_period_s`, a learned VQF's card)."""
+    streamed = _offline_from_stream(spec_name)
+
+    def run(inputs: OfflineInputs, gains: dict) -> np.ndarray:
+        return streamed(inputs, {"sample_period_s": median_dt_s(inputs.t_ns), **gains})
+
+    return run
+
+
+def _library(runner: Callable[..., np.ndarray], name: str) -> OfflineRun:
+    """Offline run of a library filter: gyro − bias; a calibrated one starts in the measured-up world."""
 
     def run(inputs: OfflineInputs, gains: dict) -> np.ndarray:
         q_start = inputs.q0_wxyz
         if inputs.world_up is not None:
             # Start in the world whose z axis is the measured up (rotate the frame, not the data).
             q_start = quat.multiply(rotation_between(inputs.world_up, WORLD_UP), inputs.q0_wxyz)
-        correction, lib_gains = GyroCorrection.split(gains) if corrected else (GyroCorrection(), gains)
-        gyro = correction.gyro(inputs.gyro_rad_s - inputs.gyro_bias_rad_s)
         try:
-            q = runner(inputs.t_ns, gyro, inputs.accel_m_s2, q_start, **lib_gains)
+            return runner(inputs.t_ns, inputs.gyro_rad_s - inputs.gyro_bias_rad_s, inputs.accel_m_s2, q_start, **gains)
         except (TypeError, ValueError) as exc:
-            raise ConfigError(f"{name}: the library rejected the gains {lib_gains}: {exc}") from None
-        return correction.output(q, gyro, first_is_initial=True)
+            raise ConfigError(f"{name}: the library rejected the gains {gains}: {exc}") from None
 
     return run
 
@@ -276,7 +282,7 @@ _RECORDS: list[MethodSpec] = [
     MethodSpec("complementary", "ahrs' complementary filter, library defaults (no heading)", True, False,
                _library(run_complementary, "complementary")),
     MethodSpec("mahony", "ahrs' Mahony filter, library defaults", True, False, _library(run_mahony, "mahony")),
-    MethodSpec("vqf", "VQF 6D, library defaults", True, False, _library(run_vqf, "vqf", corrected=True),
+    MethodSpec("vqf", "VQF 6D, library defaults", True, False, _vqf_offline("vqf"),
                stream=_library_stream(VqfStreamer, "vqf", False)),
     MethodSpec("madgwick-calibrated", "Madgwick on the calibrated gyro, tuned gain", True, True,
                _library(run_madgwick, "madgwick-calibrated"), stream=_library_stream(MadgwickStreamer, "madgwick-calibrated", True),
@@ -290,7 +296,7 @@ _RECORDS: list[MethodSpec] = [
                _library(run_mahony, "mahony-calibrated"),
                tuning_grid={"k_P": [0.03, 0.1, 0.3, 1.0], "k_I": [1e-9, 0.003, 0.03]}),
     MethodSpec("vqf-calibrated", "VQF 6D on the calibrated gyro, tuned gains", True, True,
-               _library(run_vqf, "vqf-calibrated", corrected=True), stream=_library_stream(VqfStreamer, "vqf-calibrated", True),
+               _vqf_offline("vqf-calibrated"), stream=_library_stream(VqfStreamer, "vqf-calibrated", True),
                tuning_grid={"tauAcc": [1.0, 3.0, 10.0, 30.0], "motionBiasEstEnabled": [True, False]}),
     # Peers from PyPI (`service.core.peers`). Fusion: the issue's fixed settings (NWU, gain 0.5, 2000 °/s,
     # acceleration rejection 10°, magnetic rejection 0, recovery 5 s, its own bias corrector), not tuned.

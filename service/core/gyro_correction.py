@@ -30,17 +30,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.core import quaternion as quat
+from service.core.types import finite_numbers
 from service.errors import ConfigError
 
 CORRECTION_GAINS = ("gyro_matrix", "gyro_offset_rad_s", "output_shift_s")  # `sample_period_s`: VQF's Ts, library_filters
 
 
 def _numbers(name: str, value: object, size: int) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=float).reshape(-1)
-    except (TypeError, ValueError):
-        raise ConfigError(f"gain {name} must be {size} numbers, got {value!r}") from None
-    if arr.size != size or not np.all(np.isfinite(arr)):
+    arr = finite_numbers(value, size)
+    if arr is None:
         raise ConfigError(f"gain {name} must be {size} finite numbers, got {value!r}")
     return arr
 

@@ -30,7 +30,7 @@ from service.core.streaming import (
     validate_samples,
     validate_world_up,
 )
-from service.core.types import NS_TO_S
+from service.core.types import NS_TO_S, finite_numbers
 from service.errors import ConfigError
 
 
@@ -99,11 +99,8 @@ class TiltParams:
             v = getattr(self, name)
             if v is None:
                 continue
-            try:
-                arr = np.asarray(v, dtype=float).reshape(-1)
-            except (TypeError, ValueError):
-                arr = np.array([np.nan])
-            if arr.size != size or not np.all(np.isfinite(arr)):
+            arr = finite_numbers(v, size)
+            if arr is None:
                 raise ConfigError(f"sins-tilt option {name} must be {size} finite numbers"
                                   f"{' (a 3×3 matrix, row by row)' if size == 9 else ' (a rotation vector, rad)'}, "
                                   f"got {v!r}")

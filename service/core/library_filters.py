@@ -2,7 +2,7 @@
 
 `madgwick` (`ahrs.filters.Madgwick.updateIMU`), `aqua` (`ahrs.filters.AQUA.updateIMU`, Valenti et al.),
 `complementary` (`ahrs.filters.Complementary`, batch), `mahony` (`ahrs.filters.Mahony.updateIMU`) and
-`vqf` (`vqf.VQF.updateBatch`, 6D, no magnetometer). Each `run_*` takes (t_ns (K,), gyro_rad_s (K, 3),
+`vqf` (`vqf.VQF.updateBatch`, 6D, no magnetometer; `VqfStreamer`, which also runs it offline). Each `run_*` takes (t_ns (K,), gyro_rad_s (K, 3),
 accel_m_s2 (K, 3), q0_wxyz (4,), **gains) and returns body→world quaternions (K, 4) in its own z-up
 world, out[0] = q0. They follow the libraries' convention: the sample-t gyro and accelerometer carry
 the state from t−1 to t. The caller removes any gyro bias first (`service.core.catalogue`).
@@ -123,16 +123,17 @@ def run_complementary(t_ns, gyro_rad_s, accel_m_s2, q0_wxyz, **gains) -> np.ndar
 
 
 class VqfStreamer(HoldsBias):
-    """Streaming `vqf.VQF.updateBatch` (`vqf`, `vqf-calibrated` and the learned VQF); lag 0, needs accel.
+    """`vqf.VQF.updateBatch` as a `Streamer` (`vqf`, `vqf-calibrated` and the learned VQF; the catalogue
+    runs them offline through it too); lag 0, needs accel.
 
-    The same calls as `run_vqf` followed by the learned correction of `service.core.gyro_correction`
-    (the gains `gyro_matrix`, `gyro_offset_rad_s`, `output_shift_s`, when given): the first sample emits
-    q0; each later chunk goes through one `updateBatch` of M·(ω − b − b₀), and each output is shifted by
-    τ. VQF integrates every sample over one fixed sampling time Ts: the gain `sample_period_s` when given
-    (the recipe writes it into a learned VQF's card; then streaming equals the offline run to rounding,
-    `tests/test_learned_vqf.py`), else the stream's first interval, where `run_vqf` takes the median
-    interval of the whole recording. Those differ on a jittered clock, and VQF is sensitive to it: on
-    TUM-VI room1 (first interval 5.0150 ms, median 5.0161 ms) the two runs differ by up to 0.56°.
+    VQF started at q0 by setting its strapdown state `gyrQuat` (quat6D = accQuat ⊗ gyrQuat, accQuat starts
+    at identity), inside the learned correction of `service.core.gyro_correction` (the gains `gyro_matrix`,
+    `gyro_offset_rad_s`, `output_shift_s`, when given): the first sample emits q0; each later chunk goes
+    through one `updateBatch` of M·(ω − b − b₀) (sample k's rate carries t_k−1 → t_k), and each output is
+    shifted by τ. VQF integrates every sample over one fixed sampling time Ts: the gain `sample_period_s`
+    (offline, the recording's median interval unless the gains name it; a learned VQF's card does), else
+    the stream's first interval. Those differ on a jittered clock, and VQF is sensitive to it: on TUM-VI
+    room1 (first interval 5.0150 ms, median 5.0161 ms) the two differ by up to 0.56°.
 
     The filter's state lives in C++; a snapshot asks for it (`sync_state`: VQF's own `state` dict, plain
     lists and numbers, into `_state`), and a restored streamer rebuilds the filter from it at its next
@@ -147,7 +148,6 @@ class VqfStreamer(HoldsBias):
         self._period_s, self._gains = vqf_gains(lib)
         self._q0 = quat.normalize(np.asarray(q0_wxyz, dtype=float).reshape(4))
         self._bias = validate_bias(np.zeros(3) if gyro_bias_rad_s is None else gyro_bias_rad_s)
-        self._first_t_ns: int | None = None
         self._last_t_ns: int | None = None
         self._ts_s: float | None = None
         self._state: dict | None = None
@@ -179,8 +179,7 @@ class VqfStreamer(HoldsBias):
         gyro = self._correction.gyro(g - self._bias)
         out = np.empty((len(t), 4))
         start = 0
-        if self._first_t_ns is None:  # the initial state, as run_vqf's out[0]
-            self._first_t_ns = int(t[0])
+        if self._last_t_ns is None:  # the very first sample: the initial state
             out[0] = self._q0
             start = 1
         if start < len(t):
@@ -203,34 +202,13 @@ def vqf_gains(gains: dict) -> tuple[float | None, dict]:
     """(VQF's sampling period `sample_period_s` when given, the library's own keyword gains), checked in
     Python: the C++ library aborts the whole process on a non-positive time constant (`assert tau > 0`),
     so a bad card must be a ConfigError first. Numbers must be finite; `tau*`/`*Tau` and the period > 0."""
-    lib = {k: v for k, v in gains.items() if k != "sample_period_s"}
-    period = gains.get("sample_period_s")
-    for k, v in [*lib.items(), *([("sample_period_s", period)] if period is not None else [])]:
+    for k, v in gains.items():
         if isinstance(v, bool):
             continue
         if not isinstance(v, (int, float)) or not np.isfinite(v):
             raise ConfigError(f"vqf: gain {k} must be a finite number or a bool, got {v!r}")
         if (k.startswith("tau") or k.endswith("Tau") or k == "sample_period_s") and v <= 0:
             raise ConfigError(f"vqf: gain {k} must be > 0, got {v!r}")
+    lib = {k: v for k, v in gains.items() if k != "sample_period_s"}
+    period = gains.get("sample_period_s")
     return (None if period is None else float(period)), lib
-
-
-def run_vqf(t_ns, gyro_rad_s, accel_m_s2, q0_wxyz, **gains) -> np.ndarray:
-    """`vqf.VQF.updateBatch` (C++, 6D, fixed Ts), started at q0 by setting the strapdown state `gyrQuat`
-    (quat6D = accQuat ⊗ gyrQuat, accQuat starts at identity). Ts: the gain `sample_period_s` when given
-    (a learned VQF's card carries it, so that a session uses the same one), else the median interval.
-    Gains: any `vqf.VQF` keyword parameter (`tauAcc`, `motionBiasEstEnabled`, …)."""
-    period, gains = vqf_gains(gains)
-    f = VQF(period or median_dt_s(t_ns), **gains)
-    state = f.state
-    state["gyrQuat"] = quat.normalize(np.asarray(q0_wxyz, dtype=float))
-    f.state = state
-    out = np.empty((len(t_ns), 4))
-    out[0] = state["gyrQuat"]
-    if len(t_ns) > 1:
-        res = f.updateBatch(
-            np.ascontiguousarray(gyro_rad_s[1:], dtype=float), np.ascontiguousarray(accel_m_s2[1:], dtype=float)
-        )
-        out[1:] = res["quat6D"]
-    return out
-

@@ -18,6 +18,7 @@ from typing import Protocol
 
 import numpy as np
 
+from service.core.types import finite_numbers
 from service.errors import SessionError
 
 
@@ -160,10 +161,7 @@ def validate_samples(
 
 def validate_bias(gyro_bias_rad_s) -> np.ndarray:
     """The bias as a float (3,) array; SessionError unless it is 3 finite numbers (rad/s)."""
-    try:
-        b = np.asarray(gyro_bias_rad_s, dtype=float).reshape(-1) if gyro_bias_rad_s is not None else np.zeros(0)
-    except (TypeError, ValueError):
-        b = np.zeros(0)
-    if b.shape != (3,) or not np.all(np.isfinite(b)):
+    b = None if gyro_bias_rad_s is None else finite_numbers(gyro_bias_rad_s, 3)
+    if b is None:
         raise SessionError(f"gyro bias must be 3 finite numbers (rad/s), got {gyro_bias_rad_s!r}")
     return b.copy()

@@ -16,6 +16,16 @@ import numpy as np
 NS_TO_S = 1e-9  # timestamps are int64 ns; seconds only where computed
 
 
+def finite_numbers(value: object, size: int) -> np.ndarray | None:
+    """`value` as a float (size,) array when it is exactly `size` finite numbers (any nesting), else None:
+    the one parse behind every "must be N finite numbers" check (the caller words its own error)."""
+    try:
+        arr = np.asarray(value, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        return None
+    return arr if arr.size == size and np.all(np.isfinite(arr)) else None
+
+
 def median_dt_s(t_ns: np.ndarray) -> float:
     """The median interval (s) of strictly increasing timestamps t_ns (K ≥ 2,) int64: the nominal step."""
     return float(np.median(np.diff(np.asarray(t_ns, dtype=np.int64)))) * NS_TO_S  # ns → s
