@@ -15,7 +15,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     VIRTUAL_ENV=/opt/venv \
     PATH=/opt/venv/bin:$PATH \
-    MPLCONFIGDIR=/tmp/matplotlib
+    MPLCONFIGDIR=/tmp/matplotlib \
+    NUMBA_CACHE_DIR=/opt/numba-cache
 
 RUN python3 -m venv /opt/venv
 WORKDIR /app
@@ -34,8 +35,12 @@ COPY . .
 RUN test -f README.md || touch README.md \
  && pip install --no-deps -e . \
  && python -c "import service.api.app" \
+ && python -c "from service.core import tilt_kernel; tilt_kernel.warm()" \
  && useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin orinet \
- && mkdir -p /var/lib/orinet && chown orinet /var/lib/orinet
+ && mkdir -p /var/lib/orinet && chown orinet /var/lib/orinet \
+ && chown -R orinet /opt/numba-cache
+# sins-tilt's loop was compiled above (tilt_kernel.warm) into NUMBA_CACHE_DIR: a container loads it in
+# well under a second instead of compiling it on every start (numba needs the folder writable).
 # sessions and jobs survive a restart of the container when this folder is a volume (-v orinet:/var/lib/orinet)
 ENV ORINET_STATE_PATH=/var/lib/orinet/state.sqlite
 

@@ -37,6 +37,7 @@ from service.api.runtime.middleware import (
 from service.api.runtime.watchdog import stall_watchdog
 from service.api.schemas import CalibrationRequest
 from service.api.settings import Settings
+from service.core import tilt_kernel
 
 log = logging.getLogger("orinet.api")
 
@@ -77,6 +78,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        took_s = tilt_kernel.warm()  # sins-tilt's compiled loop: now, not on the first frame of a session
+        if took_s > 1.0:
+            log.info("compiled sins-tilt's loop in %.1f s (kept in numba's cache for the next start)", took_s)
         ctx.worker.start()
         if ctx.durable is not None:
             failed = ctx.durable.recover_jobs(ctx.jobs)

@@ -22,6 +22,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from service.core import quaternion as quat
+from service.core import tilt_kernel as tk
 from service.core.streaming import (
     Emitted,
     HoldsBias,
@@ -114,6 +115,13 @@ class TiltParams:
             raise ConfigError(f"sins-tilt option gate_sigma_m_s2 must be > 0 (inf: no gate), got {v!r}")
 
 
+def _c_float64(x: np.ndarray) -> np.ndarray:
+    """x as a C-ordered, writable float64 array (itself when it is one: the parser's arrays are): the one
+    argument type `tilt_kernel.warm` compiled the loop for (another would compile it again, seconds)."""
+    f = x.flags
+    return x if f.c_contiguous and f.writeable and x.dtype == np.float64 else np.array(x, dtype=np.float64, order="C")
+
+
 class TiltCorrectedIntegrator:
     """Streaming `sins-tilt`: gyro integration with the Mahony-style accelerometer tilt correction.
 
@@ -131,7 +139,7 @@ class TiltCorrectedIntegrator:
 
     needs_accel = True
     lag_samples = 0
-    runs_inline = True  # plain float maths, a few µs a sample: the service runs small pushes on its event loop
+    runs_inline = True  # compiled, ~0.1 µs a sample: the service runs small pushes on its event loop
 
     def __init__(
         self,
@@ -141,121 +149,66 @@ class TiltCorrectedIntegrator:
         params: TiltParams | None = None,
     ):
         self.params = params or TiltParams()
-        rv = self.params.accel_rotvec_rad  # R_a as 9 floats, once (the params are frozen)
-        self._accel_rot = None if rv is None else Rotation.from_rotvec(rv).as_matrix().reshape(9).tolist()
-        q = quat.normalize(np.asarray(q0_wxyz, dtype=float).reshape(4))
-        self._q = [float(v) for v in q]
-        self._bias = [float(v) for v in validate_bias(np.zeros(3) if gyro_bias_rad_s is None else gyro_bias_rad_s)]
-        self._up: list[float] | None = None
-        self._up_sum = [0.0, 0.0, 0.0]
-        self._t0_ns: int | None = None
-        self._last_t_ns: int | None = None
+        # The whole state in two arrays, laid out as `tilt_kernel` reads them (q, bias, world up, the live
+        # up's running sum, the last raw rate, the low-passed accel; has_last, last t_ns, t0_ns, has_up):
+        # the compiled loop updates them in place, a snapshot stores them as they are.
+        self._fstate = np.zeros(tk.N_FSTATE)
+        self._fstate[tk.Q:tk.Q + 4] = quat.normalize(np.asarray(q0_wxyz, dtype=float).reshape(4))
+        self._fstate[tk.BIAS:tk.BIAS + 3] = validate_bias(np.zeros(3) if gyro_bias_rad_s is None else gyro_bias_rad_s)
+        self._istate = np.zeros(tk.N_ISTATE, dtype=np.int64)
+        self._kernel: tuple | None = None  # (parameters, up window ns, compiled loop), made by the first push
         if world_up is not None:
             self.set_world_up(world_up)
-        self._last_gyro = [0.0, 0.0, 0.0]  # raw rate of the last sample (bias subtracted when used)
-        self._acc_lp = [0.0, 0.0, 0.0]
+
+    @property
+    def _last_t_ns(self) -> int | None:
+        return int(self._istate[tk.LAST_T]) if self._istate[tk.HAS_LAST] else None
 
     @property
     def world_up(self) -> np.ndarray | None:
-        return None if self._up is None else np.array(self._up)
+        return self._fstate[tk.UP:tk.UP + 3].copy() if self._istate[tk.HAS_UP] else None
 
     def set_world_up(self, up: np.ndarray) -> None:
         """The world up u (3 finite numbers, not all zero), as offline's `world_up`; before the first sample."""
-        self._up = [float(v) for v in validate_world_up(up, self._last_t_ns is not None)]
+        self._fstate[tk.UP:tk.UP + 3] = validate_world_up(up, self._last_t_ns is not None)
+        self._istate[tk.HAS_UP] = 1
 
     @property
     def bias_rad_s(self) -> np.ndarray:
-        return np.array(self._bias)
+        return self._fstate[tk.BIAS:tk.BIAS + 3].copy()
 
     def set_bias(self, gyro_bias_rad_s: np.ndarray) -> None:
-        self._bias = [float(v) for v in validate_bias(gyro_bias_rad_s)]
+        self._fstate[tk.BIAS:tk.BIAS + 3] = validate_bias(gyro_bias_rad_s)
 
     def push(self, samples: Samples) -> Emitted:
         t, g, a = validate_samples(samples, self._last_t_ns, True)
         out = np.empty((len(t), 4))
-        k_gain = float(self.params.gain_rad_s)
-        tau_s = float(self.params.tau_s)
-        sigma = float(self.params.gate_sigma_m_s2)
-        gravity = float(self.params.gravity_m_s2)
-        gated = math.isfinite(sigma)
-        mat = self.params.gyro_matrix
-        m00, m01, m02, m10, m11, m12, m20, m21, m22 = mat if mat is not None else (1, 0, 0, 0, 1, 0, 0, 0, 1)
-        rot = self._accel_rot
-        up_window_ns = round(self.params.up_window_s * 1e9)
-        w, x, y, z = self._q
-        bx, by, bz = self._bias
-        lx, ly, lz = self._acc_lp
-        t_list = t.tolist()
-        g_list = g.tolist()
-        a_list = a.tolist()
-        # Sequential by nature: plain float maths per sample (a few µs) keeps chunking exact.
-        for i, ti in enumerate(t_list):
-            ax, ay, az = a_list[i]
-            if self._last_t_ns is None:
-                self._t0_ns = ti
-                lx, ly, lz = ax, ay, az
-            else:
-                dt_s = (ti - self._last_t_ns) * NS_TO_S  # ns → s
-                ox, oy, oz = self._last_gyro
-                ox, oy, oz = ox - bx, oy - by, oz - bz
-                if mat is not None:
-                    ox, oy, oz = (m00 * ox + m01 * oy + m02 * oz, m10 * ox + m11 * oy + m12 * oz,
-                                  m20 * ox + m21 * oy + m22 * oz)
-                up = self._up
-                if up is not None and k_gain > 0.0:
-                    ln = math.sqrt(lx * lx + ly * ly + lz * lz)
-                    if ln > 1e-12:
-                        ux, uy, uz = up
-                        # v̂ = R(q)ᵀ u: world up seen in the body frame
-                        vx = (1 - 2 * (y * y + z * z)) * ux + 2 * (x * y + w * z) * uy + 2 * (x * z - w * y) * uz
-                        vy = 2 * (x * y - w * z) * ux + (1 - 2 * (x * x + z * z)) * uy + 2 * (y * z + w * x) * uz
-                        vz = 2 * (x * z + w * y) * ux + 2 * (y * z - w * x) * uy + (1 - 2 * (x * x + y * y)) * uz
-                        hx, hy, hz = lx / ln, ly / ln, lz / ln
-                        if rot is not None:  # â = R_a·a_lp / |a_lp| (a rotation keeps the norm)
-                            hx, hy, hz = (rot[0] * hx + rot[1] * hy + rot[2] * hz,
-                                          rot[3] * hx + rot[4] * hy + rot[5] * hz,
-                                          rot[6] * hx + rot[7] * hy + rot[8] * hz)
-                        kg = k_gain * math.exp(-(((ln - gravity) / sigma) ** 2)) if gated else k_gain
-                        ox += kg * (hy * vz - hz * vy)
-                        oy += kg * (hz * vx - hx * vz)
-                        oz += kg * (hx * vy - hy * vx)
-                rx, ry, rz = ox * dt_s, oy * dt_s, oz * dt_s
-                ang = math.sqrt(rx * rx + ry * ry + rz * rz)
-                if ang < 1e-6:
-                    s = 0.5 - ang * ang / 48.0 + ang**4 / 3840.0
-                else:
-                    s = math.sin(0.5 * ang) / ang
-                qa, qb, qc, qd = math.cos(0.5 * ang), rx * s, ry * s, rz * s
-                w, x, y, z = (
-                    w * qa - x * qb - y * qc - z * qd,
-                    w * qb + x * qa + y * qd - z * qc,
-                    w * qc - x * qd + y * qa + z * qb,
-                    w * qd + x * qc - y * qb + z * qa,
-                )
-                n = math.sqrt(w * w + x * x + y * y + z * z)
-                w, x, y, z = w / n, x / n, y / n, z / n
-                alpha = 1.0 - math.exp(-dt_s / tau_s) if tau_s > 0 else 1.0
-                lx += alpha * (ax - lx)
-                ly += alpha * (ay - ly)
-                lz += alpha * (az - lz)
-            if self._up is None:
-                # Live world up: accumulate q ⊗ (R_a·a) ⊗ q* over the first window (as offline), then fix it.
-                if rot is not None:
-                    ax, ay, az = (rot[0] * ax + rot[1] * ay + rot[2] * az, rot[3] * ax + rot[4] * ay + rot[5] * az,
-                                  rot[6] * ax + rot[7] * ay + rot[8] * az)
-                self._up_sum[0] += (1 - 2 * (y * y + z * z)) * ax + 2 * (x * y - w * z) * ay + 2 * (x * z + w * y) * az
-                self._up_sum[1] += 2 * (x * y + w * z) * ax + (1 - 2 * (x * x + z * z)) * ay + 2 * (y * z - w * x) * az
-                self._up_sum[2] += 2 * (x * z - w * y) * ax + 2 * (y * z + w * x) * ay + (1 - 2 * (x * x + y * y)) * az
-                if ti - self._t0_ns >= up_window_ns:
-                    un = math.sqrt(sum(v * v for v in self._up_sum))
-                    if un > 1e-12:
-                        self._up = [v / un for v in self._up_sum]
-            out[i] = (w, x, y, z)
-            self._last_t_ns = ti
-            self._last_gyro = g_list[i]
-        self._q = [w, x, y, z]
-        self._acc_lp = [lx, ly, lz]
-        return Emitted(t.copy(), out)
+        if self._kernel is None:
+            p = self.params
+            rv = p.accel_rotvec_rad
+            rot = None if rv is None else Rotation.from_rotvec(rv).as_matrix().reshape(9).tolist()
+            self._kernel = (tk.pack_params(float(p.gain_rad_s), float(p.tau_s), float(p.gate_sigma_m_s2),
+                                           float(p.gravity_m_s2), p.gyro_matrix, rot),
+                            round(p.up_window_s * 1e9), tk.steps())
+        params, up_window_ns, steps = self._kernel
+        # Sequential by nature: the compiled loop, the same numbers as the plain float maths it is written in.
+        steps(t, _c_float64(g), _c_float64(a), self._fstate, self._istate, params, up_window_ns, out)
+        return Emitted(t, out)
+
+    @staticmethod
+    def upgrade_state(attrs: dict) -> dict:
+        """A snapshot's attributes in this layout: a snapshot written before it (up to commit b98c782: `_q`,
+        `_bias`, `_up`, `_up_sum`, `_t0_ns`, `_last_t_ns`, `_last_gyro`, `_acc_lp` as lists and ints) is
+        turned into `_fstate`/`_istate`, so a session saved by the older service continues bit for bit."""
+        if "_q" not in attrs:
+            return attrs
+        up, last, t0 = attrs["_up"], attrs["_last_t_ns"], attrs["_t0_ns"]
+        f = np.array(list(attrs["_q"]) + list(attrs["_bias"]) + (list(up) if up is not None else [0.0] * 3)
+                     + list(attrs["_up_sum"]) + list(attrs["_last_gyro"]) + list(attrs["_acc_lp"]), dtype=float)
+        i = np.array([last is not None, last or 0, t0 or 0, up is not None], dtype=np.int64)
+        if f.shape != (tk.N_FSTATE,):
+            raise ConfigError(f"a stored sins-tilt state has {f.size} numbers, {tk.N_FSTATE} expected")
+        return {"_fstate": f, "_istate": i}
 
     def flush(self) -> Emitted:
         return Emitted.empty()

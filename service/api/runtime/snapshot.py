@@ -14,6 +14,9 @@ stateless instance, gains, factories) are not stored: the fresh build has them. 
 stored as their bytes, floats as `repr` (shortest round-trip), so the restored stream continues with
 the very same numbers.
 
+A class whose state layout changed has an `upgrade_state(attrs)` that turns the attributes of an older
+snapshot into its own (`TiltCorrectedIntegrator`'s lists became two arrays); overlay calls it.
+
 A streamer whose state lives in C but can be read as plain values (VQF's `state` dict: `VqfStreamer`)
 has a `sync_state()` that copies it into its attributes; capture calls it first.
 
@@ -57,7 +60,7 @@ _OPAQUE_MODULES = ("imufusion",)
 # Streamers that come to hold such objects (made lazily, so a fresh one holds none yet).
 _REPLAY_CLASSES = frozenset({"service.core.peers:FusionStreamer"})
 # Attributes never stored (the fresh build's are kept): references and configuration.
-_SKIP_ATTRS = frozenset({"engine", "_factory", "_rest", "_make", "_filter", "params", "_options"})
+_SKIP_ATTRS = frozenset({"engine", "_factory", "_rest", "_make", "_filter", "params", "_options", "_kernel"})
 
 
 class SnapshotError(SessionError):
@@ -178,14 +181,17 @@ def overlay(fresh: Any, state: dict, build=None) -> Any:
     estimator, None in a fresh build); without it a missing one is an error."""
     if _name(fresh) != state["__obj"]:
         raise SnapshotError(f"the stored state is of {state['__obj']}, the fresh build is {_name(fresh)}")
-    objects = []
+    objects, plain = [], {}
     for k, v in state["a"].items():  # plain values first: a missing object's builder may read them
         if isinstance(v, dict) and "__skip" in v:
             continue
         if isinstance(v, dict) and "__obj" in v:
             objects.append((k, v))
             continue
-        setattr(fresh, k, decode_value(v))
+        plain[k] = decode_value(v)
+    upgrade = getattr(fresh, "upgrade_state", None)  # a class whose state layout changed reads the older one
+    for k, v in (plain if upgrade is None else upgrade(plain)).items():
+        setattr(fresh, k, v)
     for k, v in objects:
         cur = getattr(fresh, k, None)
         if cur is None or _name(cur) != v["__obj"]:
