@@ -236,7 +236,9 @@ def _parse_batch_fast(text: str, max_samples: int, last_t_ns: int | None, needs_
         accs = [s.get("accel") for s in items]
     except (KeyError, TypeError, AttributeError):  # not an object, or a field missing
         return None
-    if set(map(type, items)) != _DICT_ONLY or not all(s.keys() <= _SAMPLE_FIELDS for s in items):
+    n_acc = len(accs) - accs.count(None)
+    # objects only, and no field but these: each has t_ns and gyro (read above), and accel where it is not None
+    if set(map(type, items)) != _DICT_ONLY or sum(map(len, items)) != 2 * len(items) + n_acc:
         return None
     if set(map(type, ts)) != _INT_ONLY or ts[0] < INT64_MIN or ts[-1] > INT64_MAX:
         return None
@@ -250,7 +252,6 @@ def _parse_batch_fast(text: str, max_samples: int, last_t_ns: int | None, needs_
     g = _vectors_fast(gs, MAX_ABS_GYRO_RAD_S)
     if g is None:
         return None
-    n_acc = len(accs) - accs.count(None)
     if n_acc == 0:
         return None if needs_accel else Samples(np.array(ts, dtype=np.int64), g, None)
     if n_acc != len(accs):
