@@ -210,7 +210,8 @@ def test_health_turns_503_stalled_while_a_round_outlasts_the_limit_and_recovers(
                     break
                 time.sleep(0.05)
             assert seen is not None, "health never reported the stall"
-            assert seen["status"] == "stalled" and seen["inference_busy_s"] > 0.5 and seen["inference_queue"] >= 1
+            # (busy_s is over 0.5 s, reported rounded to the ms: 0.5004 reads 0.5)
+            assert seen["status"] == "stalled" and seen["inference_busy_s"] >= 0.5 and seen["inference_queue"] >= 1
             got += recv_json(ws, timeout_s=30)["quaternions"]
             assert len(recv_json(ws2, timeout_s=30)["quaternions"]) == 3
             model.delay_s = 0.0
