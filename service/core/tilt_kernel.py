@@ -143,7 +143,7 @@ def steps():
     if _compiled is None:
         import numba
 
-        _compiled = numba.njit(cache=True, nogil=True)(steps_python)
+        _compiled = numba.njit(cache=True)(steps_python)  # the GIL kept: a release would let a thread in for up to 5 ms
     return _compiled
 
 
