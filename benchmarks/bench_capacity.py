@@ -373,6 +373,11 @@ def offline(a) -> int:
     seq_dir = paths.euroc_root() / a.sequence
     aligned = align_sequence(load_sequence(seq_dir))
     gains = catalogue.load_tuned_gains()
+    # sins-tilt's compiled loop is loaded once per process (as `orinet serve` does at start-up): not in a
+    # method's time; the `orinet evaluate` process times below include it
+    from service.core import tilt_kernel
+
+    print(f"tilt_kernel.warm(): {tilt_kernel.warm():.2f} s (numba: the compiled loop loaded or compiled)", flush=True)
     rows = []
     for m in a.methods.split(","):
         load0 = _load()
