@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import uvicorn
 
 from service.api.app import create_app
+from service.api.runtime.ws_protocol import DirectWSProtocol
 from service.api.settings import Settings
 
 START_TIMEOUT_S = 10.0
@@ -54,7 +55,7 @@ def running_server(settings: Settings | None = None, log_level: str = "warning",
     config = uvicorn.Config(
         app,
         log_level=log_level,
-        ws="websockets-sansio",
+        ws=DirectWSProtocol,  # as orinet serve
         ws_max_size=settings.ws_max_size_bytes(),
         ws_per_message_deflate=settings.ws_compression,
         lifespan="on",

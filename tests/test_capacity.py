@@ -267,18 +267,71 @@ def test_small_classical_pushes_run_on_the_event_loop_large_ones_through_the_wor
     np.testing.assert_array_equal(np.array([g["q"] for g in got]), ref.quat_wxyz)
 
 
-def test_the_server_stops_reading_from_a_client_that_does_not_read_and_answers_everything_later():
+def _stream_frames(settings: Settings, method: str, frames: list[str]) -> tuple[list[str], float]:
+    """Every reply text to `frames` sent one by one (each answered before the next), and how many frames the
+    server answered straight from the protocol's callback (`orinet_direct_frames`)."""
+    with running_server(settings) as s, httpx.Client(base_url=s.url, timeout=10) as http:
+        sid = _create(http, method)
+        direct0 = s.ctx.metrics.direct_frames._value.get()
+        replies = []
+        with ws_connect(s, sid) as ws:
+            recv_json(ws)
+            for fr in frames:
+                ws.send(fr)
+                replies.append(ws.recv(timeout=RECV_TIMEOUT_S))
+        return replies, s.ctx.metrics.direct_frames._value.get() - direct0
+
+
+@pytest.mark.parametrize("method", ["sins-tilt", "orinet:learned-recipe"])
+def test_direct_frames_answer_as_the_reader_and_processor_do(method):
+    """`runtime.ws_protocol`: the same reply texts, byte for byte, with the direct path on (each frame answered
+    from the protocol's callback) and off, through a bad frame (an error frame, in its place) and a
+    one-sample frame; the quaternions equal one offline push."""
+    from service.api.runtime.methods import MethodRegistry
+
+    good = [_frame(k, 10) for k in range(0, 200, 10)]
+    frames = good[:5] + ['{"samples": [{"t_ns": 1, "gyro": [0, 0, 0], "accel": [0, 0, 9.8]}]}'] + good[5:]
+    one = json.loads(_frame(200, 1))["samples"][0]
+    frames.append(json.dumps(one))
+    on, n_direct = _stream_frames(Settings(stream_rate_factor=0.0), method, frames)
+    off, n_off = _stream_frames(Settings(stream_rate_factor=0.0, direct_frames=False), method, frames)
+    assert on == off
+    assert n_off == 0 and n_direct == len(frames) - 1  # all but the bad frame, answered by the other path
+    assert "error" in json.loads(on[5])
+    got = [q for r in on[:5] + on[6:-1] for q in json.loads(r)["quaternions"]] + [json.loads(on[-1])]
+    items = json.loads(_frame(0, 201))["samples"]
+    samples = Samples(np.array([x["t_ns"] for x in items], dtype=np.int64), np.array([x["gyro"] for x in items]),
+                      np.array([x["accel"] for x in items]))
+    reg = MethodRegistry()
+    ref = reg.make_streamer(reg.resolve(method), np.array(Q0), np.zeros(3), None).push(samples)
+    assert [g["t_ns"] for g in got] == ref.t_ns.tolist()
+    np.testing.assert_array_equal(np.array([g["q"] for g in got]), ref.quat_wxyz)
+
+
+def test_direct_frames_leave_throttled_and_worker_frames_to_the_processor():
+    """Over the rate cap (a replay far faster than 2× sensor time, after a 0.05 s burst) and for a push over
+    `inline_push_samples`, frames take the reader/processor path; in order, nothing lost."""
+    frames = [_frame(k, 10) for k in range(0, 400, 10)] + [_frame(400, 300)]
+    replies, n_direct = _stream_frames(Settings(stream_rate_factor=2.0, stream_burst_s=0.05), "sins-tilt", frames)
+    got = [q["t_ns"] for r in replies for q in json.loads(r)["quaternions"]]
+    assert got == [1_000_000_000 + k * PERIOD_NS for k in range(700)]
+    assert 0 < n_direct < len(frames) - 1  # the burst went direct, the throttled rest and the long frame did not
+
+
+@pytest.mark.parametrize(("method", "n", "accel"), [("sins", 2000, False), ("sins-tilt", 50, True)])
+def test_the_server_stops_reading_from_a_client_that_does_not_read_and_answers_everything_later(method, n, accel):
     """asyncio client (its send waits on the transport, its reading is independent of it): the sync client's
-    send holds the connection's lock while blocked, so it could not read later."""
+    send holds the connection's lock while blocked, so it could not read later. Frames of 50 samples are
+    answered directly (`runtime.ws_protocol`) until the transport's buffer is full; then they too wait."""
     import asyncio
 
     from websockets.asyncio.client import connect
 
     settings = Settings(stream_rate_factor=0.0, queue_size=2, max_samples_per_frame=2000)
-    n_frames, n = 200, 2000
-    frames = [_frame(f * n, n, accel=False) for f in range(n_frames)]
+    n_frames = 200
+    frames = [_frame(f * n, n, accel=accel) for f in range(n_frames)]
     with running_server(settings, socket_buffer_bytes=32 * 1024) as s, httpx.Client(base_url=s.url, timeout=10) as http:
-        sid = _create(http, "sins")
+        sid = _create(http, method)
         session = s.ctx.sessions.get(sid)
 
         async def scenario() -> tuple[int, int, list[int]]:

@@ -71,6 +71,11 @@ class Settings(BaseSettings):
         "the learned filter: a few µs a sample) runs on the event loop, not through the inference thread, whose "
         "hand-off costs more than the push; 0: every push goes through the inference thread"
     )
+    direct_frames: bool = Field(
+        True, description="answer a batch frame for an inline push straight from the WebSocket protocol's callback "
+        "when nothing of the connection is queued (runtime.ws_protocol): the same reply, without the hops through "
+        "queues, tasks and Starlette; false: every frame takes the reader/processor path"
+    )
     worker_max_batch: int = Field(1024, ge=1, description="requests the inference worker takes in one round")
     worker_round_samples: int = Field(
         10, ge=1, description="samples one push puts into an inference round; a longer push is carried over to the "

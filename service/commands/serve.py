@@ -44,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from service.api.app import create_app
+    from service.api.runtime.ws_protocol import DirectWSProtocol
     from service.api.settings import Settings
 
     if not 0 < args.port < 65536:
@@ -61,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
             host=args.host,
             port=args.port,
             log_level=args.log_level,
-            ws="websockets-sansio",
+            ws=DirectWSProtocol,  # uvicorn's websockets-sansio, with the direct frames of runtime.ws_protocol
             ws_max_size=settings.ws_max_size_bytes(),
             ws_per_message_deflate=settings.ws_compression,
             proxy_headers=False,

@@ -16,6 +16,10 @@
   send waits while the transport's buffer is full (uvicorn pauses writing), so the processor stops
   taking frames, the read-ahead queue fills, the reader stops reading, and TCP flow control holds
   the client. What was read is applied and answered in order once the client reads again.
+- Direct frames: under `orinet serve`'s protocol (`runtime.ws_protocol`) a frame that needs no waiting
+  (a small push to an inline streamer, within the rate cap, nothing of the connection queued or being
+  answered) is answered in the protocol's callback by `Connection.direct_frame`, the same reply, without
+  the reader, the queue, the processor and Starlette; everything else takes the path above.
 - Speed: a well-formed batch frame is parsed by orjson and checked in one pass over plain lists
   (`_parse_batch_fast`); anything it does not accept is parsed again by the standard library and goes
   through the sample-by-sample checks, which name the error. A batch reply is written by orjson
@@ -42,6 +46,7 @@ from service.api.runtime.durable import short_id
 from service.api.runtime.sessions import Session
 from service.api.runtime.throttle import SensorTimeBucket
 from service.api.runtime.worker import RoundAbandoned, WorkerStopped
+from service.api.runtime.ws_protocol import EXTENSION as DIRECT_FRAMES
 from service.api.schemas import MAX_ABS_ACCEL_M_S2, MAX_ABS_GYRO_RAD_S
 from service.core.streaming import CheckedSamples, Emitted, Samples
 from service.errors import GapError, OriNetError
@@ -317,10 +322,12 @@ class Connection:
         self.pending_warnings: list[str] = []  # raised by a frame, sent with the next reply frame
         self._applied: tuple | None = None  # (op, payload) the last frame gave the streamer, to save
         self._save_due: float | None = None  # time.monotonic() a write-behind save is due; None: nothing unsaved
+        self._idle = False  # the processor waits for a frame: `direct_frame` may answer one at once
         st = ctx.settings
         self.bucket = SensorTimeBucket(st.stream_rate_factor, st.stream_burst_s, st.stream_max_rate_hz)
         self._samples_in = ctx.metrics.samples_in.labels(session.method.name)  # looked up once, not per frame
         self._samples_out = ctx.metrics.samples_out.labels(session.method.name)
+        self._direct = ctx.metrics.direct_frames
 
     def request_close(self, code: int, reason: str) -> None:
         """Ask the connection to close (session deleted, server shutdown). Call on the event loop."""
@@ -378,9 +385,15 @@ class Connection:
         if not await self._send([_dumps(hello), *backlog]):
             return
         reader = asyncio.create_task(self._reader())
+        # the protocol of `runtime.ws_protocol` (orinet serve's): it may answer frames at once (`direct_frame`)
+        proto = (self.ws.scope.get("extensions") or {}).get(DIRECT_FRAMES) if self.ctx.settings.direct_frames else None
+        if proto is not None:
+            proto.direct = self.direct_frame
         try:
             while True:
+                self._idle = True
                 item = await self.queue.get()
+                self._idle = False
                 if self.gone.is_set() or item is _DISCONNECT:
                     break
                 if item is _SAVE:  # (asyncio's timers may fire a clock tick early: no due-time check here)
@@ -396,6 +409,9 @@ class Connection:
                     self.close_with = fatal
                     break
         finally:
+            self._idle = False
+            if proto is not None:
+                proto.direct = None
             reader.cancel()
             with contextlib.suppress(BaseException):
                 await reader
@@ -417,19 +433,23 @@ class Connection:
         """After an applied frame: save now (`durable_save_interval_s` 0), or note it and make sure a save
         follows within the interval (write-behind: a timer puts `_SAVE` in the queue; when the queue is
         full, the next frame past the due time saves)."""
+        if self.ctx.durable is not None and self.ctx.settings.durable_save_interval_s <= 0:
+            op, self._applied = self._applied, None
+            await self._write(frames, op, wait=True)
+            return
+        self._note_save(frames)
+
+    def _note_save(self, frames: list[str]) -> None:
+        """`_save` with a write-behind interval: nothing to wait for."""
         op, self._applied = self._applied, None
         durable = self.ctx.durable
         if durable is None:
             return
-        interval = self.ctx.settings.durable_save_interval_s
-        if interval <= 0:
-            await self._write(frames, op, wait=True)
-            return
         durable.note(self.session, frames, op)
         if self._save_due is None:
-            self._arm(interval)
+            self._arm(self.ctx.settings.durable_save_interval_s)
         elif time.monotonic() >= self._save_due:
-            await self._write()
+            self._write_behind()
 
     def _arm(self, delay_s: float) -> None:
         self._save_due = time.monotonic() + delay_s
@@ -445,6 +465,9 @@ class Connection:
         connection ends) it returns once committed; else the processor goes on at once: a save never holds
         up a stream. When the streamer's lock is busy (a calibration job's `set_bias` this very moment) the
         save is retried within the interval, or, with `wait`, made in a thread that waits for the lock."""
+        if not wait:
+            self._write_behind(frames, op)
+            return
         self._save_due = None
         durable, s = self.ctx.durable, self.session
         durable.note(s, frames, op)
@@ -455,15 +478,24 @@ class Connection:
             return
         try:
             if fut is not None:
-                if wait:
-                    await asyncio.wrap_future(fut)
+                await asyncio.wrap_future(fut)
             elif durable.dirty(s) and not s.durable.get("removed"):  # its streamer was busy
-                if wait:
-                    await asyncio.to_thread(durable.save, s)
-                else:
-                    self._arm(self.ctx.settings.durable_save_interval_s)
+                await asyncio.to_thread(durable.save, s)
         except Exception:  # the writer logged a failed commit; a restore resumes from the save before
             log.debug("session %s: a save failed", short_id(s.session_id), exc_info=True)
+
+    def _write_behind(self, frames: list[str] | None = None, op: tuple | None = None) -> None:
+        """`_write` without waiting: enqueued for the writer thread, or retried within the interval."""
+        self._save_due = None
+        durable, s = self.ctx.durable, self.session
+        durable.note(s, frames, op)
+        try:
+            fut = durable.enqueue(s)
+        except Exception:  # a snapshot that cannot be read or a store that is closed: the stream goes on
+            log.exception("session %s: could not save its state", short_id(s.session_id))
+            return
+        if fut is None and durable.dirty(s) and not s.durable.get("removed"):  # its streamer was busy
+            self._arm(self.ctx.settings.durable_save_interval_s)
 
     async def _stalled(self, exc: RoundAbandoned) -> str:
         """The frame's round was given up (`runtime.watchdog`): back to the last saved state."""
@@ -485,6 +517,89 @@ class Connection:
         frame = error_frame(exc)
         self.ctx.metrics.error_frames.labels(frame["error"]).inc()
         return _dumps(frame)
+
+    def _pushed(self, samples: Samples, internal: CheckedSamples, warnings: list[str]) -> None:
+        """The session's bookkeeping once `internal` (the admitted `samples`) was pushed."""
+        s = self.session
+        self._applied = ("push", internal)
+        s.samples_in += len(samples)
+        s.last_t_ns = int(samples.t_ns[-1])
+        self._samples_in.inc(len(samples))
+        self._warn(warnings)
+
+    def _reply(self, what: str, emitted: Emitted) -> list[str]:
+        """The reply frames to an applied frame of kind `what` that emitted `emitted` (internal t_ns)."""
+        s = self.session
+        self._warn(s.adopt_started(self.ctx.registry.batch_key))  # an AutoStart session that just started
+        if len(emitted):
+            emitted = Emitted(s.timeline.to_original(emitted.t_ns), emitted.quat_wxyz)
+            s.samples_out += len(emitted)
+            s.last_emitted_t_ns = int(emitted.t_ns[-1])
+            s.last_quaternion = np.array(emitted.quat_wxyz[-1])
+            self._samples_out.inc(len(emitted))
+        if what == "batch" and not self.pending_warnings:
+            return [_batch_reply(emitted)]
+        items = _quat_items(emitted)
+        if what == "sample":
+            if items and self.pending_warnings:
+                items[0]["warnings"], self.pending_warnings = self.pending_warnings, []
+            return [_dumps(it) for it in items]
+        reply: dict = {"quaternions": items}
+        if self.pending_warnings:
+            reply["warnings"], self.pending_warnings = self.pending_warnings, []
+        return [_dumps(reply)]
+
+    def direct_frame(self, text: str) -> list[str] | None:
+        """The reply frames to one client text frame, answered at once from the WebSocket protocol's
+        callback (`runtime.ws_protocol`), or None: then the frame takes the reader/processor path, which
+        answers it as before. Answered here only when that path would not wait or hand off, so the
+        frames, replies and saves are those of `_answer` and `_save`: a batch frame of at most
+        `inline_push_samples` for a streamer on the event loop, within the rate cap, while nothing of
+        this connection is queued or being answered (the replies keep their order), with write-behind
+        saves. Nothing is applied before it is sure to answer: a frame the checks refuse, a gap to
+        report, a flushed session go the other way, and are answered there."""
+        s, settings = self.session, self.ctx.settings
+        target = s.target
+        if (not self._idle or not self.queue.empty() or self.gone.is_set() or s.flushed or not target.inline
+                or len(text) * 4 > settings.max_frame_bytes
+                or (self.ctx.durable is not None and settings.durable_save_interval_s <= 0)):
+            return None
+        try:
+            what, samples = parse_frame(text, max_samples=settings.max_samples_per_frame, last_t_ns=s.last_t_ns,
+                                        needs_accel=s.needs_accel, method=s.method.name)
+        except FrameError:
+            return None
+        n = 0 if samples is None else len(samples)
+        if what == "flush" or not 0 < n <= settings.inline_push_samples:
+            return None
+        # The rate cap on the internal axis as it stands: bridging a gap in this frame only shortens the span,
+        # so a frame that fits here is charged nothing below either.
+        shift = s.timeline.shift_ns
+        if not self.bucket.fits(n, int(samples.t_ns[0]) - shift, int(samples.t_ns[-1]) - shift):
+            return None
+        try:
+            admitted = s.timeline.admit(samples.t_ns, s.last_t_ns)
+        except GapError:  # nothing was admitted: the other path reports it
+            return None
+        # from here the frame is applied and answered here, as `_answer` would
+        s.touch()
+        internal = CheckedSamples(admitted.t_ns, samples.gyro_rad_s, samples.accel_m_s2)
+        self.bucket.charge(n, int(internal.t_ns[0]), int(internal.t_ns[-1]))
+        try:
+            with target.lock:
+                emitted = target.streamer.push(internal)
+            self._pushed(samples, internal, admitted.warnings)
+            frames = self._reply(what, emitted)
+        except OriNetError as exc:
+            frames = [self._error(exc)]
+        except Exception as exc:
+            log.exception("session %s: internal error while streaming", short_id(s.session_id))
+            frames = [self._error(exc)]
+            self.request_close(int(CloseCode.INTERNAL), "internal error; the server logged it")
+        if self._applied is not None:
+            self._note_save(frames)
+        self._direct.inc()
+        return frames
 
     async def _answer(self, item: tuple[str, object]) -> tuple[list[str], tuple[int, str] | None]:
         """Reply frames for one client frame, and a close (code, reason) when the connection must end."""
@@ -530,29 +645,8 @@ class Connection:
                     self.ctx.metrics.throttled_s.inc(wait_s)
                     await asyncio.sleep(wait_s)
                 emitted = await self._run(s.target, "push", internal, len(internal))
-                self._applied = ("push", internal)
-                s.samples_in += len(samples)
-                s.last_t_ns = int(samples.t_ns[-1])
-                self._samples_in.inc(len(samples))
-                self._warn(admitted.warnings)
-            self._warn(s.adopt_started(self.ctx.registry.batch_key))  # an AutoStart session that just started
-            if len(emitted):
-                emitted = Emitted(s.timeline.to_original(emitted.t_ns), emitted.quat_wxyz)
-                s.samples_out += len(emitted)
-                s.last_emitted_t_ns = int(emitted.t_ns[-1])
-                s.last_quaternion = np.array(emitted.quat_wxyz[-1])
-                self._samples_out.inc(len(emitted))
-            if what == "batch" and not self.pending_warnings:
-                return [_batch_reply(emitted)], None
-            items = _quat_items(emitted)
-            if what == "sample":
-                if items and self.pending_warnings:
-                    items[0]["warnings"], self.pending_warnings = self.pending_warnings, []
-                return [_dumps(it) for it in items], None
-            reply: dict = {"quaternions": items}
-            if self.pending_warnings:
-                reply["warnings"], self.pending_warnings = self.pending_warnings, []
-            return [_dumps(reply)], None
+                self._pushed(samples, internal, admitted.warnings)
+            return self._reply(what, emitted), None
         except RoundAbandoned as exc:
             return [await self._stalled(exc)], None
         except WorkerStopped as exc:

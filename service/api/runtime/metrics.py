@@ -38,6 +38,11 @@ class Metrics:
             "Seconds WebSocket frames waited for their session's rate cap (ORINET_STREAM_RATE_FACTOR)",
             registry=self.registry,
         )
+        self.direct_frames = Counter(
+            "orinet_direct_frames",
+            "WebSocket frames answered straight from the protocol's callback (runtime.ws_protocol, ORINET_DIRECT_FRAMES)",
+            registry=self.registry,
+        )
         self.jobs = Counter("orinet_jobs", "Jobs finished", ["kind", "status"], registry=self.registry)
 
     def render(self) -> bytes:

@@ -44,10 +44,18 @@ class SensorTimeBucket:
         if not self.enabled or n_samples <= 0:
             return 0.0
         now = self._clock()
-        self._tokens_s = min(self.burst_s, self._tokens_s + (now - self._at) * self.rate_factor)
+        self._tokens_s = self._after(n_samples, first_t_ns, last_t_ns, now)
         self._at = now
+        self._last_t_ns = last_t_ns
+        return 0.0 if self._tokens_s >= 0 else -self._tokens_s / self.rate_factor
+
+    def fits(self, n_samples: int, first_t_ns: int, last_t_ns: int) -> bool:
+        """Whether `charge` of this frame would return 0 now (nothing is charged)."""
+        return not self.enabled or n_samples <= 0 or self._after(n_samples, first_t_ns, last_t_ns, self._clock()) >= 0
+
+    def _after(self, n_samples: int, first_t_ns: int, last_t_ns: int, now: float) -> float:
+        """The tokens left once this frame is charged at `now`."""
+        tokens_s = min(self.burst_s, self._tokens_s + (now - self._at) * self.rate_factor)
         since = self._last_t_ns if self._last_t_ns is not None else first_t_ns
         sensor_s = max(0, last_t_ns - since) * NS_TO_S  # ns → s
-        self._last_t_ns = last_t_ns
-        self._tokens_s -= max(sensor_s, n_samples / self.max_rate_hz)
-        return 0.0 if self._tokens_s >= 0 else -self._tokens_s / self.rate_factor
+        return tokens_s - max(sensor_s, n_samples / self.max_rate_hz)
