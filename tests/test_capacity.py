@@ -372,3 +372,71 @@ def test_the_server_stops_reading_from_a_client_that_does_not_read_and_answers_e
     assert stalled_sent < n_frames, "the client was never held back"
     assert stalled_in < stalled_sent * n  # frames read ahead or still in the buffers are not applied yet
     assert got == [1_000_000_000 + k * PERIOD_NS for k in range(n_frames * n)]
+
+
+@pytest.mark.parametrize("direct", [True, False])
+def test_a_frame_and_a_close_in_one_read_end_as_they_always_did(direct):
+    """A client's last frame and its close arrive in one read: websockets has seen the close before the frame
+    reaches the app, so the frame is discarded (nothing applied, `last_t_ns` stays) and the close is echoed,
+    with and without direct frames (a direct reply there would have raised inside uvicorn's callback)."""
+    from websockets.client import ClientProtocol
+    from websockets.frames import Opcode
+    from websockets.uri import parse_uri
+
+    with (running_server(Settings(stream_rate_factor=0.0, direct_frames=direct)) as s,
+          httpx.Client(base_url=s.url, timeout=10) as http):
+        sid = _create(http, "sins-tilt")
+        cp = ClientProtocol(parse_uri(f"{s.ws_url}/sessions/{sid}/stream"))
+        with socket.create_connection(("127.0.0.1", s.port), timeout=RECV_TIMEOUT_S) as sock:
+            cp.send_request(cp.connect())
+            sock.sendall(b"".join(cp.data_to_send()))
+            events: list = []
+            while not any(getattr(e, "opcode", None) is Opcode.TEXT for e in events):  # the hello frame
+                cp.receive_data(sock.recv(65536))
+                events += cp.events_received()
+            cp.send_text(_frame(0, 10).encode())
+            cp.send_close(1000)
+            sock.sendall(b"".join(cp.data_to_send()))  # the frame and the close in one write
+            events = []
+            while True:
+                data = sock.recv(65536)
+                if not data:
+                    break
+                cp.receive_data(data)
+                events += cp.events_received()
+        session = s.ctx.sessions.get(sid)
+        assert [e.opcode for e in events] == [Opcode.CLOSE]  # the close echoed, no reply, no error
+        assert session.last_t_ns is None and session.samples_in == 0
+
+
+def test_a_burst_of_small_frames_in_one_read_is_answered_in_order_only_partly_at_once():
+    """20 frames in one write: the protocol answers at most `DIRECT_PER_READ` (8) of one read in its callback,
+    the rest go through the queue (and reading pauses); every reply comes back once, in order."""
+    from websockets.client import ClientProtocol
+    from websockets.frames import Opcode
+    from websockets.uri import parse_uri
+
+    from service.api.runtime.ws_protocol import DIRECT_PER_READ
+
+    with running_server(Settings(stream_rate_factor=0.0)) as s, httpx.Client(base_url=s.url, timeout=10) as http:
+        sid = _create(http, "sins-tilt")
+        cp = ClientProtocol(parse_uri(f"{s.ws_url}/sessions/{sid}/stream"))
+        with socket.create_connection(("127.0.0.1", s.port), timeout=RECV_TIMEOUT_S) as sock:
+            cp.send_request(cp.connect())
+            sock.sendall(b"".join(cp.data_to_send()))
+            texts: list[str] = []
+            while not texts:  # the hello frame
+                cp.receive_data(sock.recv(65536))
+                texts += [bytes(e.data).decode() for e in cp.events_received() if getattr(e, "opcode", None) is Opcode.TEXT]
+            direct0 = s.ctx.metrics.direct_frames._value.get()
+            for k in range(0, 200, 10):
+                cp.send_text(_frame(k, 10).encode())
+            sock.sendall(b"".join(cp.data_to_send()))
+            replies: list[str] = []
+            while len(replies) < 20:
+                cp.receive_data(sock.recv(65536))
+                replies += [bytes(e.data).decode() for e in cp.events_received() if e.opcode is Opcode.TEXT]
+        n_direct = s.ctx.metrics.direct_frames._value.get() - direct0
+    got = [q["t_ns"] for r in replies for q in json.loads(r)["quaternions"]]
+    assert got == [1_000_000_000 + k * PERIOD_NS for k in range(200)]
+    assert DIRECT_PER_READ <= n_direct < 20

@@ -323,6 +323,7 @@ class Connection:
         self._applied: tuple | None = None  # (op, payload) the last frame gave the streamer, to save
         self._save_due: float | None = None  # time.monotonic() a write-behind save is due; None: nothing unsaved
         self._idle = False  # the processor waits for a frame: `direct_frame` may answer one at once
+        self._held = False  # the reader holds a message on its way to the queue (a full queue): not direct then
         st = ctx.settings
         self.bucket = SensorTimeBucket(st.stream_rate_factor, st.stream_burst_s, st.stream_max_rate_hz)
         self._samples_in = ctx.metrics.samples_in.labels(session.method.name)  # looked up once, not per frame
@@ -341,6 +342,7 @@ class Connection:
         try:
             while True:
                 msg = await self.ws.receive()
+                self._held = True
                 kind = msg["type"]
                 if kind == "websocket.disconnect":
                     break
@@ -351,6 +353,7 @@ class Connection:
                 else:
                     item = ("bytes", len(msg.get("bytes") or b""))
                 await self.queue.put(item)  # blocks when full: we stop reading (backpressure)
+                self._held = False
         except (WebSocketDisconnect, RuntimeError):
             pass
         self.gone.set()
@@ -560,32 +563,30 @@ class Connection:
         report, a flushed session go the other way, and are answered there."""
         s, settings = self.session, self.ctx.settings
         target = s.target
-        if (not self._idle or not self.queue.empty() or self.gone.is_set() or s.flushed or not target.inline
-                or len(text) * 4 > settings.max_frame_bytes
+        if (not self._idle or self._held or not self.queue.empty() or self.gone.is_set() or s.flushed
+                or not target.inline or len(text) * 4 > settings.max_frame_bytes
                 or (self.ctx.durable is not None and settings.durable_save_interval_s <= 0)):
             return None
-        try:
+        try:  # nothing is changed until admit commits: any failure before it is the other path's to report
             what, samples = parse_frame(text, max_samples=settings.max_samples_per_frame, last_t_ns=s.last_t_ns,
                                         needs_accel=s.needs_accel, method=s.method.name)
-        except FrameError:
-            return None
-        n = 0 if samples is None else len(samples)
-        if what == "flush" or not 0 < n <= settings.inline_push_samples:
-            return None
-        # The rate cap on the internal axis as it stands: bridging a gap in this frame only shortens the span,
-        # so a frame that fits here is charged nothing below either.
-        shift = s.timeline.shift_ns
-        if not self.bucket.fits(n, int(samples.t_ns[0]) - shift, int(samples.t_ns[-1]) - shift):
-            return None
-        try:
+            n = 0 if samples is None else len(samples)
+            if what == "flush" or not 0 < n <= settings.inline_push_samples:
+                return None
+            # The rate cap on the internal axis as it stands: bridging a gap in this frame only shortens the
+            # span, so a frame that fits here is charged nothing below either.
+            shift = s.timeline.shift_ns
+            if not self.bucket.fits(n, int(samples.t_ns[0]) - shift, int(samples.t_ns[-1]) - shift):
+                return None
             admitted = s.timeline.admit(samples.t_ns, s.last_t_ns)
-        except GapError:  # nothing was admitted: the other path reports it
+        except Exception:  # noqa: BLE001 - FrameError, GapError, or a bug the other path reports: nothing was admitted
             return None
-        # from here the frame is applied and answered here, as `_answer` would
-        s.touch()
-        internal = CheckedSamples(admitted.t_ns, samples.gyro_rad_s, samples.accel_m_s2)
-        self.bucket.charge(n, int(internal.t_ns[0]), int(internal.t_ns[-1]))
+        # from here the frame is applied and answered here, as `_answer` would; this never raises (it runs in
+        # the protocol's callback)
         try:
+            s.touch()
+            internal = CheckedSamples(admitted.t_ns, samples.gyro_rad_s, samples.accel_m_s2)
+            self.bucket.charge(n, int(internal.t_ns[0]), int(internal.t_ns[-1]))
             with target.lock:
                 emitted = target.streamer.push(internal)
             self._pushed(samples, internal, admitted.warnings)
@@ -596,9 +597,12 @@ class Connection:
             log.exception("session %s: internal error while streaming", short_id(s.session_id))
             frames = [self._error(exc)]
             self.request_close(int(CloseCode.INTERNAL), "internal error; the server logged it")
-        if self._applied is not None:
-            self._note_save(frames)
-        self._direct.inc()
+        try:
+            if self._applied is not None:
+                self._note_save(frames)
+            self._direct.inc()
+        except Exception:  # a save that could not be noted: the next one writes the state
+            log.exception("session %s: could not note a save", short_id(s.session_id))
         return frames
 
     async def _answer(self, item: tuple[str, object]) -> tuple[list[str], tuple[int, str] | None]:
