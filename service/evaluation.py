@@ -182,6 +182,35 @@ def safe_file_stem(method: str) -> str:
     return method.replace(":", "_").replace("/", "_")
 
 
+def _run_classical(name: str, a: AlignedSequence, calib_seconds: float, gains, cal, protocol: Protocol) -> np.ndarray:
+    """One classical run, in a worker process of `_classical_pool`."""
+    spec = catalogue.get(name)
+    return catalogue.run_offline(spec, a, calib_seconds, gains, calibration=cal if spec.calibrated else None,
+                                 protocol=protocol)
+
+
+def _classical_pool(names, aligned, calib_seconds, tuned_gains, cals, protocol, workers):
+    """(pool, {(method, sequence): future}) of every classical run submitted to `workers` processes, or
+    (None, {}) for one process. Forked before any model runs here (no onnxruntime threads yet); only for
+    two runs or more."""
+    runs = [(n, a) for n in names if not is_model_method(n) for a in aligned]
+    if workers <= 1 or len(runs) < 2:
+        return None, {}
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from service.core import tilt_kernel
+
+    tilt_kernel.warm()  # once, here: the forked processes inherit sins-tilt's compiled loop
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(runs)), mp_context=multiprocessing.get_context("fork"))
+    pending = {}
+    for n, a in runs:
+        spec = catalogue.get(n)
+        pending[(n, a.name)] = pool.submit(_run_classical, n, a, calib_seconds, catalogue.gains_for(spec, tuned_gains),
+                                           cals.get(a.name), protocol)
+    return pool, pending
+
+
 def evaluate(
     sequences: list[Sequence],
     methods: list[str],
@@ -192,6 +221,7 @@ def evaluate(
     progress: Callable[[str, str, int, int], None] | None = None,
     calibration: Protocol | str = Protocol.GT,
     models_dir: Path | None = None,
+    workers: int = 1,
 ) -> EvaluationResult:
     """Score `methods` on `sequences` (see the module docstring for names).
 
@@ -206,6 +236,9 @@ def evaluate(
     the ground-truth span, measured − true rate) or `rest` (the IMU alone: the rest found in the
     recording; a recording without one is refused with CalibrationError). Every calibrated method, classical
     or learned, gets the same calibration; rows say which in `calibration`.
+    workers: > 1 runs the classical methods' (method, sequence) runs in that many processes (`orinet
+    evaluate --jobs`; the `ahrs` filters are pure Python, one core each), the models in this one; the rows,
+    their order and every number are those of one process. Not for a server's jobs (it forks).
     """
     names = expand_methods(methods, models_dir)
     if tuned_gains is None and any(not is_model_method(n) and catalogue.get(n).tuned for n in names):
@@ -239,35 +272,43 @@ def evaluate(
     if any(not is_model_method(n) and catalogue.get(n).calibrated for n in names):
         cals = {a.name: calibrate(a, protocol, calib_seconds) for a in aligned}
     rows: list[dict] = []
-    for name in names:
-        if is_model_method(name):
-            ests = _run_models(name, aligned, calib_seconds, protocol)
-            rate_hz = _model_rate_hz(name, models_dir)
-            for a, est in zip(aligned, ests):
-                warn = rate_warning(1.0 / median_dt_s(a.t_ns), rate_hz, f"{a.name}")
-                if warn is not None:
-                    warn = f"{name}: {warn}"
-                    result.warnings.append(warn)
+    pool, pending = _classical_pool(names, aligned, calib_seconds, tuned_gains, cals, protocol, workers)
+    try:
+        for name in names:
+            if is_model_method(name):
+                ests = _run_models(name, aligned, calib_seconds, protocol)
+                rate_hz = _model_rate_hz(name, models_dir)
+                for a, est in zip(aligned, ests):
+                    warn = rate_warning(1.0 / median_dt_s(a.t_ns), rate_hz, f"{a.name}")
+                    if warn is not None:
+                        warn = f"{name}: {warn}"
+                        result.warnings.append(warn)
+                    report(a.name, name)
+                    est = np.asarray(est, dtype=float)
+                    if est.shape != a.quat_gt_wxyz.shape:
+                        raise ConfigError(f"{name}: estimate {est.shape} for {a.name}, expected {a.quat_gt_wxyz.shape}")
+                    est = first_state_align(est, a.quat_gt_wxyz)
+                    result.estimates[a.name][name] = est
+                    rows.append(_score_row(a.name, name, est, a.quat_gt_wxyz, calib_seconds,
+                                           [*a.warnings, *([warn] if warn else [])],
+                                           protocol=protocol if calib_seconds > 0 else None))
+                continue
+            spec = catalogue.get(name)
+            gains = catalogue.gains_for(spec, tuned_gains)
+            for a in aligned:
+                if (name, a.name) in pending:
+                    est = pending.pop((name, a.name)).result()
+                else:
+                    est = catalogue.run_offline(spec, a, calib_seconds, gains,
+                                                calibration=cals.get(a.name) if spec.calibrated else None, protocol=protocol)
                 report(a.name, name)
-                est = np.asarray(est, dtype=float)
-                if est.shape != a.quat_gt_wxyz.shape:
-                    raise ConfigError(f"{name}: estimate {est.shape} for {a.name}, expected {a.quat_gt_wxyz.shape}")
-                est = first_state_align(est, a.quat_gt_wxyz)
                 result.estimates[a.name][name] = est
-                rows.append(_score_row(a.name, name, est, a.quat_gt_wxyz, calib_seconds,
-                                       [*a.warnings, *([warn] if warn else [])],
-                                       protocol=protocol if calib_seconds > 0 else None))
-            continue
-        spec = catalogue.get(name)
-        gains = catalogue.gains_for(spec, tuned_gains)
-        for a in aligned:
-            est = catalogue.run_offline(spec, a, calib_seconds, gains, calibration=cals.get(a.name) if spec.calibrated else None,
-                                        protocol=protocol)
-            report(a.name, name)
-            result.estimates[a.name][name] = est
-            rows.append(_score_row(a.name, name, est, a.quat_gt_wxyz, calib_seconds if spec.calibrated else None,
-                                   a.warnings, attitude_only=spec.attitude_only,
-                                   protocol=protocol if spec.calibrated else None))
+                rows.append(_score_row(a.name, name, est, a.quat_gt_wxyz, calib_seconds if spec.calibrated else None,
+                                       a.warnings, attitude_only=spec.attitude_only,
+                                       protocol=protocol if spec.calibrated else None))
+    finally:  # a run that raised: the others are not waited for
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     for ext_name, folder in (external or {}).items():
         for seq in sequences:
             path = Path(folder) / f"{seq.name}.csv"

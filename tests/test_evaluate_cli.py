@@ -184,3 +184,20 @@ def test_evaluate_real_sequence_with_published_row(euroc_root, orinet_published_
     assert rows[("MH_04_difficult", "sins-calibrated")]["theta_d_mean_deg"] == pytest.approx(0.89, abs=0.02)
     assert rows[("MH_04_difficult", "orinet-published")]["theta_d_mean_deg"] == pytest.approx(7.67, abs=0.01)
     assert rows[("mean", "orinet-published")]["sequences"] == 1
+
+
+@pytest.mark.slow
+def test_evaluate_in_two_processes_gives_the_rows_of_one(euroc_root, tmp_path):
+    """`orinet evaluate --jobs 2` (the classical runs in two forked processes, the model here) writes the rows
+    of `--jobs 1`, in the same order, every number equal; `--jobs 0` is refused."""
+    seqs = [str(euroc_root / n) for n in ("MH_04_difficult", "V1_01_easy")]
+    methods = "sins-tilt,orinet:learned-recipe,vqf-calibrated,sins-calibrated"
+    out = {}
+    for jobs in (1, 2):
+        out[jobs] = tmp_path / f"rows{jobs}.json"
+        assert cli.main(["evaluate", *seqs, "--method", methods, "--jobs", str(jobs), "--json", str(out[jobs]),
+                         "--quiet"]) == 0
+    one, two = (json.loads(out[j].read_text())["rows"] for j in (1, 2))
+    assert [(r["sequence"], r["method"]) for r in two] == [(r["sequence"], r["method"]) for r in one]
+    assert two == one and len(one) == 4 * 3
+    assert cli.main(["evaluate", *seqs, "--method", methods, "--jobs", "0", "--quiet"]) != 0

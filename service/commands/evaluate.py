@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -60,6 +61,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--external", action="append", default=[], metavar="NAME=DIR",
                    help="another estimate folder (<SEQ>.csv), scored as method NAME; repeatable")
     p.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
+    p.add_argument("--jobs", type=int, default=min(8, os.cpu_count() or 1), metavar="N",
+                   help="processes for the classical methods' runs (default: this machine's cores, at most 8; "
+                   "1: all in this process); the numbers are the same")
 
 
 def _fmt(v) -> str:
@@ -123,9 +127,11 @@ def run(args: argparse.Namespace) -> int:
             bar.set_postfix_str(f"{seq} {method}")
             bar.update(done - bar.n)
 
+    if args.jobs < 1:
+        raise ConfigError(f"--jobs must be ≥ 1, got {args.jobs}")
     try:
         result = evaluate(sequences, names, args.calib_seconds, args.save_estimates, external, progress=progress,
-                          calibration=args.calibration)
+                          calibration=args.calibration, workers=args.jobs)
     finally:
         if bar is not None:
             bar.close()
