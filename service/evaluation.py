@@ -201,7 +201,8 @@ def _classical_pool(names, aligned, calib_seconds, tuned_gains, cals, protocol, 
 
     from service.core import tilt_kernel
 
-    tilt_kernel.warm()  # once, here: the forked processes inherit sins-tilt's compiled loop
+    if any(n == "sins-tilt" for n, _ in runs):
+        tilt_kernel.warm()  # once, here: the forked processes inherit sins-tilt's compiled loop
     pool = ProcessPoolExecutor(max_workers=min(workers, len(runs)), mp_context=multiprocessing.get_context("fork"))
     pending = {}
     for n, a in runs:
@@ -299,8 +300,7 @@ def evaluate(
                 if (name, a.name) in pending:
                     est = pending.pop((name, a.name)).result()
                 else:
-                    est = catalogue.run_offline(spec, a, calib_seconds, gains,
-                                                calibration=cals.get(a.name) if spec.calibrated else None, protocol=protocol)
+                    est = _run_classical(name, a, calib_seconds, gains, cals.get(a.name), protocol)
                 report(a.name, name)
                 result.estimates[a.name][name] = est
                 rows.append(_score_row(a.name, name, est, a.quat_gt_wxyz, calib_seconds if spec.calibrated else None,

@@ -34,6 +34,17 @@ def _frame(k0: int, n: int, accel: bool = True, t0_ns: int = 1_000_000_000) -> s
     return '{"samples":[' + ",".join(parts) + "]}"
 
 
+def _offline(method: str, n: int) -> Emitted:
+    """One offline push of the samples of `_frame(0, n)` to a fresh streamer of `method` (the reference)."""
+    from service.api.runtime.methods import MethodRegistry
+
+    items = json.loads(_frame(0, n))["samples"]
+    samples = Samples(np.array([x["t_ns"] for x in items], dtype=np.int64), np.array([x["gyro"] for x in items]),
+                      np.array([x["accel"] for x in items]))
+    reg = MethodRegistry()
+    return reg.make_streamer(reg.resolve(method), np.array(Q0), np.zeros(3), None).push(samples)
+
+
 def _create(http: httpx.Client, method: str) -> str:
     r = http.post("/sessions", json={"initial_quaternion": Q0, "method": method})
     assert r.status_code == 201, r.text
@@ -242,7 +253,6 @@ def test_small_classical_pushes_run_on_the_event_loop_large_ones_through_the_wor
     """`Target.inline`: frames of 10 to a light classical streamer (sins-tilt, the learned default's card)
     never reach the inference thread (its round count stays); a 500-sample frame (over
     `inline_push_samples` 100) does; the quaternions of both paths equal one offline push."""
-    from service.api.runtime.methods import MethodRegistry
 
     settings = Settings(stream_rate_factor=0.0, inline_push_samples=100)
     with running_server(settings) as s, httpx.Client(base_url=s.url, timeout=10) as http:
@@ -258,11 +268,7 @@ def test_small_classical_pushes_run_on_the_event_loop_large_ones_through_the_wor
             ws.send(_frame(100, 500))
             got += recv_json(ws)["quaternions"]
             assert s.ctx.worker.rounds > rounds0  # the long one went through the inference thread
-        items = json.loads(_frame(0, 600))["samples"]
-        samples = Samples(np.array([x["t_ns"] for x in items], dtype=np.int64), np.array([x["gyro"] for x in items]),
-                          np.array([x["accel"] for x in items]))
-        reg = MethodRegistry()
-        ref = reg.make_streamer(reg.resolve(method), np.array(Q0), np.zeros(3), None).push(samples)
+    ref = _offline(method, 600)
     assert [g["t_ns"] for g in got] == ref.t_ns.tolist()
     np.testing.assert_array_equal(np.array([g["q"] for g in got]), ref.quat_wxyz)
 
@@ -287,7 +293,6 @@ def test_direct_frames_answer_as_the_reader_and_processor_do(method):
     """`runtime.ws_protocol`: the same reply texts, byte for byte, with the direct path on (each frame answered
     from the protocol's callback) and off, through a bad frame (an error frame, in its place) and a
     one-sample frame; the quaternions equal one offline push."""
-    from service.api.runtime.methods import MethodRegistry
 
     good = [_frame(k, 10) for k in range(0, 200, 10)]
     frames = good[:5] + ['{"samples": [{"t_ns": 1, "gyro": [0, 0, 0], "accel": [0, 0, 9.8]}]}'] + good[5:]
@@ -299,11 +304,7 @@ def test_direct_frames_answer_as_the_reader_and_processor_do(method):
     assert n_off == 0 and n_direct == len(frames) - 1  # all but the bad frame, answered by the other path
     assert "error" in json.loads(on[5])
     got = [q for r in on[:5] + on[6:-1] for q in json.loads(r)["quaternions"]] + [json.loads(on[-1])]
-    items = json.loads(_frame(0, 201))["samples"]
-    samples = Samples(np.array([x["t_ns"] for x in items], dtype=np.int64), np.array([x["gyro"] for x in items]),
-                      np.array([x["accel"] for x in items]))
-    reg = MethodRegistry()
-    ref = reg.make_streamer(reg.resolve(method), np.array(Q0), np.zeros(3), None).push(samples)
+    ref = _offline(method, 201)
     assert [g["t_ns"] for g in got] == ref.t_ns.tolist()
     np.testing.assert_array_equal(np.array([g["q"] for g in got]), ref.quat_wxyz)
 

@@ -1,5 +1,5 @@
 """The SINS family as streamers: exact gyro integration, and integration with an accelerometer tilt
-correction. Pure numpy (plain float maths per sample where the loop is sequential by nature).
+correction. Numpy; `sins-tilt`'s sequential per-sample loop is compiled by numba (`tilt_kernel`).
 
 - `GyroIntegrator` (`sins`, `sins-calibrated`): q_{k+1} = q_k ⊗ exp((ω_k − b)·Δt_k), ω_k held over the
   step k → k+1 (gyro[k] drives k → k+1).

@@ -309,6 +309,12 @@ def _quat_items(emitted: Emitted) -> list[dict]:
 # ----------------------------------------------------------------------------------------------
 
 
+def _inline(target, op: str, payload) -> Emitted:
+    """A push or flush on the event loop (`Target.inline`), under the streamer's lock."""
+    with target.lock:
+        return target.streamer.push(payload) if op == "push" else target.streamer.flush()
+
+
 class Connection:
     """Reader task (bounded queue = backpressure) + a processor that answers frames in order."""
 
@@ -401,7 +407,7 @@ class Connection:
                     break
                 if item is _SAVE:  # (asyncio's timers may fire a clock tick early: no due-time check here)
                     if self._save_due is not None:
-                        await self._write()
+                        self._write_behind()
                     continue
                 frames, fatal = await self._answer(item)
                 if self._applied is not None:  # saved, or noted for the next save (runtime.durable)
@@ -419,7 +425,7 @@ class Connection:
             with contextlib.suppress(BaseException):
                 await reader
             if self._save_due is not None:  # the connection ends: what was noted is written now
-                await self._write(wait=True)
+                await self._write_waiting()
         if self.close_with is not None:
             with contextlib.suppress(Exception):
                 await self.ws.close(*self.close_with)
@@ -428,8 +434,7 @@ class Connection:
         """A push or flush: on the event loop for a light classical streamer and a small push (`Target.inline`,
         `Settings.inline_push_samples`), else through the inference worker."""
         if target.inline and n_samples <= self.ctx.settings.inline_push_samples:
-            with target.lock:
-                return target.streamer.push(payload) if op == "push" else target.streamer.flush()
+            return _inline(target, op, payload)
         return await self.ctx.worker.run(target, op, payload)
 
     async def _save(self, frames: list[str]) -> None:
@@ -438,7 +443,7 @@ class Connection:
         full, the next frame past the due time saves)."""
         if self.ctx.durable is not None and self.ctx.settings.durable_save_interval_s <= 0:
             op, self._applied = self._applied, None
-            await self._write(frames, op, wait=True)
+            await self._write_waiting(frames, op)
             return
         self._note_save(frames)
 
@@ -462,43 +467,46 @@ class Connection:
         with contextlib.suppress(asyncio.QueueFull):
             self.queue.put_nowait(_SAVE)
 
-    async def _write(self, frames: list[str] | None = None, op: tuple | None = None, wait: bool = False) -> None:
-        """The save: the snapshot is read here, on the event loop, between two frames (`Durability.enqueue`),
-        and committed by the store's writer thread. With `wait` (`durable_save_interval_s` 0, and when the
-        connection ends) it returns once committed; else the processor goes on at once: a save never holds
-        up a stream. When the streamer's lock is busy (a calibration job's `set_bias` this very moment) the
-        save is retried within the interval, or, with `wait`, made in a thread that waits for the lock."""
-        if not wait:
-            self._write_behind(frames, op)
-            return
+    def _enqueue(self, frames: list[str] | None = None, op: tuple | None = None) -> tuple[bool, object]:
+        """The save: what a frame did is noted, the snapshot read here, on the event loop, between two frames
+        (`Durability.enqueue`), and handed to the store's writer thread; (False, None) when the snapshot could
+        not be read or the store is closed (the stream goes on), else (True, the commit's future, or None when
+        nothing was queued)."""
         self._save_due = None
         durable, s = self.ctx.durable, self.session
         durable.note(s, frames, op)
         try:
-            fut = durable.enqueue(s)
-        except Exception:  # a snapshot that cannot be read or a store that is closed: the stream goes on
+            return True, durable.enqueue(s)
+        except Exception:
             log.exception("session %s: could not save its state", short_id(s.session_id))
+            return False, None
+
+    def _streamer_was_busy(self) -> bool:
+        """After an enqueue that queued nothing: its streamer's lock was busy (a calibration job's `set_bias`
+        this very moment) and the noted changes still wait."""
+        durable, s = self.ctx.durable, self.session
+        return durable.dirty(s) and not s.durable.get("removed")
+
+    def _write_behind(self, frames: list[str] | None = None, op: tuple | None = None) -> None:
+        """The write-behind save: the processor goes on at once (a save never holds up a stream); a busy
+        streamer's save is retried within the interval."""
+        ok, fut = self._enqueue(frames, op)
+        if ok and fut is None and self._streamer_was_busy():
+            self._arm(self.ctx.settings.durable_save_interval_s)
+
+    async def _write_waiting(self, frames: list[str] | None = None, op: tuple | None = None) -> None:
+        """The save that returns once committed (`durable_save_interval_s` 0, and when the connection ends); a
+        busy streamer's save is made in a thread that waits for its lock."""
+        ok, fut = self._enqueue(frames, op)
+        if not ok:
             return
         try:
             if fut is not None:
                 await asyncio.wrap_future(fut)
-            elif durable.dirty(s) and not s.durable.get("removed"):  # its streamer was busy
-                await asyncio.to_thread(durable.save, s)
+            elif self._streamer_was_busy():
+                await asyncio.to_thread(self.ctx.durable.save, self.session)
         except Exception:  # the writer logged a failed commit; a restore resumes from the save before
-            log.debug("session %s: a save failed", short_id(s.session_id), exc_info=True)
-
-    def _write_behind(self, frames: list[str] | None = None, op: tuple | None = None) -> None:
-        """`_write` without waiting: enqueued for the writer thread, or retried within the interval."""
-        self._save_due = None
-        durable, s = self.ctx.durable, self.session
-        durable.note(s, frames, op)
-        try:
-            fut = durable.enqueue(s)
-        except Exception:  # a snapshot that cannot be read or a store that is closed: the stream goes on
-            log.exception("session %s: could not save its state", short_id(s.session_id))
-            return
-        if fut is None and durable.dirty(s) and not s.durable.get("removed"):  # its streamer was busy
-            self._arm(self.ctx.settings.durable_save_interval_s)
+            log.debug("session %s: a save failed", short_id(self.session.session_id), exc_info=True)
 
     async def _stalled(self, exc: RoundAbandoned) -> str:
         """The frame's round was given up (`runtime.watchdog`): back to the last saved state."""
@@ -587,8 +595,7 @@ class Connection:
             s.touch()
             internal = CheckedSamples(admitted.t_ns, samples.gyro_rad_s, samples.accel_m_s2)
             self.bucket.charge(n, int(internal.t_ns[0]), int(internal.t_ns[-1]))
-            with target.lock:
-                emitted = target.streamer.push(internal)
+            emitted = _inline(target, "push", internal)
             self._pushed(samples, internal, admitted.warnings)
             frames = self._reply(what, emitted)
         except OriNetError as exc:
