@@ -4,7 +4,7 @@ PY ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed
 
-.PHONY: serve test lint venv bench clean replicas
+.PHONY: serve test test-fast check-install lint venv bench clean replicas
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(VENV)/bin/python || $(PY) -m venv $(VENV)
@@ -19,6 +19,17 @@ serve: $(STAMP)
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest -q
+
+# The tier a developer runs often (~3 min): no real server, no real recordings, no torch, no training
+# (the markers are applied by tests/conftest.py).
+FAST := not slow and not server and not euroc and not torch and not train
+test-fast: $(STAMP)
+	$(VENV)/bin/python -m pytest -q -m "$(FAST)"
+
+# The package as a user installs it, in fresh venvs: the wheel with its models and no torch, then every
+# runtime dependency at its stated lower bound (.ci/check_install.sh; CI runs it, make test does not).
+check-install:
+	PY=$(PY) bash .ci/check_install.sh
 
 # Three replicas behind HAProxy sharing a Redis, on loopback (needs the redis-server and haproxy packages).
 replicas: $(STAMP)

@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=1000)
     ap.add_argument("--sequence", default="V1_01_easy")
     ap.add_argument("--frame", type=int, default=1, help="samples per session per round (a classical card only; "
-                    "1: the issue's definition, 10: the service's frames of 10)")
+                    "1: one sample per session per round, 10: the service's frames of 10)")
     a = ap.parse_args(argv)
     aligned = align_sequence(load_sequence(paths.euroc_root() / a.sequence))
     reg = MethodRegistry()

@@ -1,4 +1,4 @@
-"""Capacity and fairness (issue 17): the sessions knee, the fairness run beside floods, offline samples/s.
+"""Capacity and fairness: the sessions knee, the fairness run beside floods, offline samples/s.
 
     .venv/bin/python benchmarks/bench_capacity.py knee --method orinet:tilt-recipe --levels 10,30,60,100,150,200
     .venv/bin/python benchmarks/bench_capacity.py knee --method sins-tilt --plot out/knee_sins-tilt.png
@@ -11,8 +11,8 @@ environment), loopback, one server for the whole run.
 
 knee: for each level, that many sessions stream 200 Hz EuRoC samples in frames of 10 in real time for
 --seconds (`load_ws.run_session`, one asyncio client process), flush, and are *kept* (not deleted): the
-sessions of the earlier levels are still in the table when the next level starts, finished, which is
-what made new sessions 503 before (they no longer count against `max_sessions`). Latency as in
+sessions of the earlier levels are still in the table when the next level starts, finished: a finished
+session must not count against `max_sessions` (else new sessions get 503). Latency as in
 load_ws (due time of the frame → quaternion received, minus the (N−1)-sample lag); the first second of
 each session is left out. Every level checks every t_ns back once, in order; --verify-sessions of them
 are also compared with an offline run of the same samples. Writes a markdown table (stdout, and --md)
@@ -47,10 +47,9 @@ from typing import Self
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "benchmarks"))
+sys.path.insert(0, str(REPO))  # run as a script: the checkout's packages, `benchmarks` among them
 
-import load_ws
+from benchmarks import load_ws
 
 FLOOD_BATCH = 2000
 WARMUP_S = 1.0  # the first second of each session is not counted

@@ -6,7 +6,8 @@ samples at 200 Hz, over N sessions of the default model, in one process. A scrip
 
 Prints µs per frame (wall and CPU). The WebSocket stack (uvicorn, websockets, Starlette) is what
 `benchmarks/profile_ws.py` adds on top; this isolates the code in `service/`. Before/after comparisons
-must run in the same window (this VM's speed changes by up to 2× within an hour): run it on both trees.
+must run in the same window (on a 2-core x86 VM, no GPU, the speed changes by up to 2× within an hour):
+run it on both trees.
 """
 
 from __future__ import annotations
@@ -23,11 +24,9 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "benchmarks"))
+sys.path.insert(0, str(REPO))  # run as a script: the checkout's packages, `benchmarks` among them
 
-import load_ws
-
+from benchmarks import load_ws
 from service.api.runtime.connection import Connection
 from service.api.runtime.context import AppContext
 from service.api.settings import Settings

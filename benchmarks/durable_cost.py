@@ -16,25 +16,24 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "benchmarks"))
-sys.path.insert(0, str(REPO / "tests"))
-from load_ws import imu_stream
-from test_durable import BIAS, Q0, _push, _table
+sys.path.insert(0, str(REPO))  # run as a script: the checkout's packages, `benchmarks` among them
 
+from benchmarks.load_ws import imu_stream
+from benchmarks.session_table import BIAS, Q0, push_frame, session_table
 from service.api.runtime.store import SqliteStore
 
 
 def measure(method: str, frame: int, n: int = 2000) -> tuple[float, float, int]:
     with tempfile.TemporaryDirectory() as tmp:
         store = SqliteStore(Path(tmp) / "s.sqlite")
-        table = _table(store)
+        table = session_table(store)
         s = table.create(method, Q0, BIAS, None)
         st = imu_stream(n)
         times = []
         for a in range(0, n, frame):
             from service.core.streaming import Samples
 
-            _, op = _push(s, Samples(st.t_ns[a:a + frame], st.gyro_rad_s[a:a + frame], st.accel_m_s2[a:a + frame]))
+            _, op = push_frame(s, Samples(st.t_ns[a:a + frame], st.gyro_rad_s[a:a + frame], st.accel_m_s2[a:a + frame]))
             t0 = time.perf_counter()
             table.durable.save(s, ['{"quaternions":[]}'], op)
             times.append(time.perf_counter() - t0)

@@ -1,4 +1,4 @@
-"""Where the remaining error of the calibrated methods comes from (issue 6), measured.
+"""Where the remaining error of the calibrated methods comes from, measured.
 
 Six studies. The first five read the training flights only. The last reads one test flight, V1_01_easy,
 to explain a figure that was already measured; no setting is chosen from it.
@@ -28,7 +28,7 @@ to explain a figure that was already measured; no setting is chosen from it.
     .venv/bin/python benchmarks/error_budget.py [bias|drift|offset|mount|ekf|frame ...] [--plot docs/v1_01_frame.png]
     # all: about 1 min on 2 cores
 
-The figures are in the README, "Where the error is".
+The figures are in docs/results.md, "Where the error is".
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """`orinet estimate` on the IMU CSV alone, scored with `orinet score --align first-state`, against
-`orinet evaluate --calibration rest` for the same method (issue 15's acceptance figure).
+`orinet evaluate --calibration rest` for the same method: what a recording without ground truth costs.
 
     PYTHONPATH=. .venv/bin/python benchmarks/estimate_vs_evaluate.py --method orinet --json out/estimate_vs_evaluate.json
     PYTHONPATH=. .venv/bin/python benchmarks/estimate_vs_evaluate.py --http-only   # POST /estimate = the CLI's rows?
@@ -8,7 +8,7 @@ For each sequence of the EuRoC test split (`split.json`), `mav0/imu0/data.csv` i
 temporary folder (no ground truth beside it), `orinet estimate` runs on it with its defaults (through
 the CLI's `main`, as a user runs it), the output is scored with `orinet score --align first-state`, and
 `orinet evaluate SEQ --method M --calibration rest --calib-seconds 2` runs on the full sequence. Prints
-θ_D mean per sequence and the means; the issue asks estimate ≤ evaluate + 0.3° per sequence.
+θ_D mean per sequence and the means; the target is estimate ≤ evaluate + 0.3° per sequence.
 With `--http` (or `--http-only`, which skips the scoring), the same IMU CSV also goes through
 `POST /estimate` of a real uvicorn on 127.0.0.1 (`tests/server.py`), and the job's `estimate.csv` rows
 are compared with the CLI's, character for character.
@@ -71,10 +71,8 @@ def main_(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     server = None
     if args.http or args.http_only:
-        sys.path.insert(0, str(ROOT / "tests"))
-        from server import running_server
-
         from service.api.settings import Settings
+        from tests.server import running_server
 
         server_cm = running_server(Settings())
         server = server_cm.__enter__()

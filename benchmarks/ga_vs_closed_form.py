@@ -1,9 +1,9 @@
 """GA bias (the network's calibration) beside the closed-form bias of calibrated SINS, per training sequence.
 
-Issue 4 asks for both on each EuRoC training sequence. The closed-form b is the mean of measured − true
-rate over the first S s (BASELINES.md). The GA's b is what remains after what the network learned of
-this IMU's bias (the model takes the gyro as recorded), so the two are not expected to agree: the
-network's b should be small (the paper found [−0.0019, 0.0027] rad/s).
+The closed-form b is the mean of measured − true rate over the first S s (BASELINES.md). The GA's b
+is what remains after what the network learned of this IMU's bias (the model takes the gyro as
+recorded), so the two are not expected to agree: the network's b should be small (the paper found
+[−0.0019, 0.0027] rad/s).
 
     .venv/bin/python benchmarks/ga_vs_closed_form.py --model compact-residual --seconds 5
 """

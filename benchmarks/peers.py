@@ -1,6 +1,6 @@
 """The two PyPI peers (`service.core.peers`) on the EuRoC test split, with the project's metrics.
 
-Protocol as every calibrated row of the README: bias = `closed_form_bias(aligned, 2.0)` (measured −
+Protocol as every calibrated row of docs/results.md ("Protocol", `gt`): bias = `closed_form_bias(aligned, 2.0)` (measured −
 true rate over the first 2 s of the ground-truth span), metrics of `service.core.metrics.score`.
 
 - `fusion`: Fusion AHRS (NWU, gain 0.5, gyro range 2000 °/s, acceleration rejection 10°, magnetic

@@ -35,10 +35,9 @@ from collections import Counter
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "benchmarks"))
+sys.path.insert(0, str(REPO))  # run as a script: the checkout's packages, `benchmarks` among them
 
-import load_ws
+from benchmarks import load_ws
 
 BUCKETS = ["onnx", "engine", "json decode", "frame checks", "json encode", "worker hand-off", "websocket",
            "bookkeeping", "durable save", "event loop"]

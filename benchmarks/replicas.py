@@ -37,8 +37,10 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "benchmarks"))
-from load_ws import free_port, imu_stream, start_server, stop_server
+if str(REPO) not in sys.path:  # run as a script: the checkout's packages, `benchmarks` among them
+    sys.path.insert(0, str(REPO))
+
+from benchmarks.load_ws import free_port, imu_stream, start_server, stop_server
 
 MAX_WAIT_S = 5.0
 

@@ -1,4 +1,4 @@
-"""Choose the default model on validation data only (issue 6): the tail of each training sequence.
+"""Choose the default model on validation data only: the tail of each training sequence.
 
 The validation part is the one training used for early stopping (`training.windows.split_train_validation`,
 the last 15 % of each Table I training sequence). Each tail becomes its own sequence (IMU samples of the

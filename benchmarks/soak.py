@@ -25,10 +25,9 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "benchmarks"))
+sys.path.insert(0, str(REPO))  # run as a script: the checkout's packages, `benchmarks` among them
 
-import load_ws
+from benchmarks import load_ws
 
 
 async def soak(base: str, pid: int, minutes: float, methods: list[str], slots: int, bad_frames: int,

@@ -1,4 +1,4 @@
-"""Issue 5's acceptance check: 60 s of V1_01_easy streamed over one WebSocket equal `orinet evaluate`.
+"""A live session equals the offline run: 60 s of V1_01_easy over one WebSocket equal `orinet evaluate`.
 
 1. Cut the first 60 s of V1_01_easy's IMU inside the ground-truth span (and the ground truth over the
    same span) into an ASL folder.
@@ -24,11 +24,9 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
+sys.path.insert(0, str(ROOT))  # run as a script: the checkout's packages, `benchmarks` among them
 
-from load_ws import start_server, stop_server
-
+from benchmarks.load_ws import start_server, stop_server
 from service.client import Client, Quaternions
 from service.core.alignment import align_sequence
 from service.formats.estimates import read_estimate_csv

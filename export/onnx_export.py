@@ -30,11 +30,12 @@ import torch
 
 from service import model_eval, paths
 from service.calibration import CalibrationMethod
-from service.core import catalogue
+from service.core import catalogue, imu_profile
 from service.core import models as mdl
 from service.core import quaternion as quat
 from service.core.alignment import align_sequence
 from service.core.gates import Gate
+from service.core.imu_profile import IMU_BLOCK
 from service.errors import DataFormatError, ModelError
 from service.formats.euroc import load_sequence
 from training.model import DQNet, OriNet, load_checkpoint
@@ -392,6 +393,14 @@ _LEARNED_PARTS = {
 }
 
 
+def card_imu_block(root: Path, recordings: list[str], sensor: str = "") -> dict | None:
+    """The card's `imu` block (`service.core.imu_profile.profile`) of the training recordings under `root`,
+    or None when one of them is not there (the card is then written without it)."""
+    if not all((Path(root) / r).is_dir() for r in recordings):
+        return None
+    return imu_profile.profile([align_sequence(load_sequence(Path(root) / r)) for r in recordings], sensor)
+
+
 def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | None = None, euroc_root=None,
                      parity_sequence: str | None = None, real_parity: bool = True,
                      force: bool = False) -> ExportResult:
@@ -410,6 +419,8 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
     spec = catalogue.get(method)
     recipe = doc["recipe"]
     learned = bool(recipe["record"].get("learned", False))
+    root = Path(euroc_root or doc.get("data_root") or paths.euroc_root())
+    imu_block = card_imu_block(root, recipe["recordings"])
     card = mdl.ModelCard(
         name=name, preset="none", variant=mdl.Variant.CLASSICAL.value, window_n=1,
         inputs=mdl.variant_spec(mdl.Variant.CLASSICAL).inputs(spec.needs_accel),
@@ -425,7 +436,8 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
                f"classical: the recipe's winner on these recordings was {method!r} with gains {gains}; no network "
                f"beat it on held-out recordings (training.recipe)"),
         extra={"classical": {"method": method, "gains": gains}, "learned": learned, "source_run": str(src),
-               "exported_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
+               "exported_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+               **({IMU_BLOCK: imu_block} if imu_block is not None else {})},
     )
     parity: dict[str, float] = {}
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -434,7 +446,6 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
         mdl.write_card(tmp, card)
         if real_parity:
             # default: the recordings the recipe ran on (the run notes their root) and the first of them
-            root = Path(euroc_root or doc.get("data_root") or paths.euroc_root())
             parity_sequence = parity_sequence or recipe["recordings"][0]
             if not (root / parity_sequence).is_dir():
                 raise ModelError(f"the check on real data needs the recording {root / parity_sequence} "

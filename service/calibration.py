@@ -306,7 +306,7 @@ def calibrate_segment(
 def calibration_method(model: WindowModel) -> CalibrationMethod:
     """The method `model`'s card asks for: `closed-form` when its `training.calibration_method` says so
     (variant `tilt`: its physics path is calibrated integration, and the GA's bias was worse for it;
-    README "Decisions"), else the GA. In-memory models without a card get the GA."""
+    docs/methods.md "Decisions (and why)"), else the GA. In-memory models without a card get the GA."""
     card = getattr(model, "card", None)
     if getattr(card, "calibration_method", CalibrationMethod.GA.value) == CalibrationMethod.CLOSED_FORM.value:
         return CalibrationMethod.CLOSED_FORM

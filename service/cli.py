@@ -22,7 +22,7 @@ COMMANDS: dict[str, tuple[ModuleType, str]] = {
     "evaluate": (evaluate, "score EuRoC sequences with baselines and models (Tables IV and V)"),
     "estimate": (estimate, "orientation of a recording without ground truth (IMU CSV, ASL folder/zip, ROS bag)"),
     "score": (score, "score an external estimate CSV against ground truth"),
-    "calibrate": (calibrate, "GA gyro-bias calibration of a model on a segment"),
+    "calibrate": (calibrate, "gyro-bias calibration of a model on a segment (the GA, or the closed form)"),
     "serve": (serve, "start the web service"),
 }
 

@@ -26,7 +26,10 @@ anything is sent, so later replies line up with later frames. A server without t
 samples after the session's `last_t_ns`: after a dropped connection, reconnect and resume with the
 whole recording. An error frame raises `StreamError` (its code, the server's message, the sample index
 in the frame and the field when the server names them; `received` holds the quaternions that came
-before it); an HTTP error raises `ApiError` (status, code, message).
+before it); an HTTP error raises `ApiError` (status, code, message); a connection the server closed or
+lost (a shutdown: 1012), met while sending or receiving, raises `StreamClosed` (code, reason; the
+websockets exception is its `__cause__`). Arrays are checked before anything is sent: a non-finite value
+or a wrong shape raises `BadSamples` (a `ValueError` too) naming the array and the first bad sample.
 
 Torch-free and without the server: this module needs numpy, httpx and websockets only (it imports
 nothing of `service.api`).
@@ -80,12 +83,34 @@ class StreamError(SessionError):
 
 
 class StreamClosed(SessionError):
-    """The server closed the connection: `code` and `reason` (`service.api.errors.CloseCode`)."""
+    """The server closed the connection: `code` and `reason` (`service.api.errors.CloseCode`; None when
+    it ended without a close frame). Raised from `send`, `resume` and `flush` whether the close is met
+    sending or receiving; the websockets `ConnectionClosed` is the `__cause__`."""
 
     def __init__(self, code: int | None, reason: str | None):
-        super().__init__(f"the server closed the stream: {code} {reason or ''}".strip())
+        if code is None:
+            text = "the connection to the server ended without a close frame"
+        else:
+            text = f"the server closed the stream: {code} {reason or ''}".strip()
+        super().__init__(text)
         self.code = code
         self.reason = reason
+
+
+def _stream_closed(exc) -> StreamClosed:
+    """`StreamClosed` of a websockets `ConnectionClosed` (what the server sent, if it sent a close frame)."""
+    rcvd = exc.rcvd
+    return StreamClosed(rcvd.code if rcvd else None, rcvd.reason if rcvd else None)
+
+
+class BadSamples(SessionError, ValueError):
+    """Arrays given to `send`/`resume` that cannot be sent: `array` (`t_ns`, `gyro_rad_s`, `accel_m_s2`)
+    and `sample_index` (0-based, in the arrays given; None for a shape error)."""
+
+    def __init__(self, array: str, message: str, sample_index: int | None = None):
+        super().__init__(f"{array}: {message}")
+        self.array = array
+        self.sample_index = sample_index
 
 
 @dataclass
@@ -159,12 +184,29 @@ def session_body(method: str, initial_quaternion, gyro_bias, gate: str | None, a
     return body
 
 
+def _vectors(name: str, values, k: int) -> np.ndarray:
+    """`values` as (k, 3) finite floats; BadSamples naming `name` and the first bad sample otherwise."""
+    try:
+        arr = np.asarray(values, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise BadSamples(name, f"not an array of numbers ({exc})") from None
+    if arr.size != 3 * k:
+        raise BadSamples(name, f"expected ({k}, 3) like t_ns ({k},), got shape {arr.shape}")
+    arr = arr.reshape(k, 3)
+    bad = np.flatnonzero(~np.isfinite(arr).all(axis=1))
+    if bad.size:
+        i = int(bad[0])
+        raise BadSamples(name, f"sample {i} (0-based) is not finite: {arr[i].tolist()} ({bad.size} such sample(s)); "
+                               "JSON carries no NaN or infinity: drop or fill those samples", sample_index=i)
+    return arr
+
+
 def _arrays(t_ns, gyro_rad_s, accel_m_s2) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     t = np.atleast_1d(np.asarray(t_ns))
     if t.ndim != 1 or (t.size and not np.issubdtype(t.dtype, np.integer)):
         raise SessionError(f"t_ns must be a 1-D array of integer nanoseconds, got dtype {t.dtype}, shape {t.shape}")
-    g = np.asarray(gyro_rad_s, dtype=float).reshape(len(t), 3)
-    a = None if accel_m_s2 is None else np.asarray(accel_m_s2, dtype=float).reshape(len(t), 3)
+    g = _vectors("gyro_rad_s", gyro_rad_s, len(t))
+    a = None if accel_m_s2 is None else _vectors("accel_m_s2", accel_m_s2, len(t))
     return t.astype(np.int64), g, a
 
 
@@ -281,10 +323,17 @@ class Stream:
         try:
             return parse_reply(self._ws.recv(timeout=self.timeout_s))
         except ConnectionClosed as exc:
-            rcvd = exc.rcvd
-            raise StreamClosed(rcvd.code if rcvd else None, rcvd.reason if rcvd else None) from None
+            raise _stream_closed(exc) from exc
         except TimeoutError:
             raise SessionError(f"no reply from the server within {self.timeout_s:g} s") from None
+
+    def _send(self, text: str) -> None:
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            self._ws.send(text)
+        except ConnectionClosed as exc:  # the server went away (a shutdown) between two frames
+            raise _stream_closed(exc) from exc
 
     def _backlog_reply(self) -> Quaternions:
         obj = self._recv()
@@ -293,13 +342,15 @@ class Stream:
     def send(self, t_ns, gyro_rad_s, accel_m_s2=None) -> Quaternions:
         """Stream samples (t_ns (K,) int64 increasing after `last_t_ns`; gyro (K, 3) rad/s; accel (K, 3) m/s²
         or None) in batch frames; the quaternions finalised by them, in order. StreamError on an error frame
-        (the frames after it were still sent and answered: a rejected frame leaves the session as it was)."""
+        (the frames after it were still sent and answered: a rejected frame leaves the session as it was);
+        StreamClosed when the connection closes (a server shutdown); BadSamples, before anything is sent,
+        for a NaN/infinity or a wrong shape (the array and the first bad sample named)."""
         frames = encode_frames(t_ns, gyro_rad_s, accel_m_s2, self.frame_samples)
         got = _Collect(frames)
         sent = 0
         while got.answered < len(frames):
             while sent < len(frames) and sent - got.answered < self.in_flight and got.error is None:
-                self._ws.send(frames[sent][1])
+                self._send(frames[sent][1])
                 sent += 1
             if got.answered == sent:  # an error stopped the sending: nothing more in flight
                 break
@@ -322,7 +373,7 @@ class Stream:
 
     def flush(self) -> Quaternions:
         """End the stream: the quaternions still pending (a network's last N − 1 samples)."""
-        self._ws.send(FLUSH_FRAME)
+        self._send(FLUSH_FRAME)
         obj = self._recv()
         if "error" in obj:
             raise StreamError(obj)
@@ -429,10 +480,17 @@ class AsyncStream:
         try:
             return parse_reply(await asyncio.wait_for(self._ws.recv(), self.timeout_s))
         except ConnectionClosed as exc:
-            rcvd = exc.rcvd
-            raise StreamClosed(rcvd.code if rcvd else None, rcvd.reason if rcvd else None) from None
+            raise _stream_closed(exc) from exc
         except TimeoutError:
             raise SessionError(f"no reply from the server within {self.timeout_s:g} s") from None
+
+    async def _send(self, text: str) -> None:
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            await self._ws.send(text)
+        except ConnectionClosed as exc:  # the server went away (a shutdown) between two frames
+            raise _stream_closed(exc) from exc
 
     async def send(self, t_ns, gyro_rad_s, accel_m_s2=None) -> Quaternions:
         """See `Stream.send`."""
@@ -441,7 +499,7 @@ class AsyncStream:
         sent = 0
         while got.answered < len(frames):
             while sent < len(frames) and sent - got.answered < self.in_flight and got.error is None:
-                await self._ws.send(frames[sent][1])
+                await self._send(frames[sent][1])
                 sent += 1
             if got.answered == sent:
                 break
@@ -459,7 +517,7 @@ class AsyncStream:
         return await self.send(t, g, a)
 
     async def flush(self) -> Quaternions:
-        await self._ws.send(FLUSH_FRAME)
+        await self._send(FLUSH_FRAME)
         obj = await self._recv()
         if "error" in obj:
             raise StreamError(obj)

@@ -8,14 +8,16 @@
 The steps, in order:
 1. The rest (`rest`): `auto` (the default) is the rest the `--calibration rest` protocol of
    `orinet evaluate` finds (`segment.find_rest`: the quietest `REST_SECONDS` of the recording's first
-   40 s whose gyro std < 0.04 rad/s and accelerometer std < 0.5 m/s²; none there is a CalibrationError
-   that says to pass `none` or `SECONDS`); `SECONDS` (a number) declares the first SECONDS of the
+   40 s whose gyro std < 0.04 rad/s and accelerometer std < 0.5 m/s²; none there: as `none`, with a
+   warning that says why); `SECONDS` (a number) declares the first SECONDS of the
    recording a rest (a warning when they do not look like one); `none`: no rest.
 2. The gyro bias: the mean gyro over the rest (`segment.rest_bias`) plus the method's learned
    rest-to-flight offset when its model card has one, and, for the methods that use a world up (`tilt`
    models, `sins-tilt`, the calibrated library filters), the up from the mean accelerometer over the
    rest seen from the orientation there: `Estimator.calibrate_rest`, i.e. `calibration.method_calibration`,
-   as the rest protocol computes them. Without a rest: bias 0, up +z.
+   as the rest protocol computes them. Without a rest (`none`, or `auto` finding none, which is a
+   warning, not an error): a model's typical bias of its IMU (`ModelCard.no_rest_bias_rad_s`, the card's
+   `imu` block: on EuRoC's test flights 2.69° mean θ_D where a zero bias gives ~100°), else 0; up +z.
 3. The start (`init`): `accel` (the default) levels the IMU from the mean accelerometer over the rest
    (over the first `LEVEL_SECONDS` without one) with heading 0 (`geometry.level_from_accel`); that is
    the orientation at the rest, carried back to the first sample by integrating gyro − bias
@@ -25,6 +27,9 @@ The steps, in order:
    protocol carries the ground truth's first state.
 4. The estimate: `Estimator(method, q0).update` over every sample from the first, in chunks of
    `CHUNK_SAMPLES` (progress(done, total) in samples after each), then `flush`: one row per sample.
+   What the estimator notes on the way is in the result's `warnings` (and the header): a sample rate
+   more than 20 % from the model card's training rate (`timeline.rate_warning`, the warning sessions,
+   `Estimator` and `orinet evaluate` give), gaps over 10 sample periods.
 
 The bias is always the closed form at rest: a model whose card asks for the GA
 (`training.calibration_method: ga`, the `compact-*` networks) gets the rest's mean gyro here, where
@@ -43,12 +48,15 @@ from service import leaderboard, paths
 from service.core import catalogue
 from service.core import quaternion as quat
 from service.core.geometry import level_from_accel
+from service.core import models as model_store
+from service.core.imu_check import check_imu
 from service.core.models import default_model_name
 from service.core.segment import (
     REST_MAX_ACCEL_STD_M_S2,
     REST_MAX_GYRO_STD_RAD_S,
     Rest,
     find_rest,
+    not_a_rest,
     orientation_at_rest,
     rest_bias,
 )
@@ -56,12 +64,22 @@ from service.core.streaming import Emitted
 from service.core.types import ImuData
 from service.errors import CalibrationError, ConfigError, DataFormatError, ModelError
 from service.estimator import Estimator
+from service.formats.estimates import OutputFormat, columns_note
 
 REST_SECONDS = 2.0  # the rest's length, as `orinet evaluate --calibration rest --calib-seconds 2` finds it
 LEVEL_SECONDS = 0.5  # with --rest none, --init accel levels from the first 0.5 s
 CHUNK_SAMPLES = 10_000  # samples pushed per update (and per progress report)
 INIT_ACCEL = "accel"
 REST_AUTO, REST_NONE = "auto", "none"
+METHOD_AUTO = "auto"  # the default model, or a generic filter for a recording of another IMU
+# Another IMU: with a rest, VQF with its tuned gains (tauAcc 10 s, its motion bias estimation on) from the
+# rest's bias; without one, Madgwick with its tuned gain and a zero bias. Chosen on what `orinet estimate`
+# gives (first-state aligned θ_D mean) on recordings of other IMUs: three TUM-VI rooms (BMI160, no rest)
+# Madgwick 1.50 / 2.14 / 0.86°, VQF tuned 1.96 / 1.99 / 0.92°, VQF's library defaults 8.74 / 6.73 / 1.33°;
+# a simulated 100 and 400 Hz IMU with a rest: VQF tuned 0.70 / 0.42°, Madgwick 0.73 / 0.28°, VQF's
+# defaults 0.70 / 0.37° (tests/test_default_on_other_imus.py).
+FALLBACK_WITH_REST = "vqf-calibrated"
+FALLBACK_WITHOUT_REST = "madgwick-calibrated"
 
 ProgressFn = Callable[[int, int], None]  # (samples done, samples in all)
 
@@ -95,6 +113,8 @@ def check_method(name: str) -> str:
     `orinet:NAME`), else a ConfigError naming them. (Whether orinet:NAME's folder exists is the
     model store's ModelError, listing the installed models.)"""
     n = name.strip()
+    if n == METHOD_AUTO:
+        return n
     if n in catalogue.names():
         if not catalogue.get(n).streams:
             raise ConfigError(f"method {n!r} runs offline only (orinet evaluate); estimate needs one that streams: "
@@ -127,7 +147,8 @@ class EstimateResult:
     t_ns (K,) int64; quat_wxyz (K, 4) unit, body→world; `quat_first_wxyz` the start at t_ns[0];
     `rest` the rest used (None: none) with its t_ns span; `gyro_bias_rad_s` the bias applied (measured =
     true + b), `bias_at_rest_rad_s` the rest's mean gyro before a learned offset; `world_up` the up
-    given to the method (None: it takes none, or +z)."""
+    given to the method (None: it takes none, or +z). `method` is the name asked for (`auto`, `orinet`),
+    `resolved_method` what ran (`orinet:learned-recipe`, or `vqf` where `auto` chose a generic filter)."""
 
     t_ns: np.ndarray
     quat_wxyz: np.ndarray
@@ -141,11 +162,14 @@ class EstimateResult:
     bias_at_rest_rad_s: np.ndarray | None = None
     world_up: np.ndarray | None = None
     warnings: list[str] = field(default_factory=list)
+    resolved_method: str | None = None  # None: `method` itself
 
     def metadata(self) -> dict:
-        """What was done, as JSON-ready fields (the job result, the CSV header)."""
+        """What was done, as JSON-ready fields (the job result, the CSV header). `method`: as asked;
+        `resolved_method`: what ran (the model `orinet` resolved to)."""
         out: dict = {
             "method": self.method,
+            "resolved_method": self.resolved_method or self.method,
             "init": self.init,
             "rest": str(self.rest_choice),
             "samples": len(self.t_ns),
@@ -161,10 +185,12 @@ class EstimateResult:
             out["world_up"] = [float(v) for v in self.world_up]
         return out
 
-    def header_lines(self) -> list[str]:
-        """`# key: value` lines (without the `#`) saying how the estimate was made."""
+    def header_lines(self, fmt: OutputFormat | str = OutputFormat.ASL) -> list[str]:
+        """`# key: value` lines (without the `#`) saying how the estimate was made; the last before the
+        warnings names the columns of `fmt` (`formats.estimates.columns_note`: quaternions, or roll,
+        pitch, yaw and their Euler convention)."""
         b = [float(v) for v in self.gyro_bias_rad_s]
-        lines = [f"method: {self.method}"]
+        lines = [f"method: {self.resolved_method or self.method}"]
         if self.init == INIT_ACCEL:
             where = ("the rest" if self.rest is not None
                      else f"the first {LEVEL_SECONDS:g} s")
@@ -178,7 +204,8 @@ class EstimateResult:
             s0, s1 = self.rest_span_ns
             lines.append(f"rest: {self.rest_choice} (t_ns {s0} to {s1}, {self.rest.stop - self.rest.start} samples)")
         else:
-            lines.append("rest: none (no gyro bias)")
+            lines.append("rest: none (" + ("no gyro bias)" if not np.any(b) else
+                                           "no bias measured: the model's typical bias of its IMU)"))
         lines.append(f"gyro bias [rad/s] (measured = true + b): {b[0]!r},{b[1]!r},{b[2]!r}")
         if self.bias_at_rest_rad_s is not None and not np.array_equal(self.bias_at_rest_rad_s, b):
             r = [float(v) for v in self.bias_at_rest_rad_s]
@@ -186,7 +213,7 @@ class EstimateResult:
         if self.world_up is not None:
             u = [float(v) for v in self.world_up]
             lines.append(f"world up: {u[0]!r},{u[1]!r},{u[2]!r}")
-        lines.append("quaternions: [w, x, y, z] Hamilton, body→world, one row per input sample")
+        lines.append(columns_note(fmt))
         lines += [f"warning: {w}" for w in self.warnings]
         return lines
 
@@ -199,9 +226,8 @@ def _declared_rest(imu: ImuData, seconds: float, warnings: list[str]) -> Rest:
     k = int(np.searchsorted(imu.t_ns, imu.t_ns[0] + round(seconds * 1e9), side="right"))  # s → ns
     if k < 2:
         raise CalibrationError(f"rest {seconds:g}: the first {seconds:g} s hold {k} sample(s); a rest needs at least 2")
-    g_std = _std_norm(imu.gyro_rad_s[:k])
-    a_std = _std_norm(np.linalg.norm(imu.accel_m_s2[:k], axis=1))
-    if g_std >= REST_MAX_GYRO_STD_RAD_S or a_std >= REST_MAX_ACCEL_STD_M_S2:
+    g_std, a_std = _std_norm(imu.gyro_rad_s[:k]), _std_norm(np.linalg.norm(imu.accel_m_s2[:k], axis=1))
+    if not_a_rest(imu.gyro_rad_s[:k], imu.accel_m_s2[:k]) is not None:  # the thresholds find_rest applies
         warnings.append(f"the first {seconds:g} s given as the rest do not look like one: gyro std {g_std:.3f} rad/s, "
                         f"accel std {a_std:.2f} m/s² (a rest found by --rest auto has < {REST_MAX_GYRO_STD_RAD_S} "
                         f"and < {REST_MAX_ACCEL_STD_M_S2})")
@@ -212,8 +238,7 @@ def _find_rest(imu: ImuData) -> Rest:
     try:
         return find_rest(imu, REST_SECONDS)
     except CalibrationError as exc:
-        msg = str(exc).replace("use --calibration gt (with ground truth) or record a rest before the motion",
-                               "pass --rest none (no bias) or --rest SECONDS (the first SECONDS are a rest)")
+        msg = str(exc).replace("; use --calibration gt (with ground truth) or record a rest before the motion", "")
         raise CalibrationError(msg) from None
 
 
@@ -230,29 +255,78 @@ def _check_samples(imu: ImuData, source: str) -> None:
             raise DataFormatError(f"sample {int(bad[0])} (0-based): {name} is not finite", source=source)
 
 
-def estimate(imu: ImuData, method: str = catalogue.MODEL_METHOD, init: str | None = INIT_ACCEL,
+def choose_method(method: str, imu: ImuData, bias_at_rest: np.ndarray | None, has_rest: bool,
+                  warnings: list[str], default_model: str | None = None) -> str:
+    """What `estimate` runs for `method` on `imu` (see the module docstring, step 0): a catalogue method
+    as given; a model, or for `auto` the default model, unless its card's `imu` block says the recording
+    is from another IMU (`imu_check.check_imu`): then `auto` runs `FALLBACK_WITH_REST` (a rest was found
+    or declared) or `FALLBACK_WITHOUT_REST`, and an explicit model runs as asked; either way the reasons
+    go into `warnings`. `default_model`: the default model's name when not `models/DEFAULT`'s (a
+    server's `ORINET_MODEL`)."""
+    auto = method == METHOD_AUTO
+    if not auto and not catalogue.is_model_method(method):
+        return method
+    try:
+        if auto or method == catalogue.MODEL_METHOD:
+            name = default_model or default_model_name()
+        else:
+            name = catalogue.parse_method_name(method).model
+    except ModelError:
+        if auto:  # no default model: the generic filter
+            return FALLBACK_WITH_REST if has_rest else FALLBACK_WITHOUT_REST
+        raise
+    model_method = f"{catalogue.MODEL_METHOD}:{name}" if auto else method
+    card = model_store.read_card(model_store.resolve_model_path(name))
+    profile = card.imu
+    if profile is None:
+        return model_method
+    verdict = check_imu(profile, imu, bias_at_rest, has_graphs=card.classical is None)
+    warnings.extend(f"{n}; the model runs on (a rate off is noted, its learned filter is continuous-time)"
+                    for n in verdict.notes)
+    if verdict.matches:
+        return model_method
+    imu_name = profile.sensor or f"the IMU of model {card.name!r}"
+    why = "; ".join(verdict.reasons)
+    if not auto:
+        warnings.append(f"the recording does not look like {imu_name}: {why}; running {method} as asked")
+        return method
+    fallback = FALLBACK_WITH_REST if has_rest else FALLBACK_WITHOUT_REST
+    warnings.append(f"the recording does not look like {imu_name}, the default model's IMU: {why}; running "
+                    f"{fallback} instead ({'from the bias at the rest' if has_rest else 'with a zero bias'}); "
+                    f"method {catalogue.MODEL_METHOD} forces the model")
+    return fallback
+
+
+def estimate(imu: ImuData, method: str = METHOD_AUTO, init: str | None = INIT_ACCEL,
              rest: str | RestChoice | None = REST_AUTO, progress: ProgressFn | None = None,
-             source: str = "input") -> EstimateResult:
+             source: str = "input", default_model: str | None = None) -> EstimateResult:
     """The orientation at every sample of `imu` (see the module docstring for the steps).
 
-    `method`: a streamable catalogue method, `orinet` (the default model) or `orinet:NAME`; `init`:
-    `accel` or `w,x,y,z`; `rest`: `auto`, `none` or seconds; `source`: the input's name, for errors.
-    ConfigError for a bad option, CalibrationError when `auto` finds no rest, DataFormatError for
-    unusable samples."""
+    `method`: `auto` (the default model, or a generic filter for a recording from another IMU:
+    `choose_method`), a streamable catalogue method, `orinet` (the default model, forced) or
+    `orinet:NAME`; `init`: `accel` or `w,x,y,z`; `rest`: `auto`, `none` or seconds; `source`: the
+    input's name, for errors; `default_model`: as `choose_method`'s. ConfigError for a bad option,
+    DataFormatError for unusable samples."""
     method = check_method(method)
     q_init = parse_init(init)
     choice = rest if isinstance(rest, RestChoice) else RestChoice.parse(rest)
     _check_samples(imu, source)
     warnings: list[str] = []
     found: Rest | None
+    no_rest_reason: str | None = None
     if choice.mode == REST_AUTO:
-        found = _find_rest(imu)
+        try:
+            found = _find_rest(imu)
+        except CalibrationError as exc:  # no rest is not an error: the method's behaviour without one
+            found, no_rest_reason = None, str(exc)
     elif choice.mode == "seconds":
         found = _declared_rest(imu, choice.seconds, warnings)
     else:
         found = None
     t = imu.t_ns
     bias_at_rest = None if found is None else rest_bias(imu.gyro_rad_s[found.start:found.stop])
+    asked = method
+    method = choose_method(method, imu, bias_at_rest, found is not None, warnings, default_model)
     if q_init is None:  # level from the accelerometer, heading 0 at the rest (or over the first 0.5 s)
         if found is not None:
             q_rest = level_from_accel(imu.accel_m_s2[found.start:found.stop])
@@ -279,8 +353,20 @@ def estimate(imu: ImuData, method: str = catalogue.MODEL_METHOD, init: str | Non
     up = None
     if found is not None:
         seg = np.s_[found.start:found.stop]
-        bias = est.calibrate_rest(t[seg], imu.gyro_rad_s[seg], imu.accel_m_s2[seg], quat_wxyz=q_rest)
+        # the rest was checked above (found quiet, or a declared one warned about naming --rest)
+        bias = est.calibrate_rest(t[seg], imu.gyro_rad_s[seg], imu.accel_m_s2[seg], quat_wxyz=q_rest,
+                                  check_rest=False)
         up = est.world_up
+    elif est.no_rest_bias_rad_s is not None:  # no rest: the model's IMU bias (its card's imu block)
+        bias = np.asarray(est.no_rest_bias_rad_s, dtype=float).copy()
+        est.set_bias(bias)
+    if no_rest_reason is not None:
+        how = ("the model's typical bias of its IMU (card imu.gyro_bias_rad_s.mean, "
+               f"[{', '.join(f'{v:.5f}' for v in bias)}] rad/s)" if est.no_rest_bias_rad_s is not None
+               else "no bias (this method knows no IMU bias; the heading drifts with the gyro's bias)")
+        warnings.append(f"no rest found ({no_rest_reason}); running without one, with {how}. A rest the search "
+                        "missed can be declared: rest SECONDS (the first SECONDS of the recording)")
+    seen = len(est.warnings)
     outs: list[Emitted] = []
     total = len(t)
     if progress is not None:
@@ -291,15 +377,18 @@ def estimate(imu: ImuData, method: str = catalogue.MODEL_METHOD, init: str | Non
         if progress is not None:
             progress(j, total)
     outs.append(est.flush())
+    # what the estimator noted on the way (a sample rate far from the model's training rate, gaps): the
+    # warnings a session, `Estimator.run` and `orinet evaluate` give for the same recording
+    warnings += [w for w in est.warnings[seen:] if w not in warnings]
     out = Emitted.concat(outs)
     if len(out) != total or not np.array_equal(out.t_ns, t):
         raise DataFormatError(f"the method emitted {len(out)} states for {total} samples", source=source)
     return EstimateResult(
-        t_ns=t.copy(), quat_wxyz=np.asarray(out.quat_wxyz, dtype=float), method=method, init=init_text,
+        t_ns=t.copy(), quat_wxyz=np.asarray(out.quat_wxyz, dtype=float), method=asked, init=init_text,
         rest_choice=choice, quat_first_wxyz=q_first, rest=found,
         rest_span_ns=None if found is None else (int(t[found.start]), int(t[found.stop - 1])),
         gyro_bias_rad_s=np.asarray(bias, dtype=float), bias_at_rest_rad_s=bias_at_rest, world_up=up,
-        warnings=warnings)
+        warnings=warnings, resolved_method=est.resolved_method)
 
 
 def orientation_covariance(method: str, stddev_deg: float | None = None) -> np.ndarray:

@@ -20,13 +20,15 @@ true + b. A network model lags N−1 samples; `flush()` (or `run`) finalises the
 
 from __future__ import annotations
 
+import warnings as _warnings
+
 import numpy as np
 
 from service.calibration import MethodCalibration, method_calibration
 from service.core import catalogue
 from service.core import models as model_store
 from service.core.engine import Engine
-from service.core.segment import rest_bias
+from service.core.segment import REST_MAX_ACCEL_STD_M_S2, REST_MAX_GYRO_STD_RAD_S, not_a_rest, rest_bias
 from service.core.streaming import Emitted, Samples, Streamer
 from service.core.timeline import OnGap, Timeline, card_rate_hz
 from service.errors import ConfigError
@@ -39,7 +41,8 @@ class Estimator:
     method's gains (default: the tuned ones of `tuned_gains.json`, as sessions use). `world_up`: the up
     (3,) in the frame of `q0_wxyz` for the methods that use one (`sins-tilt`, the calibrated library
     filters, `tilt` models), as `orinet evaluate` measures it on its calibration segment; else +z, or
-    what `calibrate_rest` measures."""
+    what `calibrate_rest` measures. `resolved_method`: what runs (`orinet:NAME` for a model, `orinet`
+    resolved to the default model's NAME; a catalogue method's own name)."""
 
     def __init__(self, method: str = "orinet", q0_wxyz=(1.0, 0.0, 0.0, 0.0), gyro_bias_rad_s=None,
                  gains: dict | None = None, world_up=None):
@@ -47,6 +50,7 @@ class Estimator:
         self._q0 = np.asarray(q0_wxyz, dtype=float).reshape(-1)
         card = None
         name = method.strip()
+        self.resolved_method = name
         if name in catalogue.names():
             spec = catalogue.get(name)
             if not spec.streams:
@@ -56,12 +60,16 @@ class Estimator:
         else:
             model = catalogue.parse_method_name(name).model if catalogue.is_model_method(name) else name
             card = model_store.read_card(model_store.resolve_model_path(model))
+            self.resolved_method = f"{catalogue.MODEL_METHOD}:{card.name}"
             if card.classical is not None:
                 cm, cg = card.classical
                 self._streamer = catalogue.make_streamer(cm, self._q0, gyro_bias_rad_s, **(gains or cg))
             else:
                 self._streamer = Engine(model_store.load_model(model)).open(self._q0, gyro_bias_rad_s)
         self._rest: MethodCalibration = method_calibration(name, card)
+        # the bias to use when none is measured (no rest): the model card's IMU bias, None for a catalogue
+        # method or a card without an `imu` block (then 0)
+        self.no_rest_bias_rad_s: np.ndarray | None = None if card is None else card.no_rest_bias_rad_s
         # gaps over 10 sample periods and a rate more than 20 % from the model card's: noted in `warnings`
         self._timeline = Timeline(OnGap.WARN, expected_rate_hz=card_rate_hz(card))
         self._last_t: int | None = None
@@ -82,15 +90,33 @@ class Estimator:
         """Use this gyro bias (rad/s, (3,)) from the next sample on."""
         self._streamer.set_bias(gyro_bias_rad_s)
 
-    def calibrate_rest(self, t_ns, gyro_rad_s, accel_m_s2=None, quat_wxyz=None) -> np.ndarray:
+    def calibrate_rest(self, t_ns, gyro_rad_s, accel_m_s2=None, quat_wxyz=None, *,
+                       check_rest: bool = True) -> np.ndarray:
         """Bias from a segment at rest (the mean gyro, plus a model's learned rest-to-flight offset) and,
         for the methods that use one, the world up from its accelerometer seen from `quat_wxyz` (default
         the initial orientation); before the first sample, as a session's calibration upload does.
-        Returns the bias applied; the up given is `world_up` afterwards."""
+        Returns the bias applied; the up given is `world_up` afterwards.
+
+        A segment that does not look like a rest (gyro std ≥ 0.04 rad/s or accelerometer-magnitude std ≥
+        0.5 m/s², the thresholds of `orinet estimate --rest auto`) is still used, with a warning: a
+        `UserWarning` and a line in `warnings` (as `orinet estimate --rest SECONDS` over motion warns);
+        its mean gyro is then the motion's mean rate more than the gyro's bias. `check_rest=False`: the
+        caller checked the segment itself (`service.estimation` does)."""
         g = np.asarray(gyro_rad_s, dtype=float)
         if g.ndim != 2 or g.shape[1] != 3 or len(g) < 2 or len(np.atleast_1d(t_ns)) != len(g):
             raise ConfigError(f"calibrate_rest: gyro_rad_s must be (K ≥ 2, 3) like t_ns ({len(np.atleast_1d(t_ns))},), "
                               f"got {g.shape}")
+        if check_rest:
+            acc = None if accel_m_s2 is None else np.asarray(accel_m_s2, dtype=float).reshape(len(g), 3)
+            moving = not_a_rest(g, acc)
+            if moving is not None:
+                g_std, a_std = moving
+                accel = "" if a_std is None else f", accel std {a_std:.2f} m/s²"
+                msg = (f"calibrate_rest: the segment given as a rest does not look like one: gyro std {g_std:.3f} "
+                       f"rad/s{accel} (a rest has < {REST_MAX_GYRO_STD_RAD_S} rad/s and < {REST_MAX_ACCEL_STD_M_S2} "
+                       "m/s²); its mean gyro, used as the bias, is then the motion's mean rate more than the bias")
+                self.warnings.append(msg)
+                _warnings.warn(msg, UserWarning, stacklevel=2)
         bias = self._rest.bias_from_rest(rest_bias(g))
         self._streamer.set_bias(bias)
         up = self._rest.up(accel_m_s2, self._q0 if quat_wxyz is None else quat_wxyz)

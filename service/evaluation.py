@@ -280,10 +280,11 @@ def evaluate(
                 ests = _run_models(name, aligned, calib_seconds, protocol)
                 rate_hz = _model_rate_hz(name, models_dir)
                 for a, est in zip(aligned, ests):
+                    # the row names its method: its warning does not (the run-level copy, for a job's
+                    # `warnings`, does; `orinet evaluate` prints it once)
                     warn = rate_warning(1.0 / median_dt_s(a.t_ns), rate_hz, f"{a.name}")
                     if warn is not None:
-                        warn = f"{name}: {warn}"
-                        result.warnings.append(warn)
+                        result.warnings.append(f"{name}: {warn}")
                     report(a.name, name)
                     est = np.asarray(est, dtype=float)
                     if est.shape != a.quat_gt_wxyz.shape:
@@ -292,7 +293,8 @@ def evaluate(
                     result.estimates[a.name][name] = est
                     rows.append(_score_row(a.name, name, est, a.quat_gt_wxyz, calib_seconds,
                                            [*a.warnings, *([warn] if warn else [])],
-                                           protocol=protocol if calib_seconds > 0 else None))
+                                           protocol=protocol if calib_seconds > 0 or protocol is Protocol.NONE
+                                           else None))
                 continue
             spec = catalogue.get(name)
             gains = catalogue.gains_for(spec, tuned_gains)

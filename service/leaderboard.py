@@ -1,7 +1,7 @@
 """Which method is most accurate, from a measured results file — so the service can say so.
 
 `models/RESULTS.json` is written by `python -m service.leaderboard write` from real `orinet evaluate`
-runs on the EuRoC test split (the README's results table comes from the same file). It holds the
+runs on the EuRoC test split (docs/results.md's tables and the README's summary come from it). It holds the
 mean rows (`sequence == "mean"`) of every method. Nothing here is hard-coded: with no file there is
 no advice.
 
@@ -179,7 +179,7 @@ if __name__ == "__main__":
     import argparse
 
     ap = argparse.ArgumentParser(description="merge `orinet evaluate --json` results into models/RESULTS.json, "
-                                 "or print them as the README's markdown table")
+                                 "or print them as docs/results.md's markdown table")
     ap.add_argument("cmd", choices=["write", "table"])
     ap.add_argument("results", nargs="+", type=Path)
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "models" / RESULTS_NAME)

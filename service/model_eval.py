@@ -22,7 +22,7 @@ Bias method: the GA (the paper's) unless the card's `training.calibration_method
 `closed-form` (under `gt` the mean of measured − true rate over the segment, `segment.closed_form_bias`,
 what calibrated integration uses; under `rest` the mean gyro there). The `tilt` variant says so: on its training flights the GA's 2 s bias
 cost it 1.30° against 0.73° on MH_01_easy with everything else equal (the GA fits the orientation
-error over the segment, which the tilt feedback flattens); README "Decisions".
+error over the segment, which the tilt feedback flattens); docs/methods.md "Decisions (and why)".
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ from service.core.alignment import AlignedSequence
 from service.core.catalogue import parse_method_name
 from service.core.engine import Engine
 from service.core.models import LoadedModel, ModelCard, load_model, read_card, resolve_model_path
-from service.core.segment import Calibration, Protocol, calibrate
+from service.core.segment import WORLD_UP_NONE, Calibration, Protocol, calibrate
 from service.core.streaming import Samples
 from service.errors import ConfigError, ModelError
 
@@ -106,6 +106,8 @@ def run_model_detailed(
             return _run_classical_card(card, aligned_sequences, calib_seconds, protocol)
     lm = model if model is not None else load_model(model_name_of(method))
     rv = lm.card.accel_align_rotvec_rad() if lm.card.takes_world_up else None
+    if protocol is Protocol.NONE:
+        return _run_model_no_rest(lm, aligned_sequences, gate)
     cals = [calibrate(a, protocol, calib_seconds, rv) for a in aligned_sequences] if calib_seconds > 0 else None
     offset = lm.card.rest_bias_offset_rad_s if protocol is Protocol.REST else None
     ups = [c.world_up for c in cals] if (cals is not None and lm.card.takes_world_up) else None
@@ -154,12 +156,34 @@ def run_model_detailed(
     )
 
 
+def _run_model_no_rest(lm: LoadedModel, aligned_sequences: Sequence[AlignedSequence], gate: str | None) -> ModelRun:
+    """The `none` protocol for a model with graphs: its no-rest bias (`ModelCard.no_rest_bias_rad_s`, else
+    0) and, for a graph that takes the world up, +z of the ground-truth world; no GA."""
+    bias = lm.card.no_rest_bias_rad_s
+    biases = [np.zeros(3) if bias is None else bias.copy() for _ in aligned_sequences]
+    ups = [WORLD_UP_NONE.copy() for _ in aligned_sequences] if lm.card.takes_world_up else None
+    t0 = time.perf_counter()
+    engine = Engine(lm, gate)
+    streams = [Samples(a.t_ns, a.gyro_rad_s, a.accel_m_s2 if lm.needs_accel else None) for a in aligned_sequences]
+    outs = engine.run([a.quat_gt_wxyz[0] for a in aligned_sequences], streams, biases, ups)
+    estimates = []
+    for a, out in zip(aligned_sequences, outs):
+        if len(out) != len(a) or not np.array_equal(out.t_ns, a.t_ns):
+            raise ModelError(f"{a.name}: the engine emitted {len(out)} states for {len(a)} samples")
+        estimates.append(out.quat_wxyz)
+    return ModelRun(model=lm.name, estimates=estimates, gyro_biases_rad_s=biases,
+                    calibrations=[None] * len(estimates), gate=engine.gate.value,
+                    extra={"bias_method": "card" if bias is not None else None, "rest_bias_offset_rad_s": None},
+                    engine_seconds_wall=time.perf_counter() - t0, samples=sum(len(a) for a in aligned_sequences))
+
+
 def _run_classical_card(card: ModelCard, aligned_sequences: Sequence[AlignedSequence], calib_seconds: float,
                         protocol: Protocol) -> ModelRun:
-    """A `classical` model folder: its catalogue method with the gains on the card (the recipe's choice)."""
+    """A `classical` model folder: its catalogue method with the gains on the card (the recipe's choice).
+    Under `none` its bias is the card's no-rest bias (`ModelCard.no_rest_bias_rad_s`), else 0."""
     method, gains = card.classical
     spec = catalogue.get(method)
-    if spec.calibrated and calib_seconds <= 0:
+    if spec.calibrated and calib_seconds <= 0 and protocol is not Protocol.NONE:
         raise ConfigError(f"model {card.name!r} is {method!r}, which needs a calibration: give calib_seconds > 0")
     t0 = time.perf_counter()
     ests, biases = [], []
@@ -167,6 +191,7 @@ def _run_classical_card(card: ModelCard, aligned_sequences: Sequence[AlignedSequ
     for a in aligned_sequences:
         cal = (calibrate(a, protocol, calib_seconds, card.accel_align_rotvec_rad(), card.gyro_matrix())
                .with_bias_offset(offset)
+               .with_bias(card.no_rest_bias_rad_s if protocol is Protocol.NONE else None)
                if spec.calibrated else None)
         ests.append(catalogue.run_offline(spec, a, calib_seconds, gains, calibration=cal))
         biases.append(cal.gyro_bias_rad_s if cal is not None else np.zeros(3))

@@ -78,3 +78,83 @@ def http(srv):
 
     with httpx.Client(base_url=srv.url, timeout=20) as c:
         yield c
+
+
+# ---------------------------------------------------------------------------------------------
+# The fast tier (`make test-fast`): markers applied here to each test by what it needs, so that no test
+# file has to remember them. A test is
+# - `server` when it starts a real server (its fixtures include `srv`/`http`, or its code, or a fixture
+#   of its module, calls `running_server` / uvicorn),
+# - `euroc` when it reads the benchmark's recordings or other real data (EuRoC, TUM-VI, the published
+#   estimates),
+# - `torch` when its module imports torch or the torch side of `training`,
+# - `train` when it trains a model (`train_run`, `orinet train`, the recipe).
+# `make test-fast` deselects all four and `slow`; `make test` runs everything.
+
+import inspect  # noqa: E402
+import types  # noqa: E402
+
+_SERVER_FIXTURES = {"srv", "http", "server", "live_server"}
+_DATA_FIXTURES = {"euroc_root", "split", "orinet_published_root", "tumvi_root", "tumvi_raw_root"}
+_SERVER_WORDS = ("running_server(", "start_server(", "uvicorn.run(", "uvicorn.Server(", "orinet serve", '"serve"')
+_DATA_WORDS = ("euroc_path(", "euroc_root(", "tumvi", "published_path(", "BASELINES.md")
+_TRAIN_WORDS = ("train_run(", '"train"', "run_recipe(", "recipe.run(", "fit_learned(", "fit_tilt(")
+_TORCH_MODULES = ("torch", "training.model", "training.train", "training.variants", "training.windows",
+                  "export.onnx_export")
+
+
+def _source(obj) -> str:
+    try:
+        return inspect.getsource(obj)
+    except (OSError, TypeError):
+        return ""
+
+
+def _module_imports_torch(module: types.ModuleType) -> bool:
+    for value in vars(module).values():
+        name = getattr(value, "__module__", None) if not isinstance(value, types.ModuleType) else value.__name__
+        if isinstance(name, str) and any(name == m or name.startswith(m + ".") for m in _TORCH_MODULES):
+            return True
+    return False
+
+
+_module_cache: dict[str, tuple[bool, str]] = {}
+
+
+def _module_facts(module: types.ModuleType) -> tuple[bool, str]:
+    """(imports torch, the module's source) once per module."""
+    key = module.__name__
+    if key not in _module_cache:
+        _module_cache[key] = (_module_imports_torch(module), _source(module))
+    return _module_cache[key]
+
+
+def _fixture_sources(item) -> str:
+    """The source of every fixture the test uses that is defined in its own module (where a module's
+    `srv` fixture starts its server)."""
+    module = item.module
+    out = []
+    for name in getattr(item, "fixturenames", ()):
+        fn = vars(module).get(name)
+        if fn is not None:
+            out.append(_source(getattr(fn, "__wrapped__", fn)))
+    return "\n".join(out)
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    for item in items:
+        module = getattr(item, "module", None)
+        fn = getattr(item, "function", None)
+        if module is None or fn is None:
+            continue
+        fixtures = set(getattr(item, "fixturenames", ()))
+        imports_torch, _ = _module_facts(module)
+        code = _source(fn) + "\n" + _fixture_sources(item)
+        if fixtures & _SERVER_FIXTURES or any(w in code for w in _SERVER_WORDS):
+            item.add_marker(pytest.mark.server)
+        if fixtures & _DATA_FIXTURES or any(w in code for w in _DATA_WORDS):
+            item.add_marker(pytest.mark.euroc)
+        if imports_torch:
+            item.add_marker(pytest.mark.torch)
+        if any(w in code for w in _TRAIN_WORDS):
+            item.add_marker(pytest.mark.train)

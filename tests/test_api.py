@@ -328,7 +328,7 @@ def test_network_calibration_job_runs_the_ga(http):
     assert job["status"] == "done", job
     assert job["result"]["method"] == "ga"
     assert job["progress"]["generation"] >= 1 and job["progress"]["best_fitness"] >= 0
-    # the GA's progress says how far it may go (issue 16): the paper's 50 generations at most
+    # the GA's progress says how far it may go: the paper's 50 generations at most
     assert job["progress"]["generations"] == 50 >= job["progress"]["generation"]
     assert job["result"]["best_fitness"] == pytest.approx(job["progress"]["best_fitness"])
     # the noise mean over the segment is what a perfect fit can see: compare with it
@@ -408,7 +408,7 @@ def test_evaluate_upload_rows_equal_the_function_api_and_plot_is_png(http, excer
     assert by["sins"]["theta_d_mean_deg"] > 10 * by["sins-calibrated"]["theta_d_mean_deg"]
     if tuned:
         assert by["sins-tilt"]["theta_d_mean_deg"] < 3.0  # measured 2.15°; whole sequence 2.41° (BASELINES.md)
-    # progress counts samples (issue 16): every method scores the ground-truth span's samples once
+    # progress counts samples, not runs: every method scores the ground-truth span's samples once
     span = sum(r["samples"] for r in rows if r["sequence"] == "V1_01_first20s") // len(methods.split(","))
     assert job["progress"]["done"] == job["progress"]["total"] == len(methods.split(",")) * span
     assert job["progress"]["unit"] == "samples"
@@ -482,7 +482,7 @@ def test_plot_of_a_calibration_job_is_409(http):
                   json={"samples": [{"t_ns": 1, "gyro": [0, 0, 0]}, {"t_ns": 2, "gyro": [0, 0, 0]}]})
     job = wait_job(http, r.json()["status_url"])
     r = http.get(f"/jobs/{job['job_id']}/plot.png")
-    assert r.status_code == 409 and r.json() == {"detail": "plots exist for evaluation jobs only",
+    assert r.status_code == 409 and r.json() == {"detail": "plots exist for evaluation and estimate jobs only",
                                                  "code": "job_not_ready"}
 
 

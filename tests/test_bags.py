@@ -1,4 +1,4 @@
-"""ROS bags through `orinet estimate` (issue 15): a ROS 2 bag (sqlite3 and mcap) and a ROS 1 bag written
+"""ROS bags through `orinet estimate`: a ROS 2 bag (sqlite3 and mcap) and a ROS 1 bag written
 with `rosbags` from 20 s of EuRoC V1_01_easy give the CSV path's quaternions, and the `--out-bag` copy
 reads back with rosbags carrying them (and everything else of the bag as it was)."""
 

@@ -218,7 +218,7 @@ def test_catalogue_groups():
 
 
 def test_one_exception_per_misuse_set_bias_is_a_session_error():
-    """Issue 12 point 2: a bad bias is the same SessionError from every streamer (engine included)."""
+    """A bad bias is the same SessionError from every streamer (engine included)."""
     q0 = np.array([1.0, 0.0, 0.0, 0.0])
     for name in catalogue.streamable_names():
         st = catalogue.make_streamer(name, q0, np.zeros(3))

@@ -1,4 +1,4 @@
-"""Capacity and fairness (issue 17): the admission rule, the rate cap, the per-round bound, backpressure
+"""Capacity and fairness: the admission rule, the rate cap, the per-round bound, backpressure
 from a client that does not read, and the fast frame paths (they must accept and give exactly what the
 sample-by-sample checks do). The socket tests run a real uvicorn (`tests/server.py`); every wait is bounded."""
 

@@ -1,4 +1,4 @@
-"""Durable sessions (issue 18): a session saved after some frames and restored into a fresh session
+"""Durable sessions: a session saved after some frames and restored into a fresh session
 table (another process, another replica) continues with the very same quaternions as an uninterrupted
 stream, for every streamable method; the SQLite and memory stores; the access log's session ids.
 
@@ -8,45 +8,20 @@ The restart / `kill -9` tests over real sockets are in `tests/test_restart.py`; 
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from service.api.runtime.durable import Durability, short_id
-from service.api.runtime.methods import MethodRegistry
-from service.api.runtime.metrics import Metrics
+from benchmarks.load_ws import imu_stream
+from benchmarks.session_table import BIAS, Q0, push_frame, session_table
+from service.api.runtime.durable import short_id
 from service.api.runtime.middleware import mask_secrets
-from service.api.runtime.sessions import SessionStore
 from service.api.runtime.store import MemoryStore, SqliteStore
 from service.api.settings import Settings
 from service.core.streaming import Emitted, Samples
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "benchmarks"))
-from load_ws import imu_stream
-
-Q0 = np.array([0.06, -0.83, -0.02, -0.55])
-BIAS = np.array([-0.002229, 0.0207, 0.07635])
-
-
-def _table(store, settings: Settings | None = None) -> SessionStore:
-    settings = settings or Settings(state_backend="memory")
-    table = SessionStore(settings, MethodRegistry(settings.model), Metrics())
-    table.durable = Durability(store, settings)
-    return table
-
-
-def _push(s, samples: Samples) -> Emitted:
-    """What the connection does with a frame, without the socket: timeline, streamer, adoption, save."""
-    admitted = s.timeline.admit(samples.t_ns, s.last_t_ns)
-    internal = Samples(admitted.t_ns, samples.gyro_rad_s, samples.accel_m_s2 if s.needs_accel else None)
-    out = s.streamer.push(internal)
-    s.samples_in += len(samples)
-    s.last_t_ns = int(samples.t_ns[-1])
-    s.adopt_started(MethodRegistry.batch_key)
-    return out, ("push", internal)
 
 
 def _frames(n: int, size: int):
@@ -59,7 +34,7 @@ def _run(table, sid_or_spec, frames, save=True):
     s = table.create(**sid_or_spec) if isinstance(sid_or_spec, dict) else table.get(sid_or_spec)
     outs = []
     for f in frames:
-        out, op = _push(s, f)
+        out, op = push_frame(s, f)
         outs.append(out)
         if save:
             table.durable.save(s, [], op)
@@ -88,15 +63,15 @@ def test_a_restored_session_continues_bit_for_bit(spec, tmp_path):
     reads the session back from the SQLite file and streams the rest: the quaternions equal one
     uninterrupted stream's exactly (classical) or within 1e-12 (ONNX: the same batch shapes here)."""
     frames = list(_frames(600, 37))
-    whole_table = _table(MemoryStore())
+    whole_table = session_table(MemoryStore())
     _, whole = _run(whole_table, spec, frames, save=False)
 
     store = SqliteStore(tmp_path / "state.sqlite")
-    first, head = _run(_table(store), spec, frames[:10])
+    first, head = _run(session_table(store), spec, frames[:10])
     sid = first.session_id
     store.close()
     store2 = SqliteStore(tmp_path / "state.sqlite")
-    again = _table(store2)
+    again = session_table(store2)
     restored, rest = _run(again, sid, frames[10:])
     assert restored is not first and restored.last_t_ns == int(frames[-1].t_ns[-1])
     got = Emitted.concat([head, rest])
@@ -111,7 +86,7 @@ def test_a_restored_session_continues_bit_for_bit(spec, tmp_path):
 
 def test_unknown_and_deleted_sessions_are_not_restored(tmp_path):
     store = SqliteStore(tmp_path / "s.sqlite")
-    table = _table(store)
+    table = session_table(store)
     s = table.create("sins", Q0, None, None)
     assert store.get_session(s.session_id) is not None
     table.remove(s.session_id)
@@ -119,7 +94,7 @@ def test_unknown_and_deleted_sessions_are_not_restored(tmp_path):
     from service.api.errors import UnknownSession
 
     with pytest.raises(UnknownSession):
-        _table(store).get(s.session_id)
+        session_table(store).get(s.session_id)
 
 
 def test_session_ids_are_hashed_in_log_lines():
@@ -137,13 +112,13 @@ def test_frames_noted_between_saves_are_written_by_the_next_save(method, tmp_pat
     stream, bit for bit (fusion's state cannot be read: its noted ops are all logged and replayed, in order)."""
     spec = {"method": method, "initial_quaternion": Q0, "gyro_bias_rad_s": BIAS, "gate": None}
     frames = list(_frames(600, 37))
-    _, whole = _run(_table(MemoryStore()), spec, frames, save=False)
+    _, whole = _run(session_table(MemoryStore()), spec, frames, save=False)
     store = SqliteStore(tmp_path / "state.sqlite")
-    table = _table(store)
+    table = session_table(store)
     s = table.create(**spec)
     outs = []
     for k, f in enumerate(frames[:16]):
-        out, op = _push(s, f)
+        out, op = push_frame(s, f)
         outs.append(out)
         table.durable.note(s, [], op)
         assert table.durable.dirty(s)
@@ -152,7 +127,7 @@ def test_frames_noted_between_saves_are_written_by_the_next_save(method, tmp_pat
             assert not table.durable.dirty(s)
     assert store.get_session(s.session_id).last_t_ns == int(frames[14].t_ns[-1])  # frame 15 is not written
     store.close()
-    again = _table(SqliteStore(tmp_path / "state.sqlite"))
+    again = session_table(SqliteStore(tmp_path / "state.sqlite"))
     restored, rest = _run(again, s.session_id, frames[15:])
     assert restored.durable["seq"] == 1 + 3 + (len(frames) - 15)
     got = Emitted.concat([*outs[:15], rest])
@@ -207,11 +182,11 @@ def test_a_save_while_the_streamer_is_busy_is_skipped_and_what_was_noted_kept(ho
 
     monkeypatch.setattr(durable, "STREAMER_LOCK_TIMEOUT_S", 0.05)
     store = MemoryStore()
-    table = _table(store)
+    table = session_table(store)
     s = table.create("sins-tilt", Q0, BIAS, None)
     seq0 = store.get_session(s.session_id).seq
     (f,) = list(_frames(37, 37))
-    _, op = _push(s, f)
+    _, op = push_frame(s, f)
     with s.target.lock:
         if how == "save":
             table.durable.save(s, [], op)
@@ -232,19 +207,19 @@ def test_enqueued_saves_are_committed_in_order_and_a_removed_session_is_not_writ
     thread): three saves between frames land in order (the last one wins, seq + 3); a save already queued
     when its session is removed (`forget` marks it first) is dropped by the writer."""
     store = SqliteStore(tmp_path / "state.sqlite")
-    table = _table(store)
+    table = session_table(store)
     s = table.create("sins-tilt", Q0, BIAS, None)
     seq0 = store.get_session(s.session_id).seq
     futures = []
     *first, last = list(_frames(120, 30))
     for f in first:
-        _push(s, f)
+        push_frame(s, f)
         futures.append(table.durable.enqueue(s))
     for fut in futures:
         fut.result(timeout=10)
     row = store.get_session(s.session_id)
     assert row.seq == seq0 + 3 and row.last_t_ns == s.last_t_ns
-    _push(s, last)
+    push_frame(s, last)
     with table.durable._io_lock:  # the writer cannot commit yet
         fut = table.durable.enqueue(s)
         s.durable["removed"] = True  # what `forget` does before it deletes
@@ -277,7 +252,7 @@ def test_a_waiter_that_gave_up_strands_nobody_and_a_save_after_close_says_so():
     write is committed and every other waiter of the batch is answered. After `close`, a save raises a
     clear error at once instead of waiting for a writer that is gone."""
     store = MemoryStore()
-    table = _table(store)
+    table = session_table(store)
     a, b = (table.create("sins-tilt", Q0, BIAS, None) for _ in range(2))
     seq_a = store.get_session(a.session_id).seq
     import threading

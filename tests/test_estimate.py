@@ -1,5 +1,5 @@
 """`orinet estimate`, `service.estimation.estimate`, the IMU input readers, the estimate writers and
-`orinet score --align` (issue 15), on a 25 s slice of EuRoC V1_01_easy (a rest, then the flight)."""
+`orinet score --align`, on a 25 s slice of EuRoC V1_01_easy (a rest, then the flight)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from service.core import simulate as sim
 from service.core.geometry import level_from_accel, quat_to_rpy
 from service.core.segment import find_rest
 from service.core.types import GroundTruth, ImuData
-from service.errors import CalibrationError, ConfigError, DataFormatError
+from service.errors import ConfigError, DataFormatError
 from service.evaluation import Align, score_estimate
 from service.formats.estimates import Estimate, format_estimate, read_estimate_csv
 from service.formats.euroc import IMU_REL, read_imu_csv
@@ -127,10 +127,13 @@ def test_rest_seconds_declares_the_start_a_rest_and_warns_when_it_moves(v1_imu):
     assert any("do not look like one" in w for w in res.warnings)
 
 
-def test_auto_without_a_rest_is_refused_with_what_to_do(v1_imu):
+def test_auto_without_a_rest_runs_as_none_and_warns_why(v1_imu):
     moving = v1_imu.slice(int(np.searchsorted(v1_imu.t_ns, v1_imu.t_ns[0] + 15 * 10**9)))
-    with pytest.raises(CalibrationError, match="--rest none"):
-        estimation.estimate(moving, FAST)
+    res = estimation.estimate(moving, FAST)
+    assert any(w.startswith("no rest found (") and "no rest of 2 s" in w for w in res.warnings)
+    none = estimation.estimate(moving, FAST, rest="none")
+    np.testing.assert_array_equal(res.quat_wxyz, none.quat_wxyz)
+    np.testing.assert_array_equal(res.gyro_bias_rad_s, none.gyro_bias_rad_s)
 
 
 @pytest.mark.parametrize("text", ["1,2,3", "0,0,0,0", "accelx", "1,nan,0,0"])
@@ -230,14 +233,15 @@ def test_cli_errors_are_specific(v1_csv, tmp_path):
     assert rc == 2 and "unknown method 'nope'" in err and "sins-tilt" in err
 
 
-def test_cli_no_rest_exits_5_saying_what_to_pass(v1_imu, tmp_path):
+def test_cli_without_a_rest_exits_0_and_warns_on_stderr(v1_imu, tmp_path):
     p = tmp_path / "moving.csv"
     k = int(np.searchsorted(v1_imu.t_ns, v1_imu.t_ns[0] + 15 * 10**9))
     rows = [f"{t},{g[0]!r},{g[1]!r},{g[2]!r},{a[0]!r},{a[1]!r},{a[2]!r}" for t, g, a in
             zip(v1_imu.t_ns[k:].tolist(), v1_imu.gyro_rad_s[k:].tolist(), v1_imu.accel_m_s2[k:].tolist())]
     p.write_text("\n".join(rows) + "\n")
     rc, _, err = run_cli("estimate", str(p), "--out", str(tmp_path / "o.csv"), "--method", FAST, "--quiet")
-    assert rc == 5 and "no rest of 2 s" in err and "--rest none" in err
+    assert rc == 0 and "no rest of 2 s" in err and "running without one" in err
+    assert "# warning: no rest found" in (tmp_path / "o.csv").read_text()
     rc, _, err = run_cli("estimate", str(p), "--out", str(tmp_path / "o.csv"), "--method", FAST, "--rest", "none",
                          "--quiet")
     assert rc == 0, err

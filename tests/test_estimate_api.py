@@ -1,5 +1,5 @@
-"""`POST /estimate`, `GET /jobs/{id}/estimate.csv`, `GET /jobs`, `DELETE /jobs/{id}` over a real uvicorn
-(issue 15), and the job store's cancelling."""
+"""`POST /estimate`, `GET /jobs/{id}/estimate.csv`, `GET /jobs`, `DELETE /jobs/{id}` over a real uvicorn,
+and the job store's cancelling."""
 
 from __future__ import annotations
 
@@ -79,7 +79,7 @@ def post(http, name: str, data: bytes, **form) -> dict:
 
 
 def test_post_estimate_defaults_equal_the_cli(http, v1, tmp_path):
-    """The acceptance's second half on a slice: `POST /estimate` with its defaults (the default model,
+    """On a slice: `POST /estimate` with its defaults (the default model,
     init accel, rest auto) gives what `orinet estimate` writes, header included, in asl and tum."""
     csv, imu = v1
     job = post(http, "data.csv", csv.read_bytes())
@@ -149,14 +149,16 @@ def test_post_estimate_errors(http, v1, tmp_path):
     r = http.post("/estimate", files={"imu": ("two.bag", two.read_bytes())})
     assert r.status_code == 422 and r.json()["code"] == "bad_option"
     assert "2 sensor_msgs/Imu topics: /imu0, /imu1" in r.json()["detail"]
-    # a recording that moves from its start: the job fails saying what to pass
+    # a recording that moves from its start: no rest is not an error; the job's warnings say why
     k = int(np.searchsorted(imu.t_ns, imu.t_ns[0] + 15 * 10**9))
     moving = "\n".join(lines[:1] + lines[1 + k:]) + "\n"
     r = http.post("/estimate", files={"imu": ("m.csv", moving.encode())}, data={"method": METHOD})
     job = wait_job(http, r.json()["status_url"])
-    assert job["status"] == "failed" and "--rest none" in job["error"]
+    assert job["status"] == "done", job
+    assert any(w.startswith("no rest found (") and "running without one" in w and "--" not in w
+               for w in job["result"]["warnings"])  # no CLI flag told to an HTTP user
     r = http.get(f"/jobs/{job['job_id']}/estimate.csv")
-    assert r.status_code == 409 and r.json()["code"] == "job_not_ready"
+    assert r.status_code == 200 and "# warning: no rest found" in r.text
 
 
 def test_openapi_lists_the_new_routes(http):

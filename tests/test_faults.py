@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 from server import close_code, recv_json, running_server, ws_connect
 
+from benchmarks.load_ws import Bystander, imu_stream, start_server
 from service import paths
 from service.api.settings import Settings
 from service.core import engine
@@ -29,8 +30,6 @@ from service.core.streaming import Samples
 from service.formats.euroc import GT_REL, IMU_REL
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "benchmarks"))
-from load_ws import Bystander, imu_stream, start_server
 
 UPLOAD_LIMIT = 256 * 1024
 IMU_HEADER = "#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]"
@@ -224,9 +223,9 @@ def test_health_turns_503_stalled_while_a_round_outlasts_the_limit_and_recovers(
 
 
 def test_a_round_that_raises_fails_its_requests_and_the_worker_lives_on():
-    """A batched call that breaks its contract (returns fewer results than sessions) used to end the
-    inference thread, leaving every stream hanging; now its requests get the error and the next
-    request is served. A stopped worker makes /health 503 `stopped`."""
+    """A batched call that breaks its contract (returns fewer results than sessions) fails only its own
+    requests: they get the error, the inference thread lives on (every stream would otherwise hang) and
+    the next request is served. A stopped worker makes /health 503 `stopped`."""
     from service.api.runtime.metrics import Metrics
     from service.api.runtime.worker import InferenceWorker, Target
 

@@ -13,11 +13,9 @@ import contextlib
 import json
 import socket
 import struct
-import sys
 import threading
 import time
 from collections import Counter
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -27,12 +25,10 @@ from hypothesis.errors import Unsatisfiable
 from server import close_code, recv_json, running_server, ws_connect
 from websockets.exceptions import ConnectionClosed
 
+from benchmarks.load_ws import Bystander, SessionPlan, classical_reference, imu_stream
 from service.api.errors import ErrorCode
 from service.api.settings import Settings
 from service.core import engine
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from load_ws import Bystander, SessionPlan, classical_reference, imu_stream
 
 CODES = {c.value for c in ErrorCode}
 MAX_FRAME_BYTES = 64 * 1024
@@ -249,8 +245,9 @@ def test_random_frames_get_one_reply_each_and_the_connection_carries_on(srv, htt
 
 
 def test_huge_and_non_physical_numbers_are_rejected_not_turned_into_nan(srv, http):
-    """1e300 rad/s used to overflow the integrators into NaN quaternions (sent as invalid JSON `NaN`),
-    and a 400-digit integer raised OverflowError (close 1011). Now: bad_sample, nothing applied."""
+    """Numbers no IMU gives are refused before they reach the integrators: 1e300 rad/s would overflow
+    them into NaN quaternions (sent as invalid JSON `NaN`), and a 400-digit integer would raise
+    OverflowError (close 1011). Each gets bad_sample, and nothing is applied."""
     tail = "; the sample was not applied"
     cases = [
         ({"t_ns": 10, "gyro": [1e300, 1e300, 0]},

@@ -3,7 +3,7 @@ offset and output time shift.
 
 Hand-computed cases for the correction, "nothing learned" equal to the library's VQF to the bit, clear
 errors for bad gains, the fit finding a known scale and offset on a simulated IMU, and on real data (TUM-VI's
-three rooms, leave one room out) the figures measured for the README.
+three rooms, leave one room out) learning that beats VQF with nothing learned by a clear margin.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from service.core.alignment import align_sequence
 from service.core.gyro_correction import GyroCorrection
 from service.core.types import GroundTruth, ImuData, Sequence
 from service.errors import ConfigError
+from tests.helpers import require_tumvi
 
 
 def test_the_correction_by_hand():
@@ -94,23 +95,26 @@ def test_the_fit_finds_a_known_scale_and_offset():
     assert gains["output_shift_s"] == pytest.approx(-0.01, abs=1e-3)
 
 
+@pytest.fixture(scope="module")
+def tumvi_root():
+    return require_tumvi()
+
+
 @pytest.mark.slow
-def test_on_tumvi_the_learned_vqf_beats_every_tuned_classical_method():
-    """Real data, known result (measured 2026-12-17): leave one room out over TUM-VI's three rooms, the
-    learned VQF scores 0.877° against 1.120° with nothing learned (the same fold bases, at the card's
-    sampling period) and 1.168° for the best tuned classical candidate (`vqf`, without the calibration;
-    `test_recipe`)."""
-    from service import paths
+def test_on_tumvi_the_learned_vqf_beats_every_tuned_classical_method(tumvi_root):
+    """Real data: leave one room out over TUM-VI's three rooms. Measured: the learned VQF 0.877°, nothing
+    learned 1.120° (the same fold bases, at the card's sampling period), the best tuned classical
+    candidate 1.168° (`vqf` without the calibration, `test_recipe`). Asserted as margins, not those
+    figures: the optimiser's last digits move with the platform's floating point."""
     from training.recipe import learned_vqf_candidate
     from training.windows import load_aligned
 
-    root = paths.euroc_root().parent / "tumvi"
-    names = json.loads((root / "split.json").read_text())["train"]
-    res = learned_vqf_candidate(load_aligned(root, names), 2.0, log=lambda _m: None)
+    names = json.loads((tumvi_root / "split.json").read_text())["train"]
+    res = learned_vqf_candidate(load_aligned(tumvi_root, names), 2.0, log=lambda _m: None)
     off = res.extra["ablation"]["nothing_learned"]["mean_deg"]
-    assert res.mean_deg == pytest.approx(0.877, abs=3e-3)
-    assert off == pytest.approx(1.120, abs=3e-3)
-    assert off - res.mean_deg >= 0.03  # the issue's bar for learning that earns its place
+    assert off < 1.3, off  # the base is a tuned VQF (measured 1.120°)
+    assert off - res.mean_deg >= 0.15, (off, res.mean_deg)  # learning earns its place (measured 0.243°)
+    assert res.mean_deg < 1.0, res.mean_deg  # below every tuned classical candidate (best 1.168°)
     assert res.final["method"] == "vqf" and res.final["gains"]["output_shift_s"] < 0
     assert res.final["gains"]["sample_period_s"] == pytest.approx(0.005016, abs=1e-6)  # TUM-VI's 200 Hz clock
 

@@ -9,17 +9,13 @@ BENCHMARKS.md (`benchmarks/load_ws.py`, `benchmarks/bench_sessions.py`); no timi
 from __future__ import annotations
 
 import re
-import sys
-from pathlib import Path
 
 import pytest
 from server import running_server
 
+from benchmarks import load_ws
 from service.api.settings import Settings
 from service.core import engine
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import load_ws
 
 pytestmark = pytest.mark.slow
 

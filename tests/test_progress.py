@@ -1,4 +1,4 @@
-"""Progress counts samples, not runs (issue 16): `evaluation.evaluate`'s callback and `orinet evaluate`'s bar."""
+"""Progress counts samples, not runs: `evaluation.evaluate`'s callback and `orinet evaluate`'s bar."""
 
 from __future__ import annotations
 

@@ -19,6 +19,7 @@ from service.core import catalogue
 from service.core import simulate as sim
 from service.core.alignment import align_sequence
 from service.formats.euroc import load_sequence
+from tests.helpers import require_tumvi
 
 pytestmark = [pytest.mark.slow, pytest.mark.torch]
 RATE_HZ = 100.0
@@ -143,19 +144,23 @@ def test_without_split_json_or_sequences_every_recording_under_the_root_is_train
     assert training_names(tmp_path, None) == ["A", "B"]
 
 
+@pytest.fixture(scope="module")
+def tumvi_root():
+    return require_tumvi()
+
+
 @pytest.mark.slow
-def test_on_tumvi_the_uncalibrated_vqf_wins():
-    """Real data, known result: on TUM-VI's three rooms (leave one room out, the benchmark's 2 s
-    calibration) VQF without the calibration beats VQF with it, 1.168° against 2.236° (measured here
-    with the same grid, 2026-12-17), so the recipe's classical winner is the uncalibrated `vqf`."""
-    from service import paths
+def test_on_tumvi_the_uncalibrated_vqf_wins(tumvi_root):
+    """Real data: on TUM-VI's three rooms (leave one room out, the benchmark's 2 s calibration) VQF
+    without the calibration beats VQF with it (measured with the recipe's grid: 1.168° against 2.236°),
+    so the recipe's classical winner is the uncalibrated `vqf`. Asserted as margins, not those figures."""
     from training.recipe import RECIPE_UNCALIBRATED, run_recipe
     from training.windows import load_aligned
 
-    root = paths.euroc_root().parent / "tumvi"  # the shared data beside EuRoC
-    names = json.loads((root / "split.json").read_text())["train"]
-    recipe = run_recipe(load_aligned(root, names), 2.0, classical=("vqf-calibrated",), log=lambda _m: None,
+    names = json.loads((tumvi_root / "split.json").read_text())["train"]
+    recipe = run_recipe(load_aligned(tumvi_root, names), 2.0, classical=("vqf-calibrated",), log=lambda _m: None,
                         learned=False, uncalibrated=RECIPE_UNCALIBRATED)
     assert recipe["winner"] == "vqf" and not recipe["learned"]
-    assert recipe["validation"]["vqf"] == pytest.approx(1.168, abs=2e-3)
-    assert recipe["validation"]["vqf-calibrated"] == pytest.approx(2.236, abs=2e-3)
+    v = recipe["validation"]
+    assert v["vqf"] < 1.3, v  # a tuned VQF on these rooms (measured 1.168°)
+    assert v["vqf-calibrated"] - v["vqf"] >= 0.5, v  # the calibration costs VQF clearly (measured 1.07°)

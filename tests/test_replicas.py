@@ -1,4 +1,4 @@
-"""Replicas behind a real HAProxy sharing a real Redis (issue 18, item 3): `benchmarks/replicas.py`
+"""Replicas behind a real HAProxy sharing a real Redis: `benchmarks/replicas.py`
 starts redis-server, three `orinet serve` replicas and haproxy on loopback; one replica is killed
 (SIGKILL) in the middle of six streams. Its sessions continue on the others from the shared state:
 every quaternion once, in order, equal to an uninterrupted stream; no client waits more than 5 s.
@@ -8,13 +8,9 @@ Needs the Debian packages redis-server and haproxy (CI installs them: `.ci/run`)
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import replicas
+from benchmarks import replicas
 
 pytestmark = pytest.mark.skipif(
     bool(replicas.missing_tools()),

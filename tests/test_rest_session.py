@@ -1,4 +1,4 @@
-"""A live session calibrated from a rest reproduces `orinet evaluate --calibration rest` (issue 13).
+"""A live session calibrated from a rest reproduces `orinet evaluate --calibration rest`.
 
 The whole V1_01_easy flight (a test flight; nothing is chosen here) goes through a real uvicorn: the
 session starts at the ground-truth quaternion of the first sample of the span (as the offline protocol

@@ -1,4 +1,4 @@
-"""Sessions and jobs across a restart of `orinet serve` (issue 18), over real sockets.
+"""Sessions and jobs across a restart of `orinet serve`, over real sockets.
 
 - SIGTERM, restart on the same SQLite file: the client reconnects to the same id, reads `last_t_ns`,
   resends only the later samples (`Stream.resume`) and gets exactly the quaternions of an uninterrupted
@@ -13,18 +13,16 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
 
+from benchmarks.load_ws import imu_stream, start_server, stop_server
 from service.client import Client, reply_quaternions
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "benchmarks"))
-from load_ws import imu_stream, start_server, stop_server
 
 Q0 = [0.06, -0.83, -0.02, -0.55]
 BIAS = [-0.002229, 0.0207, 0.07635]

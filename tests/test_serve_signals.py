@@ -7,14 +7,10 @@ process died of it (status −15, i.e. 143 in a shell: `make: *** [Makefile:18: 
 from __future__ import annotations
 
 import signal
-import sys
-from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "benchmarks"))
-from load_ws import start_server
+from benchmarks.load_ws import start_server
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])

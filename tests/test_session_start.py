@@ -1,5 +1,6 @@
 """Sessions without a known start (`initial_quaternion` absent, `auto_calibrate`), gaps (`on_gap`) and rate
-warnings, over a real uvicorn, on hand-computed cases; and the acceptance run on EuRoC V1_01_easy.
+warnings, over a real uvicorn, on hand-computed cases; and on EuRoC V1_01_easy, against the offline rest
+protocol.
 
 Hand-computed: a still IMU rolled by φ levels to q0 = [cos φ/2, sin φ/2, 0, 0]; a rest with gyro = b then
 ω about z for 1 s gives the bias b and a yaw of ω·0.995 s (sins-calibrated holds gyro[k] over k → k+1: 199

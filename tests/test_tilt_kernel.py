@@ -1,4 +1,4 @@
-"""sins-tilt's compiled loop (`service.core.tilt_kernel`, issue 17): the numbers of the plain float maths
+"""sins-tilt's compiled loop (`service.core.tilt_kernel`): the numbers of the plain float maths
 it is written in, to the bit, on real EuRoC data, in any chunking; and a session saved by the service
 before the loop was compiled (its state as per-attribute lists) restores into it and continues exactly."""
 

@@ -1,4 +1,4 @@
-"""The stall watchdog (issue 18, item 4): an inference round past `ORINET_INFERENCE_STALL_ABORT_S` is
+"""The stall watchdog: an inference round past `ORINET_INFERENCE_STALL_ABORT_S` is
 given up. The session whose frame was in it gets an error frame `stalled`, is put back at its last
 saved state (`last_t_ns` unchanged) and, once the client resends, ends exactly as an uninterrupted
 stream; a session queued behind the stall is served by the new inference thread at once, and
@@ -7,20 +7,16 @@ stream; a session queued behind the stall is served by the new inference thread 
 
 from __future__ import annotations
 
-import sys
 import time
-from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
 from server import recv_json, running_server, ws_connect
-
-from service.api.settings import Settings
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from load_ws import imu_stream
 from test_faults import FlakyExact, batch, create, offline_exact
+
+from benchmarks.load_ws import imu_stream
+from service.api.settings import Settings
 
 
 @pytest.mark.parametrize("interval_s", [0.0, 30.0], ids=["save-every-frame", "write-behind"])

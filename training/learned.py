@@ -20,7 +20,7 @@ the sum of squares follows the mean angle, with forward-difference Jacobians who
 rolled out together with every recording at once (`rollout_errors`: numpy, P parameter sets × B
 recordings per step).
 
-Why a recursion with a dozen parameters and not a network (measured, README "Learned filter"): the
+Why a recursion with a dozen parameters and not a network (measured, docs/methods.md "The learned estimator"): the
 LSTM variants were 3–5× worse than calibrated integration on EuRoC, and the tilt variant's network
 correction came out zero; what the data hold that a fixed filter lacks is this IMU's gyro matrix and
 accelerometer alignment, and those a network must otherwise learn implicitly from windows that never

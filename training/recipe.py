@@ -30,7 +30,7 @@ that `orinet export` turns into ONNX graphs; a classical winner as `classical.js
 export` turns into a `classical` model folder (the method and its gains, no graphs) that `orinet:NAME`
 runs. Either way the card's `training.recipe` = {winner, learned, validation: {candidate: mean θ_D}}.
 
-Why the `tilt` fit went wrong on TUM-VI (README "Own IMU"): the alignment R_a is the mean shortest arc
+Why the `tilt` fit went wrong on TUM-VI (docs/studies.md "Why the `tilt` fit went wrong there"): the alignment R_a is the mean shortest arc
 from the low-passed accelerometer direction to the ground-truth up; on handheld recordings the
 low-passed accelerometer still carries the hand's accelerations, so that arc is not a property of the
 sensor, and the fit (5.7° there) pulled every held-out room off. The `tilt-noalign` candidate and the

@@ -1,6 +1,6 @@
 """The `tilt` variant's fitting: a learned accelerometer alignment and the tilt-feedback gains.
 
-Why this variant exists (measured, README "Results"): most of calibrated integration's error on
+Why this variant exists (measured, docs/results.md "Where the error is"): most of calibrated integration's error on
 EuRoC is tilt, and the accelerometer observes tilt; but on every EuRoC sequence the low-passed
 accelerometer direction and the ground-truth "up" seen from the body disagree by a nearly constant
 0.4–1° (`accel_up_offsets`: the same direction, about 0.7° about the body z axis, in 9 of 11
@@ -250,7 +250,7 @@ def fit_run(
 ) -> dict:
     """`orinet train --variant tilt`: fit R_a, choose (calibration length, k, σ) by leave-one-out on the
     training sequences, and write RUN_DIR/best.pt (the checkpoint format of `training.model`) and
-    RUN_DIR/report.json. The LSTM correction stays at its zero initialisation (see README: the learned
+    RUN_DIR/report.json. The LSTM correction stays at its zero initialisation (docs/methods.md "Decisions (and why)": the learned
     part of this variant is the alignment and the gains). Never reads the test list."""
     from training.report import write_report
 

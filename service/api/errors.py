@@ -13,6 +13,7 @@ HTTP statuses (first matching class wins, see `HTTP_MAP`):
 | UnknownSession | 404 | unknown_session |
 | UnknownJob | 404 | unknown_job |
 | JobNotReady | 409 | job_not_ready |
+| ArtifactGone | 410 | artifact_gone |
 | AlreadyConnected | 409 | already_connected |
 | PayloadTooLarge | 413 | payload_too_large |
 | (rate-limit middleware) | 429 | rate_limited |
@@ -65,6 +66,7 @@ class ErrorCode(str, Enum):
     UNKNOWN_SESSION = "unknown_session"
     UNKNOWN_JOB = "unknown_job"
     JOB_NOT_READY = "job_not_ready"
+    ARTIFACT_GONE = "artifact_gone"  # a finished job's CSV or plot, not kept past a restart (or on another replica)
     ALREADY_CONNECTED = "already_connected"
     PAYLOAD_TOO_LARGE = "payload_too_large"
     RATE_LIMITED = "rate_limited"  # answered by the rate-limit middleware (429), not from an exception
@@ -136,6 +138,12 @@ class JobNotReady(OriNetError):
     """The job's output was asked for before the job is done (or the job failed)."""
 
 
+class ArtifactGone(OriNetError):
+    """A finished job's server-side output (an estimate's CSV, a plot's arrays) is no longer held: it is
+    kept in the memory of the process that ran the job only, not with the job's record, so it is gone
+    after a restart (or when another replica ran the job)."""
+
+
 class Busy(OriNetError):
     """Too many jobs queued or running."""
 
@@ -159,6 +167,7 @@ HTTP_MAP: list[tuple[type[BaseException], int, ErrorCode]] = [
     (UnknownSession, 404, ErrorCode.UNKNOWN_SESSION),
     (UnknownJob, 404, ErrorCode.UNKNOWN_JOB),
     (JobNotReady, 409, ErrorCode.JOB_NOT_READY),
+    (ArtifactGone, 410, ErrorCode.ARTIFACT_GONE),
     (AlreadyConnected, 409, ErrorCode.ALREADY_CONNECTED),
     (PayloadTooLarge, 413, ErrorCode.PAYLOAD_TOO_LARGE),
     (SessionLimit, 503, ErrorCode.SESSION_LIMIT),

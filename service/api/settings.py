@@ -13,10 +13,30 @@ CORS is closed unless `ORINET_CORS_ORIGINS` lists origins. A per-client rate lim
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+STATE_FILE = Path("orinet") / "state.sqlite"
+
+
+def default_state_path() -> str:
+    """The SQLite state file when `ORINET_STATE_PATH` is not set: per user, not per working directory
+    (two servers started from one checkout would otherwise share `./orinet-state.sqlite`):
+    `$XDG_STATE_HOME/orinet/state.sqlite` when XDG_STATE_HOME is set to an absolute path (the XDG base
+    directory spec ignores a relative one), else `~/.local/state/orinet/state.sqlite` (and, for a user with
+    no home directory at all, `orinet-state.sqlite` in the working directory, as before). The folder is
+    made when the store opens (`runtime.store.SqliteStore`)."""
+    xdg = os.environ.get("XDG_STATE_HOME", "")
+    if xdg and Path(xdg).is_absolute():
+        return str(Path(xdg) / STATE_FILE)
+    try:
+        return str(Path.home() / ".local" / "state" / STATE_FILE)
+    except RuntimeError:  # no HOME and no passwd entry
+        return "orinet-state.sqlite"
 
 
 class Settings(BaseSettings):
@@ -106,7 +126,12 @@ class Settings(BaseSettings):
         "sqlite", description="where sessions and jobs are kept (runtime.store): a SQLite file (state_path), a Redis "
         "shared by replicas (redis_url), or memory (lost on restart); redis is chosen when redis_url is set"
     )
-    state_path: str = Field("orinet-state.sqlite", description="the SQLite state file (relative: to the working directory)")
+    state_path: str = Field(
+        default_factory=default_state_path,
+        description="the SQLite state file; default per user: $XDG_STATE_HOME/orinet/state.sqlite, else "
+        "~/.local/state/orinet/state.sqlite (not the working directory); ORINET_STATE_PATH overrides it (a "
+        "relative path: to the working directory). Servers that must not share state need different files",
+    )
     redis_url: str | None = Field(None, description="redis://HOST:PORT/DB of the store replicas share")
     replica_id: str = Field("local", description="this replica's name in the job table (its unfinished jobs fail on restart)")
     durable_save_interval_s: float = Field(

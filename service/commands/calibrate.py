@@ -17,6 +17,10 @@ best_fitness and mean_fitness (per generation), seconds, ...}; `--plot` draws be
 `training.rest_bias_offset_rad_s` when it has one, as the service's calibration job computes it
 (the output names both, `bias_at_rest` and `rest_bias_offset`); with `--groundtruth` it is
 `service.core.segment.closed_form_bias` (the mean of measured − true rate), with no offset.
+
+A classical model folder (variant `classical`, e.g. `learned-recipe`: a catalogue method with tuned
+gains, no ONNX graphs) has no network for the GA to run: it is calibrated with the closed form whatever
+its card says (as a classical session's calibration is), and `--method ga` is refused for it.
 """
 
 from __future__ import annotations
@@ -38,7 +42,7 @@ from service.calibration import (
     method_calibration,
 )
 from service.core.alignment import AlignedSequence
-from service.core.models import load_model
+from service.core.models import load_model, read_card, resolve_model_path
 from service.core.segment import closed_form_bias, rest_bias
 from service.errors import ConfigError, DataFormatError
 from service.formats.euroc import read_groundtruth_csv, read_imu_csv
@@ -61,7 +65,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     known.add_argument("--groundtruth", type=Path, metavar="GT.csv", help="EuRoC ground-truth CSV of the segment")
     p.add_argument("--model", help="model folder name under models/ or a path (default: models/DEFAULT)")
     p.add_argument("--method", choices=[m.value for m in CalibrationMethod],
-                   help="ga or closed-form (default: the model card's training.calibration_method)")
+                   help="ga or closed-form (default: the model card's training.calibration_method; "
+                        "closed-form for a classical model folder, which has no graphs for the GA)")
     p.add_argument("--seconds", type=float, default=DEFAULT_SECONDS,
                    help=f"use the first S seconds of the segment (default {DEFAULT_SECONDS:g})")
     p.add_argument("--narrow", action="store_true", help="initial population in [−0.005, 0.005] rad/s (default [−0.5, 0.5])")
@@ -92,6 +97,12 @@ def run(args: argparse.Namespace) -> int:
     if seg.duration_s < args.seconds:
         print(f"note: the segment lasts {seg.duration_s:.2f} s, less than --seconds {args.seconds:g}; using all of it",
               file=sys.stderr)
+    card = read_card(resolve_model_path(args.model))
+    if card.classical is not None:  # no graphs: the closed form, as a classical session calibrates
+        if args.method == CalibrationMethod.GA.value:
+            raise ConfigError(f"--method ga: model {card.name!r} is the classical method {card.classical[0]!r} "
+                              "(no ONNX graphs for the GA to run); use --method closed-form (its default)")
+        return _closed_form(args, _CardOnly(card), seg)
     model = load_model(args.model, intra_op_num_threads=args.threads)
     how = CalibrationMethod(args.method) if args.method else calibration_method(model)
     if how is CalibrationMethod.CLOSED_FORM:
@@ -125,6 +136,14 @@ def run(args: argparse.Namespace) -> int:
         plot_ga_fitness(res.best_fitness_history, res.mean_fitness_history, args.plot,
                         title=f"GA bias calibration, {model.name}, {args.segment.name}")
     return 0
+
+
+class _CardOnly:
+    """A model folder known by its card alone (a classical one: nothing to load), for `_closed_form`."""
+
+    def __init__(self, card):
+        self.card = card
+        self.name = card.name
 
 
 def _closed_form(args: argparse.Namespace, model, seg: CalibrationSegment) -> int:

@@ -48,10 +48,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("sequences", nargs="+", type=Path, metavar="SEQ_DIR", help="ASL sequence folder or .zip")
     p.add_argument("--method", default="all", help="comma-separated method names, or 'all' (default)")
     p.add_argument("--calib-seconds", type=float, default=2.0, help="calibration segment length, s (default 2)")
-    p.add_argument("--calibration", choices=["gt", "rest"], default="gt",
+    p.add_argument("--calibration", choices=["gt", "rest", "none"], default="gt",
                    help="gt (default, the benchmark's): bias = measured − true rate over the first --calib-seconds "
                         "of the ground-truth span; rest (the IMU alone): bias and up from a rest found in the "
-                        "recording's first 40 s (refused when there is none)")
+                        "recording's first 40 s (refused when there is none); none (the IMU alone from its first "
+                        "sample): no bias measured, calibrated filters run with 0, a model with its card's "
+                        "IMU bias. --calib-seconds 0 is different: a raw run, bias 0 for every method")
     p.add_argument("--json", type=Path, metavar="FILE", help='write {"rows": [...]} here')
     p.add_argument("--plot", type=Path, metavar="FILE.png", help="quaternion components vs time, first sequence")
     p.add_argument("--plot-errors", type=Path, metavar="FILE.png",
@@ -140,11 +142,14 @@ def run(args: argparse.Namespace) -> int:
     print()
     print(f"overall (mean over sequences; calibration {args.calibration}, {args.calib_seconds:g} s where used)")
     print(format_table(result.means()))
+    said = set()  # a run-level warning that repeats a row's ("METHOD: " + it) is printed once, with the row's
     for r in per_seq:
         for w in r["warnings"]:
             print(f"warning: {r['sequence']} {r['method']}: {w}", file=sys.stderr)
+            said.add(f"{r['method']}: {w}")
     for w in result.warnings:
-        print(f"warning: {w}", file=sys.stderr)
+        if w not in said:
+            print(f"warning: {w}", file=sys.stderr)
     if args.json is not None:
         write_json(args.json, result)
     if args.plot is not None or args.plot_errors is not None:

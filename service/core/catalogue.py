@@ -298,7 +298,7 @@ _RECORDS: list[MethodSpec] = [
     MethodSpec("vqf-calibrated", "VQF 6D on the calibrated gyro, tuned gains", True, True,
                _vqf_offline("vqf-calibrated"), stream=_library_stream(VqfStreamer, "vqf-calibrated", True),
                tuning_grid={"tauAcc": [1.0, 3.0, 10.0, 30.0], "motionBiasEstEnabled": [True, False]}),
-    # Peers from PyPI (`service.core.peers`). Fusion: the fixed settings (NWU, gain 0.5, 2000 °/s,
+    # Peers from PyPI (`service.core.peers`). Fusion: fixed settings (NWU, gain 0.5, 2000 °/s,
     # acceleration rejection 10°, magnetic rejection 0, recovery 5 s, its own bias corrector), not tuned.
     MethodSpec("fusion", "x-io Fusion AHRS (imufusion), 6-axis, its own gyro bias corrector", True, False,
                _library(run_fusion, "fusion"), stream=_library_stream(FusionStreamer, "fusion", False), gain_names=_FUSION_FIELDS),

@@ -31,6 +31,7 @@ import numpy as np
 from service import paths
 from service.core import catalogue
 from service.core.gates import Gate
+from service.core.imu_profile import IMU_BLOCK, ImuProfile
 from service.errors import ModelError
 
 CARD_FILE = "model.json"
@@ -163,6 +164,21 @@ class ModelCard:
         return None if v is None else np.asarray(v, dtype=float)
 
     @property
+    def imu(self) -> ImuProfile | None:
+        """What the model knows of its IMU (the card's `imu` block, `service.core.imu_profile`), or None
+        for a card written without one."""
+        block = self.extra.get(IMU_BLOCK)
+        return None if block is None else ImuProfile.from_card_block(block)
+
+    @property
+    def no_rest_bias_rad_s(self) -> np.ndarray | None:
+        """The bias this model uses when none is measured (the `none` protocol, a recording or a stream
+        with no rest): its IMU's typical bias, `imu.gyro_bias_rad_s.mean`; None when the card has no `imu`
+        block (the bias is then 0)."""
+        imu = self.imu
+        return None if imu is None else imu.gyro_bias_mean_rad_s
+
+    @property
     def classical(self) -> tuple[str, dict] | None:
         """(method, gains) of a `classical` card (a catalogue method with tuned gains), else None."""
         if self.spec.graphs:
@@ -280,6 +296,8 @@ class ModelCard:
         if rb is not None and not (isinstance(rb, list) and len(rb) == 3
                                    and all(isinstance(v, (int, float)) and np.isfinite(v) for v in rb)):
             raise bad(f"training.rest_bias_offset_rad_s must be 3 finite numbers (rad/s), got {rb!r}")
+        if IMU_BLOCK in self.extra:
+            ImuProfile.from_card_block(self.extra[IMU_BLOCK], source)
         if self.calibration_method not in ("ga", "closed-form"):
             raise bad(f"training.calibration_method must be 'ga' or 'closed-form', got {self.calibration_method!r}")
 

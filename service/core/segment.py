@@ -83,10 +83,18 @@ class Protocol(StrEnum):
     by the orientation at the rest, which is the ground-truth quaternion at the first sample of the span
     carried to the rest by integrating the rest-calibrated gyro (`orientation_at_rest`). Only the
     initial state comes from ground truth, as in every protocol here.
+    `none` (the IMU alone from its first sample, no rest, nothing measured): no bias from anywhere, the
+    world up +z of the ground-truth frame (the initial state's), the segment empty. A calibrated
+    classical method runs with a zero bias; a model with what it knows of its IMU (the card's
+    `imu.gyro_bias_rad_s.mean`, `ModelCard.no_rest_bias_rad_s`), else zero.
     """
 
     GT = "gt"
     REST = "rest"
+    NONE = "none"
+
+
+WORLD_UP_NONE = np.array([0.0, 0.0, 1.0])  # the `none` protocol's up: +z of the ground-truth world
 
 
 # A rest: the quietest `seconds`-long window in the first REST_SEARCH_S of the recording whose gyro
@@ -109,6 +117,27 @@ class Rest:
     stop: int
     gyro_std_rad_s: float
     accel_std_m_s2: float
+
+
+def rest_quietness(gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray | None) -> tuple[float, float | None]:
+    """(gyro std, accelerometer-magnitude std) of a whole segment, as `find_rest` measures a window: the
+    norm over the axes of the gyro's per-axis population std (rad/s), the std of |a| (m/s²; None without
+    an accelerometer)."""
+    g = np.asarray(gyro_rad_s, dtype=float)
+    g_std = float(np.linalg.norm(np.std(g, axis=0)))
+    if accel_m_s2 is None:
+        return g_std, None
+    a = np.asarray(accel_m_s2, dtype=float).reshape(-1, 3)
+    return g_std, float(np.std(np.linalg.norm(a, axis=1)))
+
+
+def not_a_rest(gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray | None) -> tuple[float, float | None] | None:
+    """`rest_quietness` of a segment declared a rest when it is over a rest's thresholds (gyro std ≥
+    `REST_MAX_GYRO_STD_RAD_S` or accelerometer std ≥ `REST_MAX_ACCEL_STD_M_S2`), else None."""
+    g_std, a_std = rest_quietness(gyro_rad_s, accel_m_s2)
+    if g_std >= REST_MAX_GYRO_STD_RAD_S or (a_std is not None and a_std >= REST_MAX_ACCEL_STD_M_S2):
+        return g_std, a_std
+    return None
 
 
 def _window_std(x: np.ndarray, n: int) -> np.ndarray:
@@ -188,7 +217,17 @@ class Calibration:
         return Calibration(self.protocol, self.gyro_bias_rad_s + np.asarray(offset_rad_s, dtype=float),
                            self.world_up, self.start_ns, self.stop_ns, self.quat_rest_wxyz, self.samples)
 
+    def with_bias(self, gyro_bias_rad_s: np.ndarray | None) -> Calibration:
+        """The same calibration with `gyro_bias_rad_s` as its bias (the `none` protocol's model constant);
+        itself when None."""
+        if gyro_bias_rad_s is None:
+            return self
+        return Calibration(self.protocol, np.asarray(gyro_bias_rad_s, dtype=float).copy(), self.world_up,
+                           self.start_ns, self.stop_ns, self.quat_rest_wxyz, self.samples)
+
     def describe(self) -> str:
+        if self.protocol is Protocol.NONE:
+            return "none: no bias measured"
         span = f"{(self.stop_ns - self.start_ns) * 1e-9:.2f} s"
         return f"{self.protocol.value}: {self.samples} samples ({span}) from t_ns {self.start_ns}"
 
@@ -234,6 +273,9 @@ def calibrate(aligned: AlignedSequence, protocol: Protocol | str, calib_seconds:
     (`closed_form_bias`; at rest the true rate is 0 and M does not enter).
     """
     protocol = Protocol(protocol)
+    if protocol is Protocol.NONE:
+        t0 = int(aligned.t_ns[0])
+        return Calibration(protocol, np.zeros(3), WORLD_UP_NONE.copy(), t0, t0, samples=0)
     if protocol is Protocol.GT:
         seg = calibration_segment(aligned, calib_seconds)
         return Calibration(protocol, closed_form_bias(aligned, calib_seconds, gyro_matrix),

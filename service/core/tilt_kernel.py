@@ -2,7 +2,7 @@
 
 `TiltCorrectedIntegrator.push` (service/core/integrators.py) owns the state and its meaning; this module
 is only its loop, so that a frame of 10 samples costs a few µs instead of ~100 µs of interpreted float
-maths (the largest share of a streamed sample's server time, BENCHMARKS.md "Capacity, ninth session").
+maths (the largest share of a streamed sample's server time: BENCHMARKS.md, "Capacity", the profile).
 
 The same source runs interpreted as `steps_python` (the tests compare both, bit for bit). Compiled and
 interpreted agree to the bit because the compiled code does the same IEEE operations in the same order:

@@ -1,7 +1,7 @@
 """A stream's sample rate, its gaps, and how a gap is bridged. Pure numpy, shared by sessions and
 `service.estimator.Estimator`.
 
-Decisions (README "Gaps and rates"):
+Decisions (docs/websocket.md "Gaps and rates"):
 
 - **The rate is measured, not assumed**: the nominal period is the median interval of the first
   `RATE_INTERVALS` (50) intervals of the stream (fewer while fewer have arrived; fixed once 50 are in).

@@ -139,12 +139,28 @@ class OutputFormat(StrEnum):
 
     ASL = "asl"  # `#timestamp [ns],qw,qx,qy,qz` (this project's estimate CSV; `read_estimate_csv` reads it)
     TUM = "tum"  # `timestamp tx ty tz qx qy qz qw`, seconds, space-separated (evo's TUM trajectory; position 0)
-    RPY = "rpy"  # `#timestamp [ns],roll [deg],pitch [deg],yaw [deg]` (aerospace sequence, `geometry.quat_to_rpy`)
+    RPY = "rpy"  # `#timestamp [ns],roll [deg],pitch [deg],yaw [deg]` (`RPY_CONVENTION`, `geometry.quat_to_rpy`)
 
 
 ASL_HEADER = "#timestamp [ns],qw,qx,qy,qz"
 TUM_HEADER = "# timestamp tx ty tz qx qy qz qw"
 RPY_HEADER = "#timestamp [ns],roll [deg],pitch [deg],yaw [deg]"
+
+# The Euler convention of `rpy` (`geometry.quat_to_rpy`): said in the file's header, `--help` and the API docs.
+RPY_CONVENTION = ("Tait-Bryan angles of the body→world rotation, aerospace sequence Z-Y'-X'' (intrinsic: yaw "
+                  "about z, then pitch about the new y, then roll about the new x), q = q_z(yaw)·q_y(pitch)·"
+                  "q_x(roll); roll and yaw in [-180, 180], pitch in [-90, 90]")
+
+
+def columns_note(fmt: OutputFormat | str = OutputFormat.ASL) -> str:
+    """The header line (without the `#`) that says what the columns of `fmt` hold."""
+    f = OutputFormat(fmt)
+    if f is OutputFormat.TUM:
+        return ("quaternions: qx qy qz qw (Hamilton, body→world; tx ty tz are 0), timestamp in seconds, "
+                "one row per input sample")
+    if f is OutputFormat.RPY:
+        return f"angles: roll, pitch, yaw [deg], one row per input sample: {RPY_CONVENTION}"
+    return "quaternions: [w, x, y, z] Hamilton, body→world, one row per input sample"
 
 
 def ns_to_seconds_text(t_ns: int) -> str:

@@ -132,3 +132,43 @@ def plot_ga_fitness(
     ax.legend(loc="upper right", fontsize="small")
     ax.set_title(title or "GA bias calibration")
     fig.savefig(path_or_buffer, format="png", dpi=110)
+
+
+RPY_PANELS = ("roll [°]", "pitch [°]", "yaw [°]")
+
+
+def plot_rpy(
+    t_ns: np.ndarray,
+    quat_wxyz: np.ndarray,
+    path_or_buffer: str | os.PathLike | io.IOBase,
+    title: str | None = None,
+    label: str | None = None,
+) -> np.ndarray:
+    """An estimate's roll, pitch and yaw in degrees against time (s from the first sample), three stacked
+    panels: the plot of an estimate without ground truth (`orinet estimate --plot`, an estimate job's
+    `GET /jobs/{id}/plot.png`). The angles are `geometry.quat_to_rpy`'s (`formats.estimates.RPY_CONVENTION`:
+    aerospace Z-Y'-X''), as `--format rpy` writes them. t_ns: (K,) int64; quat_wxyz: (K, 4). Writes a PNG
+    to a path or a binary file object; returns the (K, 3) angles drawn."""
+    from service.core.geometry import quat_to_rpy
+
+    t_ns = np.asarray(t_ns)
+    q = np.asarray(quat_wxyz, dtype=float)
+    if q.shape != (len(t_ns), 4) or not len(t_ns):
+        raise ValueError(f"quaternions must be ({len(t_ns)}, 4) with at least one sample, got {q.shape}")
+    t_s = (t_ns - t_ns[0]).astype(float) * 1e-9  # ns → s
+    rpy = np.degrees(quat_to_rpy(q))  # rad → deg
+    fig = Figure(figsize=(10, 7), constrained_layout=True)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(3, 1, sharex=True)
+    for c, ax in enumerate(axes):
+        ax.plot(t_s, rpy[:, c], linewidth=0.9, color="tab:blue", label=label)
+        ax.set_ylabel(RPY_PANELS[c])
+        ax.grid(True, linewidth=0.3)
+    axes[2].set_ylim(-180, 180)  # yaw wraps at ±180°
+    axes[-1].set_xlabel("time [s]")
+    if label:
+        axes[0].legend(loc="upper right", fontsize="small")
+    if title:
+        fig.suptitle(title)
+    fig.savefig(path_or_buffer, format="png", dpi=110)
+    return rpy

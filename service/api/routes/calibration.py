@@ -270,8 +270,8 @@ async def calibrate_session(session: SessionDep, request: Request, ctx: CtxDep) 
     job is done the session uses the bias (`set_bias`) for every later sample.
 
     ```
-    curl -X POST localhost:8000/sessions/$SID/calibration -F imu=@rest_imu.csv
-    curl -X POST localhost:8000/sessions/$SID/calibration -H 'content-type: application/json' \\
+    curl -X POST $ORINET_URL/sessions/$SID/calibration -F imu=@rest_imu.csv
+    curl -X POST $ORINET_URL/sessions/$SID/calibration -H 'content-type: application/json' \\
          -d '{"samples": [{"t_ns": 0, "gyro": [0.001, 0, 0]}, {"t_ns": 5000000, "gyro": [0.001, 0, 0]}]}'
     ```
     """

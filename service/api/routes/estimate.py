@@ -14,13 +14,13 @@ from starlette.concurrency import run_in_threadpool
 
 from service import estimation
 from service.api.routes.deps import CtxDep, JobDep
-from service.api.routes.jobs import require_done
+from service.api.routes.jobs import require_artifacts, require_done
 from service.api.runtime.context import AppContext
 from service.api.runtime.jobs import Job
 from service.api.schemas import ErrorResponse, JobSubmittedResponse
 from service.errors import DataFormatError
 from service.formats import euroc
-from service.formats.estimates import OutputFormat, format_estimate
+from service.formats.estimates import RPY_CONVENTION, OutputFormat, format_estimate
 from service.formats.imu_input import ROSBAG1_MAGIC, ImuInput, read_imu_input
 
 router = APIRouter(tags=["estimate"])
@@ -100,8 +100,12 @@ async def estimate_upload(
     ctx: CtxDep,
     imu: Annotated[UploadFile, File(description="an ASL imu0/data.csv, a CSV with `columns`, a .zip of an ASL "
                                                 "sequence or of a ROS 2 bag folder, or a ROS 1 .bag")],
-    method: Annotated[str, Form(description="orinet (the default model), orinet:NAME or a streamable "
-                                            "classical method")] = "orinet",
+    method: Annotated[str, Form(description="auto (the default model, or a generic filter, vqf-calibrated "
+                                            "from the rest's bias or madgwick-calibrated without a rest, when the "
+                                            "recording does not look like "
+                                            "the model's IMU; the result's warnings say why), orinet (the "
+                                            "default model, forced), orinet:NAME or a streamable classical "
+                                            "method")] = "auto",
     init: Annotated[str, Form(description="accel (levelled from the accelerometer over the rest, heading 0) "
                                           "or w,x,y,z at the first sample")] = estimation.INIT_ACCEL,
     rest: Annotated[str, Form(description="auto (the rest in the first 40 s), SECONDS (the first SECONDS) "
@@ -111,18 +115,22 @@ async def estimate_upload(
                                                     "(t in seconds)")] = None,
 ) -> JobSubmittedResponse:
     """Upload `imu`, get a job; poll `GET /jobs/{job_id}` (`progress` in samples), then
-    `GET /jobs/{job_id}/estimate.csv` (`?format=tum` or `rpy`). The same defaults and the same numbers
-    as `orinet estimate INPUT` (`service.estimation`).
+    `GET /jobs/{job_id}/estimate.csv` (`?format=tum` or `rpy`) and `GET /jobs/{job_id}/plot.png` (roll,
+    pitch, yaw against time). The same defaults and the same numbers as `orinet estimate INPUT`
+    (`service.estimation`). The result's `method` is the one asked for, `resolved_method` what ran
+    (`orinet:NAME`, the model `orinet` named); `warnings` include a sample rate far from the model's
+    training rate.
 
     ```
-    curl -F imu=@../shared/data/euroc/V1_01_easy/mav0/imu0/data.csv localhost:8000/estimate
-    curl -F imu=@run.bag -F topic=/imu/data -F rest=none localhost:8000/estimate
-    curl -o v1.csv localhost:8000/jobs/$JOB/estimate.csv
+    curl -F imu=@../shared/data/euroc/V1_01_easy/mav0/imu0/data.csv $ORINET_URL/estimate
+    curl -F imu=@run.bag -F topic=/imu/data -F rest=none $ORINET_URL/estimate
+    curl -o v1.csv $ORINET_URL/jobs/$JOB/estimate.csv
     ```
     """
     estimation.parse_init(init)  # bad options are refused before the upload is parsed
     estimation.RestChoice.parse(rest)
-    name = await run_in_threadpool(ctx.registry.offline_name, method)
+    auto = method.strip() == estimation.METHOD_AUTO
+    name = estimation.METHOD_AUTO if auto else await run_in_threadpool(ctx.registry.offline_name, method)
     try:
         data = await imu.read()
     finally:
@@ -137,11 +145,13 @@ def submit(ctx: AppContext, inp: ImuInput, method: str, init: str, rest: str) ->
         total = len(inp.imu)
         progress(done=0, total=total, unit="samples")
         res = estimation.estimate(inp.imu, method, init, rest, source=inp.source,
+                                  default_model=ctx.registry.default_model_name(),
                                   progress=lambda done, n: progress(done=done, total=n, unit="samples"))
         job.artifacts["estimate"] = res
-        job.artifacts["header"] = inp.header_lines() + res.header_lines()
+        job.artifacts["input_header"] = inp.header_lines()  # + res.header_lines(format), per format asked
         return {**res.metadata(), "input": inp.source, "input_kind": inp.kind.value, "topic": inp.topic,
-                "warnings": [*inp.warnings, *res.warnings], "estimate_url": f"/jobs/{job.job_id}/estimate.csv"}
+                "warnings": [*inp.warnings, *res.warnings], "estimate_url": f"/jobs/{job.job_id}/estimate.csv",
+                "plot_url": f"/jobs/{job.job_id}/plot.png"}
 
     return ctx.jobs.submit("estimate", run)
 
@@ -153,6 +163,8 @@ def submit(ctx: AppContext, inp: ImuInput, method: str, init: str, rest: str) ->
         200: {"content": {"text/csv": {}}, "description": "the estimate, one row per input sample"},
         404: {"model": ErrorResponse, "description": "unknown job"},
         409: {"model": ErrorResponse, "description": "not an estimate job, or not done"},
+        410: {"model": ErrorResponse, "description": "the job finished before a server restart (or on another "
+                                                     "replica): its orientations are not kept; submit it again"},
     },
     summary="An estimate job's orientations (asl, tum or rpy)",
     tags=["jobs"],
@@ -160,14 +172,21 @@ def submit(ctx: AppContext, inp: ImuInput, method: str, init: str, rest: str) ->
 async def get_estimate_csv(
     job: JobDep,
     format: Annotated[OutputFormat, Query(description="asl: #timestamp [ns],qw,qx,qy,qz; tum: seconds, "
-                                                      "tx ty tz qx qy qz qw; rpy: roll, pitch, yaw in degrees")]
+                                                      "tx ty tz qx qy qz qw; rpy: roll, pitch, yaw in degrees, "
+                                                      + RPY_CONVENTION)]
     = OutputFormat.ASL,
 ) -> Response:
-    """```
-    curl -o est.csv localhost:8000/jobs/$JOB/estimate.csv
-    curl -o est.tum 'localhost:8000/jobs/$JOB/estimate.csv?format=tum'
+    """The orientations, with the `#` header `orinet estimate` writes (its last line names the columns).
+    Kept in the memory of the process that ran the job: after a restart, 410 `artifact_gone`.
+
+    ```
+    curl -o est.csv $ORINET_URL/jobs/$JOB/estimate.csv
+    curl -o est.tum "$ORINET_URL/jobs/$JOB/estimate.csv?format=tum"
     ```"""
     require_done(job, "estimate", "estimate.csv files", "the estimate")
+    require_artifacts(job, ("estimate", "input_header"), "the estimate.csv",
+                      "submit the recording again (POST /estimate)")
     res = job.artifacts["estimate"]
-    text = await run_in_threadpool(format_estimate, res.t_ns, res.quat_wxyz, format, job.artifacts["header"])
+    header = job.artifacts["input_header"] + res.header_lines(format)
+    text = await run_in_threadpool(format_estimate, res.t_ns, res.quat_wxyz, format, header)
     return Response(text, media_type="text/csv; charset=utf-8")

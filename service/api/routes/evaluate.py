@@ -113,10 +113,12 @@ async def evaluate_upload(
     methods: Annotated[str | None, Form(description=f"comma list; default {DEFAULT_METHODS}")] = None,
     calib_seconds: Annotated[float, Form(description="calibration segment at the start, s; 0 = no calibration "
                                                      "(the uncalibrated methods and the models only)")] = 2.0,
-    calibration: Annotated[Literal["gt", "rest"], Form(
+    calibration: Annotated[Literal["gt", "rest", "none"], Form(
         description="gt (the benchmark's: bias = measured − true rate over the first calib_seconds of the "
-                    "ground-truth span) or rest (the IMU alone: bias and up from a rest found in the first 40 s "
-                    "of the recording; a recording without one fails the job with the reason)")] = "gt",
+                    "ground-truth span), rest (the IMU alone: bias and up from a rest found in the first 40 s "
+                    "of the recording; a recording without one fails the job with the reason) or none (the IMU "
+                    "alone from its first sample: no bias measured; calibrated filters run with 0, a model with "
+                    "its card's IMU bias)")] = "gt",
     name: Annotated[str | None, Form(description="sequence name for the rows; default from the file name")] = None,
 ) -> JobSubmittedResponse:
     """Upload `imu` + `groundtruth` (or `archive`), get a job whose result is `{rows, warnings}` (the rows
@@ -126,7 +128,7 @@ async def evaluate_upload(
     ```
     D=../shared/data/euroc/V1_01_easy/mav0
     curl -F imu=@$D/imu0/data.csv -F groundtruth=@$D/state_groundtruth_estimate0/data.csv \\
-         -F methods=sins-calibrated,sins-tilt -F calib_seconds=2 localhost:8000/evaluate
+         -F methods=sins-calibrated,sins-tilt -F calib_seconds=2 $ORINET_URL/evaluate
     ```
 
     `calib_seconds=0` means no calibration, as `orinet evaluate --calib-seconds 0`: the models run on

@@ -31,7 +31,7 @@ async def health(ctx: CtxDep, response: Response) -> HealthResponse:
     `status: stopped` when the inference thread is not running.
 
     ```
-    curl localhost:8000/health
+    curl $ORINET_URL/health
     ```"""
     methods = await run_in_threadpool(ctx.registry.valid_methods)
     busy_s = ctx.worker.busy_s()

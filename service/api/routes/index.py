@@ -1,4 +1,4 @@
-"""`GET /`: what this server is and where to go next (a newcomer's `curl localhost:8000`)."""
+"""`GET /`: what this server is and where to go next (a newcomer's first `curl` of the server)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ router = APIRouter(tags=["index"])
 @router.get("/", response_model=IndexResponse, summary="Service name, version and links")
 async def index(request: Request) -> IndexResponse:
     """```
-    curl localhost:8000/
+    curl $ORINET_URL/
     ```"""
     return IndexResponse(
         service=request.app.title,

@@ -1,5 +1,11 @@
 """`/jobs`: the jobs kept; `/jobs/{job_id}`: status, progress and result of calibration, evaluation and
-estimate jobs, and cancelling one; the evaluation plot. (An estimate job's CSV: `routes/estimate.py`.)"""
+estimate jobs, and cancelling one; the plot of an evaluation (against ground truth) or of an estimate
+(roll, pitch, yaw). (An estimate job's CSV: `routes/estimate.py`.)
+
+A finished job's CSV and plot are drawn from arrays the process that ran it holds in memory
+(`Job.artifacts`), not from the job's stored record: after a restart, or for a job another replica ran,
+they answer 410 `artifact_gone` saying so (`require_artifacts`), while `GET /jobs/{job_id}` still has
+the result."""
 
 from __future__ import annotations
 
@@ -11,11 +17,11 @@ import numpy as np
 from fastapi import APIRouter, Query, Response
 from starlette.concurrency import run_in_threadpool
 
-from service.api.errors import JobNotReady
+from service.api.errors import ArtifactGone, JobNotReady
 from service.api.routes.deps import CtxDep, JobDep
 from service.api.runtime.jobs import Job
 from service.api.schemas import ErrorResponse, JobResponse, JobsResponse, JobSummary
-from service.formats.plotting import plot_errors, plot_quaternions
+from service.formats.plotting import plot_errors, plot_quaternions, plot_rpy
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
@@ -48,13 +54,25 @@ def job_response(job: Job) -> JobResponse:
     )
 
 
-def require_done(job: Job, kind: str, artifacts: str, artifact: str) -> None:
-    """JobNotReady (409) unless `job` is a finished job of `kind`, whose `artifacts` ("plots") exist then
-    (`artifact`, "the plot", in the message for a job not done yet)."""
-    if job.kind != kind:
-        raise JobNotReady(f"{artifacts} exist for {kind} jobs only")
+def require_done(job: Job, kind: str | tuple[str, ...], artifacts: str, artifact: str) -> None:
+    """JobNotReady (409) unless `job` is a finished job of `kind` (or one of several), whose `artifacts`
+    ("plots") exist then (`artifact`, "the plot", in the message for a job not done yet)."""
+    kinds = (kind,) if isinstance(kind, str) else tuple(kind)
+    if job.kind not in kinds:
+        raise JobNotReady(f"{artifacts} exist for {' and '.join(kinds)} jobs only")
     if job.status != "done":
         raise JobNotReady(f"the job is {job.status}; {artifact} exists once it is done")
+
+
+def require_artifacts(job: Job, keys: tuple[str, ...], artifact: str, resubmit: str) -> None:
+    """ArtifactGone (410) when a done job's server-side arrays (`keys` of `Job.artifacts`) are not held:
+    the job was read back from the state store (a restart, another replica); `resubmit` says how to get
+    `artifact` again."""
+    if not all(k in job.artifacts for k in keys):
+        raise ArtifactGone(
+            f"{artifact} of this {job.kind} job is no longer available: it finished before the server restarted "
+            f"(or on another replica), and only its result is kept with the job (GET /jobs/{job.job_id}), not "
+            f"its arrays; {resubmit}")
 
 
 @router.get("", response_model=JobsResponse, summary="Every job kept, newest first")
@@ -62,7 +80,7 @@ async def list_jobs(ctx: CtxDep) -> JobsResponse:
     """Queued and running jobs and the last finished ones (`ORINET_MAX_JOBS_KEPT`), without results.
 
     ```
-    curl localhost:8000/jobs
+    curl $ORINET_URL/jobs
     ```
     """
     return JobsResponse(jobs=[
@@ -84,7 +102,7 @@ async def delete_job(ctx: CtxDep, job: JobDep) -> JobResponse:
     `GET /jobs/{job_id}` answers 404 afterwards. Answers the job's state.
 
     ```
-    curl -X DELETE localhost:8000/jobs/$JOB
+    curl -X DELETE $ORINET_URL/jobs/$JOB
     ```
     """
     return job_response(ctx.jobs.cancel(job.job_id))
@@ -100,13 +118,24 @@ async def get_job(job: JobDep) -> JobResponse:
     """Poll until `status` is `done` (then `result`) or `failed` (then `error`).
 
     ```
-    curl localhost:8000/jobs/$JOB
+    curl $ORINET_URL/jobs/$JOB
     ```
     """
     return job_response(job)
 
 
 PlotKind = Literal["quaternions", "errors"]
+
+
+def render_estimate_plot(job: Job) -> bytes:
+    """An estimate job's roll, pitch and yaw in degrees against time (`plot_rpy`)."""
+    res = job.artifacts["estimate"]
+    step = max(1, math.ceil(len(res.t_ns) / PLOT_MAX_POINTS))
+    buf = io.BytesIO()
+    source = (job.result or {}).get("input", "estimate")
+    plot_rpy(res.t_ns[::step], res.quat_wxyz[::step], buf,
+             title=f"{source}: {res.resolved_method or res.method}, roll, pitch, yaw")
+    return buf.getvalue()
 
 
 def render_plot(job: Job, sequence: str | None, kind: PlotKind = "quaternions") -> bytes:
@@ -131,22 +160,38 @@ def render_plot(job: Job, sequence: str | None, kind: PlotKind = "quaternions") 
     response_class=Response,
     responses={
         200: {"content": {"image/png": {}},
-              "description": "q_w, q_x, q_y, q_z vs time (the paper's Fig. 7), or with kind=errors θ_D, tilt "
-                             "and heading error vs time"},
+              "description": "an evaluation job: q_w, q_x, q_y, q_z vs time (the paper's Fig. 7), or with "
+                             "kind=errors θ_D, tilt and heading error vs time; an estimate job: roll, pitch, "
+                             "yaw in degrees vs time"},
         404: {"model": ErrorResponse, "description": "unknown job"},
-        409: {"model": ErrorResponse, "description": "not an evaluation job, or not done"},
+        409: {"model": ErrorResponse, "description": "not an evaluation or estimate job, or not done; "
+                                                     "kind=errors for an estimate (no ground truth)"},
+        410: {"model": ErrorResponse, "description": "the job finished before a server restart (or on another "
+                                                     "replica): its arrays are not kept; submit it again"},
     },
-    summary="Quaternion components of every method against ground truth, or their errors",
+    summary="An evaluation's quaternions (or errors) against ground truth; an estimate's roll, pitch, yaw",
 )
 async def get_plot(
     job: JobDep,
-    sequence: Annotated[str | None, Query(description="sequence name; default the first")] = None,
-    kind: Annotated[PlotKind, Query(description="quaternions (Fig. 7) or errors (θ_D, tilt, heading)")] = "quaternions",
+    sequence: Annotated[str | None, Query(description="an evaluation's sequence name; default the first")] = None,
+    kind: Annotated[PlotKind | None, Query(description="an evaluation's plot: quaternions (Fig. 7, the default) "
+                                                       "or errors (θ_D, tilt, heading)")] = None,
 ) -> Response:
-    """```
-    curl -o plot.png localhost:8000/jobs/$JOB/plot.png
-    curl -o errors.png 'localhost:8000/jobs/$JOB/plot.png?kind=errors'
+    """An evaluation job: every method's quaternion components (or errors) against ground truth. An
+    estimate job (`POST /estimate`): roll, pitch and yaw in degrees against time (the angles of
+    `estimate.csv?format=rpy`; aerospace sequence Z-Y'-X'').
+
+    ```
+    curl -o plot.png $ORINET_URL/jobs/$JOB/plot.png
+    curl -o errors.png "$ORINET_URL/jobs/$JOB/plot.png?kind=errors"
     ```"""
-    require_done(job, "evaluation", "plots", "the plot")
-    png = await run_in_threadpool(render_plot, job, sequence, kind)
+    require_done(job, ("evaluation", "estimate"), "plots", "the plot")
+    if job.kind == "estimate":
+        if kind == "errors":
+            raise JobNotReady("an estimate job has no ground truth: its plot is roll, pitch and yaw (leave out kind)")
+        require_artifacts(job, ("estimate",), "the plot", "submit the recording again (POST /estimate)")
+        png = await run_in_threadpool(render_estimate_plot, job)
+    else:
+        require_artifacts(job, ("aligned", "estimates"), "the plot", "submit the evaluation again (POST /evaluate)")
+        png = await run_in_threadpool(render_plot, job, sequence, kind or "quaternions")
     return Response(png, media_type="image/png")

@@ -16,7 +16,7 @@ router = APIRouter(tags=["models"])
 @router.get("/models", response_model=ModelsResponse, summary="Model cards and valid method names")
 async def list_models(ctx: CtxDep) -> ModelsResponse:
     """```
-    curl localhost:8000/models
+    curl $ORINET_URL/models
     ```"""
 
     def collect() -> ModelsResponse:

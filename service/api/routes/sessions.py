@@ -99,7 +99,7 @@ async def create_session(body: CreateSessionRequest, ctx: CtxDep) -> SessionCrea
     `training_rate_hz`: the model card's training rate; a stream more than 20 % from it gets a warning.
 
     ```
-    curl -X POST localhost:8000/sessions -H 'content-type: application/json' \\
+    curl -X POST $ORINET_URL/sessions -H 'content-type: application/json' \\
          -d '{"initial_quaternion": [1, 0, 0, 0], "method": "sins-calibrated", "gyro_bias": [0.001, 0, 0]}'
     ```
     """

@@ -10,10 +10,10 @@ replayed), which costs nothing measurable; the save writes it all. The connectio
 snapshot on the event loop, between two frames, where the streamer and the session's fields agree
 (`enqueue`, ~50 µs), and one writer thread commits what is waiting, in the order it was enqueued, a
 batch per transaction (`SqliteStore.put_sessions`; a Redis pipeline): no stream waits for a commit. The
-routes' `save` goes through the same writer and waits for its commit. Before this (sixth session) each
-save was read and committed in a thread of its own while the connection waited for it, under one lock:
-at 100 sessions the saves queued behind each other and held up every stream (BENCHMARKS.md, "Capacity,
-seventh session").
+routes' `save` goes through the same writer and waits for its commit. Why one writer: a save read and
+committed in a thread of its own while the connection waits for it, under one lock, makes the saves
+queue behind each other, and at 100 sessions they hold up every stream (measured: BENCHMARKS.md,
+"Capacity").
 
 The bound for `kill -9`: what was applied after the last save (at most `durable_save_interval_s` of
 frames, 1 s by default) is lost, replies the client may already hold. The restored session's
@@ -22,12 +22,12 @@ the same quaternions again (bit-equal for classical methods; the protocol's rule
 `t_ns` up to the last you hold). SIGTERM, a closed connection and a deleted session lose nothing. With
 `durable_save_interval_s = 0` every frame is saved before its reply is sent (a reply the client holds
 then always belongs to a committed snapshot), at ~0.2–1 ms of server time per frame (BENCHMARKS.md):
-that was the only mode before, and at 30 sessions of 20 frames/s the saves took 66 % of the server's
-time (`benchmarks/profile_ws.py`, "durable save"). A session the process does not hold is looked up in
-the store on first use (`restore`, lazily: nothing is read at start-up) and rebuilt from its spec with
-the stored state overlaid; the stored replies become the first frame's backlog (`hello.backlog`), so a
-client that did not get them (the process died between commit and send) gets them then. They may
-repeat replies it already has: the same `t_ns`, bit-equal quaternions; drop the ones with `t_ns` up to
+at 30 sessions of 20 frames/s such saves take 66 % of the server's time (`benchmarks/profile_ws.py`,
+"durable save"), which is why write-behind is the default. A session the process does not hold is
+looked up in the store on first use (`restore`, lazily: nothing is read at start-up) and rebuilt from
+its spec with the stored state overlaid; the stored replies become the first frame's backlog
+(`hello.backlog`), so a client that did not get them (the process died between commit and send) gets
+them then. They may repeat replies it already has: the same `t_ns`, bit-equal quaternions; drop the ones with `t_ns` up to
 the last you hold. A replica that holds a session checks the shared store's `seq` when a connection
 opens (`stale`): a newer one (the session moved away and back) is restored over its copy.
 
@@ -36,7 +36,8 @@ replica that ran it (`Settings.replica_id`). Inputs are not kept (uploads can be
 queued or running when its replica stopped cannot be re-run: on start-up (`recover_jobs`) the
 replica marks its own unfinished jobs `failed` with the error "the server restarted while the job was
 …; submit it again". Finished jobs stay readable (`GET /jobs/ID`); their server-side artifacts (the
-evaluation plot's arrays, an estimate's CSV) are not stored, and those routes answer 409 after a restart.
+evaluation plot's arrays, an estimate's CSV and plot) are not stored, and those routes answer 410
+`artifact_gone` after a restart, saying so (`routes.jobs.require_artifacts`).
 """
 
 from __future__ import annotations

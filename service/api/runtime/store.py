@@ -273,7 +273,11 @@ def open_store(backend: str, path: str | Path | None = None, redis_url: str | No
     if backend == "memory":
         return MemoryStore()
     if backend == "sqlite":
-        return SqliteStore(path or "orinet-state.sqlite")
+        if not path:
+            from service.api.settings import default_state_path
+
+            path = default_state_path()
+        return SqliteStore(path)
     if backend == "redis":
         if not redis_url:
             raise ValueError("state_backend redis needs ORINET_REDIS_URL (e.g. redis://127.0.0.1:6379/0)")

@@ -3,13 +3,13 @@ straight to the connection's `direct` handler, which may answer it at once.
 
 The ASGI path of a message costs more than the work most frames need: uvicorn queues it and pauses
 reading, the connection's reader task wakes, goes through Starlette, queues it again, the processor task
-wakes, answers, and the reply goes back through Starlette's and uvicorn's send (BENCHMARKS.md "Capacity,
-ninth session"). `runtime.connection.Connection.direct_frame` answers a frame here, in the protocol's own
-`data_received` callback, when it can do so completely without waiting: a batch frame whose samples go
-to a streamer on the event loop (`Target.inline`), under the rate cap, while nothing else of the
-connection is queued or being answered (so the replies keep their order). Anything else, and every
-frame while the transport's buffer is full (a client that does not read: the ASGI path's backpressure
-then applies), takes the ASGI path as before.
+wakes, answers, and the reply goes back through Starlette's and uvicorn's send (BENCHMARKS.md,
+"Capacity": the profile). `runtime.connection.Connection.direct_frame` answers a frame here, in the
+protocol's own `data_received` callback, when it can do so completely without waiting: a batch frame
+whose samples go to a streamer on the event loop (`Target.inline`), under the rate cap, while nothing
+else of the connection is queued or being answered (so the replies keep their order). Anything else,
+and every frame while the transport's buffer is full (a client that does not read: the ASGI path's
+backpressure then applies), takes the ASGI path.
 
 The stream route finds this protocol in its scope (`scope["extensions"][EXTENSION]`) and sets `direct`;
 under another protocol the extension is absent and every frame takes the ASGI path.

@@ -1,4 +1,7 @@
-"""The newcomer's list of issue 16 ("Smaller:"): one test per item fixed."""
+"""What a first user meets: `orinet --version` (installed or not), `GET /` as an index of the service,
+swapped EuRoC files named as such, a TUM trajectory scored as our CSV is, the OpenAPI descriptions
+(every streamable method, no 404 on `POST /sessions`), the `normalized` flag of a created session, and
+`/evaluate`'s default methods."""
 
 from __future__ import annotations
 
@@ -78,7 +81,7 @@ def test_swapped_euroc_files_say_they_look_swapped(http):
     assert str(exc.value) == (
         "gt.csv, line 2: expected 8 or 17 columns (t_ns, p xyz, q wxyz, then optionally v xyz, gyro bias xyz, "
         "accel bias xyz), found 7: this looks like an IMU file (imu0/data.csv); were the files swapped?")
-    with pytest.raises(DataFormatError) as exc:  # a count that is neither: the plain message, as before
+    with pytest.raises(DataFormatError) as exc:  # a count that is neither: the plain message
         euroc.read_imu_csv(IMU_CSV.replace(",-2.4\n", "\n"), source="imu.csv")
     assert str(exc.value) == "imu.csv, line 2: expected 7 columns, found 6"
     r = http.post("/evaluate", files={"imu": ("gt.csv", GT_CSV.encode()), "groundtruth": ("imu.csv", IMU_CSV.encode())},

@@ -1,5 +1,8 @@
-"""More of issue 16's newcomer list: one test per item fixed (`orinet calibrate` follows the card,
-a body without a content type, `calib_seconds=0`, upload names)."""
+"""`orinet calibrate` follows the model card (closed form with the card's rest-to-flight offset, or
+the GA when asked), a session body without a JSON content type is refused with what to send,
+`/evaluate` with `calib_seconds=0` runs the uncalibrated methods and refuses the rest, and an
+evaluation's sequence name comes from the form, the archive's folder or the IMU file, not from
+`upload` or `mav0`."""
 
 from __future__ import annotations
 

@@ -1,0 +1,27 @@
+"""Helpers for test modules, imported as `tests.helpers` (pytest runs from the repository root).
+
+- `tumvi_path()`: where the TUM-VI recordings are (the ASL layout with `split.json`), beside the EuRoC
+  root: `<euroc>/../tumvi` (`service.paths.euroc_root()`, so `ORINET_EUROC` moves it too).
+- `require_tumvi()`: that path, or the calling test skipped with a reason that names it. A module that
+  needs the data wraps it in its own `tumvi_root` fixture (a name conftest.py marks as real data).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from service import paths
+
+
+def tumvi_path() -> Path:
+    return paths.euroc_root().parent / "tumvi"
+
+
+def require_tumvi() -> Path:
+    root = tumvi_path()
+    if not (root / "split.json").is_file():
+        pytest.skip(f"TUM-VI data not found at {root} (expected beside the EuRoC root; set ORINET_EUROC "
+                    "to move both)")
+    return root
