@@ -46,9 +46,9 @@ import numpy as np
 
 from service import leaderboard, paths
 from service.core import catalogue
+from service.core import models as model_store
 from service.core import quaternion as quat
 from service.core.geometry import level_from_accel
-from service.core import models as model_store
 from service.core.imu_check import check_imu
 from service.core.models import default_model_name
 from service.core.segment import (
@@ -126,6 +126,20 @@ def check_method(name: str) -> str:
                       "or a classical method that streams: " + ", ".join(catalogue.streamable_names()))
 
 
+def parse_bias(text: str | None) -> np.ndarray | None:
+    """`x,y,z` (rad/s, measured = true + b) → (3,), None for None/empty; ConfigError naming the value."""
+    if text is None or not str(text).strip():
+        return None
+    parts = str(text).split(",")
+    try:
+        b = np.array([float(v) for v in parts], dtype=float)
+    except ValueError:
+        b = np.array([])
+    if b.shape != (3,) or not np.all(np.isfinite(b)):
+        raise ConfigError(f"bias {text!r}: expected three finite numbers x,y,z in rad/s")
+    return b
+
+
 def parse_init(text: str | None) -> np.ndarray | None:
     """`--init`: None for `accel` (the default), else the unit quaternion of `w,x,y,z`."""
     t = (text or INIT_ACCEL).strip()
@@ -163,6 +177,7 @@ class EstimateResult:
     world_up: np.ndarray | None = None
     warnings: list[str] = field(default_factory=list)
     resolved_method: str | None = None  # None: `method` itself
+    imu_matches: bool | None = None  # the recording against the model's IMU (`choose_method`); None: not checked
 
     def metadata(self) -> dict:
         """What was done, as JSON-ready fields (the job result, the CSV header). `method`: as asked;
@@ -170,6 +185,7 @@ class EstimateResult:
         out: dict = {
             "method": self.method,
             "resolved_method": self.resolved_method or self.method,
+            "imu_matches": self.imu_matches,
             "init": self.init,
             "rest": str(self.rest_choice),
             "samples": len(self.t_ns),
@@ -256,16 +272,23 @@ def _check_samples(imu: ImuData, source: str) -> None:
 
 
 def choose_method(method: str, imu: ImuData, bias_at_rest: np.ndarray | None, has_rest: bool,
-                  warnings: list[str], default_model: str | None = None) -> str:
+                  warnings: list[str], default_model: str | None = None) -> tuple[str, bool | None]:
     """What `estimate` runs for `method` on `imu` (see the module docstring, step 0): a catalogue method
     as given; a model, or for `auto` the default model, unless its card's `imu` block says the recording
     is from another IMU (`imu_check.check_imu`): then `auto` runs `FALLBACK_WITH_REST` (a rest was found
     or declared) or `FALLBACK_WITHOUT_REST`, and an explicit model runs as asked; either way the reasons
     go into `warnings`. `default_model`: the default model's name when not `models/DEFAULT`'s (a
-    server's `ORINET_MODEL`)."""
+    server's `ORINET_MODEL`). Returns (method, whether the recording matches the model's IMU: None when
+    no card's `imu` block was asked)."""
     auto = method == METHOD_AUTO
-    if not auto and not catalogue.is_model_method(method):
-        return method
+    if not auto and not catalogue.is_model_method(method):  # as asked; its figures are the default's IMU's
+        try:
+            card = model_store.read_card(model_store.resolve_model_path(default_model or default_model_name()))
+        except ModelError:
+            return method, None
+        if card.imu is None:
+            return method, None
+        return method, check_imu(card.imu, imu, bias_at_rest, has_graphs=card.classical is None).matches
     try:
         if auto or method == catalogue.MODEL_METHOD:
             name = default_model or default_model_name()
@@ -273,42 +296,45 @@ def choose_method(method: str, imu: ImuData, bias_at_rest: np.ndarray | None, ha
             name = catalogue.parse_method_name(method).model
     except ModelError:
         if auto:  # no default model: the generic filter
-            return FALLBACK_WITH_REST if has_rest else FALLBACK_WITHOUT_REST
+            return (FALLBACK_WITH_REST if has_rest else FALLBACK_WITHOUT_REST), None
         raise
     model_method = f"{catalogue.MODEL_METHOD}:{name}" if auto else method
     card = model_store.read_card(model_store.resolve_model_path(name))
     profile = card.imu
     if profile is None:
-        return model_method
+        return model_method, None
     verdict = check_imu(profile, imu, bias_at_rest, has_graphs=card.classical is None)
     warnings.extend(f"{n}; the model runs on (a rate off is noted, its learned filter is continuous-time)"
                     for n in verdict.notes)
     if verdict.matches:
-        return model_method
+        return model_method, True
     imu_name = profile.sensor or f"the IMU of model {card.name!r}"
     why = "; ".join(verdict.reasons)
     if not auto:
         warnings.append(f"the recording does not look like {imu_name}: {why}; running {method} as asked")
-        return method
+        return method, False
     fallback = FALLBACK_WITH_REST if has_rest else FALLBACK_WITHOUT_REST
     warnings.append(f"the recording does not look like {imu_name}, the default model's IMU: {why}; running "
                     f"{fallback} instead ({'from the bias at the rest' if has_rest else 'with a zero bias'}); "
                     f"method {catalogue.MODEL_METHOD} forces the model")
-    return fallback
+    return fallback, False
 
 
 def estimate(imu: ImuData, method: str = METHOD_AUTO, init: str | None = INIT_ACCEL,
              rest: str | RestChoice | None = REST_AUTO, progress: ProgressFn | None = None,
-             source: str = "input", default_model: str | None = None) -> EstimateResult:
+             source: str = "input", default_model: str | None = None,
+             bias: str | np.ndarray | None = None) -> EstimateResult:
     """The orientation at every sample of `imu` (see the module docstring for the steps).
 
     `method`: `auto` (the default model, or a generic filter for a recording from another IMU:
     `choose_method`), a streamable catalogue method, `orinet` (the default model, forced) or
     `orinet:NAME`; `init`: `accel` or `w,x,y,z`; `rest`: `auto`, `none` or seconds; `source`: the
-    input's name, for errors; `default_model`: as `choose_method`'s. ConfigError for a bad option,
-    DataFormatError for unusable samples."""
+    input's name, for errors; `default_model`: as `choose_method`'s; `bias`: a gyro bias `x,y,z` rad/s
+    to use as it is (`0,0,0`: the raw gyro), instead of the rest's or the model's. ConfigError for a bad
+    option, DataFormatError for unusable samples."""
     method = check_method(method)
     q_init = parse_init(init)
+    given_bias = bias if isinstance(bias, np.ndarray) else parse_bias(bias)
     choice = rest if isinstance(rest, RestChoice) else RestChoice.parse(rest)
     _check_samples(imu, source)
     warnings: list[str] = []
@@ -326,7 +352,7 @@ def estimate(imu: ImuData, method: str = METHOD_AUTO, init: str | None = INIT_AC
     t = imu.t_ns
     bias_at_rest = None if found is None else rest_bias(imu.gyro_rad_s[found.start:found.stop])
     asked = method
-    method = choose_method(method, imu, bias_at_rest, found is not None, warnings, default_model)
+    method, imu_matches = choose_method(method, imu, bias_at_rest, found is not None, warnings, default_model)
     if q_init is None:  # level from the accelerometer, heading 0 at the rest (or over the first 0.5 s)
         if found is not None:
             q_rest = level_from_accel(imu.accel_m_s2[found.start:found.stop])
@@ -360,7 +386,10 @@ def estimate(imu: ImuData, method: str = METHOD_AUTO, init: str | None = INIT_AC
     elif est.no_rest_bias_rad_s is not None:  # no rest: the model's IMU bias (its card's imu block)
         bias = np.asarray(est.no_rest_bias_rad_s, dtype=float).copy()
         est.set_bias(bias)
-    if no_rest_reason is not None:
+    if given_bias is not None:  # the caller's, as it is
+        bias = given_bias.copy()
+        est.set_bias(bias)
+    elif no_rest_reason is not None:
         how = ("the model's typical bias of its IMU (card imu.gyro_bias_rad_s.mean, "
                f"[{', '.join(f'{v:.5f}' for v in bias)}] rad/s)" if est.no_rest_bias_rad_s is not None
                else "no bias (this method knows no IMU bias; the heading drifts with the gyro's bias)")
@@ -388,15 +417,18 @@ def estimate(imu: ImuData, method: str = METHOD_AUTO, init: str | None = INIT_AC
         rest_choice=choice, quat_first_wxyz=q_first, rest=found,
         rest_span_ns=None if found is None else (int(t[found.start]), int(t[found.stop - 1])),
         gyro_bias_rad_s=np.asarray(bias, dtype=float), bias_at_rest_rad_s=bias_at_rest, world_up=up,
-        warnings=warnings, resolved_method=est.resolved_method)
+        warnings=warnings, resolved_method=est.resolved_method, imu_matches=imu_matches)
 
 
-def orientation_covariance(method: str, stddev_deg: float | None = None) -> np.ndarray:
+def orientation_covariance(method: str, stddev_deg: float | None = None, same_imu: bool | None = True) -> np.ndarray:
     """sensor_msgs/Imu `orientation_covariance` (9,) rad², row-major, for a bag copy: diag(σ², σ², σ²).
 
     σ = `stddev_deg` when given; else the method's θ_D RMSE under the rest protocol on the EuRoC test
     split (`models/RESULTS.json`), split evenly over the three axes (σ = RMSE/√3); zeros ("unknown", as
-    imu_filter_madgwick's default orientation_stddev 0) when that is not measured."""
+    imu_filter_madgwick's default orientation_stddev 0) when that is not measured, or when the recording
+    is not from the IMU those figures were measured on (`same_imu` False: `EstimateResult.imu_matches`)."""
+    if stddev_deg is None and same_imu is False:
+        return np.zeros(9)
     if stddev_deg is None:
         name = method
         if name == catalogue.MODEL_METHOD:

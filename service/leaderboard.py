@@ -38,6 +38,9 @@ class Recommendation:
     split: str
     source: str
     protocol: str = "gt"
+    # the figures hold for this IMU only (the recordings they were measured on); for another IMU they
+    # are unmeasured, and `orinet estimate --method auto` checks a recording against the model's IMU
+    measured_on: str = "EuRoC MAV's ADIS16448; unmeasured for other IMUs"
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -109,7 +112,8 @@ def advisory(models_dir: Path, model_name: str) -> str | None:
     return (
         f"model {model_name!r} scores {rec.model_theta_d_mean_deg:.2f}° mean θ_D on the {rec.split}; "
         f"the classical method {rec.best_classical_method!r} scores {rec.best_classical_theta_d_mean_deg:.2f}°: "
-        f"create the session with method {rec.best_classical_method!r} for better accuracy{needs}"
+        f"create the session with method {rec.best_classical_method!r} for better accuracy{needs} "
+        f"(measured on {rec.measured_on})"
     )
 
 

@@ -91,8 +91,8 @@ def http(srv):
 # - `train` when it trains a model (`train_run`, `orinet train`, the recipe).
 # `make test-fast` deselects all four and `slow`; `make test` runs everything.
 
-import inspect  # noqa: E402
-import types  # noqa: E402
+import inspect
+import types
 
 _SERVER_FIXTURES = {"srv", "http", "server", "live_server"}
 _DATA_FIXTURES = {"euroc_root", "split", "orinet_published_root", "tumvi_root", "tumvi_raw_root"}

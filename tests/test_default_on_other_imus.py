@@ -99,3 +99,13 @@ def test_euroc_flights_keep_the_default_model_without_a_word_of_another_imu(euro
     res = estimation.estimate(seq.imu, rest=rest)
     assert res.resolved_method == f"orinet:{default_model_name()}"
     assert not any(MISMATCH in w for w in res.warnings)
+
+
+def test_a_bag_copy_carries_no_euroc_uncertainty_for_another_imu():
+    seq = _other_imu(100.0, 0.0, seed=12)
+    res = estimation.estimate(seq.imu, "vqf-calibrated")
+    assert res.imu_matches is False and res.metadata()["imu_matches"] is False
+    np.testing.assert_array_equal(estimation.orientation_covariance(res.resolved_method, same_imu=res.imu_matches),
+                                  np.zeros(9))
+    measured = estimation.orientation_covariance("vqf-calibrated", same_imu=True)
+    assert measured[0] > 0 and measured[0] == measured[4] == measured[8]

@@ -84,7 +84,7 @@ def test_post_estimate_defaults_equal_the_cli(http, v1, tmp_path):
     csv, imu = v1
     job = post(http, "data.csv", csv.read_bytes())
     res = job["result"]
-    assert res["method"] == "orinet" and res["init"] == "accel" and res["rest"] == "auto"
+    assert res["method"] == "auto" and res["init"] == "accel" and res["rest"] == "auto"
     assert res["samples"] == len(imu) and res["input_kind"] == "asl-csv"
     assert job["progress"] == {"done": len(imu), "total": len(imu), "unit": "samples"}
     got = http.get(res["estimate_url"])

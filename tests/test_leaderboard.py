@@ -29,7 +29,8 @@ def test_best_streamable_classical_method_is_recommended_over_a_worse_model(tmp_
     assert text == (
         "model 'compact-paper' scores 5.64° mean θ_D on the EuRoC test split (Table I), mean θ_D over 5 sequences; "
         "the classical method 'madgwick-calibrated' scores 1.06°: create the session with method "
-        "'madgwick-calibrated' for better accuracy (it needs accel in every sample)"
+        "'madgwick-calibrated' for better accuracy (it needs accel in every sample) "
+        "(measured on EuRoC MAV's ADIS16448; unmeasured for other IMUs)"
     )
 
 

@@ -21,7 +21,7 @@ from service.core.alignment import align_sequence
 from service.core.imu_profile import ImuProfile, profile
 from service.core.models import read_card
 from service.core.segment import WORLD_UP_NONE, Calibration, Protocol, calibrate
-from service.errors import ModelError
+from service.errors import ConfigError, ModelError
 
 REPO = Path(__file__).resolve().parents[1]
 BIAS = (0.004, -0.012, 0.031)  # rad/s: not EuRoC's, so nothing can come from a default
@@ -139,3 +139,14 @@ def test_the_shipped_default_knows_its_imus_bias():
     assert 0.075 < imu.gyro_bias_mean_rad_s[2] < 0.082 and 0.020 < imu.gyro_bias_mean_rad_s[1] < 0.025
     assert np.all(imu.gyro_bias_min_rad_s <= imu.gyro_bias_mean_rad_s)
     assert np.all(imu.gyro_bias_mean_rad_s <= imu.gyro_bias_max_rad_s)
+
+
+def test_a_given_bias_is_used_as_it_is_and_a_bad_one_is_refused(models_with_imu):
+    seq = _recording(6, rest_s=3.0)
+    raw = estimation.estimate(seq.imu, method="orinet", bias="0,0,0")
+    np.testing.assert_array_equal(raw.gyro_bias_rad_s, np.zeros(3))
+    given = estimation.estimate(seq.imu, method="orinet", rest="none", bias="0.001,-0.002,0.003")
+    np.testing.assert_array_equal(given.gyro_bias_rad_s, [0.001, -0.002, 0.003])
+    for bad in ("1,2", "a,b,c", "0,0,nan"):
+        with pytest.raises(ConfigError, match="expected three finite numbers"):
+            estimation.estimate(seq.imu, method="orinet", bias=bad)

@@ -19,10 +19,11 @@ wheel, `pip install` in fresh venvs) and the Docker image by CI (`.ci/run`, `.ci
 WebSocket frames by hand against it). The README's other two python blocks run in tests/test_client.py
 and tests/test_estimator.py.
 
-Time: ~3 min. Two lines are long as written; the README's own docs say what each costs:
-- `orinet train --variant paper --preset compact …` (~40 min) runs with `--epochs 1` added (an option of
-  that command in docs/cli.md): the same data, stages, checkpoint and test-split Table IV, one epoch.
-- `orinet evaluate $S --method orinet:compact-paper …` (~7 min on 2 cores: a network rollout of one ONNX
+Time: ~3 min on a 2-core VM. Two lines are long as written:
+- `orinet train --variant paper --preset compact …` (~40 min, the README says) runs with `--epochs 1`
+  added (an option of that command in docs/cli.md): the same data, stages, checkpoint and test-split
+  Table IV, one epoch.
+- `orinet evaluate $S --method orinet:compact-paper …` (5–7 min on 2 cores: a network rollout of one ONNX
   call per sample, and the GA) runs as written only with `ORINET_README_LONG=1`; otherwise it is skipped,
   saying so.
 """
@@ -55,12 +56,12 @@ LONG_ENV = "ORINET_README_LONG"
 # that docs/cli.md lists for that command.
 FAST_OPTIONS = [
     (r"^orinet train --variant paper --preset compact\b", "--epochs 1",
-     "~40 min as written (docs/methods.md); one epoch keeps every stage and the Table IV"),
+     "~40 min as written (the README says so); one epoch keeps every stage and the Table IV"),
 ]
 # Long as written, with no documented faster option: run only with ORINET_README_LONG=1.
 LONG_COMMANDS = [
     (r"^orinet evaluate \$S --method orinet:compact-paper\b",
-     "~7 min on 2 cores (a network rollout, one ONNX call per sample, and the 5 s GA)"),
+     "5–7 min on 2 cores (a network rollout, one ONNX call per sample, and the 5 s GA)"),
 ]
 
 
@@ -179,8 +180,8 @@ def write_columns_csv(path: Path, columns: str, seed: int = 3) -> int:
     t0 = int(imu.t_ns[0])
     cells = {"t": [f"{(int(t) - t0) / 1e9:.9f}" for t in imu.t_ns], "-": ["25.0"] * len(imu.t_ns)}
     for i, axis in enumerate("xyz"):
-        cells[f"g{axis}"] = [repr(v) for v in imu.gyro_rad_s[:, i]]
-        cells[f"a{axis}"] = [repr(v) for v in imu.accel_m_s2[:, i]]
+        cells[f"g{axis}"] = [repr(float(v)) for v in imu.gyro_rad_s[:, i]]
+        cells[f"a{axis}"] = [repr(float(v)) for v in imu.accel_m_s2[:, i]]
     roles = columns.split(",")
     header = ",".join("temp" if r == "-" else r for r in roles)
     rows = [",".join(cells[r][k] for r in roles) for k in range(len(imu.t_ns))]
@@ -199,20 +200,21 @@ def write_ros1_bag(path: Path, topic: str, seed: int = 4) -> int:
     imu = sim.simulate(sim.SmoothMotion(rest_s=3.0), duration_s=20.0, rate_hz=200.0, seed=seed, name="bag").imu
     ts = get_typestore(Stores.ROS1_NOETIC)
     T, H = ts.types["builtin_interfaces/msg/Time"], ts.types["std_msgs/msg/Header"]
-    V, Q, Imu = ts.types["geometry_msgs/msg/Vector3"], ts.types["geometry_msgs/msg/Quaternion"], ts.types["sensor_msgs/msg/Imu"]
+    V, Q = ts.types["geometry_msgs/msg/Vector3"], ts.types["geometry_msgs/msg/Quaternion"]
+    imu_t, note_t = "sensor_msgs/msg/Imu", "std_msgs/msg/String"
+    Imu = ts.types[imu_t]
     cov = np.zeros(9)
     cov[0] = -1.0  # no orientation estimate
     with Writer(path) as w:
-        c_imu = w.add_connection(topic, Imu.__msgtype__, typestore=ts)
-        c_note = w.add_connection("/note", "std_msgs/msg/String", typestore=ts)
-        w.write(c_note, int(imu.t_ns[0]), ts.serialize_ros1(ts.types["std_msgs/msg/String"](data="takeoff"),
-                                                            "std_msgs/msg/String"))
+        c_imu = w.add_connection(topic, imu_t, typestore=ts)
+        c_note = w.add_connection("/note", note_t, typestore=ts)
+        w.write(c_note, int(imu.t_ns[0]), ts.serialize_ros1(ts.types[note_t](data="takeoff"), note_t))
         for k, (t, g, a) in enumerate(zip(imu.t_ns.tolist(), imu.gyro_rad_s.tolist(), imu.accel_m_s2.tolist())):
             header = H(seq=k, stamp=T(sec=t // 1_000_000_000, nanosec=t % 1_000_000_000), frame_id="imu")
             msg = Imu(header=header, orientation=Q(x=0.0, y=0.0, z=0.0, w=0.0), orientation_covariance=cov,
                       angular_velocity=V(x=g[0], y=g[1], z=g[2]), angular_velocity_covariance=np.zeros(9),
                       linear_acceleration=V(x=a[0], y=a[1], z=a[2]), linear_acceleration_covariance=np.zeros(9))
-            w.write(c_imu, t + 1_000_000, ts.serialize_ros1(msg, Imu.__msgtype__))
+            w.write(c_imu, t + 1_000_000, ts.serialize_ros1(msg, imu_t))
     return len(imu.t_ns)
 
 
@@ -269,7 +271,7 @@ class Workspace:
     made: dict[str, int] = field(default_factory=dict)  # generated input → rows/samples
 
     def producers(self, cmd: Command) -> list[Command]:
-        """The README commands that write what `cmd` reads (its `--out` values; `orinet:NAME` ← `models/NAME`)."""
+        """The README commands that write what `cmd` reads (their `--out`; `orinet:NAME` ← `models/NAME`)."""
         outs = {}
         for c in RUN:
             if c.line < cmd.line and c.option("--out"):
@@ -318,11 +320,12 @@ class Workspace:
         script = "\n".join(["set -euo pipefail", *cmd.prelude, shlex.quote(str(ORINET)) + code[len("orinet"):]])
         t0 = time.monotonic()
         try:
-            p = subprocess.run(["bash", "-c", script], cwd=self.dir, env=self.env, capture_output=True, text=True,
-                               timeout=timeout_s)
+            p = subprocess.run(["bash", "-c", script], check=False, cwd=self.dir, env=self.env,
+                               capture_output=True, text=True, timeout=timeout_s)
             res = Result(p.returncode, p.stdout, p.stderr, time.monotonic() - t0, script)
         except subprocess.TimeoutExpired as exc:
-            res = Result(-1, str(exc.stdout or ""), f"timed out after {timeout_s:g} s", time.monotonic() - t0, script)
+            res = Result(-1, str(exc.stdout or ""), f"timed out after {timeout_s:g} s", time.monotonic() - t0,
+                         script)
         self.results[cmd.line] = res
         return res
 
@@ -334,7 +337,8 @@ def assert_documented(cmd: Command, options: str) -> None:
     assert usage, f"docs/cli.md has no section for `orinet {cmd.sub}`"
     for opt in options.split():
         if opt.startswith("--"):
-            assert f"`{opt}" in usage[0], f"{opt}, added to README.md:{cmd.line}, is not in docs/cli.md's `orinet {cmd.sub}`"
+            assert f"`{opt}" in usage[0], (f"{opt}, added to README.md:{cmd.line}, is not in docs/cli.md's "
+                                           f"`orinet {cmd.sub}`")
 
 
 @pytest.fixture(scope="module")
@@ -452,9 +456,7 @@ def check_outputs(ws: Workspace, cmd: Command, res: Result) -> None:
     elif cmd.sub == "export":
         out = d / cmd.option("--out")
         card = json.loads((out / "model.json").read_text(encoding="utf-8"))
-        assert card.get("variant"), card
-        if out.parent == d / "models":  # `orinet:NAME` resolves to it
-            from service.core.models import load_model_card  # noqa: F401  (only that the card reads)
+        assert card.get("variant") and (card["variant"] == "classical" or (out / "lstm.onnx").is_file()), card
     else:
         pytest.fail(f"README.md:{cmd.line}: `orinet {cmd.sub}` has no check of what it writes; add one here")
 
@@ -478,7 +480,7 @@ def test_readme_command_exits_0_and_writes_what_it_says(cmd: Command, workspace:
     long = _long(cmd)
     if long and os.environ.get(LONG_ENV) != "1":
         pytest.skip(f"README.md:{cmd.line} takes {long}; run with {LONG_ENV}=1")
-    if cmd.sub in ("train", "export"):
+    if any(c.sub in ("train", "export") for c in (cmd, *workspace.producers(cmd))):
         pytest.importorskip("torch", reason="orinet train/export need the training extra")
     if "$PUBLISHED" in cmd.code:
         workspace.env["PUBLISHED"] = str(request.getfixturevalue("orinet_published_root"))
@@ -516,7 +518,7 @@ def _covered(cmd: Command) -> None:
         spec = a[-1]
         if spec == ".":  # the wheel from the checkout, with and without pins: the wheel check, in a fresh venv
             assert 'fresh_venv "$WORK/wheel" "$REPO/constraints.txt" "$REPO"' in install
-            assert 'pip install -q -c "$2" "$3"' in install
+            assert '"$1/bin/pip" install -q -c "$2" "$3"' in install
         elif spec == ".[train]":  # the training extra: make test's venv installs it, pinned
             assert "-c constraints.txt -e '.[train,test]'" in _make_recipe("$(STAMP)")
             assert re.search(r"^make test$", ci, re.MULTILINE)

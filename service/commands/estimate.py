@@ -30,6 +30,7 @@ from service.estimation import (
     check_method,
     estimate,
     orientation_covariance,
+    parse_bias,
     parse_init,
 )
 from service.formats.estimates import RPY_CONVENTION, OutputFormat, write_estimate
@@ -52,6 +53,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rest", default=REST_AUTO, metavar="auto|SECONDS|none",
                    help="auto (default): the rest found in the first 40 s (its mean gyro is the bias, as "
                         "`orinet evaluate --calibration rest`); SECONDS: the first SECONDS are a rest; none: no bias")
+    p.add_argument("--bias", metavar="x,y,z",
+                   help="use this gyro bias (rad/s, measured = true + b) as it is, instead of the rest's or the "
+                        "model's; --bias 0,0,0 runs on the raw gyro")
     p.add_argument("--topic", help="the sensor_msgs/Imu topic of a bag (needed when it has several)")
     p.add_argument("--columns", metavar="t,gx,gy,gz,ax,ay,az",
                    help="a CSV's columns in order: t (s) or t_ns, gx gy gz, ax ay az, - to skip one")
@@ -73,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
     if args.out is None and args.out_bag is None and args.plot is None:
         raise ConfigError("give --out FILE.csv (and/or --out-bag for a bag input, --plot FILE.png)")
     check_method(args.method)  # bad options fail before any data is read
+    parse_bias(args.bias)
     parse_init(args.init)
     RestChoice.parse(args.rest)
     inp = read_imu_input(args.input, columns=args.columns, topic=args.topic)
@@ -91,7 +96,8 @@ def run(args: argparse.Namespace) -> int:
             bar.update(done - bar.n)
 
     try:
-        res = estimate(inp.imu, args.method, args.init, args.rest, progress=progress, source=inp.source)
+        res = estimate(inp.imu, args.method, args.init, args.rest, progress=progress, source=inp.source,
+                       bias=args.bias)
     finally:
         if bar is not None:
             bar.close()
@@ -110,7 +116,8 @@ def run(args: argparse.Namespace) -> int:
     if args.out_bag is not None:
         from service.formats import rosbag  # for a bag only (0.3 s of imports)
 
-        cov = orientation_covariance(res.resolved_method or args.method, args.orientation_stddev)
+        cov = orientation_covariance(res.resolved_method or args.method, args.orientation_stddev,
+                                     same_imu=res.imu_matches)
         n = rosbag.write_copy(args.input, args.out_bag, inp.topic, res.quat_wxyz, cov)
         print(f"wrote the bag copy with {n} orientations on {inp.topic} to {args.out_bag}")
     return 0

@@ -56,7 +56,7 @@ def innovation_energy(imu: ImuData, bias_rad_s: np.ndarray, seconds: float = NO_
     with the gyro bias `bias_rad_s`; the first `_SETTLE_S` s are not counted."""
     t = imu.t_ns
     dt_s = median_dt_s(t)
-    k_end = min(len(t), int(round(seconds / dt_s)) + 1)
+    k_end = min(len(t), round(seconds / dt_s) + 1)
     g = np.asarray(imu.gyro_rad_s[:k_end], dtype=float) - np.asarray(bias_rad_s, dtype=float)
     a = np.asarray(imu.accel_m_s2[:k_end], dtype=float)
     steps = np.diff(t[:k_end]).astype(float) * 1e-9  # ns → s

@@ -168,6 +168,10 @@ class SessionStore:
         resolved = self._registry.resolve(method)
         q0 = None if initial_quaternion is None else quat.normalize(np.asarray(initial_quaternion, dtype=float))
         bias = np.zeros(3) if gyro_bias_rad_s is None else np.asarray(gyro_bias_rad_s, dtype=float)
+        if gyro_bias_rad_s is None and resolved.model_name:  # no bias given: the model's IMU bias, if it knows one
+            known = self._registry.card_of(resolved.model_name).no_rest_bias_rad_s
+            if known is not None:
+                bias = np.asarray(known, dtype=float).copy()
         # built at once even when the start is not known: checks the method and gate, gives lag and accel
         streamer = self._registry.make_streamer(resolved, np.array([1.0, 0.0, 0.0, 0.0]) if q0 is None else q0, bias, gate)
         card = self._registry.card_of(resolved.model_name) if resolved.is_network else None
