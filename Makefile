@@ -4,7 +4,7 @@ PY ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed
 
-.PHONY: serve test test-fast check-install lint venv bench clean replicas
+.PHONY: serve test test-fast check-install lint venv bench clean replicas train-paper save-paper
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(VENV)/bin/python || $(PY) -m venv $(VENV)
@@ -34,6 +34,21 @@ check-install:
 # Three replicas behind HAProxy sharing a Redis, on loopback (needs the redis-server and haproxy packages).
 replicas: $(STAMP)
 	PYTHONPATH=. $(VENV)/bin/python benchmarks/replicas.py up --replicas $${REPLICAS:-3}
+
+# The paper-size OriNet (Table II; its dropout schedule decides the end, not a time limit),
+# trained in the background on one thread, resumable. Its checkpoints travel with the code in
+# training/checkpoints/orinet-paper/: `make save-paper` after stopping it (kill PID), commit them, and
+# `make train-paper` on the next machine restores them and resumes. Log: runs/orinet-paper.log.
+PAPER_RUN := runs/orinet-paper
+PAPER_KEEP := training/checkpoints/orinet-paper
+train-paper: $(STAMP)
+	$(VENV)/bin/python -m training.carry restore $(PAPER_KEEP) $(PAPER_RUN)
+	nohup $(VENV)/bin/orinet train --preset paper --variant paper --out $(PAPER_RUN) --threads 1 \
+	  --max-minutes 900 --no-progress $$(test -f $(PAPER_RUN)/last.pt && echo --resume) \
+	  >> runs/orinet-paper.log 2>&1 & echo "training in the background: pid $$!, log runs/orinet-paper.log"
+
+save-paper: $(STAMP)
+	$(VENV)/bin/python -m training.carry save $(PAPER_RUN) $(PAPER_KEEP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check service training export tests benchmarks

@@ -13,7 +13,7 @@ import argparse
 import json
 from pathlib import Path
 
-from export.onnx_export import card_imu_block
+from export.classical import card_imu_block
 from service import paths
 from service.core import models as mdl
 from service.core.imu_profile import IMU_BLOCK

@@ -2,7 +2,9 @@
 
     .venv/bin/orinet export runs/compact-paper --out models/compact-paper
 
-Needs the `train` extra (torch, onnx). See `export.onnx_export` for the steps and checks.
+A network's run needs the `train` extra (torch, onnx): see `export.onnx_export` for the steps and checks.
+A recipe run whose winner is a classical method (`classical.json`) is exported by `export.classical`,
+without torch.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from export.onnx_export import export_run  # torch is imported only when the command runs
+    from export.classical import export_classical, is_classical_run
 
     metrics = None
     if args.metrics_json:
@@ -44,18 +46,32 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--metrics-json {args.metrics_json}: {exc}") from None
         if not isinstance(metrics, dict):
             raise ConfigError(f"--metrics-json {args.metrics_json} must hold a JSON object")
-    res = export_run(
-        args.run_dir,
-        args.out,
-        name=args.name,
-        metrics=metrics,
-        opset=args.opset,
-        euroc_root=args.euroc,
-        parity_sequence=args.parity_sequence,
-        real_parity=not args.skip_real_parity,
-        force=args.force,
-        allow_incomplete=args.allow_incomplete,
-    )
+    if is_classical_run(args.run_dir):  # no graphs: torch is not imported
+        res = export_classical(
+            args.run_dir,
+            args.out,
+            name=args.name,
+            metrics=metrics,
+            euroc_root=args.euroc,
+            parity_sequence=args.parity_sequence,
+            real_parity=not args.skip_real_parity,
+            force=args.force,
+        )
+    else:
+        from export.onnx_export import export_run  # torch: only for a network's run
+
+        res = export_run(
+            args.run_dir,
+            args.out,
+            name=args.name,
+            metrics=metrics,
+            opset=args.opset,
+            euroc_root=args.euroc,
+            parity_sequence=args.parity_sequence,
+            real_parity=not args.skip_real_parity,
+            force=args.force,
+            allow_incomplete=args.allow_incomplete,
+        )
     print(f"exported {res.checkpoint} → {res.out_dir} in {res.seconds:.1f} s")
     if res.card.classical is not None:
         method, gains = res.card.classical

@@ -375,3 +375,51 @@ def test_real_euroc_windows_scale_and_rate():
     # the targets sum back to the ground truth: Q_{s−1} + Σ ΔQ = Q at the window's last step
     b = ws.gather(np.array([100]))
     np.testing.assert_allclose(b["q_prev"][0] + b["target"][0].sum(0), seq.quat_gt_wxyz[101 + N - 1], atol=1e-5)
+
+
+@pytest.mark.slow
+def test_a_resumed_run_has_the_weights_of_an_uninterrupted_one(tmp_path):
+    """Stopped after 2 epochs (its stage 2 run, as when the time budget ends it), resumed to 4: the LSTM's
+    weights, the losses of every epoch and the optimizer's step count are those of a run of 4 epochs."""
+    data = tmp_path / "euroc"
+    for i, name in enumerate(["TR_A", "TR_B"]):
+        write_euroc(data, synthetic_sequence(300, i, name))
+    (data / "split.json").write_text(json.dumps({"train": ["TR_A", "TR_B"], "test": []}))
+    tc = dict(preset="tiny", batch_size=32, batches_per_epoch=3, dqnet_epochs=2, patience=50)
+    whole = train_run(tmp_path / "whole", data, TrainConfig(epochs=4, **tc), progress=False, eval_test=False)
+    train_run(tmp_path / "parts", data, TrainConfig(epochs=2, **tc), progress=False, eval_test=False)
+    parts = train_run(tmp_path / "parts", data, TrainConfig(epochs=4, **tc), resume=True, progress=False,
+                      eval_test=False)
+    assert [h["train_loss"] for h in parts["history"]] == pytest.approx(
+        [h["train_loss"] for h in whole["history"]], abs=1e-6)
+    a, *_ = load_checkpoint(tmp_path / "whole" / "last.pt")
+    b, *_ = load_checkpoint(tmp_path / "parts" / "last.pt")
+    sa, sb = a.state_dict(), b.state_dict()
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        np.testing.assert_allclose(sb[k].numpy(), sa[k].numpy(), atol=1e-6, err_msg=k)
+    assert whole["training"]["completed"] is False and whole["training"]["epochs"] == 4
+
+
+@pytest.mark.slow
+def test_checkpoints_carried_to_another_folder_resume_the_run(tmp_path):
+    """`training.carry save` then `restore` into an empty run folder: `--resume` goes on from there, with
+    best.pt's weights intact and its optimizer state dropped."""
+    from training import carry
+
+    data = tmp_path / "euroc"
+    for i, name in enumerate(["TR_A", "TR_B"]):
+        write_euroc(data, synthetic_sequence(300, i, name))
+    (data / "split.json").write_text(json.dumps({"train": ["TR_A", "TR_B"], "test": []}))
+    tc = dict(preset="tiny", batch_size=32, batches_per_epoch=2, dqnet_epochs=1, patience=50)
+    train_run(tmp_path / "run", data, TrainConfig(epochs=2, **tc), progress=False, eval_test=False)
+    carry.save(tmp_path / "run", tmp_path / "keep")
+    carry.restore(tmp_path / "keep", tmp_path / "moved")
+    a, *_, sa = load_checkpoint(tmp_path / "run" / "best.pt")
+    b, *_, sb = load_checkpoint(tmp_path / "moved" / "best.pt")
+    assert "optimizer" in sa and "optimizer" not in sb
+    for k, v in a.state_dict().items():
+        np.testing.assert_array_equal(b.state_dict()[k].numpy(), v.numpy())
+    rep = train_run(tmp_path / "moved", data, TrainConfig(epochs=3, **tc), resume=True, progress=False,
+                    eval_test=False)
+    assert [h["epoch"] for h in rep["history"]] == [1, 2, 3]

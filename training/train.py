@@ -40,6 +40,7 @@ teacher-forced Table IV goes into the report (`--no-eval-test` skips it).
 
 from __future__ import annotations
 
+import copy
 import math
 import sys
 import time
@@ -334,6 +335,10 @@ class Run:
     best_val: float = math.inf
     best_epoch: int = -1
     gate_weights: dict = field(default_factory=lambda: {"w1": 0.5, "w2": 0.5})
+    # where the LSTM stage stopped (its last epoch's weights and the RNG then): what last.pt keeps after
+    # stage 2, which reloads the best weights and draws from the RNG, so that `--resume` goes on exactly
+    # as an uninterrupted run would
+    lstm_end: dict | None = None
 
     def __post_init__(self) -> None:
         tcfg = self.tcfg
@@ -381,6 +386,8 @@ class Run:
             },
             "epochs": self.epoch,
             "minutes": minutes,
+            # the dropout schedule ended by its own patience rule (not by --max-minutes or --epochs)
+            "completed": bool(self.sched.done),
             "seed": tcfg.seed,
             "noise_density": tcfg.noise_density,
             "noise_density_source": tcfg.noise_density_source,
@@ -389,9 +396,16 @@ class Run:
             "table_iii": tcfg.table_iii_row.__dict__,
         }
 
-    def save(self, path: Path, stage: str, minutes: float, extra: dict | None = None) -> None:
+    def save(self, path: Path, stage: str, minutes: float, extra: dict | None = None,
+             at_lstm_end: bool = False) -> None:
         """Write a checkpoint of both networks; `stage` is "lstm" while ΔQ_Net and the gate weights are
-        not trained yet (export refuses those), "done" after."""
+        not trained yet (export refuses those), "done" after. `at_lstm_end`: the LSTM's weights and the
+        RNG as the LSTM stage left them (`lstm_end`), not the current ones (last.pt after stage 2)."""
+        model, rng = self.model, _rng_state(self.rng)
+        if at_lstm_end and self.lstm_end is not None:
+            model = copy.deepcopy(self.model)
+            model.load_state_dict(self.lstm_end["model_state"])
+            rng = self.lstm_end["rng"]
         state = {
             "gate_weights": self.gate_weights,
             "gate_default": self.tcfg.table_iii_row.gate_default,
@@ -404,12 +418,12 @@ class Run:
             "history": self.history,
             "scheduler": self.sched.state_dict(),
             "optimizer": self.opt.state_dict(),
-            "rng": _rng_state(self.rng),
+            "rng": rng,
             "dropout_steps": [list(x) for x in self.sched.steps],
         }
         if extra:
             state.update(extra)
-        save_checkpoint(path, self.model, self.dqnet, self.mcfg, self.tcfg.to_dict(), state)
+        save_checkpoint(path, model, self.dqnet, self.mcfg, self.tcfg.to_dict(), state)
 
 
 def train_run(
@@ -529,6 +543,7 @@ def lstm_stage(run: Run, progress: bool) -> None:
                    f"@{run.best_epoch}  dropout {dropout_used:.2f}  lr {lr_used:.2e}  {ep_s:.1f}s  "
                    f"budget left {eta_min:.1f} min" + (f"  -> dropout {sched.p:.2f}" if changed else ""))
     bar.close()
+    run.lstm_end = {"model_state": copy.deepcopy(model.state_dict()), "rng": _rng_state(run.rng)}
     if sched.done:
         print(f"dropout schedule finished at epoch {run.epoch}", flush=True)
 
@@ -613,7 +628,7 @@ def finish_run(run: Run, dq: DQNetStage, gates: GateStage, minutes: float) -> di
     """best.pt (best LSTM + ΔQ_Net + gate; its optimizer/scheduler state is the one of the end) and
     last.pt, both at stage "done"; returns the report."""
     run.save(run.best_path, "done", minutes, _final_extra(dq, gates))
-    run.save(run.last_path, "done", minutes, _final_extra(dq, gates))
+    run.save(run.last_path, "done", minutes, _final_extra(dq, gates), at_lstm_end=True)
     tcfg = run.tcfg
     return {
         "run_dir": str(run.out_dir),
