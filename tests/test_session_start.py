@@ -174,3 +174,21 @@ def test_auto_start_session_on_a_test_flight_matches_the_offline_rest_protocol(s
     offline = evaluation.evaluate([seq], ["orinet"], 2.0, calibration="rest").row(seq.name, "orinet")
     print(f"auto-start session {live:.4f}°, offline rest {offline['theta_d_mean_deg']:.4f}°")
     assert abs(live - offline["theta_d_mean_deg"]) <= 0.3, (live, offline["theta_d_mean_deg"])
+
+
+def test_auto_calibrate_on_another_imu_warns_that_the_models_figures_do_not_hold(client):
+    """The default model's IMU (EuRoC's ADIS16448) has a z bias of 76–82 mrad/s; a rest at 0 rad/s is
+    another IMU: the frame that starts the session says so. On the model's own bias it says nothing."""
+    made = client.create_session("orinet", auto_calibrate=1.0)
+    t, g, a = still(300)
+    with client.stream(made.session_id, frame_samples=100) as stream:
+        warned = [w for k in range(0, 300, 100) for w in stream.send(t[k:k + 100], g[k:k + 100], a[k:k + 100]).warnings]
+    assert any("does not look like the model's" in w and "outside the model's IMU range on y, z" in w for w in warned), warned
+    from service.core.models import default_model_name, read_card, resolve_model_path
+
+    own = read_card(resolve_model_path(default_model_name())).imu.gyro_bias_mean_rad_s
+    made = client.create_session("orinet", auto_calibrate=1.0)
+    t, g, a = still(300, bias=tuple(own))
+    with client.stream(made.session_id, frame_samples=100) as stream:
+        warned = [w for k in range(0, 300, 100) for w in stream.send(t[k:k + 100], g[k:k + 100], a[k:k + 100]).warnings]
+    assert not any("does not look like" in w for w in warned)

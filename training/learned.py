@@ -207,8 +207,12 @@ def _segment_up_tensor(r: Rollout) -> np.ndarray:
 
 def rollout_errors(xs: np.ndarray, b: _Batch, stride: int) -> np.ndarray:
     """The rotation-vector error (rad, body frame: log(q_gtᵀ ⊗ q)) of P parameter sets `xs` (P, 17) on every
-    recording of `b`, every `stride`-th sample: (P, B, K // stride, 3). The same recursion as
-    `TiltCorrectedIntegrator` (to rounding), all P × B filters advancing together."""
+    recording of `b`, every `stride`-th sample: (P, B, K // stride, 3), all P × B filters advancing together.
+
+    A mirror of the reference sins-tilt recursion (`service.core.integrators.TiltCorrectedIntegrator`, its
+    loop `service.core.tilt_kernel.steps_python`), vectorised over parameter sets and recordings: pinned to
+    it to rounding, every learned part away from its identity and under both calibration protocols, by
+    tests/test_tilt_reference.py (`test_the_learned_filters_rollout_is_the_reference_recursion`)."""
     p_n = len(xs)
     mats = np.eye(3) + xs[:, :9].reshape(p_n, 3, 3) * E_SCALE
     ras = Rotation.from_rotvec(xs[:, 9:12] * RV_SCALE).as_matrix()  # (P, 3, 3)

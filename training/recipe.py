@@ -55,6 +55,7 @@ from service.core.types import median_dt_s
 from service.errors import CalibrationError, ConfigError
 from service.tuning import grid_points
 from training import learned, learned_vqf
+from training.data import load_aligned, training_names
 from training.tilt import GAIN_GRID_RAD_S, SIGMA_GRID_M_S2, TiltGains, accel_alignment, tilt_filter
 
 # The classical candidates: every calibrated full-attitude method except ahrs' complementary filter
@@ -458,7 +459,6 @@ def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_sec
     `progress` is accepted for the CLI's `--no-progress`; the recipe prints one result line per candidate
     either way."""
     from training.report import write_report
-    from training.windows import load_aligned, training_names
 
     t0 = time.time()
     out_dir = Path(out_dir)

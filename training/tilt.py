@@ -44,7 +44,7 @@ from service.core.segment import closed_form_bias, world_up_from_segment
 from service.core.streaming import Samples
 from service.core.types import median_dt_s
 from service.errors import ConfigError
-from training.windows import Segment, WindowSet, fit_scaling, load_aligned, training_names
+from training.data import load_aligned, training_names
 
 GRAVITY_M_S2 = 9.81
 LOWPASS_HZ = 0.5  # accelerometer low-pass for the alignment fit (gravity direction, not motion)
@@ -204,10 +204,11 @@ def write_tilt_checkpoint(out_dir, seqs: list[AlignedSequence], rotvec: np.ndarr
     """Build the `tilt` network (R_a, k, σ in its graph; LSTM correction at its zero initialisation)
     and save RUN_DIR/best.pt with `training` = the record (`training_extra` merged in). Returns
     (model config, training record)."""
-    import torch  # here: the rest of this module is numpy and scipy
+    import torch  # here, with the network and its windows: the rest of this module is numpy and scipy
 
     from training.config import TrainConfig, model_config
     from training.model import build_model, save_checkpoint
+    from training.windows import Segment, WindowSet, fit_scaling
 
     out_dir = Path(out_dir)
     rate_hz = float(np.median([_rate_hz(a.t_ns) for a in seqs]))

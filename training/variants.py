@@ -36,7 +36,9 @@ from service.errors import ConfigError
 
 if TYPE_CHECKING:
     from training.config import ModelConfig
-    from training.model import DQNet, OriNet
+    # not `training.model`, which imports this module: the networks a variant is handed (`OriNet`, `DQNet`)
+    # are typed as the `nn.Module`s they are, so there is no import circle, not even a type-only one
+    # (tests/test_layers.py)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -106,6 +108,13 @@ def tilt_increments(
     k_eff = gain·exp(−((|ā| − g)/σ)²); per step ω_t = gyro_t + k_eff·(ā/|ā| × v̂_{t−1}) with
     v̂ = R(q_{t−1})ᵀ·[0, 0, 1] the up seen from the body, then the exact increment as in
     `integration_increments`. (B, N, 3), (B, N, 1), (B, 4), (B, N, 3) → (B, N, 4).
+
+    A mirror, in torch, of the reference sins-tilt recursion (`service.core.integrators.TiltCorrectedIntegrator`,
+    its loop `service.core.tilt_kernel.steps_python`) with no low-pass (τ = 0) fed the window's mean ā, the
+    world up +z and the gyro already corrected: pinned to it to rounding over a window by
+    tests/test_tilt_reference.py (`test_the_tilt_variants_graph_is_the_reference_recursion_over_a_window`); the
+    exported graph in the engine is pinned to `training.tilt.tilt_filter` (the reference streamer fed ā) by
+    tests/test_tilt.py (`test_shipped_tilt_model_in_the_engine_is_the_surrogate_filter_on_euroc`, EuRoC data).
     """
     a = (accel_m_s2 @ align.T).mean(dim=1)  # (B, 3)
     a_norm = torch.sqrt((a * a).sum(-1, keepdim=True)).clamp_min(1e-9)
@@ -147,20 +156,20 @@ class ModelVariant:
         """The torch-free facts of this variant (`service.core.models.VARIANT_SPECS`)."""
         return VARIANT_SPECS[self.name]
 
-    def build(self, net: OriNet) -> None:
+    def build(self, net: nn.Module) -> None:
         """The variant's part of `OriNet.__init__`, after the common layers and before the scaling buffers.
         With a physics path the LSTM stack's last dense layer starts at zero (the correction is zero)."""
         if self.spec.physics_path:
             nn.init.zeros_(net.fc2.weight)
             nn.init.zeros_(net.fc2.bias)
 
-    def increments(self, net: OriNet, lstm_dq: torch.Tensor, gyro_prev: torch.Tensor, dt_s: torch.Tensor,
+    def increments(self, net: nn.Module, lstm_dq: torch.Tensor, gyro_prev: torch.Tensor, dt_s: torch.Tensor,
                    q_prev: torch.Tensor, accel: torch.Tensor | None) -> torch.Tensor:
         """The window's increments (B, N, 4) from the LSTM stack's output `lstm_dq` (B, N, 4), both in
         physical units; the other arguments as `OriNet.forward` takes them."""
         return lstm_dq
 
-    def randomize_correction(self, model: OriNet, dqnet: DQNet) -> None:
+    def randomize_correction(self, model: nn.Module, dqnet: nn.Module) -> None:
         """For a randomly initialised model (`export.onnx_export.export_random_model`): move layers that
         start at zero off zero where the learned part would otherwise vanish. Nothing by default."""
 

@@ -31,6 +31,8 @@ from typing import Protocol
 import numpy as np
 
 from service.core.geometry import level_from_accel
+from service.core.imu_check import check_imu
+from service.core.imu_profile import ImuProfile
 from service.core.segment import REST_MAX_ACCEL_STD_M_S2, REST_MAX_GYRO_STD_RAD_S, rest_bias
 from service.core.streaming import (
     Emitted,
@@ -40,7 +42,7 @@ from service.core.streaming import (
     validate_samples,
     validate_world_up,
 )
-from service.core.types import NS_TO_S
+from service.core.types import NS_TO_S, ImuData
 from service.errors import CalibrationError, SessionError
 
 
@@ -66,7 +68,8 @@ class AutoStart:
 
     def __init__(self, factory: Callable[[np.ndarray, np.ndarray], Streamer], *, q0_wxyz: np.ndarray | None,
                  seconds: float, calibrate: bool, rest: RestCalibration, gyro_bias_rad_s: np.ndarray,
-                 inner_needs_accel: bool, lag_samples: int):
+                 inner_needs_accel: bool, lag_samples: int, imu_profile: ImuProfile | None = None,
+                 has_graphs: bool = False):
         if not (seconds > 0 and np.isfinite(seconds)):
             raise SessionError(f"the start stretch must be a positive number of seconds, got {seconds!r}")
         self._factory = factory
@@ -84,6 +87,9 @@ class AutoStart:
         self.start_quaternion: np.ndarray | None = None
         self.start_samples = 0
         self.warnings: list[str] = []
+        # the model's IMU (its card's `imu` block): a rest's bias far from it is said in `warnings`
+        self._imu_profile = imu_profile
+        self._has_graphs = has_graphs
 
     # ---- the Streamer protocol ----
 
@@ -162,6 +168,14 @@ class AutoStart:
                 up = self._rest.up(a[:k] if a is not None else None, q0)
             g_std = float(np.linalg.norm(np.std(g[:k], axis=0)))
             a_std = float(np.std(np.linalg.norm(a[:k], axis=1))) if a is not None else 0.0
+            if self._imu_profile is not None:
+                verdict = check_imu(self._imu_profile, ImuData(t[:k], g[:k], a[:k] if a is not None else np.zeros((k, 3))),
+                                    rest_bias(g[:k]), self._has_graphs)
+                if not verdict.matches:
+                    self.warnings.append(
+                        f"this IMU does not look like the model's ({self._imu_profile.sensor or 'its training IMU'}): "
+                        f"{'; '.join(verdict.reasons)}; the model's measured figures do not hold for it, and a "
+                        "generic method (vqf-calibrated) may serve it better")
             if g_std >= REST_MAX_GYRO_STD_RAD_S or a_std >= REST_MAX_ACCEL_STD_M_S2:
                 self.warnings.append(
                     f"auto_calibrate: the first {self.seconds:g} s do not look like a rest (gyro std {g_std:.3f} rad/s, "

@@ -159,10 +159,6 @@ class EngineSession:
         self._flushed = False
 
     @property
-    def samples_seen(self) -> int:
-        return self._n_seen
-
-    @property
     def bias_rad_s(self) -> np.ndarray:
         return self._bias.copy()
 

@@ -11,6 +11,14 @@ correction. Numpy; `sins-tilt`'s sequential per-sample loop is compiled by numba
 
 Both implement `service.core.streaming.Streamer` (lag 0); the offline runs stream the whole sequence
 through them (`service.core.catalogue`), so offline and streaming give the same numbers.
+
+The reference implementation of the sins-tilt recursion is `TiltCorrectedIntegrator` with its loop run by
+the interpreter (`tilt_kernel.steps_python`, where the recursion is written out; this class owns the state
+and what it means). The other writings mirror it and a test pins each (ARCHITECTURE.md, "Reference
+implementations"): the numba build of that loop, bit for bit (tests/test_tilt_kernel.py); the learned
+filter's batched rollout `training.learned.rollout_errors` and the `tilt` variant's torch graph
+`training.variants.tilt_increments`, to rounding (tests/test_tilt_reference.py). A change to the recursion
+is made here first; the tests then say which mirror must follow.
 """
 
 from __future__ import annotations

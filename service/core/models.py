@@ -22,14 +22,29 @@ import hashlib
 import json
 import os
 import re
-from dataclasses import MISSING, asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields
 from enum import StrEnum
 from pathlib import Path
+from typing import Annotated, Any, Literal
 
 import numpy as np
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    Strict,
+    StrictInt,
+    StrictStr,
+    ValidationInfo,
+    ValidatorFunctionWrapHandler,
+    field_validator,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
 
 from service import paths
 from service.core import catalogue
+from service.core.card import Says, check_card, refuse
 from service.core.gates import Gate
 from service.core.imu_profile import IMU_BLOCK, ImuProfile
 from service.errors import ModelError
@@ -111,6 +126,177 @@ def sha256_file(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
+# -- the card's schema ------------------------------------------------------------------------------------
+# What a model.json must hold, as pydantic models (`service.core.card`: each field carries its message).
+# `ModelCard` below is the card's public shape; `CardSchema` is only asked whether a card is right.
+
+_FINITE = Annotated[float, Strict(), Field(allow_inf_nan=False)]
+_VECTOR3 = Annotated[list[_FINITE], Strict(), Field(min_length=3, max_length=3)]
+_WEIGHT = Annotated[float, Field(ge=0, allow_inf_nan=False)]  # not strict: "0.5" is a number, as float() says
+_SHA256_RE = re.compile(r"[0-9a-f]{64}")
+
+
+_VARIANT_NAMES = tuple(v.value for v in VARIANT_SPECS)
+
+
+def _classical_needs(value: object) -> str:
+    return (f"variant 'classical' needs classical = {{method: one of {', '.join(catalogue.names())}, "
+            f"gains: {{…}}}}, got {value!r}")
+
+
+def _variant_of(info: ValidationInfo) -> VariantSpec | None:
+    """The spec of the card's variant, in a check of a field after it; None when the variant failed
+    (its error is the one reported)."""
+    variant = info.data.get("variant")
+    return None if variant is None else VARIANT_SPECS[Variant(variant)]
+
+
+class GateWeights(BaseModel):
+    """The card's `gate_weights`: {w1, w2} of the weighting gate, finite, ≥ 0, with a positive sum."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    w1: _WEIGHT
+    w2: _WEIGHT
+
+    @model_validator(mode="after")
+    def _positive_sum(self) -> GateWeights:
+        if not self.w1 + self.w2 > 0:
+            raise PydanticCustomError("positive_sum", "w1 + w2 must be positive")
+        return self
+
+
+_GW_NUMBERS = "gate_weights must be numbers, got {value!r}"
+_GW_RANGE = "gate_weights must be ≥ 0 with a positive sum, got {value!r}"
+_GATE_WEIGHTS_SAYS = Says("gate_weights must be {{'w1': …, 'w2': …}}, got {value!r}",  # not {w1, w2}
+                          float_parsing=_GW_NUMBERS, float_type=_GW_NUMBERS,
+                          finite_number=_GW_RANGE, greater_than_equal=_GW_RANGE, positive_sum=_GW_RANGE)
+
+
+class TrainingBlock(BaseModel):
+    """The card's `training`: the run's record (free keys), of which the service reads these."""
+
+    model_config = ConfigDict(extra="allow")
+
+    rest_bias_offset_rad_s: Annotated[_VECTOR3 | None, Says(
+        "training.rest_bias_offset_rad_s must be 3 finite numbers (rad/s), got {value!r}")] = None
+    calibration_method: Annotated[Literal["ga", "closed-form"], Says(
+        "training.calibration_method must be 'ga' or 'closed-form', got {value!r}")] = "ga"
+
+
+class ClassicalBlock(BaseModel):
+    """The card's `classical` (variant `classical`): {method: a catalogue method, gains: {…}}."""
+
+    model_config = ConfigDict(extra="allow")
+
+    method: StrictStr
+    gains: Annotated[dict, Strict()] = {}
+
+    @field_validator("method")
+    @classmethod
+    def _in_catalogue(cls, method: str) -> str:
+        if method not in catalogue.names():
+            raise ValueError("not a catalogue method")
+        return method
+
+    @model_validator(mode="after")
+    def _full_attitude(self) -> ClassicalBlock:
+        if catalogue.get(self.method).attitude_only:
+            raise refuse(f"classical method {self.method!r} is attitude-only; "
+                         "a model must estimate the full attitude")
+        return self
+
+
+class CardSchema(BaseModel):
+    """What a model card must hold: `ModelCard`'s fields, then the blocks the service reads; any further
+    key is allowed (it stays in `ModelCard.extra`). Only asked whether a card is right; what it makes of
+    the values is dropped, so a card keeps the values (and the bytes) it was written with.
+
+    A field's type says what it takes and its `Says` what a card that breaks it is told
+    (`service.core.card.check_card`); a rule between fields (what a variant needs) is a validator that
+    raises `refuse`. The free-text fields (`preset`, `code_version`, `notes`) are not checked. Adding a
+    block: `ModelCard`'s docstring.
+    """
+
+    model_config = ConfigDict(extra="allow")
+
+    format: Annotated[Literal[CARD_FORMAT], Says(f"format {{value!r}} is not {CARD_FORMAT!r}")] = CARD_FORMAT
+    format_version: Annotated[Literal[CARD_VERSION], Says(
+        f"card version {{value}} is not supported (want {CARD_VERSION})")] = CARD_VERSION
+    name: Annotated[StrictStr, Field(pattern=_NAME_RE.pattern),
+                    Says("name {value!r} must be 1–64 letters, digits, '.', '_' or '-'")]
+    preset: Any
+    variant: Annotated[Literal[_VARIANT_NAMES], Says(
+        f"variant {{value!r}} is not one of {', '.join(VARIANT_SPECS)}")]
+    window_n: Annotated[StrictInt, Field(ge=1), Says("window_n must be a positive integer, got {value!r}")]
+    inputs: Annotated[list, Strict(), Says(f"inputs must start with {list(BASE_INPUTS)}, got {{value!r}}")]
+    gate_default: Annotated[Literal[GATES], Says(
+        f"gate_default {{value!r}} is not one of {', '.join(GATES)}")]
+    gate_weights: Annotated[GateWeights, _GATE_WEIGHTS_SAYS]
+    scaling: Annotated[dict, Strict(), Says("scaling must be an object")]
+    training: Annotated[TrainingBlock, Says("training must be an object")]
+    code_version: Any
+    files: Annotated[dict, Strict(), Says("files must be {{file name: sha256}}, got {value!r}")]
+    metrics: Annotated[dict, Strict(), Says("metrics must be an object")] = {}
+    notes: Any = ""
+    # the blocks (each in `ModelCard.extra`; optional, so that the cards written before one stay valid)
+    variant_config: Any = Field(None, alias="model_config")  # what `VariantSpec.model_config_fields` need
+    classical: Annotated[ClassicalBlock | None, Says(_classical_needs)] = None  # checked on `classical` cards
+    imu: Any = None  # checked by `ImuProfile.from_card_block` (in `_variant_rules`, last)
+
+    @field_validator("inputs")
+    @classmethod
+    def _inputs(cls, inputs: list) -> list:
+        if inputs[:4] != list(BASE_INPUTS):
+            raise ValueError("not the base inputs")
+        if inputs[4:] not in ([], [ACCEL_INPUT]):
+            raise refuse(f"inputs may only add {ACCEL_INPUT!r}, got {inputs!r}")
+        return inputs
+
+    @field_validator("files", mode="before")
+    @classmethod
+    def _graphs_listed(cls, files: Any, info: ValidationInfo) -> Any:
+        spec = _variant_of(info)
+        listed = isinstance(files, dict) and {LSTM_FILE, DQNET_FILE} <= set(files)
+        if spec is not None and spec.graphs and not listed:
+            raise refuse(f"files must list {LSTM_FILE} and {DQNET_FILE} with their sha256")
+        return files
+
+    @field_validator("files")
+    @classmethod
+    def _files(cls, files: dict) -> dict:
+        for fname, digest in files.items():
+            if not isinstance(digest, str) or not _SHA256_RE.fullmatch(digest):
+                raise refuse(f"files[{fname!r}] must be a 64-hex-digit sha256, got {digest!r}")
+            if "/" in fname or "\\" in fname or fname.startswith("."):
+                raise refuse(f"files may only name files inside the folder, got {fname!r}")
+        return files
+
+    @field_validator("classical", mode="wrap")
+    @classmethod
+    def _classical_on_classical_cards(cls, block: Any, check: ValidatorFunctionWrapHandler,
+                                      info: ValidationInfo) -> Any:
+        """Only a `classical` card reads its `classical` block, so only there is it checked."""
+        spec = _variant_of(info)
+        return check(block) if spec is not None and not spec.graphs else block
+
+    @model_validator(mode="after")
+    def _variant_rules(self, info: ValidationInfo) -> CardSchema:
+        """What the variant needs of the other fields and blocks; then the `imu` block."""
+        spec = VARIANT_SPECS[Variant(self.variant)]
+        if spec.requires_accel and ACCEL_INPUT not in self.inputs:
+            raise refuse(f"variant {self.variant!r} needs the input {ACCEL_INPUT!r}, got {self.inputs!r}")
+        mc = self.variant_config if "variant_config" in self.model_fields_set else {}
+        lacking = [k for k in spec.model_config_fields if not isinstance(mc, dict) or k not in mc]
+        if lacking:
+            raise refuse(f"variant {self.variant!r} needs model_config.{', model_config.'.join(lacking)}")
+        if not spec.graphs and self.classical is None:
+            raise refuse(_classical_needs(None))
+        if IMU_BLOCK in self.model_fields_set:  # raises ModelError naming the file and imu.FIELD
+            ImuProfile.from_card_block(self.imu, (info.context or {}).get("source", CARD_FILE))
+        return self
+
+
 @dataclass
 class ModelCard:
     """The model card (`model.json`).
@@ -121,7 +307,24 @@ class ModelCard:
     scaling: the constants applied inside the graph (for the record); training: {sequences,
     validation, epochs, minutes, seed, noise_density}; code_version: `git describe` or the package
     version; files: {file name: sha256 hex}; metrics: test-split results (filled by evaluation);
-    notes: free text.
+    notes: free text. extra: every further key of the file, the blocks among them: `model_config` (the
+    variant's, e.g. `tilt`'s R_a and gains), `classical` ({method, gains} of a `classical` card), `imu`
+    (`service.core.imu_profile`); the properties below read them.
+
+    The card holds the values as the file has them (`to_dict` gives the file back, and `write_card`
+    the same bytes); `CardSchema` checks them (`from_dict`, `validate`, `write_card`): `ModelError`
+    "FILE: message" names the field.
+
+    A new block (e.g. per-protocol switches, {"protocols": {"rest": true, "none": false}}):
+    1. a pydantic model of it beside `GateWeights` (`extra="forbid"` when its keys are closed; a field
+       that deserves its own words carries a `Says`, `service.core.card`);
+    2. a field of `CardSchema`, optional so that the cards written before it stay valid (no version bump):
+           protocols: Annotated[ProtocolsBlock | None, Says("protocols must be …, got {value!r}")] = None
+       and, if the block depends on the variant, a rule in `CardSchema._variant_rules` (`raise refuse(…)`);
+    3. a property here that reads it from `extra` (it stays there as written; parse it with the block's
+       model where typed values help), and a test of its messages (tests/test_model_card.py).
+    A network variant: a `Variant` member and its `VariantSpec` (the card checks its `inputs` and its
+    `model_config_fields`), plus a block as above if it carries one.
     """
 
     name: str
@@ -225,81 +428,14 @@ class ModelCard:
 
     @classmethod
     def from_dict(cls, d: dict, source: str = CARD_FILE) -> ModelCard:
-        """Validate and build; `ModelError` names the file and the field."""
-        if not isinstance(d, dict):
-            raise ModelError(f"{source}: the model card must be a JSON object")
+        """Check (`CardSchema`) and build; `ModelError` names the file and the field."""
+        check_card(CardSchema, d, source)
         known = {f.name for f in fields(cls)} - {"extra"}
-        required = [f.name for f in fields(cls) if f.default is MISSING and f.default_factory is MISSING]
-        missing = [k for k in required if k not in d]
-        if missing:
-            raise ModelError(f"{source}: model card lacks {', '.join(missing)}")
-        if d.get("format", CARD_FORMAT) != CARD_FORMAT:
-            raise ModelError(f"{source}: format {d.get('format')!r} is not {CARD_FORMAT!r}")
-        if d.get("format_version", CARD_VERSION) != CARD_VERSION:
-            raise ModelError(f"{source}: card version {d.get('format_version')} is not supported (want {CARD_VERSION})")
-        kw = {k: d[k] for k in known if k in d}
-        kw["extra"] = {k: v for k, v in d.items() if k not in known}
-        card = cls(**kw)
-        card.validate(source)
-        return card
+        return cls(**{k: d[k] for k in known if k in d}, extra={k: v for k, v in d.items() if k not in known})
 
     def validate(self, source: str = CARD_FILE) -> None:
-        def bad(what: str) -> ModelError:
-            return ModelError(f"{source}: {what}")
-
-        if not isinstance(self.name, str) or not _NAME_RE.match(self.name):
-            raise bad(f"name {self.name!r} must be 1–64 letters, digits, '.', '_' or '-'")
-        if not isinstance(self.window_n, int) or self.window_n < 1:
-            raise bad(f"window_n must be a positive integer, got {self.window_n!r}")
-        if not isinstance(self.variant, str) or self.variant not in VARIANT_SPECS:
-            raise bad(f"variant {self.variant!r} is not one of {', '.join(VARIANT_SPECS)}")
-        if not isinstance(self.inputs, list) or list(self.inputs[:4]) != list(BASE_INPUTS):
-            raise bad(f"inputs must start with {list(BASE_INPUTS)}, got {self.inputs!r}")
-        if set(self.inputs[4:]) - {ACCEL_INPUT} or len(self.inputs) > 5:
-            raise bad(f"inputs may only add {ACCEL_INPUT!r}, got {self.inputs!r}")
-        if self.spec.requires_accel and ACCEL_INPUT not in self.inputs:
-            raise bad(f"variant {self.variant!r} needs the input {ACCEL_INPUT!r}, got {self.inputs!r}")
-        mc = self.extra.get("model_config", {})
-        lacking = [k for k in self.spec.model_config_fields if not isinstance(mc, dict) or k not in mc]
-        if lacking:
-            raise bad(f"variant {self.variant!r} needs model_config.{', model_config.'.join(lacking)}")
-        if self.gate_default not in GATES:
-            raise bad(f"gate_default {self.gate_default!r} is not one of {', '.join(GATES)}")
-        gw = self.gate_weights
-        if not isinstance(gw, dict) or set(gw) != {"w1", "w2"}:
-            raise bad(f"gate_weights must be {{'w1': …, 'w2': …}}, got {gw!r}")
-        try:
-            w1, w2 = float(gw["w1"]), float(gw["w2"])
-        except (TypeError, ValueError):
-            raise bad(f"gate_weights must be numbers, got {gw!r}") from None
-        if not (np.isfinite(w1) and np.isfinite(w2) and w1 >= 0 and w2 >= 0 and w1 + w2 > 0):
-            raise bad(f"gate_weights must be ≥ 0 with a positive sum, got {gw!r}")
-        if not self.spec.graphs:
-            c = self.extra.get("classical")
-            if not isinstance(c, dict) or c.get("method") not in catalogue.names() or not isinstance(
-                    c.get("gains", {}), dict):
-                raise bad(f"variant 'classical' needs classical = {{method: one of {', '.join(catalogue.names())}, "
-                          f"gains: {{…}}}}, got {c!r}")
-            if catalogue.get(c["method"]).attitude_only:
-                raise bad(f"classical method {c['method']!r} is attitude-only; a model must estimate the full attitude")
-        elif not isinstance(self.files, dict) or not {LSTM_FILE, DQNET_FILE} <= set(self.files):
-            raise bad(f"files must list {LSTM_FILE} and {DQNET_FILE} with their sha256")
-        for fname, digest in self.files.items():
-            if not isinstance(digest, str) or not re.fullmatch(r"[0-9a-f]{64}", digest):
-                raise bad(f"files[{fname!r}] must be a 64-hex-digit sha256, got {digest!r}")
-            if "/" in fname or "\\" in fname or fname.startswith("."):
-                raise bad(f"files may only name files inside the folder, got {fname!r}")
-        for name in ("scaling", "training", "metrics"):
-            if not isinstance(getattr(self, name), dict):
-                raise bad(f"{name} must be an object")
-        rb = self.training.get("rest_bias_offset_rad_s")
-        if rb is not None and not (isinstance(rb, list) and len(rb) == 3
-                                   and all(isinstance(v, (int, float)) and np.isfinite(v) for v in rb)):
-            raise bad(f"training.rest_bias_offset_rad_s must be 3 finite numbers (rad/s), got {rb!r}")
-        if IMU_BLOCK in self.extra:
-            ImuProfile.from_card_block(self.extra[IMU_BLOCK], source)
-        if self.calibration_method not in ("ga", "closed-form"):
-            raise bad(f"training.calibration_method must be 'ga' or 'closed-form', got {self.calibration_method!r}")
+        """Check the card against `CardSchema`; `ModelError` names the file (`source`) and the field."""
+        check_card(CardSchema, self.to_dict(), source)
 
 
 def read_card(folder: str | os.PathLike) -> ModelCard:

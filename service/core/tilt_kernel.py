@@ -12,6 +12,12 @@ the very same libm functions CPython's `math.exp` and `float ** 2` call. The squ
 correctly rounded `d * d` (they differ in about 1 case in 1,000), and a literal 2 would let LLVM turn
 `pow` into a multiplication.
 
+`steps_python` run by `TiltCorrectedIntegrator` is the reference implementation of the sins-tilt recursion
+(`service.core.integrators`' docstring; ARCHITECTURE.md, "Reference implementations"); `steps()` mirrors
+it, the same source compiled, and tests/test_tilt_kernel.py pins the two to the bit in any chunking
+(`test_compiled_loop_equals_the_interpreted_one_to_the_bit_in_any_chunking`) and the loop to the formula on
+a hand-computed step (`test_the_loop_is_the_filter_written_out_on_one_hand_computed_step`).
+
 `steps()` compiles it on first use (numba is imported then, so a process that never runs `sins-tilt`
 never loads it) and keeps the machine code in `__pycache__` (numba's `cache=True`; elsewhere through
 `NUMBA_CACHE_DIR`): a later process loads it in a fraction of a second.

@@ -9,7 +9,6 @@ from fastapi import Depends, Path, Request, WebSocket
 from service.api.runtime.context import AppContext
 from service.api.runtime.jobs import Job
 from service.api.runtime.sessions import Session
-from service.api.settings import Settings
 
 
 def get_ctx(request: Request) -> AppContext:
@@ -18,10 +17,6 @@ def get_ctx(request: Request) -> AppContext:
 
 def get_ws_ctx(websocket: WebSocket) -> AppContext:
     return websocket.app.state.ctx
-
-
-def get_settings(ctx: Annotated[AppContext, Depends(get_ctx)]) -> Settings:
-    return ctx.settings
 
 
 def get_session(
@@ -39,6 +34,5 @@ def get_job(ctx: Annotated[AppContext, Depends(get_ctx)], job_id: Annotated[str,
 
 CtxDep = Annotated[AppContext, Depends(get_ctx)]
 WsCtxDep = Annotated[AppContext, Depends(get_ws_ctx)]
-SettingsDep = Annotated[Settings, Depends(get_settings)]
 SessionDep = Annotated[Session, Depends(get_session)]
 JobDep = Annotated[Job, Depends(get_job)]

@@ -1,7 +1,8 @@
 """One live WebSocket connection of `WS /sessions/{session_id}/stream` (the protocol is described in
-`service.api.routes.stream`): frame parsing and the connection's reader and processor.
+`service.api.routes.stream`): the connection's reader and processor, and the answer to each frame. The
+wire format (frame parsing, reply frames) is `runtime.ws_codec`; when the session is saved,
+`runtime.save_scheduler`.
 
-- `parse_frame` checks a whole client frame before anything of it is applied (raises `FrameError`).
 - `Connection`: a reader task that fills a bounded queue (`Settings.queue_size`: when it is full the
   server stops reading, and TCP flow control slows the client; nothing is dropped), and a processor
   that answers the frames in order, each through the inference worker (`runtime.worker`), or, for a
@@ -19,294 +20,45 @@
 - Direct frames: under `orinet serve`'s protocol (`runtime.ws_protocol`) a frame that needs no waiting
   (a small push to an inline streamer, within the rate cap, nothing of the connection queued or being
   answered) is answered in the protocol's callback by `Connection.direct_frame`, the same reply, without
-  the reader, the queue, the processor and Starlette; everything else takes the path above.
-- Speed: a well-formed batch frame is parsed by orjson and checked in one pass over plain lists
-  (`_parse_batch_fast`); anything it does not accept is parsed again by the standard library and goes
-  through the sample-by-sample checks, which name the error. A batch reply is written by orjson
-  (`_batch_reply`): the numbers `json.dumps` writes, each read back to the same double.
+  the reader, the queue, the processor and Starlette; everything else takes the path above. Both paths
+  push through `_charged` and `_pushed`, and map a failure to its reply through `_failed`.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
-import math
-import time
-from itertools import chain
 
 import numpy as np
-import orjson
 from fastapi import WebSocket, WebSocketDisconnect
 
 from service.api.errors import CloseCode, ErrorCode, FrameError, error_frame
 from service.api.runtime.context import AppContext
 from service.api.runtime.durable import short_id
+from service.api.runtime.save_scheduler import SaveScheduler
 from service.api.runtime.sessions import Session
 from service.api.runtime.throttle import SensorTimeBucket
 from service.api.runtime.worker import RoundAbandoned, WorkerStopped
+from service.api.runtime.ws_codec import (  # the private ones: read from here by tests/test_capacity.py
+    _batch_reply,  # noqa: F401
+    _parse_batch_fast,  # noqa: F401
+    _quat_items,  # noqa: F401
+    dumps,
+    parse_frame,
+    reply_frames,
+)
 from service.api.runtime.ws_protocol import EXTENSION as DIRECT_FRAMES
-from service.api.schemas import MAX_ABS_ACCEL_M_S2, MAX_ABS_GYRO_RAD_S
 from service.core.streaming import CheckedSamples, Emitted, Samples
+from service.core.timeline import Admitted
 from service.errors import GapError, OriNetError
+
+_dumps = dumps  # its name here before the codec had a module of its own (tests/test_capacity.py)
 
 log = logging.getLogger("orinet.stream")
 
-INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
-_SAMPLE_FIELDS = frozenset({"t_ns", "gyro", "accel"})
 _DISCONNECT = ("disconnect", None)
-_SAVE = ("save", None)  # a write-behind save is due (`runtime.durable`)
-
-
-def _dumps(obj) -> str:
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False)  # NaN is not JSON: fail loudly instead
-
-
-# ----------------------------------------------------------------------------------------------
-# Frame parsing (pure; raises FrameError)
-# ----------------------------------------------------------------------------------------------
-
-
-def _short(x: float) -> str:
-    """A number for an error message: huge JSON integers (which no float can hold) by their length."""
-    if isinstance(x, int) and abs(x) >= 10**16:
-        return f"an integer of {len(str(abs(x)))} digits"
-    return f"{x:g}"
-
-
-def _vector3(v, where: str, field: str, unit: str, index: int | None, tail: str, max_abs: float) -> list[float]:
-    if not isinstance(v, list) or len(v) != 3:
-        got = f"{len(v)} elements" if isinstance(v, list) else f"a {type(v).__name__}"
-        raise FrameError(
-            ErrorCode.BAD_SAMPLE, f"{where}{field}: expected 3 numbers [x, y, z] in {unit}, got {got}{tail}",
-            sample_index=index, field=field,
-        )
-    for j, x in enumerate(v):
-        if isinstance(x, bool) or not isinstance(x, (int, float)):
-            raise FrameError(
-                ErrorCode.BAD_SAMPLE, f"{where}{field}[{j}]: {x!r} is not a number{tail}", sample_index=index, field=field
-            )
-        if not (isinstance(x, int) or math.isfinite(x)):  # ints are finite (and may be too big for a float)
-            raise FrameError(
-                ErrorCode.BAD_SAMPLE, f"{where}{field}[{j}]: {x!r} is not finite{tail}", sample_index=index, field=field
-            )
-        if abs(x) > max_abs:
-            raise FrameError(
-                ErrorCode.BAD_SAMPLE, f"{where}{field}[{j}]: {_short(x)} is outside ±{max_abs:g} {unit} (no IMU measures "
-                f"that; check the units){tail}", sample_index=index, field=field,
-            )
-    return v
-
-
-def parse_frame(
-    text: str, *, max_samples: int, last_t_ns: int | None, needs_accel: bool, method: str
-) -> tuple[str, Samples | None]:
-    """Parse one client frame → ("sample" | "batch", Samples) or ("flush", None).
-
-    Checks everything before anything is applied: JSON, shape, finiteness, magnitude (|gyro| ≤
-    `MAX_ABS_GYRO_RAD_S`, |accel| ≤ `MAX_ABS_ACCEL_M_S2`), t_ns strictly after
-    `last_t_ns` and increasing within a batch, accel present when `needs_accel`.
-    """
-    # only a batch frame can take the fast path: a sample or a flush frame is not parsed twice
-    fast = _parse_batch_fast(text, max_samples, last_t_ns, needs_accel) if '"samples"' in text else None
-    if fast is not None:
-        return "batch", fast
-    try:
-        obj = json.loads(text)
-    except RecursionError:
-        raise FrameError(ErrorCode.BAD_JSON, "the frame is nested too deeply to parse") from None
-    except ValueError as exc:
-        msg = getattr(exc, "msg", str(exc))
-        where = f" at line {exc.lineno} column {exc.colno}" if hasattr(exc, "lineno") else ""
-        raise FrameError(ErrorCode.BAD_JSON, f"the frame is not valid JSON: {msg}{where}") from None
-    if not isinstance(obj, dict):
-        raise FrameError(
-            ErrorCode.BAD_MESSAGE,
-            f"expected a JSON object (a sample, {{\"samples\": [...]}} or {{\"flush\": true}}), got a {type(obj).__name__}",
-        )
-    if "flush" in obj:
-        if len(obj) != 1 or obj["flush"] is not True:
-            raise FrameError(ErrorCode.BAD_MESSAGE, 'a flush frame is exactly {"flush": true}', field="flush")
-        return "flush", None
-    if "samples" in obj:
-        extra = sorted(set(obj) - {"samples"})
-        if extra:
-            raise FrameError(ErrorCode.BAD_MESSAGE, f"unknown field(s) {extra} next to 'samples'", field=extra[0])
-        items = obj["samples"]
-        if not isinstance(items, list):
-            raise FrameError(
-                ErrorCode.BAD_MESSAGE, f"'samples' must be a list of samples, got a {type(items).__name__}", field="samples"
-            )
-        if len(items) > max_samples:
-            raise FrameError(
-                ErrorCode.TOO_MANY_SAMPLES,
-                f"{len(items)} samples in one frame, over the limit of {max_samples} (ORINET_MAX_SAMPLES_PER_FRAME); "
-                "the batch was rejected whole, none of its samples was applied; split it",
-                field="samples",
-            )
-        kind = "batch"
-        tail = "; the batch was rejected whole, none of its samples was applied"
-    elif "t_ns" in obj or "gyro" in obj:
-        items = [obj]
-        kind = "sample"
-        tail = "; the sample was not applied"
-    else:
-        raise FrameError(
-            ErrorCode.BAD_MESSAGE,
-            f"unknown frame with field(s) {sorted(obj)}; send a sample {{t_ns, gyro, accel?}}, "
-            '{"samples": [...]} or {"flush": true}',
-        )
-    n = len(items)
-    t = np.empty(n, dtype=np.int64)
-    g = np.empty((n, 3))
-    a = np.empty((n, 3))
-    have_accel = True
-    prev = last_t_ns
-    for i, s in enumerate(items):
-        index = i if kind == "batch" else None
-        where = f"samples[{i}]." if kind == "batch" else ""
-        if not isinstance(s, dict):
-            raise FrameError(
-                ErrorCode.BAD_SAMPLE, f"samples[{i}]: expected an object {{t_ns, gyro, accel?}}, got a "
-                f"{type(s).__name__}{tail}", sample_index=index,
-            )
-        unknown = sorted(set(s) - _SAMPLE_FIELDS)
-        if unknown:
-            raise FrameError(
-                ErrorCode.BAD_SAMPLE, f"{where}{unknown[0]}: unknown field (a sample has t_ns, gyro, accel){tail}",
-                sample_index=index, field=unknown[0],
-            )
-        for req in ("t_ns", "gyro"):
-            if req not in s:
-                raise FrameError(
-                    ErrorCode.BAD_SAMPLE, f"{where}{req}: missing{tail}", sample_index=index, field=req
-                )
-        ti = s["t_ns"]
-        if isinstance(ti, bool) or not isinstance(ti, int):
-            raise FrameError(
-                ErrorCode.BAD_SAMPLE, f"{where}t_ns: {ti!r} is not an integer number of nanoseconds{tail}",
-                sample_index=index, field="t_ns",
-            )
-        if not INT64_MIN <= ti <= INT64_MAX:
-            raise FrameError(
-                ErrorCode.BAD_SAMPLE, f"{where}t_ns: {ti} is outside the int64 range{tail}", sample_index=index, field="t_ns"
-            )
-        if prev is not None and ti <= prev:
-            which = "the previous sample's" if (kind == "batch" and i > 0) else "the last accepted sample's"
-            raise FrameError(
-                ErrorCode.NON_INCREASING_T_NS,
-                f"{where}t_ns: {ti} is not after {which} t_ns {prev}; t_ns must increase strictly{tail}",
-                sample_index=index, field="t_ns",
-            )
-        prev = ti
-        t[i] = ti
-        g[i] = _vector3(s["gyro"], where, "gyro", "rad/s", index, tail, MAX_ABS_GYRO_RAD_S)
-        acc = s.get("accel")
-        if acc is None:
-            if needs_accel:
-                raise FrameError(
-                    ErrorCode.MISSING_ACCEL,
-                    f"{where}accel: method {method!r} needs accel [x, y, z] in m/s² in every sample{tail}",
-                    sample_index=index, field="accel",
-                )
-            have_accel = False
-        else:
-            a[i] = _vector3(acc, where, "accel", "m/s²", index, tail, MAX_ABS_ACCEL_M_S2)
-    accel = a if (needs_accel and have_accel) else None
-    return kind, Samples(t, g, accel)
-
-
-_NUMBER_TYPES = frozenset({int, float})
-
-
-def _parse_batch_fast(text: str, max_samples: int, last_t_ns: int | None, needs_accel: bool) -> Samples | None:
-    """The samples of a well-formed batch frame `{"samples": [...]}`, parsed by orjson and checked in one
-    pass over plain lists, or None: then `parse_frame` parses the text again with the standard library and
-    runs the sample-by-sample checks, which name what is wrong. So this accepts exactly what those checks
-    accept and gives the same arrays (orjson parses every float to the same double as `json`; where the two
-    differ, as for integers beyond 64 bits, which orjson reads as floats, this path gives up)."""
-    try:
-        obj = orjson.loads(text)
-    except orjson.JSONDecodeError:
-        return None
-    if type(obj) is not dict or len(obj) != 1:
-        return None
-    items = obj.get("samples")
-    if type(items) is not list or not 0 < len(items) <= max_samples:
-        return None
-    try:
-        ts = [s["t_ns"] for s in items]
-        gs = [s["gyro"] for s in items]
-        accs = [s.get("accel") for s in items]
-    except (KeyError, TypeError, AttributeError):  # not an object, or a field missing
-        return None
-    n_acc = len(accs) - accs.count(None)
-    # objects only, and no field but these: each has t_ns and gyro (read above), and accel where it is not None
-    if set(map(type, items)) != _DICT_ONLY or sum(map(len, items)) != 2 * len(items) + n_acc:
-        return None
-    if set(map(type, ts)) != _INT_ONLY or ts[0] < INT64_MIN or ts[-1] > INT64_MAX:
-        return None
-    if last_t_ns is not None and ts[0] <= last_t_ns:
-        return None
-    prev = ts[0]
-    for ti in ts[1:]:  # strictly increasing (so ts[0] and ts[-1] bound them all)
-        if ti <= prev:
-            return None
-        prev = ti
-    g = _vectors_fast(gs, MAX_ABS_GYRO_RAD_S)
-    if g is None:
-        return None
-    if n_acc == 0:
-        return None if needs_accel else Samples(np.array(ts, dtype=np.int64), g, None)
-    if n_acc != len(accs):
-        return None
-    a = _vectors_fast(accs, MAX_ABS_ACCEL_M_S2)
-    if a is None:
-        return None
-    return Samples(np.array(ts, dtype=np.int64), g, a if needs_accel else None)
-
-
-def _vectors_fast(vs: list, max_abs: float) -> np.ndarray | None:
-    """(n, 3) float64 from n lists of 3 plain numbers, finite and within ±max_abs; None if any is not."""
-    if set(map(type, vs)) != _LIST_ONLY or set(map(len, vs)) != _THREE:
-        return None
-    flat = list(chain.from_iterable(vs))
-    if not set(map(type, flat)) <= _NUMBER_TYPES:  # bool, str, None, … → the checks name it
-        return None
-    lo = -max_abs
-    for x in flat:  # False for NaN and ±inf too
-        if not lo <= x <= max_abs:
-            return None
-    return np.array(flat, dtype=np.float64).reshape(-1, 3)
-
-
-_LIST_ONLY = {list}
-_THREE = {3}
-_INT_ONLY = {int}
-_DICT_ONLY = {dict}
-
-
-def _batch_reply(emitted: Emitted) -> str:
-    """`{"quaternions": [{"t_ns", "q"}, ...]}` by orjson: the same numbers as `_dumps` of `_quat_items` (every
-    float written in a shortest form that reads back to the same double; the text may differ, e.g. `1e-5`
-    for `1e-05`), in a tenth of the time. NaN raises as in `_dumps` (orjson would write null)."""
-    q = emitted.quat_wxyz
-    if not np.isfinite(q).all():
-        raise ValueError("Out of range float values are not JSON compliant")
-    items = [{"t_ns": t, "q": v} for t, v in zip(emitted.t_ns.tolist(), q.tolist(), strict=True)]
-    return orjson.dumps({"quaternions": items}).decode()
-
-
-def _quat_items(emitted: Emitted) -> list[dict]:
-    ts = emitted.t_ns.tolist()
-    qs = emitted.quat_wxyz.tolist()
-    return [{"t_ns": t, "q": q} for t, q in zip(ts, qs, strict=True)]
-
-
-# ----------------------------------------------------------------------------------------------
-# One connection
-# ----------------------------------------------------------------------------------------------
+_SAVE = ("save", None)  # a write-behind save is due (`save_scheduler`)
 
 
 def _inline(target, op: str, payload) -> Emitted:
@@ -327,7 +79,7 @@ class Connection:
         self.close_with: tuple[int, str] | None = None
         self.pending_warnings: list[str] = []  # raised by a frame, sent with the next reply frame
         self._applied: tuple | None = None  # (op, payload) the last frame gave the streamer, to save
-        self._save_due: float | None = None  # time.monotonic() a write-behind save is due; None: nothing unsaved
+        self.saves = SaveScheduler(ctx, session, self._wake)
         self._idle = False  # the processor waits for a frame: `direct_frame` may answer one at once
         self._held = False  # the reader holds a message on its way to the queue (a full queue): not direct then
         st = ctx.settings
@@ -391,7 +143,7 @@ class Connection:
         }
         backlog, s.undelivered = s.undelivered, []
         hello["backlog"] = len(backlog)  # how many reply frames follow this one before any new reply
-        if not await self._send([_dumps(hello), *backlog]):
+        if not await self._send([dumps(hello), *backlog]):
             return
         reader = asyncio.create_task(self._reader())
         # the protocol of `runtime.ws_protocol` (orinet serve's): it may answer frames at once (`direct_frame`)
@@ -405,9 +157,8 @@ class Connection:
                 self._idle = False
                 if self.gone.is_set() or item is _DISCONNECT:
                     break
-                if item is _SAVE:  # (asyncio's timers may fire a clock tick early: no due-time check here)
-                    if self._save_due is not None:
-                        self._write_behind()
+                if item is _SAVE:
+                    self.saves.due_now()
                     continue
                 frames, fatal = await self._answer(item)
                 if self._applied is not None:  # saved, or noted for the next save (runtime.durable)
@@ -424,8 +175,7 @@ class Connection:
             reader.cancel()
             with contextlib.suppress(BaseException):
                 await reader
-            if self._save_due is not None:  # the connection ends: what was noted is written now
-                await self._write_waiting()
+            await self.saves.at_close()
         if self.close_with is not None:
             with contextlib.suppress(Exception):
                 await self.ws.close(*self.close_with)
@@ -438,75 +188,19 @@ class Connection:
         return await self.ctx.worker.run(target, op, payload)
 
     async def _save(self, frames: list[str]) -> None:
-        """After an applied frame: save now (`durable_save_interval_s` 0), or note it and make sure a save
-        follows within the interval (write-behind: a timer puts `_SAVE` in the queue; when the queue is
-        full, the next frame past the due time saves)."""
-        if self.ctx.durable is not None and self.ctx.settings.durable_save_interval_s <= 0:
-            op, self._applied = self._applied, None
-            await self._write_waiting(frames, op)
-            return
-        self._note_save(frames)
+        """After an applied frame: its save (`SaveScheduler.after_frame`)."""
+        op, self._applied = self._applied, None
+        await self.saves.after_frame(frames, op)
 
     def _note_save(self, frames: list[str]) -> None:
         """`_save` with a write-behind interval: nothing to wait for."""
         op, self._applied = self._applied, None
-        durable = self.ctx.durable
-        if durable is None:
-            return
-        durable.note(self.session, frames, op)
-        if self._save_due is None:
-            self._arm(self.ctx.settings.durable_save_interval_s)
-        elif time.monotonic() >= self._save_due:
-            self._write_behind()
-
-    def _arm(self, delay_s: float) -> None:
-        self._save_due = time.monotonic() + delay_s
-        asyncio.get_running_loop().call_later(delay_s, self._wake)
+        self.saves.note(frames, op)
 
     def _wake(self) -> None:
+        """A write-behind save is due: the processor makes it between two frames."""
         with contextlib.suppress(asyncio.QueueFull):
             self.queue.put_nowait(_SAVE)
-
-    def _enqueue(self, frames: list[str] | None = None, op: tuple | None = None) -> tuple[bool, object]:
-        """The save: what a frame did is noted, the snapshot read here, on the event loop, between two frames
-        (`Durability.enqueue`), and handed to the store's writer thread; (False, None) when the snapshot could
-        not be read or the store is closed (the stream goes on), else (True, the commit's future, or None when
-        nothing was queued)."""
-        self._save_due = None
-        durable, s = self.ctx.durable, self.session
-        durable.note(s, frames, op)
-        try:
-            return True, durable.enqueue(s)
-        except Exception:
-            log.exception("session %s: could not save its state", short_id(s.session_id))
-            return False, None
-
-    def _streamer_was_busy(self) -> bool:
-        """After an enqueue that queued nothing: its streamer's lock was busy (a calibration job's `set_bias`
-        this very moment) and the noted changes still wait."""
-        durable, s = self.ctx.durable, self.session
-        return durable.dirty(s) and not s.durable.get("removed")
-
-    def _write_behind(self, frames: list[str] | None = None, op: tuple | None = None) -> None:
-        """The write-behind save: the processor goes on at once (a save never holds up a stream); a busy
-        streamer's save is retried within the interval."""
-        ok, fut = self._enqueue(frames, op)
-        if ok and fut is None and self._streamer_was_busy():
-            self._arm(self.ctx.settings.durable_save_interval_s)
-
-    async def _write_waiting(self, frames: list[str] | None = None, op: tuple | None = None) -> None:
-        """The save that returns once committed (`durable_save_interval_s` 0, and when the connection ends); a
-        busy streamer's save is made in a thread that waits for its lock."""
-        ok, fut = self._enqueue(frames, op)
-        if not ok:
-            return
-        try:
-            if fut is not None:
-                await asyncio.wrap_future(fut)
-            elif self._streamer_was_busy():
-                await asyncio.to_thread(self.ctx.durable.save, self.session)
-        except Exception:  # the writer logged a failed commit; a restore resumes from the save before
-            log.debug("session %s: a save failed", short_id(self.session.session_id), exc_info=True)
 
     async def _stalled(self, exc: RoundAbandoned) -> str:
         """The frame's round was given up (`runtime.watchdog`): back to the last saved state."""
@@ -527,16 +221,26 @@ class Connection:
     def _error(self, exc: BaseException) -> str:
         frame = error_frame(exc)
         self.ctx.metrics.error_frames.labels(frame["error"]).inc()
-        return _dumps(frame)
+        return dumps(frame)
 
-    def _pushed(self, samples: Samples, internal: CheckedSamples, warnings: list[str]) -> None:
-        """The session's bookkeeping once `internal` (the admitted `samples`) was pushed."""
+    def _charged(self, samples: Samples, admitted: Admitted) -> tuple[CheckedSamples, float]:
+        """A push's first half: the frame's `samples`, admitted by the session's timeline, on its internal
+        axis, and charged to the rate cap; returns them and the seconds to wait before the push (0: at once).
+        `parse_frame` checked these arrays as a streamer would (the gap bridging keeps t_ns increasing)."""
+        internal = CheckedSamples(admitted.t_ns, samples.gyro_rad_s, samples.accel_m_s2)
+        return internal, self.bucket.charge(len(internal), int(internal.t_ns[0]), int(internal.t_ns[-1]))
+
+    def _pushed(self, what: str, samples: Samples, internal: CheckedSamples, warnings: list[str],
+                emitted: Emitted) -> list[str]:
+        """A push's second half: the session's bookkeeping once `internal` (the admitted `samples` of a frame
+        of kind `what`, which raised `warnings`) was pushed and emitted `emitted`; returns the reply frames."""
         s = self.session
         self._applied = ("push", internal)
         s.samples_in += len(samples)
         s.last_t_ns = int(samples.t_ns[-1])
         self._samples_in.inc(len(samples))
         self._warn(warnings)
+        return self._reply(what, emitted)
 
     def _reply(self, what: str, emitted: Emitted) -> list[str]:
         """The reply frames to an applied frame of kind `what` that emitted `emitted` (internal t_ns)."""
@@ -548,17 +252,18 @@ class Connection:
             s.last_emitted_t_ns = int(emitted.t_ns[-1])
             s.last_quaternion = np.array(emitted.quat_wxyz[-1])
             self._samples_out.inc(len(emitted))
-        if what == "batch" and not self.pending_warnings:
-            return [_batch_reply(emitted)]
-        items = _quat_items(emitted)
-        if what == "sample":
-            if items and self.pending_warnings:
-                items[0]["warnings"], self.pending_warnings = self.pending_warnings, []
-            return [_dumps(it) for it in items]
-        reply: dict = {"quaternions": items}
-        if self.pending_warnings:
-            reply["warnings"], self.pending_warnings = self.pending_warnings, []
-        return [_dumps(reply)]
+        frames, self.pending_warnings = reply_frames(what, emitted, self.pending_warnings)
+        return frames
+
+    def _failed(self, exc: Exception) -> tuple[list[str], tuple[int, str] | None]:
+        """The reply to a frame whose answer raised `exc` (a stalled round aside: `_stalled`), and the close
+        (code, reason) it calls for, if any."""
+        if isinstance(exc, WorkerStopped):
+            return [self._error(exc)], (int(CloseCode.SERVICE_RESTART), "server shutting down")
+        if isinstance(exc, OriNetError):
+            return [self._error(exc)], None
+        log.exception("session %s: internal error while streaming", short_id(self.session.session_id))
+        return [self._error(exc)], (int(CloseCode.INTERNAL), "internal error; the server logged it")
 
     def direct_frame(self, text: str) -> list[str] | None:
         """The reply frames to one client text frame, answered at once from the WebSocket protocol's
@@ -572,8 +277,7 @@ class Connection:
         s, settings = self.session, self.ctx.settings
         target = s.target
         if (not self._idle or self._held or not self.queue.empty() or self.gone.is_set() or s.flushed
-                or not target.inline or len(text) * 4 > settings.max_frame_bytes
-                or (self.ctx.durable is not None and settings.durable_save_interval_s <= 0)):
+                or not target.inline or len(text) * 4 > settings.max_frame_bytes or self.saves.waits):
             return None
         try:  # nothing is changed until admit commits: any failure before it is the other path's to report
             what, samples = parse_frame(text, max_samples=settings.max_samples_per_frame, last_t_ns=s.last_t_ns,
@@ -593,17 +297,12 @@ class Connection:
         # the protocol's callback)
         try:
             s.touch()
-            internal = CheckedSamples(admitted.t_ns, samples.gyro_rad_s, samples.accel_m_s2)
-            self.bucket.charge(n, int(internal.t_ns[0]), int(internal.t_ns[-1]))
-            emitted = _inline(target, "push", internal)
-            self._pushed(samples, internal, admitted.warnings)
-            frames = self._reply(what, emitted)
-        except OriNetError as exc:
-            frames = [self._error(exc)]
-        except Exception as exc:
-            log.exception("session %s: internal error while streaming", short_id(s.session_id))
-            frames = [self._error(exc)]
-            self.request_close(int(CloseCode.INTERNAL), "internal error; the server logged it")
+            internal, _ = self._charged(samples, admitted)  # no wait: it fits (above)
+            frames = self._pushed(what, samples, internal, admitted.warnings, _inline(target, "push", internal))
+        except Exception as exc:  # noqa: BLE001 - `_failed` logs what is not an OriNetError
+            frames, close = self._failed(exc)
+            if close is not None:
+                self.request_close(*close)
         try:
             if self._applied is not None:
                 self._note_save(frames)
@@ -649,21 +348,14 @@ class Connection:
                     if what == "sample":
                         exc.sample_index = None  # a single-sample frame: the sample is the frame
                     raise
-                # parse_frame checked these arrays as a streamer would (the gap bridging keeps t_ns increasing)
-                internal = CheckedSamples(admitted.t_ns, samples.gyro_rad_s, samples.accel_m_s2)
-                wait_s = self.bucket.charge(len(internal), int(internal.t_ns[0]), int(internal.t_ns[-1]))
+                internal, wait_s = self._charged(samples, admitted)
                 if wait_s > 0:  # over the rate cap: the frame is applied later (and the reader stops meanwhile)
                     self.ctx.metrics.throttled_s.inc(wait_s)
                     await asyncio.sleep(wait_s)
                 emitted = await self._run(s.target, "push", internal, len(internal))
-                self._pushed(samples, internal, admitted.warnings)
+                return self._pushed(what, samples, internal, admitted.warnings, emitted), None
             return self._reply(what, emitted), None
         except RoundAbandoned as exc:
             return [await self._stalled(exc)], None
-        except WorkerStopped as exc:
-            return [self._error(exc)], (int(CloseCode.SERVICE_RESTART), "server shutting down")
-        except OriNetError as exc:
-            return [self._error(exc)], None
-        except Exception as exc:
-            log.exception("session %s: internal error while streaming", short_id(s.session_id))
-            return [self._error(exc)], (int(CloseCode.INTERNAL), "internal error; the server logged it")
+        except Exception as exc:  # noqa: BLE001 - `_failed` logs what is not an OriNetError
+            return self._failed(exc)

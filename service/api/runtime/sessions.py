@@ -182,6 +182,8 @@ class SessionStore:
                 q0_wxyz=q0, seconds=auto_calibrate_s or LEVEL_SECONDS, calibrate=auto_calibrate_s is not None,
                 rest=method_calibration(resolved.name, card), gyro_bias_rad_s=bias,
                 inner_needs_accel=bool(streamer.needs_accel), lag_samples=int(streamer.lag_samples),
+                imu_profile=card.imu if card is not None else None,
+                has_graphs=card is not None and card.classical is None,
             )
         key = self._registry.batch_key(streamer)
         return Session(
