@@ -118,10 +118,10 @@ def calibration(text: str, needs_accel: bool) -> Outcome:
         assert loc[0] == "samples", loc
         return Outcome(error=exc, index=loc[1] if len(loc) > 1 else None, field=loc[2] if len(loc) > 2 else None)
     except DataFormatError as exc:
-        m = _SAMPLES_AT.match(str(exc))
+        m = _SAMPLES_AT.search(str(exc))
         if m:  # "samples[k].t_ns … is not after samples[k-1].t_ns …"
             return Outcome(error=exc, index=int(m.group(1)), field=m.group(2))
-        assert str(exc) == "either every sample has accel or none does", exc
+        assert "either every sample has accel or none does" in str(exc), exc
         return Outcome(error=exc, field="accel")
     except CalibrationError as exc:
         assert "needs accel" in str(exc), exc
@@ -231,96 +231,102 @@ def valid_batches(draw, max_n: int = 6):
     return samples, needs_accel
 
 
-# Each fault kind: what it does to sample i (of a list of valid samples), drawing what it needs.
+# Each fault: what it does to sample i (a dict) of a list of samples, drawing what it needs; returns (kind,
+# field), or None where it made no fault after all.
 def _vector_field(draw, s: dict) -> str:
     return draw(st.sampled_from(["gyro", "accel"] if isinstance(s.get("accel"), list) else ["gyro"]))
 
 
 def _missing(draw, samples, i):
-    field = draw(st.sampled_from(["t_ns", "gyro", "accel"] if "accel" in samples[i] else ["t_ns", "gyro"]))
+    field = draw(st.sampled_from(["t_ns", "gyro", "accel"] if isinstance(samples[i].get("accel"), list)
+                                 else ["t_ns", "gyro"]))
     del samples[i][field]
-    return "missing_accel" if field == "accel" else "missing"
+    return "missing", field
 
 
 def _unknown_field(draw, samples, i):
-    samples[i][draw(st.sampled_from(["x", "gyro_rad_s", "T_ns", ""]))] = draw(st.sampled_from([1, None, [0, 0, 0]]))
-    return "unknown_field"
+    field = draw(st.sampled_from(["x", "gyro_rad_s", "T_ns", ""]))
+    samples[i][field] = draw(st.sampled_from([1, None, [0, 0, 0]]))
+    return "unknown_field", field
 
 
 def _not_object(draw, samples, i):
     samples[i] = draw(st.sampled_from([[samples[i]["t_ns"], samples[i]["gyro"]], "sample", 5, None, True]))
-    return "not_object"
+    return "not_object", None
 
 
 def _wrong_type(draw, samples, i):
     s = samples[i]
     if draw(st.booleans()):
-        s["t_ns"] = draw(st.sampled_from(["abc", None, [1], {}, s["t_ns"] + 0.5, 1e300, "1.5"]))
-        return "wrong_type"
+        s["t_ns"] = draw(st.sampled_from(["abc", None, [1], {}, 0.5, -1.5, 1e300, "1.5"]))
+        return "wrong_type", "t_ns"
     field = _vector_field(draw, s)
     if draw(st.booleans()):
         s[field] = draw(st.sampled_from(["abc", None, {"x": 1}, 1.0, 0, [[0, 0, 0]]]))
     else:
         s[field][draw(st.integers(0, 2))] = draw(st.sampled_from(["abc", None, [], {}, [0.0], "nan"]))
-    return "wrong_type"
+    return "wrong_type", field
 
 
 def _lax(draw, samples, i):
-    """What pydantic's lax mode coerces: a number for an int, a numeric string, a bool."""
+    """What pydantic's lax mode coerces: an integral float or a numeric string for an int, a numeric string
+    for a float, a bool for either."""
     s = samples[i]
     if draw(st.booleans()):
         t = s["t_ns"]
         s["t_ns"] = draw(st.sampled_from([float(t), str(t), True, False]))
-        return "lax_t_ns_bool" if isinstance(s["t_ns"], bool) else "lax_t_ns"
+        return ("lax_bool" if isinstance(s["t_ns"], bool) else "lax_number"), "t_ns"
     field = _vector_field(draw, s)
     j = draw(st.integers(0, 2))
     s[field][j] = draw(st.sampled_from([True, False, str(s[field][j]), "0.5", "1e2"]))
-    return "lax_bool" if isinstance(s[field][j], bool) else "lax_string"
+    return ("lax_bool" if isinstance(s[field][j], bool) else "lax_number"), field
 
 
 def _wrong_length(draw, samples, i):
     s = samples[i]
     field = _vector_field(draw, s)
-    m = draw(st.sampled_from([0, 1, 2, 4, 5]))
-    s[field] = (s[field] * 2)[:m]
-    return "accel_fault" if field == "accel" else "wrong_length"
+    s[field] = (s[field] * 2)[: draw(st.sampled_from([0, 1, 2, 4, 5]))]
+    return "wrong_length", field
 
 
 def _non_finite(draw, samples, i):
     s = samples[i]
     field = _vector_field(draw, s)
     s[field][draw(st.integers(0, 2))] = draw(st.sampled_from([math.nan, math.inf, -math.inf]))
-    return "accel_fault" if field == "accel" else "non_finite"
+    return "non_finite", field
+
+
+def _t_ns(samples, i) -> int | None:
+    s = samples[i] if 0 <= i < len(samples) else None
+    return s["t_ns"] if isinstance(s, dict) and type(s.get("t_ns")) is int else None
 
 
 def _non_increasing(draw, samples, i):
-    if i == 0:
-        return None  # the first sample's check is last_t_ns (`stale`)
-    prev = samples[i - 1]["t_ns"]
+    prev = _t_ns(samples, i - 1) if i > 0 else None
+    if prev is None:
+        return None  # the first sample's check is against last_t_ns (`stale`)
     samples[i]["t_ns"] = draw(st.sampled_from([prev, prev - 1, max(INT64_MIN, prev - 10**9), INT64_MIN]))
-    if i + 1 < len(samples) and samples[i + 1]["t_ns"] <= samples[i]["t_ns"]:
-        return None  # (it is lower than before: the next one still increases)
-    return "non_increasing"
+    return "non_increasing", "t_ns"  # (lower than before: the next sample still comes after it)
 
 
 def _huge_int(draw, samples, i):
     s = samples[i]
     if draw(st.booleans()):
         s["t_ns"] = draw(st.sampled_from([2**63, -(2**63) - 1, 2**64, 2**70, -(10**30), 10**400]))
-        return "huge_t_ns"
+        return "huge_int", "t_ns"
     field = _vector_field(draw, s)
-    s[field][draw(st.integers(0, 2))] = draw(st.sampled_from([10**30, -(2**64), 10**400, -(10**400)]))
-    if field == "accel":
-        return "accel_fault"
-    return "huge_element"  # past any float: 10**400
+    x = draw(st.sampled_from([10**30, -(2**64), 10**400, -(10**400)]))
+    s[field][draw(st.integers(0, 2))] = x
+    return ("huge_int" if abs(x) > 10**308 else "magnitude"), field  # past any float, or one too big for an IMU
 
 
 def _magnitude(draw, samples, i):
     s = samples[i]
     field = _vector_field(draw, s)
     m = MAX_ABS[field]
-    s[field][draw(st.integers(0, 2))] = draw(st.sampled_from([math.nextafter(m, math.inf), -m * 1.5, int(m) + 1, 1e300]))
-    return "accel_fault" if field == "accel" else "magnitude"
+    s[field][draw(st.integers(0, 2))] = draw(st.sampled_from([math.nextafter(m, math.inf), -m * 1.5, int(m) + 1,
+                                                              1e300]))
+    return "magnitude", field
 
 
 FAULTS = [_missing, _unknown_field, _not_object, _wrong_type, _lax, _wrong_length, _non_finite, _non_increasing,
@@ -329,58 +335,56 @@ FAULTS = [_missing, _unknown_field, _not_object, _wrong_type, _lax, _wrong_lengt
 
 @st.composite
 def frames(draw):
-    """(samples, needs_accel, last_t_ns, faults): a valid batch, with 0, 1 or a few faults applied (one per
-    sample), and a last_t_ns before its first t_ns, or not (fault `stale`), or None."""
+    """(samples, needs_accel, last_t_ns, faults): a valid batch with 0, 1 or a few faults applied, at most one
+    per sample, as (kind, sample index, field); last_t_ns None, before the first t_ns, or not (`stale`)."""
     samples, needs_accel = draw(valid_batches())
     faults = []
     for i in draw(st.lists(st.integers(0, len(samples) - 1), max_size=3, unique=True)):
-        if not isinstance(samples[i], dict):
-            continue
-        kind = draw(st.sampled_from(FAULTS))(draw, samples, i)
-        if kind is not None:
-            faults.append((kind, i))
+        made = draw(st.sampled_from(FAULTS))(draw, samples, i)
+        if made is not None:
+            faults.append((made[0], i, made[1]))
     last = None
-    first = samples[0].get("t_ns") if isinstance(samples[0], dict) else None
-    if type(first) is int and INT64_MIN < first <= INT64_MAX and draw(st.booleans()):
+    first = _t_ns(samples, 0)
+    if first is not None and first > INT64_MIN and draw(st.booleans()):
         if draw(st.booleans()):
             last = draw(st.integers(INT64_MIN, first - 1))
         else:
             last = draw(st.integers(first, INT64_MAX))
-            faults.append(("stale", 0))
+            faults.append(("stale", 0, "t_ns"))
     return samples, needs_accel, last, faults
 
 
-# What an entry point does differently from the wire, by fault kind (the report of the property test):
-# faults of these kinds are not compared for that entry point.
+# What an entry point does differently from the wire: faults of these kinds are not compared for it (and
+# `test_each_known_difference_is_still_there` keeps this true).
 KNOWN = {
     "calibration": {
-        # pydantic's lax mode: `t_ns: int` takes 5.0, "5" and true (1); `list[float]` takes true (1.0) and
-        # "0.5". The wire refuses each ("is not an integer number of nanoseconds", "is not a number").
-        "lax_t_ns", "lax_t_ns_bool", "lax_bool", "lax_string",
+        # pydantic's lax mode: `t_ns: int` takes 5.0, "5" and true (1); `list[float]` takes "0.5" and true
+        # (1.0). The wire refuses each ("is not an integer number of nanoseconds", "is not a number").
+        "lax_number", "lax_bool",
         # A calibration segment has accel on every sample or on none ("either every sample has accel or none
-        # does"), even for a method that does not read it; the wire takes samples without accel then, and
-        # drops accel. (With a method that needs accel both refuse; the upload names no sample.)
-        "missing_accel",
+        # does"), even for a method that does not read it; the wire takes samples without accel then (and
+        # drops accel). With a method that needs accel both refuse, and the upload names no sample.
+        "missing accel",
     },
     "streamer": {
         # validate_samples bounds no magnitude (|gyro| ≤ 1e3 rad/s, |accel| ≤ 1e4 m/s² are the wire's and the
         # upload's): a Python caller's 1e300 rad/s goes to the integrator.
         "magnitude",
-        # validate_samples reads accel only when the method needs it: a bad accel then passes (it is dropped).
-        "accel_fault",
+        # validate_samples reads accel only when the method needs it: a bad accel passes then (it is dropped).
+        "any accel, not needed",
     },
 }
 
 
-def _accel_fault_matters(kind: str, needs_accel: bool) -> bool:
-    return not (kind == "accel_fault" and needs_accel)
-
-
 def _known(entry: str, faults: list, needs_accel: bool) -> bool:
+    """Whether a fault of this input is one of KNOWN[entry]."""
     known = KNOWN[entry]
-    if entry == "streamer":  # a bad accel is the streamer's too when the method needs it
-        return any(k in known and (k != "accel_fault" or not needs_accel) for k, _ in faults)
-    return any(k in known for k, _ in faults)
+    for kind, _, field in faults:
+        if kind in known or (kind == "missing" and field == "accel" and "missing accel" in known):
+            return True
+        if field == "accel" and not needs_accel and "any accel, not needed" in known:
+            return True
+    return False
 
 
 # ---------------------------------------------------------------------------------------------
@@ -431,16 +435,19 @@ def test_the_four_sample_checks_agree(case):
             type(ref.error), str(ref.error), ref.error.error_code, ref.index, ref.field)
     direct = ws_codec._parse_batch_fast(text, MAX_SAMPLES, last, needs_accel)
     if direct is not None:
+        assert ref.accepted
         _same_arrays(ref, Outcome(arrays=(direct.t_ns, direct.gyro_rad_s, direct.accel_m_s2)), needs_accel)
 
-    # faults named once: what the wire says is the fault of the one broken sample
+    # the faults made: a valid batch is accepted; one fault is refused (a missing accel only where it is
+    # needed), naming the broken sample
+    one_fault = len(faults) == 1
     if not faults:
         assert ref.accepted, ref.error
-    elif len({i for _, i in faults}) == 1 and len(faults) == 1:
-        assert not ref.accepted or faults[0][0] in ("missing_accel", "accel_fault"), faults
-        if not ref.accepted and faults[0][0] not in ("not_object",):
-            assert ref.index == faults[0][1]
-    one_fault = len(faults) == 1
+    elif one_fault:
+        kind, i, field = faults[0]
+        assert ref.accepted == (kind == "missing" and field == "accel" and not needs_accel), (faults, ref.error)
+        if not ref.accepted:
+            assert (ref.index, ref.field) == (i, field), (faults, ref.error)
 
     # a single sample as its own frame: the same checks, the frame is the sample
     if len(samples) == 1 and isinstance(samples[0], dict) and ("t_ns" in samples[0] or "gyro" in samples[0]):
@@ -476,45 +483,44 @@ def _batch(*extra: dict, accel: bool = False) -> list[dict]:
 
 
 @pytest.mark.parametrize("kind, sample", [
-    ("lax_t_ns", {"t_ns": 30.0, "gyro": [0, 0, 0]}),
-    ("lax_t_ns", {"t_ns": "30", "gyro": [0, 0, 0]}),
-    ("lax_t_ns_bool", {"t_ns": True, "gyro": [0, 0, 0]}),  # 1 ns: after nothing, so put first
+    ("lax_number", {"t_ns": 30.0, "gyro": [0, 0, 0]}),
+    ("lax_number", {"t_ns": "30", "gyro": [0, 0, 0]}),
+    ("lax_number", {"t_ns": 30, "gyro": ["0.5", 0, 0]}),
     ("lax_bool", {"t_ns": 30, "gyro": [True, 0, 0]}),
-    ("lax_string", {"t_ns": 30, "gyro": ["0.5", 0, 0]}),
+    ("lax_bool", {"t_ns": True, "gyro": [0, 0, 0]}),  # 1 ns: first, before the others
 ])
 def test_each_known_difference_is_still_there_calibration_lax(kind, sample):
     assert kind in KNOWN["calibration"]
-    samples = [sample, *_batch()] if kind == "lax_t_ns_bool" else _batch(sample)
-    if kind == "lax_t_ns_bool":
-        for s, t in zip(samples[1:], (10, 20), strict=True):
-            s["t_ns"] = t
+    samples = [sample, *_batch()] if sample["t_ns"] is True else _batch(sample)
     text = json.dumps({"samples": samples})
     assert not wire(text, None, False).accepted
     assert calibration(text, False).accepted, "fixed? remove it from KNOWN['calibration']"
 
 
 def test_each_known_difference_is_still_there_calibration_partial_accel():
-    assert "missing_accel" in KNOWN["calibration"]
+    assert "missing accel" in KNOWN["calibration"]
     text = json.dumps({"samples": _batch({"t_ns": 30, "gyro": [0, 0, 0]}, accel=True)})
     assert wire(text, None, False).accepted
     got = calibration(text, False)
     assert not got.accepted and got.field == "accel", "fixed? remove it from KNOWN['calibration']"
-    assert not wire(text, None, True).accepted and not calibration(text, True).accepted
+    needed = calibration(text, True)
+    assert not wire(text, None, True).accepted and not needed.accepted and needed.index is None
 
 
-@pytest.mark.parametrize("field, value", [("gyro", 1e300), ("gyro", MAX_ABS_GYRO_RAD_S * 2), ("accel", 1e9)])
+@pytest.mark.parametrize("field, value", [("gyro", 1e300), ("gyro", MAX_ABS_GYRO_RAD_S * 2), ("accel", 1e9),
+                                          ("gyro", 10**30)])
 def test_each_known_difference_is_still_there_streamer_magnitude(field, value):
+    assert "magnitude" in KNOWN["streamer"]
     samples = _batch(accel=True)
     samples[1][field][0] = value
-    assert "magnitude" in KNOWN["streamer"]
     assert not wire(json.dumps({"samples": samples}), None, True).accepted
     assert streamer(samples, None, True).accepted, "fixed? remove 'magnitude' from KNOWN['streamer']"
 
 
 def test_each_known_difference_is_still_there_streamer_ignores_accel_it_does_not_need():
+    assert "any accel, not needed" in KNOWN["streamer"]
     samples = _batch(accel=True)
     samples[1]["accel"] = [math.nan, 0, 0]
-    assert "accel_fault" in KNOWN["streamer"]
     assert not wire(json.dumps({"samples": samples}), None, False).accepted
     assert streamer(samples, None, False).accepted
     assert not streamer(samples, None, True).accepted  # needed: checked

@@ -32,7 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sequences", default=None, help="comma-separated training sequences (default: split.json's train list, or every "
                    "recording under --data when it has no split.json)")
     p.add_argument("--epochs", type=int, default=None, help="maximum epochs of the LSTM stage")
-    p.add_argument("--max-minutes", type=float, default=45.0, help="wall-clock budget of this run (default 45)")
+    p.add_argument("--max-minutes", type=float, default=None,
+                   help="wall-clock budget of a network's training run (default 45)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--variant", choices=[v.value for v in Variant if v is not Variant.CLASSICAL], default=None,
                    help="train this variant only: paper | residual | tilt (tilt: fitted alignment and gains, implies "
@@ -40,7 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "by leave-one-recording-out)")
     p.add_argument("--calib-seconds", type=float, default=2.0,
                    help="the recipe's calibration length, s (the benchmark's: measured − true rate; default 2)")
-    p.add_argument("--table-iii", choices=sorted(TABLE_III), default="orinet5",
+    p.add_argument("--table-iii", choices=sorted(TABLE_III), default=None,
                    help="Table III row OriNet1–5 (gates, dropout schedule on/off); default orinet5")
     p.add_argument("--noise-density", type=float, default=None,
                    help="gyro noise density rad/s/√Hz (default: sensor.yaml, else ADIS16448 1.6968e-4)")
@@ -52,14 +53,43 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dqnet-epochs", type=int, default=None)
     p.add_argument("--learned-iterations", type=int, default=None,
                    help="the recipe's learned filter: Levenberg–Marquardt iterations per fit (default 8; 0 leaves it out)")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: shared machine)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default 1: shared machine)")
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt")
     p.add_argument("--no-eval-test", action="store_true",
                    help="skip the teacher-forced Table IV on the test split after training")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (per-epoch lines only)")
 
 
+# The flags each procedure of `orinet train` reads; any other flag given is refused, naming the procedure,
+# rather than silently doing nothing.
+_COMMON = {"data", "out", "sequences", "seed", "no_progress"}
+_APPLIES = {
+    "the recipe": _COMMON | {"calib_seconds", "learned_iterations"},
+    "--variant tilt": _COMMON | {"preset", "variant"},
+    "a network's training": _COMMON | {"preset", "variant", "epochs", "max_minutes", "table_iii", "noise_density",
+                                       "use_accel", "batch_size", "batches_per_epoch", "patience", "lr",
+                                       "dqnet_epochs", "threads", "resume", "no_eval_test"},
+}
+_DEFAULTS = {"calib_seconds": 2.0, "seed": 0, "use_accel": False, "resume": False, "no_eval_test": False,
+             "no_progress": False}
+
+
+def check_flags(args: argparse.Namespace) -> None:
+    """ConfigError naming the flags given that the procedure `args` selects does not read."""
+    procedure = ("the recipe" if args.variant is None else
+                 "--variant tilt" if args.variant == Variant.TILT else "a network's training")
+    given = [k for k, v in vars(args).items()
+             if k not in ("command", "func", "handler") and v is not None and v != _DEFAULTS.get(k, None)]
+    stray = [k for k in given if k not in _APPLIES[procedure]]
+    if stray:
+        flags = ", ".join("--" + k.replace("_", "-") for k in stray)
+        hint = (" (the recipe runs every candidate to the end; pass --variant paper|residual to train a network)"
+                if procedure == "the recipe" else "")
+        raise ConfigError(f"{flags} {'does' if len(stray) == 1 else 'do'} not apply to {procedure}{hint}")
+
+
 def run(args: argparse.Namespace) -> int:
+    check_flags(args)
     data = Path(args.data) if args.data is not None else paths.euroc_root()
     if not data.is_dir():
         raise ConfigError(f"--data {data} is not a folder")
@@ -82,16 +112,17 @@ def run(args: argparse.Namespace) -> int:
         return 0
     from training.train import train_run
 
-    kw = {"preset": args.preset or "compact", "table_iii": args.table_iii, "seed": args.seed,
-          "max_minutes": args.max_minutes, "threads": args.threads}
+    max_minutes = 45.0 if args.max_minutes is None else args.max_minutes
+    kw = {"preset": args.preset or "compact", "table_iii": args.table_iii or "orinet5", "seed": args.seed,
+          "max_minutes": max_minutes, "threads": 1 if args.threads is None else args.threads}
     if args.sequences:
         kw["sequences"] = tuple(s.strip() for s in args.sequences.split(",") if s.strip())
     for name in ("epochs", "batch_size", "batches_per_epoch", "patience", "lr", "dqnet_epochs"):
         v = getattr(args, name)
         if v is not None:
             kw[name] = v
-    if args.max_minutes <= 0:
-        raise ConfigError(f"--max-minutes must be positive, got {args.max_minutes}")
+    if max_minutes <= 0:
+        raise ConfigError(f"--max-minutes must be positive, got {max_minutes}")
     tcfg = TrainConfig(**kw)
     report = train_run(Path(args.out), data, tcfg, variant=args.variant, noise_density_flag=args.noise_density,
                        resume=args.resume, use_accel=args.use_accel, eval_test=not args.no_eval_test,
