@@ -1,7 +1,7 @@
 """A probe, not a product: can a causal dilated CNN gyro corrector (Brossard et al.'s loss on integrated
 orientation increments) in front of the default's learned filter beat the learned constant bias under
 the `none` protocol? Trains on the training flights minus the held-out ones (one thread), scores each
-held-out flight whole through the filter every 50 iterations (docs/results.md, "The `none` protocol").
+held-out flight whole through the filter every 250 iterations (docs/results.md, "The `none` protocol").
 
     PYTHONPATH=. .venv/bin/python benchmarks/gyro_corrector_probe.py MH_03_medium,V2_01_easy 400
 """
@@ -132,7 +132,7 @@ for ep in range(1, epochs+1):
     # augmentation: none for now
     loss = loss_fn(net, g, acc, dt, q)
     opt.zero_grad(); loss.backward(); opt.step()
-    if ep % 50 == 0 or ep == epochs:
+    if ep % 250 == 0 or ep == epochs:
         net.eval()
         s = {n: round(score(al[n], corrected_gyro(net, al[n])), 3) for n in held}
         print(f"ep {ep} loss {loss.item():.5f} held {s} {time.time()-t0:.0f}s", flush=True)

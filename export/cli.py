@@ -46,32 +46,14 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--metrics-json {args.metrics_json}: {exc}") from None
         if not isinstance(metrics, dict):
             raise ConfigError(f"--metrics-json {args.metrics_json} must hold a JSON object")
+    common = {"name": args.name, "metrics": metrics, "euroc_root": args.euroc,
+              "parity_sequence": args.parity_sequence, "real_parity": not args.skip_real_parity, "force": args.force}
     if is_classical_run(args.run_dir):  # no graphs: torch is not imported
-        res = export_classical(
-            args.run_dir,
-            args.out,
-            name=args.name,
-            metrics=metrics,
-            euroc_root=args.euroc,
-            parity_sequence=args.parity_sequence,
-            real_parity=not args.skip_real_parity,
-            force=args.force,
-        )
+        res = export_classical(args.run_dir, args.out, **common)
     else:
         from export.onnx_export import export_run  # torch: only for a network's run
 
-        res = export_run(
-            args.run_dir,
-            args.out,
-            name=args.name,
-            metrics=metrics,
-            opset=args.opset,
-            euroc_root=args.euroc,
-            parity_sequence=args.parity_sequence,
-            real_parity=not args.skip_real_parity,
-            force=args.force,
-            allow_incomplete=args.allow_incomplete,
-        )
+        res = export_run(args.run_dir, args.out, opset=args.opset, **common)
     print(f"exported {res.checkpoint} → {res.out_dir} in {res.seconds:.1f} s")
     if res.card.classical is not None:
         method, gains = res.card.classical

@@ -25,3 +25,11 @@ def require_tumvi() -> Path:
         pytest.skip(f"TUM-VI data not found at {root} (expected beside the EuRoC root; set ORINET_EUROC "
                     "to move both)")
     return root
+
+
+def no_keepalive_client(url: str):
+    """An httpx client without keep-alive, for tests that run the CLI for seconds between requests: past
+    uvicorn's 5 s keep-alive, a request on a connection the server is closing meets a reset."""
+    import httpx
+
+    return httpx.Client(base_url=url, timeout=20, limits=httpx.Limits(max_keepalive_connections=0))

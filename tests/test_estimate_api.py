@@ -22,6 +22,7 @@ from service.api.runtime.metrics import Metrics
 from service.api.settings import Settings
 from service.cli import main
 from service.formats.euroc import read_imu_csv
+from tests.helpers import no_keepalive_client
 
 SLICE_S = 25.0
 POLL_TIMEOUT_S = 120.0
@@ -35,9 +36,7 @@ def srv():
 
 @pytest.fixture
 def http(srv):
-    """No keep-alive: these tests run the CLI for seconds between requests, past uvicorn's 5 s keep-alive,
-    and a request on a connection the server is closing meets a reset."""
-    with httpx.Client(base_url=srv.url, timeout=20, limits=httpx.Limits(max_keepalive_connections=0)) as c:
+    with no_keepalive_client(srv.url) as c:
         yield c
 
 

@@ -34,6 +34,7 @@ from service.estimator import Estimator
 from service.formats.estimates import RPY_CONVENTION, RPY_HEADER
 from service.formats.euroc import IMU_REL, read_imu_csv
 from service.formats.plotting import plot_rpy
+from tests.helpers import no_keepalive_client
 
 POLL_TIMEOUT_S = 60.0
 FAST = "sins-tilt"
@@ -65,7 +66,7 @@ def srv():
 
 @pytest.fixture
 def http(srv):
-    with httpx.Client(base_url=srv.url, timeout=20, limits=httpx.Limits(max_keepalive_connections=0)) as c:
+    with no_keepalive_client(srv.url) as c:
         yield c
 
 
@@ -217,7 +218,7 @@ def test_method_header_and_job_result_name_the_model_orinet_resolved_to(rec200, 
     text, _ = estimate_cli(rec200, tmp_path / "e.csv")
     assert f"# method: {resolved}" in header(text) and "# method: orinet" not in header(text)
     job = post_estimate(http, rec200)
-    assert job["result"]["method"] == "orinet" and job["result"]["resolved_method"] == resolved
+    assert job["result"]["method"] == "auto" and job["result"]["resolved_method"] == resolved
     assert f"# method: {resolved}" in header(http.get(job["result"]["estimate_url"]).text)
     text, _ = estimate_cli(rec200, tmp_path / "f.csv", "--method", FAST)  # a classical method is itself
     assert "# method: sins-tilt" in header(text)

@@ -23,12 +23,13 @@ import math
 import re
 from contextlib import contextmanager
 from dataclasses import dataclass
+from itertools import pairwise
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from fastapi.exceptions import RequestValidationError
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from service.api.errors import FrameError
@@ -297,8 +298,10 @@ def _non_finite(draw, samples, i):
 
 
 def _t_ns(samples, i) -> int | None:
+    """Sample i's t_ns where it is an int64."""
     s = samples[i] if 0 <= i < len(samples) else None
-    return s["t_ns"] if isinstance(s, dict) and type(s.get("t_ns")) is int else None
+    t = s.get("t_ns") if isinstance(s, dict) else None
+    return t if type(t) is int and INT64_MIN <= t <= INT64_MAX else None
 
 
 def _non_increasing(draw, samples, i):
@@ -339,7 +342,8 @@ def frames(draw):
     per sample, as (kind, sample index, field); last_t_ns None, before the first t_ns, or not (`stale`)."""
     samples, needs_accel = draw(valid_batches())
     faults = []
-    for i in draw(st.lists(st.integers(0, len(samples) - 1), max_size=3, unique=True)):
+    n_faults = min(len(samples), draw(st.sampled_from([1, 1, 1, 0, 2, 3])))  # mostly one: it is named
+    for i in draw(st.lists(st.integers(0, len(samples) - 1), min_size=n_faults, max_size=n_faults, unique=True)):
         made = draw(st.sampled_from(FAULTS))(draw, samples, i)
         if made is not None:
             faults.append((made[0], i, made[1]))
@@ -365,6 +369,9 @@ KNOWN = {
         # does"), even for a method that does not read it; the wire takes samples without accel then (and
         # drops accel). With a method that needs accel both refuse, and the upload names no sample.
         "missing accel",
+        # t_ns that go back (or forth) by 2**63 ns or more: the route's `np.diff` wraps around in int64, so
+        # [1, -2**63] passes as increasing (a bug: `test_…_int64_wrap` below).
+        "int64 wrap",
     },
     "streamer": {
         # validate_samples bounds no magnitude (|gyro| ≤ 1e3 rad/s, |accel| ≤ 1e4 m/s² are the wire's and the
@@ -372,13 +379,23 @@ KNOWN = {
         "magnitude",
         # validate_samples reads accel only when the method needs it: a bad accel passes then (it is dropped).
         "any accel, not needed",
+        # validate_samples' `t[1:] - t[:-1]` wraps around likewise (a bug: `test_…_int64_wrap` below).
+        "int64 wrap",
     },
 }
 
 
-def _known(entry: str, faults: list, needs_accel: bool) -> bool:
-    """Whether a fault of this input is one of KNOWN[entry]."""
+def _wraps(samples: list) -> bool:
+    """Whether two neighbouring t_ns are 2**63 or more apart: their int64 difference wraps around."""
+    ts = [_t_ns(samples, i) for i in range(len(samples))]
+    return any(a is not None and b is not None and not INT64_MIN <= b - a <= INT64_MAX for a, b in pairwise(ts))
+
+
+def _known(entry: str, samples: list, faults: list, needs_accel: bool) -> bool:
+    """Whether this input has a fault of KNOWN[entry]."""
     known = KNOWN[entry]
+    if "int64 wrap" in known and _wraps(samples):
+        return True
     for kind, _, field in faults:
         if kind in known or (kind == "missing" and field == "accel" and "missing accel" in known):
             return True
@@ -424,6 +441,8 @@ def test_the_four_sample_checks_agree(case):
     samples, needs_accel, last, faults = case
     text = json.dumps({"samples": samples})  # NaN, Infinity as the standard library writes them
     ref = wire(text, last, needs_accel, fast=False)
+    for kind, _, _ in faults:  # (pytest --hypothesis-show-statistics)
+        event(f"fault {kind}" + (" (alone)" if len(faults) == 1 else ""))
 
     # the fast path gives what the checks give, to the message and the bit
     fast = wire(text, last, needs_accel)
@@ -459,14 +478,16 @@ def test_the_four_sample_checks_agree(case):
             assert (alone.field, type(alone.error)) == (ref.field, type(ref.error))
 
     # the calibration upload: no last_t_ns, and a segment of two samples or more
-    if last is None and len(samples) >= 2 and not _known("calibration", faults, needs_accel):
+    if last is None and len(samples) >= 2 and not _known("calibration", samples, faults, needs_accel):
         _same(ref, calibration(text, needs_accel), needs_accel, one_fault)
+        event("compared: calibration upload, " + ("accepted" if ref.accepted else "refused"))
 
     # the streamers' check, where arrays can hold the samples
-    if not _known("streamer", faults, needs_accel):
+    if not _known("streamer", samples, faults, needs_accel):
         got = streamer(samples, last, needs_accel)
         if got is not None:
             _same(ref, got, needs_accel, one_fault)
+            event("compared: validate_samples, " + ("accepted" if ref.accepted else "refused"))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -524,6 +545,27 @@ def test_each_known_difference_is_still_there_streamer_ignores_accel_it_does_not
     assert not wire(json.dumps({"samples": samples}), None, False).accepted
     assert streamer(samples, None, False).accepted
     assert not streamer(samples, None, True).accepted  # needed: checked
+
+
+_WRAP_REASON = ("int64 wraps around in the difference of two t_ns 2**63 or more apart ({}); the wire's checks "
+                "compare Python ints (reported; not this change's module)")
+
+
+@pytest.mark.xfail(strict=True, reason=_WRAP_REASON.format("routes.calibration.read_upload's np.diff"))
+def test_calibration_refuses_t_ns_that_go_back_past_the_int64_wrap():
+    assert "int64 wrap" in KNOWN["calibration"]
+    text = json.dumps({"samples": [{"t_ns": 1, "gyro": [0, 0, 0]}, {"t_ns": INT64_MIN, "gyro": [0, 0, 0]}]})
+    assert not wire(text, None, False).accepted
+    got = calibration(text, False)
+    assert (got.accepted, got.index, got.field) == (False, 1, "t_ns")
+
+
+@pytest.mark.xfail(strict=True, reason=_WRAP_REASON.format("streaming.validate_samples' t[1:] - t[:-1]"))
+def test_validate_samples_refuses_t_ns_that_go_back_past_the_int64_wrap():
+    assert "int64 wrap" in KNOWN["streamer"]
+    samples = [{"t_ns": 1, "gyro": [0, 0, 0]}, {"t_ns": INT64_MIN, "gyro": [0, 0, 0]}]
+    got = streamer(samples, None, False)
+    assert (got.accepted, got.index, got.field) == (False, 1, "t_ns")
 
 
 # ---------------------------------------------------------------------------------------------
