@@ -33,3 +33,16 @@ def no_keepalive_client(url: str):
     import httpx
 
     return httpx.Client(base_url=url, timeout=20, limits=httpx.Limits(max_keepalive_connections=0))
+
+
+def wait_job(http, url: str, timeout_s: float = 120.0) -> dict:
+    """Poll a job's status URL until it is done, failed or cancelled (AssertionError after `timeout_s`)."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        j = http.get(url).json()
+        if j["status"] in ("done", "failed", "cancelled"):
+            return j
+        time.sleep(0.05)
+    raise AssertionError(f"job {url} not finished within {timeout_s} s")

@@ -109,3 +109,32 @@ def test_a_bag_copy_carries_no_euroc_uncertainty_for_another_imu():
                                   np.zeros(9))
     measured = estimation.orientation_covariance("vqf-calibrated", same_imu=True)
     assert measured[0] > 0 and measured[0] == measured[4] == measured[8]
+
+
+def test_the_cli_and_post_estimate_fall_back_the_same_way(tmp_path):
+    """`orinet estimate FILE --out OUT` with no flags and `POST /estimate` with no options, on a simulated
+    100 Hz IMU without a rest: exit 0 / a finished job, the generic filter named in the header and the
+    result, the reason in the warnings, the same orientations."""
+    from service.api.settings import Settings
+    from tests.cli_files import run_cli
+    from tests.helpers import no_keepalive_client, wait_job
+    from tests.server import running_server
+
+    seq = _other_imu(100.0, 0.0, seed=13)
+    sim.write_asl(seq, tmp_path / "OTHER", gyro_bias_rad_s=(0.012, -0.006, -0.015))
+    csv = tmp_path / "OTHER" / "mav0" / "imu0" / "data.csv"
+    rc, _, err = run_cli("estimate", str(csv), "--out", str(tmp_path / "o.csv"), "--quiet")
+    assert rc == 0 and MISMATCH in err
+    text = (tmp_path / "o.csv").read_text()
+    assert f"# method: {estimation.FALLBACK_WITHOUT_REST}" in text.splitlines()
+    with running_server(Settings()) as srv, no_keepalive_client(srv.url) as http:
+        r = http.post("/estimate", files={"imu": ("data.csv", csv.read_bytes())})
+        assert r.status_code == 202, r.text
+        job = wait_job(http, r.json()["status_url"])
+        assert job["status"] == "done", job
+        res = job["result"]
+        assert res["method"] == "auto" and res["resolved_method"] == estimation.FALLBACK_WITHOUT_REST
+        assert res["imu_matches"] is False and any(MISMATCH in w for w in res["warnings"])
+        served = http.get(res["estimate_url"]).text
+    rows = [ln for ln in text.splitlines() if not ln.startswith("#")]
+    assert rows == [ln for ln in served.splitlines() if not ln.startswith("#")]

@@ -22,6 +22,7 @@ from service.api.runtime.metrics import Metrics
 from service.api.settings import Settings
 from service.cli import main
 from service.formats.euroc import read_imu_csv
+from tests import helpers
 from tests.helpers import no_keepalive_client
 
 SLICE_S = 25.0
@@ -47,13 +48,7 @@ def v1(euroc_root: Path, tmp_path_factory):
 
 
 def wait_job(http: httpx.Client, url: str) -> dict:
-    deadline = time.monotonic() + POLL_TIMEOUT_S
-    while time.monotonic() < deadline:
-        j = http.get(url).json()
-        if j["status"] in ("done", "failed", "cancelled"):
-            return j
-        time.sleep(0.05)
-    raise AssertionError(f"job {url} not finished within {POLL_TIMEOUT_S} s")
+    return helpers.wait_job(http, url, POLL_TIMEOUT_S)
 
 
 def cli_text(*argv: str, out: Path) -> str:

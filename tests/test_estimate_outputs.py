@@ -14,7 +14,6 @@ Data: simulated recordings (3 s rest, then smooth motion), written in the ASL la
 from __future__ import annotations
 
 import io
-import time
 from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
 
@@ -34,6 +33,7 @@ from service.estimator import Estimator
 from service.formats.estimates import RPY_CONVENTION, RPY_HEADER
 from service.formats.euroc import IMU_REL, read_imu_csv
 from service.formats.plotting import plot_rpy
+from tests import helpers
 from tests.helpers import no_keepalive_client
 
 POLL_TIMEOUT_S = 60.0
@@ -71,13 +71,7 @@ def http(srv):
 
 
 def wait_job(http: httpx.Client, url: str) -> dict:
-    deadline = time.monotonic() + POLL_TIMEOUT_S
-    while time.monotonic() < deadline:
-        j = http.get(url).json()
-        if j["status"] in ("done", "failed", "cancelled"):
-            return j
-        time.sleep(0.05)
-    raise AssertionError(f"job {url} not finished within {POLL_TIMEOUT_S} s")
+    return helpers.wait_job(http, url, POLL_TIMEOUT_S)
 
 
 def post_estimate(http: httpx.Client, csv: Path, **form) -> dict:

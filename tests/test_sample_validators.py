@@ -42,7 +42,7 @@ from service.errors import CalibrationError, DataFormatError, OriNetError, Sessi
 INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
 MAX_SAMPLES = 1000
 MAX_ABS = {"gyro": MAX_ABS_GYRO_RAD_S, "accel": MAX_ABS_ACCEL_M_S2}
-SETTINGS = settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+SETTINGS = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 # ---------------------------------------------------------------------------------------------

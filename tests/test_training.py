@@ -385,7 +385,7 @@ def test_a_resumed_run_has_the_weights_of_an_uninterrupted_one(tmp_path):
     for i, name in enumerate(["TR_A", "TR_B"]):
         write_euroc(data, synthetic_sequence(300, i, name))
     (data / "split.json").write_text(json.dumps({"train": ["TR_A", "TR_B"], "test": []}))
-    tc = dict(preset="tiny", batch_size=32, batches_per_epoch=3, dqnet_epochs=2, patience=50)
+    tc = {"preset": "tiny", "batch_size": 32, "batches_per_epoch": 3, "dqnet_epochs": 2, "patience": 50}
     whole = train_run(tmp_path / "whole", data, TrainConfig(epochs=4, **tc), progress=False, eval_test=False)
     train_run(tmp_path / "parts", data, TrainConfig(epochs=2, **tc), progress=False, eval_test=False)
     parts = train_run(tmp_path / "parts", data, TrainConfig(epochs=4, **tc), resume=True, progress=False,
@@ -411,7 +411,7 @@ def test_checkpoints_carried_to_another_folder_resume_the_run(tmp_path):
     for i, name in enumerate(["TR_A", "TR_B"]):
         write_euroc(data, synthetic_sequence(300, i, name))
     (data / "split.json").write_text(json.dumps({"train": ["TR_A", "TR_B"], "test": []}))
-    tc = dict(preset="tiny", batch_size=32, batches_per_epoch=2, dqnet_epochs=1, patience=50)
+    tc = {"preset": "tiny", "batch_size": 32, "batches_per_epoch": 2, "dqnet_epochs": 1, "patience": 50}
     train_run(tmp_path / "run", data, TrainConfig(epochs=2, **tc), progress=False, eval_test=False)
     carry.save(tmp_path / "run", tmp_path / "keep")
     carry.restore(tmp_path / "keep", tmp_path / "moved")

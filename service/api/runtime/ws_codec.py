@@ -83,14 +83,26 @@ def parse_frame(
     fast = _parse_batch_fast(text, max_samples, last_t_ns, needs_accel) if '"samples"' in text else None
     if fast is not None:
         return "batch", fast
+    kind, items = _frame_items(_json(text), max_samples)
+    if kind == "flush":
+        return "flush", None
+    return kind, _checked_samples(items, kind, last_t_ns, needs_accel, method)
+
+
+def _json(text: str):
+    """The frame's JSON value, by the standard library (whose errors say where)."""
     try:
-        obj = json.loads(text)
+        return json.loads(text)
     except RecursionError:
         raise FrameError(ErrorCode.BAD_JSON, "the frame is nested too deeply to parse") from None
     except ValueError as exc:
         msg = getattr(exc, "msg", str(exc))
         where = f" at line {exc.lineno} column {exc.colno}" if hasattr(exc, "lineno") else ""
         raise FrameError(ErrorCode.BAD_JSON, f"the frame is not valid JSON: {msg}{where}") from None
+
+
+def _frame_items(obj, max_samples: int) -> tuple[str, list | None]:
+    """A frame's kind and its samples, unchecked: ("batch" | "sample", the sample objects) or ("flush", None)."""
     if not isinstance(obj, dict):
         raise FrameError(
             ErrorCode.BAD_MESSAGE,
@@ -116,18 +128,23 @@ def parse_frame(
                 "the batch was rejected whole, none of its samples was applied; split it",
                 field="samples",
             )
-        kind = "batch"
+        return "batch", items
+    if "t_ns" in obj or "gyro" in obj:
+        return "sample", [obj]
+    raise FrameError(
+        ErrorCode.BAD_MESSAGE,
+        f"unknown frame with field(s) {sorted(obj)}; send a sample {{t_ns, gyro, accel?}}, "
+        '{"samples": [...]} or {"flush": true}',
+    )
+
+
+def _checked_samples(items: list, kind: str, last_t_ns: int | None, needs_accel: bool, method: str) -> Samples:
+    """The samples of a frame of kind `kind` ("batch" | "sample"), checked one by one; the first fault raises,
+    naming the sample (in a batch) and the field."""
+    if kind == "batch":
         tail = "; the batch was rejected whole, none of its samples was applied"
-    elif "t_ns" in obj or "gyro" in obj:
-        items = [obj]
-        kind = "sample"
-        tail = "; the sample was not applied"
     else:
-        raise FrameError(
-            ErrorCode.BAD_MESSAGE,
-            f"unknown frame with field(s) {sorted(obj)}; send a sample {{t_ns, gyro, accel?}}, "
-            '{"samples": [...]} or {"flush": true}',
-        )
+        tail = "; the sample was not applied"
     n = len(items)
     t = np.empty(n, dtype=np.int64)
     g = np.empty((n, 3))
@@ -185,7 +202,7 @@ def parse_frame(
         else:
             a[i] = _vector3(acc, where, "accel", "m/s²", index, tail, MAX_ABS_ACCEL_M_S2)
     accel = a if (needs_accel and have_accel) else None
-    return kind, Samples(t, g, accel)
+    return Samples(t, g, accel)
 
 
 _NUMBER_TYPES = frozenset({int, float})
