@@ -11,8 +11,9 @@ integer, a magnitude no IMU measures, …). What must hold:
 - the other entry points: the same accept/reject decision; for accepted input the same arrays; for input
   with one fault, an error that names the same field and sample (where the entry point names one).
 
-Where they differ by design or by a gap, the difference is listed in `KNOWN` (by fault kind) and skipped
-by the property test; `test_each_known_difference_is_still_there` keeps that list true, so a fix shows.
+Where they differ, by design or by a bug, the difference is listed in `KNOWN` (by fault kind) and skipped
+by the property test; the `test_each_known_difference_is_still_there_*` tests (strict xfails for the bugs)
+keep that list true, so a fix shows.
 """
 
 from __future__ import annotations
@@ -370,7 +371,7 @@ KNOWN = {
         # drops accel). With a method that needs accel both refuse, and the upload names no sample.
         "missing accel",
         # t_ns that go back (or forth) by 2**63 ns or more: the route's `np.diff` wraps around in int64, so
-        # [1, -2**63] passes as increasing (a bug: `test_…_int64_wrap` below).
+        # [2**63 − 11, −2**63 + 10**9 − 11] passes as 1 s forward (a bug: `test_…_int64_wrap` below).
         "int64 wrap",
     },
     "streamer": {
@@ -551,20 +552,28 @@ _WRAP_REASON = ("int64 wraps around in the difference of two t_ns 2**63 or more 
                 "compare Python ints (reported; not this change's module)")
 
 
+# back by 2**64 ns less 1 s: their int64 difference wraps around to +1 s (a segment's span passes its limit too)
+_WRAPPING = [{"t_ns": INT64_MAX - 10, "gyro": [0, 0, 0]}, {"t_ns": INT64_MIN + 10**9 - 11, "gyro": [0, 0, 0]}]
+
+
+def test_the_wire_refuses_t_ns_that_go_back_past_the_int64_wrap():
+    assert _wraps(_WRAPPING) and "int64 wrap" in KNOWN["calibration"] and "int64 wrap" in KNOWN["streamer"]
+    for fast in (True, False):
+        got = wire(json.dumps({"samples": _WRAPPING}), None, False, fast=fast)
+        assert (got.accepted, got.index, got.field) == (False, 1, "t_ns")
+
+
 @pytest.mark.xfail(strict=True, reason=_WRAP_REASON.format("routes.calibration.read_upload's np.diff"))
 def test_calibration_refuses_t_ns_that_go_back_past_the_int64_wrap():
-    assert "int64 wrap" in KNOWN["calibration"]
-    text = json.dumps({"samples": [{"t_ns": 1, "gyro": [0, 0, 0]}, {"t_ns": INT64_MIN, "gyro": [0, 0, 0]}]})
-    assert not wire(text, None, False).accepted
-    got = calibration(text, False)
+    text = json.dumps({"samples": _WRAPPING})
+    with np.errstate(over="ignore"):  # the span's int64 subtraction wraps too
+        got = calibration(text, False)
     assert (got.accepted, got.index, got.field) == (False, 1, "t_ns")
 
 
 @pytest.mark.xfail(strict=True, reason=_WRAP_REASON.format("streaming.validate_samples' t[1:] - t[:-1]"))
 def test_validate_samples_refuses_t_ns_that_go_back_past_the_int64_wrap():
-    assert "int64 wrap" in KNOWN["streamer"]
-    samples = [{"t_ns": 1, "gyro": [0, 0, 0]}, {"t_ns": INT64_MIN, "gyro": [0, 0, 0]}]
-    got = streamer(samples, None, False)
+    got = streamer(_WRAPPING, None, False)
     assert (got.accepted, got.index, got.field) == (False, 1, "t_ns")
 
 

@@ -169,7 +169,8 @@ class SessionStore:
         q0 = None if initial_quaternion is None else quat.normalize(np.asarray(initial_quaternion, dtype=float))
         bias = np.zeros(3) if gyro_bias_rad_s is None else np.asarray(gyro_bias_rad_s, dtype=float)
         if gyro_bias_rad_s is None and resolved.model_name:  # no bias given: the model's IMU bias, if it knows one
-            known = self._registry.card_of(resolved.model_name).no_rest_bias_rad_s
+            card_of = self._registry.card_of(resolved.model_name)  # None: a model loaded without a card file
+            known = None if card_of is None else card_of.no_rest_bias_rad_s
             if known is not None:
                 bias = np.asarray(known, dtype=float).copy()
         # built at once even when the start is not known: checks the method and gate, gives lag and accel
