@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from server import RECV_TIMEOUT_S, recv_json, running_server, ws_connect
 
-from service.api.runtime import connection
+from service.api.runtime import connection, ws_codec
 from service.api.runtime.throttle import SensorTimeBucket
 from service.api.settings import Settings
 from service.core import engine
@@ -42,7 +42,11 @@ def _offline(method: str, n: int) -> Emitted:
     samples = Samples(np.array([x["t_ns"] for x in items], dtype=np.int64), np.array([x["gyro"] for x in items]),
                       np.array([x["accel"] for x in items]))
     reg = MethodRegistry()
-    return reg.make_streamer(reg.resolve(method), np.array(Q0), np.zeros(3), None).push(samples)
+    resolved = reg.resolve(method)
+    # a session created without a bias runs with its model's IMU bias (the card's `imu` block), else 0
+    card = reg.card_of(resolved.model_name) if resolved.model_name else None
+    bias = card.no_rest_bias_rad_s if card is not None and card.no_rest_bias_rad_s is not None else np.zeros(3)
+    return reg.make_streamer(resolved, np.array(Q0), bias, None).push(samples)
 
 
 def _create(http: httpx.Client, method: str) -> str:
@@ -57,12 +61,12 @@ def _create(http: httpx.Client, method: str) -> str:
 
 
 def _slow(text: str, last_t_ns, needs_accel: bool):
-    saved = connection._parse_batch_fast
-    connection._parse_batch_fast = lambda *a: None
+    saved = ws_codec._parse_batch_fast  # where parse_frame looks it up
+    ws_codec._parse_batch_fast = lambda *a: None
     try:
         return connection.parse_frame(text, max_samples=5000, last_t_ns=last_t_ns, needs_accel=needs_accel, method="m")
     finally:
-        connection._parse_batch_fast = saved
+        ws_codec._parse_batch_fast = saved
 
 
 @pytest.mark.parametrize("needs_accel", [True, False])

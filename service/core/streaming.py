@@ -38,7 +38,7 @@ class Samples:
 class CheckedSamples(Samples):
     """Samples whose arrays were built and checked by their maker as `validate_samples` checks them: t_ns
     int64 (K,) strictly increasing, gyro (and accel when given) float64 (K, 3) and finite (the service's
-    frame parser, `service.api.runtime.connection`). `validate_samples` then checks only what depends on
+    frame parser, `service.api.runtime.ws_codec`). `validate_samples` then checks only what depends on
     the streamer: that t_ns starts after its last sample, and that accel is there when needed."""
 
 

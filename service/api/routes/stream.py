@@ -48,7 +48,7 @@ Protocol (JSON text frames):
 - Disconnecting keeps the session (until it idles out); frames read but not yet applied when the
   client went away are discarded, so `last_t_ns` tells exactly what was applied.
 
-The connection itself (frame parsing, reader, processor) is `service.api.runtime.connection`.
+The connection itself (reader, processor) is `service.api.runtime.connection`, its frame format `ws_codec`.
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ is settled with all its quaternions, in order, once the last part has run. The e
 output pushed whole or in parts (`service.core.engine`), bit for bit. A classical streamer's push
 runs whole: it costs a few µs per sample of its own, not a model call for every session in the
 round, and a vectorised filter's rounding may depend on where a push is cut. The samples were checked whole before they
-were submitted (`connection.parse_frame`); a part that fails after earlier parts ran (a model
+were submitted (`ws_codec.parse_frame`); a part that fails after earlier parts ran (a model
 failure) fails the request, and the parts that ran stay applied.
 
 Every streamer call goes through this thread, except the small pushes of a light classical streamer,
