@@ -12,8 +12,9 @@ integer, a magnitude no IMU measures, …). What must hold:
   with one fault, an error that names the same field and sample (where the entry point names one).
 
 Where they differ, by design or by a bug, the difference is listed in `KNOWN` (by fault kind) and skipped
-by the property test; the `test_each_known_difference_is_still_there_*` tests (strict xfails for the bugs)
-keep that list true, so a fix shows.
+by the property test; the `test_each_known_difference_is_still_there_*` tests
+keep that list true, so a fix shows; the int64 wrap-around of t_ns differences and lists no float
+array holds are refused by every entry point (tests below).
 """
 
 from __future__ import annotations
@@ -370,9 +371,6 @@ KNOWN = {
         # does"), even for a method that does not read it; the wire takes samples without accel then (and
         # drops accel). With a method that needs accel both refuse, and the upload names no sample.
         "missing accel",
-        # t_ns that go back (or forth) by 2**63 ns or more: the route's `np.diff` wraps around in int64, so
-        # [2**63 − 11, −2**63 + 10**9 − 11] passes as 1 s forward (a bug: `test_…_int64_wrap` below).
-        "int64 wrap",
     },
     "streamer": {
         # validate_samples bounds no magnitude (|gyro| ≤ 1e3 rad/s, |accel| ≤ 1e4 m/s² are the wire's and the
@@ -380,8 +378,6 @@ KNOWN = {
         "magnitude",
         # validate_samples reads accel only when the method needs it: a bad accel passes then (it is dropped).
         "any accel, not needed",
-        # validate_samples' `t[1:] - t[:-1]` wraps around likewise (a bug: `test_…_int64_wrap` below).
-        "int64 wrap",
     },
 }
 
@@ -548,30 +544,23 @@ def test_each_known_difference_is_still_there_streamer_ignores_accel_it_does_not
     assert not streamer(samples, None, True).accepted  # needed: checked
 
 
-_WRAP_REASON = ("int64 wraps around in the difference of two t_ns 2**63 or more apart ({}); the wire's checks "
-                "compare Python ints (reported; not this change's module)")
-
-
 # back by 2**64 ns less 1 s: their int64 difference wraps around to +1 s (a segment's span passes its limit too)
 _WRAPPING = [{"t_ns": INT64_MAX - 10, "gyro": [0, 0, 0]}, {"t_ns": INT64_MIN + 10**9 - 11, "gyro": [0, 0, 0]}]
 
 
 def test_the_wire_refuses_t_ns_that_go_back_past_the_int64_wrap():
-    assert _wraps(_WRAPPING) and "int64 wrap" in KNOWN["calibration"] and "int64 wrap" in KNOWN["streamer"]
+    assert _wraps(_WRAPPING)
     for fast in (True, False):
         got = wire(json.dumps({"samples": _WRAPPING}), None, False, fast=fast)
         assert (got.accepted, got.index, got.field) == (False, 1, "t_ns")
 
 
-@pytest.mark.xfail(strict=True, reason=_WRAP_REASON.format("routes.calibration.read_upload's np.diff"))
 def test_calibration_refuses_t_ns_that_go_back_past_the_int64_wrap():
     text = json.dumps({"samples": _WRAPPING})
-    with np.errstate(over="ignore"):  # the span's int64 subtraction wraps too
-        got = calibration(text, False)
+    got = calibration(text, False)
     assert (got.accepted, got.index, got.field) == (False, 1, "t_ns")
 
 
-@pytest.mark.xfail(strict=True, reason=_WRAP_REASON.format("streaming.validate_samples' t[1:] - t[:-1]"))
 def test_validate_samples_refuses_t_ns_that_go_back_past_the_int64_wrap():
     got = streamer(_WRAPPING, None, False)
     assert (got.accepted, got.index, got.field) == (False, 1, "t_ns")
@@ -582,9 +571,6 @@ def test_validate_samples_refuses_t_ns_that_go_back_past_the_int64_wrap():
 # ---------------------------------------------------------------------------------------------
 
 
-@pytest.mark.xfail(strict=True, reason="validate_samples lets numpy's ValueError/OverflowError out for lists no "
-                   "float array holds; its docstring promises a SessionError (reported; service/core is not "
-                   "this change's)")
 @pytest.mark.parametrize("gyro", [[[0, 0, 0], [0, 0]], [[0, 0, 10**400], [0, 0, 0]]])
 def test_validate_samples_refuses_ragged_or_overflowing_lists_with_a_session_error(gyro):
     with pytest.raises(SessionError):

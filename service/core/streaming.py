@@ -133,7 +133,10 @@ def validate_samples(
         raise SessionError(f"t_ns must be a 1-D array of integer nanoseconds, got dtype {t.dtype}, shape {t.shape}")
     t = t.astype(np.int64)
     k = len(t)
-    g = np.asarray(samples.gyro_rad_s, dtype=float)
+    try:
+        g = np.asarray(samples.gyro_rad_s, dtype=float)
+    except (ValueError, OverflowError, TypeError) as exc:  # ragged lists, numbers past float64
+        raise SessionError(f"gyro_rad_s must be ({k}, 3) finite numbers: {exc}") from None
     if g.shape != (k, 3):
         raise SessionError(f"gyro_rad_s must have shape ({k}, 3) like t_ns, got {g.shape}")
     if not np.isfinite(g).all():  # the method form: no wrapper dispatch (this runs once per push)
@@ -143,16 +146,19 @@ def validate_samples(
     if needs_accel:
         if samples.accel_m_s2 is None:
             raise SessionError("this method needs the accelerometer: send accel_m_s2 with every sample")
-        a = np.asarray(samples.accel_m_s2, dtype=float)
+        try:
+            a = np.asarray(samples.accel_m_s2, dtype=float)
+        except (ValueError, OverflowError, TypeError) as exc:
+            raise SessionError(f"accel_m_s2 must be ({k}, 3) finite numbers: {exc}") from None
         if a.shape != (k, 3):
             raise SessionError(f"accel_m_s2 must have shape ({k}, 3) like t_ns, got {a.shape}")
         if not np.isfinite(a).all():
             bad = int(np.nonzero(~np.all(np.isfinite(a), axis=1))[0][0])
             raise SessionError(f"accel sample at t_ns={t[bad]} is not finite")
     if k > 1:
-        d = t[1:] - t[:-1]
-        if (d <= 0).any():
-            bad = int(np.nonzero(d <= 0)[0][0]) + 1
+        back = t[1:] <= t[:-1]  # compared, not subtracted: a difference of int64 can wrap around
+        if back.any():
+            bad = int(np.nonzero(back)[0][0]) + 1
             raise SessionError(f"t_ns must increase strictly: {t[bad]} after {t[bad - 1]}")
     if k and last_t_ns is not None and t[0] <= last_t_ns:
         raise SessionError(f"t_ns {t[0]} is not after the previous sample's {last_t_ns}")

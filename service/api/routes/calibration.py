@@ -94,9 +94,9 @@ async def read_upload(request: Request, session: Session) -> Segment:
         a = np.array([s.accel for s in body.samples], dtype=float) if all(have) else None
         if any(have) and not all(have):
             raise DataFormatError("either every sample has accel or none does", source="samples")
-        d = np.diff(t)
-        if np.any(d <= 0):
-            k = int(np.nonzero(d <= 0)[0][0]) + 1
+        back = t[1:] <= t[:-1]  # compared, not subtracted: a difference of int64 can wrap around
+        if np.any(back):
+            k = int(np.nonzero(back)[0][0]) + 1
             raise DataFormatError(f"samples[{k}].t_ns {t[k]} is not after samples[{k - 1}].t_ns {t[k - 1]}",
                                   source="samples")
         q = _quaternion(body.quaternion, session, "quaternion")
@@ -132,7 +132,7 @@ async def read_upload(request: Request, session: Session) -> Segment:
     if len(t) < 2:
         raise CalibrationError(f"the segment holds {len(t)} sample(s); at least 2 are needed")
     limit_s = request.app.state.ctx.settings.calibration_max_seconds
-    span_s = float(t[-1] - t[0]) * 1e-9  # ns → s
+    span_s = (int(t[-1]) - int(t[0])) * 1e-9  # ns → s, in Python ints (int64 would wrap)
     if span_s > limit_s:
         raise CalibrationError(
             f"the segment spans {span_s:.2f} s, over the {limit_s:g} s limit (ORINET_CALIBRATION_MAX_SECONDS); "
