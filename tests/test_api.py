@@ -22,6 +22,7 @@ from service.core import quaternion as quat
 from service.core.catalogue import make_streamer
 from service.core.streaming import Emitted, Samples
 from service.formats.euroc import GT_REL, IMU_REL, sequence_from_bytes
+from tests import helpers
 
 REPO = Path(__file__).resolve().parents[1]
 POLL_TIMEOUT_S = 60.0
@@ -49,13 +50,7 @@ def no_default_srv(tmp_path, monkeypatch):
 
 
 def wait_job(http: httpx.Client, status_url: str) -> dict:
-    deadline = time.monotonic() + POLL_TIMEOUT_S
-    while time.monotonic() < deadline:
-        j = http.get(status_url).json()
-        if j["status"] in ("done", "failed"):
-            return j
-        time.sleep(0.05)
-    raise AssertionError(f"job {status_url} not finished within {POLL_TIMEOUT_S} s")
+    return helpers.wait_job(http, status_url, POLL_TIMEOUT_S)
 
 
 def create(http, **body) -> dict:

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import io
 import json
-import time
 import zipfile
 
 import numpy as np
@@ -22,6 +21,7 @@ from service.core.models import load_model
 from service.core.segment import closed_form_bias, rest_bias
 from service.core.simulate import ConstantRate, simulate, write_asl
 from service.formats.euroc import GT_REL, IMU_REL, read_imu_csv
+from tests import helpers
 
 
 @pytest.fixture(scope="module")
@@ -106,13 +106,7 @@ def test_create_session_without_json_content_type_says_what_to_send(http):
 
 
 def _wait_job(http, url: str) -> dict:
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        j = http.get(url).json()
-        if j["status"] in ("done", "failed"):
-            return j
-        time.sleep(0.05)
-    raise AssertionError(f"job {url} not finished")
+    return helpers.wait_job(http, url, 60.0)
 
 
 def _files(folder):
