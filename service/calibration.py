@@ -40,7 +40,7 @@ from service.core.alignment import AlignedSequence
 from service.core.engine import Engine, WindowModel
 from service.core.ga import NARROW_RANGE_RAD_S, PAPER_RANGE_RAD_S, GaConfig, GaResult, minimise_batch
 from service.core.gates import Gate
-from service.core.segment import up_at_rest
+from service.core.segment import up_at_rest, with_rest_offset
 from service.core.streaming import Samples
 from service.core.types import GroundTruth, ImuData
 from service.errors import CalibrationError
@@ -328,8 +328,7 @@ class MethodCalibration:
 
     def bias_from_rest(self, bias_at_rest: np.ndarray) -> np.ndarray:
         """The bias to use, from the one measured at rest: plus the learned offset when there is one."""
-        b = np.asarray(bias_at_rest, dtype=float)
-        return b if self.rest_bias_offset_rad_s is None else b + self.rest_bias_offset_rad_s
+        return with_rest_offset(bias_at_rest, self.rest_bias_offset_rad_s)
 
     def offset_fields(self, bias_at_rest: np.ndarray) -> dict:
         """`bias_at_rest` and `rest_bias_offset` for a result, when an offset applies ({} otherwise)."""

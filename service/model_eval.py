@@ -46,7 +46,7 @@ from service.core.alignment import AlignedSequence
 from service.core.catalogue import parse_method_name
 from service.core.engine import Engine
 from service.core.models import LoadedModel, ModelCard, load_model, read_card, resolve_model_path
-from service.core.segment import WORLD_UP_NONE, Calibration, Protocol, calibrate
+from service.core.segment import WORLD_UP_NONE, Calibration, Protocol, calibrate, with_rest_offset
 from service.core.streaming import Samples
 from service.errors import ConfigError, ModelError
 
@@ -129,7 +129,7 @@ def run_model_detailed(
     else:
         biases = [np.zeros(3) for _ in aligned_sequences]
     if offset is not None:  # the model's learned rest-to-flight offset, on a bias measured at rest
-        biases = [b + offset for b in biases]
+        biases = [with_rest_offset(b, offset) for b in biases]
     t1 = time.perf_counter()
     engine = Engine(lm, gate)
     streams = [

@@ -214,7 +214,7 @@ class Calibration:
         offset, `ModelCard.rest_bias_offset_rad_s`); itself when the offset is None."""
         if offset_rad_s is None:
             return self
-        return Calibration(self.protocol, self.gyro_bias_rad_s + np.asarray(offset_rad_s, dtype=float),
+        return Calibration(self.protocol, with_rest_offset(self.gyro_bias_rad_s, offset_rad_s),
                            self.world_up, self.start_ns, self.stop_ns, self.quat_rest_wxyz, self.samples)
 
     def with_bias(self, gyro_bias_rad_s: np.ndarray | None) -> Calibration:
@@ -230,6 +230,14 @@ class Calibration:
             return "none: no bias measured"
         span = f"{(self.stop_ns - self.start_ns) * 1e-9:.2f} s"
         return f"{self.protocol.value}: {self.samples} samples ({span}) from t_ns {self.start_ns}"
+
+
+def with_rest_offset(bias_rad_s: np.ndarray, offset_rad_s: np.ndarray | None) -> np.ndarray:
+    """A bias measured at rest plus a model's learned rest-to-flight offset (`ModelCard.rest_bias_offset_rad_s`;
+    None: none): the one place the offset is applied (`Calibration.with_bias_offset`, `model_eval`'s GA and
+    closed-form biases, `calibration.MethodCalibration.bias_from_rest` for sessions and estimates)."""
+    b = np.asarray(bias_rad_s, dtype=float)
+    return b if offset_rad_s is None else b + np.asarray(offset_rad_s, dtype=float)
 
 
 def rest_bias(gyro_rad_s: np.ndarray) -> np.ndarray:
