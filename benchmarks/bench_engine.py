@@ -30,7 +30,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from service import paths
-from service.calibration import CalibrationSegment, calibrate
+from service.calibration import CalibrationSegment, ga_calibrate
 from service.core.alignment import align_sequence
 from service.core.engine import Engine
 from service.core.models import LoadedModel, list_models, load_model
@@ -100,7 +100,7 @@ def windows_per_s(m: LoadedModel, b: int, seconds: float = 1.5) -> float:
 def ga_seconds(m: LoadedModel, aligned) -> tuple[float, int, np.ndarray]:
     seg = CalibrationSegment.from_aligned(aligned, 2.0)
     t0 = time.perf_counter()
-    res = calibrate(m, seg, seconds=None, seed=0)
+    res = ga_calibrate(m, seg, seconds=None, seed=0)
     return time.perf_counter() - t0, res.generations, res.gyro_bias_rad_s
 
 

@@ -14,7 +14,7 @@ to every IMU sample). The GA population (20 candidates) of every segment is eval
 batched engine rollout per generation: population × segments sessions of the batch API.
 
     from service.core.models import load_model
-    res = calibrate(load_model(), CalibrationSegment.at_rest(imu, q0), seconds=5)
+    res = ga_calibrate(load_model(), CalibrationSegment.at_rest(imu, q0), seconds=5)
     res.gyro_bias_rad_s, res.generations, res.best_fitness_history
 
 Without a model, a segment at rest gives the bias and the world up in closed form:
@@ -252,7 +252,7 @@ def calibrate_many(
     ]
 
 
-def calibrate(
+def ga_calibrate(
     model: WindowModel,
     segment: CalibrationSegment,
     seconds: float | None = DEFAULT_SECONDS,
@@ -261,7 +261,8 @@ def calibrate(
     config: GaConfig | None = None,
     progress: Callable[[int, float], None] | None = None,
 ) -> CalibrationResult:
-    """The GA bias of one segment (first `seconds`, default 5 s as in the paper; None = all)."""
+    """The GA bias of one segment (first `seconds`, default 5 s as in the paper; None = all). Not
+    `segment.calibrate`, which is a protocol's bias and up (closed form) for `orinet evaluate`."""
     cfg = config or ga_config(narrow=narrow, seed=seed)
     prog = None if progress is None else (lambda g, b: progress(g, b[0]))
     return calibrate_many(model, [segment], seconds, cfg, Gate.DQ_NET, prog)[0]
@@ -295,7 +296,7 @@ def calibrate_segment(
         seg = CalibrationSegment(t, g, quat.make_continuous(q / norms[:, None]), acc, "upload")
     else:
         raise CalibrationError(f"quat_wxyz must be (4,) or ({len(t)}, 4), got {q.shape}")
-    return calibrate(model, seg, seconds=seconds, narrow=narrow, seed=seed, progress=progress)
+    return ga_calibrate(model, seg, seconds=seconds, narrow=narrow, seed=seed, progress=progress)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.calibration import CalibrationSegment, calibrate, calibrate_many, calibrate_segment, ga_config
+from service.calibration import CalibrationSegment, calibrate_many, calibrate_segment, ga_calibrate, ga_config
 from service.core import ga
 from service.core import quaternion as quat
 from service.core.engine import ExactIntegrationModel
@@ -151,7 +151,7 @@ def test_calibration_on_real_euroc_matches_the_closed_form_bias(euroc_root):
 
     aligned = align_sequence(load_sequence(euroc_root / "V1_01_easy"))
     closed = closed_form_bias(aligned, 2.0)
-    res = calibrate(ExactIntegrationModel(), CalibrationSegment.from_aligned(aligned, 2.0), seconds=None, seed=0)
+    res = ga_calibrate(ExactIntegrationModel(), CalibrationSegment.from_aligned(aligned, 2.0), seconds=None, seed=0)
     assert np.max(np.abs(res.gyro_bias_rad_s - closed)) < 1e-3, (res.gyro_bias_rad_s, closed)
     assert np.max(np.abs(closed)) > 0.05  # a bias worth finding: ~0.08 rad/s on z
 
