@@ -404,7 +404,7 @@ class Client:
             raise _http_error(r)
         return r.json() if r.content else None
 
-    def create_session(self, method: str = "orinet", initial_quaternion=None, gyro_bias=None, gate: str | None = None,
+    def create_session(self, method: str = "auto", initial_quaternion=None, gyro_bias=None, gate: str | None = None,
                        auto_calibrate: float | None = None, on_gap: str | None = None) -> SessionInfo:
         """`POST /sessions`. Without `initial_quaternion` the session levels itself from the accelerometer;
         `auto_calibrate`: seconds of rest at the start for the gyro bias; `on_gap`: `error` | `new_segment`."""
@@ -568,7 +568,7 @@ class AsyncClient:
             raise _http_error(r)
         return r.json() if r.content else None
 
-    async def create_session(self, method: str = "orinet", initial_quaternion=None, gyro_bias=None,
+    async def create_session(self, method: str = "auto", initial_quaternion=None, gyro_bias=None,
                              gate: str | None = None, auto_calibrate: float | None = None,
                              on_gap: str | None = None) -> SessionInfo:
         body = session_body(method, initial_quaternion, gyro_bias, gate, auto_calibrate, on_gap)

@@ -304,8 +304,8 @@ def choose_method(method: str, imu: ImuData, bias_at_rest: np.ndarray | None, ha
     if profile is None:
         return model_method, None
     verdict = check_imu(profile, imu, bias_at_rest, has_graphs=card.classical is None)
-    warnings.extend(f"{n}; the model runs on (a rate off is noted, its learned filter is continuous-time)"
-                    for n in verdict.notes)
+    if verdict.matches or not auto:  # the model runs: what was noted but did not decide
+        warnings.extend(f"{n}; the model runs on" for n in verdict.notes)
     if verdict.matches:
         return model_method, True
     imu_name = profile.sensor or f"the IMU of model {card.name!r}"

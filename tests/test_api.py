@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from server import close_code, recv_json, running_server, ws_connect
 
-from service import paths
+from service import estimation, paths
 from service.api.settings import Settings
 from service.core import catalogue, engine
 from service.core import quaternion as quat
@@ -139,7 +139,10 @@ def test_orinet_without_a_default_model_is_a_clear_422(no_default_srv):
         assert health["default_model"] is None and health["methods"] == valid  # no plain 'orinet'
         models = c.get("/models").json()
         assert models["default"] is None and [m["name"] for m in models["models"]] == ["tilt-accel"]
-        r = c.post("/sessions", json={"initial_quaternion": [1, 0, 0, 0]})  # method 'orinet', the default
+        # no method: `auto`, which without a default model is the generic filter for a start without a rest
+        r = c.post("/sessions", json={"initial_quaternion": [1, 0, 0, 0]})
+        assert r.status_code == 201 and r.json()["resolved_method"] == estimation.FALLBACK_WITHOUT_REST
+        r = c.post("/sessions", json={"initial_quaternion": [1, 0, 0, 0], "method": "orinet"})
         assert r.status_code == 422 and r.json() == {
             "detail": "method 'orinet' needs the default model, and none is installed (no models/DEFAULT or "
                       "ORINET_MODEL); use one of: " + ", ".join(valid),

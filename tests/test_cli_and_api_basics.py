@@ -136,7 +136,7 @@ def test_openapi_method_description_names_every_streamable_method(http):
     assert r.status_code == 200
     description = r.json()["components"]["schemas"]["CreateSessionRequest"]["properties"]["method"]["description"]
     names = [m.strip().split(" ")[0] for m in description.split("|")]
-    assert names == ["orinet", "orinet:NAME", *catalogue.streamable_names()]
+    assert names == ["auto", "orinet", "orinet:NAME", *catalogue.streamable_names()]
     assert {"madgwick-calibrated", "fusion-calibrated"} <= set(names)
 
 

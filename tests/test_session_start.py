@@ -183,7 +183,8 @@ def test_auto_calibrate_on_another_imu_warns_that_the_models_figures_do_not_hold
     t, g, a = still(300)
     with client.stream(made.session_id, frame_samples=100) as stream:
         warned = [w for k in range(0, 300, 100) for w in stream.send(t[k:k + 100], g[k:k + 100], a[k:k + 100]).warnings]
-    assert any("does not look like the model's" in w and "outside the model's IMU range on y, z" in w for w in warned), warned
+    assert any("does not look like" in w and "outside the model's IMU range on y, z" in w and "as asked" in w
+               for w in warned), warned
     from service.core.models import default_model_name, read_card, resolve_model_path
 
     own = read_card(resolve_model_path(default_model_name())).imu.gyro_bias_mean_rad_s

@@ -25,8 +25,10 @@ NORMALIZED_TOLERANCE = 1e-6
 _TOL_TEXT = f"{NORMALIZED_TOLERANCE:g}".replace("e-0", "e-")  # 1e-6, not 1e-06
 
 # Every method a session can stream, from the catalogue (so that a method added there is documented here).
-METHOD_DESCRIPTION = ("orinet (the default model) | orinet:NAME (an installed model) | "
-                      + " | ".join(streamable_names()))
+METHOD_DESCRIPTION = ("auto (the default: the default model on its own IMU, a generic filter on another, chosen "
+                      "at the start from the rest's bias, or without a rest from the first 10 s, which the "
+                      "session then buffers) | orinet (the default model, forced) | orinet:NAME (an installed "
+                      "model) | " + " | ".join(streamable_names()))
 
 Q_IDENTITY_EXAMPLE = [0.060514, -0.828459, -0.058956, -0.553641]  # V1_01_easy's first ground-truth pose
 
@@ -83,7 +85,7 @@ class CreateSessionRequest(BaseModel):
         f"first {LEVEL_SECONDS:g} s of samples, or over the auto_calibrate rest; every sample then needs accel, "
         "and the first quaternions come once that stretch is in (none is lost)",
     )
-    method: str = Field("orinet", description=METHOD_DESCRIPTION)
+    method: str = Field("auto", description=METHOD_DESCRIPTION)
     gyro_bias: list[float] | None = Field(None, description="gyro bias [x, y, z] rad/s; default zero")
     gate: Gate | None = Field(None, description="orinet only: average | dq_net | weighting; default the model card's")
     auto_calibrate: float | None = Field(
@@ -114,6 +116,8 @@ class CreateSessionRequest(BaseModel):
 class SessionCreatedResponse(BaseModel):
     session_id: str = Field(description="unguessable id; keep it secret, it is the key to the session")
     method: str
+    resolved_method: str | None = Field(
+        None, description="the method that runs: for `auto`, null until the start chose (see GET /sessions/{id})")
     window_size: int = Field(description="samples per window N (1 for classical methods); outputs lag N−1 samples")
     created_at: datetime
     initial_quaternion: list[float] | None = Field(
@@ -149,7 +153,10 @@ class CalibrationStatus(BaseModel):
 
 class SessionResponse(BaseModel):
     session_id: str
-    method: str
+    method: str = Field(description="the method asked for")
+    resolved_method: str | None = Field(
+        None, description="the method that runs: for `auto`, null until the start chose (the model, or a "
+        "generic filter for another IMU, with the reason in warnings)")
     gate: str | None = Field(description="the gate in use (orinet methods), else null")
     window_size: int
     created_at: datetime

@@ -16,6 +16,11 @@ takes the stretch [t₀, t₀ + `seconds`) and
   it at once, so nothing is lost: every sample still gets its quaternion, the buffered ones in the reply
   to the push that completed the start (a lag of `seconds`, like a network's window lag).
 
+A `choose` callback (a session with method `auto`: `service.api.runtime.sessions`) picks the method at
+the start from what the buffered stretch shows (the rate, the rest's bias, the accelerometer against
+the model's IMU bias): the factory is then `factory(q0, bias, method)` with the method chosen, and the
+choice's warnings join `warnings`.
+
 Decisions: leveling uses the first `LEVEL_SECONDS` (0.5 s) when there is no calibration, and the whole
 rest when there is one (more samples, the same stillness assumed). The rest is assumed, not searched
 for (a live stream cannot look ahead): `rest_warning` says when the stretch was not still by the rest
@@ -26,13 +31,12 @@ the stretch is complete starts from what was buffered.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
 
 from service.core.geometry import level_from_accel
-from service.core.imu_check import check_imu
-from service.core.imu_profile import ImuProfile
 from service.core.segment import REST_MAX_ACCEL_STD_M_S2, REST_MAX_GYRO_STD_RAD_S, rest_bias
 from service.core.streaming import (
     Emitted,
@@ -56,20 +60,37 @@ class RestCalibration(Protocol):
     def up(self, accel_m_s2: np.ndarray | None, quat_wxyz: np.ndarray) -> np.ndarray | None: ...
 
 
+@dataclass
+class StartChoice:
+    """What a `choose` callback decided at the start: the method to build, its rest calibration, the
+    bias it runs with when there is neither a rest nor a given bias, and the warnings that say why."""
+
+    method: str
+    rest: RestCalibration
+    no_rest_bias_rad_s: np.ndarray
+    needs_accel: bool
+    lag_samples: int
+    warnings: list[str] = field(default_factory=list)
+
+
+Chooser = Callable[[ImuData, "np.ndarray | None"], StartChoice]
+
 LEVEL_SECONDS = 0.5  # leveling from the accelerometer over the first 0.5 s when there is no rest calibration
 
 
 class AutoStart:
-    """Buffers the first `seconds` of samples, then starts the estimator `factory(q0, bias)` there.
+    """Buffers the first `seconds` of samples, then starts the estimator `factory(q0, bias, method)` there.
 
     `q0_wxyz`: the initial orientation, or None to level from the accelerometer. `calibrate`: whether
     the buffered stretch is a rest to take the gyro bias (and up) from. `rest`: the method's
-    `service.calibration.MethodCalibration`. `inner_needs_accel` / `lag_samples`: those of the estimator the factory builds."""
+    `service.calibration.MethodCalibration`. `method`: the method the factory builds unless `choose`
+    picks another at the start; `bias_given`: the bias was the caller's (a choice does not replace it).
+    `inner_needs_accel` / `lag_samples`: those of the estimator the factory builds."""
 
-    def __init__(self, factory: Callable[[np.ndarray, np.ndarray], Streamer], *, q0_wxyz: np.ndarray | None,
+    def __init__(self, factory: Callable[[np.ndarray, np.ndarray, str], Streamer], *, q0_wxyz: np.ndarray | None,
                  seconds: float, calibrate: bool, rest: RestCalibration, gyro_bias_rad_s: np.ndarray,
-                 inner_needs_accel: bool, lag_samples: int, imu_profile: ImuProfile | None = None,
-                 has_graphs: bool = False):
+                 inner_needs_accel: bool, lag_samples: int, method: str, choose: Chooser | None = None,
+                 bias_given: bool = False):
         if not (seconds > 0 and np.isfinite(seconds)):
             raise SessionError(f"the start stretch must be a positive number of seconds, got {seconds!r}")
         self._factory = factory
@@ -87,9 +108,9 @@ class AutoStart:
         self.start_quaternion: np.ndarray | None = None
         self.start_samples = 0
         self.warnings: list[str] = []
-        # the model's IMU (its card's `imu` block): a rest's bias far from it is said in `warnings`
-        self._imu_profile = imu_profile
-        self._has_graphs = has_graphs
+        self.method_name = method
+        self._choose = choose
+        self._bias_given = bias_given
 
     # ---- the Streamer protocol ----
 
@@ -98,7 +119,7 @@ class AutoStart:
         """Accel is needed while buffering when the start is leveled from it or a world up is measured."""
         if self.inner is not None:
             return self._inner_needs_accel
-        return self._q0 is None or self._rest.uses_world_up or self._inner_needs_accel
+        return self._q0 is None or self._rest.uses_world_up or self._inner_needs_accel or self._choose is not None
 
     @property
     def started(self) -> bool:
@@ -115,6 +136,7 @@ class AutoStart:
             return
         self._bias = validate_bias(gyro_bias_rad_s)
         self._calibrate = False
+        self._bias_given = True
 
     def set_world_up(self, up: np.ndarray) -> None:
         if self.inner is not None:
@@ -158,30 +180,32 @@ class AutoStart:
             if a is None:
                 raise SessionError("this session levels itself from the accelerometer: send accel with every sample")
             q0 = level_from_accel(a[:k])
+        if self._calibrate and k < 2:
+            raise CalibrationError(f"auto_calibrate: {k} sample(s) in the first {self.seconds:g} s; need at least 2")
+        bias_at_rest = rest_bias(g[:k]) if self._calibrate else None
+        if self._choose is not None:
+            choice = self._choose(ImuData(t, g, a if a is not None else np.zeros_like(g)), bias_at_rest)
+            self.method_name = choice.method
+            self._rest = choice.rest
+            self._inner_needs_accel = choice.needs_accel
+            self.lag_samples = choice.lag_samples
+            if not self._bias_given:
+                self._bias = np.asarray(choice.no_rest_bias_rad_s, dtype=float).copy()
+            self.warnings.extend(choice.warnings)
         bias = self._bias
         up = self._up
         if self._calibrate:
-            if k < 2:
-                raise CalibrationError(f"auto_calibrate: {k} sample(s) in the first {self.seconds:g} s; need at least 2")
-            bias = self._rest.bias_from_rest(rest_bias(g[:k]))
+            bias = self._rest.bias_from_rest(bias_at_rest)
             if up is None:
                 up = self._rest.up(a[:k] if a is not None else None, q0)
             g_std = float(np.linalg.norm(np.std(g[:k], axis=0)))
             a_std = float(np.std(np.linalg.norm(a[:k], axis=1))) if a is not None else 0.0
-            if self._imu_profile is not None:
-                verdict = check_imu(self._imu_profile, ImuData(t[:k], g[:k], a[:k] if a is not None else np.zeros((k, 3))),
-                                    rest_bias(g[:k]), self._has_graphs)
-                if not verdict.matches:
-                    self.warnings.append(
-                        f"this IMU does not look like the model's ({self._imu_profile.sensor or 'its training IMU'}): "
-                        f"{'; '.join(verdict.reasons)}; the model's measured figures do not hold for it, and a "
-                        "generic method (vqf-calibrated) may serve it better")
             if g_std >= REST_MAX_GYRO_STD_RAD_S or a_std >= REST_MAX_ACCEL_STD_M_S2:
                 self.warnings.append(
                     f"auto_calibrate: the first {self.seconds:g} s do not look like a rest (gyro std {g_std:.3f} rad/s, "
                     f"accel std {a_std:.2f} m/s²; a rest has < {REST_MAX_GYRO_STD_RAD_S} and < "
                     f"{REST_MAX_ACCEL_STD_M_S2}): the bias taken there may be wrong")
-        inner = self._factory(q0, bias)
+        inner = self._factory(q0, bias, self.method_name)
         if up is not None:
             inner.set_world_up(up)
         self.inner = inner

@@ -92,7 +92,10 @@ def check_imu(profile: ImuProfile, imu: ImuData, rest_bias_rad_s: np.ndarray | N
     if off > RATE_TOLERANCE:
         text = (f"the recording runs at {rate:.1f} Hz, {off * 100:.0f} % from the {profile.sample_rate_hz:.1f} Hz "
                 "of the model's IMU")
-        (out.reasons if has_graphs else out.notes).append(text)
+        if has_graphs:
+            out.reasons.append(text)
+        else:
+            out.notes.append(f"{text} (its learned filter is continuous-time: a rate off does not decide)")
     lo = profile.gyro_bias_min_rad_s - BIAS_TOLERANCE_RAD_S
     hi = profile.gyro_bias_max_rad_s + BIAS_TOLERANCE_RAD_S
     if rest_bias_rad_s is not None:
@@ -106,6 +109,9 @@ def check_imu(profile: ImuProfile, imu: ImuData, rest_bias_rad_s: np.ndarray | N
                 f"outside the model's IMU range on {axes} ([{', '.join(f'{v * 1e3:.1f}' for v in lo)}] to "
                 f"[{', '.join(f'{v * 1e3:.1f}' for v in hi)}] mrad/s, its training recordings' biases "
                 f"± {BIAS_TOLERANCE_RAD_S * 1e3:g})")
+    elif not np.any(imu.accel_m_s2):  # no accelerometer (a session streaming the gyro alone): nothing to test
+        out.notes.append("without a rest or an accelerometer, the gyro bias could not be checked against the "
+                         "model's IMU")
     else:
         with_card = innovation_energy(imu, profile.gyro_bias_mean_rad_s)
         without = innovation_energy(imu, np.zeros(3))

@@ -39,6 +39,7 @@ def session_response(s: Session) -> SessionResponse:
     return SessionResponse(
         session_id=s.session_id,
         method=s.method.name,
+        resolved_method=s.resolved_method,
         gate=s.effective_gate,
         window_size=s.window_size,
         created_at=s.created_at,
@@ -111,6 +112,7 @@ async def create_session(body: CreateSessionRequest, ctx: CtxDep) -> SessionCrea
     return SessionCreatedResponse(
         session_id=s.session_id,
         method=s.method.name,
+        resolved_method=s.resolved_method,
         window_size=s.window_size,
         created_at=s.created_at,
         initial_quaternion=_as_list(s.initial_quaternion),

@@ -135,6 +135,7 @@ class Connection:
             "last_emitted_t_ns": s.last_emitted_t_ns,
             "last_t_ns": s.last_t_ns,
             "method": s.method.name,
+            "resolved_method": s.resolved_method,
             "window_size": s.window_size,
             "needs_accel": s.needs_accel,
             "started": s.started,

@@ -65,7 +65,8 @@ log = logging.getLogger("orinet.durable")
 
 # Session attributes stored as they are (everything else is rebuilt from the spec or overlaid).
 _FIELDS = ("initial_quaternion", "gyro_bias_rad_s", "warnings", "created_at", "samples_in", "samples_out",
-           "last_t_ns", "last_emitted_t_ns", "last_quaternion", "flushed", "calibration", "undelivered")
+           "last_t_ns", "last_emitted_t_ns", "last_quaternion", "flushed", "calibration", "undelivered",
+           "resolved_method")
 _JOB_FIELDS = ("job_id", "kind", "status", "progress", "result", "error", "created_at", "finished_at")
 RESTARTED = "the server restarted while the job was {status}; its inputs are not kept: submit it again"
 STREAMER_LOCK_TIMEOUT_S = 2.0  # a save waits this long for a push in progress, then is skipped
@@ -295,7 +296,8 @@ class Durability:
         st = body["streamer"]
         fresh = s.streamer
         if snap._name(fresh) != st["__obj"] and isinstance(fresh, AutoStart):  # it had started: its inner
-            fresh = fresh._factory(fields["initial_quaternion"], fields["gyro_bias_rad_s"])
+            fresh = fresh._factory(fields["initial_quaternion"], fields["gyro_bias_rad_s"],
+                                   fields.get("resolved_method") or fresh.method_name)
         s.streamer = snap.overlay(fresh, st, _build_inner)
         s.target = Target(s.streamer, registry.batch_key(s.streamer))
         base_seq = int(body["base_seq"])
@@ -309,6 +311,7 @@ class Durability:
         snap.overlay(s.timeline, body["timeline"])
         for k, v in fields.items():
             setattr(s, k, v)
+        s.window_size = registry.window_size(s.streamer)  # an `auto` session's choice may lag otherwise
         replies = list(body.get("replies", []))
         s.undelivered = [f for f in s.undelivered if f not in replies] + replies
         s.durable.update(seq=int(body.get("seq", row.seq)), replies=replies, base=st, base_seq=base_seq)
@@ -366,7 +369,7 @@ def _job_of(text: str) -> Job:
 def _build_inner(owner: Any, attr: str, cls: str) -> Any:
     """A missing stateful object in a fresh build: an `AutoStart`'s estimator, once it had started."""
     if isinstance(owner, AutoStart) and attr == "inner":
-        return owner._factory(owner.start_quaternion, owner._bias)
+        return owner._factory(owner.start_quaternion, owner._bias, owner.method_name)
     raise snap.SnapshotError(f"cannot rebuild {cls} for {type(owner).__name__}.{attr}")
 
 

@@ -29,10 +29,12 @@ from service.api.runtime.worker import Target
 from service.api.settings import Settings
 from service.calibration import method_calibration
 from service.core import quaternion as quat
-from service.core.autostart import LEVEL_SECONDS, AutoStart
+from service.core.autostart import LEVEL_SECONDS, AutoStart, Chooser, StartChoice
 from service.core.gates import Gate
 from service.core.streaming import Streamer
 from service.core.timeline import OnGap, Timeline, card_rate_hz
+from service.core.types import ImuData
+from service.estimation import FALLBACK_WITH_REST, FALLBACK_WITHOUT_REST, METHOD_AUTO, choose_method
 
 
 def _now() -> datetime:
@@ -67,6 +69,7 @@ class Session:
     _connection: Any = None  # the live connection's close callback (async fn(code, reason)) or None
     spec: dict = field(default_factory=dict)  # what create() was given: rebuilds the session (runtime.durable)
     durable: dict = field(default_factory=dict)  # the durable layer's bookkeeping (seq, replies kept)
+    resolved_method: str | None = None  # what runs: for `auto`, None until the start chose
 
     @property
     def needs_accel(self) -> bool:
@@ -89,6 +92,8 @@ class Session:
             return []
         self.initial_quaternion = auto.start_quaternion.copy()
         self.gyro_bias_rad_s = auto.bias_rad_s
+        self.resolved_method = auto.method_name
+        self.window_size = int(getattr(auto.inner, "lag_samples", 0)) + 1
         self.streamer = auto.inner
         self.target = Target(auto.inner, batch_key(auto.inner))
         return list(auto.warnings)
@@ -112,6 +117,17 @@ class Session:
     def active(self, inactive_after_s: float) -> bool:
         """Whether the session counts against `max_sessions`: not flushed, and connected or used lately."""
         return not self.flushed and (self._connection is not None or self.idle_s() <= inactive_after_s)
+
+
+# `auto` without a rest: the seconds a session buffers before its first output, for the IMU check
+# (`imu_check`'s innovation ratio over 10 s: EuRoC's eleven flights 0.01–0.52 against the default's card,
+# TUM-VI's six rooms, calibrated and raw, 0.90–1.38; over 5 s a raw room gives 0.70, under the 0.75 line)
+AUTO_CHECK_SECONDS = 10.0
+
+
+def _resolved(registry: MethodRegistry, name: str, asked: ResolvedMethod) -> ResolvedMethod:
+    """The method `name` (a start's choice), or `asked` itself when it is the one asked."""
+    return asked if name == asked.name else registry.resolve(name)
 
 
 UNKNOWN_SESSION = (
@@ -165,26 +181,27 @@ class SessionStore:
         """A session as `create` makes it, not in the table (a restore builds one with its stored id)."""
         spec = {"method": method, "initial_quaternion": initial_quaternion, "gyro_bias_rad_s": gyro_bias_rad_s,
                 "gate": gate, "auto_calibrate_s": auto_calibrate_s, "on_gap": str(OnGap(on_gap))}
-        resolved = self._registry.resolve(method)
+        auto = method.strip() == METHOD_AUTO
+        resolved = self._resolve_auto(auto_calibrate_s is not None) if auto else self._registry.resolve(method)
         q0 = None if initial_quaternion is None else quat.normalize(np.asarray(initial_quaternion, dtype=float))
         bias = np.zeros(3) if gyro_bias_rad_s is None else np.asarray(gyro_bias_rad_s, dtype=float)
         if gyro_bias_rad_s is None and resolved.model_name:  # no bias given: the model's IMU bias, if it knows one
-            card_of = self._registry.card_of(resolved.model_name)  # None: a model loaded without a card file
-            known = None if card_of is None else card_of.no_rest_bias_rad_s
-            if known is not None:
-                bias = np.asarray(known, dtype=float).copy()
+            bias = self._no_rest_bias(resolved)
         # built at once even when the start is not known: checks the method and gate, gives lag and accel
         streamer = self._registry.make_streamer(resolved, np.array([1.0, 0.0, 0.0, 0.0]) if q0 is None else q0, bias, gate)
         card = self._registry.card_of(resolved.model_name) if resolved.is_network else None
-        if q0 is None or auto_calibrate_s is not None:
+        # `auto` with a model: the start decides between it and a generic filter (`_chooser`); an explicit
+        # model with a rest: the start's rest bias is checked against its IMU (a warning, the model runs)
+        choose = self._chooser(resolved, gate, auto) if card is not None and (auto or auto_calibrate_s is not None) else None
+        if q0 is None or auto_calibrate_s is not None or (auto and choose is not None):
             registry = self._registry
+            seconds = auto_calibrate_s or (AUTO_CHECK_SECONDS if auto and choose is not None else LEVEL_SECONDS)
             streamer = AutoStart(
-                lambda q, b: registry.make_streamer(resolved, q, b, gate),
-                q0_wxyz=q0, seconds=auto_calibrate_s or LEVEL_SECONDS, calibrate=auto_calibrate_s is not None,
+                lambda q, b, name: registry.make_streamer(_resolved(registry, name, resolved), q, b, gate),
+                q0_wxyz=q0, seconds=seconds, calibrate=auto_calibrate_s is not None,
                 rest=method_calibration(resolved.name, card), gyro_bias_rad_s=bias,
                 inner_needs_accel=bool(streamer.needs_accel), lag_samples=int(streamer.lag_samples),
-                imu_profile=card.imu if card is not None else None,
-                has_graphs=card is not None and card.classical is None,
+                method=resolved.name, choose=choose, bias_given=gyro_bias_rad_s is not None,
             )
         key = self._registry.batch_key(streamer)
         return Session(
@@ -199,7 +216,41 @@ class SessionStore:
             timeline=Timeline(OnGap(on_gap), self._settings.max_gap_periods, card_rate_hz(card)),
             auto_calibrate_s=auto_calibrate_s,
             spec=spec,
+            resolved_method=None if isinstance(streamer, AutoStart) and choose is not None else resolved.name,
         )
+
+    def _resolve_auto(self, has_rest: bool) -> ResolvedMethod:
+        """`auto` before its start: the default model, or the generic filter when none is installed."""
+        if self._registry.default_model_name():
+            return ResolvedMethod(METHOD_AUTO, self._registry.default_model_name())
+        return ResolvedMethod(FALLBACK_WITH_REST if has_rest else FALLBACK_WITHOUT_REST, None)
+
+    def _no_rest_bias(self, resolved: ResolvedMethod) -> np.ndarray:
+        """The model's IMU bias (its card's `imu` block) for a session without a bias or a rest, else zero."""
+        if not resolved.model_name:
+            return np.zeros(3)
+        card_of = self._registry.card_of(resolved.model_name)  # None: a model loaded without a card file
+        known = None if card_of is None else card_of.no_rest_bias_rad_s
+        return np.zeros(3) if known is None else np.asarray(known, dtype=float).copy()
+
+    def _chooser(self, resolved: ResolvedMethod, gate: Gate | None, auto: bool) -> Chooser:
+        """The start's choice (`estimation.choose_method`, as `orinet estimate` makes it on a file): for
+        `auto`, the model on its own IMU and a generic filter on another; for a model named, the model
+        with a warning when the stretch does not look like its IMU."""
+        registry = self._registry
+
+        def choose(stretch: ImuData, bias_at_rest: np.ndarray | None) -> StartChoice:
+            warnings: list[str] = []
+            asked = METHOD_AUTO if auto else resolved.name
+            name, _ = choose_method(asked, stretch, bias_at_rest, bias_at_rest is not None, warnings,
+                                    registry.default_model_name())
+            chosen = _resolved(registry, name, resolved)
+            card = registry.card_of(chosen.model_name) if chosen.is_network else None
+            probe = registry.make_streamer(chosen, np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), gate if chosen.is_network else None)
+            return StartChoice(chosen.name, method_calibration(chosen.name, card), self._no_rest_bias(chosen),
+                               bool(probe.needs_accel), int(probe.lag_samples), warnings)
+
+        return choose
 
     def active_count(self) -> int:
         limit = self._settings.session_inactive_s
