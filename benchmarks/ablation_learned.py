@@ -28,8 +28,8 @@ from service.core import catalogue
 from service.core import quaternion as quat
 from service.core.segment import Protocol, calibrate
 from service.errors import CalibrationError
-from training.learned import LearnedParams
-from training.windows import load_aligned
+from training.filters.learned import LearnedParams
+from training.networks.windows import load_aligned
 
 
 def variants(gains: dict, offset: list[float] | None) -> dict[str, tuple[dict, list[float] | None]]:

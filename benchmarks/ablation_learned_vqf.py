@@ -4,7 +4,7 @@
     .venv/bin/python benchmarks/ablation_learned_vqf.py --data ../shared/data/euroc
 
 Leave one recording out over the root's training recordings (`split.json`'s `train`, or `--sequences`),
-exactly as the recipe's `learned-vqf` candidate (`training.recipe.learned_vqf_candidate`): per fold the
+exactly as the recipe's `learned-vqf` candidate (`training.filters.recipe.learned_vqf_candidate`): per fold the
 VQF base chosen on the other recordings, the named parts fitted on them, the held-out recording scored
 whole (mean θ_D, the benchmark's calibration where the base uses one). Unlike switching a part off inside
 the full fit, each row is its own fit, so a row says what those parts buy on their own. Prints a Markdown
@@ -23,8 +23,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from training.recipe import learned_vqf_candidate
-from training.windows import load_aligned, training_names
+from training.filters.recipe import learned_vqf_candidate
+from training.networks.windows import load_aligned, training_names
 
 ROWS: dict[str, tuple[str, ...]] = {
     "offset b₀": ("offset",),

@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/accel_check.py ../shared/data/tumvi dataset-room1_512_16 dataset-room3_512_16 dataset-room5_512_16
 
-The `tilt` fit's accelerometer alignment (`training.tilt.accel_alignment`) compares the low-passed
+The `tilt` fit's accelerometer alignment (`training.filters.tilt.accel_alignment`) compares the low-passed
 accelerometer with gravity alone. Here the specific force the ground truth predicts, f = R(q_gt)ᵀ·(a_world +
 g·z), with a_world the second derivative of the mocap positions (Savitzky–Golay, 41 samples at 200 Hz,
 cubic), is compared with the accelerometer: the mean residual (an accelerometer bias, m/s²) and the angle
@@ -23,7 +23,7 @@ sys.path.insert(0, str(ROOT))
 from service.core import quaternion as quat
 from service.core.alignment import align_sequence
 from service.formats.euroc import load_sequence
-from training.tilt import accel_up_offsets
+from training.filters.tilt import accel_up_offsets
 
 GRAVITY_M_S2 = 9.81
 RATE_HZ = 200.0

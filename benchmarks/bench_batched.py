@@ -5,7 +5,7 @@
 Live: `--sessions` engine sessions of the model, each fed real EuRoC samples (V1_01_easy) one per round,
 all advanced in one `Engine.step_batch` call per round (what the service's inference worker does across
 sessions), on one thread (onnxruntime intra-op threads = 1). Cost = wall time / (sessions × rounds).
-Offline: `service.model_eval.run_model_detailed` over one whole sequence (calibration excluded).
+Offline: `service.workflows.model_runs.run_model_detailed` over one whole sequence (calibration excluded).
 Also the same two figures for `madgwick-calibrated` and `vqf-calibrated` offline, from the catalogue.
 A script, not a test.
 """
@@ -22,7 +22,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from service import model_eval, paths
+from service import paths
 from service.api.runtime.methods import MethodRegistry
 from service.core import catalogue
 from service.core.alignment import align_sequence
@@ -30,6 +30,7 @@ from service.core.engine import Engine
 from service.core.models import load_model
 from service.core.streaming import Samples
 from service.formats.euroc import load_sequence
+from service.workflows import model_runs
 
 WARM_ROUNDS = 20
 
@@ -65,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     live_us = _us_per_sample(aligned, a.rounds, a.sessions, lambda s: eng.step_batch([(sess, s) for sess in sessions]))
     print(f"{a.model}: {live_us:.1f} µs per sample, {a.sessions} sessions batched, one thread "
           f"({a.rounds} rounds after {WARM_ROUNDS} warm-up)")
-    run = model_eval.run_model_detailed(f"orinet:{a.model}", [aligned], 2.0, model=lm)
+    run = model_runs.run_model_detailed(f"orinet:{a.model}", [aligned], 2.0, model=lm)
     print(f"{a.model}: offline {run.samples_per_s:,.0f} samples/s on {a.sequence} ({run.samples} samples, "
           f"engine {run.engine_seconds_wall:.2f} s)")
     gains = catalogue.load_tuned_gains()
@@ -89,7 +90,7 @@ def _classical_card(a, reg: MethodRegistry, aligned) -> int:
     method, _gains = reg.classical_of(a.model)
     print(f"{a.model} ({method} with the card's gains): {live_us:.1f} µs per sample, {a.sessions} sessions "
           f"{a.frame} sample(s) each per round, one thread ({a.rounds} rounds after {WARM_ROUNDS} warm-up)")
-    run = model_eval.run_model_detailed(f"orinet:{a.model}", [aligned], 2.0)
+    run = model_runs.run_model_detailed(f"orinet:{a.model}", [aligned], 2.0)
     print(f"{a.model}: offline {run.samples_per_s:,.0f} samples/s on {a.sequence} ({run.samples} samples, "
           f"{run.engine_seconds_wall:.2f} s)")
     return 0

@@ -364,10 +364,11 @@ async def _rt_then_signal(base, a, method, rt_done: asyncio.Event, floods):
 
 
 def offline(a) -> int:
-    from service import model_eval, paths
+    from service import paths
     from service.core import catalogue
     from service.core.alignment import align_sequence
     from service.formats.euroc import load_sequence
+    from service.workflows import model_runs
 
     seq_dir = paths.euroc_root() / a.sequence
     aligned = align_sequence(load_sequence(seq_dir))
@@ -382,7 +383,7 @@ def offline(a) -> int:
         load0 = _load()
         t0 = time.perf_counter()
         if m == "orinet" or m.startswith("orinet:"):
-            run = model_eval.run_model_detailed(m, [aligned], 2.0)
+            run = model_runs.run_model_detailed(m, [aligned], 2.0)
             rate = run.samples_per_s
         else:
             catalogue.run_offline(m, aligned, 2.0, catalogue.gains_for(catalogue.get(m), gains))

@@ -30,12 +30,12 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from service import paths
-from service.calibration import CalibrationSegment, ga_calibrate
 from service.core.alignment import align_sequence
 from service.core.engine import Engine
 from service.core.models import LoadedModel, list_models, load_model
 from service.core.streaming import Samples
 from service.formats.euroc import load_sequence
+from service.workflows.calibration import CalibrationSegment, ga_calibrate
 
 TEST_SEQUENCES = ("MH_02_easy", "MH_04_difficult", "V1_03_difficult", "V2_02_medium", "V1_01_easy")
 

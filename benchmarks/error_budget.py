@@ -55,8 +55,8 @@ from service.core.integrators import GyroIntegrator
 from service.core.segment import closed_form_bias, world_up_from_segment
 from service.core.simulate import skew
 from service.core.streaming import Samples
-from training import tilt
-from training.windows import default_euroc_root, load_aligned, read_split
+from training.filters import tilt
+from training.networks.windows import default_euroc_root, load_aligned, read_split
 
 CHOSEN = tilt.TiltGains(0.1, 0.5)  # the shipped card's gains (models/tilt-accel/model.json, training.validation)
 CALIB_S = 2.0

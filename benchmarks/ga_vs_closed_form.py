@@ -20,11 +20,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from service import paths
-from service.calibration import CalibrationSegment, calibrate_many, ga_config
 from service.core.alignment import align_sequence
 from service.core.models import load_model
 from service.core.segment import closed_form_bias
 from service.formats.euroc import load_sequence
+from service.workflows.calibration import CalibrationSegment, calibrate_many, ga_config
 
 
 def main() -> int:

@@ -19,7 +19,7 @@ from service.core import quaternion as Q
 from service.core.alignment import AlignedSequence
 from service.core.models import read_card, resolve_model_path
 from service.core.segment import WORLD_UP_NONE, Calibration, Protocol
-from training.windows import load_aligned
+from training.networks.windows import load_aligned
 
 ROOT = str(paths.euroc_root())
 TRAIN = ["MH_01_easy", "MH_03_medium", "MH_05_difficult", "V1_02_medium", "V2_01_easy", "V2_03_difficult"]

@@ -1,6 +1,6 @@
 """Choose the default model on validation data only: the tail of each training sequence.
 
-The validation part is the one training used for early stopping (`training.windows.split_train_validation`,
+The validation part is the one training used for early stopping (`training.networks.windows.split_train_validation`,
 the last 15 % of each Table I training sequence). Each tail becomes its own sequence (IMU samples of the
 tail, ground truth at those instants), and every candidate is scored there with the project's protocol:
 network models with GA calibration on the first 5 s, calibrated classical methods with the closed-form
@@ -25,11 +25,11 @@ sys.path.insert(0, str(ROOT))
 from service import paths
 from service.core.alignment import align_sequence
 from service.core.types import GroundTruth, ImuData, Sequence
-from service.evaluation import evaluate
 from service.formats.euroc import load_sequence
-from service.leaderboard import markdown_table
-from training.config import TrainConfig  # torch-free, like training.windows
-from training.windows import split_train_validation
+from service.workflows.evaluation import evaluate
+from service.workflows.leaderboard import markdown_table
+from training.config import TrainConfig  # torch-free, like training.networks.windows
+from training.networks.windows import split_train_validation
 
 
 def validation_tails(seqs: list[Sequence], fraction: float = TrainConfig.validation_fraction) -> list[Sequence]:

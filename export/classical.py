@@ -5,7 +5,7 @@ with a `classical` card: no graphs, no torch.
 
 The card names the catalogue method and the recipe's gains (`orinet:NAME` runs that method with them);
 its `imu` block is profiled from the training recordings (`card_imu_block`). Before the folder is put in
-place, it is run through `service.model_eval` on a real recording and compared with the method run
+place, it is run through `service.workflows.model_runs` on a real recording and compared with the method run
 directly (they must be the same numbers). numpy and `service` only: this module imports neither torch nor
 `training` (tests/test_layers.py), so a classical card, today's default model, is exported on an install
 without the `train` extra. The graphs of a network's run are `export.onnx_export` (torch), which
@@ -26,8 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service import model_eval, paths
-from service.calibration import CalibrationMethod
+from service import paths
 from service.core import catalogue, imu_profile
 from service.core import models as mdl
 from service.core.alignment import align_sequence
@@ -35,12 +34,14 @@ from service.core.gates import Gate
 from service.core.imu_profile import IMU_BLOCK
 from service.errors import ModelError
 from service.formats.euroc import load_sequence
+from service.workflows import model_runs
+from service.workflows.calibration import CalibrationMethod
 
 CLASSICAL_RUN_FILE = "classical.json"
 # What each learned candidate that exports as a `classical` card learned (the card's notes)
 _LEARNED_PARTS = {
-    "learned-filter": "a gyro matrix, an accelerometer alignment and gains (training.learned)",
-    "learned-vqf": "a gyro scale, a gyro offset and an output time shift around the library's VQF (training.learned_vqf)",
+    "learned-filter": "a gyro matrix, an accelerometer alignment and gains (training.filters.learned)",
+    "learned-vqf": "a gyro scale, a gyro offset and an output time shift around the library's VQF (training.filters.learned_vqf)",
 }
 
 
@@ -99,7 +100,7 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
                      force: bool = False) -> ExportResult:
     """`classical.json` (the recipe's classical winner) → a model folder with a `classical` card: no
     graphs; `orinet:NAME` runs the catalogue method with the recipe's gains. The "parity" check runs
-    the folder through `service.model_eval` on the parity recording and compares it with the method run
+    the folder through `service.workflows.model_runs` on the parity recording and compares it with the method run
     directly (they must be the same numbers), so the folder is known to work before it is installed."""
     t0 = time.perf_counter()
     src = Path(run_dir) / CLASSICAL_RUN_FILE
@@ -125,9 +126,9 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
         code_version=code_version(), files={}, metrics=dict(metrics or {}),
         notes=(f"learned: {method!r} with {_LEARNED_PARTS.get(recipe['record'].get('winner'), 'parts')} learned on "
                f"these recordings through whole rollouts; it won by leave-one-recording-out against the tuned "
-               f"classical candidates (training.recipe)" if learned else
+               f"classical candidates (training.filters.recipe)" if learned else
                f"classical: the recipe's winner on these recordings was {method!r} with gains {gains}; no network "
-               f"beat it on held-out recordings (training.recipe)"),
+               f"beat it on held-out recordings (training.filters.recipe)"),
         extra={"classical": {"method": method, "gains": gains}, "learned": learned, "source_run": str(src),
                "exported_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                **({IMU_BLOCK: imu_block} if imu_block is not None else {})},
@@ -146,7 +147,7 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
             aligned = align_sequence(load_sequence(root / parity_sequence))
             cs = float(recipe["calib_seconds"])
             direct = catalogue.run_offline(spec, aligned, cs, gains)  # its own calibration, R_a included
-            via = model_eval.run_model_detailed(f"orinet:{tmp}", [aligned], cs).estimates[0]  # the folder itself
+            via = model_runs.run_model_detailed(f"orinet:{tmp}", [aligned], cs).estimates[0]  # the folder itself
             parity["classical_vs_folder"] = float(np.max(np.abs(direct - via)))
             if parity["classical_vs_folder"] > 1e-12:
                 raise ModelError(f"{tmp}: the folder's estimate differs from {method!r} run directly by "

@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
         method, gains = res.card.classical
         print(f"  classical: {method} with gains {gains} (the recipe's winner; no graphs)")
         if res.parity:
-            print(f"  the folder through service.model_eval equals {method} run directly: max |Δ| = "
+            print(f"  the folder through service.workflows.model_runs equals {method} run directly: max |Δ| = "
                   f"{res.parity['classical_vs_folder']:.1e}")
         return 0
     for f, size in res.sizes.items():

@@ -44,8 +44,8 @@ from service.core.alignment import align_sequence
 from service.core.gates import Gate
 from service.errors import DataFormatError, ModelError
 from service.formats.euroc import load_sequence
-from training.model import DQNet, OriNet, load_checkpoint
-from training.variants import ModelVariant
+from training.networks.model import DQNet, OriNet, load_checkpoint
+from training.networks.variants import ModelVariant
 
 OPSET = 17
 PARITY_TOL = 1e-5
@@ -55,7 +55,7 @@ DEFAULT_PARITY_SEQUENCE = "MH_01_easy"
 
 
 def card_notes(training: dict, variant: ModelVariant) -> str:
-    """The variant's notes (`training.variants`) plus what the model was trained on, from the checkpoint's
+    """The variant's notes (`training.networks.variants`) plus what the model was trained on, from the checkpoint's
     training info (rate from the timestamps, gyro noise density and its source), never an assumed
     EuRoC/ADIS16448 200 Hz."""
     seqs = list(training.get("sequences") or [])
@@ -76,7 +76,7 @@ def card_notes(training: dict, variant: ModelVariant) -> str:
                   "in-flight bias.")
     recipe = training.get("recipe")
     if isinstance(recipe, dict) and recipe.get("winner"):
-        notes += (f" Chosen by the own-IMU recipe (training.recipe): {recipe['winner']} won by leave-one-recording-out "
+        notes += (f" Chosen by the own-IMU recipe (training.filters.recipe): {recipe['winner']} won by leave-one-recording-out "
                   f"against the tuned classical candidates.")
     return notes
 
@@ -119,7 +119,7 @@ def random_windows(model: OriNet, batch: int, seed: int = 0) -> dict[str, np.nda
 
 
 def euroc_windows(root: Path, sequence: str, n: int, batch: int, use_accel: bool) -> dict[str, np.ndarray]:
-    """`batch` windows spread over a real EuRoC sequence, the training convention (training.windows):
+    """`batch` windows spread over a real EuRoC sequence, the training convention (training.networks.windows):
     steps s..s+N−1, gyro_t = gyro[t], gyro_prev = gyro[t−1], T_t from t_ns (ns → s), q_prev = q_gt[s−1]."""
     try:
         aligned = align_sequence(load_sequence(root / sequence))
@@ -368,7 +368,7 @@ def export_random_model(
     For tests and benchmarks: the numbers it produces mean nothing, the plumbing (graphs, card,
     engine, timings) is the real one. The checkpoint goes to `out_dir`'s sibling `<name>.run/`."""
     from training.config import model_config
-    from training.model import build_model, save_checkpoint
+    from training.networks.model import build_model, save_checkpoint
 
     out = Path(out_dir)
     torch.manual_seed(seed)

@@ -7,7 +7,7 @@
 - `euroc_root()`: `$ORINET_EUROC` if set, else `<repo>/../shared/data/euroc` (the ASL layout of the
   benchmark, with `split.json`).
 - `tuned_gains_path()`: the gains of the tuned classical methods (`service/core/tuned_gains.json`,
-  written by `python -m service.tuning`).
+  written by `python -m service.workflows.tuning`).
 
 Every module that needs one of these calls the function here (read at call time, so a test or a
 server may set the environment variable after import).

@@ -99,7 +99,7 @@ _DATA_FIXTURES = {"euroc_root", "split", "orinet_published_root", "tumvi_root", 
 _SERVER_WORDS = ("running_server(", "start_server(", "uvicorn.run(", "uvicorn.Server(", "orinet serve", '"serve"')
 _DATA_WORDS = ("euroc_path(", "euroc_root(", "tumvi", "published_path(", "BASELINES.md")
 _TRAIN_WORDS = ("train_run(", '"train"', "run_recipe(", "recipe.run(", "fit_learned(", "fit_tilt(")
-_TORCH_MODULES = ("torch", "training.model", "training.train", "training.variants", "training.windows",
+_TORCH_MODULES = ("torch", "training.networks.model", "training.networks.train", "training.networks.variants", "training.networks.windows",
                   "export.onnx_export")
 
 

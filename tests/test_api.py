@@ -15,13 +15,14 @@ import numpy as np
 import pytest
 from server import close_code, recv_json, running_server, ws_connect
 
-from service import estimation, paths
+from service import paths
 from service.api.settings import Settings
 from service.core import catalogue, engine
 from service.core import quaternion as quat
 from service.core.catalogue import make_streamer
 from service.core.streaming import Emitted, Samples
 from service.formats.euroc import GT_REL, IMU_REL, sequence_from_bytes
+from service.workflows import estimation
 from tests import helpers
 
 REPO = Path(__file__).resolve().parents[1]
@@ -383,7 +384,7 @@ def excerpt(euroc_root) -> tuple[bytes, bytes]:
 
 @pytest.mark.slow
 def test_evaluate_upload_rows_equal_the_function_api_and_plot_is_png(http, excerpt):
-    from service import evaluation
+    from service.workflows import evaluation
 
     imu_b, gt_b = excerpt
     tuned = paths.tuned_gains_path().is_file()  # sins-tilt's gain comes from it
@@ -547,8 +548,8 @@ def test_cors_closed_by_default_and_open_when_configured():
 
 
 def test_the_service_says_when_a_classical_method_beats_the_model(srv, http):
-    from service.leaderboard import load_mean_rows, recommend
     from service.paths import models_dir
+    from service.workflows.leaderboard import load_mean_rows, recommend
 
     name = srv.ctx.registry.default_model_name()
     rows = load_mean_rows(models_dir())

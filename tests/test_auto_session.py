@@ -13,7 +13,6 @@ import pytest
 from server import running_server
 
 from benchmarks.session_table import push_frame, session_table
-from service import estimation
 from service.api.runtime.sessions import AUTO_CHECK_SECONDS
 from service.api.runtime.store import MemoryStore, SqliteStore
 from service.api.settings import Settings
@@ -24,6 +23,7 @@ from service.core.alignment import align_sequence, first_state_align
 from service.core.models import default_model_name
 from service.core.streaming import Emitted, Samples
 from service.formats.euroc import load_sequence
+from service.workflows import estimation
 from tests.helpers import require_tumvi
 
 GENERIC = [("vqf", "auto"), ("vqf", "none"), ("vqf-calibrated", "auto"), ("madgwick-calibrated", "auto")]

@@ -15,12 +15,12 @@ from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_typestore
 
-from service import estimation
 from service.errors import ConfigError, DataFormatError
 from service.formats import rosbag
 from service.formats.estimates import read_estimate_csv
 from service.formats.euroc import read_imu_csv
 from service.formats.imu_input import InputKind, read_imu_input
+from service.workflows import estimation
 
 SLICE_S = 20.0
 METHOD = "sins-tilt"  # the plumbing is the subject: a fast method that takes the rest's up

@@ -15,12 +15,13 @@ import numpy as np
 import pytest
 from websockets.sync.client import connect
 
-from service import cli, evaluation
+from service import cli
 from service.api.settings import Settings
 from service.core import catalogue
 from service.core import quaternion as quat
 from service.core.streaming import Emitted, Samples, validate_bias, validate_samples
 from service.errors import ConfigError
+from service.workflows import evaluation
 from tests.server import running_server
 
 DUMMY = "dummy-hold"

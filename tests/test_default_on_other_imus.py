@@ -9,7 +9,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service import estimation
 from service.core import quaternion as quat
 from service.core import simulate as sim
 from service.core.alignment import align_sequence, first_state_align
@@ -17,6 +16,7 @@ from service.core.imu_check import NO_REST_RATIO_MAX, check_imu, innovation_ener
 from service.core.imu_profile import ImuProfile
 from service.core.models import default_model_name, read_card, resolve_model_path
 from service.formats.euroc import load_sequence
+from service.workflows import estimation
 from tests.helpers import require_tumvi
 
 GENERIC = [("vqf", "auto"), ("vqf", "none"), ("vqf-calibrated", "auto"), ("madgwick-calibrated", "auto")]

@@ -390,7 +390,7 @@ import numpy as np
 from service.core.engine import Engine
 from service.core.models import load_model
 from service.core.streaming import Samples
-import service.calibration, service.model_eval
+import service.workflows.calibration, service.workflows.model_runs
 m = load_model({str(tiny_model_dir)!r})
 t = 1_000_000_000 + 5_000_000 * np.arange(30, dtype=np.int64)
 out = Engine(m).run([np.array([1.0, 0, 0, 0])], [Samples(t, np.full((30, 3), 0.1))])[0]

@@ -1,4 +1,4 @@
-"""`orinet estimate`, `service.estimation.estimate`, the IMU input readers, the estimate writers and
+"""`orinet estimate`, `service.workflows.estimation.estimate`, the IMU input readers, the estimate writers and
 `orinet score --align`, on a 25 s slice of EuRoC V1_01_easy (a rest, then the flight)."""
 
 from __future__ import annotations
@@ -11,17 +11,17 @@ import numpy as np
 import pytest
 from cli_files import imu_head_csv, run_cli
 
-from service import estimation
 from service.core import quaternion as quat
 from service.core import simulate as sim
 from service.core.geometry import level_from_accel, quat_to_rpy
 from service.core.segment import find_rest
 from service.core.types import GroundTruth, ImuData
 from service.errors import ConfigError, DataFormatError
-from service.evaluation import Align, score_estimate
 from service.formats.estimates import Estimate, format_estimate, read_estimate_csv
 from service.formats.euroc import IMU_REL, read_imu_csv
 from service.formats.imu_input import ColumnMap, InputKind, read_columns_csv, read_imu_input
+from service.workflows import estimation
+from service.workflows.evaluation import Align, score_estimate
 
 SLICE_S = 25.0
 FAST = "sins-tilt"  # a classical method that takes the rest's up: the plumbing, fast

@@ -1,4 +1,4 @@
-"""What an estimate says about itself, on the CLI (`orinet estimate`), `service.estimation.estimate` and over
+"""What an estimate says about itself, on the CLI (`orinet estimate`), `service.workflows.estimation.estimate` and over
 a real uvicorn (`POST /estimate`, `GET /jobs/{id}/estimate.csv`, `GET /jobs/{id}/plot.png`):
 
 - a job from before a restart: its CSV and plot answer 410 `artifact_gone` with the reason, not 500;
@@ -23,16 +23,16 @@ import pytest
 from cli_files import run_cli
 from server import running_server
 
-from service import estimation
 from service.api.settings import Settings
 from service.cli import main
 from service.core import simulate as sim
 from service.core.geometry import quat_to_rpy
 from service.core.models import default_model_name
-from service.estimator import Estimator
 from service.formats.estimates import RPY_CONVENTION, RPY_HEADER
 from service.formats.euroc import IMU_REL, read_imu_csv
 from service.formats.plotting import plot_rpy
+from service.workflows import estimation
+from service.workflows.live import Estimator
 from tests import helpers
 from tests.helpers import no_keepalive_client
 
@@ -131,7 +131,7 @@ def test_the_estimate_path_gives_the_rate_warning_of_sessions_estimator_and_eval
     given = [w for w in est.warnings if "training rate" in w]
     assert len(given) == 1 and "runs at 285.7 Hz" in given[0], est.warnings
     warning = given[0]
-    # service.estimation.estimate (what the CLI and the job run)
+    # service.workflows.estimation.estimate (what the CLI and the job run)
     res = estimation.estimate(imu, "orinet")
     assert res.warnings.count(warning) == 1 and f"warning: {warning}" in res.header_lines()
     # orinet estimate: on stderr and in the file's header

@@ -13,13 +13,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service import cli, evaluation
+from service import cli
 from service.core import catalogue
 from service.core import quaternion as quat
 from service.core.alignment import align_sequence
 from service.errors import ConfigError, DataFormatError
 from service.formats.estimates import Estimate, read_estimate_csv, write_estimate_csv
 from service.formats.euroc import load_sequence
+from service.workflows import evaluation
 
 ROW_FIELDS = {
     "sequence", "method", "theta_d_mean_deg", "theta_d_median_deg", "theta_d_rmse_deg", "theta_d_max_deg",
@@ -116,7 +117,7 @@ def test_model_method_dispatches_to_run_model(sim_sequence, monkeypatch):
         calls.append((method, [a.name for a in aligned_sequences], calib_seconds, protocol))
         return [a.quat_gt_wxyz for a in aligned_sequences]  # a perfect "model"
 
-    monkeypatch.setattr(evaluation.model_eval, "run_model", run_model)
+    monkeypatch.setattr(evaluation.model_runs, "run_model", run_model)
     res = evaluation.evaluate([sim_sequence], ["orinet:fake"], calib_seconds=1.5)
     assert calls == [("orinet:fake", [sim_sequence.name], 1.5, "gt")]
     assert res.row(sim_sequence.name, "orinet:fake")["theta_d_max_deg"] < 1e-5

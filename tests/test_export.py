@@ -27,7 +27,7 @@ from service.core.engine import Engine
 from service.core.streaming import Samples
 from service.errors import ModelError
 from service.formats.euroc import load_sequence
-from training.model import load_checkpoint, save_checkpoint
+from training.networks.model import load_checkpoint, save_checkpoint
 
 pytestmark = [pytest.mark.torch]
 
@@ -183,8 +183,8 @@ def test_model_folder_checks(models_root, tmp_path, monkeypatch):
 
 def test_every_variant_is_one_spec_and_one_class_that_agree():
     from training.config import model_config
-    from training.model import build_model
-    from training.variants import VARIANTS
+    from training.networks.model import build_model
+    from training.networks.variants import VARIANTS
 
     graph_variants = {v for v in mdl.Variant if mdl.VARIANT_SPECS[v].graphs}
     assert set(VARIANTS) == graph_variants == set(mdl.Variant) - {mdl.Variant.CLASSICAL}
@@ -251,7 +251,7 @@ def test_cli_export_calibrate_and_run_model(models_root, tmp_path, monkeypatch, 
     assert png.read_bytes()[:4] == b"\x89PNG"
     assert cli_main(["calibrate", str(imu), "--q0", "1,0,0", "--seconds", "0.5"]) == 2  # bad option
     # evaluation's entry point: one estimate per sequence, aligned with its samples, from q_gt[0]
-    from service.model_eval import run_model, run_model_detailed
+    from service.workflows.model_runs import run_model, run_model_detailed
 
     aligned = align_sequence(load_sequence(tmp_sequence))
     short = aligned.head(1.5)

@@ -1,4 +1,4 @@
-"""The genetic algorithm (service.core.ga) and the GA bias calibration (service.calibration).
+"""The genetic algorithm (service.core.ga) and the GA bias calibration (service.workflows.calibration).
 
 The calibration is tested through `ExactIntegrationModel` (a window model returning the exact physics
 increments): its fitness landscape has its minimum at the true bias, which a random untrained network's
@@ -10,12 +10,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.calibration import CalibrationSegment, calibrate_many, calibrate_segment, ga_calibrate, ga_config
 from service.core import ga
 from service.core import quaternion as quat
 from service.core.engine import ExactIntegrationModel
 from service.core.types import ImuData
 from service.errors import CalibrationError
+from service.workflows.calibration import (
+    CalibrationSegment,
+    calibrate_many,
+    calibrate_segment,
+    ga_calibrate,
+    ga_config,
+)
 
 EUROC_LIKE_BIAS = np.array([-0.002, 0.021, 0.077])  # rad/s, about V1_01_easy's
 ADIS_SIGMA = 1.6968e-4 * np.sqrt(200.0)  # rad/s per sample: noise density × √f_s

@@ -3,6 +3,9 @@
 - nothing under `service/` imports torch (the runtime and the Docker image carry none);
 - no module under `service/core/` imports `service.formats` or `service.api` (the types live in the core);
 - `service.formats` never imports `service.api`;
+- the typed function API (`service/workflows/`) imports neither the web API nor the CLI, and nothing
+  below it (`service/core/`, `service/formats/`) imports it; the package's top holds only its frame
+  (the CLI's entry, the client, errors, paths, the version);
 - no cycle among the module-level imports of `service/`;
 - no cycle at all among the modules of `service/`, `training/` and `export/`, counting every import
   statement (module level, inside functions, under `if TYPE_CHECKING:`);
@@ -71,6 +74,34 @@ def test_formats_do_not_import_the_api():
     offenders = {_module_name(p) for p in (REPO / "service" / "formats").rglob("*.py")
                  if any(m.startswith("service.api") for m in _imports(p, module_level_only=False))}
     assert offenders == set()
+
+
+def test_the_function_api_sits_between_the_core_and_the_shells():
+    offenders = {}
+    for p in _service_files():
+        name = _module_name(p)
+        imported = _imports(p, module_level_only=False)
+        if name.startswith("service.workflows"):
+            bad = {m for m in imported if m.startswith(("service.api", "service.commands", "service.cli"))}
+        elif name.startswith(("service.core", "service.formats")):
+            bad = {m for m in imported if m.startswith("service.workflows")}
+        else:
+            continue
+        if bad:
+            offenders[name] = sorted(bad)
+    assert offenders == {}
+    top = sorted(p.stem for p in (REPO / "service").glob("*.py"))
+    assert top == ["__init__", "cli", "client", "errors", "paths", "version"]
+
+
+def test_the_two_halves_of_training_stand_apart():
+    """`training.networks` (torch) never imports `training.filters`; `training.filters` (numpy) imports
+    `training.networks` only inside a function (the `tilt` fit's checkpoint writer), never at module level."""
+    nets = {_module_name(p): _imports(p, module_level_only=False) for p in (REPO / "training" / "networks").rglob("*.py")}
+    filt = {_module_name(p): _imports(p, module_level_only=True) for p in (REPO / "training" / "filters").rglob("*.py")}
+    assert len(nets) == 5 and len(filt) == 5  # the package files and four modules each
+    assert {n: sorted(m for m in i if m.startswith("training.filters")) for n, i in nets.items()} == {n: [] for n in nets}
+    assert {n: sorted(m for m in i if m.startswith("training.networks")) for n, i in filt.items()} == {n: [] for n in filt}
 
 
 def test_no_import_cycle_among_service_modules():
@@ -207,7 +238,7 @@ def test_no_import_cycle_among_service_training_and_export():
     """Function-level and `TYPE_CHECKING` imports count: a circle that only a lazy or a type-only import
     closes is still two modules that each need the other."""
     graph = _import_graph()
-    assert {"training.recipe", "export.classical", "service.core.models"} <= set(graph)  # the walk saw them
+    assert {"training.filters.recipe", "export.classical", "service.core.models"} <= set(graph)  # the walk saw them
     cycles = [" → ".join(c) for c in _cycles(graph)]
     assert cycles == [], "import cycles: " + "; ".join(cycles)
 
@@ -230,7 +261,7 @@ class _NoTorch:
 
 sys.meta_path.insert(0, _NoTorch())
 """
-_TORCH_SIDE = ("torch", "training.model", "training.variants", "training.train", "export.onnx_export")
+_TORCH_SIDE = ("torch", "training.networks.model", "training.networks.variants", "training.networks.train", "export.onnx_export")
 
 
 def _run_without_torch(code: str, tmp_path: Path, timeout: int = 180) -> dict:
@@ -262,7 +293,7 @@ def test_the_numpy_recipe_and_the_classical_export_import_without_torch(tmp_path
     out = _run_without_torch("""
         import json
         import export.classical, export.cli
-        import training.data, training.learned, training.learned_vqf, training.recipe, training.tilt, training.windows
+        import training.data, training.filters.learned, training.filters.learned_vqf, training.filters.recipe, training.filters.tilt, training.networks.windows
         result = {"loaded": True}
         """, tmp_path)
     assert out == {"loaded": True, "torch_side": []}
@@ -279,7 +310,7 @@ def test_a_classical_card_is_exported_without_torch(tmp_path):
         from service.core import models as mdl
         from service.core import simulate as sim
         from service.core.imu_profile import IMU_BLOCK
-        from training.recipe import write_classical
+        from training.filters.recipe import write_classical
 
         tmp = Path({str(tmp_path)!r})
         root, run, folder = tmp / "imu", tmp / "RUN", tmp / "models" / "mine"

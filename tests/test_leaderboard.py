@@ -7,7 +7,7 @@ import json
 import pytest
 
 from service.errors import ConfigError
-from service.leaderboard import RESULTS_NAME, advisory, load_mean_rows, recommend, write
+from service.workflows.leaderboard import RESULTS_NAME, advisory, load_mean_rows, recommend, write
 
 
 def _rows(**means: float) -> list[dict]:
@@ -64,7 +64,7 @@ def test_markdown_table_orders_methods_by_mean_and_marks_missing_sequences(tmp_p
         {"sequence": "S1", "method": "m2", "theta_d_mean_deg": 1.0},
         {"sequence": "mean", "method": "m2", "theta_d_mean_deg": 1.0},
     ]}))
-    from service.leaderboard import markdown_table
+    from service.workflows.leaderboard import markdown_table
 
     assert markdown_table([a]).splitlines() == [
         "| method | S1 | S2 | mean |",

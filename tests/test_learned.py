@@ -1,4 +1,4 @@
-"""The learned filter (`training.learned`): sins-tilt with a gyro matrix M and an accelerometer alignment R_a.
+"""The learned filter (`training.filters.learned`): sins-tilt with a gyro matrix M and an accelerometer alignment R_a.
 
 Hand-computed cases for the two new parts of the streamer, the "nothing learned" case equal to the
 classical `sins-tilt` to the bit, split equals whole, and the learning itself on a simulated IMU whose
@@ -97,7 +97,7 @@ def _miscalibrated(seed: int, m_true: np.ndarray, rv_true: np.ndarray) -> Sequen
 
 
 def test_the_fit_finds_a_known_scale_error_and_accelerometer_misalignment():
-    from training import learned
+    from training.filters import learned
 
     m_true = np.diag([1.0, 1.0, 1.005])
     rv_true = np.radians([0.5, -0.3, 0.0])

@@ -1,4 +1,4 @@
-"""The learned VQF (`training.learned_vqf`, `service.core.gyro_correction`): VQF inside a learned gyro scale,
+"""The learned VQF (`training.filters.learned_vqf`, `service.core.gyro_correction`): VQF inside a learned gyro scale,
 offset and output time shift.
 
 Hand-computed cases for the correction, "nothing learned" equal to the library's VQF to the bit, clear
@@ -74,7 +74,7 @@ def _miscalibrated(seed: int, m_true: np.ndarray, offset_rad_s: np.ndarray) -> S
 
 
 def test_the_fit_finds_a_known_scale_and_offset():
-    from training import learned_vqf
+    from training.filters import learned_vqf
 
     m_true = np.diag([1.0, 0.996, 1.005])
     b_true = np.array([0.0, 1.0e-3, -2.0e-3])
@@ -106,8 +106,8 @@ def test_on_tumvi_the_learned_vqf_beats_every_tuned_classical_method(tumvi_root)
     learned 1.120° (the same fold bases, at the card's sampling period), the best tuned classical
     candidate 1.168° (`vqf` without the calibration, `test_recipe`). Asserted as margins, not those
     figures: the optimiser's last digits move with the platform's floating point."""
-    from training.recipe import learned_vqf_candidate
-    from training.windows import load_aligned
+    from training.filters.recipe import learned_vqf_candidate
+    from training.networks.windows import load_aligned
 
     names = json.loads((tumvi_root / "split.json").read_text())["train"]
     res = learned_vqf_candidate(load_aligned(tumvi_root, names), 2.0, log=lambda _m: None)

@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service import estimation, evaluation
 from service.core import catalogue
 from service.core import simulate as sim
 from service.core.alignment import align_sequence
@@ -22,6 +21,7 @@ from service.core.imu_profile import ImuProfile, profile
 from service.core.models import read_card
 from service.core.segment import WORLD_UP_NONE, Calibration, Protocol, calibrate
 from service.errors import ConfigError, ModelError
+from service.workflows import estimation, evaluation
 
 REPO = Path(__file__).resolve().parents[1]
 BIAS = (0.004, -0.012, 0.031)  # rad/s: not EuRoC's, so nothing can come from a default

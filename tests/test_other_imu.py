@@ -35,10 +35,10 @@ from service.core.engine import Engine
 from service.core.models import load_model
 from service.core.streaming import Samples
 from service.formats.euroc import load_sequence
-from service.model_eval import run_model_detailed
+from service.workflows.model_runs import run_model_detailed
 from training.config import ADIS16448_GYRO_NOISE_DENSITY, model_config
-from training.model import build_model, load_checkpoint, save_checkpoint
-from training.windows import Segment, WindowSet, fit_scaling, sensor_noise_density
+from training.networks.model import build_model, load_checkpoint, save_checkpoint
+from training.networks.windows import Segment, WindowSet, fit_scaling, sensor_noise_density
 
 pytestmark = [pytest.mark.torch, pytest.mark.slow]
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import io
 from contextlib import redirect_stderr, redirect_stdout
 
-from service import evaluation
 from service.cli import main
 from service.formats.euroc import load_sequence
+from service.workflows import evaluation
 
 
 def test_evaluate_reports_samples_after_each_run(tmp_sequence):

@@ -15,7 +15,7 @@ import time
 import numpy as np
 import pytest
 
-from service import cli, evaluation
+from service import cli
 from service.core import quaternion as quat
 from service.core import segment
 from service.core import simulate as sim
@@ -23,6 +23,7 @@ from service.core.alignment import align_sequence
 from service.core.types import GroundTruth, Sequence
 from service.errors import CalibrationError
 from service.formats.euroc import load_sequence
+from service.workflows import evaluation
 
 REST_S = 3.0
 
@@ -126,19 +127,19 @@ def _classical_card(folder, offset):
 def test_a_learned_rest_offset_is_added_under_rest_only(rested, tmp_path, monkeypatch):
     """A card's `training.rest_bias_offset_rad_s` is added to a rest's bias (offline `rest`), and not to
     the benchmark's in-flight bias (`gt`)."""
-    from service import model_eval
     from service.core import catalogue
+    from service.workflows import model_runs
 
     offset = [0.001, -0.002, 0.0005]
     monkeypatch.setenv("ORINET_MODELS_DIR", str(tmp_path))
     _classical_card(tmp_path / "withoff", offset)
     a = align_sequence(rested)
     rest = segment.calibrate(a, "rest", 2.0)
-    run = model_eval.run_model_detailed("orinet:withoff", [a], 2.0, protocol="rest")
+    run = model_runs.run_model_detailed("orinet:withoff", [a], 2.0, protocol="rest")
     np.testing.assert_allclose(run.gyro_biases_rad_s[0], rest.gyro_bias_rad_s + np.array(offset), rtol=0, atol=1e-15)
     np.testing.assert_array_equal(
         run.estimates[0], catalogue.run_offline("sins-calibrated", a, 2.0, calibration=rest.with_bias_offset(offset)))
-    gt = model_eval.run_model_detailed("orinet:withoff", [a], 2.0, protocol="gt")
+    gt = model_runs.run_model_detailed("orinet:withoff", [a], 2.0, protocol="gt")
     np.testing.assert_array_equal(gt.gyro_biases_rad_s[0], segment.closed_form_bias(a, 2.0))
 
 

@@ -1,4 +1,4 @@
-"""The own-IMU recipe (`training.recipe`), run as a user runs it: the three commands of the README on a
+"""The own-IMU recipe (`training.filters.recipe`), run as a user runs it: the three commands of the README on a
 root of simulated recordings at 100 Hz, with no split.json and no sensor.yaml.
 
     orinet train --data ROOT --sequences A,B,C --out RUN --no-progress
@@ -92,11 +92,11 @@ def test_a_classical_winner_exports_a_folder_that_runs_the_method(user_root, tmp
     """Forced to the classical candidates only, the recipe's winner becomes a `classical` card; through
     `orinet:NAME` (offline and in a session) it is that method with the recipe's gains, exactly."""
     from export.onnx_export import export_run
-    from service import model_eval
     from service.api.runtime.methods import MethodRegistry
     from service.core.streaming import Samples
-    from training.recipe import run_recipe, write_classical
-    from training.windows import load_aligned
+    from service.workflows import model_runs
+    from training.filters.recipe import run_recipe, write_classical
+    from training.networks.windows import load_aligned
 
     seqs = load_aligned(user_root, ["A", "B"])
     recipe = run_recipe(seqs, 2.0, classical=("madgwick-calibrated", "sins-tilt"), log=lambda _m: None,
@@ -111,7 +111,7 @@ def test_a_classical_winner_exports_a_folder_that_runs_the_method(user_root, tmp
     method, gains = res.card.classical
     assert method == recipe["winner"] and gains == recipe["candidates"][method]["final"]["gains"]
     x = align_sequence(load_sequence(user_root / "X"))
-    via = model_eval.run_model("orinet:cl", [x], 2.0)[0]
+    via = model_runs.run_model("orinet:cl", [x], 2.0)[0]
     np.testing.assert_array_equal(via, catalogue.run_offline(method, x, 2.0, gains))
     # a session of orinet:cl streams the same method with the same gains
     reg = MethodRegistry()
@@ -123,7 +123,7 @@ def test_a_classical_winner_exports_a_folder_that_runs_the_method(user_root, tmp
 
 def test_the_recipe_needs_two_recordings_and_names_missing_ones(user_root, tmp_path):
     from service.errors import ConfigError, DataFormatError
-    from training.recipe import recipe_run
+    from training.filters.recipe import recipe_run
 
     with pytest.raises(ConfigError, match="give at least 2 recordings, got 1"):
         recipe_run(tmp_path / "r1", user_root, ["A"], progress=False)
@@ -135,7 +135,7 @@ def test_the_recipe_needs_two_recordings_and_names_missing_ones(user_root, tmp_p
 
 def test_without_split_json_or_sequences_every_recording_under_the_root_is_trained_on(user_root, tmp_path):
     """`orinet train --data ROOT --out RUN` on a root of one's own recordings: no list needed."""
-    from training.windows import training_names
+    from training.networks.windows import training_names
 
     assert training_names(user_root, None) == ["A", "B", "C", "X", "Y"]
     (tmp_path / "notes").mkdir()  # a folder that is not a recording is not one
@@ -154,8 +154,8 @@ def test_on_tumvi_the_uncalibrated_vqf_wins(tumvi_root):
     """Real data: on TUM-VI's three rooms (leave one room out, the benchmark's 2 s calibration) VQF
     without the calibration beats VQF with it (measured with the recipe's grid: 1.168° against 2.236°),
     so the recipe's classical winner is the uncalibrated `vqf`. Asserted as margins, not those figures."""
-    from training.recipe import RECIPE_UNCALIBRATED, run_recipe
-    from training.windows import load_aligned
+    from training.filters.recipe import RECIPE_UNCALIBRATED, run_recipe
+    from training.networks.windows import load_aligned
 
     names = json.loads((tumvi_root / "split.json").read_text())["train"]
     recipe = run_recipe(load_aligned(tumvi_root, names), 2.0, classical=("vqf-calibrated",), log=lambda _m: None,

@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 from cli_files import run_cli
 
-from service import estimation
 from service.core import simulate as sim
 from service.core.models import default_model_name, read_card, resolve_model_path
 from service.core.segment import rest_bias
-from service.estimator import Estimator
 from service.formats.euroc import IMU_REL, read_imu_csv
+from service.workflows import estimation
+from service.workflows.live import Estimator
 
 CLASSICAL_MODEL = "learned-recipe"
 

@@ -15,7 +15,6 @@ import httpx
 import numpy as np
 import pytest
 
-from service import evaluation
 from service.api.settings import Settings
 from service.client import Client, Quaternions
 from service.core import quaternion as quat
@@ -23,6 +22,7 @@ from service.core.alignment import align_sequence
 from service.core.models import read_card, resolve_model_path
 from service.core.segment import calibrate
 from service.formats.euroc import load_sequence
+from service.workflows import evaluation
 from tests.server import running_server
 
 FRAME = 500

@@ -16,13 +16,13 @@ import numpy as np
 import pytest
 from server import recv_json, running_server, ws_connect
 
-from service import evaluation
 from service.api.settings import Settings
 from service.client import Client, Quaternions
 from service.core import quaternion as quat
 from service.core.alignment import align_sequence, first_state_align
 from service.core.types import GroundTruth, ImuData, Sequence
 from service.formats.euroc import load_sequence
+from service.workflows import evaluation
 
 DT_NS = 5_000_000  # 200 Hz
 G = 9.81

@@ -25,11 +25,11 @@ from service.core.alignment import AlignedSequence, align_sequence
 from service.core.geometry import WORLD_UP, rotation_between
 from service.core.metrics import table_v
 from service.errors import ConfigError
-from service.model_eval import run_model_detailed
-from training import tilt
+from service.workflows.model_runs import run_model_detailed
 from training.config import model_config
-from training.model import load_checkpoint
-from training.variants import integration_increments, rotation_matrix, tilt_increments
+from training.filters import tilt
+from training.networks.model import load_checkpoint
+from training.networks.variants import integration_increments, rotation_matrix, tilt_increments
 
 pytestmark = [pytest.mark.torch]
 

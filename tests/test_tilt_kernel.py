@@ -31,7 +31,7 @@ class _Interpreted(TiltCorrectedIntegrator):
 
 @pytest.fixture(scope="module")
 def v1(euroc_root):
-    from training.windows import load_aligned
+    from training.networks.windows import load_aligned
 
     return load_aligned(euroc_root, ["V1_01_easy"])[0]
 

@@ -4,10 +4,10 @@ The reference is `service.core.integrators.TiltCorrectedIntegrator` with its loo
 `service.core.tilt_kernel.steps_python` (ARCHITECTURE.md, "Reference implementations"). Its numba build is
 pinned to it bit for bit by tests/test_tilt_kernel.py; here the two that are not the same source:
 
-- `training.learned.rollout_errors` (numpy, P parameter sets × B recordings at once, what the learned
+- `training.filters.learned.rollout_errors` (numpy, P parameter sets × B recordings at once, what the learned
   filter is fitted through): the same errors as the reference's estimate, to rounding, with every learned
   part away from its identity and under both calibration protocols;
-- `training.variants.tilt_increments` (torch, the `tilt` variant's graph): over one window with a constant
+- `training.networks.variants.tilt_increments` (torch, the `tilt` variant's graph): over one window with a constant
   accelerometer (its window mean is then the sample, and the reference with τ = 0 has no low-pass) the
   same states as the reference, to rounding.
 """
@@ -28,7 +28,7 @@ from service.core.streaming import Samples
 
 @pytest.mark.parametrize("protocol", ["gt", "rest"])
 def test_the_learned_filters_rollout_is_the_reference_recursion(protocol):
-    from training import learned
+    from training.filters import learned
 
     a = align_sequence(sim.simulate(sim.SmoothMotion(rest_s=3.0), duration_s=10.0, rate_hz=200.0, seed=5))
     p = learned.LearnedParams(np.array([[1.001, 0.0005, 0.0], [-0.0003, 0.999, 0.0], [0.0, 0.0002, 1.002]]),
@@ -49,7 +49,7 @@ def test_the_learned_filters_rollout_is_the_reference_recursion(protocol):
 @pytest.mark.torch
 def test_the_tilt_variants_graph_is_the_reference_recursion_over_a_window():
     torch = pytest.importorskip("torch")
-    from training.variants import tilt_increments
+    from training.networks.variants import tilt_increments
 
     rng = np.random.default_rng(0)
     n, dt_s, k, sigma, g = 11, 0.005, 0.3, 1.0, 9.81

@@ -15,15 +15,15 @@ from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence
 from service.errors import ConfigError, ModelError
 from training.config import ModelConfig, TrainConfig, model_config
-from training.model import (
+from training.networks.model import (
     aggregate,
     build_model,
     fit_gate_weights,
     load_checkpoint,
     save_checkpoint,
 )
-from training.train import DropoutScheduler, teacher_forced_table_iv, train_run
-from training.windows import (
+from training.networks.train import DropoutScheduler, teacher_forced_table_iv, train_run
+from training.networks.windows import (
     Segment,
     WindowSet,
     dqnet_pairs,

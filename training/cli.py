@@ -4,11 +4,11 @@
     .venv/bin/orinet train --variant paper --preset compact --data ../shared/data/euroc --out runs/compact-paper \
         --max-minutes 45 --seed 0
 
-Without `--variant`, the own-IMU recipe (`training.recipe`): every candidate, classical (gains tuned
+Without `--variant`, the own-IMU recipe (`training.filters.recipe`): every candidate, classical (gains tuned
 on the same folds) and learned, by leave-one-recording-out over the recordings; the winner is written.
 Default recordings: the `train` list of ROOT/split.json, or without one every recording under ROOT; with
 `--sequences` no split.json is needed (a test list, when there is one, is refused for training).
-See `training.train` for the procedure and `training.config` for the presets and Table III rows.
+See `training.networks.train` for the procedure and `training.config` for the presets and Table III rows.
 """
 
 from __future__ import annotations
@@ -95,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--data {data} is not a folder")
     seqs = [s.strip() for s in args.sequences.split(",") if s.strip()] if args.sequences else None
     if args.variant is None:
-        from training.recipe import LEARNED_ITERATIONS, recipe_run
+        from training.filters.recipe import LEARNED_ITERATIONS, recipe_run
 
         iterations = LEARNED_ITERATIONS if args.learned_iterations is None else args.learned_iterations
         if iterations < 0:
@@ -104,13 +104,13 @@ def run(args: argparse.Namespace) -> int:
                    progress=not args.no_progress, learned_iterations=iterations)
         return 0
     if args.variant == Variant.TILT:
-        # no gradient training: alignment and gains fitted, chosen by leave-one-out (training.tilt)
-        from training.tilt import fit_run
+        # no gradient training: alignment and gains fitted, chosen by leave-one-out (training.filters.tilt)
+        from training.filters.tilt import fit_run
 
         report = fit_run(Path(args.out), data, seqs, preset=args.preset or "tiny", seed=args.seed, progress=not args.no_progress)
         print(f"checkpoint: {report['checkpoints']['best']}; report: {Path(args.out) / 'report.json'}")
         return 0
-    from training.train import train_run
+    from training.networks.train import train_run
 
     max_minutes = 45.0 if args.max_minutes is None else args.max_minutes
     kw = {"preset": args.preset or "compact", "table_iii": args.table_iii or "orinet5", "seed": args.seed,

@@ -14,7 +14,7 @@ Presets (`MODEL_PRESETS`):
 Table III rows (`TABLE_III`, `TableIIIRow`): OriNet1–5 of the paper's ablation as switches (bias
 calibration, average gate, ΔQ_Net gate, weighting gate, the "large to small dropout" training approach);
 a run picks one with `TrainConfig.table_iii`. Not to be confused with the model variant
-(`ModelConfig.variant`: how the increments are produced, `training.variants`). Bias calibration is a
+(`ModelConfig.variant`: how the increments are produced, `training.networks.variants`). Bias calibration is a
 test-time GA step (done by the service), so here it is only recorded for the model card.
 
 Scaling constants (means/stds of the inputs, scale of the targets) are fields of `ModelConfig`; the
@@ -49,7 +49,7 @@ PAPER_TABLE_IV_ORINET5 = {"mae": 8.61e-05, "rmse": 1.54e-04}
 class ModelConfig:
     """Network arguments and the scaling constants (physical units noted per field).
 
-    The scaling fields default to identity; `training.windows.fit_scaling` fills them from the
+    The scaling fields default to identity; `training.networks.windows.fit_scaling` fills them from the
     training data. `noise_std_rad_s` is the σ of the zero-mean Gaussian noise added to the gyro
     inputs in train mode only (σ = noise density · √f_s).
     """
@@ -61,7 +61,7 @@ class ModelConfig:
     dqnet_units: int = TABLE_II_SIZES["dqnet_units"]
     dropout: float = PAPER_DROPOUT_START
     noise_std_rad_s: float = 0.0
-    variant: str = Variant.PAPER.value  # a `service.core.models.Variant`; its graph: `training.variants`
+    variant: str = Variant.PAPER.value  # a `service.core.models.Variant`; its graph: `training.networks.variants`
     use_accel: bool = False
     dqnet_residual: bool = False  # ΔQ_Net = average + learned correction (zero at init) instead of a plain MLP
     # input scaling: x_scaled = (x − mean) / std, per component
@@ -75,7 +75,7 @@ class ModelConfig:
     accel_std_m_s2: tuple[float, float, float] = (1.0, 1.0, 1.0)
     # target scaling: the network's last layer outputs ΔQ / dq_scale
     dq_scale: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
-    # variant `tilt` (training.tilt): accelerometer alignment R_a (rotation vector, rad), feedback gain
+    # variant `tilt` (training.filters.tilt): accelerometer alignment R_a (rotation vector, rad), feedback gain
     # k (rad/s), gate width σ (m/s²) and g (m/s²); the world up is +z of the state's frame
     accel_align_rotvec_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
     tilt_gain_rad_s: float = 0.0
@@ -200,7 +200,7 @@ class TrainConfig:
     grad_clip: float = 1.0
     dropout_start: float = PAPER_DROPOUT_START
     dropout_step: float = PAPER_DROPOUT_STEP
-    patience: int = 10  # epochs; why: see training.train
+    patience: int = 10  # epochs; why: see training.networks.train
     min_rel_improvement: float = 1e-3
     noise_density: float = ADIS16448_GYRO_NOISE_DENSITY  # rad/s/√Hz
     noise_density_source: str = "default ADIS16448 datasheet value"

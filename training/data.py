@@ -1,6 +1,6 @@
 """The recordings a training reads: which ones (`training_names`), read and aligned (`load_aligned`), and
 their gyro noise density (`sensor_noise_density`). numpy and `service` only, no torch: the numpy recipe
-(`training.recipe`, `training.tilt`) and the LSTM's windows (`training.windows`, which re-exports these
+(`training.filters.recipe`, `training.filters.tilt`) and the LSTM's windows (`training.networks.windows`, which re-exports these
 names) both read their recordings through here.
 """
 

@@ -32,7 +32,12 @@ from pathlib import Path
 
 import numpy as np
 
-from service.calibration import (
+from service.core.alignment import AlignedSequence
+from service.core.models import load_model, read_card, resolve_model_path
+from service.core.segment import closed_form_bias, rest_bias
+from service.errors import ConfigError, DataFormatError
+from service.formats.euroc import read_groundtruth_csv, read_imu_csv
+from service.workflows.calibration import (
     DEFAULT_SECONDS,
     CalibrationMethod,
     CalibrationSegment,
@@ -41,11 +46,6 @@ from service.calibration import (
     ga_config,
     method_calibration,
 )
-from service.core.alignment import AlignedSequence
-from service.core.models import load_model, read_card, resolve_model_path
-from service.core.segment import closed_form_bias, rest_bias
-from service.errors import ConfigError, DataFormatError
-from service.formats.euroc import read_groundtruth_csv, read_imu_csv
 
 
 def _q0(text: str) -> np.ndarray:

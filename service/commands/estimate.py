@@ -7,13 +7,13 @@
 INPUT: an ASL IMU CSV (`imu0/data.csv`), an ASL sequence folder or `.zip` (ground truth not needed), a
 CSV with a column mapping (`--columns`, one role per column: t (seconds) or t_ns, gx gy gz (rad/s),
 ax ay az (m/s²), - to skip), a ROS 1 bag file or a ROS 2 bag folder (`--topic` when it has several
-sensor_msgs/Imu topics). What is done (rest, bias, start): `service.estimation`; the output's `#` header
+sensor_msgs/Imu topics). What is done (rest, bias, start): `service.workflows.estimation`; the output's `#` header
 says it. `--format asl` (default): `#timestamp [ns],qw,qx,qy,qz`, one row per input sample; `tum`:
 `timestamp tx ty tz qx qy qz qw` in seconds (evo); `rpy`: roll, pitch, yaw in degrees
 (`service.formats.estimates.RPY_CONVENTION`: aerospace Z-Y'-X''; the header says it). `--plot`: roll,
 pitch and yaw in degrees against time (`service.formats.plotting.plot_rpy`). `--out-bag`: a copy of the
 bag whose Imu messages carry the orientation and an orientation covariance
-(`service.formats.rosbag.write_copy`, `service.estimation.orientation_covariance`).
+(`service.formats.rosbag.write_copy`, `service.workflows.estimation.orientation_covariance`).
 """
 
 from __future__ import annotations
@@ -23,7 +23,9 @@ import sys
 from pathlib import Path
 
 from service.errors import ConfigError
-from service.estimation import (
+from service.formats.estimates import RPY_CONVENTION, OutputFormat, write_estimate
+from service.formats.imu_input import read_imu_input
+from service.workflows.estimation import (
     INIT_ACCEL,
     REST_AUTO,
     RestChoice,
@@ -33,8 +35,6 @@ from service.estimation import (
     parse_bias,
     parse_init,
 )
-from service.formats.estimates import RPY_CONVENTION, OutputFormat, write_estimate
-from service.formats.imu_input import read_imu_input
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -4,7 +4,7 @@
         --published data/orinet_published --external brossard=data/brossard_estimates \
         --json rows.json --plot fig7.png --plot-errors errors.png --save-estimates out/
 
-SEQ_DIR is an ASL sequence folder or a .zip of one. Methods: see `service.evaluation`.
+SEQ_DIR is an ASL sequence folder or a .zip of one. Methods: see `service.workflows.evaluation`.
 """
 
 from __future__ import annotations
@@ -17,7 +17,8 @@ import sys
 from pathlib import Path
 
 from service.errors import ConfigError
-from service.evaluation import (
+from service.formats.euroc import load_sequence
+from service.workflows.evaluation import (
     METRIC_FIELDS,
     PUBLISHED_METHOD,
     EvaluationResult,
@@ -25,7 +26,6 @@ from service.evaluation import (
     expand_methods,
     parse_external,
 )
-from service.formats.euroc import load_sequence
 
 HEADERS = {
     "theta_d_mean_deg": "θD mean",

@@ -3,7 +3,7 @@
 EST.csv: `#timestamp [ns],qw,qx,qy,qz`, the OriNet published layout, or a TUM trajectory
 (`timestamp tx ty tz qx qy qz qw`, seconds). GT: an EuRoC ground-truth CSV,
 an ASL sequence folder, or a .zip of one. Ground truth is slerp-interpolated at the estimate's instants,
-the estimate aligned (`--align`, `service.evaluation.Align`): `first-state` (the default) turns it by one
+the estimate aligned (`--align`, `service.workflows.evaluation.Align`): `first-state` (the default) turns it by one
 constant world rotation onto the ground truth at its first sample inside the ground-truth span, so an
 `orinet estimate` output, which starts in its own heading, can be scored; `none` scores it as it is.
 Every sample inside the ground-truth span is scored.
@@ -20,9 +20,9 @@ import math
 from pathlib import Path
 
 from service.errors import DataFormatError
-from service.evaluation import METRIC_FIELDS, Align, score_estimate
 from service.formats.estimates import read_estimate_csv
 from service.formats.euroc import load_sequence, read_groundtruth_csv
+from service.workflows.evaluation import METRIC_FIELDS, Align, score_estimate
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -51,7 +51,7 @@ from service.errors import CalibrationError, SessionError
 
 
 class RestCalibration(Protocol):
-    """What a rest gives a method (`service.calibration.MethodCalibration`, which the caller passes)."""
+    """What a rest gives a method (`service.workflows.calibration.MethodCalibration`, which the caller passes)."""
 
     uses_world_up: bool
 
@@ -83,7 +83,7 @@ class AutoStart:
 
     `q0_wxyz`: the initial orientation, or None to level from the accelerometer. `calibrate`: whether
     the buffered stretch is a rest to take the gyro bias (and up) from. `rest`: the method's
-    `service.calibration.MethodCalibration`. `method`: the method the factory builds unless `choose`
+    `service.workflows.calibration.MethodCalibration`. `method`: the method the factory builds unless `choose`
     picks another at the start; `bias_given`: the bias was the caller's (a choice does not replace it).
     `inner_needs_accel` / `lag_samples`: those of the estimator the factory builds."""
 

@@ -3,13 +3,13 @@
 A record (`MethodSpec`) says everything the rest of the project needs about a method: its name, what
 it needs (the accelerometer), whether it uses the calibration segment, how its gains are tuned, how
 it runs offline and, if it can, how it streams. The CLI (`orinet evaluate`), the typed API
-(`service.evaluation`), the tuning script (`service.tuning`), the service's sessions and `/evaluate`,
+(`service.workflows.evaluation`), the tuning script (`service.workflows.tuning`), the service's sessions and `/evaluate`,
 and the leaderboard all read this table. Adding a classical method is one `MethodSpec` in `_RECORDS`
 plus its implementation (a `run_*` function and, to stream, a `Streamer` class).
 
 Names a user can give (`parse_method_name`): a record's name, `orinet` (the default model,
 `models/DEFAULT`) or `orinet:NAME` (the model folder `models/NAME`). Network models are not records:
-they are model folders, run by `service.model_eval` and the engine.
+they are model folders, run by `service.workflows.model_runs` and the engine.
 
 Conventions (`service.core.quaternion`): quaternions `[w, x, y, z]`, Hamilton, body→world; gyro bias
 measured = true + b, corrected = measured − b; times int64 ns.
@@ -21,7 +21,7 @@ The offline protocol (`run_offline`), as BASELINES.md measures it:
   segment (`segment.closed_form_bias`: mean of measured − true rate over the first `calib_seconds`)
   and use the world up measured there (`segment.world_up_from_segment`): `sins-tilt` corrects towards
   it, and the library filters start in the world whose z axis is that up (the frame is turned, not
-  the data). Tuned methods use the gains in `tuned_gains.json` (`python -m service.tuning`, on the
+  the data). Tuned methods use the gains in `tuned_gains.json` (`python -m service.workflows.tuning`, on the
   training split, over the record's `tuning_grid`).
 - Every estimate is first-state aligned (est[0] = q_gt[0]), except attitude-only methods (RIANN),
   whose raw output is scored on tilt alone.
@@ -90,7 +90,7 @@ class MethodSpec:
     name: the `--method` value. summary: one line for listings and the OpenAPI description.
     needs_accel: it reads the accelerometer. calibrated: it uses the calibration segment (bias, up).
     run: how it runs offline. stream: how it streams in a session (None: it cannot, e.g. RIANN).
-    tuning_grid: {gain: values} tried by `service.tuning` on the training split (None: not tuned; a
+    tuning_grid: {gain: values} tried by `service.workflows.tuning` on the training split (None: not tuned; a
     tuned method's gains come from `tuned_gains.json`). gain_names: the gains it accepts (None: any
     keyword of the library, which checks them). attitude_only: it estimates roll and pitch only,
     referenced to gravity: scored on the tilt of its raw output, no first-state alignment, θ_D and
@@ -403,15 +403,15 @@ def parse_method_name(name: str, models: list[str] | None = None) -> MethodName:
 
 
 def load_tuned_gains(path: Path | None = None) -> dict[str, dict]:
-    """{method: gains} from `tuned_gains.json` (written by `python -m service.tuning`)."""
+    """{method: gains} from `tuned_gains.json` (written by `python -m service.workflows.tuning`)."""
     path = Path(path) if path is not None else paths.tuned_gains_path()
     if not path.is_file():
-        raise ConfigError(f"tuned gains file {path} is missing; create it with: python -m service.tuning")
+        raise ConfigError(f"tuned gains file {path} is missing; create it with: python -m service.workflows.tuning")
     try:
         doc = json.loads(path.read_text())
         return {m: dict(entry["gains"]) for m, entry in doc["methods"].items()}
     except (ValueError, KeyError, TypeError) as exc:
-        raise ConfigError(f"tuned gains file {path} is not valid ({exc}); rerun: python -m service.tuning") from None
+        raise ConfigError(f"tuned gains file {path} is not valid ({exc}); rerun: python -m service.workflows.tuning") from None
 
 
 def gains_for(spec: MethodSpec, tuned: Mapping[str, dict] | None) -> dict:
@@ -419,7 +419,7 @@ def gains_for(spec: MethodSpec, tuned: Mapping[str, dict] | None) -> dict:
     if not spec.tuned:
         return {}
     if tuned is None or spec.name not in tuned:
-        raise ConfigError(f"no tuned gains for {spec.name!r} in {paths.tuned_gains_path()}; run: python -m service.tuning")
+        raise ConfigError(f"no tuned gains for {spec.name!r} in {paths.tuned_gains_path()}; run: python -m service.workflows.tuning")
     return dict(tuned[spec.name])
 
 

@@ -1,7 +1,7 @@
 """A learned correction around a library filter (VQF): this IMU's gyro matrix, a gyro offset and an output
 time shift. Pure numpy.
 
-The learned VQF (`training.learned_vqf`) does not change the library's filter; it learns what the filter
+The learned VQF (`training.filters.learned_vqf`) does not change the library's filter; it learns what the filter
 cannot know about one particular IMU and its reference, from recordings with ground truth:
 
     ω' = M · (ω − b − b₀)          what the filter integrates (b: the calibration's bias, zero uncalibrated)

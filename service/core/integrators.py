@@ -16,8 +16,8 @@ The reference implementation of the sins-tilt recursion is `TiltCorrectedIntegra
 the interpreter (`tilt_kernel.steps_python`, where the recursion is written out; this class owns the state
 and what it means). The other writings mirror it and a test pins each (ARCHITECTURE.md, "Reference
 implementations"): the numba build of that loop, bit for bit (tests/test_tilt_kernel.py); the learned
-filter's batched rollout `training.learned.rollout_errors` and the `tilt` variant's torch graph
-`training.variants.tilt_increments`, to rounding (tests/test_tilt_reference.py). A change to the recursion
+filter's batched rollout `training.filters.learned.rollout_errors` and the `tilt` variant's torch graph
+`training.networks.variants.tilt_increments`, to rounding (tests/test_tilt_reference.py). A change to the recursion
 is made here first; the tests then say which mirror must follow.
 """
 
@@ -89,10 +89,10 @@ class TiltParams:
     low-pass time constant, s (0: no low-pass, the sample itself); up_window_s: without a given world
     up, the seconds of samples it is averaged over (correction off meanwhile); gate_sigma_m_s2,
     gravity_m_s2: the gate g(|a|) = exp(−((|a| − gravity)/σ)²) on the low-passed magnitude (σ = ∞: no
-    gate, g = 1; the `tilt` model variant's surrogate, `training.tilt.tilt_filter`, uses it).
+    gate, g = 1; the `tilt` model variant's surrogate, `training.filters.tilt.tilt_filter`, uses it).
     gyro_matrix: M, 9 numbers row by row (None: the identity), the gyro's scale and misalignment;
     accel_rotvec_rad: R_a as a rotation vector (None: none), â = unit(R_a·a_lp): the accelerometer's
-    alignment against the gyro frame. Both are what `training.learned` learns for one IMU; with both
+    alignment against the gyro frame. Both are what `training.filters.learned` learns for one IMU; with both
     None the filter is the classical `sins-tilt`, to the bit."""
 
     gain_rad_s: float = 0.03

@@ -13,7 +13,7 @@ float64 out.
 Model variants (`Variant`, `VARIANT_SPECS`): what this torch-free side knows of each variant a card
 may name — the inputs its lstm.onnx takes, whether it needs the accelerometer or the world up, and which
 fields the card's `model_config` must carry. The graphs themselves are built by the torch-side classes
-of `training.variants`, one per variant, which point at these specs.
+of `training.networks.variants`, one per variant, which point at these specs.
 """
 
 from __future__ import annotations
@@ -72,7 +72,7 @@ class Variant(StrEnum):
 
 @dataclass(frozen=True)
 class VariantSpec:
-    """The torch-free description of a model variant (its graph: `training.variants`).
+    """The torch-free description of a model variant (its graph: `training.networks.variants`).
 
     requires_accel: lstm.onnx always takes `accel` (the other variants take it when built with it);
     physics_path: the increment is exact gyro integration (for `tilt` with the accelerometer feedback)
@@ -404,7 +404,7 @@ class ModelCard:
 
     def accel_align_rotvec_rad(self) -> np.ndarray | None:
         """The accelerometer alignment R_a (rotation vector, rad): the `tilt` variant's, from `model_config`;
-        a `classical` card's (the learned filter, `training.learned`), from its gains' `accel_rotvec_rad`.
+        a `classical` card's (the learned filter, `training.filters.learned`), from its gains' `accel_rotvec_rad`.
         None when the card has none. Calibrations measure the world up with it."""
         classical = self.classical
         if classical is not None:
@@ -581,7 +581,7 @@ def load_model(
     if card.classical is not None:
         method, gains = card.classical
         raise ModelError(f"model {card.name!r} has no graphs: it is the classical method {method!r} with gains "
-                         f"{gains} (run it as orinet:{card.name}; `service.model_eval` and sessions do)")
+                         f"{gains} (run it as orinet:{card.name}; `service.workflows.model_runs` and sessions do)")
     for fname, digest in card.files.items():
         f = path / fname
         if not f.is_file():

@@ -3,12 +3,15 @@
 Pure numpy. Two protocols (`Protocol`): the benchmark's (`gt`, BASELINES.md: the first `calib_seconds`
 of the ground-truth span, the orientation known at every sample from the ground truth) and a deployed
 user's (`rest`: a rest found in the recording, the IMU alone). Bias convention: measured = true + b.
+
+The calibration types live here: `Calibration` (what a protocol gives a method) and `CalibrationSegment`
+(samples with the orientation known at each, what the GA of `service.workflows.calibration` fits on).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import StrEnum
 
 import numpy as np
@@ -16,7 +19,7 @@ import numpy as np
 from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence
 from service.core.geometry import unit_vector
-from service.core.types import ImuData, median_dt_s
+from service.core.types import GroundTruth, ImuData, median_dt_s
 from service.errors import CalibrationError
 
 
@@ -232,9 +235,82 @@ class Calibration:
         return f"{self.protocol.value}: {self.samples} samples ({span}) from t_ns {self.start_ns}"
 
 
+@dataclass(frozen=True)
+class CalibrationSegment:
+    """IMU samples with the orientation known at each: t_ns (K,) int64; gyro_rad_s (K, 3);
+    accel_m_s2 (K, 3) or None; quat_known_wxyz (K, 4) unit, body→world."""
+
+    t_ns: np.ndarray
+    gyro_rad_s: np.ndarray
+    quat_known_wxyz: np.ndarray
+    accel_m_s2: np.ndarray | None = None
+    source: str = "segment"
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t_ns[-1] - self.t_ns[0]) * 1e-9 if len(self) else 0.0  # ns → s
+
+    @staticmethod
+    def at_rest(imu: ImuData, q0_wxyz: np.ndarray, source: str = "segment") -> CalibrationSegment:
+        """A stationary segment with known orientation q0 (the same at every sample)."""
+        q0 = np.asarray(q0_wxyz, dtype=float)
+        if q0.shape != (4,) or not np.all(np.isfinite(q0)) or np.linalg.norm(q0) < 1e-6:
+            raise CalibrationError(f"q0 must be 4 finite numbers w,x,y,z with a non-zero norm, got {q0_wxyz!r}")
+        q = np.repeat(quat.normalize(q0)[None, :], len(imu), axis=0)
+        return CalibrationSegment(imu.t_ns, imu.gyro_rad_s, q, imu.accel_m_s2, source)
+
+    @staticmethod
+    def from_groundtruth(imu: ImuData, gt: GroundTruth, source: str = "segment") -> CalibrationSegment:
+        """The IMU samples inside the ground-truth span, with ground truth slerp-interpolated to them."""
+        inside = (imu.t_ns >= gt.t_ns[0]) & (imu.t_ns <= gt.t_ns[-1])
+        if np.count_nonzero(inside) < 2:
+            raise CalibrationError(
+                f"{source}: the ground truth [{gt.t_ns[0]}, {gt.t_ns[-1]}] ns covers fewer than 2 IMU samples"
+            )
+        t = imu.t_ns[inside]
+        q = quat.make_continuous(quat.interpolate(gt.t_ns, quat.make_continuous(gt.quat_wxyz), t))
+        return CalibrationSegment(t, imu.gyro_rad_s[inside], q, imu.accel_m_s2[inside], source)
+
+    @staticmethod
+    def from_aligned(aligned: AlignedSequence, seconds: float) -> CalibrationSegment:
+        """The first `seconds` of an aligned sequence (ground truth at every sample)."""
+        head = aligned.head(seconds)
+        return CalibrationSegment(head.t_ns, head.gyro_rad_s, head.quat_gt_wxyz, head.accel_m_s2, aligned.name)
+
+    def head(self, seconds: float | None) -> CalibrationSegment:
+        """The samples within the first `seconds` (t − t0 ≤ seconds); None = all."""
+        if seconds is None:
+            return self
+        if not seconds > 0:
+            raise CalibrationError(f"calibration seconds must be > 0, got {seconds}")
+        k = int(np.searchsorted(self.t_ns, self.t_ns[0] + round(seconds * 1e9), side="right"))
+        acc = None if self.accel_m_s2 is None else self.accel_m_s2[:k]
+        return replace(self, t_ns=self.t_ns[:k], gyro_rad_s=self.gyro_rad_s[:k], quat_known_wxyz=self.quat_known_wxyz[:k],
+                       accel_m_s2=acc)
+
+    def check(self, window_n: int, needs_accel: bool) -> None:
+        k = len(self.t_ns)
+        if k < window_n + 1:
+            raise CalibrationError(
+                f"{self.source}: {k} samples are too few to calibrate; need at least a window + 1 "
+                f"({window_n + 1} samples); a few seconds of samples is usual"
+            )
+        if self.gyro_rad_s.shape != (k, 3) or self.quat_known_wxyz.shape != (k, 4):
+            raise CalibrationError(f"{self.source}: gyro must be ({k}, 3) and the known quaternions ({k}, 4)")
+        if not (np.all(np.isfinite(self.gyro_rad_s)) and np.all(np.isfinite(self.quat_known_wxyz))):
+            raise CalibrationError(f"{self.source}: the segment holds non-finite values")
+        if np.any(np.diff(self.t_ns) <= 0):
+            raise CalibrationError(f"{self.source}: timestamps must increase strictly")
+        if needs_accel and self.accel_m_s2 is None:
+            raise CalibrationError(f"{self.source}: this model needs the accelerometer, the segment has none")
+
+
 def with_rest_offset(bias_rad_s: np.ndarray, offset_rad_s: np.ndarray | None) -> np.ndarray:
     """A bias measured at rest plus a model's learned rest-to-flight offset (`ModelCard.rest_bias_offset_rad_s`;
-    None: none): the one place the offset is applied (`Calibration.with_bias_offset`, `model_eval`'s GA and
+    None: none): the one place the offset is applied (`Calibration.with_bias_offset`, `model_runs`' GA and
     closed-form biases, `calibration.MethodCalibration.bias_from_rest` for sessions and estimates)."""
     b = np.asarray(bias_rad_s, dtype=float)
     return b if offset_rad_s is None else b + np.asarray(offset_rad_s, dtype=float)

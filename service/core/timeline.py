@@ -1,5 +1,5 @@
 """A stream's sample rate, its gaps, and how a gap is bridged. Pure numpy, shared by sessions and
-`service.estimator.Estimator`.
+`service.workflows.live.Estimator`.
 
 Decisions (docs/websocket.md "Gaps and rates"):
 

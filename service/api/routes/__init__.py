@@ -15,8 +15,8 @@ this order (which is also the order of the paths in the API description):
 | `metrics` | `GET /metrics` |
 
 A route reaches what the service holds (`service.api.runtime`) through the `Annotated` dependencies of
-`routes.deps`, and does its work through the typed function API (`service.evaluation`,
-`service.calibration`, …); its errors are mapped in `service.api.errors`.
+`routes.deps`, and does its work through the typed function API (`service.workflows.evaluation`,
+`service.workflows.calibration`, …); its errors are mapped in `service.api.errors`.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 The segment is recorded at rest: the true body rate is zero and the orientation is the known
 quaternion (default: the session's initial one). The job calls the typed function API
-`service.calibration`, which decides how (`calibration_method`) and computes:
+`service.workflows.calibration`, which decides how (`calibration_method`) and computes:
 
 - network sessions (`orinet…`): the paper's GA calibration (Sec. III-C) through the session's model,
   `calibrate_segment` (progress: GA generation and best fitness); result `method: "ga"`;
@@ -40,7 +40,11 @@ from service.api.runtime.context import AppContext
 from service.api.runtime.jobs import Job
 from service.api.runtime.sessions import Session
 from service.api.schemas import MAX_ABS_GYRO_RAD_S, CalibrationRequest, ErrorResponse, JobSubmittedResponse
-from service.calibration import (
+from service.core import quaternion as quat
+from service.core.segment import rest_bias
+from service.errors import CalibrationError, DataFormatError, SessionError
+from service.formats.euroc import read_imu_csv
+from service.workflows.calibration import (
     CalibrationMethod,
     MethodCalibration,
     calibrate_segment,
@@ -48,10 +52,6 @@ from service.calibration import (
     ga_config,
     method_calibration,
 )
-from service.core import quaternion as quat
-from service.core.segment import rest_bias
-from service.errors import CalibrationError, DataFormatError, SessionError
-from service.formats.euroc import read_imu_csv
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
@@ -144,14 +144,14 @@ async def read_upload(request: Request, session: Session) -> Segment:
 
 
 def _ga_bias(model, segment: Segment, progress) -> tuple[np.ndarray, dict]:
-    """The GA bias through `model` (`service.calibration.calibrate_segment`) and its result fields."""
+    """The GA bias through `model` (`service.workflows.calibration.calibrate_segment`) and its result fields."""
     res = calibrate_segment(model, segment.t_ns, segment.gyro_rad_s, segment.quat_wxyz, progress=progress,
                             accel_m_s2=segment.accel_m_s2)
     return res.gyro_bias_rad_s, {"best_fitness": float(res.best_fitness), "generations": int(res.generations)}
 
 
 def _method_calibration(ctx: AppContext, session: Session) -> MethodCalibration:
-    """What a rest gives this session's method (`service.calibration.method_calibration`)."""
+    """What a rest gives this session's method (`service.workflows.calibration.method_calibration`)."""
     card = ctx.registry.card_of(session.method.model_name) if session.method.is_network else None
     return method_calibration(session.method.name, card)
 

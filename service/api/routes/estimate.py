@@ -12,7 +12,6 @@ from typing import Annotated
 from fastapi import APIRouter, File, Form, Query, Response, UploadFile, status
 from starlette.concurrency import run_in_threadpool
 
-from service import estimation
 from service.api.routes.deps import CtxDep, JobDep
 from service.api.routes.jobs import require_artifacts, require_done
 from service.api.runtime.context import AppContext
@@ -22,6 +21,7 @@ from service.errors import DataFormatError
 from service.formats import euroc
 from service.formats.estimates import RPY_CONVENTION, OutputFormat, format_estimate
 from service.formats.imu_input import ROSBAG1_MAGIC, ImuInput, read_imu_input
+from service.workflows import estimation
 
 router = APIRouter(tags=["estimate"])
 
@@ -117,7 +117,7 @@ async def estimate_upload(
     """Upload `imu`, get a job; poll `GET /jobs/{job_id}` (`progress` in samples), then
     `GET /jobs/{job_id}/estimate.csv` (`?format=tum` or `rpy`) and `GET /jobs/{job_id}/plot.png` (roll,
     pitch, yaw against time). The same defaults and the same numbers as `orinet estimate INPUT`
-    (`service.estimation`). The result's `method` is the one asked for, `resolved_method` what ran
+    (`service.workflows.estimation`). The result's `method` is the one asked for, `resolved_method` what ran
     (`orinet:NAME`, the model `orinet` named); `warnings` include a sample rate far from the model's
     training rate.
 

@@ -8,7 +8,6 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, File, Form, UploadFile, status
 from starlette.concurrency import run_in_threadpool
 
-from service import evaluation
 from service.api.routes.deps import CtxDep
 from service.api.runtime.context import AppContext
 from service.api.runtime.jobs import Job
@@ -17,6 +16,7 @@ from service.api.schemas import ErrorResponse, JobSubmittedResponse
 from service.errors import ConfigError, DataFormatError
 from service.formats.euroc import Sequence, file_stem, sequence_from_bytes, sequence_from_zip, sequence_name
 from service.paths import models_dir
+from service.workflows import evaluation
 
 router = APIRouter(tags=["evaluate"])
 

@@ -7,8 +7,8 @@ from starlette.concurrency import run_in_threadpool
 
 from service.api.routes.deps import CtxDep
 from service.api.schemas import ModelsResponse
-from service.leaderboard import recommend
 from service.paths import models_dir
+from service.workflows.leaderboard import recommend
 
 router = APIRouter(tags=["models"])
 

@@ -20,8 +20,8 @@ from service.api.schemas import (
     SessionsSummaryResponse,
 )
 from service.errors import DataFormatError
-from service.leaderboard import advisory
 from service.paths import models_dir
+from service.workflows.leaderboard import advisory
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 

@@ -27,14 +27,14 @@ from service.api.runtime.methods import MethodRegistry, ResolvedMethod
 from service.api.runtime.metrics import Metrics
 from service.api.runtime.worker import Target
 from service.api.settings import Settings
-from service.calibration import method_calibration
 from service.core import quaternion as quat
 from service.core.autostart import LEVEL_SECONDS, AutoStart, Chooser, StartChoice
 from service.core.gates import Gate
 from service.core.streaming import Streamer
 from service.core.timeline import OnGap, Timeline, card_rate_hz
 from service.core.types import ImuData
-from service.estimation import FALLBACK_WITH_REST, FALLBACK_WITHOUT_REST, METHOD_AUTO, choose_method
+from service.workflows.calibration import method_calibration
+from service.workflows.estimation import FALLBACK_WITH_REST, FALLBACK_WITHOUT_REST, METHOD_AUTO, choose_method
 
 
 def _now() -> datetime:

@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service import leaderboard, paths
+from service import paths
 from service.core import catalogue
 from service.core import models as model_store
 from service.core import quaternion as quat
@@ -63,8 +63,9 @@ from service.core.segment import (
 from service.core.streaming import Emitted
 from service.core.types import ImuData
 from service.errors import CalibrationError, ConfigError, DataFormatError, ModelError
-from service.estimator import Estimator
 from service.formats.estimates import OutputFormat, columns_note
+from service.workflows import leaderboard
+from service.workflows.live import Estimator
 
 REST_SECONDS = 2.0  # the rest's length, as `orinet evaluate --calibration rest --calib-seconds 2` finds it
 LEVEL_SECONDS = 0.5  # with --rest none, --init accel levels from the first 0.5 s

@@ -1,4 +1,4 @@
-"""Run an OriNet model over aligned sequences, as `service.evaluation` does for `orinet*` methods.
+"""Run an OriNet model over aligned sequences, as `service.workflows.evaluation` does for `orinet*` methods.
 
     run_model("orinet", aligned_sequences, calib_seconds=2.0)        # models/DEFAULT
     run_model("orinet:compact-paper", aligned_sequences, 0.0)         # models/compact-paper, no GA
@@ -6,7 +6,7 @@
 Per sequence, the calibration of the protocol (`segment.Protocol`): `gt`, the first `calib_seconds` of
 the ground-truth span (orientation known at every sample), or `rest`, the rest found in the recording
 (orientation held at `segment.orientation_at_rest`); 0 s = no calibration, b = 0. The bias is the GA's
-(`service.calibration`, ΔQ_Net gate, the paper's GA; every sequence's GA in lockstep, one batched
+(`service.workflows.calibration`, ΔQ_Net gate, the paper's GA; every sequence's GA in lockstep, one batched
 rollout per generation) or closed-form (below); under `rest` a card's learned rest-to-flight offset
 (`training.rest_bias_offset_rad_s`) is added. A `classical` card runs its catalogue method instead. Then
 the engine over the whole sequence from q_gt[0] with that bias, every sequence in one batch (the batch
@@ -33,14 +33,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service.calibration import (
-    CalibrationMethod,
-    CalibrationResult,
-    CalibrationSegment,
-    calibrate_many,
-    calibration_method,
-    ga_config,
-)
 from service.core import catalogue
 from service.core.alignment import AlignedSequence
 from service.core.catalogue import parse_method_name
@@ -49,6 +41,14 @@ from service.core.models import LoadedModel, ModelCard, load_model, read_card, r
 from service.core.segment import WORLD_UP_NONE, Calibration, Protocol, calibrate, with_rest_offset
 from service.core.streaming import Samples
 from service.errors import ConfigError, ModelError
+from service.workflows.calibration import (
+    CalibrationMethod,
+    CalibrationResult,
+    CalibrationSegment,
+    calibrate_many,
+    calibration_method,
+    ga_config,
+)
 
 
 def model_name_of(method: str) -> str | None:

@@ -11,10 +11,10 @@ the same folds. Candidates:
   with its gains chosen from its `tuning_grid` (not tuned: Fusion, with its fixed settings);
 - VQF without the calibration (`RECIPE_UNCALIBRATED`, its gains from the recipe's grid): where the
   benchmark's bias is worse than none (TUM-VI), this is what a user should run;
-- the learned VQF (`training.learned_vqf`): the library's VQF (with or without the calibration, its
+- the learned VQF (`training.filters.learned_vqf`): the library's VQF (with or without the calibration, its
   gains from the grids) inside a gyro scale, a gyro offset and an output time shift learned through
   whole-recording rollouts; on TUM-VI it is the winner (0.902° against the uncalibrated VQF's 1.168°);
-- the learned `tilt` variant (`training.tilt`): a fitted accelerometer alignment R_a and the
+- the learned `tilt` variant (`training.filters.tilt`): a fitted accelerometer alignment R_a and the
   tilt-feedback gains (k, σ) in the network's graph; and the same without the alignment (R_a = I),
   so that a bad alignment fit cannot win unless it wins on held-out recordings.
 
@@ -53,10 +53,10 @@ from service.core.alignment import AlignedSequence
 from service.core.segment import Calibration, Protocol, calibrate, flight_bias
 from service.core.types import median_dt_s
 from service.errors import CalibrationError, ConfigError
-from service.tuning import grid_points
-from training import learned, learned_vqf
+from service.workflows.tuning import grid_points
 from training.data import load_aligned, training_names
-from training.tilt import GAIN_GRID_RAD_S, SIGMA_GRID_M_S2, TiltGains, accel_alignment, tilt_filter
+from training.filters import learned, learned_vqf
+from training.filters.tilt import GAIN_GRID_RAD_S, SIGMA_GRID_M_S2, TiltGains, accel_alignment, tilt_filter
 
 # The classical candidates: every calibrated full-attitude method except ahrs' complementary filter
 # (no heading without a magnetometer: 60° on EuRoC's training flights).
@@ -74,8 +74,8 @@ RECIPE_UNCALIBRATED: dict[str, dict[str, list]] = {
 }
 TILT = "tilt"
 TILT_NOALIGN = "tilt-noalign"
-LEARNED_FILTER = "learned-filter"  # `training.learned`: sins-tilt with M, R_a, k, σ learned through rollouts
-LEARNED_VQF = "learned-vqf"  # `training.learned_vqf`: VQF inside a gyro scale, offset and output shift learned through rollouts
+LEARNED_FILTER = "learned-filter"  # `training.filters.learned`: sins-tilt with M, R_a, k, σ learned through rollouts
+LEARNED_VQF = "learned-vqf"  # `training.filters.learned_vqf`: VQF inside a gyro scale, offset and output shift learned through rollouts
 LEARNED_ITERATIONS = 8
 
 
@@ -146,7 +146,7 @@ def _with_alignment(gains: dict, rv: np.ndarray) -> dict:
 
 def tilt_candidate(seqs: list[AlignedSequence], calib_seconds: float, align: bool,
                    log: Callable[[str], None]) -> CandidateResult:
-    """The learned `tilt` variant (`training.tilt`): per fold R_a fitted on the others (or R_a = I) and
+    """The learned `tilt` variant (`training.filters.tilt`): per fold R_a fitted on the others (or R_a = I) and
     (k, σ) chosen on them, the held-out recording scored with the surrogate filter of the graph."""
     t0 = time.perf_counter()
     names = [a.name for a in seqs]
@@ -182,7 +182,7 @@ def _rest_calibrations(seqs: list[AlignedSequence], calib_seconds: float) -> dic
 def learned_filter_candidate(seqs: list[AlignedSequence], calib_seconds: float, log: Callable[[str], None],
                              iterations: int = LEARNED_ITERATIONS,
                              rests: dict[str, Calibration] | None = None) -> CandidateResult:
-    """The learned filter (`training.learned`): per fold R_a, k, σ and the rest-to-flight offset Δb learned
+    """The learned filter (`training.filters.learned`): per fold R_a, k, σ and the rest-to-flight offset Δb learned
     on the others through whole rollouts, each recording rolled out twice when it has a rest (with the
     benchmark's calibration, and with its rest's bias + Δb), the held-out recording scored with the
     service's own `sins-tilt` streamer and those gains under both (`rests`: each recording's rest
@@ -239,7 +239,7 @@ def learned_filter_candidate(seqs: list[AlignedSequence], calib_seconds: float, 
 def learned_vqf_candidate(seqs: list[AlignedSequence], calib_seconds: float, log: Callable[[str], None],
                           max_nfev: int = learned_vqf.MAX_NFEV,
                           parts: tuple[str, ...] = learned_vqf.PARTS) -> CandidateResult:
-    """The learned VQF (`training.learned_vqf`): per fold, the base (VQF without or with the benchmark's
+    """The learned VQF (`training.filters.learned_vqf`): per fold, the base (VQF without or with the benchmark's
     calibration, and its τ_acc, from `RECIPE_UNCALIBRATED["vqf"]` and vqf-calibrated's grid) chosen on the
     other recordings, VQF's own motion bias estimation on (the learned offset is constant; VQF's estimate
     follows what changes within a recording: with it free to be off, the fit on two TUM-VI rooms chose it
@@ -476,7 +476,7 @@ def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_sec
     final = recipe["candidates"][recipe["winner"]]["final"]
     out_dir.mkdir(parents=True, exist_ok=True)
     if recipe["learned"] and recipe["winner"] not in (LEARNED_FILTER, LEARNED_VQF):  # tilt: a checkpoint with graphs
-        from training.tilt import write_tilt_checkpoint
+        from training.filters.tilt import write_tilt_checkpoint
 
         write_tilt_checkpoint(
             out_dir, seqs, np.asarray(final["accel_align_rotvec_rad"]), final["gain_rad_s"], final["sigma_m_s2"],

@@ -24,7 +24,6 @@ import warnings as _warnings
 
 import numpy as np
 
-from service.calibration import MethodCalibration, method_calibration
 from service.core import catalogue
 from service.core import models as model_store
 from service.core.engine import Engine
@@ -32,6 +31,7 @@ from service.core.segment import REST_MAX_ACCEL_STD_M_S2, REST_MAX_GYRO_STD_RAD_
 from service.core.streaming import Emitted, Samples, Streamer
 from service.core.timeline import OnGap, Timeline, card_rate_hz
 from service.errors import ConfigError
+from service.workflows.calibration import MethodCalibration, method_calibration
 
 
 class Estimator:
@@ -54,7 +54,7 @@ class Estimator:
         if name in catalogue.names():
             spec = catalogue.get(name)
             if not spec.streams:
-                raise ConfigError(f"method {name!r} cannot run sample by sample; use service.evaluation offline")
+                raise ConfigError(f"method {name!r} cannot run sample by sample; use service.workflows.evaluation offline")
             g = dict(gains) if gains is not None else catalogue.tuned_gains(name)
             self._streamer: Streamer = catalogue.make_streamer(name, self._q0, gyro_bias_rad_s, **g)
         else:
@@ -101,7 +101,7 @@ class Estimator:
         0.5 m/s², the thresholds of `orinet estimate --rest auto`) is still used, with a warning: a
         `UserWarning` and a line in `warnings` (as `orinet estimate --rest SECONDS` over motion warns);
         its mean gyro is then the motion's mean rate more than the gyro's bias. `check_rest=False`: the
-        caller checked the segment itself (`service.estimation` does)."""
+        caller checked the segment itself (`service.workflows.estimation` does)."""
         g = np.asarray(gyro_rad_s, dtype=float)
         if g.ndim != 2 or g.shape[1] != 3 or len(g) < 2 or len(np.atleast_1d(t_ns)) != len(g):
             raise ConfigError(f"calibrate_rest: gyro_rad_s must be (K ≥ 2, 3) like t_ns ({len(np.atleast_1d(t_ns))},), "

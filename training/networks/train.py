@@ -26,11 +26,11 @@ Stages (documented choices):
    kept.
 2. ΔQ_Net stage, after (not alternating with) the LSTM stage, the LSTM frozen at its best weights: one
    teacher-forced pass over all training and validation windows gives each state its N estimates
-   (`training.windows.dqnet_pairs`); ΔQ_Net is trained on them with Loss2 = MSE (scaled units), the
+   (`training.networks.windows.dqnet_pairs`); ΔQ_Net is trained on them with Loss2 = MSE (scaled units), the
    epoch with the best validation Loss2 kept. Sequential training keeps the two losses from competing
    for the LSTM's weights and matches the engine, which feeds ΔQ_Net the LSTM's outputs.
 3. Weighting gate: w1, w2 by closed-form least squares on the training states
-   (`training.model.fit_gate_weights`).
+   (`training.networks.model.fit_gate_weights`).
 Checkpoints `best.pt` (best validation Loss1, then completed with ΔQ_Net and the gate) and `last.pt`
 (every epoch, with optimizer/scheduler/RNG for `--resume`) live in the run directory, with
 `report.json` / `report.png` (`training.report`). A checkpoint's `stage` is `lstm` until stage 3 is
@@ -64,7 +64,7 @@ from training.config import (
     TrainConfig,
     model_config,
 )
-from training.model import (
+from training.networks.model import (
     DQNet,
     OriNet,
     aggregate,
@@ -73,7 +73,7 @@ from training.model import (
     load_checkpoint,
     save_checkpoint,
 )
-from training.windows import (
+from training.networks.windows import (
     WindowSet,
     dqnet_pairs,
     fit_scaling,
@@ -261,7 +261,7 @@ def gated_table_iv(model: OriNet, dqnet: DQNet, sequences: list[AlignedSequence]
 
 
 def _whole(seq: AlignedSequence):
-    from training.windows import Segment
+    from training.networks.windows import Segment
 
     return Segment(seq.name, 0, len(seq))
 

@@ -6,7 +6,7 @@ the ground-truth span (BASELINES.md).
 
 Method names (`catalogue.parse_method_name`): the classical records of `service.core.catalogue`;
 `orinet` (the default model) and `orinet:NAME` (the model in `models/NAME/`), run by
-`service.model_eval.run_model`; `all` = every classical method plus every model found in the models
+`service.workflows.model_runs.run_model`; `all` = every classical method plus every model found in the models
 folder (`service.paths.models_dir()`: `$ORINET_MODELS_DIR`, else `models/`).
 External estimates (`orinet-published`, `--external NAME=DIR`) are files
 scored with `score_estimate`.
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service import model_eval, paths
+from service import paths
 from service.core import catalogue, metrics
 from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence, align_sequence, first_state_align, groundtruth_at
@@ -33,6 +33,7 @@ from service.core.timeline import card_rate_hz, rate_warning
 from service.core.types import GroundTruth, ImuData, Sequence, median_dt_s
 from service.errors import ConfigError, DataFormatError
 from service.formats import estimates as est_io
+from service.workflows import model_runs
 
 PUBLISHED_METHOD = "orinet-published"
 MODEL_METHOD = catalogue.MODEL_METHOD
@@ -132,18 +133,6 @@ HEADING_DEPENDENT_FIELDS = (
 )
 
 
-def _score_row(sequence: str, method: str, est: np.ndarray, gt: np.ndarray, calib_seconds: float | None,
-               warnings: list[str], attitude_only: bool = False, protocol: Protocol | None = None) -> dict:
-    row = {"sequence": sequence, "method": method}
-    row.update(metrics.score(est, gt))
-    if attitude_only:
-        row.update(dict.fromkeys(HEADING_DEPENDENT_FIELDS))
-    row["calib_seconds"] = calib_seconds
-    row["calibration"] = protocol.value if protocol is not None else None
-    row["warnings"] = list(warnings)
-    return row
-
-
 def _mean_rows(rows: list[dict]) -> list[dict]:
     out = []
     methods = list(dict.fromkeys(r["method"] for r in rows))
@@ -165,7 +154,7 @@ def _mean_rows(rows: list[dict]) -> list[dict]:
 
 def _run_models(method: str, aligned: list[AlignedSequence], calib_seconds: float,
                 protocol: Protocol) -> list[np.ndarray]:
-    out = model_eval.run_model(method, aligned, calib_seconds, protocol=protocol)
+    out = model_runs.run_model(method, aligned, calib_seconds, protocol=protocol)
     if len(out) != len(aligned):
         raise ConfigError(f"method {method!r}: run_model returned {len(out)} estimates for {len(aligned)} sequences")
     return out
@@ -234,97 +223,59 @@ def evaluate(
     `done` the samples scored so far, `total` = every run's samples (the sequence's ground-truth span
     once per method and per external estimate).
     calibration: the protocol (`segment.Protocol`): `gt` (the benchmark's: the first `calib_seconds` of
-    the ground-truth span, measured − true rate) or `rest` (the IMU alone: the rest found in the
-    recording; a recording without one is refused with CalibrationError). Every calibrated method, classical
-    or learned, gets the same calibration; rows say which in `calibration`.
+    the ground-truth span, measured − true rate), `rest` (the IMU alone: the rest found in the
+    recording; a recording without one is refused with CalibrationError) or `none` (no bias measured).
+    Every calibrated method, classical or learned, gets the same calibration; rows say which in
+    `calibration`.
     workers: > 1 runs the classical methods' (method, sequence) runs in that many processes (`orinet
     evaluate --jobs`; the `ahrs` filters are pure Python, one core each), the models in this one; the rows,
     their order and every number are those of one process. Not for a server's jobs (it forks).
+
+    Every row is made the same way (`_row`): the method's runs give (sequence, estimate or external
+    scores, the calibration it used, warnings), in the order run; then rows are grouped by sequence.
     """
     names = expand_methods(methods, models_dir)
     if tuned_gains is None and any(not is_model_method(n) and catalogue.get(n).tuned for n in names):
         tuned_gains = catalogue.load_tuned_gains()
-    if not sequences:
-        raise ConfigError("no sequence given")
     result = EvaluationResult()
-    seen: set[str] = set()
-    for seq in sequences:
-        if seq.name in seen:
-            raise ConfigError(f"sequence {seq.name!r} given twice")
-        seen.add(seq.name)
-        a = align_sequence(seq)
-        result.aligned[seq.name] = a
-        result.estimates[seq.name] = {}
+    result.aligned = _aligned(sequences)
+    result.estimates = {name: {} for name in result.aligned}
     aligned = list(result.aligned.values())
     protocol = Protocol(calibration)
-    runs = len(names) + len(external or {})
-    total = runs * sum(len(a) for a in aligned)
+    total = (len(names) + len(external or {})) * sum(len(a) for a in aligned)
     done = 0
+    rows: list[dict] = []
 
-    def report(seq_name: str, method: str) -> None:
+    def add(seq_name: str, method: str, run: _Run) -> None:
         nonlocal done
         done += len(result.aligned[seq_name])
         if progress:
             progress(seq_name, method, done, total)
+        if run.warning is not None:
+            result.warnings.append(run.warning)
+        if run.est is not None:
+            result.estimates[seq_name][method] = run.est
+        if run.scores is not None:
+            rows.append(_row(seq_name, method, run))
 
     # One calibration per sequence, shared by every classical calibrated method (the models compute
-    # the same one, with their accelerometer alignment, in `model_eval`).
+    # the same one, with their accelerometer alignment, in `model_runs`).
     cals: dict = {}
     if any(not is_model_method(n) and catalogue.get(n).calibrated for n in names):
         cals = {a.name: calibrate(a, protocol, calib_seconds) for a in aligned}
-    rows: list[dict] = []
     pool, pending = _classical_pool(names, aligned, calib_seconds, tuned_gains, cals, protocol, workers)
     try:
         for name in names:
-            if is_model_method(name):
-                ests = _run_models(name, aligned, calib_seconds, protocol)
-                rate_hz = _model_rate_hz(name, models_dir)
-                for a, est in zip(aligned, ests):
-                    # the row names its method: its warning does not (the run-level copy, for a job's
-                    # `warnings`, does; `orinet evaluate` prints it once)
-                    warn = rate_warning(1.0 / median_dt_s(a.t_ns), rate_hz, f"{a.name}")
-                    if warn is not None:
-                        result.warnings.append(f"{name}: {warn}")
-                    report(a.name, name)
-                    est = np.asarray(est, dtype=float)
-                    if est.shape != a.quat_gt_wxyz.shape:
-                        raise ConfigError(f"{name}: estimate {est.shape} for {a.name}, expected {a.quat_gt_wxyz.shape}")
-                    est = first_state_align(est, a.quat_gt_wxyz)
-                    result.estimates[a.name][name] = est
-                    rows.append(_score_row(a.name, name, est, a.quat_gt_wxyz, calib_seconds,
-                                           [*a.warnings, *([warn] if warn else [])],
-                                           protocol=protocol if calib_seconds > 0 or protocol is Protocol.NONE
-                                           else None))
-                continue
-            spec = catalogue.get(name)
-            gains = catalogue.gains_for(spec, tuned_gains)
-            for a in aligned:
-                if (name, a.name) in pending:
-                    est = pending.pop((name, a.name)).result()
-                else:
-                    est = _run_classical(name, a, calib_seconds, gains, cals.get(a.name), protocol)
-                report(a.name, name)
-                result.estimates[a.name][name] = est
-                rows.append(_score_row(a.name, name, est, a.quat_gt_wxyz, calib_seconds if spec.calibrated else None,
-                                       a.warnings, attitude_only=spec.attitude_only,
-                                       protocol=protocol if spec.calibrated else None))
+            runs = (_model_runs(name, aligned, calib_seconds, protocol, models_dir) if is_model_method(name) else
+                    _classical_runs(name, aligned, calib_seconds, tuned_gains, cals, protocol, pending))
+            for seq_name, run in runs:
+                add(seq_name, name, run)
     finally:  # a run that raised: the others are not waited for
         if pool is not None:
             pool.shutdown(cancel_futures=True)
     for ext_name, folder in (external or {}).items():
         for seq in sequences:
-            path = Path(folder) / f"{seq.name}.csv"
-            if not path.is_file():
-                result.warnings.append(f"{ext_name}: no {path.name} in {folder}; {seq.name} has no {ext_name} row")
-                report(seq.name, ext_name)
-                continue
-            report(seq.name, ext_name)
-            row = {"sequence": seq.name, "method": ext_name}
-            row.update(score_estimate(est_io.read_estimate_csv(path), seq))
-            row["calib_seconds"] = None
-            row["calibration"] = None
-            row["warnings"] = list(seq.warnings)
-            rows.append(row)
+            add(seq.name, ext_name, _external_run(ext_name, Path(folder), seq))
     # Rows grouped by sequence (in the given order), methods in the order run.
     order = {s.name: i for i, s in enumerate(sequences)}
     rows.sort(key=lambda r: order[r["sequence"]])
@@ -335,6 +286,83 @@ def evaluate(
             for method, q in per_method.items():
                 est_io.write_estimate_csv(Path(save_estimates) / seq_name / f"{safe_file_stem(method)}.csv", t_ns, q)
     return result
+
+
+@dataclass
+class _Run:
+    """One (method, sequence) run as `evaluate` turns it into a row: its scores (None: no row), the
+    estimate to keep (first-state aligned; None for an external file), the calibration it used
+    (`calib_seconds`, `protocol`: None when it used none), the row's warnings and one for the run."""
+
+    scores: dict | None
+    est: np.ndarray | None
+    calib_seconds: float | None
+    protocol: Protocol | None
+    warnings: list[str]
+    attitude_only: bool = False
+    warning: str | None = None
+
+
+def _row(sequence: str, method: str, run: _Run) -> dict:
+    row = {"sequence": sequence, "method": method, **run.scores}
+    if run.attitude_only:
+        row.update(dict.fromkeys(HEADING_DEPENDENT_FIELDS))
+    row["calib_seconds"] = run.calib_seconds
+    row["calibration"] = run.protocol.value if run.protocol is not None else None
+    row["warnings"] = list(run.warnings)
+    return row
+
+
+def _aligned(sequences: list[Sequence]) -> dict[str, AlignedSequence]:
+    if not sequences:
+        raise ConfigError("no sequence given")
+    out: dict[str, AlignedSequence] = {}
+    for seq in sequences:
+        if seq.name in out:
+            raise ConfigError(f"sequence {seq.name!r} given twice")
+        out[seq.name] = align_sequence(seq)
+    return out
+
+
+def _model_runs(name: str, aligned: list[AlignedSequence], calib_seconds: float, protocol: Protocol,
+                models_dir: Path | None):
+    """(sequence, run) of a model over every sequence (`model_runs.run_model`, one batched call)."""
+    ests = _run_models(name, aligned, calib_seconds, protocol)
+    rate_hz = _model_rate_hz(name, models_dir)
+    used = protocol if calib_seconds > 0 or protocol is Protocol.NONE else None
+    for a, est in zip(aligned, ests):
+        # the row names its method: its warning does not (the run-level copy, for a job's `warnings`,
+        # does; `orinet evaluate` prints it once)
+        warn = rate_warning(1.0 / median_dt_s(a.t_ns), rate_hz, f"{a.name}")
+        est = np.asarray(est, dtype=float)
+        if est.shape != a.quat_gt_wxyz.shape:
+            raise ConfigError(f"{name}: estimate {est.shape} for {a.name}, expected {a.quat_gt_wxyz.shape}")
+        est = first_state_align(est, a.quat_gt_wxyz)
+        yield a.name, _Run(metrics.score(est, a.quat_gt_wxyz), est, calib_seconds, used,
+                           [*a.warnings, *([warn] if warn else [])], warning=None if warn is None else f"{name}: {warn}")
+
+
+def _classical_runs(name: str, aligned: list[AlignedSequence], calib_seconds: float, tuned_gains, cals: dict,
+                    protocol: Protocol, pending: dict):
+    """(sequence, run) of a catalogue method over every sequence (from the pool when it ran there)."""
+    spec = catalogue.get(name)
+    gains = catalogue.gains_for(spec, tuned_gains)
+    for a in aligned:
+        if (name, a.name) in pending:
+            est = pending.pop((name, a.name)).result()
+        else:
+            est = _run_classical(name, a, calib_seconds, gains, cals.get(a.name), protocol)
+        yield a.name, _Run(metrics.score(est, a.quat_gt_wxyz), est, calib_seconds if spec.calibrated else None,
+                           protocol if spec.calibrated else None, a.warnings, attitude_only=spec.attitude_only)
+
+
+def _external_run(ext_name: str, folder: Path, seq: Sequence) -> _Run:
+    """An estimate file `FOLDER/<sequence>.csv` scored against `seq` (`score_estimate`); no row without one."""
+    path = folder / f"{seq.name}.csv"
+    if not path.is_file():
+        return _Run(None, None, None, None, [], warning=f"{ext_name}: no {path.name} in {folder}; {seq.name} has no "
+                    f"{ext_name} row")
+    return _Run(score_estimate(est_io.read_estimate_csv(path), seq), None, None, None, list(seq.warnings))
 
 
 class Align(StrEnum):

@@ -14,7 +14,7 @@ gyro noise layer and dropout act only in train mode):
     (ŵ_t, ŵ_{t−1}, T, Q_{s−1} repeated along the window; a fifth for accel), slow fusion by
     concatenation, two bidirectional LSTMs, time-distributed dense fc_units → 4 (tanh between),
     target un-scaling. Dropout after the channel stage and after each fused LSTM (`set_dropout`).
-    Then the model variant (`cfg.variant`, a class of `training.variants`) turns that output into the
+    Then the model variant (`cfg.variant`, a class of `training.networks.variants`) turns that output into the
     increments: `paper` returns it as is; `residual` adds the exact gyro-integration increments to it
     (the last dense layer initialised at zero); `tilt` adds integration with accelerometer tilt
     feedback (world up = +z of the state's frame). The variant also adds its own layers or buffers.
@@ -46,7 +46,7 @@ from torch import nn
 from service.core.gates import Gate
 from service.errors import ConfigError, ModelError
 from training.config import ModelConfig
-from training.variants import variant_for
+from training.networks.variants import variant_for
 
 CHECKPOINT_FORMAT = "orinet-checkpoint"
 CHECKPOINT_VERSION = 1

@@ -19,7 +19,7 @@ What is learned, on the training split only:
    each fold refits R_a without the held-out flight and scores the whole held-out flight.
 
 `tilt_filter` is the numpy surrogate of the graph used for that choice (the graph itself,
-`training.model.tilt_increments`, runs in the engine: N overlapping windows per step, fused). The
+`training.networks.model.tilt_increments`, runs in the engine: N overlapping windows per step, fused). The
 surrogate's ā_k is the triangular mean over samples k−N+1 … k+N−1 of the corrected accelerometer,
 which is what the average of the N windows' means containing step k amounts to.
 """
@@ -207,8 +207,8 @@ def write_tilt_checkpoint(out_dir, seqs: list[AlignedSequence], rotvec: np.ndarr
     import torch  # here, with the network and its windows: the rest of this module is numpy and scipy
 
     from training.config import TrainConfig, model_config
-    from training.model import build_model, save_checkpoint
-    from training.windows import Segment, WindowSet, fit_scaling
+    from training.networks.model import build_model, save_checkpoint
+    from training.networks.windows import Segment, WindowSet, fit_scaling
 
     out_dir = Path(out_dir)
     rate_hz = float(np.median([_rate_hz(a.t_ns) for a in seqs]))
@@ -250,7 +250,7 @@ def fit_run(
     progress: bool = True,
 ) -> dict:
     """`orinet train --variant tilt`: fit R_a, choose (calibration length, k, σ) by leave-one-out on the
-    training sequences, and write RUN_DIR/best.pt (the checkpoint format of `training.model`) and
+    training sequences, and write RUN_DIR/best.pt (the checkpoint format of `training.networks.model`) and
     RUN_DIR/report.json. The LSTM correction stays at its zero initialisation (docs/methods.md "Decisions (and why)": the learned
     part of this variant is the alignment and the gains). Never reads the test list."""
     from training.report import write_report
@@ -272,7 +272,7 @@ def fit_run(
     rotvec = accel_alignment(seqs)
     validation = {
         "rule": "leave-one-sequence-out over the training sequences, whole held-out flights, mean θ_D "
-                "(surrogate filter training.tilt.tilt_filter, closed-form bias over the calibration segment)",
+                "(surrogate filter training.filters.tilt.tilt_filter, closed-form bias over the calibration segment)",
         "calibration_seconds": best_cs,
         "loo_mean_deg": chosen["loo_mean_deg"],
         "loo_per_sequence_deg": chosen["loo_per_sequence_deg"],

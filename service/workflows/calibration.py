@@ -36,13 +36,11 @@ import numpy as np
 
 from service.core import catalogue
 from service.core import quaternion as quat
-from service.core.alignment import AlignedSequence
 from service.core.engine import Engine, WindowModel
 from service.core.ga import NARROW_RANGE_RAD_S, PAPER_RANGE_RAD_S, GaConfig, GaResult, minimise_batch
 from service.core.gates import Gate
-from service.core.segment import up_at_rest, with_rest_offset
+from service.core.segment import CalibrationSegment, up_at_rest, with_rest_offset
 from service.core.streaming import Samples
-from service.core.types import GroundTruth, ImuData
 from service.errors import CalibrationError
 
 DEFAULT_SECONDS = 5.0  # the paper calibrates on the first 5 s
@@ -54,79 +52,6 @@ class CalibrationMethod(str, Enum):
 
     GA = "ga"  # the paper's GA through the model (`calibrate`)
     CLOSED_FORM = "closed-form"  # at rest `segment.rest_bias`; along ground truth `segment.closed_form_bias`
-
-
-@dataclass(frozen=True)
-class CalibrationSegment:
-    """IMU samples with the orientation known at each: t_ns (K,) int64; gyro_rad_s (K, 3);
-    accel_m_s2 (K, 3) or None; quat_known_wxyz (K, 4) unit, body→world."""
-
-    t_ns: np.ndarray
-    gyro_rad_s: np.ndarray
-    quat_known_wxyz: np.ndarray
-    accel_m_s2: np.ndarray | None = None
-    source: str = "segment"
-
-    def __len__(self) -> int:
-        return len(self.t_ns)
-
-    @property
-    def duration_s(self) -> float:
-        return float(self.t_ns[-1] - self.t_ns[0]) * 1e-9 if len(self) else 0.0  # ns → s
-
-    @staticmethod
-    def at_rest(imu: ImuData, q0_wxyz: np.ndarray, source: str = "segment") -> CalibrationSegment:
-        """A stationary segment with known orientation q0 (the same at every sample)."""
-        q0 = np.asarray(q0_wxyz, dtype=float)
-        if q0.shape != (4,) or not np.all(np.isfinite(q0)) or np.linalg.norm(q0) < 1e-6:
-            raise CalibrationError(f"q0 must be 4 finite numbers w,x,y,z with a non-zero norm, got {q0_wxyz!r}")
-        q = np.repeat(quat.normalize(q0)[None, :], len(imu), axis=0)
-        return CalibrationSegment(imu.t_ns, imu.gyro_rad_s, q, imu.accel_m_s2, source)
-
-    @staticmethod
-    def from_groundtruth(imu: ImuData, gt: GroundTruth, source: str = "segment") -> CalibrationSegment:
-        """The IMU samples inside the ground-truth span, with ground truth slerp-interpolated to them."""
-        inside = (imu.t_ns >= gt.t_ns[0]) & (imu.t_ns <= gt.t_ns[-1])
-        if np.count_nonzero(inside) < 2:
-            raise CalibrationError(
-                f"{source}: the ground truth [{gt.t_ns[0]}, {gt.t_ns[-1]}] ns covers fewer than 2 IMU samples"
-            )
-        t = imu.t_ns[inside]
-        q = quat.make_continuous(quat.interpolate(gt.t_ns, quat.make_continuous(gt.quat_wxyz), t))
-        return CalibrationSegment(t, imu.gyro_rad_s[inside], q, imu.accel_m_s2[inside], source)
-
-    @staticmethod
-    def from_aligned(aligned: AlignedSequence, seconds: float) -> CalibrationSegment:
-        """The first `seconds` of an aligned sequence (ground truth at every sample)."""
-        head = aligned.head(seconds)
-        return CalibrationSegment(head.t_ns, head.gyro_rad_s, head.quat_gt_wxyz, head.accel_m_s2, aligned.name)
-
-    def head(self, seconds: float | None) -> CalibrationSegment:
-        """The samples within the first `seconds` (t − t0 ≤ seconds); None = all."""
-        if seconds is None:
-            return self
-        if not seconds > 0:
-            raise CalibrationError(f"calibration seconds must be > 0, got {seconds}")
-        k = int(np.searchsorted(self.t_ns, self.t_ns[0] + round(seconds * 1e9), side="right"))
-        acc = None if self.accel_m_s2 is None else self.accel_m_s2[:k]
-        return replace(self, t_ns=self.t_ns[:k], gyro_rad_s=self.gyro_rad_s[:k], quat_known_wxyz=self.quat_known_wxyz[:k],
-                       accel_m_s2=acc)
-
-    def check(self, window_n: int, needs_accel: bool) -> None:
-        k = len(self.t_ns)
-        if k < window_n + 1:
-            raise CalibrationError(
-                f"{self.source}: {k} samples are too few to calibrate; need at least a window + 1 "
-                f"({window_n + 1} samples); a few seconds of samples is usual"
-            )
-        if self.gyro_rad_s.shape != (k, 3) or self.quat_known_wxyz.shape != (k, 4):
-            raise CalibrationError(f"{self.source}: gyro must be ({k}, 3) and the known quaternions ({k}, 4)")
-        if not (np.all(np.isfinite(self.gyro_rad_s)) and np.all(np.isfinite(self.quat_known_wxyz))):
-            raise CalibrationError(f"{self.source}: the segment holds non-finite values")
-        if np.any(np.diff(self.t_ns) <= 0):
-            raise CalibrationError(f"{self.source}: timestamps must increase strictly")
-        if needs_accel and self.accel_m_s2 is None:
-            raise CalibrationError(f"{self.source}: this model needs the accelerometer, the segment has none")
 
 
 @dataclass

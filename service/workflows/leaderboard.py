@@ -1,6 +1,6 @@
 """Which method is most accurate, from a measured results file — so the service can say so.
 
-`models/RESULTS.json` is written by `python -m service.leaderboard write` from real `orinet evaluate`
+`models/RESULTS.json` is written by `python -m service.workflows.leaderboard write` from real `orinet evaluate`
 runs on the EuRoC test split (docs/results.md's tables and the README's summary come from it). It holds the
 mean rows (`sequence == "mean"`) of every method. Nothing here is hard-coded: with no file there is
 no advice.
@@ -64,7 +64,7 @@ def _mean_rows_by_protocol(models_dir: Path) -> dict[str, dict[str, dict]] | Non
                 out.setdefault(r.get("protocol", Protocol.GT.value), {})[r["method"]] = r
         return out
     except (ValueError, KeyError, TypeError, AttributeError) as exc:
-        raise ConfigError(f"{path} is not a valid results file ({exc}); rewrite it: python -m service.leaderboard write") from None
+        raise ConfigError(f"{path} is not a valid results file ({exc}); rewrite it: python -m service.workflows.leaderboard write") from None
 
 
 def load_mean_rows(models_dir: Path, protocol: str = Protocol.GT.value) -> dict[str, dict] | None:

@@ -1,6 +1,6 @@
 """OriNet's model variants as classes: each knows its graph, its export inputs and its card fields.
 
-A variant decides how the LSTM part of OriNet (`training.model.OriNet`) turns the output of its LSTM
+A variant decides how the LSTM part of OriNet (`training.networks.model.OriNet`) turns the output of its LSTM
 stack into a window's N increments, which inputs its `lstm.onnx` takes, and what it writes on the model
 card. `OriNet` asks its variant (`variant_for(cfg.variant)`) while it is built and in `forward`;
 `export.onnx_export` asks it for the input names, the card fields and the card's notes. What the
@@ -15,8 +15,8 @@ fields it reads) is its spec, `service.core.models.VARIANT_SPECS`, which each cl
   the first increment is taken against the given Q_{s−1} itself (so a slightly non-unit running state
   is pulled back to unit norm): `integration_increments`.
 - `tilt` (`TiltVariant`): as `residual`, with the accelerometer tilt feedback of `tilt_increments` added
-  to the rate of every step (learned accelerometer alignment R_a, gain k, gate σ: `training.tilt`); the
-  world up is +z of the state's frame (the engine's caller rotates the frame: `service.model_eval`). Its
+  to the rate of every step (learned accelerometer alignment R_a, gain k, gate σ: `training.filters.tilt`); the
+  world up is +z of the state's frame (the engine's caller rotates the frame: `service.workflows.model_runs`). Its
   LSTM correction stays at its zero initialisation (fitted, not trained: `orinet train --variant tilt`).
 
 Adding a variant: a `Variant` member and its `VariantSpec` in `service/core/models.py`, a subclass here
@@ -36,7 +36,7 @@ from service.errors import ConfigError
 
 if TYPE_CHECKING:
     from training.config import ModelConfig
-    # not `training.model`, which imports this module: the networks a variant is handed (`OriNet`, `DQNet`)
+    # not `training.networks.model`, which imports this module: the networks a variant is handed (`OriNet`, `DQNet`)
     # are typed as the `nn.Module`s they are, so there is no import circle, not even a type-only one
     # (tests/test_layers.py)
 
@@ -113,7 +113,7 @@ def tilt_increments(
     its loop `service.core.tilt_kernel.steps_python`) with no low-pass (τ = 0) fed the window's mean ā, the
     world up +z and the gyro already corrected: pinned to it to rounding over a window by
     tests/test_tilt_reference.py (`test_the_tilt_variants_graph_is_the_reference_recursion_over_a_window`); the
-    exported graph in the engine is pinned to `training.tilt.tilt_filter` (the reference streamer fed ā) by
+    exported graph in the engine is pinned to `training.filters.tilt.tilt_filter` (the reference streamer fed ā) by
     tests/test_tilt.py (`test_shipped_tilt_model_in_the_engine_is_the_surrogate_filter_on_euroc`, EuRoC data).
     """
     a = (accel_m_s2 @ align.T).mean(dim=1)  # (B, 3)

@@ -1,6 +1,6 @@
 """Tune the calibrated classical filters' gains once, on the training split, and write them down.
 
-Run: `.venv/bin/python -m service.tuning` (about 2–4 min on 2 cores). Options: `--data DIR` (EuRoC root,
+Run: `.venv/bin/python -m service.workflows.tuning` (about 2–4 min on 2 cores). Options: `--data DIR` (EuRoC root,
 default `$ORINET_EUROC` or `<repo>/../shared/data/euroc`), `--calib-seconds 2`, `--out FILE` (default
 `service/core/tuned_gains.json`), `--methods m1,m2` (a subset; the others keep their entries).
 
@@ -69,7 +69,7 @@ def tune(method: str, aligned: list[AlignedSequence], calib_seconds: float) -> d
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m service.tuning", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m service.workflows.tuning", description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=paths.euroc_root(), help="EuRoC root with split.json")
     parser.add_argument("--calib-seconds", type=float, default=2.0)
     parser.add_argument("--out", type=Path, default=paths.tuned_gains_path())
@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{m}: best {entries[m]['gains']} → {entries[m]['train_mean_deg']:.3f}° train mean", file=sys.stderr)
     doc = {
         "created": dt.date.today().isoformat(),
-        "command": " ".join(["python -m service.tuning", *(argv if argv is not None else sys.argv[1:])]),
+        "command": " ".join(["python -m service.workflows.tuning", *(argv if argv is not None else sys.argv[1:])]),
         "split": "train",
         "sequences": names,
         "calib_seconds": args.calib_seconds,
