@@ -128,7 +128,9 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
                f"these recordings through whole rollouts; it won by leave-one-recording-out against the tuned "
                f"classical candidates (training.filters.recipe)" if learned else
                f"classical: the recipe's winner on these recordings was {method!r} with gains {gains}; no network "
-               f"beat it on held-out recordings (training.filters.recipe)"),
+               f"beat it on held-out recordings (training.filters.recipe)")
+              + (f". Why: {recipe['record']['noise']['reason']}" if (recipe['record'].get('noise') or {}).get('reason')
+                 else ""),
         extra={"classical": {"method": method, "gains": gains}, "learned": learned, "source_run": str(src),
                "exported_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                **({IMU_BLOCK: imu_block} if imu_block is not None else {})},

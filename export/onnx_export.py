@@ -78,6 +78,8 @@ def card_notes(training: dict, variant: ModelVariant) -> str:
     if isinstance(recipe, dict) and recipe.get("winner"):
         notes += (f" Chosen by the own-IMU recipe (training.filters.recipe): {recipe['winner']} won by leave-one-recording-out "
                   f"against the tuned classical candidates.")
+        if (recipe.get("noise") or {}).get("reason"):
+            notes += f" Why: {recipe['noise']['reason']}."
     return notes
 
 

@@ -68,7 +68,12 @@ def test_the_three_commands_on_a_new_imu(user_root, tmp_path, monkeypatch, capsy
     learned = ("tilt", "tilt-noalign", "learned-filter", "learned-vqf")
     assert set(v) == {*("sins-tilt", "madgwick-calibrated", "mahony-calibrated", "aqua-calibrated",
                         "vqf-calibrated", "fusion-calibrated", "vqf"), *learned}
-    assert recipe["winner"] == min(v, key=v.get)
+    # the winner: the best of those the noise rule admits (the calibrated classical candidates, and the
+    # others only where they beat the best of those by more than the noise of the held-out pieces)
+    noise = recipe["noise"]
+    eligible = {c for c, x in noise["candidates"].items() if x["eligible"]}
+    assert set(noise["candidates"]) == set(v) and eligible >= {"sins-tilt", "vqf-calibrated"}
+    assert recipe["winner"] == min(eligible, key=v.get) and noise["reason"]
     assert recipe["learned"] == (recipe["winner"] in learned)
     assert card.get("learned", card["variant"] != "classical") == recipe["learned"]
     assert card["training"]["sequences"] == ["A", "B", "C"]  # only the named recordings were read

@@ -33,7 +33,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "recording under --data when it has no split.json)")
     p.add_argument("--epochs", type=int, default=None, help="maximum epochs of the LSTM stage")
     p.add_argument("--max-minutes", type=float, default=None,
-                   help="wall-clock budget of a network's training run (default 45)")
+                   help="wall-clock budget: of a network's training run (default 45); of the recipe (default none: "
+                        "every candidate runs; with a budget, a candidate starts only while it is left)")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="the recipe: processes for its classical candidates, beside the learned ones (default 1)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--variant", choices=[v.value for v in Variant if v is not Variant.CLASSICAL], default=None,
                    help="train this variant only: paper | residual | tilt (tilt: fitted alignment and gains, implies "
@@ -64,7 +67,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 # rather than silently doing nothing.
 _COMMON = {"data", "out", "sequences", "seed", "no_progress"}
 _APPLIES = {
-    "the recipe": _COMMON | {"calib_seconds", "learned_iterations"},
+    "the recipe": _COMMON | {"calib_seconds", "learned_iterations", "max_minutes", "jobs"},
     "--variant tilt": _COMMON | {"preset", "variant"},
     "a network's training": _COMMON | {"preset", "variant", "epochs", "max_minutes", "table_iii", "noise_density",
                                        "use_accel", "batch_size", "batches_per_epoch", "patience", "lr",
@@ -83,8 +86,7 @@ def check_flags(args: argparse.Namespace) -> None:
     stray = [k for k in given if k not in _APPLIES[procedure]]
     if stray:
         flags = ", ".join("--" + k.replace("_", "-") for k in stray)
-        hint = (" (the recipe runs every candidate to the end; pass --variant paper|residual to train a network)"
-                if procedure == "the recipe" else "")
+        hint = (" (pass --variant paper|residual to train a network)" if procedure == "the recipe" else "")
         raise ConfigError(f"{flags} {'does' if len(stray) == 1 else 'do'} not apply to {procedure}{hint}")
 
 
@@ -100,8 +102,14 @@ def run(args: argparse.Namespace) -> int:
         iterations = LEARNED_ITERATIONS if args.learned_iterations is None else args.learned_iterations
         if iterations < 0:
             raise ConfigError(f"--learned-iterations must be ≥ 0, got {iterations}")
+        if args.max_minutes is not None and not args.max_minutes > 0:
+            raise ConfigError(f"--max-minutes must be positive, got {args.max_minutes}")
+        jobs = 1 if args.jobs is None else args.jobs
+        if jobs < 1:
+            raise ConfigError(f"--jobs must be ≥ 1, got {jobs}")
         recipe_run(Path(args.out), data, seqs, calib_seconds=args.calib_seconds, seed=args.seed,
-                   progress=not args.no_progress, learned_iterations=iterations)
+                   progress=not args.no_progress, learned_iterations=iterations, max_minutes=args.max_minutes,
+                   jobs=jobs)
         return 0
     if args.variant == Variant.TILT:
         # no gradient training: alignment and gains fitted, chosen by leave-one-out (training.filters.tilt)

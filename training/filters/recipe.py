@@ -40,6 +40,7 @@ classical candidates, compared fold by fold, are what stop such a fit from being
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import time
 from collections.abc import Callable
@@ -357,13 +358,86 @@ def rest_offset(result: CandidateResult, seqs: list[AlignedSequence], calib_seco
             "per_recording_rad_s": {a.name: [float(v) for v in di] for a, di in zip(seqs, d, strict=True)}}
 
 
+# The noise rule. A held-out recording is scored again in pieces of `PIECE_SECONDS` (the last one takes
+# the remainder when it is shorter than half a piece), each from its own first state with its own
+# calibration window (the benchmark's, the first `calib_seconds` of the piece), with the parameters the
+# fold chose without that recording. Each candidate's pieces give a mean and its standard error; the
+# difference to the best calibrated classical candidate, piece by piece (the same pieces), gives a
+# paired mean and standard error. A learned or uncalibrated candidate may win only when it beats the
+# best calibrated classical one by more than `NOISE_Z` standard errors of that difference; otherwise the
+# classical one is the safer choice. Why pieces: with three recordings, a whole-recording figure rests on
+# three 2 s calibration windows, and on TUM-VI that noise ranked a learned VQF first (0.877° against
+# vqf-calibrated's 2.236°) where, on three rooms kept aside, vqf-calibrated was better (1.11° against 1.74°).
+PIECE_SECONDS = 40.0
+NOISE_Z = 2.0
+
+
+def pieces(a: AlignedSequence, seconds: float = PIECE_SECONDS) -> list[AlignedSequence]:
+    """`a` cut into consecutive pieces of `seconds` (named `NAME@k`); a last piece under half of
+    `seconds` is joined to the one before it."""
+    t = a.t_ns - a.t_ns[0]
+    edges = list(range(0, int(t[-1]) + 1, round(seconds * 1e9)))
+    starts = [int(np.searchsorted(t, e)) for e in edges]
+    if len(starts) > 1 and (t[-1] - t[starts[-1]]) < 0.5 * seconds * 1e9:
+        starts.pop()
+    bounds = [*starts, len(t)]
+    return [AlignedSequence(f"{a.name}@{k}", a.t_ns[i:j], a.gyro_rad_s[i:j], a.accel_m_s2[i:j], a.quat_gt_wxyz[i:j],
+                            a.warnings) for k, (i, j) in enumerate(itertools.pairwise(bounds))]
+
+
+def piece_scores(result: CandidateResult, seqs: list[AlignedSequence], calib_seconds: float,
+                 seconds: float = PIECE_SECONDS) -> dict[str, list[float]]:
+    """recording → θ_D mean (°) of each of its pieces, run with the parameters its fold chose
+    (`result.chosen`), each piece from its ground-truth first state with its own `gt` calibration."""
+    out: dict[str, list[float]] = {}
+    for a in seqs:
+        params = result.chosen[a.name]
+        rv = _alignment_of(result, params)
+        out[a.name] = [_theta_mean_deg(_run_under(result, params, piece, calibrate(piece, Protocol.GT, calib_seconds, rv),
+                                                  calib_seconds), piece) for piece in pieces(a, seconds)]
+    return out
+
+
+def noise_rule(scores: dict[str, dict[str, list[float]]], calibrated_classical: set[str],
+               z: float = NOISE_Z) -> dict:
+    """The choice among candidates from their piece scores (`piece_scores`, the same recordings and
+    pieces for every candidate): per candidate the mean over pieces and its standard error, and the paired
+    difference to the best calibrated classical candidate (mean and standard error over pieces). Eligible:
+    that classical candidate, the other calibrated classical ones, and any other candidate whose
+    difference is below −z standard errors. Returns {"reference", "z", "pieces", "candidates": {name:
+    {mean_deg, se_deg, diff_deg, diff_se_deg, eligible}}}."""
+    flat = {c: np.concatenate([np.asarray(v, dtype=float) for _, v in sorted(per.items())]) for c, per in scores.items()}
+    n = {len(v) for v in flat.values()}
+    if len(n) != 1:
+        raise ConfigError(f"the candidates were scored on different pieces ({sorted(n)})")
+    count = n.pop()
+    if not calibrated_classical & set(flat):
+        raise ConfigError("the noise rule needs a calibrated classical candidate to compare with")
+
+    def se(x: np.ndarray) -> float:
+        return float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("inf")
+
+    ref = min((c for c in flat if c in calibrated_classical), key=lambda c: float(np.mean(flat[c])))
+    out = {}
+    for c, v in flat.items():
+        d = v - flat[ref]
+        diff, diff_se = float(np.mean(d)), (0.0 if c == ref else se(d))
+        out[c] = {"mean_deg": float(np.mean(v)), "se_deg": se(v), "diff_deg": diff, "diff_se_deg": diff_se,
+                  "eligible": c in calibrated_classical or diff < -z * diff_se}
+    return {"reference": ref, "z": z, "pieces": count, "candidates": out}
+
+
 def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classical=RECIPE_CLASSICAL,
                log: Callable[[str], None] = print, learned: bool = True, learned_iterations: int = LEARNED_ITERATIONS,
-               uncalibrated: dict[str, dict[str, list]] | None = None) -> dict:
+               uncalibrated: dict[str, dict[str, list]] | None = None, max_minutes: float | None = None,
+               jobs: int = 1) -> dict:
     """Every candidate by leave-one-recording-out; returns {"winner", "learned", "validation", "candidates"}.
     `classical`: the classical candidates; `uncalibrated`: methods without a calibration and their grids
     (None: `RECIPE_UNCALIBRATED`; {} for none); `learned`: whether the learned ones run too
-    (`learned_iterations`: the learned filter's Levenberg–Marquardt iterations per fit; 0 leaves it out)."""
+    (`learned_iterations`: the learned filter's Levenberg–Marquardt iterations per fit; 0 leaves it out).
+    `max_minutes`: the budget; a candidate is started only while it is left (the first calibrated classical
+    candidate always runs: the floor), and those not started are named in `not_run`. `jobs` > 1: the
+    classical candidates run in that many processes beside the learned ones (the same figures)."""
     uncalibrated = RECIPE_UNCALIBRATED if uncalibrated is None else uncalibrated
     if len(seqs) < 2:
         raise ConfigError(f"the recipe validates by leaving one recording out: give at least 2 recordings, "
@@ -373,13 +447,45 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
         f"calibration (measured − true rate)")
     cals = [calibrate(a, Protocol.GT, calib_seconds) for a in seqs]
     rests = _rest_calibrations(seqs, calib_seconds)
-    results = [classical_candidate(m, seqs, cals, calib_seconds, log) for m in classical]
-    results += [classical_candidate(m, seqs, cals, calib_seconds, log, grid=g) for m, g in uncalibrated.items()]
+    deadline = None if max_minutes is None else t0 + 60.0 * max_minutes
+    not_run: list[str] = []
+
+    def budget_left(name: str, first: bool = False) -> bool:
+        if first or deadline is None or time.perf_counter() < deadline:
+            return True
+        not_run.append(name)
+        log(f"  {name}: not run (the --max-minutes {max_minutes:g} budget is spent)")
+        return False
+
+    tasks = [(m, None) for m in classical] + list(uncalibrated.items())
+    pool = None
+    if jobs > 1 and len(tasks) > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        pool = ProcessPoolExecutor(max_workers=jobs - 1 if learned else jobs,
+                                   mp_context=multiprocessing.get_context("fork"))
+        futures = [(m, pool.submit(classical_candidate, m, seqs, cals, calib_seconds, print, grid=g))
+                   for m, g in tasks]
+    else:
+        futures = []
+        results = [classical_candidate(m, seqs, cals, calib_seconds, log, grid=g)
+                   for k, (m, g) in enumerate(tasks) if budget_left(m, first=k == 0)]
+    learned_results = []
     if learned:
-        results += [tilt_candidate(seqs, calib_seconds, True, log), tilt_candidate(seqs, calib_seconds, False, log)]
-        results.append(learned_vqf_candidate(seqs, calib_seconds, log))
+        makers = [(TILT, lambda: tilt_candidate(seqs, calib_seconds, True, log)),
+                  (TILT_NOALIGN, lambda: tilt_candidate(seqs, calib_seconds, False, log)),
+                  (LEARNED_VQF, lambda: learned_vqf_candidate(seqs, calib_seconds, log))]
         if learned_iterations > 0:
-            results.append(learned_filter_candidate(seqs, calib_seconds, log, learned_iterations, rests))
+            makers.append((LEARNED_FILTER, lambda: learned_filter_candidate(seqs, calib_seconds, log,
+                                                                            learned_iterations, rests)))
+        learned_results = [make() for name, make in makers if budget_left(name)]
+    if pool is not None:
+        try:
+            results = [f.result() for _, f in futures]
+        finally:
+            pool.shutdown(cancel_futures=True)
+    results = results + learned_results
     # The rank. With a rest in every recording, a deployed user's case counts as much as the benchmark's:
     # candidates are ranked by the mean of their gt and rest leave-one-out figures (rest: with the offset
     # each learns, when it helps on held-out recordings). Without rests, by the gt figure alone.
@@ -400,7 +506,31 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
         rd = rest_deg(r)
         return r.mean_deg if rd is None or not offsets else 0.5 * (r.mean_deg + rd)
 
-    best = min(results, key=rank)
+    # The noise rule (`noise_rule`): only the calibrated classical candidates and those that beat the best
+    # of them by more than the noise measured on the held-out pieces may win; among those, the rank.
+    log(f"recipe: scoring every candidate on the held-out recordings in pieces of {PIECE_SECONDS:g} s")
+    noise = noise_rule({r.name: piece_scores(r, seqs, calib_seconds) for r in results}, set(classical))
+    noise["piece_seconds"] = PIECE_SECONDS
+    eligible = [r for r in results if noise["candidates"][r.name]["eligible"]]
+    best = min(eligible, key=rank)
+    unruled = min(results, key=rank)
+    ref = noise["reference"]
+    kind = "learned" if best.learned else "classical"
+    if unruled.name != best.name:
+        c = noise["candidates"][unruled.name]
+        reason = (f"{unruled.name} ranked first ({unruled.mean_deg:.3f}° leave-one-out) but on {noise['pieces']} held-out "
+                  f"pieces its difference to {ref} is {c['diff_deg']:+.3f}° ± {c['diff_se_deg']:.3f}° (paired standard "
+                  f"error), not below −{noise['z']:g} standard errors: {best.name} ({kind}), the best ranked of the "
+                  "eligible, ships")
+    elif best.name in classical:
+        reason = f"{best.name} ranked first and is a calibrated classical candidate: it ships"
+    else:
+        c = noise["candidates"][best.name]
+        reason = (f"{best.name} ({kind}) ranked first, and on {noise['pieces']} held-out pieces its difference to "
+                  f"{ref} is {c['diff_deg']:+.3f}° ± {c['diff_se_deg']:.3f}°, below −{noise['z']:g} standard "
+                  "errors: it ships")
+    noise["reason"] = reason
+    log(f"recipe: {reason}")
     log(f"recipe: winner {best.name} ({'learned' if best.learned else 'classical'}), "
         f"{best.mean_deg:.4f}° leave-one-out mean θ_D"
         + (f", rest {rest_deg(best):.4f}°" if rest_deg(best) is not None else "")
@@ -414,7 +544,11 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
         "validation_rest": {r.name: round(rest_deg(r), 4) for r in results if rest_deg(r) is not None},
         "rank": "mean of gt and rest" if offsets else "gt",
         "rule": "leave one recording out: parameters chosen on the others, the held-out recording scored "
-                "whole (mean θ_D, first-state aligned, every sample); mean over folds",
+                "whole (mean θ_D, every sample); mean over folds; a learned or uncalibrated candidate wins only "
+                f"when it beats the best calibrated classical one on the held-out recordings scored in pieces of "
+                f"{PIECE_SECONDS:g} s by more than {NOISE_Z:g} paired standard errors",
+        "noise": noise,
+        "not_run": not_run,
         "calib_seconds": calib_seconds,
         "recordings": [a.name for a in seqs],
         "candidates": {r.name: r.to_dict() for r in results},
@@ -448,11 +582,24 @@ def fold_table(recipe: dict) -> str:
                      f"| {cand}{' (learned)' if r['learned'] else ''} | " + " | ".join(cells)
                      + f" | **{r['mean_deg']:.3f}** | – |")
     lines.append(f"\nwinner: {recipe['winner']} (ranked by {recipe.get('rank', 'gt')})")
+    noise = recipe.get("noise")
+    if noise:
+        lines += ["", (f"The held-out recordings in pieces of {noise['piece_seconds']:g} s ({noise['pieces']} pieces, "
+                       f"each from its own first state with its own {recipe['calib_seconds']:g} s calibration): mean "
+                       f"θ_D ± standard error, and the paired difference to {noise['reference']}; a learned or "
+                       f"uncalibrated candidate is eligible when that difference is below −{noise['z']:g} standard "
+                       "errors."), "",
+                  "| candidate | pieces mean ± SE (°) | − " + noise["reference"] + " (°) | eligible |", "|---|---|---|---|"]
+        for cand, c in sorted(noise["candidates"].items(), key=lambda kv: kv[1]["mean_deg"]):
+            lines.append(f"| {cand} | {c['mean_deg']:.3f} ± {c['se_deg']:.3f} | {c['diff_deg']:+.3f} ± "
+                         f"{c['diff_se_deg']:.3f} | {'yes' if c['eligible'] else 'no'} |")
+        lines.append(f"\n{noise['reason']}")
     return "\n".join(lines)
 
 
 def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_seconds: float = 2.0, seed: int = 0,
-               progress: bool = True, learned_iterations: int = LEARNED_ITERATIONS) -> dict:
+               progress: bool = True, learned_iterations: int = LEARNED_ITERATIONS, max_minutes: float | None = None,
+               jobs: int = 1) -> dict:
     """`orinet train` without a variant: run the recipe over the recordings and write its winner into
     RUN_DIR (`best.pt` for a learned winner, `classical.json` for a classical one), `report.json` and
     `recipe.md` (the leave-one-out table). Reads only the named recordings (`training_names`).
@@ -465,10 +612,12 @@ def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_sec
     names = training_names(data_root, sequences)
     seqs = load_aligned(data_root, names)
     # One line per candidate with its result (there is no bar to hide): printed with --no-progress too.
-    recipe = run_recipe(seqs, calib_seconds, log=lambda msg: print(msg, flush=True), learned_iterations=learned_iterations)
+    recipe = run_recipe(seqs, calib_seconds, log=lambda msg: print(msg, flush=True), learned_iterations=learned_iterations,
+                        max_minutes=max_minutes, jobs=jobs)
     record = {"winner": recipe["winner"], "learned": recipe["learned"], "validation": recipe["validation"],
               "validation_rest": recipe["validation_rest"], "rank": recipe["rank"],
-              "rule": recipe["rule"], "calib_seconds": calib_seconds,
+              "rule": recipe["rule"], "calib_seconds": calib_seconds, "noise": recipe["noise"],
+              "not_run": recipe["not_run"],
               "rest_bias_offset": {k: v for k, v in recipe["rest_bias_offset"].items()
                                    if k in ("learned", "offset_rad_s", "rest_validation_deg", "reason")}}
     offset = recipe["rest_bias_offset"].get("offset_rad_s")

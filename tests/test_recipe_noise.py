@@ -1,0 +1,140 @@
+"""The recipe's noise rule (`training.filters.recipe.noise_rule`): held-out recordings scored in pieces, a
+learned or uncalibrated candidate eligible only when it beats the best calibrated classical one by more
+than `NOISE_Z` paired standard errors. Hand-computed cases for the pieces and the rule; on simulated
+recordings with a known answer, the learned VQF is chosen where a gyro scale error is there to learn and
+the classical filter where there is none."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.core import simulate as sim
+from service.core.alignment import align_sequence
+from service.core.segment import Protocol, calibrate
+from service.core.types import GroundTruth, ImuData, Sequence
+from service.errors import ConfigError
+from training.filters.recipe import (
+    NOISE_Z,
+    classical_candidate,
+    learned_vqf_candidate,
+    noise_rule,
+    piece_scores,
+    pieces,
+)
+
+
+def _aligned(seconds: float, rate_hz: float = 100.0, seed: int = 1):
+    return align_sequence(sim.simulate(sim.SmoothMotion(rest_s=1.0), duration_s=seconds, rate_hz=rate_hz, seed=seed,
+                                       name=f"R{seed}"))
+
+
+def test_pieces_cut_forty_seconds_and_join_a_short_tail():
+    a = _aligned(100.0)  # 0 … 100 s at 100 Hz: 10001 samples
+    ps = pieces(a, 40.0)
+    assert [p.name for p in ps] == ["R1@0", "R1@1", "R1@2"]  # the 20 s tail is half a piece: kept
+    assert [len(p) for p in ps] == [4000, 4000, 2001]
+    b = _aligned(95.0)
+    assert [len(p) for p in pieces(b, 40.0)] == [4000, 5501]  # a 15 s tail joins the piece before it
+    assert sum(len(p) for p in pieces(b, 40.0)) == len(b)
+    np.testing.assert_array_equal(pieces(b, 40.0)[1].quat_gt_wxyz[0], b.quat_gt_wxyz[4000])
+    assert [len(p) for p in pieces(_aligned(30.0), 40.0)] == [3001]  # shorter than a piece: one
+
+
+def test_the_rule_by_hand():
+    """A: the calibrated reference (mean 1.05°; B is worse). L1 = A + (−0.3, +0.1, −0.2, 0): paired mean
+    −0.1°, std (ddof 1) √(0.1/3) = 0.18257, SE 0.091287: −0.1 is not below −2 SE = −0.18257, not eligible.
+    L2 = A − (0.3, 0.25, 0.35, 0.3): mean −0.3°, std √(0.005/3) = 0.040825, SE 0.020412: eligible."""
+    a = {"r1": [1.0, 1.2], "r2": [1.1, 0.9]}
+    scores = {
+        "A": a,
+        "B": {"r1": [2.0, 2.0], "r2": [2.0, 2.0]},
+        "L1": {"r1": [0.7, 1.3], "r2": [0.9, 0.9]},
+        "L2": {"r1": [0.7, 0.95], "r2": [0.75, 0.6]},
+    }
+    out = noise_rule(scores, {"A", "B"}, z=2.0)
+    c = out["candidates"]
+    assert out["reference"] == "A" and out["pieces"] == 4 and out["z"] == 2.0
+    assert c["A"]["mean_deg"] == pytest.approx(1.05) and c["A"]["diff_deg"] == 0.0 and c["A"]["eligible"]
+    assert c["A"]["se_deg"] == pytest.approx(np.sqrt(0.05 / 3) / 2)  # deviations ±0.05, ±0.15
+    assert c["B"]["eligible"] and c["B"]["diff_deg"] == pytest.approx(0.95)  # calibrated classical: always
+    assert c["L1"]["diff_deg"] == pytest.approx(-0.1) and c["L1"]["diff_se_deg"] == pytest.approx(0.0912871, rel=1e-5)
+    assert not c["L1"]["eligible"]
+    assert c["L2"]["diff_deg"] == pytest.approx(-0.3) and c["L2"]["diff_se_deg"] == pytest.approx(0.0204124, rel=1e-5)
+    assert c["L2"]["eligible"]
+    # a looser rule admits L1: −0.1 < −1 × 0.0913
+    assert noise_rule(scores, {"A", "B"}, z=1.0)["candidates"]["L1"]["eligible"]
+
+
+def test_the_rule_refuses_unequal_pieces_and_a_set_without_a_calibrated_classical_candidate():
+    with pytest.raises(ConfigError, match="different pieces"):
+        noise_rule({"A": {"r1": [1.0, 2.0]}, "L": {"r1": [1.0]}}, {"A"})
+    with pytest.raises(ConfigError, match="calibrated classical"):
+        noise_rule({"L": {"r1": [1.0, 2.0]}}, {"A"})
+
+
+def test_one_piece_is_the_whole_recording_scored_from_its_start():
+    """A recording shorter than a piece scored in pieces gives the candidate's own fold figure."""
+    seqs = [_aligned(30.0, seed=s) for s in (1, 2)]
+    cals = [calibrate(a, Protocol.GT, 2.0) for a in seqs]
+    res = classical_candidate("sins-tilt", seqs, cals, 2.0, log=lambda _m: None)
+    got = piece_scores(res, seqs, 2.0)
+    for a in seqs:
+        assert got[a.name] == [pytest.approx(res.folds[a.name], abs=1e-12)]
+
+
+def _scaled(seed: int, scale: tuple[float, float, float]) -> Sequence:
+    """A simulated IMU whose gyro reads diag(scale)⁻¹·ω (+ the simulator's bias and noise)."""
+    seq = sim.simulate(sim.SmoothMotion(rest_s=1.0), duration_s=90.0, rate_hz=100.0, seed=seed, name=f"S{seed}")
+    gyro = seq.imu.gyro_rad_s / np.asarray(scale)
+    g = seq.groundtruth
+    return Sequence(seq.name, ImuData(seq.imu.t_ns, gyro, seq.imu.accel_m_s2),
+                    GroundTruth(g.t_ns, g.quat_wxyz, g.position_m), [])
+
+
+def _choose(scale):
+    seqs = [align_sequence(_scaled(s, scale)) for s in (30, 31, 32)]
+    cals = [calibrate(a, Protocol.GT, 2.0) for a in seqs]
+    quiet = lambda _m: None  # noqa: E731
+    results = [classical_candidate(m, seqs, cals, 2.0, quiet) for m in ("sins-tilt", "vqf-calibrated")]
+    results.append(learned_vqf_candidate(seqs, 2.0, quiet))
+    return noise_rule({r.name: piece_scores(r, seqs, 2.0) for r in results}, {"sins-tilt", "vqf-calibrated"})
+
+
+@pytest.mark.slow
+def test_a_gyro_scale_error_is_learned_and_passes_the_rule():
+    """3 % and 2 % scale errors on y and z: no classical filter corrects them; the learned VQF's gyro scale
+    does, by far more than the noise of 6 held-out pieces."""
+    out = _choose((1.0, 1.03, 0.98))
+    c = out["candidates"]["learned-vqf"]
+    assert c["eligible"] and c["diff_deg"] < -NOISE_Z * c["diff_se_deg"] < 0, out
+
+
+@pytest.mark.slow
+def test_without_an_error_to_learn_the_learned_vqf_is_not_eligible():
+    """The same recordings with an exact gyro scale: the learned VQF is no better than sins-tilt beyond the
+    noise (measured +0.056° ± 0.089°), so a classical candidate is what may ship."""
+    out = _choose((1.0, 1.0, 1.0))
+    assert out["reference"] == "sins-tilt"
+    assert not out["candidates"]["learned-vqf"]["eligible"], out
+
+
+def test_a_spent_budget_runs_the_floor_and_names_what_it_left_out():
+    from training.filters.recipe import run_recipe
+
+    seqs = [_aligned(30.0, seed=s) for s in (1, 2)]
+    out = run_recipe(seqs, 2.0, classical=("sins-tilt", "vqf-calibrated"), log=lambda _m: None, learned=True,
+                     learned_iterations=0, uncalibrated={}, max_minutes=1e-9)
+    assert out["winner"] == "sins-tilt" and set(out["validation"]) == {"sins-tilt"}
+    assert out["not_run"] == ["vqf-calibrated", "tilt", "tilt-noalign", "learned-vqf"]
+
+
+def test_jobs_give_the_figures_of_one_process():
+    from training.filters.recipe import run_recipe
+
+    seqs = [_aligned(30.0, seed=s) for s in (1, 2)]
+    kw = {"classical": ("sins-tilt", "vqf-calibrated"), "log": lambda _m: None, "learned": False,
+          "uncalibrated": {"vqf": {"tauAcc": [1.0, 3.0]}}}
+    one, two = run_recipe(seqs, 2.0, jobs=1, **kw), run_recipe(seqs, 2.0, jobs=2, **kw)
+    assert list(one["validation"]) == list(two["validation"]) == ["sins-tilt", "vqf-calibrated", "vqf"]
+    assert one["validation"] == two["validation"] and one["noise"]["candidates"] == two["noise"]["candidates"]
