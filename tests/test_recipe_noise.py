@@ -95,7 +95,7 @@ def _scaled(seed: int, scale: tuple[float, float, float]) -> Sequence:
 def _choose(scale):
     seqs = [align_sequence(_scaled(s, scale)) for s in (30, 31, 32)]
     cals = [calibrate(a, Protocol.GT, 2.0) for a in seqs]
-    quiet = lambda _m: None  # noqa: E731
+    quiet = lambda _m: None
     results = [classical_candidate(m, seqs, cals, 2.0, quiet) for m in ("sins-tilt", "vqf-calibrated")]
     results.append(learned_vqf_candidate(seqs, 2.0, quiet))
     return noise_rule({r.name: piece_scores(r, seqs, 2.0) for r in results}, {"sins-tilt", "vqf-calibrated"})
