@@ -22,7 +22,7 @@ def default_euroc_root() -> Path:
 
 
 def read_split(root: str | os.PathLike) -> dict:
-    """`ROOT/split.json` as a dict with `train` and `test` lists."""
+    """`ROOT/split.json` as a dict with `train` and `test` lists (`test` may be left out: none kept aside)."""
     p = Path(root) / "split.json"
     if not p.is_file():
         raise DataFormatError(f"no split.json in {root} (expected the EuRoC root with split.json)", source=str(p))
@@ -30,9 +30,11 @@ def read_split(root: str | os.PathLike) -> dict:
         split = json.loads(p.read_text())
     except json.JSONDecodeError as exc:
         raise DataFormatError(f"not valid JSON: {exc}", source=str(p)) from None
-    for key in ("train", "test"):
-        if not isinstance(split.get(key), list):
-            raise DataFormatError(f"split.json has no '{key}' list", source=str(p))
+    if not isinstance(split, dict) or not isinstance(split.get("train"), list):
+        raise DataFormatError("split.json has no 'train' list", source=str(p))
+    split.setdefault("test", [])
+    if not isinstance(split["test"], list):
+        raise DataFormatError(f"split.json's 'test' must be a list, got {type(split['test']).__name__}", source=str(p))
     return split
 
 
