@@ -166,6 +166,9 @@ def test_on_tumvi_the_uncalibrated_vqf_wins(tumvi_root):
     recipe = run_recipe(load_aligned(tumvi_root, names), 2.0, classical=("vqf-calibrated",), log=lambda _m: None,
                         learned=False, uncalibrated=RECIPE_UNCALIBRATED)
     assert recipe["winner"] == "vqf" and not recipe["learned"]
+    # and by more than the noise: on the 40 s pieces, beyond two paired standard errors
+    c = recipe["noise"]["candidates"]["vqf"]
+    assert recipe["noise"]["reference"] == "vqf-calibrated" and c["eligible"] and c["diff_deg"] < -2 * c["diff_se_deg"]
     v = recipe["validation"]
     assert v["vqf"] < 1.3, v  # a tuned VQF on these rooms (measured 1.168°)
     assert v["vqf-calibrated"] - v["vqf"] >= 0.5, v  # the calibration costs VQF clearly (measured 1.07°)

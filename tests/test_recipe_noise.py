@@ -16,6 +16,9 @@ from service.core.types import GroundTruth, ImuData, Sequence
 from service.errors import ConfigError
 from training.filters.recipe import (
     NOISE_Z,
+    RECIPE_CLASSICAL,
+    RECIPE_UNCALIBRATED,
+    candidate_count,
     classical_candidate,
     learned_vqf_candidate,
     noise_rule,
@@ -135,6 +138,10 @@ def test_jobs_give_the_figures_of_one_process():
     seqs = [_aligned(30.0, seed=s) for s in (1, 2)]
     kw = {"classical": ("sins-tilt", "vqf-calibrated"), "log": lambda _m: None, "learned": False,
           "uncalibrated": {"vqf": {"tauAcc": [1.0, 3.0]}}}
-    one, two = run_recipe(seqs, 2.0, jobs=1, **kw), run_recipe(seqs, 2.0, jobs=2, **kw)
+    seen: list[str] = []
+    one, two = run_recipe(seqs, 2.0, jobs=1, done=seen.append, **kw), run_recipe(seqs, 2.0, jobs=2, **kw)
+    assert seen == ["sins-tilt", "vqf-calibrated", "vqf"]  # the progress callback, once per candidate
+    assert candidate_count(kw["classical"], kw["uncalibrated"], learned=False) == 3
+    assert candidate_count() == len(RECIPE_CLASSICAL) + len(RECIPE_UNCALIBRATED) + 4
     assert list(one["validation"]) == list(two["validation"]) == ["sins-tilt", "vqf-calibrated", "vqf"]
     assert one["validation"] == two["validation"] and one["noise"]["candidates"] == two["noise"]["candidates"]

@@ -427,17 +427,31 @@ def noise_rule(scores: dict[str, dict[str, list[float]]], calibrated_classical: 
     return {"reference": ref, "z": z, "pieces": count, "candidates": out}
 
 
+def _noted(result: CandidateResult, done: Callable[[str], None] | None) -> CandidateResult:
+    if done is not None:
+        done(result.name)
+    return result
+
+
+def candidate_count(classical=RECIPE_CLASSICAL, uncalibrated: dict | None = None, learned: bool = True,
+                    learned_iterations: int = LEARNED_ITERATIONS) -> int:
+    """How many candidates `run_recipe` runs with these arguments (its progress bar's steps)."""
+    n = len(classical) + len(RECIPE_UNCALIBRATED if uncalibrated is None else uncalibrated)
+    return n + (3 + (learned_iterations > 0) if learned else 0)
+
+
 def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classical=RECIPE_CLASSICAL,
                log: Callable[[str], None] = print, learned: bool = True, learned_iterations: int = LEARNED_ITERATIONS,
                uncalibrated: dict[str, dict[str, list]] | None = None, max_minutes: float | None = None,
-               jobs: int = 1) -> dict:
+               jobs: int = 1, done: Callable[[str], None] | None = None) -> dict:
     """Every candidate by leave-one-recording-out; returns {"winner", "learned", "validation", "candidates"}.
     `classical`: the classical candidates; `uncalibrated`: methods without a calibration and their grids
     (None: `RECIPE_UNCALIBRATED`; {} for none); `learned`: whether the learned ones run too
     (`learned_iterations`: the learned filter's Levenberg–Marquardt iterations per fit; 0 leaves it out).
     `max_minutes`: the budget; a candidate is started only while it is left (the first calibrated classical
     candidate always runs: the floor), and those not started are named in `not_run`. `jobs` > 1: the
-    classical candidates run in that many processes beside the learned ones (the same figures)."""
+    classical candidates run in that many processes beside the learned ones (the same figures). `done(name)`
+    is called as each candidate's result is in (a progress bar)."""
     uncalibrated = RECIPE_UNCALIBRATED if uncalibrated is None else uncalibrated
     if len(seqs) < 2:
         raise ConfigError(f"the recipe validates by leaving one recording out: give at least 2 recordings, "
@@ -469,7 +483,7 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
                    for m, g in tasks]
     else:
         futures = []
-        results = [classical_candidate(m, seqs, cals, calib_seconds, log, grid=g)
+        results = [_noted(classical_candidate(m, seqs, cals, calib_seconds, log, grid=g), done)
                    for k, (m, g) in enumerate(tasks) if budget_left(m, first=k == 0)]
     learned_results = []
     if learned:
@@ -479,10 +493,10 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
         if learned_iterations > 0:
             makers.append((LEARNED_FILTER, lambda: learned_filter_candidate(seqs, calib_seconds, log,
                                                                             learned_iterations, rests)))
-        learned_results = [make() for name, make in makers if budget_left(name)]
+        learned_results = [_noted(make(), done) for name, make in makers if budget_left(name)]
     if pool is not None:
         try:
-            results = [f.result() for _, f in futures]
+            results = [_noted(f.result(), done) for _, f in futures]
         finally:
             pool.shutdown(cancel_futures=True)
     results = results + learned_results
@@ -603,7 +617,7 @@ def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_sec
     """`orinet train` without a variant: run the recipe over the recordings and write its winner into
     RUN_DIR (`best.pt` for a learned winner, `classical.json` for a classical one), `report.json` and
     `recipe.md` (the leave-one-out table). Reads only the named recordings (`training_names`).
-    `progress` is accepted for the CLI's `--no-progress`; the recipe prints one result line per candidate
+    `progress`: a bar in samples (`--no-progress`: none); the recipe prints one result line per candidate
     either way."""
     from training.report import write_report
 
@@ -611,9 +625,25 @@ def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_sec
     out_dir = Path(out_dir)
     names = training_names(data_root, sequences)
     seqs = load_aligned(data_root, names)
-    # One line per candidate with its result (there is no bar to hide): printed with --no-progress too.
-    recipe = run_recipe(seqs, calib_seconds, log=lambda msg: print(msg, flush=True), learned_iterations=learned_iterations,
-                        max_minutes=max_minutes, jobs=jobs)
+    # One line per candidate with its result, printed with --no-progress too; with progress, a bar in
+    # samples (every candidate scores every sample once per fold; the bar moves as each candidate is in).
+    from tqdm import tqdm
+
+    samples = sum(len(a) for a in seqs)
+    bar = tqdm(total=candidate_count(learned_iterations=learned_iterations) * samples, unit="sample", unit_scale=True,
+               disable=not progress, desc="recipe")
+
+    def log(msg: str) -> None:
+        if progress:
+            bar.write(msg)
+        else:
+            print(msg, flush=True)
+
+    try:
+        recipe = run_recipe(seqs, calib_seconds, log=log, learned_iterations=learned_iterations,
+                            max_minutes=max_minutes, jobs=jobs, done=lambda _name: bar.update(samples))
+    finally:
+        bar.close()
     record = {"winner": recipe["winner"], "learned": recipe["learned"], "validation": recipe["validation"],
               "validation_rest": recipe["validation_rest"], "rank": recipe["rank"],
               "rule": recipe["rule"], "calib_seconds": calib_seconds, "noise": recipe["noise"],
