@@ -172,7 +172,7 @@ def streamer_arrays(samples: list, needs_accel: bool) -> Samples | None:
     return Samples(np.array(ts, dtype=np.int64), g, a)
 
 
-_AT_T_NS = re.compile(r"^(gyro|accel) sample at t_ns=(-?\d+) is not finite$")
+_AT_T_NS = re.compile(r"^(gyro|accel) sample at t_ns=(-?\d+) is (?:not finite$|\[.*\] \S+, outside ±)")
 _NOT_INCREASING = re.compile(r"^t_ns must increase strictly: (-?\d+) after (-?\d+)$")
 
 
@@ -364,18 +364,12 @@ def frames(draw):
 # `test_each_known_difference_is_still_there` keeps this true).
 KNOWN = {
     "calibration": {
-        # pydantic's lax mode: `t_ns: int` takes 5.0, "5" and true (1); `list[float]` takes "0.5" and true
-        # (1.0). The wire refuses each ("is not an integer number of nanoseconds", "is not a number").
-        "lax_number", "lax_bool",
         # A calibration segment has accel on every sample or on none ("either every sample has accel or none
         # does"), even for a method that does not read it; the wire takes samples without accel then (and
         # drops accel). With a method that needs accel both refuse, and the upload names no sample.
         "missing accel",
     },
     "streamer": {
-        # validate_samples bounds no magnitude (|gyro| ≤ 1e3 rad/s, |accel| ≤ 1e4 m/s² are the wire's and the
-        # upload's): a Python caller's 1e300 rad/s goes to the integrator.
-        "magnitude",
         # validate_samples reads accel only when the method needs it: a bad accel passes then (it is dropped).
         "any accel, not needed",
     },
@@ -507,12 +501,14 @@ def _batch(*extra: dict, accel: bool = False) -> list[dict]:
     ("lax_bool", {"t_ns": 30, "gyro": [True, 0, 0]}),
     ("lax_bool", {"t_ns": True, "gyro": [0, 0, 0]}),  # 1 ns: first, before the others
 ])
-def test_each_known_difference_is_still_there_calibration_lax(kind, sample):
-    assert kind in KNOWN["calibration"]
+def test_a_number_in_a_string_or_a_bool_is_refused_by_the_wire_and_the_upload_alike(kind, sample):
+    """The upload's schema is strict where the wire is: 30.0, "30" or true for t_ns and "0.5" or true for a
+    gyro value are refused by both, naming the same field."""
+    assert kind not in KNOWN["calibration"]
     samples = [sample, *_batch()] if sample["t_ns"] is True else _batch(sample)
     text = json.dumps({"samples": samples})
-    assert not wire(text, None, False).accepted
-    assert calibration(text, False).accepted, "fixed? remove it from KNOWN['calibration']"
+    got, up = wire(text, None, False), calibration(text, False)
+    assert not got.accepted and not up.accepted and got.field == up.field
 
 
 def test_each_known_difference_is_still_there_calibration_partial_accel():
@@ -527,12 +523,12 @@ def test_each_known_difference_is_still_there_calibration_partial_accel():
 
 @pytest.mark.parametrize("field, value", [("gyro", 1e300), ("gyro", MAX_ABS_GYRO_RAD_S * 2), ("accel", 1e9),
                                           ("gyro", 10**30)])
-def test_each_known_difference_is_still_there_streamer_magnitude(field, value):
-    assert "magnitude" in KNOWN["streamer"]
+def test_a_magnitude_no_imu_measures_is_refused_by_the_wire_and_the_streamer_alike(field, value):
+    assert "magnitude" not in KNOWN["streamer"]
     samples = _batch(accel=True)
     samples[1][field][0] = value
-    assert not wire(json.dumps({"samples": samples}), None, True).accepted
-    assert streamer(samples, None, True).accepted, "fixed? remove 'magnitude' from KNOWN['streamer']"
+    got, own = wire(json.dumps({"samples": samples}), None, True), streamer(samples, None, True)
+    assert not got.accepted and not own.accepted and got.index == own.index == 1
 
 
 def test_each_known_difference_is_still_there_streamer_ignores_accel_it_does_not_need():

@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import math
 from datetime import datetime
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, field_validator
 
+from service.core import streaming as _streaming
 from service.core.autostart import LEVEL_SECONDS
 from service.core.catalogue import streamable_names
 from service.core.gates import Gate
@@ -33,11 +34,9 @@ METHOD_DESCRIPTION = ("auto (the default: the default model on its own IMU, a ge
 Q_IDENTITY_EXAMPLE = [0.060514, -0.828459, -0.058956, -0.553641]  # V1_01_easy's first ground-truth pose
 
 
-# Bounds on what an IMU can report: far beyond any real sensor (MEMS gyros: ±35–70 rad/s, accelerometers:
-# ±16–400 g), so they only reject wrong units or garbage, whose squares would overflow the integrators
-# into NaN quaternions (e.g. a gyro of 1e300 rad/s).
-MAX_ABS_GYRO_RAD_S = 1e3
-MAX_ABS_ACCEL_M_S2 = 1e4
+# Bounds on what an IMU can report (`service.core.streaming`, where every entry point reads them).
+MAX_ABS_GYRO_RAD_S = _streaming.MAX_ABS_GYRO_RAD_S
+MAX_ABS_ACCEL_M_S2 = _streaming.MAX_ABS_ACCEL_M_S2
 
 
 def _finite_vector(v: list[float], n: int, what: str, max_abs: float | None = None) -> list[float]:
@@ -223,12 +222,17 @@ class JobResponse(BaseModel):
     finished_at: datetime | None = None
 
 
+# A JSON number, strictly: not a string ("0.5"), not true/false, as the WebSocket frame takes them.
+StrictNumber = Annotated[float, Field(strict=True)]
+
+
 class CalibrationSample(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    t_ns: int = Field(ge=-(2**63), le=2**63 - 1, description="int64 nanoseconds")
-    gyro: list[float]
-    accel: list[float] | None = None
+    t_ns: StrictInt = Field(ge=-(2**63), le=2**63 - 1, description="int64 nanoseconds (an integer: not 5.0, "
+                            "\"5\" or true)")
+    gyro: list[StrictNumber]
+    accel: list[StrictNumber] | None = None
 
     @field_validator("gyro")
     @classmethod

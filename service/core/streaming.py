@@ -111,6 +111,22 @@ def validate_world_up(up, started: bool) -> np.ndarray:
     return u / np.linalg.norm(u)
 
 
+# Bounds on what an IMU can report: far beyond any real sensor (MEMS gyros: ±35–70 rad/s, accelerometers:
+# ±16–400 g), so they only reject wrong units or garbage, whose squares would overflow the integrators
+# into NaN quaternions (e.g. a gyro of 1e300 rad/s). Every entry point checks them (the wire, the
+# calibration upload, `validate_samples`).
+MAX_ABS_GYRO_RAD_S = 1e3
+MAX_ABS_ACCEL_M_S2 = 1e4
+
+
+def _check_magnitude(x: np.ndarray, t: np.ndarray, name: str, unit: str, limit: float) -> None:
+    over = np.abs(x) > limit
+    if over.any():
+        bad = int(np.nonzero(over.any(axis=1))[0][0])
+        raise SessionError(f"{name} sample at t_ns={t[bad]} is {x[bad].tolist()} {unit}, outside ±{limit:g} (no IMU "
+                           "measures that; check the units)")
+
+
 def validate_samples(
     samples: Samples, last_t_ns: int | None, needs_accel: bool
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -118,8 +134,9 @@ def validate_samples(
 
     SessionError, naming the offending sample's t_ns, when: t_ns is not 1-D integer ns; gyro (or,
     with `needs_accel`, accel) is not (K, 3) or holds a non-finite value; accel is missing although
-    needed; t_ns does not increase strictly, or does not come after `last_t_ns` (the previous push's
-    last sample). accel is returned only when `needs_accel`.
+    needed; a value is past `MAX_ABS_GYRO_RAD_S` / `MAX_ABS_ACCEL_M_S2`; t_ns does not increase strictly,
+    or does not come after `last_t_ns` (the previous push's last sample). accel is returned only when
+    `needs_accel`.
     """
     if type(samples) is CheckedSamples:  # the arrays are as checked below; what is left depends on the streamer
         t, a = samples.t_ns, samples.accel_m_s2
@@ -142,6 +159,7 @@ def validate_samples(
     if not np.isfinite(g).all():  # the method form: no wrapper dispatch (this runs once per push)
         bad = int(np.nonzero(~np.all(np.isfinite(g), axis=1))[0][0])
         raise SessionError(f"gyro sample at t_ns={t[bad]} is not finite")
+    _check_magnitude(g, t, "gyro", "rad/s", MAX_ABS_GYRO_RAD_S)
     a = None
     if needs_accel:
         if samples.accel_m_s2 is None:
@@ -155,6 +173,7 @@ def validate_samples(
         if not np.isfinite(a).all():
             bad = int(np.nonzero(~np.all(np.isfinite(a), axis=1))[0][0])
             raise SessionError(f"accel sample at t_ns={t[bad]} is not finite")
+        _check_magnitude(a, t, "accel", "m/s²", MAX_ABS_ACCEL_M_S2)
     if k > 1:
         back = t[1:] <= t[:-1]  # compared, not subtracted: a difference of int64 can wrap around
         if back.any():
