@@ -153,3 +153,39 @@ def test_a_restored_auto_session_keeps_the_method_it_chose(tmp_path):
     got = Emitted.concat(head + rest)
     assert got.t_ns.tolist() == whole.t_ns.tolist()
     np.testing.assert_array_equal(got.quat_wxyz, whole.quat_wxyz)
+
+
+def test_a_gate_asked_for_the_model_does_not_break_the_generic_filter_chosen_instead():
+    """`gate` applies to a network; the default here is not one, so the gate is refused at create.
+    A gate given to `auto` with a network default would reach the fallback: `_make_chosen` drops it."""
+    from service.api.runtime.methods import ResolvedMethod
+    from service.api.runtime.sessions import _make_chosen
+    from service.core.gates import Gate
+
+    table = session_table(MemoryStore())
+    chosen = ResolvedMethod(estimation.FALLBACK_WITHOUT_REST, None)
+    q0, b = np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3)
+    assert _make_chosen(table._registry, chosen, q0, b, Gate.WEIGHTING) is not None  # no "gate applies to …"
+
+
+def test_a_model_without_an_imu_block_streams_the_gyro_alone_from_a_rest():
+    """`compact-paper` (gyro-only, a card with no `imu` block): with `auto_calibrate` and an initial
+    quaternion the start needs no accelerometer (there is no IMU check to make)."""
+    table = session_table(MemoryStore())
+    s = table.create("orinet:compact-paper", [1.0, 0.0, 0.0, 0.0], None, None, auto_calibrate_s=0.5)
+    assert s.needs_accel is False
+    t = 10**18 + np.arange(300, dtype=np.int64) * 5_000_000
+    push_frame(s, Samples(t, np.zeros((300, 3)), None))
+    assert s.started and s.resolved_method == "orinet:compact-paper"
+
+
+def test_an_auto_session_flushed_before_the_check_keeps_the_model_and_says_so():
+    seq = _other_imu(0.0, seed=24)
+    imu = seq.imu
+    table = session_table(MemoryStore())
+    s = table.create("auto", None, None, None)
+    push_frame(s, Samples(imu.t_ns[:100], imu.gyro_rad_s[:100], imu.accel_m_s2[:100]))  # 1 s at 100 Hz
+    flushed = s.streamer.flush()
+    warned = s.adopt_started(lambda st: None)
+    assert len(flushed.t_ns) == 100 and s.resolved_method == f"orinet:{default_model_name()}"
+    assert any("before the IMU could be checked" in w for w in warned), warned

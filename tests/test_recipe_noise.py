@@ -145,3 +145,14 @@ def test_jobs_give_the_figures_of_one_process():
     assert candidate_count() == len(RECIPE_CLASSICAL) + len(RECIPE_UNCALIBRATED) + 4
     assert list(one["validation"]) == list(two["validation"]) == ["sins-tilt", "vqf-calibrated", "vqf"]
     assert one["validation"] == two["validation"] and one["noise"]["candidates"] == two["noise"]["candidates"]
+
+
+def test_a_gap_longer_than_a_piece_leaves_no_empty_piece():
+    a = _aligned(30.0)
+    from service.core.alignment import AlignedSequence
+
+    t = a.t_ns.copy()
+    t[1500:] += 100 * 10**9  # 100 s without samples after 15 s
+    gapped = AlignedSequence(a.name, t, a.gyro_rad_s, a.accel_m_s2, a.quat_gt_wxyz)
+    ps = pieces(gapped, 40.0)
+    assert [len(p) for p in ps] == [1500, 1501] and all(len(p) >= 2 for p in ps)

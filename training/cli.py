@@ -36,7 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="wall-clock budget: of a network's training run (default 45); of the recipe (default none: "
                         "every candidate runs; with a budget, a candidate starts only while it is left)")
     p.add_argument("--jobs", type=int, default=None,
-                   help="the recipe: processes for its classical candidates, beside the learned ones (default 1)")
+                   help="the recipe: processes in all; with 2 or more every classical candidate runs in the others, beside "
+                        "the learned ones (default 1)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--variant", choices=[v.value for v in Variant if v is not Variant.CLASSICAL], default=None,
                    help="train this variant only: paper | residual | tilt (tilt: fitted alignment and gains, implies "

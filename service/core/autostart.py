@@ -12,7 +12,7 @@ takes the stretch [t₀, t₀ + `seconds`) and
   `segment.rest_bias` (the mean measured gyro), plus a model's learned rest-to-flight offset, and the
   world up for the methods that use one (`MethodCalibration.up`, seen from the start orientation), as
   the service's calibration job and `orinet evaluate --calibration rest` compute them;
-- builds the estimator from that start (`factory(q0, bias)`), and pushes every buffered sample through
+- builds the estimator from that start (`factory(q0, bias, method)`), and pushes every buffered sample through
   it at once, so nothing is lost: every sample still gets its quaternion, the buffered ones in the reply
   to the push that completed the start (a lag of `seconds`, like a network's window lag).
 
@@ -116,10 +116,12 @@ class AutoStart:
 
     @property
     def needs_accel(self) -> bool:
-        """Accel is needed while buffering when the start is leveled from it or a world up is measured."""
+        """Accel is needed while buffering when the start is leveled from it, a world up is measured, or a
+        `choose` callback checks the IMU without a rest (from the accelerometer)."""
         if self.inner is not None:
             return self._inner_needs_accel
-        return self._q0 is None or self._rest.uses_world_up or self._inner_needs_accel or self._choose is not None
+        return (self._q0 is None or self._rest.uses_world_up or self._inner_needs_accel
+                or (self._choose is not None and not self._calibrate))
 
     @property
     def started(self) -> bool:

@@ -113,8 +113,8 @@ def validate_world_up(up, started: bool) -> np.ndarray:
 
 # Bounds on what an IMU can report: far beyond any real sensor (MEMS gyros: ±35–70 rad/s, accelerometers:
 # ±16–400 g), so they only reject wrong units or garbage, whose squares would overflow the integrators
-# into NaN quaternions (e.g. a gyro of 1e300 rad/s). Every entry point checks them (the wire, the
-# calibration upload, `validate_samples`).
+# into NaN quaternions (e.g. a gyro of 1e300 rad/s). The WebSocket frame, the calibration upload's JSON
+# body and `validate_samples` check them (a CSV upload's samples are bounded through its bias only).
 MAX_ABS_GYRO_RAD_S = 1e3
 MAX_ABS_ACCEL_M_S2 = 1e4
 

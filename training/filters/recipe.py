@@ -380,9 +380,10 @@ def pieces(a: AlignedSequence, seconds: float = PIECE_SECONDS) -> list[AlignedSe
     starts = [int(np.searchsorted(t, e)) for e in edges]
     if len(starts) > 1 and (t[-1] - t[starts[-1]]) < 0.5 * seconds * 1e9:
         starts.pop()
-    bounds = [*starts, len(t)]
+    bounds = sorted({*starts, len(t)})  # a gap longer than a piece leaves no empty piece
+    spans = [(i, j) for i, j in itertools.pairwise(bounds) if j - i >= 2]
     return [AlignedSequence(f"{a.name}@{k}", a.t_ns[i:j], a.gyro_rad_s[i:j], a.accel_m_s2[i:j], a.quat_gt_wxyz[i:j],
-                            a.warnings) for k, (i, j) in enumerate(itertools.pairwise(bounds))]
+                            a.warnings) for k, (i, j) in enumerate(spans)]
 
 
 def piece_scores(result: CandidateResult, seqs: list[AlignedSequence], calib_seconds: float,
@@ -393,7 +394,9 @@ def piece_scores(result: CandidateResult, seqs: list[AlignedSequence], calib_sec
     for a in seqs:
         params = result.chosen[a.name]
         rv = _alignment_of(result, params)
-        out[a.name] = [_theta_mean_deg(_run_under(result, params, piece, calibrate(piece, Protocol.GT, calib_seconds, rv),
+        m = (params.get("gains") or {}).get("gyro_matrix")  # a learned gyro matrix: the bias is measured through it
+        m = None if m is None else np.reshape(np.asarray(m, dtype=float), (3, 3))
+        out[a.name] = [_theta_mean_deg(_run_under(result, params, piece, calibrate(piece, Protocol.GT, calib_seconds, rv, m),
                                                   calib_seconds), piece) for piece in pieces(a, seconds)]
     return out
 
@@ -450,7 +453,8 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
     (`learned_iterations`: the learned filter's Levenberg–Marquardt iterations per fit; 0 leaves it out).
     `max_minutes`: the budget; a candidate is started only while it is left (the first calibrated classical
     candidate always runs: the floor), and those not started are named in `not_run`. `jobs` > 1: the
-    classical candidates run in that many processes beside the learned ones (the same figures). `done(name)`
+    classical candidates all run, in `jobs` − 1 processes beside the learned ones (`jobs` without them),
+    with the figures of one process; the budget then bounds the learned candidates only. `done(name)`
     is called as each candidate's result is in (a progress bar)."""
     uncalibrated = RECIPE_UNCALIBRATED if uncalibrated is None else uncalibrated
     if len(seqs) < 2:
@@ -473,31 +477,34 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
 
     tasks = [(m, None) for m in classical] + list(uncalibrated.items())
     pool = None
-    if jobs > 1 and len(tasks) > 1:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
+    futures: list = []
+    results: list[CandidateResult] = []
+    learned_results: list[CandidateResult] = []
+    try:
+        if jobs > 1 and len(tasks) > 1:
+            # every classical candidate runs, in the pool (the budget bounds the learned ones); their
+            # processes print their own lines
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
 
-        pool = ProcessPoolExecutor(max_workers=jobs - 1 if learned else jobs,
-                                   mp_context=multiprocessing.get_context("fork"))
-        futures = [(m, pool.submit(classical_candidate, m, seqs, cals, calib_seconds, print, grid=g))
-                   for m, g in tasks]
-    else:
-        futures = []
-        results = [_noted(classical_candidate(m, seqs, cals, calib_seconds, log, grid=g), done)
-                   for k, (m, g) in enumerate(tasks) if budget_left(m, first=k == 0)]
-    learned_results = []
-    if learned:
-        makers = [(TILT, lambda: tilt_candidate(seqs, calib_seconds, True, log)),
-                  (TILT_NOALIGN, lambda: tilt_candidate(seqs, calib_seconds, False, log)),
-                  (LEARNED_VQF, lambda: learned_vqf_candidate(seqs, calib_seconds, log))]
-        if learned_iterations > 0:
-            makers.append((LEARNED_FILTER, lambda: learned_filter_candidate(seqs, calib_seconds, log,
-                                                                            learned_iterations, rests)))
-        learned_results = [_noted(make(), done) for name, make in makers if budget_left(name)]
-    if pool is not None:
-        try:
-            results = [_noted(f.result(), done) for _, f in futures]
-        finally:
+            pool = ProcessPoolExecutor(max_workers=jobs - 1 if learned else jobs,
+                                       mp_context=multiprocessing.get_context("fork"))
+            futures = [pool.submit(classical_candidate, m, seqs, cals, calib_seconds, print, grid=g) for m, g in tasks]
+        else:
+            results = [_noted(classical_candidate(m, seqs, cals, calib_seconds, log, grid=g), done)
+                       for k, (m, g) in enumerate(tasks) if budget_left(m, first=k == 0)]
+        if learned:
+            makers = [(TILT, lambda: tilt_candidate(seqs, calib_seconds, True, log)),
+                      (TILT_NOALIGN, lambda: tilt_candidate(seqs, calib_seconds, False, log)),
+                      (LEARNED_VQF, lambda: learned_vqf_candidate(seqs, calib_seconds, log))]
+            if learned_iterations > 0:
+                makers.append((LEARNED_FILTER, lambda: learned_filter_candidate(seqs, calib_seconds, log,
+                                                                                learned_iterations, rests)))
+            learned_results = [_noted(make(), done) for name, make in makers if budget_left(name)]
+        if futures:
+            results = [_noted(f.result(), done) for f in futures]
+    finally:  # a candidate that raised (or an interrupt): the pool's runs are not waited for
+        if pool is not None:
             pool.shutdown(cancel_futures=True)
     results = results + learned_results
     # The rank. With a rest in every recording, a deployed user's case counts as much as the benchmark's:

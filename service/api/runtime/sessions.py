@@ -130,6 +130,17 @@ def _resolved(registry: MethodRegistry, name: str, asked: ResolvedMethod) -> Res
     return asked if name == asked.name else registry.resolve(name)
 
 
+def _make_chosen(registry: MethodRegistry, chosen: ResolvedMethod, q0: np.ndarray, bias: np.ndarray,
+                 gate: Gate | None) -> Streamer:
+    """The start's streamer; a gate asked for the model does not go to a generic filter chosen instead."""
+    return registry.make_streamer(chosen, q0, bias, gate if chosen.is_network else None)
+
+
+# The shortest stretch the IMU check is made on: a flush before `AUTO_CHECK_SECONDS` starts from what was
+# buffered, and under this there is too little to tell one IMU from another (the model runs, with a note).
+MIN_CHECK_SECONDS = 2.0
+
+
 UNKNOWN_SESSION = (
     "unknown or expired session (it was never created, was deleted or expired; with ORINET_STATE_BACKEND=memory "
     "also when the service restarted)"
@@ -192,12 +203,14 @@ class SessionStore:
         card = self._registry.card_of(resolved.model_name) if resolved.is_network else None
         # `auto` with a model: the start decides between it and a generic filter (`_chooser`); an explicit
         # model with a rest: the start's rest bias is checked against its IMU (a warning, the model runs)
-        choose = self._chooser(resolved, gate, auto) if card is not None and (auto or auto_calibrate_s is not None) else None
+        # (only a card with an `imu` block can tell another IMU from its own)
+        checkable = card is not None and card.imu is not None
+        choose = self._chooser(resolved, gate, auto) if checkable and (auto or auto_calibrate_s is not None) else None
         if q0 is None or auto_calibrate_s is not None or (auto and choose is not None):
             registry = self._registry
             seconds = auto_calibrate_s or (AUTO_CHECK_SECONDS if auto and choose is not None else LEVEL_SECONDS)
             streamer = AutoStart(
-                lambda q, b, name: registry.make_streamer(_resolved(registry, name, resolved), q, b, gate),
+                lambda q, b, name: _make_chosen(registry, _resolved(registry, name, resolved), q, b, gate),
                 q0_wxyz=q0, seconds=seconds, calibrate=auto_calibrate_s is not None,
                 rest=method_calibration(resolved.name, card), gyro_bias_rad_s=bias,
                 inner_needs_accel=bool(streamer.needs_accel), lag_samples=int(streamer.lag_samples),
@@ -213,10 +226,13 @@ class SessionStore:
             window_size=self._registry.window_size(streamer),
             initial_quaternion=q0,
             gyro_bias_rad_s=bias,
-            timeline=Timeline(OnGap(on_gap), self._settings.max_gap_periods, card_rate_hz(card)),
+            # `auto`: the rate is checked by the start's choice (a note when the model runs), not against the
+            # model's rate before the method is known
+            timeline=Timeline(OnGap(on_gap), self._settings.max_gap_periods,
+                              None if auto and choose is not None else card_rate_hz(card)),
             auto_calibrate_s=auto_calibrate_s,
             spec=spec,
-            resolved_method=None if isinstance(streamer, AutoStart) and choose is not None else resolved.name,
+            resolved_method=None if auto and isinstance(streamer, AutoStart) and choose is not None else resolved.name,
         )
 
     def _resolve_auto(self, has_rest: bool) -> ResolvedMethod:
@@ -242,8 +258,14 @@ class SessionStore:
         def choose(stretch: ImuData, bias_at_rest: np.ndarray | None) -> StartChoice:
             warnings: list[str] = []
             asked = METHOD_AUTO if auto else resolved.name
-            name, _ = choose_method(asked, stretch, bias_at_rest, bias_at_rest is not None, warnings,
-                                    registry.default_model_name())
+            span_s = float(stretch.t_ns[-1] - stretch.t_ns[0]) * 1e-9 if len(stretch.t_ns) > 1 else 0.0
+            if bias_at_rest is None and span_s < MIN_CHECK_SECONDS:  # flushed early: nothing to tell IMUs apart
+                name = resolved.name if not auto else f"orinet:{registry.default_model_name()}"
+                warnings.append(f"the stream ended {span_s:.2f} s in, before the IMU could be checked against the "
+                                f"model's (it takes {MIN_CHECK_SECONDS:g} s); the model runs")
+            else:
+                name, _ = choose_method(asked, stretch, bias_at_rest, bias_at_rest is not None, warnings,
+                                        registry.default_model_name())
             chosen = _resolved(registry, name, resolved)
             card = registry.card_of(chosen.model_name) if chosen.is_network else None
             probe = registry.make_streamer(chosen, np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), gate if chosen.is_network else None)
