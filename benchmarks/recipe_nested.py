@@ -47,12 +47,14 @@ def nested(seqs, calib_seconds: float = 2.0, jobs: int = 1, learned_iterations: 
         log(f"nested fold {i + 1}/{len(seqs)}: the recipe on {', '.join(a.name for a in others)}; {held.name} held out")
         recipe = run_recipe(others, calib_seconds, log=lambda m: None, learned_iterations=learned_iterations, jobs=jobs)
         ref = recipe["noise"]["reference"]
+        top = recipe["ranked_first"]
         row = {"held_out": held.name, "winner": recipe["winner"], "learned": recipe["learned"],
-               "winner_deg": _score(recipe, recipe["winner"], held, calib_seconds), "classical": ref,
+               "winner_deg": _score(recipe, recipe["winner"], held, calib_seconds),
+               "ranked_first": top, "ranked_first_deg": _score(recipe, top, held, calib_seconds), "classical": ref,
                "classical_deg": _score(recipe, ref, held, calib_seconds), "reason": recipe["noise"]["reason"],
                "seconds": time.perf_counter() - t0}
-        log(f"  {held.name}: recipe's {row['winner']} {row['winner_deg']:.3f}°, best classical {ref} "
-            f"{row['classical_deg']:.3f}° ({row['seconds']:.0f} s)")
+        log(f"  {held.name}: recipe's {row['winner']} {row['winner_deg']:.3f}°, ranked first {top} "
+            f"{row['ranked_first_deg']:.3f}°, best classical {ref} {row['classical_deg']:.3f}° ({row['seconds']:.0f} s)")
         rows.append(row)
     return rows
 
@@ -60,16 +62,21 @@ def nested(seqs, calib_seconds: float = 2.0, jobs: int = 1, learned_iterations: 
 def table(rows: list[dict]) -> str:
     w = np.array([r["winner_deg"] for r in rows])
     c = np.array([r["classical_deg"] for r in rows])
+    f = np.array([r.get("ranked_first_deg", np.nan) for r in rows])
 
     def se(x):
         return float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
 
-    lines = ["| held out | the recipe's choice (on the others) | θ_D (°) | best classical, chosen the same way | θ_D (°) |",
-             "|---|---|---|---|---|"]
+    head = ("| held out | the recipe's choice (on the others) | θ_D (°) | ranked first, before the noise rule | θ_D (°) "
+            "| best classical, chosen the same way | θ_D (°) |")
+    lines = [head, "|---|---|---|---|---|---|---|"]
     lines += [f"| {r['held_out']} | {r['winner']}{' (learned)' if r['learned'] else ''} | {r['winner_deg']:.3f} | "
+              f"{r.get('ranked_first', '–')} | {r.get('ranked_first_deg', float('nan')):.3f} | "
               f"{r['classical']} | {r['classical_deg']:.3f} |" for r in rows]
-    lines.append(f"| **mean ± SE** | | **{w.mean():.3f} ± {se(w):.3f}** | | **{c.mean():.3f} ± {se(c):.3f}** |")
-    lines.append(f"\npaired difference (recipe − classical): {np.mean(w - c):+.3f}° ± {se(w - c):.3f}°")
+    lines.append(f"| **mean ± SE** | | **{w.mean():.3f} ± {se(w):.3f}** | | **{f.mean():.3f} ± {se(f):.3f}** | | "
+                 f"**{c.mean():.3f} ± {se(c):.3f}** |")
+    lines.append(f"\npaired difference (recipe − classical): {np.mean(w - c):+.3f}° ± {se(w - c):.3f}°; "
+                 f"(recipe − ranked first): {np.mean(w - f):+.3f}° ± {se(w - f):.3f}°")
     return "\n".join(lines)
 
 

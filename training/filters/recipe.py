@@ -569,6 +569,7 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
                 f"when it beats the best calibrated classical one on the held-out recordings scored in pieces of "
                 f"{PIECE_SECONDS:g} s by more than {NOISE_Z:g} paired standard errors",
         "noise": noise,
+        "ranked_first": unruled.name,
         "not_run": not_run,
         "calib_seconds": calib_seconds,
         "recordings": [a.name for a in seqs],
