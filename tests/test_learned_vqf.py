@@ -157,3 +157,24 @@ def test_on_a_jittered_clock_the_cards_period_keeps_stream_and_offline_equal():
                               for i in range(0, len(t), 10)]).quat_wxyz
         gap = float(np.max(np.abs(out - offline)))
         assert (gap < 1e-15) == same, (gains, gap)
+
+
+def test_the_prior_holds_the_correction_back_less_as_recordings_grow():
+    """`prior` adds prior/len(seqs)·|x|² to the mean θ: the same recording given once or ten times has the
+    same mean θ, so ten copies weigh the prior a tenth as much and the fitted scale moves further toward
+    the true one; a huge prior keeps the correction at none."""
+    from training.filters import learned_vqf
+
+    m_true = np.diag([1.0, 0.996, 1.005])
+    a = align_sequence(_miscalibrated(1, m_true, np.zeros(3)))
+    base = learned_vqf.Base("vqf", {"motionBiasEstEnabled": False, "restBiasEstEnabled": False})
+
+    def scale_error(gains) -> float:  # |diag(M) − diag(M_true)|, ‰
+        return float(np.abs(np.diag(np.reshape(gains["gyro_matrix"], (3, 3))) - np.diag(m_true)).sum() * 1e3)
+
+    free = learned_vqf.fit(base, [a], 2.0, parts=("scale",))
+    one = learned_vqf.fit(base, [a], 2.0, parts=("scale",), prior=0.02)
+    ten = learned_vqf.fit(base, [a] * 10, 2.0, parts=("scale",), prior=0.02)
+    frozen = learned_vqf.fit(base, [a], 2.0, parts=("scale",), prior=1e6)
+    assert scale_error(free) < scale_error(ten) < scale_error(one), (scale_error(free), scale_error(ten), scale_error(one))
+    np.testing.assert_allclose(np.reshape(frozen["gyro_matrix"], (3, 3)), np.eye(3), atol=1e-6)

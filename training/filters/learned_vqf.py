@@ -73,9 +73,13 @@ def theta_deg(base: Base, gains: dict, a: AlignedSequence, calib_seconds: float,
 
 
 def fit(base: Base, seqs: list[AlignedSequence], calib_seconds: float, parts: tuple[str, ...] = PARTS,
-        max_nfev: int = MAX_NFEV, stride: int = STRIDE, log: Callable[[str], None] | None = None) -> dict:
+        max_nfev: int = MAX_NFEV, stride: int = STRIDE, log: Callable[[str], None] | None = None,
+        prior: float = 0.0) -> dict:
     """The correction's gains fitted on `seqs` under the benchmark's calibration (an uncalibrated base
-    uses none). `parts`: which of PARTS are learned (the others stay at the identity)."""
+    uses none). `parts`: which of PARTS are learned (the others stay at the identity). `prior` (° per unit²,
+    the units of `_UNIT`: mrad/s, ‰, ms): a Gaussian prior toward no correction, weighed by 1/len(seqs), so
+    that the objective is mean θ + prior/len(seqs)·|x|²: with few recordings the correction stays near
+    none, with many it may move (0: no prior)."""
     mask = np.zeros(7, dtype=bool)
     for p in parts:
         mask[_SLICES[p]] = True
@@ -92,6 +96,8 @@ def fit(base: Base, seqs: list[AlignedSequence], calib_seconds: float, parts: tu
             except ConfigError:  # a trial point the correction refuses (a singular M): as bad as can be
                 th = np.full(len(a.t_ns[::stride]), 180.0)
             out.append(np.sqrt(th / (len(th) * len(seqs))))
+        if prior > 0:
+            out.append(np.sqrt(prior / len(seqs)) * y)
         return np.concatenate(out)
 
     y0 = np.zeros(int(mask.sum()))

@@ -239,7 +239,7 @@ def learned_filter_candidate(seqs: list[AlignedSequence], calib_seconds: float, 
 
 def learned_vqf_candidate(seqs: list[AlignedSequence], calib_seconds: float, log: Callable[[str], None],
                           max_nfev: int = learned_vqf.MAX_NFEV,
-                          parts: tuple[str, ...] = learned_vqf.PARTS) -> CandidateResult:
+                          parts: tuple[str, ...] = learned_vqf.PARTS, prior: float = 0.0) -> CandidateResult:
     """The learned VQF (`training.filters.learned_vqf`): per fold, the base (VQF without or with the benchmark's
     calibration, and its τ_acc, from `RECIPE_UNCALIBRATED["vqf"]` and vqf-calibrated's grid) chosen on the
     other recordings, VQF's own motion bias estimation on (the learned offset is constant; VQF's estimate
@@ -247,7 +247,8 @@ def learned_vqf_candidate(seqs: list[AlignedSequence], calib_seconds: float, log
     off and the held-out room3 got worse, 1.610° against 1.463° with nothing learned, where with it on the
     three folds give 0.972 / 0.991 / 0.743°), the correction (gyro scale, offset b₀, output shift τ) fitted on them through whole
     rollouts, the held-out recording scored whole. Its ablation (the same fold bases, nothing learned) is
-    in `extra["ablation"]`. `parts`: which of `learned_vqf.PARTS` are learned (the ablation's switch)."""
+    in `extra["ablation"]`. `parts`: which of `learned_vqf.PARTS` are learned (the ablation's switch);
+    `prior`: `learned_vqf.fit`'s shrinkage toward no correction (0: none, the recipe's default)."""
     t0 = time.perf_counter()
     # VQF integrates over one fixed sampling time: the card carries it (`sample_period_s`, the median
     # interval of the training recordings), so that a session runs what was validated; every fit and
@@ -267,7 +268,7 @@ def learned_vqf_candidate(seqs: list[AlignedSequence], calib_seconds: float, log
     def fit_on(group: list[AlignedSequence], k: int) -> tuple[learned_vqf.Base, dict]:
         # base k (the best on `group` without a correction), at `group`'s period, and its correction
         base = bases_for(group)[k]
-        return base, learned_vqf.fit(base, group, calib_seconds, parts, max_nfev, log=log)
+        return base, learned_vqf.fit(base, group, calib_seconds, parts, max_nfev, log=log, prior=prior)
 
     folds, chosen = {}, {}
     for i, held in enumerate(seqs):
