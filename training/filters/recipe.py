@@ -239,7 +239,8 @@ def learned_filter_candidate(seqs: list[AlignedSequence], calib_seconds: float, 
 
 def learned_vqf_candidate(seqs: list[AlignedSequence], calib_seconds: float, log: Callable[[str], None],
                           max_nfev: int = learned_vqf.MAX_NFEV,
-                          parts: tuple[str, ...] = learned_vqf.PARTS, prior: float = 0.0) -> CandidateResult:
+                          parts: tuple[str, ...] = learned_vqf.PARTS, prior: float = 0.0,
+                          base_methods: tuple[str, ...] = ("vqf", "vqf-calibrated")) -> CandidateResult:
     """The learned VQF (`training.filters.learned_vqf`): per fold, the base (VQF without or with the benchmark's
     calibration, and its τ_acc, from `RECIPE_UNCALIBRATED["vqf"]` and vqf-calibrated's grid) chosen on the
     other recordings, VQF's own motion bias estimation on (the learned offset is constant; VQF's estimate
@@ -248,7 +249,8 @@ def learned_vqf_candidate(seqs: list[AlignedSequence], calib_seconds: float, log
     three folds give 0.972 / 0.991 / 0.743°), the correction (gyro scale, offset b₀, output shift τ) fitted on them through whole
     rollouts, the held-out recording scored whole. Its ablation (the same fold bases, nothing learned) is
     in `extra["ablation"]`. `parts`: which of `learned_vqf.PARTS` are learned (the ablation's switch);
-    `prior`: `learned_vqf.fit`'s shrinkage toward no correction (0: none, the recipe's default)."""
+    `prior`: `learned_vqf.fit`'s shrinkage toward no correction (0: none, the recipe's default);
+    `base_methods`: the bases it may choose from (a study's switch)."""
     t0 = time.perf_counter()
     # VQF integrates over one fixed sampling time: the card carries it (`sample_period_s`, the median
     # interval of the training recordings), so that a session runs what was validated; every fit and
@@ -258,6 +260,7 @@ def learned_vqf_candidate(seqs: list[AlignedSequence], calib_seconds: float, log
         return [learned_vqf.Base(m, {**p, "sample_period_s": period})
                 for m, g in (("vqf", RECIPE_UNCALIBRATED["vqf"]),
                              ("vqf-calibrated", catalogue.get("vqf-calibrated").tuning_grid))
+                if m in base_methods
                 for p in grid_points({**g, "motionBiasEstEnabled": [True]})]
 
     bases = bases_for(seqs)
