@@ -34,7 +34,9 @@ from training.filters.recipe import (
 def _score(recipe: dict, name: str, held, calib_seconds: float) -> float:
     cand = recipe["candidates"][name]
     result = CandidateResult(name, cand["learned"], {}, {}, cand["final"])
-    cal = calibrate(held, Protocol.GT, calib_seconds, _alignment_of(result, cand["final"]))
+    m = (cand["final"].get("gains") or {}).get("gyro_matrix")  # the bias measured through a learned M, as
+    m = None if m is None else np.reshape(np.asarray(m, dtype=float), (3, 3))  # `orinet evaluate` runs the card
+    cal = calibrate(held, Protocol.GT, calib_seconds, _alignment_of(result, cand["final"]), m)
     return _theta_mean_deg(_run_under(result, cand["final"], held, cal, calib_seconds), held)
 
 
