@@ -1,0 +1,131 @@
+"""A probe, not a product: how much of each flight's gyro bias can the IMU alone reveal under the `none`
+protocol, if the filter carries the bias as a state with a prior learned from the other recordings?
+
+An error-state Kalman filter (attitude error and gyro bias, six states; the accelerometer's direction as
+the measurement of the up, gated at |‖a‖ − 9.81| < 2 m/s²) starts each training flight from its
+ground-truth first state and a bias prior learned from the other five training flights: their mean
+whole-flight bias (`segment.closed_form_bias`) and, with `--prior cov`, their covariance (+ (0.3 mrad/s)²
+on the diagonal); `--prior frozen` keeps the bias at that mean (the learned constant, run through the same
+filter). Leave one flight out, so every figure is on a flight the prior did not see. Prints per flight the
+mean θ_D, tilt and heading (degrees, no alignment: the initial state is the ground truth's) and the bias
+error at 10 s, 30 s, 60 s and the end (mrad/s, per IMU axis).
+
+    PYTHONPATH=. .venv/bin/python benchmarks/bias_ekf_probe.py --prior cov --sigma-accel 1.0
+    PYTHONPATH=. .venv/bin/python benchmarks/bias_ekf_probe.py --prior frozen --sigma-accel 1.0
+
+Results and what they mean: docs/studies.md, "A gyro corrector for the IMU alone".
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import numpy as np
+from numba import njit
+
+from service import paths
+from service.core import quaternion as quat
+from service.core.metrics import tilt_heading_deg
+from service.core.segment import closed_form_bias
+from training.data import read_split
+from training.networks.windows import load_aligned
+
+GRAVITY_M_S2 = 9.81
+GATE_M_S2 = 2.0
+GYRO_NOISE_RAD_S = 2e-3  # the attitude error's growth per √s
+
+
+@njit(cache=True)
+def _skew(v):
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+@njit(cache=True)
+def _qmul(p, q):
+    return np.array([p[0] * q[0] - p[1] * q[1] - p[2] * q[2] - p[3] * q[3],
+                     p[0] * q[1] + p[1] * q[0] + p[2] * q[3] - p[3] * q[2],
+                     p[0] * q[2] - p[1] * q[3] + p[2] * q[0] + p[3] * q[1],
+                     p[0] * q[3] + p[1] * q[2] - p[2] * q[1] + p[3] * q[0]])
+
+
+@njit(cache=True)
+def _qexp(v):
+    th = math.sqrt(v[0] ** 2 + v[1] ** 2 + v[2] ** 2)
+    if th < 1e-12:
+        return np.array([1.0, v[0] / 2, v[1] / 2, v[2] / 2])
+    s = math.sin(th / 2) / th
+    return np.array([math.cos(th / 2), v[0] * s, v[1] * s, v[2] * s])
+
+
+@njit(cache=True)
+def _ekf(t_ns, gyro, acc, q0, b0, p0_bias, sigma_accel, out, bias_out):
+    q = q0.copy()
+    b = b0.copy()
+    p = np.zeros((6, 6))
+    p[:3, :3] = np.eye(3) * 1e-4
+    p[3:, 3:] = p0_bias
+    out[0] = q
+    bias_out[0] = b
+    eye3 = np.eye(3)
+    r = np.eye(3) * sigma_accel ** 2
+    for i in range(1, t_ns.shape[0]):
+        dt = (t_ns[i] - t_ns[i - 1]) * 1e-9
+        w = gyro[i - 1] - b
+        q = _qmul(q, _qexp(w * dt))
+        q /= math.sqrt((q ** 2).sum())
+        f = np.eye(6)
+        f[:3, :3] = eye3 - _skew(w) * dt
+        f[:3, 3:] = -eye3 * dt
+        p = f @ p @ f.T
+        for k in range(3):
+            p[k, k] += GYRO_NOISE_RAD_S ** 2 * dt
+        a = acc[i]
+        an = math.sqrt((a ** 2).sum())
+        if abs(an - GRAVITY_M_S2) < GATE_M_S2:
+            up = np.array([2 * (q[1] * q[3] - q[0] * q[2]), 2 * (q[2] * q[3] + q[0] * q[1]),
+                           1 - 2 * (q[1] ** 2 + q[2] ** 2)])  # Rᵀ e_z: the world's up in the body
+            h = np.zeros((3, 6))
+            h[:, :3] = _skew(up)
+            s = h @ p @ h.T + r
+            k_gain = p @ h.T @ np.linalg.inv(s)
+            dx = k_gain @ (a / an - up)
+            q = _qmul(q, _qexp(dx[:3]))
+            q /= math.sqrt((q ** 2).sum())
+            b = b + dx[3:]
+            ikh = np.eye(6) - k_gain @ h
+            p = ikh @ p @ ikh.T + k_gain @ r @ k_gain.T
+        out[i] = q
+        bias_out[i] = b
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--prior", choices=["cov", "frozen"], default="cov")
+    ap.add_argument("--sigma-accel", type=float, default=1.0, help="the up measurement's σ (unit vector)")
+    ap.add_argument("--prior-scale", type=float, default=1.0, help="multiplies the prior covariance")
+    args = ap.parse_args(argv)
+    root = paths.euroc_root()
+    train = read_split(root)["train"]
+    flights = {a.name: a for a in load_aligned(str(root), train)}
+    whole = {n: closed_form_bias(a, (a.t_ns[-1] - a.t_ns[0]) * 1e-9) for n, a in flights.items()}
+    scores = []
+    for name, a in flights.items():
+        others = np.array([whole[m] for m in train if m != name])
+        prior = np.cov(others.T) + np.eye(3) * 0.3e-3 ** 2 if args.prior == "cov" else np.eye(3) * 1e-14
+        out, bias = np.zeros((len(a.t_ns), 4)), np.zeros((len(a.t_ns), 3))
+        _ekf(a.t_ns, a.gyro_rad_s, a.accel_m_s2, a.quat_gt_wxyz[0].copy(), others.mean(0),
+             prior * args.prior_scale, args.sigma_accel, out, bias)
+        theta = float(np.mean(quat.distance_deg(out, a.quat_gt_wxyz)))
+        tilt, heading = (float(np.mean(x)) for x in tilt_heading_deg(out, a.quat_gt_wxyz))
+        t_s = (a.t_ns - a.t_ns[0]) * 1e-9
+        errs = [np.round((bias[min(np.searchsorted(t_s, s), len(t_s) - 1)] - whole[name]) * 1e3, 1).tolist()
+                for s in (10, 30, 60, 1e9)]
+        scores.append(theta)
+        print(f"{name:16s} θ_D {theta:5.2f}  tilt {tilt:5.2f}  heading {heading:5.2f}  "
+              f"bias error 10/30/60 s/end {errs}", flush=True)
+    print(f"mean θ_D {np.mean(scores):.3f} ({args.prior}, σ_a {args.sigma_accel}, prior ×{args.prior_scale})")
+
+
+if __name__ == "__main__":
+    main()
