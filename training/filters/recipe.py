@@ -18,7 +18,8 @@ the same folds. Candidates:
   tilt-feedback gains (k, σ) in the network's graph; and the same without the alignment (R_a = I),
   so that a bad alignment fit cannot win unless it wins on held-out recordings.
 
-Validation (one rule for every candidate): leave one recording out; on the others choose the
+Validation (one rule for every candidate): leave one recording out (past `MAX_FOLDS` recordings, `MAX_FOLDS`
+folds, recording i held out in fold i mod `MAX_FOLDS`: `fold_groups`); on the others choose the
 candidate's parameters (gains from the grid; for `tilt`, R_a fitted on them too), then score the held-out
 recording whole: mean θ_D over every IMU sample of its ground-truth span, first-state aligned, with
 the benchmark's calibration (`--calib-seconds`, default 2 s; measured − true rate at the start of the
@@ -105,14 +106,32 @@ class CandidateResult:
 _theta_mean_deg = learned.theta_mean_deg
 
 
+# Up to this many recordings every fold holds out one (leave one out); past it, this many folds, so that the
+# learned candidates' fits (one per fold, on the fold's other recordings) cost about the total samples
+# times MAX_FOLDS − 1, not recordings × samples (docs/benchmarks.md, "The recipe's cost").
+MAX_FOLDS = 6
+
+
+def fold_groups(n: int, max_folds: int = MAX_FOLDS) -> list[list[int]]:
+    """The validation's folds over n recordings: lists of the indices each fold holds out, recording i in
+    fold i mod k, k = min(n, max_folds). With n ≤ max_folds, one recording a fold."""
+    k = min(n, max_folds)
+    return [list(range(g, n, k)) for g in range(k)]
+
+
+def _others(group: list[int], n: int) -> list[int]:
+    return [j for j in range(n) if j not in group]
+
+
 def _leave_one_out(names: list[str], scores: np.ndarray, points: list[dict]) -> tuple[dict, dict, dict]:
-    """scores[p, i]: point p on recording i. Per fold i: the point best on the others, its score on i."""
+    """scores[p, i]: point p on recording i. Per fold (`fold_groups`): the point best on the other
+    recordings, its score on each held-out one."""
     folds, chosen = {}, {}
-    for i, name in enumerate(names):
-        others = [j for j in range(len(names)) if j != i]
-        p = int(np.argmin(scores[:, others].mean(axis=1)))
-        folds[name] = float(scores[p, i])
-        chosen[name] = points[p]
+    for group in fold_groups(len(names)):
+        p = int(np.argmin(scores[:, _others(group, len(names))].mean(axis=1)))
+        for i in group:
+            folds[names[i]] = float(scores[p, i])
+            chosen[names[i]] = points[p]
     final = points[int(np.argmin(scores.mean(axis=1)))]
     return folds, chosen, final
 
@@ -158,10 +177,11 @@ def tilt_candidate(seqs: list[AlignedSequence], calib_seconds: float, align: boo
         chosen = {n: _with_alignment(g, rv) for n, g in chosen.items()}
     else:  # R_a is refitted without the held-out recording, so each fold scores with its own
         folds, chosen = {}, {}
-        for i, held in enumerate(seqs):
-            rv = accel_alignment([a for j, a in enumerate(seqs) if j != i])
+        for group in fold_groups(len(seqs)):
+            rv = accel_alignment([seqs[j] for j in _others(group, len(seqs))])
             fold, pick, _ = _leave_one_out(names, _tilt_scores(rv, seqs, grid, calib_seconds), grid)
-            folds[held.name], chosen[held.name] = fold[held.name], _with_alignment(pick[held.name], rv)
+            for i in group:
+                folds[names[i]], chosen[names[i]] = fold[names[i]], _with_alignment(pick[names[i]], rv)
         rv = accel_alignment(seqs)
         final = grid[int(np.argmin(_tilt_scores(rv, seqs, grid, calib_seconds).mean(axis=1)))]
     final = _with_alignment(final, rv)
@@ -207,18 +227,20 @@ def learned_filter_candidate(seqs: list[AlignedSequence], calib_seconds: float, 
         return dataclasses.replace(p, rest_bias_offset_rad_s=np.zeros(3))
 
     folds, chosen, rest_with, rest_without = {}, {}, {}, {}
-    for i, held in enumerate(seqs):
-        log(f"  {LEARNED_FILTER}: fold {i + 1}/{len(seqs)} (held out {held.name})")
-        p = fit_on([a for j, a in enumerate(seqs) if j != i])
-        folds[held.name] = score(held, p, Protocol.GT)
-        chosen[held.name] = {"method": "sins-tilt", "gains": p.gains(),
-                             "rest_bias_offset_rad_s": [float(v) for v in p.rest_bias_offset_rad_s]}
-        if rests:
-            rest_with[held.name] = score(held, p, Protocol.REST)
-            rest_without[held.name] = score(held, no_offset(p), Protocol.REST)
-        log(f"  {LEARNED_FILTER}: {held.name} {folds[held.name]:.4f}°"
-            + (f", rest {rest_with[held.name]:.4f}° ({rest_without[held.name]:.4f}° without Δb)" if rests else "")
-            + f" ({p.describe()})")
+    groups = fold_groups(len(seqs))
+    for g, group in enumerate(groups):
+        log(f"  {LEARNED_FILTER}: fold {g + 1}/{len(groups)} (held out {', '.join(seqs[i].name for i in group)})")
+        p = fit_on([seqs[j] for j in _others(group, len(seqs))])
+        for held in (seqs[i] for i in group):
+            folds[held.name] = score(held, p, Protocol.GT)
+            chosen[held.name] = {"method": "sins-tilt", "gains": p.gains(),
+                                 "rest_bias_offset_rad_s": [float(v) for v in p.rest_bias_offset_rad_s]}
+            if rests:
+                rest_with[held.name] = score(held, p, Protocol.REST)
+                rest_without[held.name] = score(held, no_offset(p), Protocol.REST)
+            log(f"  {LEARNED_FILTER}: {held.name} {folds[held.name]:.4f}°"
+                + (f", rest {rest_with[held.name]:.4f}° ({rest_without[held.name]:.4f}° without Δb)" if rests else "")
+                + f" ({p.describe()})")
     log(f"  {LEARNED_FILTER}: the final fit on all {len(seqs)} recordings")
     final = fit_on(seqs)
     off = {a.name: score(a, init, Protocol.GT) for a in seqs}
@@ -274,13 +296,16 @@ def learned_vqf_candidate(seqs: list[AlignedSequence], calib_seconds: float, log
         return base, learned_vqf.fit(base, group, calib_seconds, parts, max_nfev, log=log, prior=prior)
 
     folds, chosen = {}, {}
-    for i, held in enumerate(seqs):
-        log(f"  {LEARNED_VQF}: fold {i + 1}/{len(seqs)} (held out {held.name}; base {bases[base_of[held.name]].method} "
-            f"{bases[base_of[held.name]].gains})")
-        base, corr = fit_on([a for j, a in enumerate(seqs) if j != i], base_of[held.name])
-        folds[held.name] = float(np.mean(learned_vqf.theta_deg(base, corr, held, calib_seconds)))
-        chosen[held.name] = {"method": base.method, "gains": {**base.gains, **corr}}
-        log(f"  {LEARNED_VQF}: {held.name} {folds[held.name]:.4f}° (nothing learned {off[held.name]:.4f}°)")
+    groups = fold_groups(len(seqs))
+    for g, group in enumerate(groups):
+        k = base_of[names[group[0]]]  # one base per fold: chosen on the fold's other recordings
+        log(f"  {LEARNED_VQF}: fold {g + 1}/{len(groups)} (held out {', '.join(names[i] for i in group)}; base "
+            f"{bases[k].method} {bases[k].gains})")
+        base, corr = fit_on([seqs[j] for j in _others(group, len(seqs))], k)
+        for held in (seqs[i] for i in group):
+            folds[held.name] = float(np.mean(learned_vqf.theta_deg(base, corr, held, calib_seconds)))
+            chosen[held.name] = {"method": base.method, "gains": {**base.gains, **corr}}
+            log(f"  {LEARNED_VQF}: {held.name} {folds[held.name]:.4f}° (nothing learned {off[held.name]:.4f}°)")
     log(f"  {LEARNED_VQF}: the final fit on all {len(seqs)} recordings")
     base, corr = fit_on(seqs, int(np.argmin(scores.mean(axis=1))))
     extra = {"ablation": {"nothing_learned": {"folds_deg": off, "mean_deg": float(np.mean(list(off.values()))),
@@ -318,12 +343,12 @@ def _run_under(result: CandidateResult, params: dict, a: AlignedSequence, cal: C
 
 def rest_offset(result: CandidateResult, seqs: list[AlignedSequence], calib_seconds: float,
                 log: Callable[[str], None]) -> dict:
-    """The learned rest-to-flight gyro bias offset for the winner, validated by leaving one recording out.
+    """The learned rest-to-flight gyro bias offset for the winner, validated on the recipe's folds.
 
     A bias measured at rest is not the bias in motion (on EuRoC the flight's bias differs from the rest's
     by about +1 mrad/s in y and −1.3 mrad/s in z, on every flight). Per recording d = flight_bias − rest
-    bias (`segment.flight_bias`: mean of measured − true rate over the whole span). Fold i: the mean d of
-    the other recordings is added to recording i's rest bias, and the winner (with its fold parameters)
+    bias (`segment.flight_bias`: mean of measured − true rate over the whole span). Recording i: the mean d
+    of the recordings outside its fold (`fold_groups`) is added to its rest bias, and the winner (with its fold parameters)
     is scored on i under the `rest` protocol, with and without it. The offset is kept only if it helps on
     held-out recordings; it is the mean d over all. Recordings without a rest: not learned (the reason)."""
     if result.name == LEARNED_FILTER:  # Δb was learned with the rest of the filter, fold by fold
@@ -347,8 +372,9 @@ def rest_offset(result: CandidateResult, seqs: list[AlignedSequence], calib_seco
         return {"learned": False, "reason": str(exc)}
     d = [flight_bias(a) - c.gyro_bias_rad_s for a, c in zip(seqs, rest, strict=True)]
     without, with_ = {}, {}
+    fold_of = {i: group for group in fold_groups(len(seqs)) for i in group}
     for i, (a, c) in enumerate(zip(seqs, rest, strict=True)):
-        delta = np.mean([d[j] for j in range(len(seqs)) if j != i], axis=0)
+        delta = np.mean([d[j] for j in _others(fold_of[i], len(seqs))], axis=0)
         params = result.chosen[a.name]
         without[a.name] = _theta_mean_deg(_run_under(result, params, a, c, calib_seconds), a)
         with_[a.name] = _theta_mean_deg(_run_under(result, params, a, c.with_bias_offset(delta), calib_seconds), a)
@@ -465,7 +491,8 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
         raise ConfigError(f"the recipe validates by leaving one recording out: give at least 2 recordings, "
                           f"got {len(seqs)}")
     t0 = time.perf_counter()
-    log(f"recipe: {len(seqs)} recordings ({', '.join(a.name for a in seqs)}), leave-one-out, {calib_seconds:g} s "
+    log(f"recipe: {len(seqs)} recordings ({', '.join(a.name for a in seqs)}), "
+        + ("leave-one-out" if len(seqs) <= MAX_FOLDS else f"{MAX_FOLDS} folds") + f", {calib_seconds:g} s "
         f"calibration (measured − true rate)")
     cals = [calibrate(a, Protocol.GT, calib_seconds) for a in seqs]
     rests = _rest_calibrations(seqs, calib_seconds)
@@ -568,7 +595,7 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
         "validation": {r.name: round(r.mean_deg, 4) for r in results},
         "validation_rest": {r.name: round(rest_deg(r), 4) for r in results if rest_deg(r) is not None},
         "rank": "mean of gt and rest" if offsets else "gt",
-        "rule": "leave one recording out: parameters chosen on the others, the held-out recording scored "
+        "rule": f"leave one recording out (past {MAX_FOLDS} recordings, {MAX_FOLDS} folds): parameters chosen on the others, the held-out recording scored "
                 "whole (mean θ_D, every sample); mean over folds; a learned or uncalibrated candidate wins only "
                 f"when it beats the best calibrated classical one on the held-out recordings scored in pieces of "
                 f"{PIECE_SECONDS:g} s by more than {NOISE_Z:g} paired standard errors",

@@ -1,0 +1,53 @@
+"""The recipe's folds (`training.filters.recipe.fold_groups`): leave one recording out up to `MAX_FOLDS`
+recordings, then `MAX_FOLDS` folds (recording i in fold i mod `MAX_FOLDS`), so that the learned candidates
+fit once per fold and the cost grows with the samples, not with recordings × samples. Folds by hand, a
+choice by hand that differs from leave-one-out, and the fits a learned candidate really makes."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from service.core import simulate as sim
+from service.core.alignment import align_sequence
+from training.filters import learned
+from training.filters.recipe import MAX_FOLDS, _leave_one_out, fold_groups, learned_filter_candidate
+
+
+def test_one_recording_a_fold_up_to_the_limit_then_the_limit():
+    assert MAX_FOLDS == 6
+    assert fold_groups(2) == [[0], [1]]
+    assert fold_groups(6) == [[0], [1], [2], [3], [4], [5]]
+    assert fold_groups(8) == [[0, 6], [1, 7], [2], [3], [4], [5]]
+    assert fold_groups(13) == [[0, 6, 12], [1, 7], [2, 8], [3, 9], [4, 10], [5, 11]]
+    for n in (1, 5, 7, 30):
+        assert sorted(i for g in fold_groups(n) for i in g) == list(range(n))
+
+
+def test_recordings_held_out_together_are_chosen_without_each_other():
+    # two gain points, seven recordings; point 1 is good only on recording 6
+    scores = np.array([[1.0] * 6 + [10.0], [2.0] * 6 + [0.0]])
+    names = [f"R{i}" for i in range(7)]
+    folds, chosen, final = _leave_one_out(names, scores, ["p0", "p1"])
+    # recordings 0 and 6 share a fold: chosen on 1..5, where p0 scores 1 against p1's 2
+    assert chosen["R0"] == chosen["R6"] == "p0"
+    assert folds["R0"] == 1.0 and folds["R6"] == 10.0
+    # recording 1 alone: on 0, 2..6 p0 has (5·1 + 10)/6 = 2.5, p1 (5·2 + 0)/6 = 1.67
+    assert chosen["R1"] == "p1" and folds["R1"] == 2.0
+    assert final == "p1"  # on all seven: p0 (6 + 10)/7 = 2.29, p1 12/7 = 1.71
+
+
+def test_the_learned_filter_fits_once_per_fold_on_the_folds_other_recordings(monkeypatch):
+    seqs = [align_sequence(sim.simulate(sim.SmoothMotion(rest_s=1.0), duration_s=8.0, rate_hz=50.0, seed=40 + i,
+                                        name=f"R{i}")) for i in range(7)]
+    sizes = []
+    real_fit = learned.fit
+
+    def counting_fit(rollouts, *args, **kwargs):
+        sizes.append(len(rollouts))
+        return real_fit(rollouts, *args, **kwargs)
+
+    monkeypatch.setattr(learned, "fit", counting_fit)
+    res = learned_filter_candidate(seqs, 2.0, log=lambda _m: None, iterations=1)
+    assert sizes == [5, 6, 6, 6, 6, 6, 7]  # six folds (R0 and R6 out together), then the final fit on all
+    assert res.chosen["R0"] == res.chosen["R6"] != res.chosen["R1"]
+    assert sorted(res.folds) == sorted(a.name for a in seqs)
