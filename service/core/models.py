@@ -131,7 +131,7 @@ def sha256_file(path: str | os.PathLike) -> str:
 # `ModelCard` below is the card's public shape; `CardSchema` is only asked whether a card is right.
 
 _FINITE = Annotated[float, Strict(), Field(allow_inf_nan=False)]
-_VECTOR3 = Annotated[list[_FINITE], Strict(), Field(min_length=3, max_length=3)]
+_VECTOR3 = Annotated[list[_FINITE], Field(min_length=3, max_length=3)]
 _WEIGHT = Annotated[float, Field(ge=0, allow_inf_nan=False)]  # not strict: "0.5" is a number, as float() says
 _SHA256_RE = re.compile(r"[0-9a-f]{64}")
 
@@ -190,7 +190,7 @@ class ClassicalBlock(BaseModel):
     model_config = ConfigDict(extra="allow")
 
     method: StrictStr
-    gains: Annotated[dict, Strict()] = {}
+    gains: dict = {}
 
     @field_validator("method")
     @classmethod
@@ -229,15 +229,15 @@ class CardSchema(BaseModel):
     variant: Annotated[Literal[_VARIANT_NAMES], Says(
         f"variant {{value!r}} is not one of {', '.join(VARIANT_SPECS)}")]
     window_n: Annotated[StrictInt, Field(ge=1), Says("window_n must be a positive integer, got {value!r}")]
-    inputs: Annotated[list, Strict(), Says(f"inputs must start with {list(BASE_INPUTS)}, got {{value!r}}")]
+    inputs: Annotated[list, Says(f"inputs must start with {list(BASE_INPUTS)}, got {{value!r}}")]
     gate_default: Annotated[Literal[GATES], Says(
         f"gate_default {{value!r}} is not one of {', '.join(GATES)}")]
     gate_weights: Annotated[GateWeights, _GATE_WEIGHTS_SAYS]
-    scaling: Annotated[dict, Strict(), Says("scaling must be an object")]
+    scaling: Annotated[dict, Says("scaling must be an object")]
     training: Annotated[TrainingBlock, Says("training must be an object")]
     code_version: Any
-    files: Annotated[dict, Strict(), Says("files must be {{file name: sha256}}, got {value!r}")]
-    metrics: Annotated[dict, Strict(), Says("metrics must be an object")] = {}
+    files: Annotated[dict, Says("files must be {{file name: sha256}}, got {value!r}")]
+    metrics: Annotated[dict, Says("metrics must be an object")] = {}
     notes: Any = ""
     # the blocks (each in `ModelCard.extra`; optional, so that the cards written before one stay valid)
     variant_config: Any = Field(None, alias="model_config")  # what `VariantSpec.model_config_fields` need
