@@ -15,15 +15,20 @@ from service.core.segment import Protocol, calibrate
 from service.core.types import GroundTruth, ImuData, Sequence
 from service.errors import ConfigError
 from training.filters.recipe import (
+    LEARNED_FILTER,
     NOISE_Z,
     RECIPE_CLASSICAL,
     RECIPE_UNCALIBRATED,
+    CandidateResult,
     candidate_count,
     classical_candidate,
+    combined_pieces,
     learned_vqf_candidate,
     noise_rule,
     piece_scores,
     pieces,
+    rest_fold_offsets,
+    run_recipe,
 )
 
 
@@ -156,3 +161,54 @@ def test_a_gap_longer_than_a_piece_leaves_no_empty_piece():
     gapped = AlignedSequence(a.name, t, a.gyro_rad_s, a.accel_m_s2, a.quat_gt_wxyz)
     ps = pieces(gapped, 40.0)
     assert [len(p) for p in ps] == [1500, 1501] and all(len(p) >= 2 for p in ps)
+
+
+def test_protocols_are_combined_piece_by_piece_by_hand():
+    per = {"gt": {"A": {"r1": [1.0, 3.0], "r2": [2.0]}}, "rest": {"A": {"r1": [2.0, 5.0], "r2": [4.0]}}}
+    assert combined_pieces(per) == {"A": {"r1": [1.5, 4.0], "r2": [3.0]}}
+
+
+def test_the_rest_offset_each_fold_applies():
+    seqs = [_aligned(30.0, seed=s) for s in (1, 2, 3)]
+    names = [a.name for a in seqs]
+    classical = CandidateResult("sins-tilt", False, {}, {}, {})
+    assert rest_fold_offsets(classical, seqs, {"learned": False}) == dict.fromkeys(names)
+    d = {"R1": [1.0, 0.0, 0.0], "R2": [3.0, 0.0, 0.0], "R3": [8.0, 0.0, 0.0]}
+    got = rest_fold_offsets(classical, seqs, {"learned": True, "per_recording_rad_s": d})
+    assert [got[n][0] for n in names] == [5.5, 4.5, 2.0]  # the mean of the other two
+    lf = CandidateResult(LEARNED_FILTER, True, {}, {n: {"rest_bias_offset_rad_s": [float(i), 0.0, 0.0]}
+                                                    for i, n in enumerate(names)}, {})
+    got = rest_fold_offsets(lf, seqs, {"learned": True})
+    assert [got[n][0] for n in names] == [0.0, 1.0, 2.0]  # the learned filter's own Δb of each fold
+
+
+def _with_rest(seed: int, seconds: float = 90.0):
+    return align_sequence(sim.simulate(sim.SmoothMotion(rest_s=3.0), duration_s=seconds, rate_hz=100.0, seed=seed,
+                                       name=f"W{seed}"))
+
+
+def test_under_rest_every_piece_runs_on_its_recordings_rest_bias():
+    a = _with_rest(3)
+    res = CandidateResult("sins-tilt", False, {}, {a.name: {}}, {})
+    right = piece_scores(res, [a], 2.0, protocol=Protocol.REST)[a.name]
+    wrong_offset = {a.name: np.array([0.0, 0.0, 0.02])}  # 20 mrad/s off in z: ~46° of heading over a piece
+    wrong = piece_scores(res, [a], 2.0, protocol=Protocol.REST, rest_offsets=wrong_offset)[a.name]
+    assert len(right) == len(wrong) == 2
+    assert all(w > r + 5.0 for w, r in zip(wrong, right, strict=True)), (right, wrong)
+    assert max(right) < 2.0
+    # under gt each piece measures its own bias: the rest offsets do not reach it
+    assert piece_scores(res, [a], 2.0, rest_offsets=wrong_offset) == piece_scores(res, [a], 2.0)
+
+
+def test_with_rests_the_rule_compares_the_mean_of_gt_and_rest_pieces():
+    kw = {"classical": ("sins-tilt", "vqf-calibrated"), "log": lambda _m: None, "learned": False, "uncalibrated": {}}
+    out = run_recipe([_with_rest(s, 60.0) for s in (1, 2)], 2.0, **kw)
+    noise = out["noise"]
+    assert noise["protocols"] == ["gt", "rest"]
+    for name, c in noise["candidates"].items():
+        per = [noise["per_protocol"][p]["candidates"][name]["mean_deg"] for p in ("gt", "rest")]
+        assert c["mean_deg"] == pytest.approx(sum(per) / 2, abs=1e-12)
+    assert noise["per_protocol"]["rest"]["candidates"] != noise["per_protocol"]["gt"]["candidates"]
+    without = run_recipe([align_sequence(sim.simulate(sim.SmoothMotion(rest_s=0.0), duration_s=60.0, rate_hz=100.0,
+                                                      seed=s, name=f"N{s}")) for s in (1, 2)], 2.0, **kw)
+    assert without["noise"]["protocols"] == ["gt"] and "per_protocol" not in without["noise"]

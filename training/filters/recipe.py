@@ -391,9 +391,11 @@ def rest_offset(result: CandidateResult, seqs: list[AlignedSequence], calib_seco
 # The noise rule. A held-out recording is scored again in pieces of `PIECE_SECONDS` (the last one takes
 # the remainder when it is shorter than half a piece), each from its own first state with its own
 # calibration window (the benchmark's, the first `calib_seconds` of the piece), with the parameters the
-# fold chose without that recording. Each candidate's pieces give a mean and its standard error; the
-# difference to the best calibrated classical candidate, piece by piece (the same pieces), gives a
-# paired mean and standard error. A learned or uncalibrated candidate may win only when it beats the
+# fold chose without that recording; when every recording has a rest, also under `rest` (the recording's
+# rest bias and the fold's rest-to-flight offset for every piece), and the rule then compares the
+# per-piece mean of the two protocols, as the rank averages them. Each candidate's pieces give a mean and
+# its standard error; the difference to the best calibrated classical candidate, piece by piece (the same
+# pieces), gives a paired mean and standard error. A learned or uncalibrated candidate may win only when it beats the
 # best calibrated classical one by more than `NOISE_Z` standard errors of that difference; otherwise the
 # classical one is the safer choice. Why pieces: with three recordings, a whole-recording figure rests on
 # three 2 s calibration windows, and on TUM-VI that noise ranked a learned VQF first (0.877° against
@@ -417,18 +419,49 @@ def pieces(a: AlignedSequence, seconds: float = PIECE_SECONDS) -> list[AlignedSe
 
 
 def piece_scores(result: CandidateResult, seqs: list[AlignedSequence], calib_seconds: float,
-                 seconds: float = PIECE_SECONDS) -> dict[str, list[float]]:
+                 seconds: float = PIECE_SECONDS, protocol: Protocol = Protocol.GT,
+                 rest_offsets: dict[str, np.ndarray | None] | None = None) -> dict[str, list[float]]:
     """recording → θ_D mean (°) of each of its pieces, run with the parameters its fold chose
-    (`result.chosen`), each piece from its ground-truth first state with its own `gt` calibration."""
+    (`result.chosen`), each piece from its ground-truth first state. `gt`: each piece with its own `gt`
+    calibration (its first `calib_seconds`). `rest`: every piece with its recording's rest calibration
+    (the bias measured at the recording's rest) plus the rest-to-flight offset its fold applies
+    (`rest_offsets`: recording → offset or None, `rest_fold_offsets`), as a deployed user runs it."""
     out: dict[str, list[float]] = {}
     for a in seqs:
         params = result.chosen[a.name]
         rv = _alignment_of(result, params)
         m = (params.get("gains") or {}).get("gyro_matrix")  # a learned gyro matrix: the bias is measured through it
         m = None if m is None else np.reshape(np.asarray(m, dtype=float), (3, 3))
-        out[a.name] = [_theta_mean_deg(_run_under(result, params, piece, calibrate(piece, Protocol.GT, calib_seconds, rv, m),
+        if protocol is Protocol.REST:
+            rest = calibrate(a, Protocol.REST, calib_seconds, rv, m).with_bias_offset((rest_offsets or {}).get(a.name))
+        out[a.name] = [_theta_mean_deg(_run_under(result, params, piece,
+                                                  rest if protocol is Protocol.REST
+                                                  else calibrate(piece, Protocol.GT, calib_seconds, rv, m),
                                                   calib_seconds), piece) for piece in pieces(a, seconds)]
     return out
+
+
+def rest_fold_offsets(result: CandidateResult, seqs: list[AlignedSequence], offset: dict) -> dict[str, np.ndarray | None]:
+    """recording → the rest-to-flight offset its fold applies under `rest` (`offset`: `rest_offset`'s record
+    for `result`): None everywhere when the offset is not kept; the learned filter's Δb of the fold; else the
+    mean flight − rest bias of the recordings outside the fold."""
+    names = [a.name for a in seqs]
+    if not offset.get("learned"):
+        return dict.fromkeys(names)
+    if result.name == LEARNED_FILTER:
+        return {n: np.asarray(result.chosen[n]["rest_bias_offset_rad_s"], dtype=float) for n in names}
+    d = offset["per_recording_rad_s"]
+    return {names[i]: np.mean([d[names[j]] for j in _others(group, len(names))], axis=0)
+            for group in fold_groups(len(names)) for i in group}
+
+
+def combined_pieces(per_protocol: dict[str, dict[str, dict[str, list[float]]]]) -> dict[str, dict[str, list[float]]]:
+    """candidate → recording → the mean over protocols of each piece's θ_D (`per_protocol`: protocol →
+    `piece_scores` per candidate, the same pieces under each), as the rank averages the protocols."""
+    first = next(iter(per_protocol.values()))
+    return {c: {rec: [float(v) for v in np.mean([np.asarray(s[c][rec], dtype=float) for s in per_protocol.values()],
+                                                  axis=0)]
+                for rec in first[c]} for c in first}
 
 
 def noise_rule(scores: dict[str, dict[str, list[float]]], calibrated_classical: set[str],
@@ -560,9 +593,22 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
 
     # The noise rule (`noise_rule`): only the calibrated classical candidates and those that beat the best
     # of them by more than the noise measured on the held-out pieces may win; among those, the rank.
-    log(f"recipe: scoring every candidate on the held-out recordings in pieces of {PIECE_SECONDS:g} s")
-    noise = noise_rule({r.name: piece_scores(r, seqs, calib_seconds) for r in results}, set(classical))
+    # With rests, the pieces are scored under both protocols and the rule compares their per-piece mean, as
+    # the rank does; each protocol's own table is kept beside it (`per_protocol`).
+    with_rest = bool(offsets) and all("rest_validation_deg" in o for o in offsets.values())
+    protocols = ["gt", "rest"] if with_rest else ["gt"]
+    log(f"recipe: scoring every candidate on the held-out recordings in pieces of {PIECE_SECONDS:g} s "
+        f"({' and '.join(protocols)})")
+    per_protocol = {"gt": {r.name: piece_scores(r, seqs, calib_seconds) for r in results}}
+    if with_rest:
+        per_protocol["rest"] = {r.name: piece_scores(r, seqs, calib_seconds, protocol=Protocol.REST,
+                                                     rest_offsets=rest_fold_offsets(r, seqs, offsets[r.name]))
+                                for r in results}
+    noise = noise_rule(combined_pieces(per_protocol), set(classical))
     noise["piece_seconds"] = PIECE_SECONDS
+    noise["protocols"] = protocols
+    if with_rest:
+        noise["per_protocol"] = {p: noise_rule(s, set(classical)) for p, s in per_protocol.items()}
     eligible = [r for r in results if noise["candidates"][r.name]["eligible"]]
     best = min(eligible, key=rank)
     unruled = min(results, key=rank)
@@ -571,14 +617,15 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
     if unruled.name != best.name:
         c = noise["candidates"][unruled.name]
         reason = (f"{unruled.name} ranked first ({unruled.mean_deg:.3f}° leave-one-out) but on {noise['pieces']} held-out "
-                  f"pieces its difference to {ref} is {c['diff_deg']:+.3f}° ± {c['diff_se_deg']:.3f}° (paired standard "
+                  f"pieces ({' and '.join(protocols)}) its difference to {ref} is {c['diff_deg']:+.3f}° ± {c['diff_se_deg']:.3f}° (paired standard "
                   f"error), not below −{noise['z']:g} standard errors: {best.name} ({kind}), the best ranked of the "
                   "eligible, ships")
     elif best.name in classical:
         reason = f"{best.name} ranked first and is a calibrated classical candidate: it ships"
     else:
         c = noise["candidates"][best.name]
-        reason = (f"{best.name} ({kind}) ranked first, and on {noise['pieces']} held-out pieces its difference to "
+        reason = (f"{best.name} ({kind}) ranked first, and on {noise['pieces']} held-out pieces "
+                  f"({' and '.join(protocols)}) its difference to "
                   f"{ref} is {c['diff_deg']:+.3f}° ± {c['diff_se_deg']:.3f}°, below −{noise['z']:g} standard "
                   "errors: it ships")
     noise["reason"] = reason
@@ -598,7 +645,8 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
         "rule": f"leave one recording out (past {MAX_FOLDS} recordings, {MAX_FOLDS} folds): parameters chosen on the others, the held-out recording scored "
                 "whole (mean θ_D, every sample); mean over folds; a learned or uncalibrated candidate wins only "
                 f"when it beats the best calibrated classical one on the held-out recordings scored in pieces of "
-                f"{PIECE_SECONDS:g} s by more than {NOISE_Z:g} paired standard errors",
+                f"{PIECE_SECONDS:g} s (under gt, and with rests the mean of gt and rest) by more than {NOISE_Z:g} "
+                "paired standard errors",
         "noise": noise,
         "ranked_first": unruled.name,
         "not_run": not_run,
@@ -637,15 +685,24 @@ def fold_table(recipe: dict) -> str:
     lines.append(f"\nwinner: {recipe['winner']} (ranked by {recipe.get('rank', 'gt')})")
     noise = recipe.get("noise")
     if noise:
+        per = noise.get("per_protocol") or {}
+        how = (f"each from its own first state, under `gt` with its own {recipe['calib_seconds']:g} s calibration and "
+               "under `rest` with its recording's rest bias and the fold's rest-to-flight offset; the rule compares "
+               "the per-piece mean of the two, as the rank does" if per else
+               f"each from its own first state with its own {recipe['calib_seconds']:g} s calibration")
         lines += ["", (f"The held-out recordings in pieces of {noise['piece_seconds']:g} s ({noise['pieces']} pieces, "
-                       f"each from its own first state with its own {recipe['calib_seconds']:g} s calibration): mean "
-                       f"θ_D ± standard error, and the paired difference to {noise['reference']}; a learned or "
-                       f"uncalibrated candidate is eligible when that difference is below −{noise['z']:g} standard "
-                       "errors."), "",
-                  "| candidate | pieces mean ± SE (°) | − " + noise["reference"] + " (°) | eligible |", "|---|---|---|---|"]
+                       f"{how}): mean θ_D ± standard error, and the paired difference to {noise['reference']}; a "
+                       f"learned or uncalibrated candidate is eligible when that difference is below −{noise['z']:g} "
+                       "standard errors."), "",
+                  "| candidate | pieces mean ± SE (°) | − " + noise["reference"] + " (°) | "
+                  + "".join(f"{p} alone: − {t['reference']} (°) | " for p, t in per.items()) + "eligible |",
+                  "|---|---|---|" + "---|" * len(per) + "---|"]
         for cand, c in sorted(noise["candidates"].items(), key=lambda kv: kv[1]["mean_deg"]):
             lines.append(f"| {cand} | {c['mean_deg']:.3f} ± {c['se_deg']:.3f} | {c['diff_deg']:+.3f} ± "
-                         f"{c['diff_se_deg']:.3f} | {'yes' if c['eligible'] else 'no'} |")
+                         f"{c['diff_se_deg']:.3f} | "
+                         + "".join(f"{t['candidates'][cand]['diff_deg']:+.3f} ± {t['candidates'][cand]['diff_se_deg']:.3f} | "
+                                   for t in per.values())
+                         + f"{'yes' if c['eligible'] else 'no'} |")
         lines.append(f"\n{noise['reason']}")
     return "\n".join(lines)
 
