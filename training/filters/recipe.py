@@ -13,7 +13,8 @@ the same folds. Candidates:
   benchmark's bias is worse than none (TUM-VI), this is what a user should run;
 - the learned VQF (`training.filters.learned_vqf`): the library's VQF (with or without the calibration, its
   gains from the grids) inside a gyro scale, a gyro offset and an output time shift learned through
-  whole-recording rollouts; on TUM-VI it is the winner (0.902° against the uncalibrated VQF's 1.168°);
+  whole-recording rollouts; on TUM-VI it ranks first (0.877° leave one room out, against the uncalibrated
+  VQF's 1.168°) but does not pass the noise rule below;
 - the learned `tilt` variant (`training.filters.tilt`): a fitted accelerometer alignment R_a and the
   tilt-feedback gains (k, σ) in the network's graph; and the same without the alignment (R_a = I),
   so that a bad alignment fit cannot win unless it wins on held-out recordings.
