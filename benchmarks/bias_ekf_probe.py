@@ -2,16 +2,17 @@
 protocol, if the filter carries the bias as a state with a prior learned from the other recordings?
 
 An error-state Kalman filter (attitude error and gyro bias, six states; the accelerometer's direction as
-the measurement of the up, gated at |‖a‖ − 9.81| < 2 m/s²) starts each training flight from its
+the measurement of the up, gated at |‖a‖ − 9.81| < 2 m/s²) starts each training flight (or `--data ROOT --sequences …`) from its
 ground-truth first state and a bias prior learned from the other five training flights: their mean
 whole-flight bias (`segment.closed_form_bias`) and, with `--prior cov`, their covariance (+ (0.3 mrad/s)²
-on the diagonal); `--prior frozen` keeps the bias at that mean (the learned constant, run through the same
+on the diagonal, `--prior-floor-mrad-s`); `--prior frozen` keeps the bias at that mean (the learned constant, run through the same
 filter). Leave one flight out, so every figure is on a flight the prior did not see. Prints per flight the
 mean θ_D, tilt and heading (degrees, no alignment: the initial state is the ground truth's) and the bias
 error at 10 s, 30 s, 60 s and the end (mrad/s, per IMU axis).
 
     PYTHONPATH=. .venv/bin/python benchmarks/bias_ekf_probe.py --prior cov --sigma-accel 1.0
     PYTHONPATH=. .venv/bin/python benchmarks/bias_ekf_probe.py --prior frozen --sigma-accel 1.0
+    PYTHONPATH=. .venv/bin/python benchmarks/bias_ekf_probe.py --data $TUMVI_RAW --prior-floor-mrad-s 5
 
 Results and what they mean: docs/studies.md, "A gyro corrector for the IMU alone".
 """
@@ -104,15 +105,20 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--prior", choices=["cov", "frozen"], default="cov")
     ap.add_argument("--sigma-accel", type=float, default=1.0, help="the up measurement's σ (unit vector)")
     ap.add_argument("--prior-scale", type=float, default=1.0, help="multiplies the prior covariance")
+    ap.add_argument("--data", default=None, help="a root in the ASL layout (default: EuRoC)")
+    ap.add_argument("--sequences", default=None, help="comma-separated (default: the root's split.json train list)")
+    ap.add_argument("--prior-floor-mrad-s", type=float, default=0.3,
+                    help="σ added on the prior covariance's diagonal (mrad/s)")
     args = ap.parse_args(argv)
-    root = paths.euroc_root()
-    train = read_split(root)["train"]
+    root = paths.euroc_root() if args.data is None else args.data
+    train = args.sequences.split(",") if args.sequences else read_split(root)["train"]
     flights = {a.name: a for a in load_aligned(str(root), train)}
     whole = {n: closed_form_bias(a, (a.t_ns[-1] - a.t_ns[0]) * 1e-9) for n, a in flights.items()}
     scores = []
     for name, a in flights.items():
         others = np.array([whole[m] for m in train if m != name])
-        prior = np.cov(others.T) + np.eye(3) * 0.3e-3 ** 2 if args.prior == "cov" else np.eye(3) * 1e-14
+        floor = np.eye(3) * (args.prior_floor_mrad_s * 1e-3) ** 2
+        prior = (np.cov(others.T) if len(others) > 1 else 0.0) + floor if args.prior == "cov" else np.eye(3) * 1e-14
         out, bias = np.zeros((len(a.t_ns), 4)), np.zeros((len(a.t_ns), 3))
         _ekf(a.t_ns, a.gyro_rad_s, a.accel_m_s2, a.quat_gt_wxyz[0].copy(), others.mean(0),
              prior * args.prior_scale, args.sigma_accel, out, bias)
