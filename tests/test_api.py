@@ -352,6 +352,15 @@ def test_calibration_upload_errors(http):
     r = http.post(url, files={"imu": ("rest.csv", b"1,0,0,0,0,0,0\n2,0,0,x,0,0,0\n")})
     assert r.status_code == 422 and r.json() == {"detail": "rest.csv, line 2: column 4: 'x' is not a number",
                                                  "code": "bad_data"}
+    # a value no IMU measures: its line and column (the bias alone would average a spike away)
+    r = http.post(url, files={"imu": ("rest.csv", b"1,0,0,0,0,0,9.8\n2,0,2000,0,0,0,9.8\n")})
+    assert r.status_code == 422 and r.json() == {
+        "detail": "rest.csv, line 2: column 3: 2000 is outside ±1000 (no IMU measures that; check the units)",
+        "code": "bad_data"}
+    r = http.post(url, files={"imu": ("rest.csv", b"#t,g,g,g,a,a,a\n1,0,0,0,0,0,9.8\n2,0,0,0,0,0,1e5\n")})
+    assert r.status_code == 422 and r.json() == {
+        "detail": "rest.csv, line 3: column 7: 100000 is outside ±10000 (no IMU measures that; check the units)",
+        "code": "bad_data"}
     long = {"samples": [{"t_ns": 0, "gyro": [0, 0, 0]}, {"t_ns": 31_000_000_000, "gyro": [0, 0, 0]}]}
     r = http.post(url, json=long)
     assert r.status_code == 422 and r.json() == {

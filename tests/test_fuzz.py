@@ -154,17 +154,11 @@ def test_calibration_t_ns_outside_int64_and_huge_gyro_are_422(http):
     r = http.post(url, json={"samples": [{"t_ns": 1, "gyro": [5e3, 0, 0]}, {"t_ns": 2, "gyro": [0, 0, 0]}]})
     assert r.status_code == 422 and r.json()["detail"] == (
         "samples.0.gyro: element 0 is 5000.0, outside ±1000 (no IMU measures that; check the units)")
-    # the multipart CSV path has no per-sample bound: the bias it gives is checked instead (job fails, 4xx-free)
+    # the multipart CSV path bounds every value too, naming its line and column
     csv = b"1,5000,0,0,0,0,9.8\n5000000,5000,0,0,0,0,9.8\n"
     r = http.post(url, files={"imu": ("rest.csv", csv)})
-    assert r.status_code == 202
-    deadline = time.monotonic() + 20
-    while (job := http.get(r.json()["status_url"]).json())["status"] not in ("done", "failed"):
-        assert time.monotonic() < deadline
-        time.sleep(0.02)
-    assert job["status"] == "failed" and job["error"] == (
-        "calibration produced the bias [5000.0, 0.0, 0.0] rad/s (non-finite or beyond ±1000); "
-        "is the segment really at rest, in rad/s?")
+    assert r.status_code == 422 and r.json()["detail"] == (
+        "rest.csv, line 1: column 2: 5000 is outside ±1000 (no IMU measures that; check the units)")
     assert http.get(f"/sessions/{sid}").json()["gyro_bias"] == [0.0, 0.0, 0.0]  # not applied
 
 

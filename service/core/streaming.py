@@ -114,7 +114,7 @@ def validate_world_up(up, started: bool) -> np.ndarray:
 # Bounds on what an IMU can report: far beyond any real sensor (MEMS gyros: ±35–70 rad/s, accelerometers:
 # ±16–400 g), so they only reject wrong units or garbage, whose squares would overflow the integrators
 # into NaN quaternions (e.g. a gyro of 1e300 rad/s). The WebSocket frame, the calibration upload's JSON
-# body and `validate_samples` check them (a CSV upload's samples are bounded through its bias only).
+# body, `validate_samples` and the calibration upload's CSV (`read_imu_csv(max_abs=…)`) check them.
 MAX_ABS_GYRO_RAD_S = 1e3
 MAX_ABS_ACCEL_M_S2 = 1e4
 

@@ -139,11 +139,19 @@ def gap_warnings(t_ns: np.ndarray, source: str, lines: list[int] | None = None) 
     return out
 
 
-def read_imu_csv(data: bytes | str, source: str = "imu0/data.csv") -> tuple[ImuData, list[str]]:
-    """Read an EuRoC `imu0/data.csv`. Returns the data and gap warnings."""
+def read_imu_csv(data: bytes | str, source: str = "imu0/data.csv",
+                 max_abs: tuple[float, float] | None = None) -> tuple[ImuData, list[str]]:
+    """Read an EuRoC `imu0/data.csv`. Returns the data and gap warnings. `max_abs`: (gyro rad/s, accel
+    m/s²) bounds, for an upload: a value past them is refused with its line and column."""
     t, vals, lines = _parse_rows(_decode(data, source), source, (IMU_COLUMNS,),
                                  # only EuRoC's 17 columns: 8 columns are too common (e.g. OXTS) to guess from
                                  swapped=(IMU_FIELDS, (max(GT_COLUMNS),), GT_LOOKS))
+    for first, limit in (() if max_abs is None else ((0, max_abs[0]), (3, max_abs[1]))):
+        over = np.abs(vals[:, first:first + 3]) > limit
+        if over.any():
+            k, j = (int(v) for v in np.argwhere(over)[0])
+            raise DataFormatError(f"column {first + j + 2}: {vals[k, first + j]:g} is outside ±{limit:g} (no IMU "
+                                  "measures that; check the units)", source=source, line=int(lines[k]))
     imu = ImuData(t_ns=t, gyro_rad_s=vals[:, 0:3].copy(), accel_m_s2=vals[:, 3:6].copy())
     return imu, gap_warnings(t, source, lines)
 

@@ -39,7 +39,13 @@ from service.api.routes.sessions import SESSION_ERRORS
 from service.api.runtime.context import AppContext
 from service.api.runtime.jobs import Job
 from service.api.runtime.sessions import Session
-from service.api.schemas import MAX_ABS_GYRO_RAD_S, CalibrationRequest, ErrorResponse, JobSubmittedResponse
+from service.api.schemas import (
+    MAX_ABS_ACCEL_M_S2,
+    MAX_ABS_GYRO_RAD_S,
+    CalibrationRequest,
+    ErrorResponse,
+    JobSubmittedResponse,
+)
 from service.core import quaternion as quat
 from service.core.segment import rest_bias
 from service.errors import CalibrationError, DataFormatError, SessionError
@@ -111,7 +117,8 @@ async def read_upload(request: Request, session: Session) -> Segment:
             if not isinstance(upload, UploadFile):
                 raise DataFormatError("multipart field 'imu' (the EuRoC imu0/data.csv file) is missing", source="imu")
             name = upload.filename or "imu"
-            imu, _warnings = read_imu_csv(await upload.read(), source=name)
+            imu, _warnings = read_imu_csv(await upload.read(), source=name,
+                                          max_abs=(MAX_ABS_GYRO_RAD_S, MAX_ABS_ACCEL_M_S2))
             qtext = form.get("quaternion")
             qval = None
             if isinstance(qtext, str) and qtext.strip():
