@@ -404,7 +404,8 @@ def test_a_resumed_run_has_the_weights_of_an_uninterrupted_one(tmp_path):
 @pytest.mark.slow
 def test_checkpoints_carried_to_another_folder_resume_the_run(tmp_path):
     """`training.carry save` then `restore` into an empty run folder: `--resume` goes on from there, with
-    best.pt's weights intact and its optimizer state dropped."""
+    last.pt kept in parts and joined back byte for byte, best.pt's weights intact and its optimizer state
+    dropped."""
     from training import carry
 
     data = tmp_path / "euroc"
@@ -413,8 +414,14 @@ def test_checkpoints_carried_to_another_folder_resume_the_run(tmp_path):
     (data / "split.json").write_text(json.dumps({"train": ["TR_A", "TR_B"], "test": []}))
     tc = {"preset": "tiny", "batch_size": 32, "batches_per_epoch": 2, "dqnet_epochs": 1, "patience": 50}
     train_run(tmp_path / "run", data, TrainConfig(epochs=2, **tc), progress=False, eval_test=False)
-    carry.save(tmp_path / "run", tmp_path / "keep")
+    last = (tmp_path / "run" / "last.pt").read_bytes()
+    part_bytes = len(last) // 3 + 1  # three parts, as the paper-size run's 35 MB last.pt is kept in 16 MiB parts
+    carry.save(tmp_path / "run", tmp_path / "keep", part_bytes=part_bytes)
+    kept = sorted(p.name for p in (tmp_path / "keep").iterdir())
+    assert kept == ["best.pt", "last.pt.0", "last.pt.1", "last.pt.2"], kept
+    assert all((tmp_path / "keep" / f"last.pt.{k}").stat().st_size <= part_bytes for k in range(3))
     carry.restore(tmp_path / "keep", tmp_path / "moved")
+    assert (tmp_path / "moved" / "last.pt").read_bytes() == last
     a, *_, sa = load_checkpoint(tmp_path / "run" / "best.pt")
     b, *_, sb = load_checkpoint(tmp_path / "moved" / "best.pt")
     assert "optimizer" in sa and "optimizer" not in sb
