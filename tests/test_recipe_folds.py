@@ -10,7 +10,7 @@ import numpy as np
 from service.core import simulate as sim
 from service.core.alignment import align_sequence
 from training.filters import learned
-from training.filters.recipe import MAX_FOLDS, _leave_one_out, fold_groups, learned_filter_candidate
+from training.filters.recipe import MAX_FOLDS, _choose_per_fold, fold_groups, learned_filter_candidate
 
 
 def test_one_recording_a_fold_up_to_the_limit_then_the_limit():
@@ -27,7 +27,7 @@ def test_recordings_held_out_together_are_chosen_without_each_other():
     # two gain points, seven recordings; point 1 is good only on recording 6
     scores = np.array([[1.0] * 6 + [10.0], [2.0] * 6 + [0.0]])
     names = [f"R{i}" for i in range(7)]
-    folds, chosen, final = _leave_one_out(names, scores, ["p0", "p1"])
+    folds, chosen, final = _choose_per_fold(names, scores, ["p0", "p1"])
     # recordings 0 and 6 share a fold: chosen on 1..5, where p0 scores 1 against p1's 2
     assert chosen["R0"] == chosen["R6"] == "p0"
     assert folds["R0"] == 1.0 and folds["R6"] == 10.0

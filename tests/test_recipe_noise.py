@@ -28,6 +28,7 @@ from training.filters.recipe import (
     piece_scores,
     pieces,
     rest_fold_offsets,
+    rest_offset,
     run_recipe,
 )
 
@@ -173,9 +174,9 @@ def test_the_rest_offset_each_fold_applies():
     names = [a.name for a in seqs]
     classical = CandidateResult("sins-tilt", False, {}, {}, {})
     assert rest_fold_offsets(classical, seqs, {"learned": False}) == dict.fromkeys(names)
-    d = {"R1": [1.0, 0.0, 0.0], "R2": [3.0, 0.0, 0.0], "R3": [8.0, 0.0, 0.0]}
-    got = rest_fold_offsets(classical, seqs, {"learned": True, "per_recording_rad_s": d})
-    assert [got[n][0] for n in names] == [5.5, 4.5, 2.0]  # the mean of the other two
+    folds = {"R1": [5.5, 0.0, 0.0], "R2": [4.5, 0.0, 0.0], "R3": [2.0, 0.0, 0.0]}
+    got = rest_fold_offsets(classical, seqs, {"learned": True, "fold_offsets_rad_s": folds})
+    assert [got[n][0] for n in names] == [5.5, 4.5, 2.0]  # the offsets rest_offset validated, fold by fold
     lf = CandidateResult(LEARNED_FILTER, True, {}, {n: {"rest_bias_offset_rad_s": [float(i), 0.0, 0.0]}
                                                     for i, n in enumerate(names)}, {})
     got = rest_fold_offsets(lf, seqs, {"learned": True})
@@ -185,6 +186,16 @@ def test_the_rest_offset_each_fold_applies():
 def _with_rest(seed: int, seconds: float = 90.0):
     return align_sequence(sim.simulate(sim.SmoothMotion(rest_s=3.0), duration_s=seconds, rate_hz=100.0, seed=seed,
                                        name=f"W{seed}"))
+
+
+def test_each_folds_rest_offset_is_the_mean_of_the_recordings_outside_it():
+    seqs = [_with_rest(s, 30.0) for s in (1, 2, 3)]
+    res = CandidateResult("sins-tilt", False, {}, {a.name: {} for a in seqs}, {})
+    rec = rest_offset(res, seqs, 2.0, log=lambda _m: None)
+    d = {n: np.asarray(v) for n, v in rec["per_recording_rad_s"].items()}
+    for a in seqs:
+        others = [d[n] for n in d if n != a.name]
+        np.testing.assert_allclose(rec["fold_offsets_rad_s"][a.name], (others[0] + others[1]) / 2, rtol=0, atol=1e-15)
 
 
 def test_under_rest_every_piece_runs_on_its_recordings_rest_bias():

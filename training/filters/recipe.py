@@ -124,7 +124,7 @@ def _others(group: list[int], n: int) -> list[int]:
     return [j for j in range(n) if j not in group]
 
 
-def _leave_one_out(names: list[str], scores: np.ndarray, points: list[dict]) -> tuple[dict, dict, dict]:
+def _choose_per_fold(names: list[str], scores: np.ndarray, points: list[dict]) -> tuple[dict, dict, dict]:
     """scores[p, i]: point p on recording i. Per fold (`fold_groups`): the point best on the other
     recordings, its score on each held-out one."""
     folds, chosen = {}, {}
@@ -147,7 +147,7 @@ def classical_candidate(method: str, seqs: list[AlignedSequence], cals: list[Cal
     points = grid_points(dict(grid)) if grid else [{}]
     scores = np.array([[_theta_mean_deg(catalogue.run_offline(spec, a, calib_seconds, p, calibration=c), a)
                         for a, c in zip(seqs, cals, strict=True)] for p in points])
-    folds, chosen, final = _leave_one_out([a.name for a in seqs], scores, points)
+    folds, chosen, final = _choose_per_fold([a.name for a in seqs], scores, points)
     res = CandidateResult(method, False, folds, chosen, {"method": method, "gains": final},
                           time.perf_counter() - t0)
     log(f"  {method}: leave-one-out mean θ_D {res.mean_deg:.4f}° ({len(points)} gain points, {res.seconds:.0f} s)")
@@ -174,13 +174,13 @@ def tilt_candidate(seqs: list[AlignedSequence], calib_seconds: float, align: boo
     grid = [{"gain_rad_s": k, "sigma_m_s2": s} for k in GAIN_GRID_RAD_S for s in SIGMA_GRID_M_S2]
     if not align:  # R_a = I in every fold: one score matrix serves them all
         rv = np.zeros(3)
-        folds, chosen, final = _leave_one_out(names, _tilt_scores(rv, seqs, grid, calib_seconds), grid)
+        folds, chosen, final = _choose_per_fold(names, _tilt_scores(rv, seqs, grid, calib_seconds), grid)
         chosen = {n: _with_alignment(g, rv) for n, g in chosen.items()}
     else:  # R_a is refitted without the held-out recording, so each fold scores with its own
         folds, chosen = {}, {}
         for group in fold_groups(len(seqs)):
             rv = accel_alignment([seqs[j] for j in _others(group, len(seqs))])
-            fold, pick, _ = _leave_one_out(names, _tilt_scores(rv, seqs, grid, calib_seconds), grid)
+            fold, pick, _ = _choose_per_fold(names, _tilt_scores(rv, seqs, grid, calib_seconds), grid)
             for i in group:
                 folds[names[i]], chosen[names[i]] = fold[names[i]], _with_alignment(pick[names[i]], rv)
         rv = accel_alignment(seqs)
@@ -289,7 +289,7 @@ def learned_vqf_candidate(seqs: list[AlignedSequence], calib_seconds: float, log
     bases = bases_for(seqs)
     scores = np.array([[float(np.mean(learned_vqf.theta_deg(b, {}, a, calib_seconds))) for a in seqs] for b in bases])
     names = [a.name for a in seqs]
-    off, base_of, _ = _leave_one_out(names, scores, list(range(len(bases))))
+    off, base_of, _ = _choose_per_fold(names, scores, list(range(len(bases))))
 
     def fit_on(group: list[AlignedSequence], k: int) -> tuple[learned_vqf.Base, dict]:
         # base k (the best on `group` without a correction), at `group`'s period, and its correction
@@ -372,13 +372,14 @@ def rest_offset(result: CandidateResult, seqs: list[AlignedSequence], calib_seco
         log(f"  rest offset: not learned ({exc})")
         return {"learned": False, "reason": str(exc)}
     d = [flight_bias(a) - c.gyro_bias_rad_s for a, c in zip(seqs, rest, strict=True)]
-    without, with_ = {}, {}
+    without, with_, deltas = {}, {}, {}
     fold_of = {i: group for group in fold_groups(len(seqs)) for i in group}
     for i, (a, c) in enumerate(zip(seqs, rest, strict=True)):
-        delta = np.mean([d[j] for j in _others(fold_of[i], len(seqs))], axis=0)
+        deltas[a.name] = np.mean([d[j] for j in _others(fold_of[i], len(seqs))], axis=0)
         params = result.chosen[a.name]
         without[a.name] = _theta_mean_deg(_run_under(result, params, a, c, calib_seconds), a)
-        with_[a.name] = _theta_mean_deg(_run_under(result, params, a, c.with_bias_offset(delta), calib_seconds), a)
+        with_[a.name] = _theta_mean_deg(_run_under(result, params, a, c.with_bias_offset(deltas[a.name]), calib_seconds),
+                                        a)
     m0, m1 = float(np.mean(list(without.values()))), float(np.mean(list(with_.values())))
     keep = m1 < m0
     offset = np.mean(d, axis=0)
@@ -386,7 +387,8 @@ def rest_offset(result: CandidateResult, seqs: list[AlignedSequence], calib_seco
         f"({'kept' if keep else 'not kept'}); offset {np.round(offset * 1e3, 3).tolist()} mrad/s")
     return {"learned": keep, "offset_rad_s": [float(v) for v in offset] if keep else None,
             "rest_validation_deg": {"without": m0, "with": m1, "folds_without": without, "folds_with": with_},
-            "per_recording_rad_s": {a.name: [float(v) for v in di] for a, di in zip(seqs, d, strict=True)}}
+            "per_recording_rad_s": {a.name: [float(v) for v in di] for a, di in zip(seqs, d, strict=True)},
+            "fold_offsets_rad_s": {n: [float(v) for v in di] for n, di in deltas.items()}}
 
 
 # The noise rule. A held-out recording is scored again in pieces of `PIECE_SECONDS` (the last one takes
@@ -433,27 +435,27 @@ def piece_scores(result: CandidateResult, seqs: list[AlignedSequence], calib_sec
         rv = _alignment_of(result, params)
         m = (params.get("gains") or {}).get("gyro_matrix")  # a learned gyro matrix: the bias is measured through it
         m = None if m is None else np.reshape(np.asarray(m, dtype=float), (3, 3))
-        if protocol is Protocol.REST:
+        ps = pieces(a, seconds)
+        if protocol is Protocol.REST:  # one calibration, the recording's rest, for every piece
             rest = calibrate(a, Protocol.REST, calib_seconds, rv, m).with_bias_offset((rest_offsets or {}).get(a.name))
-        out[a.name] = [_theta_mean_deg(_run_under(result, params, piece,
-                                                  rest if protocol is Protocol.REST
-                                                  else calibrate(piece, Protocol.GT, calib_seconds, rv, m),
-                                                  calib_seconds), piece) for piece in pieces(a, seconds)]
+            cals = [rest] * len(ps)
+        else:  # each piece its own window
+            cals = [calibrate(piece, Protocol.GT, calib_seconds, rv, m) for piece in ps]
+        out[a.name] = [_theta_mean_deg(_run_under(result, params, piece, cal, calib_seconds), piece)
+                       for piece, cal in zip(ps, cals, strict=True)]
     return out
 
 
 def rest_fold_offsets(result: CandidateResult, seqs: list[AlignedSequence], offset: dict) -> dict[str, np.ndarray | None]:
     """recording → the rest-to-flight offset its fold applies under `rest` (`offset`: `rest_offset`'s record
     for `result`): None everywhere when the offset is not kept; the learned filter's Δb of the fold; else the
-    mean flight − rest bias of the recordings outside the fold."""
+    fold's offset `rest_offset` validated (the mean flight − rest bias of the recordings outside the fold)."""
     names = [a.name for a in seqs]
     if not offset.get("learned"):
         return dict.fromkeys(names)
     if result.name == LEARNED_FILTER:
         return {n: np.asarray(result.chosen[n]["rest_bias_offset_rad_s"], dtype=float) for n in names}
-    d = offset["per_recording_rad_s"]
-    return {names[i]: np.mean([d[names[j]] for j in _others(group, len(names))], axis=0)
-            for group in fold_groups(len(names)) for i in group}
+    return {n: np.asarray(offset["fold_offsets_rad_s"][n], dtype=float) for n in names}
 
 
 def combined_pieces(per_protocol: dict[str, dict[str, dict[str, list[float]]]]) -> dict[str, dict[str, list[float]]]:
