@@ -8,11 +8,15 @@ whole-flight bias (`segment.closed_form_bias`) and, with `--prior cov`, their co
 on the diagonal, `--prior-floor-mrad-s`); `--prior frozen` keeps the bias at that mean (the learned constant, run through the same
 filter). Leave one flight out, so every figure is on a flight the prior did not see. Prints per flight the
 mean θ_D, tilt and heading (degrees, no alignment: the initial state is the ground truth's) and the bias
-error at 10 s, 30 s, 60 s and the end (mrad/s, per IMU axis).
+error at 10 s, 30 s, 60 s and the end (mrad/s, per IMU axis). `--compose` also runs the default model's
+filter (`learned-recipe`'s catalogue method and gains) on each flight three ways: with the learned constant,
+with the Kalman filter's bias of each sample subtracted from the gyro (causal: the bias up to that sample),
+and with the flight's own whole-flight bias (an oracle: what a perfect per-flight constant would give).
 
     PYTHONPATH=. .venv/bin/python benchmarks/bias_ekf_probe.py --prior cov --sigma-accel 1.0
     PYTHONPATH=. .venv/bin/python benchmarks/bias_ekf_probe.py --prior frozen --sigma-accel 1.0
     PYTHONPATH=. .venv/bin/python benchmarks/bias_ekf_probe.py --data $TUMVI_RAW --prior-floor-mrad-s 5
+    PYTHONPATH=. .venv/bin/python benchmarks/bias_ekf_probe.py --compose --sigma-accel 0.5
 
 Results and what they mean: docs/studies.md, "A gyro corrector for the IMU alone".
 """
@@ -26,9 +30,12 @@ import numpy as np
 from numba import njit
 
 from service import paths
+from service.core import catalogue
 from service.core import quaternion as quat
+from service.core.alignment import AlignedSequence
 from service.core.metrics import tilt_heading_deg
-from service.core.segment import closed_form_bias
+from service.core.models import read_card, resolve_model_path
+from service.core.segment import WORLD_UP_NONE, Calibration, Protocol, closed_form_bias
 from training.data import read_split
 from training.networks.windows import load_aligned
 
@@ -100,6 +107,19 @@ def _ekf(t_ns, gyro, acc, q0, b0, p0_bias, sigma_accel, out, bias_out):
         bias_out[i] = b
 
 
+def _theta_tilt_heading(est: np.ndarray, a: AlignedSequence) -> tuple[float, float, float]:
+    tilt, heading = (float(np.mean(x)) for x in tilt_heading_deg(est, a.quat_gt_wxyz))
+    return float(np.mean(quat.distance_deg(est, a.quat_gt_wxyz))), tilt, heading
+
+
+def _default_filter(a: AlignedSequence, gyro_rad_s: np.ndarray) -> tuple[float, float, float]:
+    """The default model's filter on `a` with `gyro_rad_s` in place of its gyro, no bias of its own (`none`)."""
+    method, gains = read_card(resolve_model_path("learned-recipe")).classical
+    b = AlignedSequence(a.name, a.t_ns, gyro_rad_s, a.accel_m_s2, a.quat_gt_wxyz, imu=None)
+    cal = Calibration(Protocol.NONE, np.zeros(3), WORLD_UP_NONE.copy(), int(a.t_ns[0]), int(a.t_ns[0]))
+    return _theta_tilt_heading(catalogue.run_offline(method, b, 2.0, gains, calibration=cal), a)
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--prior", choices=["cov", "frozen"], default="cov")
@@ -109,12 +129,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--sequences", default=None, help="comma-separated (default: the root's split.json train list)")
     ap.add_argument("--prior-floor-mrad-s", type=float, default=0.3,
                     help="σ added on the prior covariance's diagonal (mrad/s)")
+    ap.add_argument("--compose", action="store_true",
+                    help="also run the default's filter with the constant, the Kalman bias and the oracle")
     args = ap.parse_args(argv)
     root = paths.euroc_root() if args.data is None else args.data
     train = args.sequences.split(",") if args.sequences else read_split(root)["train"]
     flights = {a.name: a for a in load_aligned(str(root), train)}
     whole = {n: closed_form_bias(a, (a.t_ns[-1] - a.t_ns[0]) * 1e-9) for n, a in flights.items()}
-    scores = []
+    scores, composed = [], []
     for name, a in flights.items():
         others = np.array([whole[m] for m in train if m != name])
         floor = np.eye(3) * (args.prior_floor_mrad_s * 1e-3) ** 2
@@ -122,15 +144,27 @@ def main(argv: list[str] | None = None) -> None:
         out, bias = np.zeros((len(a.t_ns), 4)), np.zeros((len(a.t_ns), 3))
         _ekf(a.t_ns, a.gyro_rad_s, a.accel_m_s2, a.quat_gt_wxyz[0].copy(), others.mean(0),
              prior * args.prior_scale, args.sigma_accel, out, bias)
-        theta = float(np.mean(quat.distance_deg(out, a.quat_gt_wxyz)))
-        tilt, heading = (float(np.mean(x)) for x in tilt_heading_deg(out, a.quat_gt_wxyz))
+        theta, tilt, heading = _theta_tilt_heading(out, a)
         t_s = (a.t_ns - a.t_ns[0]) * 1e-9
         errs = [np.round((bias[min(np.searchsorted(t_s, s), len(t_s) - 1)] - whole[name]) * 1e3, 1).tolist()
                 for s in (10, 30, 60, 1e9)]
         scores.append(theta)
         print(f"{name:16s} θ_D {theta:5.2f}  tilt {tilt:5.2f}  heading {heading:5.2f}  "
               f"bias error 10/30/60 s/end {errs}", flush=True)
+        if args.compose:
+            runs = {"constant": a.gyro_rad_s - others.mean(0), "kalman bias": a.gyro_rad_s - bias,
+                    "oracle": a.gyro_rad_s - whole[name]}
+            res = {k: _default_filter(a, g) for k, g in runs.items()}
+            composed.append([r[0] for r in res.values()])
+            print("  default's filter θ_D / tilt / heading: " + ";  ".join(
+                f"{k} {r[0]:.2f} / {r[1]:.2f} / {r[2]:.2f}" for k, r in res.items()), flush=True)
     print(f"mean θ_D {np.mean(scores):.3f} ({args.prior}, σ_a {args.sigma_accel}, prior ×{args.prior_scale})")
+    if composed:
+        c = np.array(composed)
+        d = c[:, 0] - c[:, 1]
+        print("default's filter, mean θ_D: constant {:.3f}, Kalman bias {:.3f}, oracle {:.3f}; constant − Kalman "
+              "{:+.3f} ± {:.3f}° (paired standard error over flights)".format(
+                  *c.mean(0), d.mean(), d.std(ddof=1) / np.sqrt(len(d))))
 
 
 if __name__ == "__main__":
