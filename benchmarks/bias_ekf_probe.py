@@ -11,7 +11,9 @@ mean θ_D, tilt and heading (degrees, no alignment: the initial state is the gro
 error at 10 s, 30 s, 60 s and the end (mrad/s, per IMU axis). `--compose` also runs the default model's
 filter (`learned-recipe`'s catalogue method and gains) on each flight three ways: with the learned constant,
 with the Kalman filter's bias of each sample subtracted from the gyro (causal: the bias up to that sample),
-and with the flight's own whole-flight bias (an oracle: what a perfect per-flight constant would give).
+with the flight's own whole-flight bias (an oracle: what a perfect per-flight constant would give), and
+with a constant 3×3 gyro matrix and bias fitted on the other flights (least squares on 80 ms ground-truth
+orientation increments, `_matrix_fit`).
 
     PYTHONPATH=. .venv/bin/python benchmarks/bias_ekf_probe.py --prior cov --sigma-accel 1.0
     PYTHONPATH=. .venv/bin/python benchmarks/bias_ekf_probe.py --prior frozen --sigma-accel 1.0
@@ -120,6 +122,23 @@ def _default_filter(a: AlignedSequence, gyro_rad_s: np.ndarray) -> tuple[float, 
     return _theta_tilt_heading(catalogue.run_offline(method, b, 2.0, gains, calibration=cal), a)
 
 
+def _matrix_fit(seqs: list[AlignedSequence], samples: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """(M, b) with true rate ≈ M ω − b: least squares of the ground truth's rotation over blocks of
+    `samples` against the summed measured increments (small-angle, 80 ms at 200 Hz)."""
+    xs, ys = [], []
+    for a in seqs:
+        dt = np.diff(a.t_ns) * 1e-9
+        n = (len(dt) // samples) * samples
+        s = (a.gyro_rad_s[:-1] * dt[:, None])[:n].reshape(-1, samples, 3).sum(1)
+        t = dt[:n].reshape(-1, samples).sum(1)
+        q = a.quat_gt_wxyz
+        d = quat.multiply(quat.conjugate(q[0:n:samples]), q[samples:n + 1:samples])
+        xs.append(np.c_[s, -t])
+        ys.append(quat.log_rotvec(d))
+    w, *_ = np.linalg.lstsq(np.concatenate(xs), np.concatenate(ys), rcond=None)
+    return w[:3].T, w[3]
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--prior", choices=["cov", "frozen"], default="cov")
@@ -154,6 +173,8 @@ def main(argv: list[str] | None = None) -> None:
         if args.compose:
             runs = {"constant": a.gyro_rad_s - others.mean(0), "kalman bias": a.gyro_rad_s - bias,
                     "oracle": a.gyro_rad_s - whole[name]}
+            m, b = _matrix_fit([flights[n] for n in train if n != name])
+            runs["matrix"] = a.gyro_rad_s @ m.T - b
             res = {k: _default_filter(a, g) for k, g in runs.items()}
             composed.append([r[0] for r in res.values()])
             print("  default's filter θ_D / tilt / heading: " + ";  ".join(
@@ -162,7 +183,8 @@ def main(argv: list[str] | None = None) -> None:
     if composed:
         c = np.array(composed)
         d = c[:, 0] - c[:, 1]
-        print("default's filter, mean θ_D: constant {:.3f}, Kalman bias {:.3f}, oracle {:.3f}; constant − Kalman "
+        print("default's filter, mean θ_D: constant {:.3f}, Kalman bias {:.3f}, oracle {:.3f}, matrix {:.3f}; "
+              "constant − Kalman "
               "{:+.3f} ± {:.3f}° (paired standard error over flights)".format(
                   *c.mean(0), d.mean(), d.std(ddof=1) / np.sqrt(len(d))))
 
