@@ -53,7 +53,7 @@ import numpy as np
 
 from service.core import catalogue
 from service.core.alignment import AlignedSequence
-from service.core.segment import Calibration, Protocol, calibrate, flight_bias
+from service.core.segment import Calibration, Protocol, calibrate, closed_form_bias, flight_bias
 from service.core.types import median_dt_s
 from service.errors import CalibrationError, ConfigError
 from service.workflows.tuning import grid_points
@@ -458,6 +458,41 @@ def rest_fold_offsets(result: CandidateResult, seqs: list[AlignedSequence], offs
     return {n: np.asarray(offset["fold_offsets_rad_s"][n], dtype=float) for n in names}
 
 
+def fold_no_rest_biases(seqs: list[AlignedSequence]) -> dict[str, np.ndarray]:
+    """recording → the bias its fold's model card would carry for a recording with no rest (the `none`
+    protocol): the mean whole-recording bias of the recordings outside the fold, as `imu_profile.profile`
+    writes it into a card's `imu` block."""
+    whole = [closed_form_bias(a, (int(a.t_ns[-1]) - int(a.t_ns[0])) * 1e-9) for a in seqs]
+    out = {}
+    for group in fold_groups(len(seqs)):
+        b = np.mean([whole[j] for j in _others(group, len(seqs))], axis=0)
+        out.update({seqs[i].name: b for i in group})
+    return out
+
+
+def none_scores(result: CandidateResult, seqs: list[AlignedSequence], calib_seconds: float,
+                biases: dict[str, np.ndarray]) -> dict[str, float]:
+    """recording → θ_D mean (°) of the whole held-out recording under `none` (the IMU alone from its first
+    sample, the initial state from ground truth), run as its fold's exported model would run there: the
+    parameters the fold chose, and for a candidate that takes a calibration the fold's no-rest bias
+    (`biases`, `fold_no_rest_biases`) with the protocol's default up; a candidate without one runs as it is.
+    Reported beside the rule, not part of it: the rank and the rule use `gt` (and `rest`)."""
+    out = {}
+    for a in seqs:
+        params = result.chosen[a.name]
+        method = params.get("method", result.name)
+        takes_cal = result.learned and "method" not in params or catalogue.get(method).calibrated
+        if takes_cal:
+            m = (params.get("gains") or {}).get("gyro_matrix")
+            m = None if m is None else np.reshape(np.asarray(m, dtype=float), (3, 3))
+            cal = calibrate(a, Protocol.NONE, calib_seconds, _alignment_of(result, params), m).with_bias(biases[a.name])
+            est = _run_under(result, params, a, cal, calib_seconds)
+        else:
+            est = catalogue.run_offline(method, a, calib_seconds, params.get("gains", params), calibration=None)
+        out[a.name] = _theta_mean_deg(est, a)
+    return out
+
+
 def combined_pieces(per_protocol: dict[str, dict[str, dict[str, list[float]]]]) -> dict[str, dict[str, list[float]]]:
     """candidate → recording → the mean over protocols of each piece's θ_D (`per_protocol`: protocol →
     `piece_scores` per candidate, the same pieces under each), as the rank averages the protocols."""
@@ -633,6 +668,9 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
                   "errors: it ships")
     noise["reason"] = reason
     log(f"recipe: {reason}")
+    log("recipe: every candidate under `none` (no bias measured: the fold's learned constant), held-out recordings whole")
+    no_rest_biases = fold_no_rest_biases(seqs)
+    none_folds = {r.name: none_scores(r, seqs, calib_seconds, no_rest_biases) for r in results}
     log(f"recipe: winner {best.name} ({'learned' if best.learned else 'classical'}), "
         f"{best.mean_deg:.4f}° leave-one-out mean θ_D"
         + (f", rest {rest_deg(best):.4f}°" if rest_deg(best) is not None else "")
@@ -644,6 +682,13 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
         "learned": best.learned,
         "validation": {r.name: round(r.mean_deg, 4) for r in results},
         "validation_rest": {r.name: round(rest_deg(r), 4) for r in results if rest_deg(r) is not None},
+        "validation_none": {n: round(float(np.mean(list(f.values()))), 4) for n, f in none_folds.items()},
+        "none": {"folds_deg": none_folds,
+                 "bias_rad_s": {n: [float(v) for v in b] for n, b in no_rest_biases.items()},
+                 "rule": "each held-out recording whole, from its ground-truth first state, with no bias measured: a "
+                         "candidate that takes a calibration runs with the mean whole-recording bias of the recordings "
+                         "outside its fold (what its card's imu block would carry); reported, not used by the rank or "
+                         "the rule"},
         "rank": "mean of gt and rest" if offsets else "gt",
         "rule": f"leave one recording out (past {MAX_FOLDS} recordings, {MAX_FOLDS} folds): parameters chosen on the others, the held-out recording scored "
                 "whole (mean θ_D, every sample); mean over folds; a learned or uncalibrated candidate wins only "
@@ -678,14 +723,16 @@ def fold_table(recipe: dict) -> str:
     """The leave-one-out table as Markdown: candidates × held-out recordings, and the mean."""
     names = recipe["recordings"]
     rest = recipe.get("validation_rest") or {}
-    lines = ["| candidate | " + " | ".join(names) + " | mean | rest mean |", "|---" * (len(names) + 3) + "|"]
+    none = recipe.get("validation_none") or {}
+    lines = ["| candidate | " + " | ".join(names) + " | mean | rest mean | none mean |", "|---" * (len(names) + 4) + "|"]
     for cand, r in sorted(recipe["candidates"].items(), key=lambda kv: kv[1]["mean_deg"]):
         cells = [f"{r['folds_deg'][n]:.3f}" for n in names]
         lines.append(f"| {cand}{' (learned)' if r['learned'] else ''} | " + " | ".join(cells)
-                     + f" | **{r['mean_deg']:.3f}** | {rest[cand]:.3f} |" if cand in rest else
-                     f"| {cand}{' (learned)' if r['learned'] else ''} | " + " | ".join(cells)
-                     + f" | **{r['mean_deg']:.3f}** | – |")
+                     + f" | **{r['mean_deg']:.3f}** | " + (f"{rest[cand]:.3f}" if cand in rest else "–")
+                     + " | " + (f"{none[cand]:.3f}" if cand in none else "–") + " |")
     lines.append(f"\nwinner: {recipe['winner']} (ranked by {recipe.get('rank', 'gt')})")
+    if none:
+        lines.append("\n`none mean`: " + recipe["none"]["rule"] + ".")
     noise = recipe.get("noise")
     if noise:
         per = noise.get("per_protocol") or {}
