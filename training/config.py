@@ -41,8 +41,16 @@ TABLE_II_SIZES: dict = {"lstm_in_units": 100, "lstm_fused_units": (250, 100), "f
 # Sec. III-B: the "large to small dropout" schedule starts at 0.25 and falls by 0.05 a plateau.
 PAPER_DROPOUT_START = 0.25
 PAPER_DROPOUT_STEP = 0.05
-# Table IV, OriNet5: MAE and RMSE of |ΔQ| over the test windows (for comparison in the training report).
-PAPER_TABLE_IV_ORINET5 = {"mae": 8.61e-05, "rmse": 1.54e-04}
+# Table IV, the "Overall" row: MAE and RMSE of |ΔQ| over the test windows of each Table III variant (OriNet5
+# is the paper's full model, compared with in the training report).
+PAPER_TABLE_IV: dict[str, dict[str, float]] = {
+    "orinet1": {"mae": 9.38e-05, "rmse": 1.59e-04},
+    "orinet2": {"mae": 9.79e-05, "rmse": 1.65e-04},
+    "orinet3": {"mae": 9.49e-05, "rmse": 1.72e-04},
+    "orinet4": {"mae": 4.2e-04, "rmse": 1.30e-03},
+    "orinet5": {"mae": 8.61e-05, "rmse": 1.54e-04},
+}
+PAPER_TABLE_IV_ORINET5 = PAPER_TABLE_IV["orinet5"]
 
 
 @dataclass(frozen=True)
