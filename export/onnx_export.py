@@ -42,6 +42,7 @@ from service.core import models as mdl
 from service.core import quaternion as quat
 from service.core.alignment import align_sequence
 from service.core.gates import Gate
+from service.core.imu_profile import IMU_BLOCK
 from service.errors import DataFormatError, ModelError
 from service.formats.euroc import load_sequence
 from training.networks.model import DQNet, OriNet, load_checkpoint
@@ -243,7 +244,8 @@ def _card(
         "noise_density": training.get("noise_density", train_cfg.get("noise_density")),
     }
     for k, v in training.items():
-        card_training.setdefault(k, v)
+        if k != IMU_BLOCK:  # the IMU's profile goes into the card's own `imu` block (`export_run`)
+            card_training.setdefault(k, v)
     return mdl.ModelCard(
         name=name,
         preset=str(train_cfg.get("preset", "custom")),
@@ -336,6 +338,9 @@ def export_run(
             "val_gates": state.get("val_gates"),
             "exported_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
+        imu_block = (state.get("training") or {}).get(IMU_BLOCK)  # a recipe run's tilt winner carries its IMU
+        if imu_block is not None:
+            extra[IMU_BLOCK] = imu_block
         card = _card(name, model, cfg, train_cfg, state, files, card_metrics, extra)
         mdl.write_card(tmp, card)
         # the torch-free path, as the service will open it

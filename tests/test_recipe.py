@@ -18,6 +18,7 @@ import pytest
 from service.core import catalogue
 from service.core import simulate as sim
 from service.core.alignment import align_sequence
+from service.core.segment import closed_form_bias
 from service.formats.euroc import load_sequence
 from tests.helpers import require_tumvi
 
@@ -77,6 +78,12 @@ def test_the_three_commands_on_a_new_imu(user_root, tmp_path, monkeypatch, capsy
     assert recipe["learned"] == (recipe["winner"] in learned)
     assert card.get("learned", card["variant"] != "classical") == recipe["learned"]
     assert card["training"]["sequences"] == ["A", "B", "C"]  # only the named recordings were read
+    # every candidate under `none` too; whichever kind won, the card carries its IMU's bias for `none`:
+    # the mean whole-recording bias of A, B, C
+    assert set(recipe["validation_none"]) == set(v)
+    trained = [align_sequence(load_sequence(root / n)) for n in "ABC"]
+    want = np.mean([closed_form_bias(a, (a.t_ns[-1] - a.t_ns[0]) * 1e-9) for a in trained], axis=0)
+    np.testing.assert_allclose(card["imu"]["gyro_bias_rad_s"]["mean"], want, atol=1e-12)
     rows = {r["sequence"]: r for r in json.loads(out.read_text())["rows"]}
     assert set(rows) == {"X", "Y", "mean"}
     assert rows["mean"]["calib_seconds"] == 2.0
@@ -91,6 +98,31 @@ def test_the_three_commands_on_a_new_imu(user_root, tmp_path, monkeypatch, capsy
         assert rows["X"]["theta_d_mean_deg"] == pytest.approx(theta, abs=1e-9)
     else:
         assert card["variant"] == "tilt" and set(card["files"]) == {"lstm.onnx", "dqnet.onnx"}
+
+
+def test_a_tilt_winner_carries_its_imu_bias_into_the_card_and_runs_with_it_under_none(user_root, tmp_path, monkeypatch):
+    """The recipe's tilt checkpoint holds its recordings' IMU profile; `orinet export` makes it the card's
+    `imu` block (not a training field), and under `none` the folder runs with that block's mean bias."""
+    import time
+
+    from export.onnx_export import export_run
+    from service.core import imu_profile
+    from service.core.imu_profile import IMU_BLOCK
+    from service.workflows import model_runs
+    from training.filters.tilt import write_tilt_checkpoint
+    from training.networks.windows import load_aligned
+
+    seqs = load_aligned(user_root, ["A", "B"])
+    write_tilt_checkpoint(tmp_path / "RUN", seqs, np.zeros(3), 0.05, 1.0, "tiny", 0,
+                          {IMU_BLOCK: imu_profile.profile(seqs)}, time.time())
+    monkeypatch.setenv("ORINET_MODELS_DIR", str(tmp_path / "models"))
+    res = export_run(tmp_path / "RUN", tmp_path / "models" / "t", euroc_root=user_root, parity_sequence="A")
+    want = np.mean([closed_form_bias(a, (a.t_ns[-1] - a.t_ns[0]) * 1e-9) for a in seqs], axis=0)
+    np.testing.assert_allclose(res.card.no_rest_bias_rad_s, want, atol=1e-12)
+    assert IMU_BLOCK not in res.card.training
+    x = align_sequence(load_sequence(user_root / "X"))
+    run = model_runs.run_model_detailed("orinet:t", [x], 2.0, protocol="none")
+    np.testing.assert_allclose(run.gyro_biases_rad_s[0], want, atol=1e-12)
 
 
 def test_a_classical_winner_exports_a_folder_that_runs_the_method(user_root, tmp_path, monkeypatch):

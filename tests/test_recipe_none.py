@@ -39,16 +39,16 @@ def test_a_calibrated_candidate_runs_with_its_folds_constant_and_an_uncalibrated
     seqs = [_rec(i, b_imu, noise=sim.ADIS16448_GYRO_NOISE_DENSITY) for i in range(3)]
     cals = [calibrate(a, Protocol.GT, 2.0) for a in seqs]
     quiet = lambda _m: None
-    tilt = classical_candidate("sins-tilt", seqs, cals, 2.0, quiet)
+    sins = classical_candidate("sins-tilt", seqs, cals, 2.0, quiet)
     biases = fold_no_rest_biases(seqs)
-    got = none_scores(tilt, seqs, 2.0, biases)
+    got = none_scores(sins, seqs, 2.0, biases)
     for a in seqs:
         cal = calibrate(a, Protocol.NONE, 2.0).with_bias(biases[a.name])
-        est = catalogue.run_offline("sins-tilt", a, 2.0, tilt.chosen[a.name], calibration=cal)
+        est = catalogue.run_offline("sins-tilt", a, 2.0, sins.chosen[a.name], calibration=cal)
         assert got[a.name] == pytest.approx(float(np.mean(quat.distance_deg(est, a.quat_gt_wxyz))), abs=1e-12)
         np.testing.assert_allclose(biases[a.name], b_imu, atol=5e-4)  # the constant is this IMU's bias
         zero = calibrate(a, Protocol.NONE, 2.0)
-        est0 = catalogue.run_offline("sins-tilt", a, 2.0, tilt.chosen[a.name], calibration=zero)
+        est0 = catalogue.run_offline("sins-tilt", a, 2.0, sins.chosen[a.name], calibration=zero)
         # 76 mrad/s left in the gyro turns the heading by ~87° in 20 s; the constant removes it
         assert got[a.name] < 0.1 * float(np.mean(quat.distance_deg(est0, a.quat_gt_wxyz)))
     vqf = classical_candidate("vqf", seqs, cals, 2.0, quiet, grid={"tauAcc": [3.0], "motionBiasEstEnabled": [True]})
@@ -56,3 +56,19 @@ def test_a_calibrated_candidate_runs_with_its_folds_constant_and_an_uncalibrated
     for a in seqs:
         est = catalogue.run_offline("vqf", a, 2.0, vqf.chosen[a.name], calibration=None)
         assert got_vqf[a.name] == pytest.approx(float(np.mean(quat.distance_deg(est, a.quat_gt_wxyz))), abs=1e-12)
+
+
+def test_the_learned_candidates_run_with_the_constant_too():
+    """The tilt candidate and the learned filter take a calibration: the fold's constant is what removes
+    the 76 mrad/s, as it is for the classical filters (with zero biases given instead, they drift)."""
+    from training.filters.recipe import learned_filter_candidate, tilt_candidate
+
+    b_imu = np.array([-0.004, 0.021, 0.076])
+    seqs = [_rec(i, b_imu, noise=sim.ADIS16448_GYRO_NOISE_DENSITY) for i in range(3)]
+    quiet = lambda _m: None
+    biases = fold_no_rest_biases(seqs)
+    zeros = {a.name: np.zeros(3) for a in seqs}
+    for cand in (tilt_candidate(seqs, 2.0, True, quiet), learned_filter_candidate(seqs, 2.0, quiet, 1, None)):
+        with_constant, without = none_scores(cand, seqs, 2.0, biases), none_scores(cand, seqs, 2.0, zeros)
+        for a in seqs:
+            assert with_constant[a.name] < 0.1 * without[a.name], cand.name

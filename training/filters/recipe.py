@@ -51,8 +51,9 @@ from pathlib import Path
 
 import numpy as np
 
-from service.core import catalogue
+from service.core import catalogue, imu_profile
 from service.core.alignment import AlignedSequence
+from service.core.imu_profile import IMU_BLOCK
 from service.core.segment import Calibration, Protocol, calibrate, closed_form_bias, flight_bias
 from service.core.types import median_dt_s
 from service.errors import CalibrationError, ConfigError
@@ -791,7 +792,8 @@ def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_sec
     finally:
         bar.close()
     record = {"winner": recipe["winner"], "learned": recipe["learned"], "validation": recipe["validation"],
-              "validation_rest": recipe["validation_rest"], "rank": recipe["rank"],
+              "validation_rest": recipe["validation_rest"], "validation_none": recipe["validation_none"],
+              "rank": recipe["rank"],
               "rule": recipe["rule"], "calib_seconds": calib_seconds, "noise": recipe["noise"],
               "not_run": recipe["not_run"],
               "rest_bias_offset": {k: v for k, v in recipe["rest_bias_offset"].items()
@@ -808,7 +810,9 @@ def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_sec
             "tiny", seed,
             {"validation": {"rule": recipe["rule"], "loo_mean_deg": recipe["candidates"][recipe["winner"]]["mean_deg"],
                             "loo_per_sequence_deg": recipe["candidates"][recipe["winner"]]["folds_deg"]},
-             "calibration_seconds": calib_seconds, "recipe": record, "rest_bias_offset_rad_s": offset}, t0)
+             "calibration_seconds": calib_seconds, "recipe": record, "rest_bias_offset_rad_s": offset,
+             # the card's `imu` block (as `export_classical` writes it): its bias is what runs under `none`
+             IMU_BLOCK: imu_profile.profile(seqs)}, t0)
         artefact = out_dir / "best.pt"
     else:
         artefact = write_classical(out_dir, {**recipe, "record": record}, rate_hz, Path(data_root))
