@@ -32,6 +32,7 @@ from service.core import models as mdl
 from service.core.alignment import align_sequence
 from service.core.gates import Gate
 from service.core.imu_profile import IMU_BLOCK
+from service.core.segment import Protocol, calibrate
 from service.errors import ModelError
 from service.formats.euroc import load_sequence
 from service.workflows import model_runs
@@ -42,6 +43,7 @@ CLASSICAL_RUN_FILE = "classical.json"
 _LEARNED_PARTS = {
     "learned-filter": "a gyro matrix, an accelerometer alignment and gains (training.filters.learned)",
     "learned-vqf": "a gyro scale, a gyro offset and an output time shift around the library's VQF (training.filters.learned_vqf)",
+    "bias-prior": "this IMU's gyro bias and the weight its calibration's measured bias gets against it (training.filters.recipe)",
 }
 
 
@@ -110,6 +112,7 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
     if (out / mdl.CARD_FILE).exists() and not force:
         raise ModelError(f"{out} already holds a model; pass --force to replace it")
     method, gains = doc["method"], dict(doc["gains"])
+    bias_prior = doc.get("bias_prior")  # the `bias-prior` winner's learned constant and weight
     spec = catalogue.get(method)
     recipe = doc["recipe"]
     learned = bool(recipe["record"].get("learned", False))
@@ -131,7 +134,9 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
                f"beat it on held-out recordings (training.filters.recipe)")
               + (f". Why: {recipe['record']['noise']['reason']}" if (recipe['record'].get('noise') or {}).get('reason')
                  else ""),
-        extra={"classical": {"method": method, "gains": gains}, "learned": learned, "source_run": str(src),
+        extra={"classical": {"method": method, "gains": gains,
+                             **({"bias_prior": bias_prior} if bias_prior is not None else {})},
+               "learned": learned, "source_run": str(src),
                "exported_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                **({IMU_BLOCK: imu_block} if imu_block is not None else {})},
     )
@@ -148,7 +153,10 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
                                  "(--euroc ROOT --parity-sequence NAME, or --skip-real-parity)")
             aligned = align_sequence(load_sequence(root / parity_sequence))
             cs = float(recipe["calib_seconds"])
-            direct = catalogue.run_offline(spec, aligned, cs, gains)  # its own calibration, R_a included
+            # its own calibration, R_a included; with a bias prior, the `gt` bias blended as the card says
+            cal = (None if bias_prior is None else calibrate(aligned, Protocol.GT, cs, card.accel_align_rotvec_rad(),
+                                                            card.gyro_matrix()).with_bias_prior(card.bias_prior))
+            direct = catalogue.run_offline(spec, aligned, cs, gains, calibration=cal)
             via = model_runs.run_model_detailed(f"orinet:{tmp}", [aligned], cs).estimates[0]  # the folder itself
             parity["classical_vs_folder"] = float(np.max(np.abs(direct - via)))
             if parity["classical_vs_folder"] > 1e-12:

@@ -66,7 +66,7 @@ def test_the_three_commands_on_a_new_imu(user_root, tmp_path, monkeypatch, capsy
     v = recipe["validation"]
     # every classical candidate (and VQF without the calibration) and the four learned ones were validated;
     # the winner is the best of them
-    learned = ("tilt", "tilt-noalign", "learned-filter", "learned-vqf")
+    learned = ("tilt", "tilt-noalign", "learned-filter", "learned-vqf", "bias-prior")
     assert set(v) == {*("sins-tilt", "madgwick-calibrated", "mahony-calibrated", "aqua-calibrated",
                         "vqf-calibrated", "fusion-calibrated", "vqf"), *learned}
     # the winner: the best of those the noise rule admits (the calibrated classical candidates, and the

@@ -47,6 +47,7 @@ from service.core import catalogue
 from service.core.card import Says, check_card, refuse
 from service.core.gates import Gate
 from service.core.imu_profile import IMU_BLOCK, ImuProfile
+from service.core.segment import BiasPrior
 from service.errors import ModelError
 
 CARD_FILE = "model.json"
@@ -184,13 +185,22 @@ class TrainingBlock(BaseModel):
         "training.calibration_method must be 'ga' or 'closed-form', got {value!r}")] = "ga"
 
 
+class BiasPriorBlock(BaseModel):
+    """A `classical` block's `bias_prior` (`service.core.segment.BiasPrior`): {weight: 0–1, bias_rad_s: [x, y, z]}."""
+
+    weight: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]  # not strict: JSON's 1 is a weight
+    bias_rad_s: _VECTOR3
+
+
 class ClassicalBlock(BaseModel):
-    """The card's `classical` (variant `classical`): {method: a catalogue method, gains: {…}}."""
+    """The card's `classical` (variant `classical`): {method: a catalogue method, gains: {…}, and
+    optionally bias_prior: the learned constant its `gt` calibration is shrunk toward}."""
 
     model_config = ConfigDict(extra="allow")
 
     method: StrictStr
     gains: dict = {}
+    bias_prior: BiasPriorBlock | None = None
 
     @field_validator("method")
     @classmethod
@@ -380,6 +390,13 @@ class ModelCard:
         block (the bias is then 0)."""
         imu = self.imu
         return None if imu is None else imu.gyro_bias_mean_rad_s
+
+    @property
+    def bias_prior(self) -> BiasPrior | None:
+        """A `classical` card's learned bias prior (`classical.bias_prior`: what its `gt` calibration is
+        shrunk toward, `Calibration.with_bias_prior`), else None."""
+        block = self.extra.get("classical") or {}
+        return None if block.get("bias_prior") is None else BiasPrior.from_dict(block["bias_prior"])
 
     @property
     def classical(self) -> tuple[str, dict] | None:

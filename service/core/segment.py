@@ -200,6 +200,28 @@ def orientation_at_rest(imu: ImuData, rest: Rest, t0_ns: int, q0_wxyz: np.ndarra
 
 
 @dataclass(frozen=True)
+class BiasPrior:
+    """A model's learned constant for its IMU's gyro bias (rad/s, (3,)) and the weight (0–1) its `gt`
+    calibration gives the bias measured there: w·measured + (1 − w)·constant. 1 keeps the measurement (the
+    base filter unchanged), 0 trusts the constant alone (`training.filters.recipe`'s `bias-prior`
+    candidate chooses w on held-out recordings: a 2 s window of a hand-held recording measures the bias
+    worse than the IMU's typical one)."""
+
+    weight: float
+    bias_rad_s: np.ndarray
+
+    def blend(self, measured_rad_s: np.ndarray) -> np.ndarray:
+        return self.weight * np.asarray(measured_rad_s, dtype=float) + (1.0 - self.weight) * self.bias_rad_s
+
+    def to_dict(self) -> dict:
+        return {"weight": float(self.weight), "bias_rad_s": [float(v) for v in self.bias_rad_s]}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> BiasPrior:
+        return cls(float(d["weight"]), np.asarray(d["bias_rad_s"], dtype=float).reshape(3))
+
+
+@dataclass(frozen=True)
 class Calibration:
     """What a protocol gives a method: gyro bias (rad/s, (3,)), world up (unit (3,), ground-truth
     world), the segment's first and last t_ns, and, for `rest`, the orientation during the rest."""
@@ -227,6 +249,13 @@ class Calibration:
             return self
         return Calibration(self.protocol, np.asarray(gyro_bias_rad_s, dtype=float).copy(), self.world_up,
                            self.start_ns, self.stop_ns, self.quat_rest_wxyz, self.samples)
+
+    def with_bias_prior(self, prior: BiasPrior | None) -> Calibration:
+        """Under `gt`, the bias blended with a model's learned constant (`BiasPrior.blend`); under `rest`
+        and `none`, and for None, itself (a rest measures the bias well; `none` runs with the constant)."""
+        if prior is None or self.protocol is not Protocol.GT:
+            return self
+        return self.with_bias(prior.blend(self.gyro_bias_rad_s))
 
     def describe(self) -> str:
         if self.protocol is Protocol.NONE:

@@ -180,7 +180,8 @@ def _run_model_no_rest(lm: LoadedModel, aligned_sequences: Sequence[AlignedSeque
 def _run_classical_card(card: ModelCard, aligned_sequences: Sequence[AlignedSequence], calib_seconds: float,
                         protocol: Protocol) -> ModelRun:
     """A `classical` model folder: its catalogue method with the gains on the card (the recipe's choice).
-    Under `none` its bias is the card's no-rest bias (`ModelCard.no_rest_bias_rad_s`), else 0."""
+    Under `none` its bias is the card's no-rest bias (`ModelCard.no_rest_bias_rad_s`), else 0; under `gt`
+    the measured bias blended with the card's learned constant when it has one (`ModelCard.bias_prior`)."""
     method, gains = card.classical
     spec = catalogue.get(method)
     if spec.calibrated and calib_seconds <= 0 and protocol is not Protocol.NONE:
@@ -192,6 +193,7 @@ def _run_classical_card(card: ModelCard, aligned_sequences: Sequence[AlignedSequ
         cal = (calibrate(a, protocol, calib_seconds, card.accel_align_rotvec_rad(), card.gyro_matrix())
                .with_bias_offset(offset)
                .with_bias(card.no_rest_bias_rad_s if protocol is Protocol.NONE else None)
+               .with_bias_prior(card.bias_prior)  # `gt` only: shrunk toward the card's constant
                if spec.calibrated else None)
         ests.append(catalogue.run_offline(spec, a, calib_seconds, gains, calibration=cal))
         biases.append(cal.gyro_bias_rad_s if cal is not None else np.zeros(3))

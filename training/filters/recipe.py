@@ -54,7 +54,7 @@ import numpy as np
 from service.core import catalogue, imu_profile
 from service.core.alignment import AlignedSequence
 from service.core.imu_profile import IMU_BLOCK
-from service.core.segment import Calibration, Protocol, calibrate, closed_form_bias, flight_bias
+from service.core.segment import BiasPrior, Calibration, Protocol, calibrate, closed_form_bias, flight_bias
 from service.core.types import median_dt_s
 from service.errors import CalibrationError, ConfigError
 from service.workflows.tuning import grid_points
@@ -81,6 +81,13 @@ TILT_NOALIGN = "tilt-noalign"
 LEARNED_FILTER = "learned-filter"  # `training.filters.learned`: sins-tilt with M, R_a, k, σ learned through rollouts
 LEARNED_VQF = "learned-vqf"  # `training.filters.learned_vqf`: VQF inside a gyro scale, offset and output shift learned through rollouts
 LEARNED_ITERATIONS = 8
+# The best calibrated classical filter with its `gt` bias shrunk toward this IMU's learned constant (the mean
+# whole-recording bias of the training recordings): w·measured + (1 − w)·constant, w from `BIAS_PRIOR_WEIGHTS`
+# chosen on held-out recordings (`bias_prior_candidate`); w = 1 is the base unchanged. Why: on TUM-VI's
+# hand-held rooms the 2 s window measures the bias worse than the IMU's typical one (vqf-calibrated, leave
+# one room out: 2.236° with the window, 1.402° with the other rooms' constant alone).
+BIAS_PRIOR = "bias-prior"
+BIAS_PRIOR_WEIGHTS = (0.0, 0.25, 0.5, 0.75, 1.0)
 
 
 @dataclass
@@ -191,6 +198,54 @@ def tilt_candidate(seqs: list[AlignedSequence], calib_seconds: float, align: boo
     res = CandidateResult(name, True, folds, chosen, final, time.perf_counter() - t0)
     log(f"  {name}: leave-one-out mean θ_D {res.mean_deg:.4f}° (R_a {final['accel_align_deg']:.2f}° on all, "
         f"{res.seconds:.0f} s)")
+    return res
+
+
+def bias_prior_candidate(classical: list[CandidateResult], seqs: list[AlignedSequence], cals: list[Calibration],
+                         calib_seconds: float, log: Callable[[str], None]) -> CandidateResult | None:
+    """`BIAS_PRIOR`: per fold, the base (the calibrated classical candidate best on the fold's other
+    recordings, by their held-out figures) with its gains chosen without the fold, and the weight w of the
+    measured `gt` bias against the constant chosen on the other recordings, each scored with the constant
+    of the recordings outside the fold and itself (so no recording sees its own bias); the held-out
+    recording then runs with the constant of the recordings outside its fold. None with fewer than three
+    recordings (no constant is left for the inner choice)."""
+    n = len(seqs)
+    if n < 3 or not classical:
+        return None
+    t0 = time.perf_counter()
+    names = [a.name for a in seqs]
+    whole = [closed_form_bias(a, (int(a.t_ns[-1]) - int(a.t_ns[0])) * 1e-9) for a in seqs]
+
+    def constant(excluded: set[int]) -> np.ndarray:
+        return np.mean([whole[j] for j in range(n) if j not in excluded], axis=0)
+
+    def score(base: CandidateResult, j: int, gains: dict, w: float, b: np.ndarray) -> float:
+        if w == 1.0 and gains == base.chosen[names[j]]:
+            return base.folds[names[j]]  # the base's own held-out run
+        cal = cals[j].with_bias_prior(BiasPrior(w, b))
+        return _theta_mean_deg(catalogue.run_offline(base.name, seqs[j], calib_seconds, gains, calibration=cal), seqs[j])
+
+    def choose(base: CandidateResult, others: list[int], excluded: set[int]) -> float:
+        means = [np.mean([score(base, j, base.chosen[names[j]], w, constant(excluded | {j})) for j in others])
+                 for w in BIAS_PRIOR_WEIGHTS]
+        return float(BIAS_PRIOR_WEIGHTS[int(np.argmin(means))])
+
+    folds, chosen = {}, {}
+    for group in fold_groups(n):
+        others = _others(group, n)
+        base = min(classical, key=lambda r: np.mean([r.folds[names[j]] for j in others]))
+        w, b = choose(base, others, set(group)), constant(set(group))
+        for i in group:
+            gains = base.chosen[names[i]]
+            folds[names[i]] = score(base, i, gains, w, b)
+            chosen[names[i]] = {"method": base.name, "gains": gains, "bias_prior": BiasPrior(w, b).to_dict()}
+    base = min(classical, key=lambda r: r.mean_deg)
+    final = {"method": base.name, "gains": base.final["gains"],
+             "bias_prior": BiasPrior(choose(base, list(range(n)), set()), constant(set())).to_dict()}
+    res = CandidateResult(BIAS_PRIOR, True, folds, chosen, final, time.perf_counter() - t0)
+    weights = sorted({c["bias_prior"]["weight"] for c in chosen.values()})
+    log(f"  {BIAS_PRIOR}: leave-one-out mean θ_D {res.mean_deg:.4f}° (base {base.name}, weight of the measured "
+        f"bias {final['bias_prior']['weight']:g}; per fold {', '.join(f'{w:g}' for w in weights)}; {res.seconds:.0f} s)")
     return res
 
 
@@ -335,6 +390,8 @@ def _run_under(result: CandidateResult, params: dict, a: AlignedSequence, cal: C
                calib_seconds: float) -> np.ndarray:
     """The candidate with `params` on `a`, its bias and up from `cal` (any protocol)."""
     if "method" in params:
+        prior = params.get("bias_prior")  # `bias-prior`: its gt bias blended with the constant
+        cal = cal if prior is None else cal.with_bias_prior(BiasPrior.from_dict(prior))
         return catalogue.run_offline(params["method"], a, calib_seconds, params["gains"], calibration=cal)
     if result.learned:
         rv = np.asarray(params["accel_align_rotvec_rad"], dtype=float)
@@ -542,7 +599,7 @@ def candidate_count(classical=RECIPE_CLASSICAL, uncalibrated: dict | None = None
                     learned_iterations: int = LEARNED_ITERATIONS) -> int:
     """How many candidates `run_recipe` runs with these arguments (its progress bar's steps)."""
     n = len(classical) + len(RECIPE_UNCALIBRATED if uncalibrated is None else uncalibrated)
-    return n + (3 + (learned_iterations > 0) if learned else 0)
+    return n + (4 + (learned_iterations > 0) if learned else 0)
 
 
 def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classical=RECIPE_CLASSICAL,
@@ -606,6 +663,10 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
             learned_results = [_noted(make(), done) for name, make in makers if budget_left(name)]
         if futures:
             results = [_noted(f.result(), done) for f in futures]
+        if learned and budget_left(BIAS_PRIOR):
+            prior = bias_prior_candidate([r for r in results if r.name in classical], seqs, cals, calib_seconds, log)
+            if prior is not None:
+                learned_results.append(_noted(prior, done))
     finally:  # a candidate that raised (or an interrupt): the pool's runs are not waited for
         if pool is not None:
             pool.shutdown(cancel_futures=True)
@@ -712,6 +773,8 @@ def write_classical(out_dir: Path, recipe: dict, sample_rate_hz: float, data_roo
     final = recipe["candidates"][recipe["winner"]]["final"]
     doc = {"format": "orinet-classical-run", "method": final["method"], "gains": final["gains"],
            "recipe": recipe, "sample_rate_hz": sample_rate_hz}
+    if final.get("bias_prior") is not None:
+        doc["bias_prior"] = final["bias_prior"]
     if data_root is not None:
         doc["data_root"] = str(Path(data_root).resolve())
     out_dir.mkdir(parents=True, exist_ok=True)
