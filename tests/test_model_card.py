@@ -23,7 +23,7 @@ SHIPPED = sorted((REPO / "models").glob("*/model.json"))
 HEX = "ab" * 32
 BASE = ["gyro_t", "gyro_prev", "dt_s", "q_prev"]
 NEEDS_CLASSICAL = (f"variant 'classical' needs classical = {{method: one of {', '.join(catalogue.names())}, "
-                   "gains: {…}}, got ")
+                   "gains: {…}, optional bias_prior: {weight: 0–1, bias_rad_s: 3 numbers}}, got ")
 
 
 def _card(variant: str = "paper") -> dict:
@@ -130,6 +130,10 @@ REFUSALS = [
     ("classical", {"classical": _DROP}, NEEDS_CLASSICAL + "None"),
     ("classical", {"classical": {"method": "nope"}}, NEEDS_CLASSICAL + "{'method': 'nope'}"),
     ("classical", {"classical__gains": []}, NEEDS_CLASSICAL + "{'method': 'sins-calibrated', 'gains': []}"),
+    ("classical", {"classical__bias_prior": {"weight": 1.5, "bias_rad_s": [0, 0, 0.07]}},
+     NEEDS_CLASSICAL + "{'method': 'sins-calibrated', 'gains': {}, 'bias_prior': {'weight': 1.5, 'bias_rad_s': [0, 0, 0.07]}}"),
+    ("classical", {"classical__bias_prior": {"weight": 0.5, "bias_rad_s": [0, 0.07]}},
+     NEEDS_CLASSICAL + "{'method': 'sins-calibrated', 'gains': {}, 'bias_prior': {'weight': 0.5, 'bias_rad_s': [0, 0.07]}}"),
     ("classical", {"classical__method": "riann"},
      "classical method 'riann' is attitude-only; a model must estimate the full attitude"),
     ("paper", {"files": {"lstm.onnx": HEX}}, "files must list lstm.onnx and dqnet.onnx with their sha256"),

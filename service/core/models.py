@@ -142,7 +142,7 @@ _VARIANT_NAMES = tuple(v.value for v in VARIANT_SPECS)
 
 def _classical_needs(value: object) -> str:
     return (f"variant 'classical' needs classical = {{method: one of {', '.join(catalogue.names())}, "
-            f"gains: {{…}}}}, got {value!r}")
+            f"gains: {{…}}, optional bias_prior: {{weight: 0–1, bias_rad_s: 3 numbers}}}}, got {value!r}")
 
 
 def _variant_of(info: ValidationInfo) -> VariantSpec | None:
