@@ -81,11 +81,12 @@ TILT_NOALIGN = "tilt-noalign"
 LEARNED_FILTER = "learned-filter"  # `training.filters.learned`: sins-tilt with M, R_a, k, σ learned through rollouts
 LEARNED_VQF = "learned-vqf"  # `training.filters.learned_vqf`: VQF inside a gyro scale, offset and output shift learned through rollouts
 LEARNED_ITERATIONS = 8
-# The best calibrated classical filter with its `gt` bias shrunk toward this IMU's learned constant (the mean
-# whole-recording bias of the training recordings): w·measured + (1 − w)·constant, w from `BIAS_PRIOR_WEIGHTS`
-# chosen on held-out recordings (`bias_prior_candidate`); w = 1 is the base unchanged. Why: on TUM-VI's
-# hand-held rooms the 2 s window measures the bias worse than the IMU's typical one (vqf-calibrated, leave
-# one room out: 2.236° with the window, 1.402° with the other rooms' constant alone).
+# The noise rule's reference (the calibrated classical filter best on the held-out pieces) with its `gt` bias
+# shrunk toward this IMU's learned constant (the mean whole-recording bias of the training recordings):
+# w·measured + (1 − w)·constant, w from `BIAS_PRIOR_WEIGHTS` chosen on held-out recordings
+# (`bias_prior_candidate`); w = 1 is the base unchanged. Why: on TUM-VI's hand-held rooms a 2 s window
+# measures the bias worse than the IMU's typical one (vqf-calibrated, leave one room out: 2.236° with the
+# window, 1.402° with the other rooms' constant alone).
 BIAS_PRIOR = "bias-prior"
 BIAS_PRIOR_WEIGHTS = (0.0, 0.25, 0.5, 0.75, 1.0)
 
@@ -663,10 +664,6 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
             learned_results = [_noted(make(), done) for name, make in makers if budget_left(name)]
         if futures:
             results = [_noted(f.result(), done) for f in futures]
-        if learned and budget_left(BIAS_PRIOR):
-            prior = bias_prior_candidate([r for r in results if r.name in classical], seqs, cals, calib_seconds, log)
-            if prior is not None:
-                learned_results.append(_noted(prior, done))
     finally:  # a candidate that raised (or an interrupt): the pool's runs are not waited for
         if pool is not None:
             pool.shutdown(cancel_futures=True)
@@ -704,6 +701,20 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
         per_protocol["rest"] = {r.name: piece_scores(r, seqs, calib_seconds, protocol=Protocol.REST,
                                                      rest_offsets=rest_fold_offsets(r, seqs, offsets[r.name]))
                                 for r in results}
+    # `bias-prior` is built on the rule's reference (the calibrated classical filter best on the pieces), so
+    # that the rule asks of it exactly whether the learned constant improves on that filter's own window.
+    if learned and budget_left(BIAS_PRIOR):
+        ref = noise_rule(combined_pieces(per_protocol), set(classical))["reference"]
+        prior = bias_prior_candidate([r for r in results if r.name == ref], seqs, cals, calib_seconds, log)
+        if prior is not None:
+            results.append(_noted(prior, done))
+            if offsets:
+                offsets[prior.name] = rest_offset(prior, seqs, calib_seconds, log)
+            per_protocol["gt"][prior.name] = piece_scores(prior, seqs, calib_seconds)
+            if with_rest:
+                per_protocol["rest"][prior.name] = piece_scores(
+                    prior, seqs, calib_seconds, protocol=Protocol.REST,
+                    rest_offsets=rest_fold_offsets(prior, seqs, offsets[prior.name]))
     noise = noise_rule(combined_pieces(per_protocol), set(classical))
     noise["piece_seconds"] = PIECE_SECONDS
     noise["protocols"] = protocols
