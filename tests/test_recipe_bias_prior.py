@@ -101,3 +101,31 @@ def test_a_bias_prior_winner_exports_a_card_that_blends_under_gt_only(tmp_path, 
     plain = catalogue.run_offline("sins-tilt", x, 2.0, gains)  # the window's bias alone
     err = lambda e: float(np.mean(quat.distance_deg(e, x.quat_gt_wxyz)))
     assert err(got) < err(plain)
+
+
+def test_orinet_train_writes_a_bias_prior_winner_as_a_classical_folder(tmp_path, monkeypatch):
+    """`recipe_run` with `bias-prior` as the winner writes classical.json with the prior (not a tilt
+    checkpoint), and `orinet export` turns it into a card that carries it."""
+    from export.classical import export_classical
+    from training.filters import recipe as rc
+
+    raw = _raw([(-0.002, 0.02, 0.076)] * 3, 30 * sim.ADIS16448_GYRO_NOISE_DENSITY)
+    root = tmp_path / "data"
+    for r in raw:
+        sim.write_asl(r, root / r.name)
+    seqs = [align_sequence(r) for r in raw]
+    base, prior = _base_and_prior(seqs)
+
+    def fake_run_recipe(seqs_, calib_seconds, **_kw):
+        return {"winner": "bias-prior", "learned": True, "validation": {"bias-prior": prior.mean_deg},
+                "validation_rest": {}, "validation_none": {}, "rank": "gt", "rule": "test", "noise": {},
+                "not_run": [], "rest_bias_offset": {"learned": False}, "recordings": [a.name for a in seqs_],
+                "calib_seconds": calib_seconds, "seconds": 1.0,
+                "candidates": {"bias-prior": prior.to_dict(), "sins-tilt": base.to_dict()}}
+
+    monkeypatch.setattr(rc, "run_recipe", fake_run_recipe)
+    report = rc.recipe_run(tmp_path / "RUN", root, [r.name for r in raw], progress=False)
+    assert report["checkpoints"]["best"].endswith("classical.json")
+    res = export_classical(tmp_path / "RUN", tmp_path / "models" / "bp", euroc_root=root, parity_sequence="R1")
+    assert res.card.bias_prior is not None and res.card.learned
+    assert res.card.bias_prior.to_dict() == prior.final["bias_prior"]

@@ -876,7 +876,7 @@ def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_sec
     rate_hz = float(np.median([1.0 / median_dt_s(a.t_ns) for a in seqs]))
     final = recipe["candidates"][recipe["winner"]]["final"]
     out_dir.mkdir(parents=True, exist_ok=True)
-    if recipe["learned"] and recipe["winner"] not in (LEARNED_FILTER, LEARNED_VQF):  # tilt: a checkpoint with graphs
+    if recipe["winner"] in (TILT, TILT_NOALIGN):  # tilt: a checkpoint with graphs; the rest: a classical folder
         from training.filters.tilt import write_tilt_checkpoint
 
         write_tilt_checkpoint(
