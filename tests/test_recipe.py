@@ -204,3 +204,24 @@ def test_on_tumvi_the_uncalibrated_vqf_wins(tumvi_root):
     v = recipe["validation"]
     assert v["vqf"] < 1.3, v  # a tuned VQF on these rooms (measured 1.168°)
     assert v["vqf-calibrated"] - v["vqf"] >= 0.5, v  # the calibration costs VQF clearly (measured 1.07°)
+
+
+def test_on_tumvi_the_learned_constant_beats_the_2s_window(tumvi_root):
+    """Real data: on TUM-VI's hand-held rooms a 2 s window in motion measures the bias worse than the IMU's
+    constant learned from the other rooms; `bias-prior` on `sins-tilt` trusts the constant (w ≤ ¼ in every
+    fold) and wins by more than the noise on the pieces (measured 2026-12-22: 1.460° against 2.811° leave
+    one room out, −1.088° ± 0.394° on 12 pieces). Asserted as margins."""
+    from service.core.segment import Protocol, calibrate
+    from training.filters.recipe import bias_prior_candidate, classical_candidate, piece_scores
+    from training.networks.windows import load_aligned
+
+    names = json.loads((tumvi_root / "split.json").read_text())["train"]
+    seqs = load_aligned(tumvi_root, names)
+    cals = [calibrate(a, Protocol.GT, 2.0) for a in seqs]
+    base = classical_candidate("sins-tilt", seqs, cals, 2.0, lambda _m: None)
+    prior = bias_prior_candidate([base], seqs, cals, 2.0, lambda _m: None)
+    assert all(c["bias_prior"]["weight"] <= 0.25 for c in prior.chosen.values()), prior.chosen
+    assert prior.mean_deg < base.mean_deg - 0.8, (prior.mean_deg, base.mean_deg)
+    pb, pp = piece_scores(base, seqs, 2.0), piece_scores(prior, seqs, 2.0)
+    d = np.concatenate([np.subtract(pp[n], pb[n]) for n in names])
+    assert d.mean() < -2 * d.std(ddof=1) / np.sqrt(len(d)), d
