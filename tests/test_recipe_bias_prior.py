@@ -129,3 +129,20 @@ def test_orinet_train_writes_a_bias_prior_winner_as_a_classical_folder(tmp_path,
     res = export_classical(tmp_path / "RUN", tmp_path / "models" / "bp", euroc_root=root, parity_sequence="R1")
     assert res.card.bias_prior is not None and res.card.learned
     assert res.card.bias_prior.to_dict() == prior.final["bias_prior"]
+
+
+def test_the_weights_inner_choice_is_capped_so_the_cost_stays_flat(monkeypatch):
+    """13 recordings: six folds, each choosing w on at most six other recordings (4 weights each; w = 1
+    reuses the base's own run), then the held-out ones, then the final choice: at most 6·4·6 + 13 + 4·6 runs."""
+    from training.filters import recipe as rc
+
+    seqs = [align_sequence(sim.simulate(sim.SmoothMotion(rest_s=0.0), duration_s=6.0, rate_hz=50.0, seed=90 + i,
+                                        name=f"R{i}")) for i in range(13)]
+    cals = [calibrate(a, Protocol.GT, 2.0) for a in seqs]
+    base = classical_candidate("sins-tilt", seqs, cals, 2.0, QUIET, grid={"gain_rad_s": [0.05]})
+    calls = []
+    real = catalogue.run_offline
+    monkeypatch.setattr(rc.catalogue, "run_offline", lambda *a, **k: calls.append(1) or real(*a, **k))
+    prior = bias_prior_candidate([base], seqs, cals, 2.0, QUIET)
+    assert prior is not None and len(calls) <= 6 * 4 * 6 + 13 + 4 * 6, len(calls)
+    assert len(calls) >= 6 * 4 * 6  # every fold did choose

@@ -89,6 +89,7 @@ LEARNED_ITERATIONS = 8
 # window, 1.402° with the other rooms' constant alone).
 BIAS_PRIOR = "bias-prior"
 BIAS_PRIOR_WEIGHTS = (0.0, 0.25, 0.5, 0.75, 1.0)
+BIAS_PRIOR_INNER = 6  # the weight is chosen on at most this many other recordings: the cost stays flat past it
 
 
 @dataclass
@@ -207,7 +208,8 @@ def bias_prior_candidate(classical: list[CandidateResult], seqs: list[AlignedSeq
     """`BIAS_PRIOR`: per fold, the base (the calibrated classical candidate best on the fold's other
     recordings, by their held-out figures) with its gains chosen without the fold, and the weight w of the
     measured `gt` bias against the constant chosen on the other recordings, each scored with the constant
-    of the recordings outside the fold and itself (so no recording sees its own bias); the held-out
+    of the recordings outside the fold and itself (so no recording sees its own bias; at most
+    `BIAS_PRIOR_INNER` of them, so that its cost is about 4 × 6 runs of the base a fold); the held-out
     recording then runs with the constant of the recordings outside its fold. None with fewer than three
     recordings (no constant is left for the inner choice)."""
     n = len(seqs)
@@ -227,7 +229,8 @@ def bias_prior_candidate(classical: list[CandidateResult], seqs: list[AlignedSeq
         return _theta_mean_deg(catalogue.run_offline(base.name, seqs[j], calib_seconds, gains, calibration=cal), seqs[j])
 
     def choose(base: CandidateResult, others: list[int], excluded: set[int]) -> float:
-        means = [np.mean([score(base, j, base.chosen[names[j]], w, constant(excluded | {j})) for j in others])
+        inner = others[:BIAS_PRIOR_INNER]
+        means = [np.mean([score(base, j, base.chosen[names[j]], w, constant(excluded | {j})) for j in inner])
                  for w in BIAS_PRIOR_WEIGHTS]
         return float(BIAS_PRIOR_WEIGHTS[int(np.argmin(means))])
 
