@@ -14,7 +14,12 @@ from service.core import quaternion as quat
 from service.core import simulate as sim
 from service.core.alignment import align_sequence
 from service.core.segment import BiasPrior, Protocol, calibrate
-from training.filters.recipe import BIAS_PRIOR_WEIGHTS, bias_prior_candidate, classical_candidate
+from training.filters.recipe import (
+    BIAS_PRIOR_INNER,
+    BIAS_PRIOR_WEIGHTS,
+    bias_prior_candidate,
+    classical_candidate,
+)
 
 QUIET = lambda _m: None
 
@@ -132,8 +137,8 @@ def test_orinet_train_writes_a_bias_prior_winner_as_a_classical_folder(tmp_path,
 
 
 def test_the_weights_inner_choice_is_capped_so_the_cost_stays_flat(monkeypatch):
-    """13 recordings: six folds, each choosing w on at most six other recordings (4 weights each; w = 1
-    reuses the base's own run), then the held-out ones, then the final choice: at most 6·4·6 + 13 + 4·6 runs."""
+    """13 recordings: six folds, each choosing w on at most three other recordings (4 weights each; w = 1
+    reuses the base's own run), then the held-out ones, then the final choice: at most 6·4·3 + 13 + 4·3 runs."""
     from training.filters import recipe as rc
 
     seqs = [align_sequence(sim.simulate(sim.SmoothMotion(rest_s=0.0), duration_s=6.0, rate_hz=50.0, seed=90 + i,
@@ -144,5 +149,6 @@ def test_the_weights_inner_choice_is_capped_so_the_cost_stays_flat(monkeypatch):
     real = catalogue.run_offline
     monkeypatch.setattr(rc.catalogue, "run_offline", lambda *a, **k: calls.append(1) or real(*a, **k))
     prior = bias_prior_candidate([base], seqs, cals, 2.0, QUIET)
-    assert prior is not None and len(calls) <= 6 * 4 * 6 + 13 + 4 * 6, len(calls)
-    assert len(calls) >= 6 * 4 * 6  # every fold did choose
+    assert BIAS_PRIOR_INNER == 3
+    assert prior is not None and len(calls) <= 6 * 4 * 3 + 13 + 4 * 3, len(calls)
+    assert len(calls) >= 6 * 4 * 3  # every fold did choose

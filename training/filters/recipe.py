@@ -89,7 +89,7 @@ LEARNED_ITERATIONS = 8
 # window, 1.402° with the other rooms' constant alone).
 BIAS_PRIOR = "bias-prior"
 BIAS_PRIOR_WEIGHTS = (0.0, 0.25, 0.5, 0.75, 1.0)
-BIAS_PRIOR_INNER = 6  # the weight is chosen on at most this many other recordings: the cost stays flat past it
+BIAS_PRIOR_INNER = 3  # the weight is chosen on at most this many other recordings: the cost stays flat past them
 
 
 @dataclass
@@ -209,7 +209,7 @@ def bias_prior_candidate(classical: list[CandidateResult], seqs: list[AlignedSeq
     recordings, by their held-out figures) with its gains chosen without the fold, and the weight w of the
     measured `gt` bias against the constant chosen on the other recordings, each scored with the constant
     of the recordings outside the fold and itself (so no recording sees its own bias; at most
-    `BIAS_PRIOR_INNER` of them, so that its cost is about 4 × 6 runs of the base a fold); the held-out
+    `BIAS_PRIOR_INNER` of them, so that its cost is about 4 × 3 runs of the base a fold); the held-out
     recording then runs with the constant of the recordings outside its fold. None with fewer than three
     recordings (no constant is left for the inner choice)."""
     n = len(seqs)
