@@ -32,7 +32,7 @@ from service.core import models as mdl
 from service.core.alignment import align_sequence
 from service.core.gates import Gate
 from service.core.imu_profile import IMU_BLOCK
-from service.core.segment import Protocol, calibrate
+from service.core.segment import BiasPrior, Protocol, calibrate
 from service.errors import ModelError
 from service.formats.euroc import load_sequence
 from service.workflows import model_runs
@@ -128,7 +128,7 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
                   "sample_rate_hz": doc.get("sample_rate_hz"), "minutes": recipe["seconds"] / 60.0},
         code_version=code_version(), files={}, metrics=dict(metrics or {}),
         notes=(f"learned: {method!r} with {_LEARNED_PARTS.get(recipe['record'].get('winner'), 'parts')} learned on "
-               f"these recordings through whole rollouts; it won by leave-one-recording-out against the tuned "
+               f"these recordings ({'a mean bias and a weight chosen on held-out recordings' if bias_prior is not None else 'through whole rollouts'}); it won by leave-one-recording-out against the tuned "
                f"classical candidates (training.filters.recipe)" if learned else
                f"classical: the recipe's winner on these recordings was {method!r} with gains {gains}; no network "
                f"beat it on held-out recordings (training.filters.recipe)")
@@ -155,7 +155,7 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
             cs = float(recipe["calib_seconds"])
             # its own calibration, R_a included; with a bias prior, the `gt` bias blended as the card says
             cal = (None if bias_prior is None else calibrate(aligned, Protocol.GT, cs, card.accel_align_rotvec_rad(),
-                                                            card.gyro_matrix()).with_bias_prior(card.bias_prior))
+                                                            card.gyro_matrix()).with_bias_prior(BiasPrior.from_dict(bias_prior)))
             direct = catalogue.run_offline(spec, aligned, cs, gains, calibration=cal)
             via = model_runs.run_model_detailed(f"orinet:{tmp}", [aligned], cs).estimates[0]  # the folder itself
             parity["classical_vs_folder"] = float(np.max(np.abs(direct - via)))

@@ -152,3 +152,43 @@ def test_the_weights_inner_choice_is_capped_so_the_cost_stays_flat(monkeypatch):
     assert BIAS_PRIOR_INNER == 3
     assert prior is not None and len(calls) <= 6 * 4 * 3 + 13 + 4 * 3, len(calls)
     assert len(calls) >= 6 * 4 * 3  # every fold did choose
+
+
+def test_no_fold_sees_its_own_bias():
+    """Distinct biases: each held-out recording runs with the mean bias of the recordings outside its fold."""
+    biases = [np.array([0.001 * i, -0.002 * i, 0.07 + 0.003 * i]) for i in range(4)]
+    seqs = _recs(biases, sim.ADIS16448_GYRO_NOISE_DENSITY)
+    _base, prior = _base_and_prior(seqs)
+    for i, a in enumerate(seqs):
+        want = np.mean([b for k, b in enumerate(biases) if k != i], axis=0)
+        np.testing.assert_allclose(prior.chosen[a.name]["bias_prior"]["bias_rad_s"], want, atol=2e-4)
+
+
+def test_the_card_blends_under_gt_and_leaves_rest_and_none_alone(tmp_path, monkeypatch):
+    """The exported card's bias, per protocol: `gt` the blend, `rest` the rest's own, `none` the card's
+    constant (its imu block), on a recording with a rest."""
+    from export.classical import export_classical
+    from service.workflows import model_runs
+    from training.filters.recipe import write_classical
+
+    raw = [sim.simulate(sim.SmoothMotion(rest_s=3.0), duration_s=40.0, rate_hz=50.0, seed=95 + i,
+                        gyro_bias_rad_s=(-0.002, 0.02, 0.076), noise_density=15 * sim.ADIS16448_GYRO_NOISE_DENSITY,
+                        name=f"R{i}") for i in range(3)]  # 15×: still a rest by the rest finder's thresholds
+    root = tmp_path / "data"
+    for r in raw:
+        sim.write_asl(r, root / r.name)
+    seqs = [align_sequence(r) for r in raw]
+    _base, prior = _base_and_prior(seqs)
+    prior.final["bias_prior"]["weight"] = 0.25  # whatever was chosen: a blend that differs from both ends
+    recipe = {"winner": "bias-prior", "learned": True, "candidates": {"bias-prior": prior.to_dict()},
+              "recordings": [a.name for a in seqs], "calib_seconds": 2.0, "seconds": 1.0, "rest_bias_offset": {}}
+    write_classical(tmp_path / "RUN", {**recipe, "record": {"winner": "bias-prior", "learned": True}}, 50.0, root)
+    monkeypatch.setenv("ORINET_MODELS_DIR", str(tmp_path / "models"))
+    card = export_classical(tmp_path / "RUN", tmp_path / "models" / "bp", euroc_root=root, parity_sequence="R0").card
+    x = seqs[1]
+    got = {p: model_runs.run_model_detailed("orinet:bp", [x], 2.0, protocol=p).gyro_biases_rad_s[0]
+           for p in ("gt", "rest", "none")}
+    np.testing.assert_allclose(got["gt"], card.bias_prior.blend(calibrate(x, Protocol.GT, 2.0).gyro_bias_rad_s), atol=1e-15)
+    np.testing.assert_allclose(got["rest"], calibrate(x, Protocol.REST, 2.0).gyro_bias_rad_s, atol=1e-15)
+    np.testing.assert_allclose(got["none"], card.no_rest_bias_rad_s, atol=1e-15)
+    assert not np.allclose(got["gt"], calibrate(x, Protocol.GT, 2.0).gyro_bias_rad_s)

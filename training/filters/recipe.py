@@ -17,7 +17,10 @@ the same folds. Candidates:
   VQF's 1.168°) but does not pass the noise rule below;
 - the learned `tilt` variant (`training.filters.tilt`): a fitted accelerometer alignment R_a and the
   tilt-feedback gains (k, σ) in the network's graph; and the same without the alignment (R_a = I),
-  so that a bad alignment fit cannot win unless it wins on held-out recordings.
+  so that a bad alignment fit cannot win unless it wins on held-out recordings;
+- the learned filter (`training.filters.learned`);
+- `bias-prior` (`bias_prior_candidate`): the noise rule's reference filter with its `gt` bias shrunk toward
+  the IMU's learned constant, the weight chosen on held-out recordings (1: the filter unchanged).
 
 Validation (one rule for every candidate): leave one recording out (past `MAX_FOLDS` recordings, `MAX_FOLDS`
 folds, recording i held out in fold i mod `MAX_FOLDS`: `fold_groups`); on the others choose the
@@ -205,9 +208,10 @@ def tilt_candidate(seqs: list[AlignedSequence], calib_seconds: float, align: boo
 
 def bias_prior_candidate(classical: list[CandidateResult], seqs: list[AlignedSequence], cals: list[Calibration],
                          calib_seconds: float, log: Callable[[str], None]) -> CandidateResult | None:
-    """`BIAS_PRIOR`: per fold, the base (the calibrated classical candidate best on the fold's other
-    recordings, by their held-out figures) with its gains chosen without the fold, and the weight w of the
-    measured `gt` bias against the constant chosen on the other recordings, each scored with the constant
+    """`BIAS_PRIOR`: per fold, the base (of `classical`, the one best on the fold's other recordings by
+    their held-out figures; `run_recipe` passes only the noise rule's reference, which was chosen on every
+    recording's pieces) with its gains chosen without the fold, and the weight w of the measured `gt` bias
+    against the constant chosen on the other recordings with those gains, each scored with the constant
     of the recordings outside the fold and itself (so no recording sees its own bias; at most
     `BIAS_PRIOR_INNER` of them, so that its cost is about 4 × 3 runs of the base a fold); the held-out
     recording then runs with the constant of the recordings outside its fold. None with fewer than three
@@ -224,13 +228,14 @@ def bias_prior_candidate(classical: list[CandidateResult], seqs: list[AlignedSeq
 
     def score(base: CandidateResult, j: int, gains: dict, w: float, b: np.ndarray) -> float:
         if w == 1.0 and gains == base.chosen[names[j]]:
-            return base.folds[names[j]]  # the base's own held-out run
+            return base.folds[names[j]]  # the base's own run of j with these gains (the same number)
         cal = cals[j].with_bias_prior(BiasPrior(w, b))
         return _theta_mean_deg(catalogue.run_offline(base.name, seqs[j], calib_seconds, gains, calibration=cal), seqs[j])
 
-    def choose(base: CandidateResult, others: list[int], excluded: set[int]) -> float:
-        inner = others[:BIAS_PRIOR_INNER]
-        means = [np.mean([score(base, j, base.chosen[names[j]], w, constant(excluded | {j})) for j in inner])
+    def choose(base: CandidateResult, others: list[int], excluded: set[int], gains: dict) -> float:
+        step = -(-len(others) // BIAS_PRIOR_INNER)  # spread over the others, not the first few by name
+        inner = others[::step][:BIAS_PRIOR_INNER]
+        means = [np.mean([score(base, j, gains, w, constant(excluded | {j})) for j in inner])
                  for w in BIAS_PRIOR_WEIGHTS]
         return float(BIAS_PRIOR_WEIGHTS[int(np.argmin(means))])
 
@@ -238,14 +243,15 @@ def bias_prior_candidate(classical: list[CandidateResult], seqs: list[AlignedSeq
     for group in fold_groups(n):
         others = _others(group, n)
         base = min(classical, key=lambda r: np.mean([r.folds[names[j]] for j in others]))
-        w, b = choose(base, others, set(group)), constant(set(group))
+        # the fold's own gains (chosen without it) for the inner choice too, so nothing of the fold reaches w
+        w, b = choose(base, others, set(group), base.chosen[names[group[0]]]), constant(set(group))
         for i in group:
             gains = base.chosen[names[i]]
             folds[names[i]] = score(base, i, gains, w, b)
             chosen[names[i]] = {"method": base.name, "gains": gains, "bias_prior": BiasPrior(w, b).to_dict()}
     base = min(classical, key=lambda r: r.mean_deg)
     final = {"method": base.name, "gains": base.final["gains"],
-             "bias_prior": BiasPrior(choose(base, list(range(n)), set()), constant(set())).to_dict()}
+             "bias_prior": BiasPrior(choose(base, list(range(n)), set(), base.final["gains"]), constant(set())).to_dict()}
     res = CandidateResult(BIAS_PRIOR, True, folds, chosen, final, time.perf_counter() - t0)
     weights = sorted({c["bias_prior"]["weight"] for c in chosen.values()})
     log(f"  {BIAS_PRIOR}: leave-one-out mean θ_D {res.mean_deg:.4f}° (base {base.name}, weight of the measured "
@@ -709,7 +715,12 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
     if learned and budget_left(BIAS_PRIOR):
         ref = noise_rule(combined_pieces(per_protocol), set(classical))["reference"]
         prior = bias_prior_candidate([r for r in results if r.name == ref], seqs, cals, calib_seconds, log)
-        if prior is not None:
+        if prior is None:
+            log(f"  {BIAS_PRIOR}: not run (its weight is chosen on recordings outside a fold and the one scored: "
+                "it needs three recordings)")
+            if done is not None:
+                done(BIAS_PRIOR)
+        else:
             results.append(_noted(prior, done))
             if offsets:
                 offsets[prior.name] = rest_offset(prior, seqs, calib_seconds, log)
