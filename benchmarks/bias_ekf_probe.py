@@ -26,6 +26,7 @@ Results and what they mean: docs/studies.md, "A gyro corrector for the IMU alone
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 
 import numpy as np
@@ -35,9 +36,10 @@ from service import paths
 from service.core import catalogue
 from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence
+from service.core.imu_profile import whole_recording_bias
 from service.core.metrics import tilt_heading_deg
 from service.core.models import read_card, resolve_model_path
-from service.core.segment import WORLD_UP_NONE, Calibration, Protocol, closed_form_bias
+from service.core.segment import WORLD_UP_NONE, Calibration, Protocol
 from training.data import read_split
 from training.networks.windows import load_aligned
 
@@ -114,9 +116,14 @@ def _theta_tilt_heading(est: np.ndarray, a: AlignedSequence) -> tuple[float, flo
     return float(np.mean(quat.distance_deg(est, a.quat_gt_wxyz))), tilt, heading
 
 
+@functools.cache
+def _default_method() -> tuple[str, dict]:
+    return read_card(resolve_model_path("learned-recipe")).classical
+
+
 def _default_filter(a: AlignedSequence, gyro_rad_s: np.ndarray) -> tuple[float, float, float]:
     """The default model's filter on `a` with `gyro_rad_s` in place of its gyro, no bias of its own (`none`)."""
-    method, gains = read_card(resolve_model_path("learned-recipe")).classical
+    method, gains = _default_method()
     b = AlignedSequence(a.name, a.t_ns, gyro_rad_s, a.accel_m_s2, a.quat_gt_wxyz, imu=None)
     cal = Calibration(Protocol.NONE, np.zeros(3), WORLD_UP_NONE.copy(), int(a.t_ns[0]), int(a.t_ns[0]))
     return _theta_tilt_heading(catalogue.run_offline(method, b, 2.0, gains, calibration=cal), a)
@@ -154,7 +161,7 @@ def main(argv: list[str] | None = None) -> None:
     root = paths.euroc_root() if args.data is None else args.data
     train = args.sequences.split(",") if args.sequences else read_split(root)["train"]
     flights = {a.name: a for a in load_aligned(str(root), train)}
-    whole = {n: closed_form_bias(a, (a.t_ns[-1] - a.t_ns[0]) * 1e-9) for n, a in flights.items()}
+    whole = {n: whole_recording_bias(a) for n, a in flights.items()}
     scores, composed = [], []
     for name, a in flights.items():
         others = np.array([whole[m] for m in train if m != name])

@@ -34,6 +34,13 @@ def _recs(biases, noise_density):
     return [align_sequence(s) for s in _raw(biases, noise_density)]
 
 
+def _on_disk(raw, root):
+    """The recordings written as an ASL root (for `orinet export`'s check) and aligned."""
+    for r in raw:
+        sim.write_asl(r, root / r.name)
+    return root, [align_sequence(r) for r in raw]
+
+
 def _base_and_prior(seqs):
     cals = [calibrate(a, Protocol.GT, 2.0) for a in seqs]
     base = classical_candidate("sins-tilt", seqs, cals, 2.0, QUIET, grid={"gain_rad_s": [0.05]})
@@ -80,10 +87,7 @@ def test_a_bias_prior_winner_exports_a_card_that_blends_under_gt_only(tmp_path, 
     from training.filters.recipe import write_classical
 
     raw = _raw([(-0.002, 0.02, 0.076)] * 3, 30 * sim.ADIS16448_GYRO_NOISE_DENSITY)
-    root = tmp_path / "data"
-    for r in raw:
-        sim.write_asl(r, root / r.name)
-    seqs = [align_sequence(r) for r in raw]
+    root, seqs = _on_disk(raw, tmp_path / "data")
     _base, prior = _base_and_prior(seqs)
     recipe = {"winner": "bias-prior", "learned": True, "candidates": {"bias-prior": prior.to_dict()},
               "recordings": [a.name for a in seqs], "calib_seconds": 2.0, "seconds": 1.0,
@@ -115,10 +119,7 @@ def test_orinet_train_writes_a_bias_prior_winner_as_a_classical_folder(tmp_path,
     from training.filters import recipe as rc
 
     raw = _raw([(-0.002, 0.02, 0.076)] * 3, 30 * sim.ADIS16448_GYRO_NOISE_DENSITY)
-    root = tmp_path / "data"
-    for r in raw:
-        sim.write_asl(r, root / r.name)
-    seqs = [align_sequence(r) for r in raw]
+    root, seqs = _on_disk(raw, tmp_path / "data")
     base, prior = _base_and_prior(seqs)
 
     def fake_run_recipe(seqs_, calib_seconds, **_kw):
@@ -174,10 +175,7 @@ def test_the_card_blends_under_gt_and_leaves_rest_and_none_alone(tmp_path, monke
     raw = [sim.simulate(sim.SmoothMotion(rest_s=3.0), duration_s=40.0, rate_hz=50.0, seed=95 + i,
                         gyro_bias_rad_s=(-0.002, 0.02, 0.076), noise_density=15 * sim.ADIS16448_GYRO_NOISE_DENSITY,
                         name=f"R{i}") for i in range(3)]  # 15×: still a rest by the rest finder's thresholds
-    root = tmp_path / "data"
-    for r in raw:
-        sim.write_asl(r, root / r.name)
-    seqs = [align_sequence(r) for r in raw]
+    root, seqs = _on_disk(raw, tmp_path / "data")
     _base, prior = _base_and_prior(seqs)
     prior.final["bias_prior"]["weight"] = 0.25  # whatever was chosen: a blend that differs from both ends
     recipe = {"winner": "bias-prior", "learned": True, "candidates": {"bias-prior": prior.to_dict()},

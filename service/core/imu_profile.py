@@ -96,16 +96,19 @@ def _rest_noise(a: AlignedSequence) -> tuple[float, float] | None:
     return float(np.mean(np.std(g, axis=0))), float(np.mean(np.std(acc, axis=0)))
 
 
+def whole_recording_bias(a: AlignedSequence) -> np.ndarray:
+    """The recording's constant gyro bias (rad/s, (3,)) by the closed form over its whole ground-truth span:
+    what an `imu` block's `gyro_bias_rad_s` averages, and so what a card runs with under `none`."""
+    return closed_form_bias(a, (int(a.t_ns[-1]) - int(a.t_ns[0])) * 1e-9)
+
+
 def profile(aligned: Sequence[AlignedSequence], sensor: str = "") -> dict:
     """The `imu` block (module docstring) of recordings with ground truth: each one's whole-recording
     gyro bias by the closed form (mean of measured − true rate over its ground-truth span), their mean
     and range; the rate; the noise over the rests of those that have one."""
     if not aligned:
         raise CalibrationError("an IMU profile needs at least one recording")
-    per = {}
-    for a in aligned:
-        span_s = (int(a.t_ns[-1]) - int(a.t_ns[0])) * 1e-9
-        per[a.name] = closed_form_bias(a, span_s)
+    per = {a.name: whole_recording_bias(a) for a in aligned}
     biases = np.stack(list(per.values()))
     noises = [n for n in (_rest_noise(a) for a in aligned) if n is not None]
     rate = float(np.median([1.0 / median_dt_s(a.t_ns) for a in aligned]))

@@ -57,7 +57,7 @@ import numpy as np
 from service.core import catalogue, imu_profile
 from service.core.alignment import AlignedSequence
 from service.core.imu_profile import IMU_BLOCK
-from service.core.segment import BiasPrior, Calibration, Protocol, calibrate, closed_form_bias, flight_bias
+from service.core.segment import BiasPrior, Calibration, Protocol, calibrate, flight_bias
 from service.core.types import median_dt_s
 from service.errors import CalibrationError, ConfigError
 from service.workflows.tuning import grid_points
@@ -206,6 +206,11 @@ def tilt_candidate(seqs: list[AlignedSequence], calib_seconds: float, align: boo
     return res
 
 
+def _mean_bias_outside(whole: list[np.ndarray], excluded: set[int]) -> np.ndarray:
+    """The mean of the recordings' whole-recording biases, those at the `excluded` indices left out."""
+    return np.mean([b for j, b in enumerate(whole) if j not in excluded], axis=0)
+
+
 def bias_prior_candidate(classical: list[CandidateResult], seqs: list[AlignedSequence], cals: list[Calibration],
                          calib_seconds: float, log: Callable[[str], None]) -> CandidateResult | None:
     """`BIAS_PRIOR`: per fold, the base (of `classical`, the one best on the fold's other recordings by
@@ -221,10 +226,10 @@ def bias_prior_candidate(classical: list[CandidateResult], seqs: list[AlignedSeq
         return None
     t0 = time.perf_counter()
     names = [a.name for a in seqs]
-    whole = [closed_form_bias(a, (int(a.t_ns[-1]) - int(a.t_ns[0])) * 1e-9) for a in seqs]
+    whole = [imu_profile.whole_recording_bias(a) for a in seqs]
 
     def constant(excluded: set[int]) -> np.ndarray:
-        return np.mean([whole[j] for j in range(n) if j not in excluded], axis=0)
+        return _mean_bias_outside(whole, excluded)
 
     def score(base: CandidateResult, j: int, gains: dict, w: float, b: np.ndarray) -> float:
         if w == 1.0 and gains == base.chosen[names[j]]:
@@ -530,10 +535,10 @@ def fold_no_rest_biases(seqs: list[AlignedSequence]) -> dict[str, np.ndarray]:
     """recording → the bias its fold's model card would carry for a recording with no rest (the `none`
     protocol): the mean whole-recording bias of the recordings outside the fold, as `imu_profile.profile`
     writes it into a card's `imu` block."""
-    whole = [closed_form_bias(a, (int(a.t_ns[-1]) - int(a.t_ns[0])) * 1e-9) for a in seqs]
+    whole = [imu_profile.whole_recording_bias(a) for a in seqs]
     out = {}
     for group in fold_groups(len(seqs)):
-        b = np.mean([whole[j] for j in _others(group, len(seqs))], axis=0)
+        b = _mean_bias_outside(whole, set(group))
         out.update({seqs[i].name: b for i in group})
     return out
 
@@ -550,10 +555,8 @@ def none_scores(result: CandidateResult, seqs: list[AlignedSequence], calib_seco
         params = result.chosen[a.name]
         method = params.get("method", result.name)
         takes_cal = result.learned and "method" not in params or catalogue.get(method).calibrated
-        if takes_cal:
-            m = (params.get("gains") or {}).get("gyro_matrix")
-            m = None if m is None else np.reshape(np.asarray(m, dtype=float), (3, 3))
-            cal = calibrate(a, Protocol.NONE, calib_seconds, _alignment_of(result, params), m).with_bias(biases[a.name])
+        if takes_cal:  # `none` measures nothing, so neither R_a nor a gyro matrix enters its calibration
+            cal = calibrate(a, Protocol.NONE, calib_seconds).with_bias(biases[a.name])
             est = _run_under(result, params, a, cal, calib_seconds)
         else:
             est = catalogue.run_offline(method, a, calib_seconds, params.get("gains", params), calibration=None)
@@ -705,11 +708,16 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
     protocols = ["gt", "rest"] if with_rest else ["gt"]
     log(f"recipe: scoring every candidate on the held-out recordings in pieces of {PIECE_SECONDS:g} s "
         f"({' and '.join(protocols)})")
-    per_protocol = {"gt": {r.name: piece_scores(r, seqs, calib_seconds) for r in results}}
-    if with_rest:
-        per_protocol["rest"] = {r.name: piece_scores(r, seqs, calib_seconds, protocol=Protocol.REST,
-                                                     rest_offsets=rest_fold_offsets(r, seqs, offsets[r.name]))
-                                for r in results}
+    per_protocol: dict[str, dict] = {p: {} for p in protocols}
+
+    def add_pieces(r: CandidateResult) -> None:
+        per_protocol["gt"][r.name] = piece_scores(r, seqs, calib_seconds)
+        if with_rest:
+            per_protocol["rest"][r.name] = piece_scores(r, seqs, calib_seconds, protocol=Protocol.REST,
+                                                        rest_offsets=rest_fold_offsets(r, seqs, offsets[r.name]))
+
+    for r in results:
+        add_pieces(r)
     # `bias-prior` is built on the rule's reference (the calibrated classical filter best on the pieces), so
     # that the rule asks of it exactly whether the learned constant improves on that filter's own window.
     if learned and budget_left(BIAS_PRIOR):
@@ -724,11 +732,7 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
             results.append(_noted(prior, done))
             if offsets:
                 offsets[prior.name] = rest_offset(prior, seqs, calib_seconds, log)
-            per_protocol["gt"][prior.name] = piece_scores(prior, seqs, calib_seconds)
-            if with_rest:
-                per_protocol["rest"][prior.name] = piece_scores(
-                    prior, seqs, calib_seconds, protocol=Protocol.REST,
-                    rest_offsets=rest_fold_offsets(prior, seqs, offsets[prior.name]))
+            add_pieces(prior)
     noise = noise_rule(combined_pieces(per_protocol), set(classical))
     noise["piece_seconds"] = PIECE_SECONDS
     noise["protocols"] = protocols
