@@ -2,7 +2,8 @@
 
 - `tumvi_path()`: where the TUM-VI recordings are (the ASL layout with `split.json`), beside the EuRoC
   root: `<euroc>/../tumvi` (`service.paths.euroc_root()`, so `ORINET_EUROC` moves it too).
-- `require_tumvi()`: that path, or the calling test skipped with a reason that names it. A module that
+- `require_tumvi()`: that path, or the calling test skipped with a reason that names it (`require_tumvi_raw()`:
+  the raw rooms beside it). A module that
   needs the data wraps it in its own `tumvi_root` fixture (a name conftest.py marks as real data).
 """
 
@@ -17,6 +18,15 @@ from service import paths
 
 def tumvi_path() -> Path:
     return paths.euroc_root().parent / "tumvi"
+
+
+def require_tumvi_raw() -> Path:
+    """The raw TUM-VI rooms (`<euroc>/../tumvi-raw`: the BMI160 without its calibration), or the calling
+    test skipped with a reason that names the path."""
+    root = paths.euroc_root().parent / "tumvi-raw"
+    if not (root / "split.json").is_file():
+        pytest.skip(f"raw TUM-VI data not found at {root} (expected beside the EuRoC root)")
+    return root
 
 
 def require_tumvi() -> Path:

@@ -128,8 +128,9 @@ class VqfStreamer(HoldsBias):
 
     VQF started at q0 by setting its strapdown state `gyrQuat` (quat6D = accQuat ⊗ gyrQuat, accQuat starts
     at identity), inside the learned correction of `service.core.gyro_correction` (the gains `gyro_matrix`,
-    `gyro_offset_rad_s`, `output_shift_s`, when given): the first sample emits q0; each later chunk goes
-    through one `updateBatch` of M·(ω − b − b₀) (sample k's rate carries t_k−1 → t_k), and each output is
+    `gyro_offset_rad_s`, `accel_offset_m_s2`, `output_shift_s`, when given): the first sample emits q0; each
+    later chunk goes through one `updateBatch` of M·(ω − b − b₀) and a − a₀ (sample k's rate carries
+    t_k−1 → t_k), and each output is
     shifted by τ. VQF integrates every sample over one fixed sampling time Ts: the gain `sample_period_s`
     (offline, the recording's median interval unless the gains name it; a learned VQF's card does), else
     the stream's first interval. Those differ on a jittered clock, and VQF is sensitive to it: on TUM-VI
@@ -189,7 +190,8 @@ class VqfStreamer(HoldsBias):
                 self._ts_s = self._period_s or (int(t[start]) - prev) * NS_TO_S
                 self._state = {"gyrQuat": [float(v) for v in self._q0]}
             f = self._filter if self._filter is not None else self._rebuild()
-            res = f.updateBatch(np.ascontiguousarray(gyro[start:]), np.ascontiguousarray(a[start:], dtype=float))
+            acc = self._correction.accel(np.asarray(a[start:], dtype=float))
+            res = f.updateBatch(np.ascontiguousarray(gyro[start:]), np.ascontiguousarray(acc))
             out[start:] = res["quat6D"]
         self._last_t_ns = int(t[-1])
         return Emitted(t.copy(), self._correction.output(out, gyro, first_is_initial=start == 1))

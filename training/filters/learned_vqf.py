@@ -32,10 +32,16 @@ from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence
 from service.errors import ConfigError
 
-# Unit of the fitted vector: b₀ in mrad/s, scale − 1 in ‰, τ in ms (all O(1) at the optimum).
-_UNIT = 1e-3
+# The fitted vector, in units that are O(1) at the optimum: b₀ in mrad/s, scale − 1 in ‰, τ in ms, the gyro
+# matrix's off-diagonal terms (row by row: xy, xz, yx, yz, zx, zy) in ‰, the accelerometer offset a₀ in
+# cm/s². The learned VQF fits PARTS; the learned IMU (`IMU_PARTS`) all five.
 PARTS = ("offset", "scale", "shift")
-_SLICES = {"offset": slice(0, 3), "scale": slice(3, 6), "shift": slice(6, 7)}
+IMU_PARTS = ("offset", "scale", "shift", "cross", "accel")
+_SLICES = {"offset": slice(0, 3), "scale": slice(3, 6), "shift": slice(6, 7), "cross": slice(7, 13),
+           "accel": slice(13, 16)}
+_SIZE = 16
+_UNITS = np.r_[np.full(13, 1e-3), np.full(3, 1e-2)]
+_OFF_DIAGONAL = [(0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1)]
 STRIDE = 10
 MAX_NFEV = 80  # LM evaluations per fit (each: one rollout per recording). TUM-VI converges in 30–46 (7–17 s); on EuRoC
 # the fits reach the cap (48 s on 5 flights; the candidate 409 s beside a test run), and the held-out mean is
@@ -51,18 +57,68 @@ class Base:
 
 
 def correction_gains(x: np.ndarray) -> dict:
-    """The fitted vector (in `_UNIT`s) as the catalogue's correction gains."""
-    v = np.asarray(x, dtype=float) * _UNIT
-    return {"gyro_offset_rad_s": [float(u) for u in v[0:3]],
-            "gyro_matrix": [float(u) for u in np.diag(1.0 + v[3:6]).ravel()],
-            "output_shift_s": float(v[6])}
+    """The fitted vector (7 or 16 numbers, in `_UNITS`) as the catalogue's correction gains (the
+    accelerometer offset only when it is learned: nonzero)."""
+    v = np.zeros(_SIZE)
+    v[:len(x)] = np.asarray(x, dtype=float)
+    v = v * _UNITS
+    m = np.diag(1.0 + v[3:6])
+    for (i, j), c in zip(_OFF_DIAGONAL, v[7:13]):
+        m[i, j] = c
+    gains = {"gyro_offset_rad_s": [float(u) for u in v[0:3]],
+             "gyro_matrix": [float(u) for u in m.ravel()],
+             "output_shift_s": float(v[6])}
+    if np.any(v[13:16]):
+        gains["accel_offset_m_s2"] = [float(u) for u in v[13:16]]
+    return gains
+
+
+def increments_fit(seqs: list[AlignedSequence], samples: int = 8) -> np.ndarray:
+    """A closed-form start for the learned IMU's fit (16 numbers, `_UNITS`): M and b₀ of ω' = M·(ω − b₀) by
+    least squares on the ground truth's rotation over every `samples` consecutive samples (log(q_k* ⊗
+    q_k+n), against Σ ω·Δt over the same samples), every recording's increments together. It pins the
+    matrix (handheld rates span it) but not the bias to the ~1 mrad/s a whole rollout needs (TUM-VI raw
+    rooms: the same held-out increment residual as the dataset's own calibration, bias errors of 1.3–1.8
+    mrad/s), so it only starts the rollout fit. τ and a₀ start at zero."""
+    rows_g, rows_t, rows_r = [], [], []
+    for a in seqs:
+        if len(a) < 2 * samples + 2:
+            continue
+        dt = a.dt_s
+        idx = np.arange(0, len(a) - samples, samples)
+        q = a.quat_gt_wxyz
+        rows_r.append(quat.log_rotvec(quat.multiply(quat.conjugate(q[idx]), q[idx + samples])))
+        cum = np.r_[np.zeros((1, 3)), np.cumsum(a.gyro_rad_s[:-1] * dt[:, None], axis=0)]
+        cum_t = np.r_[0.0, np.cumsum(dt)]
+        rows_g.append(cum[idx + samples] - cum[idx])
+        rows_t.append(cum_t[idx + samples] - cum_t[idx])
+    x = np.zeros(_SIZE)
+    if not rows_g:
+        return x
+    g, t, r = np.vstack(rows_g), np.concatenate(rows_t), np.vstack(rows_r)
+    w, *_ = np.linalg.lstsq(np.c_[g, t], r, rcond=None)
+    m, o = w[:3].T, w[3]  # rotation ≈ M·Σω·Δt + o·T
+    if not np.linalg.cond(m) < 1e3:
+        return x
+    b0 = -np.linalg.solve(m, o)
+    x[0:3] = b0
+    x[3:6] = np.diag(m) - 1.0
+    x[7:13] = [m[i, j] for i, j in _OFF_DIAGONAL]
+    return x / _UNITS
 
 
 def describe(gains: dict) -> str:
     off = np.asarray(gains.get("gyro_offset_rad_s", [0, 0, 0])) * 1e3
-    scale = (np.diag(np.asarray(gains.get("gyro_matrix", np.eye(3).ravel())).reshape(3, 3)) - 1.0) * 1e3
-    return (f"b₀ {np.round(off, 3).tolist()} mrad/s, scale−1 {np.round(scale, 2).tolist()} ‰, "
+    m = np.asarray(gains.get("gyro_matrix", np.eye(3).ravel())).reshape(3, 3)
+    scale = (np.diag(m) - 1.0) * 1e3
+    text = (f"b₀ {np.round(off, 3).tolist()} mrad/s, scale−1 {np.round(scale, 2).tolist()} ‰, "
             f"τ {gains.get('output_shift_s', 0.0) * 1e3:.2f} ms")
+    cross = np.array([m[i, j] for i, j in _OFF_DIAGONAL]) * 1e3
+    if np.any(cross):
+        text += f", cross-axis {np.round(cross, 2).tolist()} ‰"
+    if "accel_offset_m_s2" in gains:
+        text += f", a₀ {np.round(np.asarray(gains['accel_offset_m_s2']), 3).tolist()} m/s²"
+    return text
 
 
 def theta_deg(base: Base, gains: dict, a: AlignedSequence, calib_seconds: float, stride: int = 1) -> np.ndarray:
@@ -74,19 +130,22 @@ def theta_deg(base: Base, gains: dict, a: AlignedSequence, calib_seconds: float,
 
 def fit(base: Base, seqs: list[AlignedSequence], calib_seconds: float, parts: tuple[str, ...] = PARTS,
         max_nfev: int = MAX_NFEV, stride: int = STRIDE, log: Callable[[str], None] | None = None,
-        prior: float = 0.0) -> dict:
+        prior: float = 0.0, x0: np.ndarray | None = None) -> dict:
     """The correction's gains fitted on `seqs` under the benchmark's calibration (an uncalibrated base
     uses none). `parts`: which of PARTS are learned (the others stay at the identity). `prior` (° per unit²,
-    the units of `_UNIT`: mrad/s, ‰, ms): a Gaussian prior toward no correction, weighed by 1/len(seqs), so
-    that the objective is mean θ + prior/len(seqs)·|x|²: with few recordings the correction stays near
-    none, with many it may move (0: no prior)."""
-    mask = np.zeros(7, dtype=bool)
+    the units of `_UNITS`: mrad/s, ‰, ms, cm/s²): a Gaussian prior toward no correction, weighed by
+    1/len(seqs), so that the objective is mean θ + prior/len(seqs)·|x|²: with few recordings the correction
+    stays near none, with many it may move (0: no prior). `x0`: the start (16 numbers in `_UNITS`, e.g.
+    `increments_fit`; zero: no correction); the parts not learned stay at it."""
+    mask = np.zeros(_SIZE, dtype=bool)
     for p in parts:
         mask[_SLICES[p]] = True
     t0 = time.perf_counter()
 
+    start = np.zeros(_SIZE) if x0 is None else np.asarray(x0, dtype=float).copy()
+
     def residuals(y: np.ndarray) -> np.ndarray:
-        x = np.zeros(7)
+        x = start.copy()
         x[mask] = y
         g = correction_gains(x)
         out = []
@@ -100,10 +159,10 @@ def fit(base: Base, seqs: list[AlignedSequence], calib_seconds: float, parts: tu
             out.append(np.sqrt(prior / len(seqs)) * y)
         return np.concatenate(out)
 
-    y0 = np.zeros(int(mask.sum()))
+    y0 = start[mask]
     r0 = residuals(y0)
     res = least_squares(residuals, y0, method="lm", diff_step=1e-3, max_nfev=max_nfev)
-    x = np.zeros(7)
+    x = start.copy()
     x[mask] = res.x
     gains = correction_gains(x)
     if log:

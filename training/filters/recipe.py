@@ -83,6 +83,8 @@ TILT = "tilt"
 TILT_NOALIGN = "tilt-noalign"
 LEARNED_FILTER = "learned-filter"  # `training.filters.learned`: sins-tilt with M, R_a, k, σ learned through rollouts
 LEARNED_VQF = "learned-vqf"  # `training.filters.learned_vqf`: VQF inside a gyro scale, offset and output shift learned through rollouts
+LEARNED_IMU = "learned-imu"  # the uncalibrated VQF inside this IMU's learned intrinsics (3×3 gyro matrix, gyro and accelerometer offsets, shift)
+LEARNED_IMU_NFEV = 170  # LM evaluations per fold (16 parameters: ~10 Jacobians); TUM-VI: ~40 s a fold
 LEARNED_ITERATIONS = 8
 # The noise rule's reference (the calibrated classical filter best on the held-out pieces) with its `gt` bias
 # shrunk toward this IMU's learned constant (the mean whole-recording bias of the training recordings):
@@ -391,6 +393,55 @@ def learned_vqf_candidate(seqs: list[AlignedSequence], calib_seconds: float, log
     return res
 
 
+def learned_imu_candidate(seqs: list[AlignedSequence], calib_seconds: float, log: Callable[[str], None],
+                          max_nfev: int = LEARNED_IMU_NFEV) -> CandidateResult:
+    """The learned IMU: VQF without any calibration (its own rest and motion bias estimation on; τ_acc from
+    `RECIPE_UNCALIBRATED["vqf"]`, chosen per fold on the other recordings) inside this IMU's intrinsics
+    learned from them: the 3×3 gyro matrix (scale and cross-axis), the gyro bias b₀, the accelerometer
+    offset a₀ and the output shift τ (`learned_vqf.IMU_PARTS`), started from the closed-form increment fit
+    (`learned_vqf.increments_fit`) and fitted through whole rollouts. It measures nothing on the recording
+    it runs on, so its figure is the same under every protocol: it is what a cheap IMU needs when nothing
+    can be measured (`none`): on TUM-VI's raw rooms the BMI160's gyro scales are 5.6 % and 9.4 % off on two
+    axes and its accelerometer reads 1.3 m/s² off on one, which no bias window repairs."""
+    t0 = time.perf_counter()
+
+    def bases_for(group: list[AlignedSequence]) -> list[learned_vqf.Base]:
+        period = float(np.median([median_dt_s(a.t_ns) for a in group]))
+        return [learned_vqf.Base("vqf", {**p, "sample_period_s": period})
+                for p in grid_points({**RECIPE_UNCALIBRATED["vqf"], "motionBiasEstEnabled": [True]})]
+
+    def fit_on(group: list[AlignedSequence]) -> tuple[learned_vqf.Base, dict]:
+        x0 = learned_vqf.increments_fit(group)
+        start = learned_vqf.correction_gains(x0)
+        bases = bases_for(group)
+        scores = [float(np.mean([np.mean(learned_vqf.theta_deg(b, start, a, calib_seconds, learned_vqf.STRIDE))
+                                 for a in group])) for b in bases]
+        base = bases[int(np.argmin(scores))]
+        return base, learned_vqf.fit(base, group, calib_seconds, learned_vqf.IMU_PARTS, max_nfev, log=log, x0=x0)
+
+    names = [a.name for a in seqs]
+    folds, chosen, nothing = {}, {}, {}
+    groups = fold_groups(len(seqs))
+    for g, group in enumerate(groups):
+        log(f"  {LEARNED_IMU}: fold {g + 1}/{len(groups)} (held out {', '.join(names[i] for i in group)})")
+        base, corr = fit_on([seqs[j] for j in _others(group, len(seqs))])
+        for held in (seqs[i] for i in group):
+            folds[held.name] = float(np.mean(learned_vqf.theta_deg(base, corr, held, calib_seconds)))
+            nothing[held.name] = float(np.mean(learned_vqf.theta_deg(base, {}, held, calib_seconds)))
+            chosen[held.name] = {"method": base.method, "gains": {**base.gains, **corr}}
+            log(f"  {LEARNED_IMU}: {held.name} {folds[held.name]:.4f}° (the same VQF with nothing learned "
+                f"{nothing[held.name]:.4f}°)")
+    log(f"  {LEARNED_IMU}: the final fit on all {len(seqs)} recordings")
+    base, corr = fit_on(seqs)
+    extra = {"ablation": {"nothing_learned": {"folds_deg": nothing, "mean_deg": float(np.mean(list(nothing.values())))}},
+             "final_describe": learned_vqf.describe(corr)}
+    res = CandidateResult(LEARNED_IMU, True, folds, chosen, {"method": base.method, "gains": {**base.gains, **corr}},
+                          time.perf_counter() - t0, extra)
+    log(f"  {LEARNED_IMU}: leave-one-out mean θ_D {res.mean_deg:.4f}° (nothing learned: "
+        f"{extra['ablation']['nothing_learned']['mean_deg']:.4f}°; {res.seconds:.0f} s; {learned_vqf.describe(corr)})")
+    return res
+
+
 def _alignment_of(result: CandidateResult, params: dict) -> np.ndarray | None:
     """The accelerometer alignment R_a a candidate's parameters carry (None: none)."""
     if "method" in params:  # a catalogue method with learned gains (the learned filter, the learned VQF)
@@ -669,7 +720,8 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
         if learned:
             makers = [(TILT, lambda: tilt_candidate(seqs, calib_seconds, True, log)),
                       (TILT_NOALIGN, lambda: tilt_candidate(seqs, calib_seconds, False, log)),
-                      (LEARNED_VQF, lambda: learned_vqf_candidate(seqs, calib_seconds, log))]
+                      (LEARNED_VQF, lambda: learned_vqf_candidate(seqs, calib_seconds, log)),
+                      (LEARNED_IMU, lambda: learned_imu_candidate(seqs, calib_seconds, log))]
             if learned_iterations > 0:
                 makers.append((LEARNED_FILTER, lambda: learned_filter_candidate(seqs, calib_seconds, log,
                                                                                 learned_iterations, rests)))
