@@ -133,8 +133,8 @@ def test_on_the_raw_tumvi_rooms_the_learned_imu_is_near_the_calibrated_imu():
     (`aqua-calibrated`) 16.6° under the benchmark's calibration. The learned gyro scale against the
     dataset's own calibration of this IMU (its calibrated gyro is M·raw + o exactly): x −57.8 / −56.4 ‰,
     y 95.5 / 94.1 ‰, z 16.9 / 15.9 ‰. Asserted as margins."""
-    from training.filters.recipe import learned_imu_candidate
     from training.data import load_aligned
+    from training.filters.recipe import learned_imu_candidate
 
     root = require_tumvi_raw()
     names = json.loads((root / "split.json").read_text())["train"]
