@@ -43,6 +43,9 @@ CLASSICAL_RUN_FILE = "classical.json"
 _LEARNED_PARTS = {
     "learned-filter": "a gyro matrix, an accelerometer alignment and gains (training.filters.learned)",
     "learned-vqf": "a gyro scale, a gyro offset and an output time shift around the library's VQF (training.filters.learned_vqf)",
+    "learned-imu": ("this IMU's intrinsics (a 3×3 gyro matrix, a gyro bias, an accelerometer offset and an output time "
+                    "shift) around the library's VQF without any calibration, the same under every protocol "
+                    "(training.filters.recipe.learned_imu_candidate)"),
     "bias-prior": "this IMU's gyro bias and the weight its calibration's measured bias gets against it (training.filters.recipe)",
 }
 
