@@ -136,9 +136,12 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
                f"classical: the recipe's winner on these recordings was {method!r} with gains {gains}; no network "
                f"beat it on held-out recordings (training.filters.recipe)")
               + (f". Why: {recipe['record']['noise']['reason']}" if (recipe['record'].get('noise') or {}).get('reason')
-                 else ""),
+                 else "")
+              + (f". When nothing is measured (`none`) it runs {doc['none']['method']!r} instead: {doc['none']['reason']}"
+                 if doc.get("none") else ""),
         extra={"classical": {"method": method, "gains": gains,
-                             **({"bias_prior": bias_prior} if bias_prior is not None else {})},
+                             **({"bias_prior": bias_prior} if bias_prior is not None else {}),
+                             **({"none": doc["none"]} if doc.get("none") else {})},
                "learned": learned, "source_run": str(src),
                "exported_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                **({IMU_BLOCK: imu_block} if imu_block is not None else {})},

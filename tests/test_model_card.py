@@ -23,7 +23,8 @@ SHIPPED = sorted((REPO / "models").glob("*/model.json"))
 HEX = "ab" * 32
 BASE = ["gyro_t", "gyro_prev", "dt_s", "q_prev"]
 NEEDS_CLASSICAL = (f"variant 'classical' needs classical = {{method: one of {', '.join(catalogue.names())}, "
-                   "gains: {…}, optional bias_prior: {weight: 0–1, bias_rad_s: 3 numbers}}, got ")
+                   "gains: {…}, optional bias_prior: {weight: 0–1, bias_rad_s: 3 numbers}, optional none: "
+                   "{method, gains}}, got ")
 
 
 def _card(variant: str = "paper") -> dict:

@@ -142,7 +142,8 @@ _VARIANT_NAMES = tuple(v.value for v in VARIANT_SPECS)
 
 def _classical_needs(value: object) -> str:
     return (f"variant 'classical' needs classical = {{method: one of {', '.join(catalogue.names())}, "
-            f"gains: {{…}}, optional bias_prior: {{weight: 0–1, bias_rad_s: 3 numbers}}}}, got {value!r}")
+            f"gains: {{…}}, optional bias_prior: {{weight: 0–1, bias_rad_s: 3 numbers}}, optional none: "
+            f"{{method, gains}}}}, got {value!r}")
 
 
 def _variant_of(info: ValidationInfo) -> VariantSpec | None:
@@ -192,15 +193,38 @@ class BiasPriorBlock(BaseModel):
     bias_rad_s: _VECTOR3
 
 
+class NoneBlock(BaseModel):
+    """A `classical` block's `none`: what runs when nothing is measured (the `none` protocol, a recording or
+    a stream with no rest), when the recipe's rule chose another method there: {method: a catalogue
+    method, gains: {…}, reason: why}."""
+
+    model_config = ConfigDict(extra="allow")
+
+    method: StrictStr
+    gains: dict = {}
+    reason: StrictStr | None = None
+
+    @field_validator("method")
+    @classmethod
+    def _in_catalogue(cls, method: str) -> str:
+        if method not in catalogue.names():
+            raise ValueError("not a catalogue method")
+        if catalogue.get(method).attitude_only:
+            raise ValueError("an attitude-only method cannot run a model's orientation")
+        return method
+
+
 class ClassicalBlock(BaseModel):
     """The card's `classical` (variant `classical`): {method: a catalogue method, gains: {…}, and
-    optionally bias_prior: the learned constant its `gt` calibration is shrunk toward}."""
+    optionally bias_prior: the learned constant its `gt` calibration is shrunk toward, and none: the method
+    it runs when nothing is measured}."""
 
     model_config = ConfigDict(extra="allow")
 
     method: StrictStr
     gains: dict = {}
     bias_prior: BiasPriorBlock | None = None
+    none: NoneBlock | None = None
 
     @field_validator("method")
     @classmethod
@@ -390,6 +414,20 @@ class ModelCard:
         block (the bias is then 0)."""
         imu = self.imu
         return None if imu is None else imu.gyro_bias_mean_rad_s
+
+    @property
+    def none_classical(self) -> tuple[str, dict] | None:
+        """(method, gains) a `classical` card runs when nothing is measured (`classical.none`: the recipe's
+        rule chose it under `none`), else None (the card's own method runs there, with its constant)."""
+        block = (self.extra.get("classical") or {}).get("none")
+        return None if not block else (str(block["method"]), dict(block.get("gains", {})))
+
+    def protocol_classical(self, nothing_measured: bool) -> tuple[str, dict] | None:
+        """(method, gains) that run on this `classical` card: its `none` method when nothing is measured
+        and it has one, else its own; None for a card with graphs."""
+        if self.classical is None:
+            return None
+        return (self.none_classical or self.classical) if nothing_measured else self.classical
 
     @property
     def bias_prior(self) -> BiasPrior | None:

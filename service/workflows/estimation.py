@@ -384,9 +384,11 @@ def estimate(imu: ImuData, method: str = METHOD_AUTO, init: str | None = INIT_AC
         bias = est.calibrate_rest(t[seg], imu.gyro_rad_s[seg], imu.accel_m_s2[seg], quat_wxyz=q_rest,
                                   check_rest=False)
         up = est.world_up
-    elif est.no_rest_bias_rad_s is not None:  # no rest: the model's IMU bias (its card's imu block)
-        bias = np.asarray(est.no_rest_bias_rad_s, dtype=float).copy()
-        est.set_bias(bias)
+    elif given_bias is None:  # nothing measured: what the model runs then (its card's `none` method and its
+        bias = est.use_no_rest()  # IMU's bias, the imu block), else zero
+        if est.running_method is not None and no_rest_reason is None:
+            warnings.append(f"no rest: the model runs {est.running_method} with its IMU's typical bias (what its "
+                            "card runs when nothing is measured)")
     if given_bias is not None:  # the caller's, as it is
         bias = given_bias.copy()
         est.set_bias(bias)
@@ -394,6 +396,8 @@ def estimate(imu: ImuData, method: str = METHOD_AUTO, init: str | None = INIT_AC
         how = ("the model's typical bias of its IMU (card imu.gyro_bias_rad_s.mean, "
                f"[{', '.join(f'{v:.5f}' for v in bias)}] rad/s)" if est.no_rest_bias_rad_s is not None
                else "no bias (this method knows no IMU bias; the heading drifts with the gyro's bias)")
+        if est.running_method is not None:
+            how += f", as {est.running_method} (what the model's card runs when nothing is measured)"
         warnings.append(f"no rest found ({no_rest_reason}); running without one, with {how}. A rest the search "
                         "missed can be declared: rest SECONDS (the first SECONDS of the recording)")
     seen = len(est.warnings)

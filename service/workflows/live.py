@@ -48,6 +48,9 @@ class Estimator:
                  gains: dict | None = None, world_up=None):
         self.method = method
         self._q0 = np.asarray(q0_wxyz, dtype=float).reshape(-1)
+        self._gains_given = gains
+        # the catalogue method a card runs instead of its own (its `none` method, `use_no_rest`), else None
+        self.running_method: str | None = None
         card = None
         name = method.strip()
         self.resolved_method = name
@@ -66,6 +69,7 @@ class Estimator:
                 self._streamer = catalogue.make_streamer(cm, self._q0, gyro_bias_rad_s, **(gains or cg))
             else:
                 self._streamer = Engine(model_store.load_model(model)).open(self._q0, gyro_bias_rad_s)
+        self._card = card
         self._rest: MethodCalibration = method_calibration(name, card)
         # the bias to use when none is measured (no rest): the model card's IMU bias, None for a catalogue
         # method or a card without an `imu` block (then 0)
@@ -81,6 +85,27 @@ class Estimator:
             if not self._rest.uses_world_up:
                 raise ConfigError(f"method {method!r} takes no world up")
             self._streamer.set_world_up(np.asarray(world_up, dtype=float))
+
+    def use_no_rest(self) -> np.ndarray:
+        """Nothing will be measured (no rest, no bias given: the `none` protocol): from the first sample on,
+        run what the model's card runs then (its `none` method, `ModelCard.none_classical`, when it has
+        one) with its IMU's typical bias (`no_rest_bias_rad_s`, else 0). Before the first sample only.
+        Returns the bias applied."""
+        if self._last_t is not None:
+            raise ConfigError("use_no_rest: call it before the first sample")
+        bias = np.zeros(3) if self.no_rest_bias_rad_s is None else np.asarray(self.no_rest_bias_rad_s, dtype=float).copy()
+        other = None if self._card is None else self._card.none_classical
+        if other is not None and self._gains_given is None:
+            method, gains = other
+            self._streamer = catalogue.make_streamer(method, self._q0, bias, **gains)
+            self.needs_accel = bool(self._streamer.needs_accel)
+            self.lag_samples = int(self._streamer.lag_samples)
+            self.running_method = method
+            if self.world_up is not None and method_calibration(method, None).uses_world_up:
+                self._streamer.set_world_up(self.world_up)
+        else:
+            self._streamer.set_bias(bias)
+        return bias
 
     @property
     def bias_rad_s(self) -> np.ndarray:

@@ -180,9 +180,10 @@ def _run_model_no_rest(lm: LoadedModel, aligned_sequences: Sequence[AlignedSeque
 def _run_classical_card(card: ModelCard, aligned_sequences: Sequence[AlignedSequence], calib_seconds: float,
                         protocol: Protocol) -> ModelRun:
     """A `classical` model folder: its catalogue method with the gains on the card (the recipe's choice).
-    Under `none` its bias is the card's no-rest bias (`ModelCard.no_rest_bias_rad_s`), else 0; under `gt`
-    the measured bias blended with the card's learned constant when it has one (`ModelCard.bias_prior`)."""
-    method, gains = card.classical
+    Under `none` it runs the card's `none` method when it has one (`ModelCard.none_classical`), with the
+    card's no-rest bias (`ModelCard.no_rest_bias_rad_s`), else 0; under `gt` the measured bias blended with
+    the card's learned constant when it has one (`ModelCard.bias_prior`)."""
+    method, gains = card.protocol_classical(protocol is Protocol.NONE)
     spec = catalogue.get(method)
     if spec.calibrated and calib_seconds <= 0 and protocol is not Protocol.NONE:
         raise ConfigError(f"model {card.name!r} is {method!r}, which needs a calibration: give calib_seconds > 0")

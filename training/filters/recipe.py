@@ -547,12 +547,15 @@ def pieces(a: AlignedSequence, seconds: float = PIECE_SECONDS) -> list[AlignedSe
 
 def piece_scores(result: CandidateResult, seqs: list[AlignedSequence], calib_seconds: float,
                  seconds: float = PIECE_SECONDS, protocol: Protocol = Protocol.GT,
-                 rest_offsets: dict[str, np.ndarray | None] | None = None) -> dict[str, list[float]]:
+                 rest_offsets: dict[str, np.ndarray | None] | None = None,
+                 no_rest_biases: dict[str, np.ndarray] | None = None) -> dict[str, list[float]]:
     """recording → θ_D mean (°) of each of its pieces, run with the parameters its fold chose
     (`result.chosen`), each piece from its ground-truth first state. `gt`: each piece with its own `gt`
     calibration (its first `calib_seconds`). `rest`: every piece with its recording's rest calibration
     (the bias measured at the recording's rest) plus the rest-to-flight offset its fold applies
-    (`rest_offsets`: recording → offset or None, `rest_fold_offsets`), as a deployed user runs it."""
+    (`rest_offsets`: recording → offset or None, `rest_fold_offsets`), as a deployed user runs it. `none`:
+    every piece with nothing measured, a candidate that takes a calibration with its fold's no-rest bias
+    (`no_rest_biases`, `fold_no_rest_biases`), as `none_scores` runs whole recordings."""
     out: dict[str, list[float]] = {}
     for a in seqs:
         params = result.chosen[a.name]
@@ -563,6 +566,10 @@ def piece_scores(result: CandidateResult, seqs: list[AlignedSequence], calib_sec
         if protocol is Protocol.REST:  # one calibration, the recording's rest, for every piece
             rest = calibrate(a, Protocol.REST, calib_seconds, rv, m).with_bias_offset((rest_offsets or {}).get(a.name))
             cals = [rest] * len(ps)
+        elif protocol is Protocol.NONE:  # nothing measured: the fold's constant (R_a and M enter no calibration)
+            if no_rest_biases is None:
+                raise ConfigError("pieces under none need the folds' no-rest biases")
+            cals = [calibrate(piece, Protocol.NONE, calib_seconds).with_bias(no_rest_biases[a.name]) for piece in ps]
         else:  # each piece its own window
             cals = [calibrate(piece, Protocol.GT, calib_seconds, rv, m) for piece in ps]
         out[a.name] = [_theta_mean_deg(_run_under(result, params, piece, cal, calib_seconds), piece)
@@ -653,6 +660,47 @@ def noise_rule(scores: dict[str, dict[str, list[float]]], calibrated_classical: 
     return {"reference": ref, "z": z, "pieces": count, "candidates": out}
 
 
+def choose_for_none(results: list[CandidateResult], none_folds: dict[str, dict[str, float]],
+                    seqs: list[AlignedSequence], calib_seconds: float, no_rest_biases: dict[str, np.ndarray],
+                    calibrated_classical: set[str], winner: CandidateResult, log: Callable[[str], None]) -> dict:
+    """The same rule applied to the `none` protocol: every candidate scored on the held-out pieces with
+    nothing measured (`piece_scores(..., protocol=none)`), the reference the best calibrated classical
+    candidate there (running with its fold's constant), a learned or uncalibrated candidate eligible only
+    below −`NOISE_Z` paired standard errors against it, and among the eligible the best by the `none`
+    leave-one-out figure. Returns {"winner", "learned", "reason", "noise", "same_as_winner"}; when its winner
+    is not the overall winner, the card runs it under `none` (`ModelCard.none_classical`)."""
+    log(f"recipe: the rule under `none`: every candidate on the held-out pieces of {PIECE_SECONDS:g} s with nothing measured")
+    pieces_none = {r.name: piece_scores(r, seqs, calib_seconds, protocol=Protocol.NONE, no_rest_biases=no_rest_biases)
+                   for r in results}
+    noise = noise_rule(pieces_none, calibrated_classical)
+    noise["piece_seconds"] = PIECE_SECONDS
+
+    def mean_none(r: CandidateResult) -> float:
+        return float(np.mean(list(none_folds[r.name].values())))
+
+    eligible = [r for r in results if noise["candidates"][r.name]["eligible"]]
+    best = min(eligible, key=mean_none)
+    first = min(results, key=mean_none)
+    ref = noise["reference"]
+    if first.name != best.name:
+        c = noise["candidates"][first.name]
+        reason = (f"under none {first.name} ranked first ({mean_none(first):.3f}° leave-one-out) but on "
+                  f"{noise['pieces']} held-out pieces its difference to {ref} is {c['diff_deg']:+.3f}° ± "
+                  f"{c['diff_se_deg']:.3f}°, not below −{noise['z']:g} standard errors: {best.name}, the best of the "
+                  f"eligible ({mean_none(best):.3f}°), runs under none")
+    elif best.name in calibrated_classical:
+        reason = (f"under none {best.name} ranked first ({mean_none(best):.3f}° leave-one-out, with the learned "
+                  "constant) and is a calibrated classical candidate: it runs under none")
+    else:
+        c = noise["candidates"][best.name]
+        reason = (f"under none {best.name} ranked first ({mean_none(best):.3f}° leave-one-out), and on "
+                  f"{noise['pieces']} held-out pieces its difference to {ref} is {c['diff_deg']:+.3f}° ± "
+                  f"{c['diff_se_deg']:.3f}°, below −{noise['z']:g} standard errors: it runs under none")
+    log(f"recipe: {reason}")
+    return {"winner": best.name, "learned": best.learned, "reason": reason, "noise": noise,
+            "same_as_winner": best.name == winner.name}
+
+
 def _noted(result: CandidateResult, done: Callable[[str], None] | None) -> CandidateResult:
     if done is not None:
         done(result.name)
@@ -663,7 +711,7 @@ def candidate_count(classical=RECIPE_CLASSICAL, uncalibrated: dict | None = None
                     learned_iterations: int = LEARNED_ITERATIONS) -> int:
     """How many candidates `run_recipe` runs with these arguments (its progress bar's steps)."""
     n = len(classical) + len(RECIPE_UNCALIBRATED if uncalibrated is None else uncalibrated)
-    return n + (4 + (learned_iterations > 0) if learned else 0)
+    return n + (5 + (learned_iterations > 0) if learned else 0)  # tilt, tilt-noalign, learned-vqf, learned-imu, bias-prior
 
 
 def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classical=RECIPE_CLASSICAL,
@@ -814,6 +862,7 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
     log("recipe: every candidate under `none` (no bias measured: the fold's learned constant), held-out recordings whole")
     no_rest_biases = fold_no_rest_biases(seqs)
     none_folds = {r.name: none_scores(r, seqs, calib_seconds, no_rest_biases) for r in results}
+    none_choice = choose_for_none(results, none_folds, seqs, calib_seconds, no_rest_biases, set(classical), best, log)
     log(f"recipe: winner {best.name} ({'learned' if best.learned else 'classical'}), "
         f"{best.mean_deg:.4f}° leave-one-out mean θ_D"
         + (f", rest {rest_deg(best):.4f}°" if rest_deg(best) is not None else "")
@@ -832,6 +881,7 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
                          "candidate that takes a calibration runs with the mean whole-recording bias of the recordings "
                          "outside its fold (what its card's imu block would carry); reported, not used by the rank or "
                          "the rule"},
+        "none_choice": none_choice,
         "rank": "mean of gt and rest" if offsets else "gt",
         "rule": f"leave one recording out (past {MAX_FOLDS} recordings, {MAX_FOLDS} folds): parameters chosen on the others, the held-out recording scored "
                 "whole (mean θ_D, every sample); mean over folds; a learned or uncalibrated candidate wins only "
@@ -856,6 +906,13 @@ def write_classical(out_dir: Path, recipe: dict, sample_rate_hz: float, data_roo
            "recipe": recipe, "sample_rate_hz": sample_rate_hz}
     if final.get("bias_prior") is not None:
         doc["bias_prior"] = final["bias_prior"]
+    choice = recipe.get("none_choice") or {}
+    if choice and not choice.get("same_as_winner", True):
+        # the rule under `none` chose another candidate: the card runs it there (its own final parameters)
+        other = recipe["candidates"][choice["winner"]]["final"]
+        if "method" in other:  # a catalogue method with its gains (not the tilt variant's graphs)
+            doc["none"] = {"candidate": choice["winner"], "method": other["method"], "gains": other["gains"],
+                           "reason": choice["reason"]}
     if data_root is not None:
         doc["data_root"] = str(Path(data_root).resolve())
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -899,6 +956,18 @@ def fold_table(recipe: dict) -> str:
                                    for t in per.values())
                          + f"{'yes' if c['eligible'] else 'no'} |")
         lines.append(f"\n{noise['reason']}")
+    choice = recipe.get("none_choice")
+    if choice:
+        nz = choice["noise"]
+        lines += ["", (f"Under `none` the same rule: the {nz['pieces']} pieces with nothing measured (a candidate that "
+                       f"takes a calibration with its fold's constant), the paired difference to {nz['reference']}."), "",
+                  "| candidate | `none` pieces mean ± SE (°) | − " + nz["reference"] + " (°) | eligible |",
+                  "|---|---|---|---|"]
+        for cand, c in sorted(nz["candidates"].items(), key=lambda kv: kv[1]["mean_deg"]):
+            lines.append(f"| {cand} | {c['mean_deg']:.3f} ± {c['se_deg']:.3f} | {c['diff_deg']:+.3f} ± "
+                         f"{c['diff_se_deg']:.3f} | {'yes' if c['eligible'] else 'no'} |")
+        lines.append(f"\n{choice['reason']}" + ("" if choice.get("same_as_winner", True)
+                                                 else f"; the card runs {choice['winner']} under `none`"))
     return "\n".join(lines)
 
 
@@ -937,6 +1006,7 @@ def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_sec
         bar.close()
     record = {"winner": recipe["winner"], "learned": recipe["learned"], "validation": recipe["validation"],
               "validation_rest": recipe["validation_rest"], "validation_none": recipe["validation_none"],
+              "none_choice": recipe.get("none_choice"),
               "rank": recipe["rank"],
               "rule": recipe["rule"], "calib_seconds": calib_seconds, "noise": recipe["noise"],
               "not_run": recipe["not_run"],

@@ -1,0 +1,173 @@
+"""The rule applied per protocol (`training.filters.recipe.choose_for_none`) and a card that runs another
+method when nothing is measured (`classical.none`, `ModelCard.none_classical`): the `none` pieces against
+the same runs made by hand, the choice on recordings with a known answer, the card's block carried from the
+run to the folder, and every path (`orinet evaluate`'s model runs, the Python API, `orinet estimate`)
+running the `none` method with the card's constant exactly when nothing is measured."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from service.core import catalogue
+from service.core import quaternion as quat
+from service.core import simulate as sim
+from service.core.alignment import align_sequence
+from service.core.models import read_card
+from service.core.segment import Protocol, calibrate
+from service.errors import ModelError
+from training.filters.recipe import (choose_for_none, classical_candidate, fold_no_rest_biases, none_scores,
+                                     piece_scores, write_classical)
+
+
+def _rec(i: int, bias, seconds: float = 50.0, noise: float = 0.0):
+    return align_sequence(sim.simulate(sim.SmoothMotion(rest_s=1.0), duration_s=seconds, rate_hz=50.0, seed=80 + i,
+                                       gyro_bias_rad_s=tuple(bias), noise_density=noise, accel_noise_density=noise,
+                                       name=f"R{i}"))
+
+
+B_IMU = np.array([-0.004, 0.021, 0.076])
+QUIET = lambda _m: None  # noqa: E731
+
+
+def test_none_pieces_run_with_the_folds_constant_from_each_pieces_first_state():
+    seqs = [_rec(i, B_IMU, seconds=90.0, noise=sim.ADIS16448_GYRO_NOISE_DENSITY) for i in range(3)]
+    cals = [calibrate(a, Protocol.GT, 2.0) for a in seqs]
+    sins = classical_candidate("sins-tilt", seqs, cals, 2.0, QUIET)
+    biases = fold_no_rest_biases(seqs)
+    got = piece_scores(sins, seqs, 2.0, protocol=Protocol.NONE, no_rest_biases=biases)
+    from training.filters.recipe import pieces
+
+    for a in seqs:
+        ps = pieces(a)
+        assert len(got[a.name]) == len(ps) == 2  # 90 s: 40 s and 50 s (a last piece under 20 s joins the one before)
+        for piece, v in zip(ps, got[a.name], strict=True):
+            cal = calibrate(piece, Protocol.NONE, 2.0).with_bias(biases[a.name])
+            est = catalogue.run_offline("sins-tilt", piece, 2.0, sins.chosen[a.name], calibration=cal)
+            np.testing.assert_allclose(est[0], piece.quat_gt_wxyz[0], atol=1e-12)  # its own first state
+            assert v == pytest.approx(float(np.mean(quat.distance_deg(est, piece.quat_gt_wxyz))), abs=1e-12)
+    with pytest.raises(Exception, match="no-rest biases"):
+        piece_scores(sins, seqs, 2.0, protocol=Protocol.NONE)
+
+
+def test_under_none_the_best_calibrated_classical_filter_with_the_constant_beats_an_uncalibrated_one():
+    """One IMU, the same 76 mrad/s in every recording: with the fold's constant `sins-tilt` is near the
+    truth; plain `vqf` (no calibration, its own bias estimation) cannot learn a bias that large in 50 s.
+    The rule's reference is `sins-tilt`, it ranks first under `none` too: it runs there, and as it is
+    also the overall winner the card needs no `none` block."""
+    seqs = [_rec(i, B_IMU, noise=sim.ADIS16448_GYRO_NOISE_DENSITY) for i in range(3)]
+    cals = [calibrate(a, Protocol.GT, 2.0) for a in seqs]
+    sins = classical_candidate("sins-tilt", seqs, cals, 2.0, QUIET)
+    vqf = classical_candidate("vqf", seqs, cals, 2.0, QUIET, grid={"tauAcc": [3.0], "motionBiasEstEnabled": [True]})
+    biases = fold_no_rest_biases(seqs)
+    folds = {r.name: none_scores(r, seqs, 2.0, biases) for r in (sins, vqf)}
+    choice = choose_for_none([sins, vqf], folds, seqs, 2.0, biases, {"sins-tilt"}, sins, QUIET)
+    assert choice["winner"] == "sins-tilt" and choice["same_as_winner"] and not choice["learned"]
+    assert choice["noise"]["reference"] == "sins-tilt"
+    assert not choice["noise"]["candidates"]["vqf"]["eligible"]
+    assert choice["noise"]["pieces"] == 3  # three recordings of 50 s: one piece each (the last 10 s join the first 40)
+    # the winner elsewhere: the `none` choice differs, and the run says so
+    other = choose_for_none([sins, vqf], folds, seqs, 2.0, biases, {"sins-tilt"}, vqf, QUIET)
+    assert other["winner"] == "sins-tilt" and not other["same_as_winner"]
+    assert "runs under none" in other["reason"]
+
+
+def _run_doc(tmp_path, none_block: bool):
+    """A recipe record whose winner is `sins-tilt` and whose `none` choice is `vqf-calibrated` (or the same)."""
+    final = {"method": "sins-tilt", "gains": {"gain_rad_s": 0.05}}
+    other = {"method": "vqf-calibrated", "gains": {"tauAcc": 3.0, "motionBiasEstEnabled": True}}
+    recipe = {"winner": "sins-tilt", "learned": False, "candidates": {"sins-tilt": {"final": final},
+                                                                      "vqf-calibrated": {"final": other}},
+              "none_choice": {"winner": "vqf-calibrated" if none_block else "sins-tilt", "learned": False,
+                              "reason": "under none vqf-calibrated ranked first", "same_as_winner": not none_block}}
+    return json.loads(write_classical(tmp_path, recipe, 50.0).read_text())
+
+
+def test_the_run_carries_the_none_method_only_when_it_differs(tmp_path):
+    doc = _run_doc(tmp_path / "a", True)
+    assert doc["none"] == {"candidate": "vqf-calibrated", "method": "vqf-calibrated",
+                           "gains": {"tauAcc": 3.0, "motionBiasEstEnabled": True},
+                           "reason": "under none vqf-calibrated ranked first"}
+    assert "none" not in _run_doc(tmp_path / "b", False)
+
+
+def _card_dir(tmp_path, none_block: dict | None):
+    from tests.test_model_card import _card
+
+    card = _card("classical")
+    card["classical"] = {"method": "sins-tilt", "gains": {"gain_rad_s": 0.05},
+                         **({"none": none_block} if none_block is not None else {})}
+    card["imu"] = {"sample_rate_hz": 50.0, "gyro_bias_rad_s": {"mean": list(B_IMU), "min": list(B_IMU - 1e-3),
+                                                                "max": list(B_IMU + 1e-3)}}
+    d = tmp_path / "m"
+    d.mkdir(parents=True)
+    (d / "model.json").write_text(json.dumps(card))
+    return d
+
+
+def test_a_card_refuses_a_none_method_it_cannot_run(tmp_path):
+    import re
+
+    for k, bad in enumerate(({"method": "no-such"}, {"method": "riann"}, {"gains": {}}, {"method": 3})):
+        d = _card_dir(tmp_path / str(k), bad)
+        # the file, the block's rule (`optional none: {method, gains}`) and the value refused
+        with pytest.raises(ModelError, match=re.escape("optional none: {method, gains}") + ".*" + re.escape(repr(bad))):
+            read_card(d)
+
+
+def test_every_path_runs_the_none_method_with_the_constant_exactly_when_nothing_is_measured(tmp_path, monkeypatch):
+    from service.workflows.live import Estimator
+    from service.workflows.model_runs import run_model
+
+    vqf_gains = {"tauAcc": 3.0, "motionBiasEstEnabled": True}
+    d = _card_dir(tmp_path, {"method": "vqf-calibrated", "gains": vqf_gains, "reason": "chosen under none"})
+    monkeypatch.setenv("ORINET_MODELS_DIR", str(tmp_path))
+    card = read_card(d)
+    assert card.none_classical == ("vqf-calibrated", vqf_gains)
+    assert card.protocol_classical(False) == ("sins-tilt", {"gain_rad_s": 0.05})
+    a = _rec(1, B_IMU, noise=sim.ADIS16448_GYRO_NOISE_DENSITY)
+    nothing = calibrate(a, Protocol.NONE, 2.0).with_bias(B_IMU)
+    want_none = catalogue.run_offline("vqf-calibrated", a, 2.0, vqf_gains, calibration=nothing)
+    want_gt = catalogue.run_offline("sins-tilt", a, 2.0, {"gain_rad_s": 0.05}, calibration=calibrate(a, Protocol.GT, 2.0))
+    got_none = run_model("orinet:m", [a], 2.0, protocol=Protocol.NONE)[0]
+    got_gt = run_model("orinet:m", [a], 2.0, protocol=Protocol.GT)[0]
+    np.testing.assert_allclose(got_none, want_none, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(got_gt, want_gt, rtol=0, atol=1e-15)
+    assert not np.allclose(want_none, want_gt, atol=1e-3)  # two different filters
+    # the Python API: nothing measured → the none method with the constant; a bias given → the card's own
+    est = Estimator("orinet:m", q0_wxyz=a.quat_gt_wxyz[0])
+    np.testing.assert_allclose(est.use_no_rest(), B_IMU, atol=0)
+    assert est.running_method == "vqf-calibrated"
+    np.testing.assert_allclose(est.run(a.t_ns, a.gyro_rad_s, a.accel_m_s2), want_none, rtol=0, atol=1e-12)
+    own = Estimator("orinet:m", q0_wxyz=a.quat_gt_wxyz[0], gyro_bias_rad_s=B_IMU)
+    assert own.running_method is None
+    est.flush()
+    with pytest.raises(Exception, match="before the first sample"):
+        est.use_no_rest()
+
+
+def test_orinet_estimate_with_no_rest_runs_the_none_method_and_says_so(tmp_path, monkeypatch):
+    from service.core.types import ImuData
+    from service.workflows import estimation
+
+    vqf_gains = {"tauAcc": 3.0, "motionBiasEstEnabled": True}
+    _card_dir(tmp_path, {"method": "vqf-calibrated", "gains": vqf_gains, "reason": "chosen under none"})
+    monkeypatch.setenv("ORINET_MODELS_DIR", str(tmp_path))
+    a = _rec(2, B_IMU, noise=sim.ADIS16448_GYRO_NOISE_DENSITY)
+    imu = ImuData(a.t_ns, a.gyro_rad_s, a.accel_m_s2)
+    q0 = ",".join(repr(float(v)) for v in a.quat_gt_wxyz[0])
+    res = estimation.estimate(imu, "orinet:m", init=q0, rest="none")
+    nothing = calibrate(a, Protocol.NONE, 2.0).with_bias(B_IMU)
+    want = catalogue.run_offline("vqf-calibrated", a, 2.0, vqf_gains, calibration=nothing)
+    np.testing.assert_allclose(res.quat_wxyz, want, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(res.gyro_bias_rad_s, B_IMU, atol=0)
+    assert any("runs vqf-calibrated" in w for w in res.warnings), res.warnings
+    # a bias given: the card's own method with it
+    given = estimation.estimate(imu, "orinet:m", init=q0, rest="none", bias=",".join(map(str, B_IMU)))
+    own = catalogue.run_offline("sins-tilt", a, 2.0, {"gain_rad_s": 0.05},
+                                calibration=calibrate(a, Protocol.NONE, 2.0).with_bias(B_IMU))
+    # (estimate's sins-tilt and the offline run differ here by up to 2e-5 in a component; the other method differs by > 1e-3)
+    np.testing.assert_allclose(given.quat_wxyz, own, rtol=0, atol=1e-4)
+    assert np.max(np.abs(given.quat_wxyz - want)) > 1e-3
