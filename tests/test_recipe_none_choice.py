@@ -18,8 +18,14 @@ from service.core.alignment import align_sequence
 from service.core.models import read_card
 from service.core.segment import Protocol, calibrate
 from service.errors import ModelError
-from training.filters.recipe import (choose_for_none, classical_candidate, fold_no_rest_biases, none_scores,
-                                     piece_scores, write_classical)
+from training.filters.recipe import (
+    choose_for_none,
+    classical_candidate,
+    fold_no_rest_biases,
+    none_scores,
+    piece_scores,
+    write_classical,
+)
 
 
 def _rec(i: int, bias, seconds: float = 50.0, noise: float = 0.0):
@@ -29,7 +35,7 @@ def _rec(i: int, bias, seconds: float = 50.0, noise: float = 0.0):
 
 
 B_IMU = np.array([-0.004, 0.021, 0.076])
-QUIET = lambda _m: None  # noqa: E731
+QUIET = lambda _m: None
 
 
 def test_none_pieces_run_with_the_folds_constant_from_each_pieces_first_state():
