@@ -177,3 +177,32 @@ def test_orinet_estimate_with_no_rest_runs_the_none_method_and_says_so(tmp_path,
     # (estimate's sins-tilt and the offline run differ here by up to 2e-5 in a component; the other method differs by > 1e-3)
     np.testing.assert_allclose(given.quat_wxyz, own, rtol=0, atol=1e-4)
     assert np.max(np.abs(given.quat_wxyz - want)) > 1e-3
+
+
+def test_a_session_with_nothing_measured_streams_the_none_method(tmp_path, monkeypatch):
+    """A session of the card created without a bias and without a rest to come runs the `none` method with
+    the card's constant (pushed in uneven chunks, equal to the offline run); one given a bias runs the
+    card's own method."""
+    from service.api.runtime.methods import MethodRegistry
+    from service.api.runtime.metrics import Metrics
+    from service.api.runtime.sessions import SessionStore
+    from service.api.settings import Settings
+    from service.core.streaming import Emitted, Samples
+
+    vqf_gains = {"tauAcc": 3.0, "motionBiasEstEnabled": True}
+    _card_dir(tmp_path, {"method": "vqf-calibrated", "gains": vqf_gains, "reason": "chosen under none"})
+    monkeypatch.setenv("ORINET_MODELS_DIR", str(tmp_path))
+    store = SessionStore(Settings(), MethodRegistry(), Metrics())
+    a = _rec(3, B_IMU, noise=sim.ADIS16448_GYRO_NOISE_DENSITY)
+    nothing = calibrate(a, Protocol.NONE, 2.0).with_bias(B_IMU)
+    want = catalogue.run_offline("vqf-calibrated", a, 2.0, vqf_gains, calibration=nothing)
+
+    def stream(session) -> np.ndarray:
+        return Emitted.concat([session.streamer.push(Samples(a.t_ns[i:j], a.gyro_rad_s[i:j], a.accel_m_s2[i:j]))
+                               for i, j in [(0, 1), (1, 11), (11, 700), (700, len(a))]]).quat_wxyz
+
+    s = store.build("orinet:m", a.quat_gt_wxyz[0], None, None)
+    np.testing.assert_allclose(s.gyro_bias_rad_s, B_IMU, atol=0)
+    np.testing.assert_allclose(stream(s), want, rtol=0, atol=1e-12)
+    given = store.build("orinet:m", a.quat_gt_wxyz[0], B_IMU, None)
+    assert np.max(np.abs(stream(given) - want)) > 1e-3  # sins-tilt, the card's own
