@@ -14,6 +14,7 @@ re-exports the names here.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.metadata
 import json
 import os
@@ -173,3 +174,40 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return ExportResult(out, card, src, parity, {}, time.perf_counter() - t0)
+
+
+def set_none_method(run_dir, card_dir) -> mdl.ModelCard:
+    """Write a recipe run's choice under `none` (its record's `none_choice`) into the existing `classical`
+    card at `card_dir` as `classical.none`, and nothing else: the card keeps its own method for a bias
+    measured or given (`orinet export RUN --out DIR --none-only`). The card's `training.recipe_none` says
+    which run chose it, on which recordings, with the rule's table under `none`; its `notes` say what runs.
+    When the run's `none` winner is the card's own method with the same gains, the block is removed."""
+    src = Path(run_dir) / CLASSICAL_RUN_FILE
+    if not src.is_file():
+        raise ModelError(f"{run_dir}: not a recipe run with a classical.json (orinet train without --variant writes it)")
+    doc = json.loads(src.read_text(encoding="utf-8"))
+    record = doc["recipe"].get("record") or {}
+    choice = record.get("none_choice")
+    if not choice:
+        raise ModelError(f"{src}: the run has no choice under none (a recipe run before the rule per protocol)")
+    card = mdl.read_card(card_dir)
+    if card.classical is None:
+        raise ModelError(f"{card_dir}: a `none` method goes on a classical card only (this one has graphs)")
+    final = doc["recipe"]["candidates"][choice["winner"]]["final"]
+    if "method" not in final:
+        raise ModelError(f"{src}: the none winner {choice['winner']!r} is not a catalogue method with gains")
+    block = dict(card.extra["classical"])
+    notes = card.notes.split(" When nothing is measured (`none`)")[0]
+    if (final["method"], dict(final["gains"])) == card.classical:
+        block.pop("none", None)
+    else:
+        block["none"] = {"candidate": choice["winner"], "method": final["method"], "gains": final["gains"],
+                         "reason": choice["reason"]}
+        notes += (f" When nothing is measured (`none`) it runs {final['method']!r} instead, chosen by the recipe's "
+                  f"rule under none on {', '.join(doc['recipe']['recordings'])}: {choice['reason']}")
+    training = dict(card.training)
+    training["recipe_none"] = {"run": str(src), "recordings": doc["recipe"]["recordings"], "choice": choice,
+                               "validation_none": record.get("validation_none")}
+    new = dataclasses.replace(card, notes=notes, training=training, extra={**card.extra, "classical": block})
+    mdl.write_card(card_dir, new)
+    return mdl.read_card(card_dir)

@@ -31,6 +31,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "whose winner is classical, the first recording it trained on, under the root it read)")
     p.add_argument("--skip-real-parity", action="store_true", help="check parity on random windows only")
     p.add_argument("--force", action="store_true", help="replace an existing model folder")
+    p.add_argument("--none-only", action="store_true",
+                   help="write only the run's choice under none into the existing classical card at --out "
+                        "(classical.none: what it runs when nothing is measured); the card keeps the rest")
     p.add_argument("--allow-incomplete", action="store_true",
                    help="export a checkpoint whose ΔQ_Net stage has not run (for inspection only)")
 
@@ -46,6 +49,14 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--metrics-json {args.metrics_json}: {exc}") from None
         if not isinstance(metrics, dict):
             raise ConfigError(f"--metrics-json {args.metrics_json} must hold a JSON object")
+    if args.none_only:
+        from export.classical import set_none_method
+
+        card = set_none_method(args.run_dir, args.out)
+        block = card.none_classical
+        print(f"{args.out}: under none it runs {block[0]} with {block[1]}" if block is not None
+              else f"{args.out}: under none it runs its own method (the run chose it there too)")
+        return 0
     common = {"name": args.name, "metrics": metrics, "euroc_root": args.euroc,
               "parity_sequence": args.parity_sequence, "real_parity": not args.skip_real_parity, "force": args.force}
     if is_classical_run(args.run_dir):  # no graphs: torch is not imported

@@ -206,3 +206,43 @@ def test_a_session_with_nothing_measured_streams_the_none_method(tmp_path, monke
     np.testing.assert_allclose(stream(s), want, rtol=0, atol=1e-12)
     given = store.build("orinet:m", a.quat_gt_wxyz[0], B_IMU, None)
     assert np.max(np.abs(stream(given) - want)) > 1e-3  # sins-tilt, the card's own
+
+
+def test_export_none_only_writes_the_block_into_an_existing_card_and_nothing_else(tmp_path, capsys):
+    import argparse
+
+    from export.cli import add_arguments, run
+
+    final = {"method": "sins-tilt", "gains": {"gain_rad_s": 0.05}}
+    other = {"method": "vqf-calibrated", "gains": {"tauAcc": 3.0, "motionBiasEstEnabled": True}}
+    choice = {"winner": "vqf-calibrated", "learned": False, "reason": "under none vqf-calibrated ranked first",
+              "same_as_winner": False}
+    recipe = {"winner": "sins-tilt", "learned": False, "recordings": ["R0", "R1", "R2"],
+              "candidates": {"sins-tilt": {"final": final}, "vqf-calibrated": {"final": other}},
+              "none_choice": choice, "record": {"none_choice": choice, "validation_none": {"vqf-calibrated": 1.0}}}
+    write_classical(tmp_path / "run", recipe, 50.0)
+    d = _card_dir(tmp_path / "models", None)
+    before = json.loads((d / "model.json").read_text())
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    for _ in range(2):  # twice: the same card (the notes are not doubled)
+        assert run(p.parse_args([str(tmp_path / "run"), "--out", str(d), "--none-only"])) == 0
+    assert "under none it runs vqf-calibrated" in capsys.readouterr().out
+    card = read_card(d)
+    assert card.none_classical == ("vqf-calibrated", other["gains"])
+    assert card.classical == ("sins-tilt", {"gain_rad_s": 0.05})
+    after = json.loads((d / "model.json").read_text())
+    assert after["notes"].count("When nothing is measured") == 1 and "R0, R1, R2" in after["notes"]
+    assert after["training"]["recipe_none"]["choice"]["winner"] == "vqf-calibrated"
+    changed = {k for k in set(before) | set(after) if before.get(k) != after.get(k)}
+    assert changed == {"notes", "training", "classical"}, changed
+    # a run whose none winner is the card's own method: the block goes
+    recipe["none_choice"] = recipe["record"]["none_choice"] = {**choice, "winner": "sins-tilt"}
+    write_classical(tmp_path / "run2", recipe, 50.0)
+    run(p.parse_args([str(tmp_path / "run2"), "--out", str(d), "--none-only"]))
+    assert read_card(d).none_classical is None
+    with pytest.raises(ModelError, match="no choice under none"):
+        recipe.pop("none_choice")
+        recipe["record"].pop("none_choice")
+        write_classical(tmp_path / "run3", recipe, 50.0)
+        run(p.parse_args([str(tmp_path / "run3"), "--out", str(d), "--none-only"]))
