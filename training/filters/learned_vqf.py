@@ -1,5 +1,9 @@
 """The learned VQF: VQF 6D, unchanged, inside a correction learned for one IMU through whole rollouts.
 
+The same fit learns the learned IMU (`IMU_PARTS`, `training.filters.recipe.learned_imu_candidate`): the full
+3×3 gyro matrix (the cross-axis terms too) and the accelerometer offset a₀ besides, sixteen numbers,
+started from a closed-form fit on the ground truth's increments (`increments_fit`).
+
 What is learned (`service.core.gyro_correction`): the gyro's per-axis scale (the diagonal of M), a gyro
 offset b₀ and the output time shift τ; seven numbers, fitted on recordings with ground truth by
 Levenberg–Marquardt on the orientation error of whole-recording rollouts of the library's own VQF. The
