@@ -185,29 +185,43 @@ def set_none_method(run_dir, card_dir) -> mdl.ModelCard:
     src = Path(run_dir) / CLASSICAL_RUN_FILE
     if not src.is_file():
         raise ModelError(f"{run_dir}: not a recipe run with a classical.json (orinet train without --variant writes it)")
-    doc = json.loads(src.read_text(encoding="utf-8"))
-    record = doc["recipe"].get("record") or {}
-    choice = record.get("none_choice")
-    if not choice:
-        raise ModelError(f"{src}: the run has no choice under none (a recipe run before the rule per protocol)")
+    try:
+        doc = json.loads(src.read_text(encoding="utf-8"))
+        recipe = doc["recipe"]
+        record = recipe.get("record") or {}
+        choice = record.get("none_choice")
+        if not choice:
+            raise ModelError(f"{src}: the run has no choice under none (a recipe run before the rule per protocol)")
+        final = recipe["candidates"][choice["winner"]]["final"]
+        recordings = list(recipe["recordings"])
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ModelError(f"{src}: not a recipe run's classical.json ({type(exc).__name__}: {exc})") from None
     card = mdl.read_card(card_dir)
     if card.classical is None:
         raise ModelError(f"{card_dir}: a `none` method goes on a classical card only (this one has graphs)")
-    final = doc["recipe"]["candidates"][choice["winner"]]["final"]
-    if "method" not in final:
+    if not isinstance(final, dict) or "method" not in final:
         raise ModelError(f"{src}: the none winner {choice['winner']!r} is not a catalogue method with gains")
     block = dict(card.extra["classical"])
-    notes = card.notes.split(" When nothing is measured (`none`)")[0]
+    notes = card.notes.split(" When nothing is measured (`none`)")[0].rstrip()
+    if notes and not notes.endswith("."):
+        notes += "."
     if (final["method"], dict(final["gains"])) == card.classical:
         block.pop("none", None)
     else:
         block["none"] = {"candidate": choice["winner"], "method": final["method"], "gains": final["gains"],
                          "reason": choice["reason"]}
         notes += (f" When nothing is measured (`none`) it runs {final['method']!r} instead, chosen by the recipe's "
-                  f"rule under none on {', '.join(doc['recipe']['recordings'])}: {choice['reason']}")
+                  f"rule under none on {', '.join(recordings)}: {choice['reason']}")
     training = dict(card.training)
-    training["recipe_none"] = {"run": str(src), "recordings": doc["recipe"]["recordings"], "choice": choice,
+    training["recipe_none"] = {"run": str(src), "recordings": recordings, "choice": choice,
                                "validation_none": record.get("validation_none")}
     new = dataclasses.replace(card, notes=notes, training=training, extra={**card.extra, "classical": block})
-    mdl.write_card(card_dir, new)
+    # checked in a folder beside it, then put in place whole (a reader never sees half a card)
+    tmp = Path(tempfile.mkdtemp(prefix=".none-", dir=Path(card_dir).parent))
+    try:
+        mdl.write_card(tmp, new)
+        mdl.read_card(tmp)
+        os.replace(tmp / mdl.CARD_FILE, Path(card_dir) / mdl.CARD_FILE)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return mdl.read_card(card_dir)

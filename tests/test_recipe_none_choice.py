@@ -116,7 +116,8 @@ def _card_dir(tmp_path, none_block: dict | None):
 def test_a_card_refuses_a_none_method_it_cannot_run(tmp_path):
     import re
 
-    for k, bad in enumerate(({"method": "no-such"}, {"method": "riann"}, {"gains": {}}, {"method": 3})):
+    for k, bad in enumerate(({"method": "no-such"}, {"method": "riann"}, {"gains": {}}, {"method": 3},
+                             {"method": "mahony-calibrated"})):  # offline only: not on every path
         d = _card_dir(tmp_path / str(k), bad)
         # the file, the block's rule (`optional none: {method, gains}`) and the value refused
         with pytest.raises(ModelError, match=re.escape("optional none: {method, gains}") + ".*" + re.escape(repr(bad))):
@@ -179,33 +180,27 @@ def test_orinet_estimate_with_no_rest_runs_the_none_method_and_says_so(tmp_path,
     assert np.max(np.abs(given.quat_wxyz - want)) > 1e-3
 
 
-def test_a_session_with_nothing_measured_streams_the_none_method(tmp_path, monkeypatch):
-    """A session of the card created without a bias and without a rest to come runs the `none` method with
-    the card's constant (pushed in uneven chunks, equal to the offline run); one given a bias runs the
-    card's own method."""
+def test_a_session_runs_the_cards_own_method_with_its_constant(tmp_path, monkeypatch):
+    """Sessions do not switch to the `none` method (a calibration may be uploaded to a session at any time,
+    and it calibrates the card's own method): one created with nothing measured runs the card's own method
+    with the card's constant, pushed in uneven chunks equal to that offline run."""
     from service.api.runtime.methods import MethodRegistry
     from service.api.runtime.metrics import Metrics
     from service.api.runtime.sessions import SessionStore
     from service.api.settings import Settings
     from service.core.streaming import Emitted, Samples
 
-    vqf_gains = {"tauAcc": 3.0, "motionBiasEstEnabled": True}
-    _card_dir(tmp_path, {"method": "vqf-calibrated", "gains": vqf_gains, "reason": "chosen under none"})
+    _card_dir(tmp_path, {"method": "vqf-calibrated", "gains": {"tauAcc": 3.0}, "reason": "chosen under none"})
     monkeypatch.setenv("ORINET_MODELS_DIR", str(tmp_path))
     store = SessionStore(Settings(), MethodRegistry(), Metrics())
     a = _rec(3, B_IMU, noise=sim.ADIS16448_GYRO_NOISE_DENSITY)
-    nothing = calibrate(a, Protocol.NONE, 2.0).with_bias(B_IMU)
-    want = catalogue.run_offline("vqf-calibrated", a, 2.0, vqf_gains, calibration=nothing)
-
-    def stream(session) -> np.ndarray:
-        return Emitted.concat([session.streamer.push(Samples(a.t_ns[i:j], a.gyro_rad_s[i:j], a.accel_m_s2[i:j]))
-                               for i, j in [(0, 1), (1, 11), (11, 700), (700, len(a))]]).quat_wxyz
-
     s = store.build("orinet:m", a.quat_gt_wxyz[0], None, None)
     np.testing.assert_allclose(s.gyro_bias_rad_s, B_IMU, atol=0)
-    np.testing.assert_allclose(stream(s), want, rtol=0, atol=1e-12)
-    given = store.build("orinet:m", a.quat_gt_wxyz[0], B_IMU, None)
-    assert np.max(np.abs(stream(given) - want)) > 1e-3  # sins-tilt, the card's own
+    got = Emitted.concat([s.streamer.push(Samples(a.t_ns[i:j], a.gyro_rad_s[i:j], a.accel_m_s2[i:j]))
+                          for i, j in [(0, 1), (1, 11), (11, 700), (700, len(a))]]).quat_wxyz
+    own = catalogue.run_offline("sins-tilt", a, 2.0, {"gain_rad_s": 0.05},
+                                calibration=calibrate(a, Protocol.NONE, 2.0).with_bias(B_IMU))
+    np.testing.assert_allclose(got, own, rtol=0, atol=1e-4)
 
 
 def test_export_none_only_writes_the_block_into_an_existing_card_and_nothing_else(tmp_path, capsys):

@@ -209,8 +209,11 @@ class NoneBlock(BaseModel):
     def _in_catalogue(cls, method: str) -> str:
         if method not in catalogue.names():
             raise ValueError("not a catalogue method")
-        if catalogue.get(method).attitude_only:
+        spec = catalogue.get(method)
+        if spec.attitude_only:
             raise ValueError("an attitude-only method cannot run a model's orientation")
+        if not spec.streams:
+            raise ValueError("a method that cannot run sample by sample cannot run every path (estimate, the API)")
         return method
 
 

@@ -387,8 +387,8 @@ def estimate(imu: ImuData, method: str = METHOD_AUTO, init: str | None = INIT_AC
     elif given_bias is None:  # nothing measured: what the model runs then (its card's `none` method and its
         bias = est.use_no_rest()  # IMU's bias, the imu block), else zero
         if est.running_method is not None and no_rest_reason is None:
-            warnings.append(f"no rest: the model runs {est.running_method} with its IMU's typical bias (what its "
-                            "card runs when nothing is measured)")
+            warnings.append(f"no rest: the model runs {est.running_method} (what its card runs when nothing is "
+                            f"measured) with the bias [{', '.join(f'{v:.5f}' for v in bias)}] rad/s")
     if given_bias is not None:  # the caller's, as it is
         bias = given_bias.copy()
         est.set_bias(bias)

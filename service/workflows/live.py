@@ -90,7 +90,8 @@ class Estimator:
         """Nothing will be measured (no rest, no bias given: the `none` protocol): from the first sample on,
         run what the model's card runs then (its `none` method, `ModelCard.none_classical`, when it has
         one) with its IMU's typical bias (`no_rest_bias_rad_s`, else 0). Before the first sample only.
-        Returns the bias applied."""
+        Returns the bias the running method applies (zero for a `none` method that takes no calibration:
+        it carries its own, e.g. a learned IMU's b₀)."""
         if self._last_t is not None:
             raise ConfigError("use_no_rest: call it before the first sample")
         bias = np.zeros(3) if self.no_rest_bias_rad_s is None else np.asarray(self.no_rest_bias_rad_s, dtype=float).copy()
@@ -101,11 +102,12 @@ class Estimator:
             self.needs_accel = bool(self._streamer.needs_accel)
             self.lag_samples = int(self._streamer.lag_samples)
             self.running_method = method
-            if self.world_up is not None and method_calibration(method, None).uses_world_up:
+            self._rest = method_calibration(method, None)  # a later calibrate_rest calibrates what runs
+            if self.world_up is not None and self._rest.uses_world_up:
                 self._streamer.set_world_up(self.world_up)
         else:
             self._streamer.set_bias(bias)
-        return bias
+        return self.bias_rad_s
 
     @property
     def bias_rad_s(self) -> np.ndarray:

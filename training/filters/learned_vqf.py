@@ -79,8 +79,10 @@ def correction_gains(x: np.ndarray) -> dict:
 
 def increments_fit(seqs: list[AlignedSequence], samples: int = 8) -> np.ndarray:
     """A closed-form start for the learned IMU's fit (16 numbers, `_UNITS`): M and b₀ of ω' = M·(ω − b₀) by
-    least squares on the ground truth's rotation over every `samples` consecutive samples (log(q_k* ⊗
-    q_k+n), against Σ ω·Δt over the same samples), every recording's increments together. It pins the
+    least squares on the ground truth's rotation over every `samples` consecutive intervals (log(q_k* ⊗
+    q_k+n) against Σ_{j=k}^{k+n−1} ω_j·Δt_j: sample j over (t_j, t_j+1], where the library applies it over
+    (t_j−1, t_j], a one-sample offset the rollout fit starts from), every recording's increments
+    together. It pins the
     matrix (handheld rates span it) but not the bias to the ~1 mrad/s a whole rollout needs (TUM-VI raw
     rooms: the same held-out increment residual as the dataset's own calibration, bias errors of 1.3–1.8
     mrad/s), so it only starts the rollout fit. τ and a₀ start at zero."""
@@ -136,11 +138,11 @@ def fit(base: Base, seqs: list[AlignedSequence], calib_seconds: float, parts: tu
         max_nfev: int = MAX_NFEV, stride: int = STRIDE, log: Callable[[str], None] | None = None,
         prior: float = 0.0, x0: np.ndarray | None = None) -> dict:
     """The correction's gains fitted on `seqs` under the benchmark's calibration (an uncalibrated base
-    uses none). `parts`: which of PARTS are learned (the others stay at the identity). `prior` (° per unit²,
-    the units of `_UNITS`: mrad/s, ‰, ms, cm/s²): a Gaussian prior toward no correction, weighed by
-    1/len(seqs), so that the objective is mean θ + prior/len(seqs)·|x|²: with few recordings the correction
-    stays near none, with many it may move (0: no prior). `x0`: the start (16 numbers in `_UNITS`, e.g.
-    `increments_fit`; zero: no correction); the parts not learned stay at it."""
+    uses none). `parts`: which of PARTS (or IMU_PARTS) are learned (the others stay at `x0`, else the
+    identity). `prior` (° per unit², the units of `_UNITS`: mrad/s, ‰, ms, cm/s²): a Gaussian prior toward
+    no correction, weighed by 1/len(seqs), so that the objective is mean θ + prior/len(seqs)·|x|²: with few
+    recordings the correction stays near none, with many it may move (0: no prior; it pulls toward zero,
+    not toward `x0`). `x0`: the start (16 numbers in `_UNITS`, e.g. `increments_fit`; None: no correction)."""
     mask = np.zeros(_SIZE, dtype=bool)
     for p in parts:
         mask[_SLICES[p]] = True

@@ -667,8 +667,10 @@ def choose_for_none(results: list[CandidateResult], none_folds: dict[str, dict[s
     nothing measured (`piece_scores(..., protocol=none)`), the reference the best calibrated classical
     candidate there (running with its fold's constant), a learned or uncalibrated candidate eligible only
     below −`NOISE_Z` paired standard errors against it, and among the eligible the best by the `none`
-    leave-one-out figure. Returns {"winner", "learned", "reason", "noise", "same_as_winner"}; when its winner
-    is not the overall winner, the card runs it under `none` (`ModelCard.none_classical`)."""
+    leave-one-out figure, among those a card can run on every path (the winner, or a catalogue method that
+    streams). Returns {"winner", "learned", "reason", "noise", "same_as_winner"}; when its winner is not the
+    overall winner, a classical winner's card runs it under `none` (`ModelCard.none_classical`); a `tilt`
+    winner's graphs carry no such block (`recipe_run` says so)."""
     log(f"recipe: the rule under `none`: every candidate on the held-out pieces of {PIECE_SECONDS:g} s with nothing measured")
     pieces_none = {r.name: piece_scores(r, seqs, calib_seconds, protocol=Protocol.NONE, no_rest_biases=no_rest_biases)
                    for r in results}
@@ -678,16 +680,22 @@ def choose_for_none(results: list[CandidateResult], none_folds: dict[str, dict[s
     def mean_none(r: CandidateResult) -> float:
         return float(np.mean(list(none_folds[r.name].values())))
 
-    eligible = [r for r in results if noise["candidates"][r.name]["eligible"]]
-    best = min(eligible, key=mean_none)
+    # what a card can run under `none` on every path: the winner itself, or a catalogue method that streams
+    # (`mahony-` and `aqua-calibrated` run offline only; the tilt variant's graphs are not a `none` block)
+    def runnable(r: CandidateResult) -> bool:
+        m = r.final.get("method") if isinstance(r.final, dict) else None
+        return r.name == winner.name or (m is not None and catalogue.get(m).streams)
+
+    eligible = [r for r in results if noise["candidates"][r.name]["eligible"] and runnable(r)]
+    best = min(eligible or [winner], key=mean_none)
     first = min(results, key=mean_none)
     ref = noise["reference"]
     if first.name != best.name:
         c = noise["candidates"][first.name]
         reason = (f"under none {first.name} ranked first ({mean_none(first):.3f}° leave-one-out) but on "
                   f"{noise['pieces']} held-out pieces its difference to {ref} is {c['diff_deg']:+.3f}° ± "
-                  f"{c['diff_se_deg']:.3f}°, not below −{noise['z']:g} standard errors: {best.name}, the best of the "
-                  f"eligible ({mean_none(best):.3f}°), runs under none")
+                  f"{c['diff_se_deg']:.3f}°, not below −{noise['z']:g} standard errors (or it cannot run sample by sample): "
+                  f"{best.name}, the best of the eligible ({mean_none(best):.3f}°), runs under none")
     elif best.name in calibrated_classical:
         reason = (f"under none {best.name} ranked first ({mean_none(best):.3f}° leave-one-out, with the learned "
                   "constant) and is a calibrated classical candidate: it runs under none")
@@ -1028,6 +1036,10 @@ def recipe_run(out_dir, data_root, sequences: list[str] | None = None, calib_sec
              # the card's `imu` block (as `export_classical` writes it): its bias is what runs under `none`
              IMU_BLOCK: imu_profile.profile(seqs)}, t0)
         artefact = out_dir / "best.pt"
+        choice = recipe.get("none_choice") or {}
+        if choice and not choice.get("same_as_winner", True):
+            print(f"recipe: the rule under none chose {choice['winner']}, but a tilt winner's card carries no none "
+                  "method: it runs its own with the learned constant there", flush=True)
     else:
         artefact = write_classical(out_dir, {**recipe, "record": record}, rate_hz, Path(data_root))
     minutes = (time.time() - t0) / 60.0

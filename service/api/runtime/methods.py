@@ -129,12 +129,11 @@ class MethodRegistry:
             raise self._unknown(method)
         return ResolvedMethod(method, parsed.model)
 
-    def classical_of(self, name: str, nothing_measured: bool = False) -> tuple[str, dict] | None:
+    def classical_of(self, name: str) -> tuple[str, dict] | None:
         """(method, gains) when the model folder `name` is a `classical` card (the recipe's winner was
-        a classical method; with `nothing_measured`, its `none` method when it has one), else None.
-        In-memory models are never classical."""
+        a classical method), else None. In-memory models are never classical."""
         card = self.card_of(name)
-        return None if card is None else card.protocol_classical(nothing_measured)
+        return None if card is None else card.classical
 
     def card_of(self, name: str):
         """The model card of `name` (a folder's `model.json`, read once, then shared), or None for an
@@ -172,16 +171,13 @@ class MethodRegistry:
     # ---- streamers ----
 
     def make_streamer(
-        self, resolved: ResolvedMethod, q0_wxyz: np.ndarray, gyro_bias_rad_s: np.ndarray, gate: Gate | None,
-        nothing_measured: bool = False,
+        self, resolved: ResolvedMethod, q0_wxyz: np.ndarray, gyro_bias_rad_s: np.ndarray, gate: Gate | None
     ) -> Streamer:
-        """The session's streamer. `nothing_measured`: no bias given and no rest to come (the `none`
-        protocol): a `classical` card runs its `none` method there when it has one (`ModelCard.none_classical`)."""
         if not resolved.is_network:
             if gate is not None:
                 raise ConfigError(f"gate applies to the orinet methods only, not to {resolved.name!r}")
             return catalogue.make_streamer(resolved.name, q0_wxyz, gyro_bias_rad_s, **catalogue.tuned_gains(resolved.name))
-        classical = self.classical_of(resolved.model_name, nothing_measured)
+        classical = self.classical_of(resolved.model_name)
         if classical is not None:
             if gate is not None:
                 raise ConfigError(f"gate applies to network models only; {resolved.name!r} is the classical "

@@ -131,9 +131,9 @@ def _resolved(registry: MethodRegistry, name: str, asked: ResolvedMethod) -> Res
 
 
 def _make_chosen(registry: MethodRegistry, chosen: ResolvedMethod, q0: np.ndarray, bias: np.ndarray,
-                 gate: Gate | None, nothing_measured: bool = False) -> Streamer:
+                 gate: Gate | None) -> Streamer:
     """The start's streamer; a gate asked for the model does not go to a generic filter chosen instead."""
-    return registry.make_streamer(chosen, q0, bias, gate if chosen.is_network else None, nothing_measured)
+    return registry.make_streamer(chosen, q0, bias, gate if chosen.is_network else None)
 
 
 # The shortest stretch the IMU check is made on: a flush before `AUTO_CHECK_SECONDS` starts from what was
@@ -198,12 +198,8 @@ class SessionStore:
         bias = np.zeros(3) if gyro_bias_rad_s is None else np.asarray(gyro_bias_rad_s, dtype=float)
         if gyro_bias_rad_s is None and resolved.model_name:  # no bias given: the model's IMU bias, if it knows one
             bias = self._no_rest_bias(resolved)
-        # nothing measured (no bias given, no rest to come): a classical card's `none` method, when it has one;
-        # a calibration uploaded later sets the bias of whatever runs
-        nothing = gyro_bias_rad_s is None and auto_calibrate_s is None
         # built at once even when the start is not known: checks the method and gate, gives lag and accel
-        streamer = self._registry.make_streamer(resolved, np.array([1.0, 0.0, 0.0, 0.0]) if q0 is None else q0, bias, gate,
-                                                nothing_measured=nothing)
+        streamer = self._registry.make_streamer(resolved, np.array([1.0, 0.0, 0.0, 0.0]) if q0 is None else q0, bias, gate)
         card = self._registry.card_of(resolved.model_name) if resolved.is_network else None
         # `auto` with a model: the start decides between it and a generic filter (`_chooser`); an explicit
         # model with a rest: the start's rest bias is checked against its IMU (a warning, the model runs)
@@ -214,7 +210,7 @@ class SessionStore:
             registry = self._registry
             seconds = auto_calibrate_s or (AUTO_CHECK_SECONDS if auto and choose is not None else LEVEL_SECONDS)
             streamer = AutoStart(
-                lambda q, b, name: _make_chosen(registry, _resolved(registry, name, resolved), q, b, gate, nothing),
+                lambda q, b, name: _make_chosen(registry, _resolved(registry, name, resolved), q, b, gate),
                 q0_wxyz=q0, seconds=seconds, calibrate=auto_calibrate_s is not None,
                 rest=method_calibration(resolved.name, card), gyro_bias_rad_s=bias,
                 inner_needs_accel=bool(streamer.needs_accel), lag_samples=int(streamer.lag_samples),
