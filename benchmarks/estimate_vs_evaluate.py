@@ -1,5 +1,6 @@
 """`orinet estimate` on the IMU CSV alone, scored with `orinet score --align first-state`, against
-`orinet evaluate --calibration rest` for the same method: what a recording without ground truth costs.
+`orinet evaluate --calibration rest` for the same method: what a recording without ground truth costs
+(`--protocol none`: `orinet estimate --rest none` against `orinet evaluate --calibration none`).
 
     PYTHONPATH=. .venv/bin/python benchmarks/estimate_vs_evaluate.py --method orinet --json out/estimate_vs_evaluate.json
     PYTHONPATH=. .venv/bin/python benchmarks/estimate_vs_evaluate.py --http-only   # POST /estimate = the CLI's rows?
@@ -64,6 +65,9 @@ def _http_equal(url: str, imu: Path, cli_out: Path, method: str) -> bool:
 def main_(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--method", default="orinet")
+    ap.add_argument("--protocol", choices=("rest", "none"), default="rest",
+                    help="rest: estimate's defaults against evaluate --calibration rest; none: estimate --rest none "
+                         "against evaluate --calibration none (nothing measured)")
     ap.add_argument("--sequences", nargs="*", help="default: the test split")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--http", action="store_true", help="also POST /estimate and compare its rows with the CLI's")
@@ -79,6 +83,7 @@ def main_(argv: list[str] | None = None) -> int:
     root = paths.euroc_root()
     seqs = args.sequences or json.loads((root / "split.json").read_text())["test"]
     rows = []
+    ev_key = f"evaluate_{args.protocol}_theta_d_mean_deg"
     with tempfile.TemporaryDirectory() as tmp:
         t = Path(tmp)
         for name in seqs:
@@ -88,7 +93,8 @@ def main_(argv: list[str] | None = None) -> int:
             est = t / name / "estimate.csv"
             t0 = time.perf_counter()
             with contextlib.redirect_stdout(io.StringIO()):
-                rc = main(["estimate", str(imu), "--out", str(est), "--method", args.method, "--quiet"])
+                rc = main(["estimate", str(imu), "--out", str(est), "--method", args.method, "--quiet",
+                           *(["--rest", "none"] if args.protocol == "none" else [])])
             if rc != 0:
                 raise SystemExit(f"estimate {name}: exit {rc}")
             t1 = time.perf_counter()
@@ -101,17 +107,17 @@ def main_(argv: list[str] | None = None) -> int:
                     continue
             sc = _json_of(["score", str(est), "--groundtruth", str(root / name), "--align", "first-state"],
                           t / name / "score.json")
-            ev = _json_of(["evaluate", str(root / name), "--method", args.method, "--calibration", "rest",
+            ev = _json_of(["evaluate", str(root / name), "--method", args.method, "--calibration", args.protocol,
                            "--calib-seconds", "2", "--quiet"], t / name / "evaluate.json")
             ev_row = next(r for r in ev["rows"] if r["sequence"] == name)
             row |= {"estimate_theta_d_mean_deg": sc["theta_d_mean_deg"],
-                   "evaluate_rest_theta_d_mean_deg": ev_row["theta_d_mean_deg"],
+                   ev_key: ev_row["theta_d_mean_deg"],
                    "estimate_tilt_deg": sc["theta_tilt_mean_deg"], "evaluate_tilt_deg": ev_row["theta_tilt_mean_deg"],
                    "estimate_seconds": t1 - t0}
-            row["difference_deg"] = row["estimate_theta_d_mean_deg"] - row["evaluate_rest_theta_d_mean_deg"]
+            row["difference_deg"] = row["estimate_theta_d_mean_deg"] - row[ev_key]
             rows.append(row)
-            print(f"{name:18s} estimate {row['estimate_theta_d_mean_deg']:.3f}°  evaluate rest "
-                  f"{row['evaluate_rest_theta_d_mean_deg']:.3f}°  Δ {row['difference_deg']:+.3f}°  "
+            print(f"{name:18s} estimate {row['estimate_theta_d_mean_deg']:.3f}°  evaluate {args.protocol} "
+                  f"{row[ev_key]:.3f}°  Δ {row['difference_deg']:+.3f}°  "
                   f"({row['estimate_seconds']:.1f} s)", flush=True)
     if server is not None:
         server_cm.__exit__(None, None, None)
@@ -120,10 +126,10 @@ def main_(argv: list[str] | None = None) -> int:
             print(f"every POST /estimate equal to the CLI: {ok}")
             return 0 if ok else 1
     n = len(rows)
-    mean = {k: sum(r[k] for r in rows) / n for k in ("estimate_theta_d_mean_deg", "evaluate_rest_theta_d_mean_deg",
+    mean = {k: sum(r[k] for r in rows) / n for k in ("estimate_theta_d_mean_deg", ev_key,
                                                      "difference_deg")}
-    print(f"{'mean':18s} estimate {mean['estimate_theta_d_mean_deg']:.3f}°  evaluate rest "
-          f"{mean['evaluate_rest_theta_d_mean_deg']:.3f}°  Δ {mean['difference_deg']:+.3f}°")
+    print(f"{'mean':18s} estimate {mean['estimate_theta_d_mean_deg']:.3f}°  evaluate {args.protocol} "
+          f"{mean[ev_key]:.3f}°  Δ {mean['difference_deg']:+.3f}°")
     ok = all(r["difference_deg"] <= TOLERANCE_DEG and r.get("http_rows_equal", True) for r in rows)
     print(f"every sequence within +{TOLERANCE_DEG}°: {ok}")
     if args.json is not None:
