@@ -64,9 +64,9 @@ def test_the_three_commands_on_a_new_imu(user_root, tmp_path, monkeypatch, capsy
     recipe = card["training"]["recipe"]
     assert set(recipe) >= {"winner", "learned", "validation"}
     v = recipe["validation"]
-    # every classical candidate (and VQF without the calibration) and the four learned ones were validated;
+    # every classical candidate (and VQF without the calibration) and the six learned ones were validated;
     # the winner is the best of them
-    learned = ("tilt", "tilt-noalign", "learned-filter", "learned-vqf", "bias-prior")
+    learned = ("tilt", "tilt-noalign", "learned-filter", "learned-vqf", "learned-imu", "bias-prior")
     assert set(v) == {*("sins-tilt", "madgwick-calibrated", "mahony-calibrated", "aqua-calibrated",
                         "vqf-calibrated", "fusion-calibrated", "vqf"), *learned}
     # the winner: the best of those the noise rule admits (the calibrated classical candidates, and the
@@ -77,6 +77,11 @@ def test_the_three_commands_on_a_new_imu(user_root, tmp_path, monkeypatch, capsy
     assert recipe["winner"] == min(eligible, key=v.get) and noise["reason"]
     assert recipe["learned"] == (recipe["winner"] in learned)
     assert card.get("learned", card["variant"] != "classical") == recipe["learned"]
+    # the same rule under `none`: its choice is recorded, and a classical card carries it when it differs
+    choice = recipe["none_choice"]
+    assert choice["winner"] in v and choice["reason"] and set(choice["noise"]["candidates"]) == set(v)
+    if card["variant"] == "classical":
+        assert ("none" in card["classical"]) == (not choice["same_as_winner"])
     assert card["training"]["sequences"] == ["A", "B", "C"]  # only the named recordings were read
     # every candidate under `none` too; whichever kind won, the card carries its IMU's bias for `none`:
     # the mean whole-recording bias of A, B, C
