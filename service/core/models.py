@@ -193,6 +193,13 @@ class BiasPriorBlock(BaseModel):
     bias_rad_s: _VECTOR3
 
 
+def _catalogue_method(method: str) -> str:
+    """`method` when the catalogue has it (a block's `method` field), else ValueError."""
+    if method not in catalogue.names():
+        raise ValueError("not a catalogue method")
+    return method
+
+
 class NoneBlock(BaseModel):
     """A `classical` block's `none`: what runs when nothing is measured (the `none` protocol, a recording or
     a stream with no rest), when the recipe's rule chose another method there: {method: a catalogue
@@ -207,9 +214,7 @@ class NoneBlock(BaseModel):
     @field_validator("method")
     @classmethod
     def _in_catalogue(cls, method: str) -> str:
-        if method not in catalogue.names():
-            raise ValueError("not a catalogue method")
-        spec = catalogue.get(method)
+        spec = catalogue.get(_catalogue_method(method))
         if spec.attitude_only:
             raise ValueError("an attitude-only method cannot run a model's orientation")
         if not spec.streams:
@@ -232,9 +237,7 @@ class ClassicalBlock(BaseModel):
     @field_validator("method")
     @classmethod
     def _in_catalogue(cls, method: str) -> str:
-        if method not in catalogue.names():
-            raise ValueError("not a catalogue method")
-        return method
+        return _catalogue_method(method)
 
     @model_validator(mode="after")
     def _full_attitude(self) -> ClassicalBlock:

@@ -382,14 +382,21 @@ def learned_vqf_candidate(seqs: list[AlignedSequence], calib_seconds: float, log
             log(f"  {LEARNED_VQF}: {held.name} {folds[held.name]:.4f}° (nothing learned {off[held.name]:.4f}°)")
     log(f"  {LEARNED_VQF}: the final fit on all {len(seqs)} recordings")
     base, corr = fit_on(seqs, int(np.argmin(scores.mean(axis=1))))
-    extra = {"ablation": {"nothing_learned": {"folds_deg": off, "mean_deg": float(np.mean(list(off.values()))),
-                                              "bases": {n: {"method": bases[k].method, "gains": bases[k].gains}
-                                                        for n, k in base_of.items()}}},
-             "final_describe": learned_vqf.describe(corr)}
-    res = CandidateResult(LEARNED_VQF, True, folds, chosen, {"method": base.method, "gains": {**base.gains, **corr}},
+    bases_of = {n: {"method": bases[k].method, "gains": bases[k].gains} for n, k in base_of.items()}
+    return _rollout_result(LEARNED_VQF, folds, chosen, base, corr, off, t0, log, {"bases": bases_of})
+
+
+def _rollout_result(name: str, folds: dict, chosen: dict, base: learned_vqf.Base, corr: dict,
+                    nothing: dict[str, float], t0: float, log: Callable[[str], None],
+                    ablation_extra: dict | None = None) -> CandidateResult:
+    """A VQF-with-correction candidate's result (the learned VQF, the learned IMU): the final parameters,
+    the ablation with nothing learned (`nothing`: recording → θ_D), and its log line."""
+    ablation = {"folds_deg": nothing, "mean_deg": float(np.mean(list(nothing.values()))), **(ablation_extra or {})}
+    extra = {"ablation": {"nothing_learned": ablation}, "final_describe": learned_vqf.describe(corr)}
+    res = CandidateResult(name, True, folds, chosen, {"method": base.method, "gains": {**base.gains, **corr}},
                           time.perf_counter() - t0, extra)
-    log(f"  {LEARNED_VQF}: leave-one-out mean θ_D {res.mean_deg:.4f}° (nothing learned: "
-        f"{extra['ablation']['nothing_learned']['mean_deg']:.4f}°; {res.seconds:.0f} s)")
+    log(f"  {name}: leave-one-out mean θ_D {res.mean_deg:.4f}° (nothing learned: {ablation['mean_deg']:.4f}°; "
+        f"{res.seconds:.0f} s; {learned_vqf.describe(corr)})")
     return res
 
 
@@ -433,13 +440,7 @@ def learned_imu_candidate(seqs: list[AlignedSequence], calib_seconds: float, log
                 f"{nothing[held.name]:.4f}°)")
     log(f"  {LEARNED_IMU}: the final fit on all {len(seqs)} recordings")
     base, corr = fit_on(seqs)
-    extra = {"ablation": {"nothing_learned": {"folds_deg": nothing, "mean_deg": float(np.mean(list(nothing.values())))}},
-             "final_describe": learned_vqf.describe(corr)}
-    res = CandidateResult(LEARNED_IMU, True, folds, chosen, {"method": base.method, "gains": {**base.gains, **corr}},
-                          time.perf_counter() - t0, extra)
-    log(f"  {LEARNED_IMU}: leave-one-out mean θ_D {res.mean_deg:.4f}° (nothing learned: "
-        f"{extra['ablation']['nothing_learned']['mean_deg']:.4f}°; {res.seconds:.0f} s; {learned_vqf.describe(corr)})")
-    return res
+    return _rollout_result(LEARNED_IMU, folds, chosen, base, corr, nothing, t0, log)
 
 
 def _alignment_of(result: CandidateResult, params: dict) -> np.ndarray | None:
