@@ -102,3 +102,24 @@ def test_write_merge_keeps_the_rows_a_new_file_does_not_measure(tmp_path):
     assert doc["from"] == [str(a), str(b)]
     # without merge the file holds only what was given
     assert [r["method"] for r in write([b], tmp_path / RESULTS_NAME)["rows"]] == ["orinet:y", "orinet:x"]
+
+
+def test_the_write_command_writes_into_the_models_folder_by_default(tmp_path):
+    """`python -m service.workflows.leaderboard write FILE` with no --out writes the models folder's
+    RESULTS.json (`ORINET_MODELS_DIR` here), the file the service reads its advice from."""
+    import os
+    import subprocess
+    import sys
+
+    from service import paths
+
+    src = tmp_path / "a.json"
+    src.write_text(json.dumps({"rows": _rows(**{"sins-calibrated": 1.3, "orinet:x": 6.0})}))
+    models = tmp_path / "models"
+    models.mkdir()
+    env = {**os.environ, "ORINET_MODELS_DIR": str(models)}
+    out = subprocess.run([sys.executable, "-m", "service.workflows.leaderboard", "write", str(src)], env=env,
+                         cwd=paths.repo_root(), capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert set(load_mean_rows(models)) == {"sins-calibrated", "orinet:x"}
+    assert "orinet:x" in out.stdout and "6.000" in out.stdout

@@ -186,14 +186,16 @@ if __name__ == "__main__":
                                  "or print them as docs/results.md's markdown table")
     ap.add_argument("cmd", choices=["write", "table"])
     ap.add_argument("results", nargs="+", type=Path)
-    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "models" / RESULTS_NAME)
+    ap.add_argument("--out", type=Path, default=None, help="default: the models folder's RESULTS.json (`paths.models_dir`)")
     ap.add_argument("--breakdown", action="store_true", help="cells θ_D / tilt / heading")
     ap.add_argument("--merge", action="store_true", help="write: keep the rows of --out that the files do not replace")
     a = ap.parse_args()
     if a.cmd == "table":
         print(markdown_table(a.results, breakdown=a.breakdown))
     else:
-        d = write(a.results, a.out, merge=a.merge)
+        from service import paths
+
+        d = write(a.results, a.out or paths.models_dir() / RESULTS_NAME, merge=a.merge)
         for r in d["rows"]:
             theta = r['theta_d_mean_deg']
             print(f"{r['protocol']:4s} {r['method']:28s} {'–' if theta is None else f'{theta:8.3f}'}")
