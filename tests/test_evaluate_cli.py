@@ -6,6 +6,7 @@ estimates for the known θ_D figures (orinet_published/README.md).
 
 from __future__ import annotations
 
+import itertools
 import json
 import shutil
 from pathlib import Path
@@ -113,13 +114,15 @@ def test_all_expands_to_baselines_and_installed_models(tmp_path):
 def test_model_method_dispatches_to_run_model(sim_sequence, monkeypatch):
     calls = []
 
-    def run_model(method, aligned_sequences, calib_seconds, protocol):
-        calls.append((method, [a.name for a in aligned_sequences], calib_seconds, protocol))
+    def run_model(method, aligned_sequences, calib_seconds, protocol, threads, stage):
+        calls.append((method, [a.name for a in aligned_sequences], calib_seconds, protocol, threads))
         return [a.quat_gt_wxyz for a in aligned_sequences]  # a perfect "model"
 
     monkeypatch.setattr(evaluation.model_runs, "run_model", run_model)
     res = evaluation.evaluate([sim_sequence], ["orinet:fake"], calib_seconds=1.5)
-    assert calls == [("orinet:fake", [sim_sequence.name], 1.5, "gt")]
+    assert calls == [("orinet:fake", [sim_sequence.name], 1.5, "gt", 1)]
+    evaluation.evaluate([sim_sequence], ["orinet:fake"], calib_seconds=1.5, workers=3)
+    assert calls[-1][-1] == 3  # --jobs: the model's graphs on that many threads
     assert res.row(sim_sequence.name, "orinet:fake")["theta_d_max_deg"] < 1e-5
 
 
@@ -189,10 +192,11 @@ def test_evaluate_real_sequence_with_published_row(euroc_root, orinet_published_
 
 @pytest.mark.slow
 def test_evaluate_in_two_processes_gives_the_rows_of_one(euroc_root, tmp_path):
-    """`orinet evaluate --jobs 2` (the classical runs in two forked processes, the model here) writes the rows
-    of `--jobs 1`, in the same order, every number equal; `--jobs 0` is refused."""
+    """`orinet evaluate --jobs 2` (the classical runs in two forked processes, the models here, a network's
+    graphs on two threads, its GA included) writes the rows of `--jobs 1`, in the same order, every number
+    equal; `--jobs 0` is refused."""
     seqs = [str(euroc_root / n) for n in ("MH_04_difficult", "V1_01_easy")]
-    methods = "sins-tilt,orinet:learned-recipe,vqf-calibrated,sins-calibrated"
+    methods = "sins-tilt,orinet:learned-recipe,vqf-calibrated,sins-calibrated,orinet:compact-residual"
     out = {}
     for jobs in (1, 2):
         out[jobs] = tmp_path / f"rows{jobs}.json"
@@ -200,5 +204,20 @@ def test_evaluate_in_two_processes_gives_the_rows_of_one(euroc_root, tmp_path):
                          "--quiet"]) == 0
     one, two = (json.loads(out[j].read_text())["rows"] for j in (1, 2))
     assert [(r["sequence"], r["method"]) for r in two] == [(r["sequence"], r["method"]) for r in one]
-    assert two == one and len(one) == 4 * 3
+    assert two == one and len(one) == 5 * 3
     assert cli.main(["evaluate", *seqs, "--method", methods, "--jobs", "0", "--quiet"]) != 0
+
+
+def test_a_model_run_says_its_ga_generations_and_its_rollout(sim_sequence):
+    """`evaluate(stage=…)` hears a network's GA generation by generation (the fitness falling or flat),
+    then its rollout with the samples it covers: what `orinet evaluate`'s progress bar shows meanwhile."""
+    heard: list[str] = []
+    res = evaluation.evaluate([sim_sequence], ["orinet:compact-paper"], calib_seconds=1.0, stage=heard.append)
+    ga = [t for t in heard if "GA generation" in t]
+    assert ga and ga[0].startswith("orinet:compact-paper: GA generation 0/50, best fitness ")  # the initial population
+    gens = [int(t.split("generation ")[1].split("/")[0]) for t in ga]
+    assert gens == list(range(len(gens))) and len(gens) > 1
+    best = [float(t.rsplit(" ", 1)[1]) for t in ga]
+    assert all(b <= a for a, b in itertools.pairwise(best))  # the elite is kept: the best never gets worse
+    samples = res.row(sim_sequence.name, "orinet:compact-paper")["samples"]
+    assert heard[-1] == f"orinet:compact-paper: rollout of {samples} samples"

@@ -119,7 +119,7 @@ def test_the_write_command_writes_into_the_models_folder_by_default(tmp_path):
     models.mkdir()
     env = {**os.environ, "ORINET_MODELS_DIR": str(models)}
     out = subprocess.run([sys.executable, "-m", "service.workflows.leaderboard", "write", str(src)], env=env,
-                         cwd=paths.repo_root(), capture_output=True, text=True, timeout=60)
+                         cwd=paths.repo_root(), capture_output=True, text=True, timeout=60, check=False)
     assert out.returncode == 0, out.stderr
     assert set(load_mean_rows(models)) == {"sins-calibrated", "orinet:x"}
     assert "orinet:x" in out.stdout and "6.000" in out.stdout

@@ -64,8 +64,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="another estimate folder (<SEQ>.csv), scored as method NAME; repeatable")
     p.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     p.add_argument("--jobs", type=int, default=min(8, os.cpu_count() or 1), metavar="N",
-                   help="processes for the classical methods' runs (default: this machine's cores, at most 8; "
-                   "1: all in this process); the numbers are the same")
+                   help="processes for the classical methods' runs and threads for a model's graphs (default: "
+                   "this machine's cores, at most 8; 1: all in this process, one thread); the numbers are the same")
 
 
 def _fmt(v) -> str:
@@ -129,11 +129,15 @@ def run(args: argparse.Namespace) -> int:
             bar.set_postfix_str(f"{seq} {method}")
             bar.update(done - bar.n)
 
+    def stage(text: str) -> None:
+        if bar is not None:
+            bar.set_postfix_str(text)
+
     if args.jobs < 1:
         raise ConfigError(f"--jobs must be ≥ 1, got {args.jobs}")
     try:
         result = evaluate(sequences, names, args.calib_seconds, args.save_estimates, external, progress=progress,
-                          calibration=args.calibration, workers=args.jobs)
+                          calibration=args.calibration, workers=args.jobs, stage=stage)
     finally:
         if bar is not None:
             bar.close()

@@ -153,8 +153,8 @@ def _mean_rows(rows: list[dict]) -> list[dict]:
 
 
 def _run_models(method: str, aligned: list[AlignedSequence], calib_seconds: float,
-                protocol: Protocol) -> list[np.ndarray]:
-    out = model_runs.run_model(method, aligned, calib_seconds, protocol=protocol)
+                protocol: Protocol, threads: int = 1, stage: Callable[[str], None] | None = None) -> list[np.ndarray]:
+    out = model_runs.run_model(method, aligned, calib_seconds, protocol=protocol, threads=threads, stage=stage)
     if len(out) != len(aligned):
         raise ConfigError(f"method {method!r}: run_model returned {len(out)} estimates for {len(aligned)} sequences")
     return out
@@ -212,6 +212,7 @@ def evaluate(
     calibration: Protocol | str = Protocol.GT,
     models_dir: Path | None = None,
     workers: int = 1,
+    stage: Callable[[str], None] | None = None,
 ) -> EvaluationResult:
     """Score `methods` on `sequences` (see the module docstring for names).
 
@@ -221,14 +222,16 @@ def evaluate(
     tuned_gains: {method: gains}; read from `tuned_gains.json` when None and a tuned method is asked.
     progress(sequence, method, done, total) is called after each (sequence, method) run, in samples:
     `done` the samples scored so far, `total` = every run's samples (the sequence's ground-truth span
-    once per method and per external estimate).
+    once per method and per external estimate). stage(text), while a model runs (one batched call over
+    every sequence, minutes for the paper-size network): its GA generation, then its rollout.
     calibration: the protocol (`segment.Protocol`): `gt` (the benchmark's: the first `calib_seconds` of
     the ground-truth span, measured − true rate), `rest` (the IMU alone: the rest found in the
     recording; a recording without one is refused with CalibrationError) or `none` (no bias measured).
     Every calibrated method, classical or learned, gets the same calibration; rows say which in
     `calibration`.
     workers: > 1 runs the classical methods' (method, sequence) runs in that many processes (`orinet
-    evaluate --jobs`; the `ahrs` filters are pure Python, one core each), the models in this one; the rows,
+    evaluate --jobs`; the `ahrs` filters are pure Python, one core each), the models in this one with
+    their graphs on that many onnxruntime threads (the paper-size network's batched GA: ~1.9× on 2); the rows,
     their order and every number are those of one process. Not for a server's jobs (it forks).
 
     Every row is made the same way (`_row`): the method's runs give (sequence, estimate or external
@@ -266,7 +269,8 @@ def evaluate(
     pool, pending = _classical_pool(names, aligned, calib_seconds, tuned_gains, cals, protocol, workers)
     try:
         for name in names:
-            runs = (_model_runs(name, aligned, calib_seconds, protocol, models_dir) if is_model_method(name) else
+            runs = (_model_runs(name, aligned, calib_seconds, protocol, models_dir, max(1, workers), stage)
+                    if is_model_method(name) else
                     _classical_runs(name, aligned, calib_seconds, tuned_gains, cals, protocol, pending))
             for seq_name, run in runs:
                 add(seq_name, name, run)
@@ -325,9 +329,10 @@ def _aligned(sequences: list[Sequence]) -> dict[str, AlignedSequence]:
 
 
 def _model_runs(name: str, aligned: list[AlignedSequence], calib_seconds: float, protocol: Protocol,
-                models_dir: Path | None):
-    """(sequence, run) of a model over every sequence (`model_runs.run_model`, one batched call)."""
-    ests = _run_models(name, aligned, calib_seconds, protocol)
+                models_dir: Path | None, threads: int = 1, stage: Callable[[str], None] | None = None):
+    """(sequence, run) of a model over every sequence (`model_runs.run_model`, one batched call, its graphs
+    on `threads` onnxruntime threads; `stage` hears its GA generations and rollout)."""
+    ests = _run_models(name, aligned, calib_seconds, protocol, threads, stage)
     rate_hz = _model_rate_hz(name, models_dir)
     used = protocol if calib_seconds > 0 or protocol is Protocol.NONE else None
     for a, est in zip(aligned, ests):

@@ -28,7 +28,7 @@ error over the segment, which the tilt feedback flattens); docs/methods.md "Deci
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -88,8 +88,13 @@ def run_model_detailed(
     narrow: bool = False,
     bias_method: str | None = None,
     protocol: Protocol | str = Protocol.GT,
+    threads: int = 1,
+    stage: Callable[[str], None] | None = None,
 ) -> ModelRun:
-    """`run_model` with everything it found (see the module docstring). `model` skips loading.
+    """`run_model` with everything it found (see the module docstring). `model` skips loading; `threads`:
+    onnxruntime's intra-op threads of the model loaded here (`orinet evaluate --jobs`; the numbers are
+    the same on any count: onnxruntime splits the graph's products by output, not their sums).
+    `stage(text)` says where a long run is: each GA generation, then the rollout.
 
     `protocol` (`segment.Protocol`): `gt` calibrates on the first `calib_seconds` of the ground-truth
     span; `rest` on the rest found in the recording (`segment.find_rest`): the closed-form bias is the
@@ -104,7 +109,7 @@ def run_model_detailed(
         card = read_card(resolve_model_path(model_name_of(method)))
         if card.classical is not None:
             return _run_classical_card(card, aligned_sequences, calib_seconds, protocol)
-    lm = model if model is not None else load_model(model_name_of(method))
+    lm = model if model is not None else load_model(model_name_of(method), intra_op_num_threads=threads)
     rv = lm.card.accel_align_rotvec_rad() if lm.card.takes_world_up else None
     if protocol is Protocol.NONE:
         return _run_model_no_rest(lm, aligned_sequences, gate)
@@ -124,13 +129,18 @@ def run_model_detailed(
             segs = [CalibrationSegment.from_aligned(a, calib_seconds) for a in aligned_sequences]
         else:
             segs = [_rest_segment(a, c) for a, c in zip(aligned_sequences, cals, strict=True)]
-        calibs = list(calibrate_many(lm, segs, None, ga_config(narrow=narrow, seed=seed), world_ups=ups))
+        cfg = ga_config(narrow=narrow, seed=seed)
+        on_generation = None if stage is None else (
+            lambda g, best: stage(f"{method}: GA generation {g}/{cfg.generations}, best fitness {min(best):.3g}"))
+        calibs = list(calibrate_many(lm, segs, None, cfg, progress=on_generation, world_ups=ups))
         biases = [c.gyro_bias_rad_s for c in calibs]
     else:
         biases = [np.zeros(3) for _ in aligned_sequences]
     if offset is not None:  # the model's learned rest-to-flight offset, on a bias measured at rest
         biases = [with_rest_offset(b, offset) for b in biases]
     t1 = time.perf_counter()
+    if stage is not None:
+        stage(f"{method}: rollout of {sum(len(a) for a in aligned_sequences)} samples")
     engine = Engine(lm, gate)
     streams = [
         Samples(a.t_ns, a.gyro_rad_s, a.accel_m_s2 if lm.needs_accel else None) for a in aligned_sequences
@@ -213,7 +223,8 @@ def _rest_segment(aligned: AlignedSequence, cal: Calibration) -> CalibrationSegm
 
 def run_model(
     method: str, aligned_sequences: list[AlignedSequence], calib_seconds: float, gate: str | None = None,
-    protocol: Protocol | str = Protocol.GT,
+    protocol: Protocol | str = Protocol.GT, threads: int = 1, stage: Callable[[str], None] | None = None,
 ) -> list[np.ndarray]:
     """One (K, 4) estimate per sequence, aligned with its samples; est[0] = q_gt[0]."""
-    return run_model_detailed(method, aligned_sequences, calib_seconds, gate, protocol=protocol).estimates
+    return run_model_detailed(method, aligned_sequences, calib_seconds, gate, protocol=protocol,
+                              threads=threads, stage=stage).estimates
