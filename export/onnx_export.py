@@ -228,6 +228,19 @@ def check_parity(
     return out
 
 
+def validation_curve(history: list[dict]) -> dict:
+    """The training's validation curve for the card, from a checkpoint's per-epoch `history`: epoch, the
+    validation Loss1 and the dropout rate of each epoch (parallel lists; {} without a history)."""
+    rows = [h for h in history if h.get("val_loss") is not None]
+    if not rows:
+        return {}
+    return {
+        "epoch": [int(h["epoch"]) for h in rows],
+        "val_loss1": [float(f"{float(h['val_loss']):.6g}") for h in rows],
+        "dropout": [float(h.get("dropout", 0.0)) for h in rows],
+    }
+
+
 def _card(
     name: str, model: OriNet, cfg, train_cfg: dict, state: dict, files: dict[str, str], metrics: dict, extra: dict
 ) -> mdl.ModelCard:
@@ -246,6 +259,9 @@ def _card(
     for k, v in training.items():
         if k != IMU_BLOCK:  # the IMU's profile goes into the card's own `imu` block (`export_run`)
             card_training.setdefault(k, v)
+    curve = validation_curve(state.get("history") or [])
+    if curve:
+        card_training["validation_curve"] = curve
     return mdl.ModelCard(
         name=name,
         preset=str(train_cfg.get("preset", "custom")),

@@ -10,6 +10,7 @@ from dataclasses import fields
 from pathlib import Path
 from typing import Annotated
 
+import numpy as np
 import pytest
 from pydantic import BaseModel, Field, StrictInt
 
@@ -192,3 +193,24 @@ def test_a_failure_takes_the_message_of_the_deepest_field_that_has_one():
         check_card(Outer, {"inner": {"n": 1, "m": 2}, "k": -1}, "F")
     with pytest.raises(ModelError, match=r"^F: model card lacks inner, k$"):
         check_card(Outer, {}, "F")
+
+
+def test_the_paper_size_network_is_shipped_once_trained_to_the_end_of_its_schedule():
+    """`models/orinet-paper` is the only shipped card of Table II's size; its training ended by the dropout
+    schedule's own patience (`completed`), and the card carries the epochs, the wall time and the
+    validation curve, whose lowest point is the epoch it shipped."""
+    from training.config import TABLE_II_SIZES
+
+    paper = [c for c in (mdl.read_card(p.parent) for p in SHIPPED) if c.preset == "paper"]
+    assert [c.name for c in paper] == ["orinet-paper"]
+    d = paper[0].to_dict()
+    t = d["training"]
+    assert t["completed"] is True and t["epochs"] == 208 and t["minutes"] > 60
+    cfg = d["model_config"]
+    assert (cfg["lstm_in_units"], tuple(cfg["lstm_fused_units"]), cfg["fc_units"], cfg["dqnet_units"]) == (
+        TABLE_II_SIZES["lstm_in_units"], tuple(TABLE_II_SIZES["lstm_fused_units"]), TABLE_II_SIZES["fc_units"],
+        TABLE_II_SIZES["dqnet_units"])
+    curve = t["validation_curve"]
+    assert curve["epoch"] == list(range(1, t["epochs"] + 1))
+    assert curve["epoch"][int(np.argmin(curve["val_loss1"]))] == d["best_epoch"]
+    assert curve["dropout"][0] == 0.25 and curve["dropout"][-1] < curve["dropout"][0]  # large to small
