@@ -312,3 +312,70 @@ def test_samples_built_by_hand_are_checked(v1_imu):
     t[7] = t[6]
     with pytest.raises(DataFormatError, match=r"sample 7 \(0-based\): t_ns does not increase"):
         estimation.estimate(ImuData(t, v1_imu.gyro_rad_s[:500], v1_imu.accel_m_s2[:500]), FAST, rest="none")
+
+
+# ---------------------------------------------------------------------------------------------
+# Levelling a start that moves
+# ---------------------------------------------------------------------------------------------
+
+
+def _tilt_deg(q_a: np.ndarray, q_b: np.ndarray) -> float:
+    """The angle between the body up (world +z in the body frame) of two body→world orientations."""
+    z = np.array([0.0, 0.0, 1.0])
+    ua, ub = quat.rotate(quat.conjugate(q_a), z), quat.rotate(quat.conjugate(q_b), z)
+    return math.degrees(math.acos(float(np.clip(np.dot(ua, ub), -1.0, 1.0))))
+
+
+def test_a_start_that_turns_and_shakes_is_levelled_from_the_gyro_turned_mean():
+    """Hand-built: a start tilted by 20° (roll) and 10° (pitch), turning at 0.8 rad/s about body x and 0.5 rad/s
+    about body z for 2 s (200 Hz), shaken to and fro along world x (2 m/s², whole periods of 0.5 s). The
+    plain mean of the accelerometer (`level_from_accel`) is off by degrees; turned into the first sample's
+    frame by the gyro and averaged (`level_from_motion`), gravity is found to 0.05°. A bias error δb
+    tilts it by at most |δb|·T/2 (the mean turn over T = 2 s): 0.41° for 5 mrad/s on two axes."""
+    from service.core.geometry import level_from_motion
+
+    n = 400
+    t_ns = np.arange(n + 1, dtype=np.int64) * 5_000_000
+    t_s = t_ns * 1e-9
+    w_body = np.array([0.8, 0.0, 0.5])
+    gyro = np.tile(w_body, (n + 1, 1))
+    q0 = quat.multiply(quat.exp_rotvec(np.array([0.0, math.radians(10), 0.0])),
+                       quat.exp_rotvec(np.array([math.radians(20), 0.0, 0.0])))
+    q = quat.integrate_gyro(q0, gyro[:-1], np.diff(t_s))  # body k → world
+    a_world = np.zeros((n + 1, 3))
+    a_world[:, 0] = 2.0 * np.sin(2 * math.pi * t_s / 0.5)  # to and fro, zero mean over the 4 periods
+    f_world = a_world + np.array([0.0, 0.0, 9.81])  # specific force: the reaction to gravity, up
+    accel = quat.rotate(quat.conjugate(q), f_world)
+    k = n  # 2 s: samples 0 … n−1, whole periods
+    plain = level_from_accel(accel[:k])
+    turned = level_from_motion(t_ns[:k], gyro[:k], accel[:k])
+    assert _tilt_deg(plain, q0) > 5.0
+    assert _tilt_deg(turned, q0) < 0.05
+    db = np.array([0.005, -0.005, 0.0])
+    biased = level_from_motion(t_ns[:k], gyro[:k] + db, accel[:k])
+    assert 0.05 < _tilt_deg(biased, q0) < math.degrees(np.linalg.norm(db) * 2.0 / 2)
+    unbiased = level_from_motion(t_ns[:k], gyro[:k] + 0.005, accel[:k], gyro_bias_rad_s=np.full(3, 0.005))
+    assert _tilt_deg(unbiased, q0) < 0.05
+
+
+def test_estimate_levels_a_moving_start_over_two_seconds_and_says_so(v1_imu):
+    """V1_01_easy from 15 s (in flight): with --rest none the first 0.5 s move, so the start is levelled from
+    the first 2 s with the gyro (`level_from_motion` with the method's no-rest bias, 0 for a catalogue
+    method); the warning and the header say so. From 1.6 s (at rest) the first 0.5 s are quiet: the plain
+    mean over them, as before."""
+    from service.core.geometry import level_from_motion
+
+    moving = v1_imu.slice(int(np.searchsorted(v1_imu.t_ns, v1_imu.t_ns[0] + 15 * 10**9)))
+    res = estimation.estimate(moving, FAST, rest="none")
+    k = int(np.searchsorted(moving.t_ns, moving.t_ns[0] + 2 * 10**9, side="right"))
+    np.testing.assert_allclose(res.quat_first_wxyz,
+                               level_from_motion(moving.t_ns[:k], moving.gyro_rad_s[:k], moving.accel_m_s2[:k]),
+                               rtol=0, atol=1e-12)
+    assert res.level_moving and res.level_seconds == 2.0
+    assert any("the first 0.5 s move" in w and "levelled from the first 2 s" in w for w in res.warnings)
+    assert any("each sample turned into the first one's frame by the gyro" in ln for ln in res.header_lines())
+    at_rest = v1_imu.slice(int(np.searchsorted(v1_imu.t_ns, v1_imu.t_ns[0] + 16 * 10**8)))
+    quiet = estimation.estimate(at_rest, FAST, rest="none")
+    k = int(np.searchsorted(at_rest.t_ns, at_rest.t_ns[0] + 5 * 10**8, side="right"))
+    np.testing.assert_array_equal(quiet.quat_first_wxyz, level_from_accel(at_rest.accel_m_s2[:k]))
+    assert not quiet.level_moving

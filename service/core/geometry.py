@@ -54,3 +54,21 @@ def level_from_accel(accel_m_s2: np.ndarray) -> np.ndarray:
     imu_filter_madgwick start the same way)."""
     a = np.asarray(accel_m_s2, dtype=float).reshape(-1, 3).mean(axis=0)
     return rotation_between(a, np.array([0.0, 0.0, 1.0]))
+
+
+def level_from_motion(t_ns: np.ndarray, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray,
+                      gyro_bias_rad_s: np.ndarray | None = None) -> np.ndarray:
+    """The body→world quaternion [w, x, y, z] at the first sample that levels an IMU which moves: each
+    sample's specific force is turned into the first sample's body frame by the gyro (− `gyro_bias_rad_s`)
+    integrated from there (`quaternion.integrate_gyro`, sample k's rate over k → k+1), and those are
+    averaged. The rotations no longer blur gravity, and the motion's own accelerations average to Δv/T over
+    the T seconds given (zero over whole periods of a to-and-fro). Then as `level_from_accel`: the mean
+    turned onto world +z by the shortest arc, heading 0. An error δb in the bias tilts the later samples'
+    turn by δb·t, so keep T a few seconds. CalibrationError when the mean is zero or not finite."""
+    t = np.asarray(t_ns, dtype=np.int64)
+    g = np.asarray(gyro_rad_s, dtype=float).reshape(-1, 3)
+    a = np.asarray(accel_m_s2, dtype=float).reshape(-1, 3)
+    if gyro_bias_rad_s is not None:
+        g = g - np.asarray(gyro_bias_rad_s, dtype=float).reshape(3)
+    q_0k = quat.integrate_gyro(np.array([1.0, 0.0, 0.0, 0.0]), g[:-1], np.diff(t) * 1e-9)  # body k → body 0
+    return rotation_between(quat.rotate(q_0k, a).mean(axis=0), np.array([0.0, 0.0, 1.0]))

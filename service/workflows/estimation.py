@@ -21,7 +21,9 @@ The steps, in order:
    default's: `vqf-calibrated`, 2.37° mean θ_D on EuRoC's test flights where a zero bias gives ~100°),
    else 0; up +z.
 3. The start (`init`): `accel` (the default) levels the IMU from the mean accelerometer over the rest
-   (over the first `LEVEL_SECONDS` without one) with heading 0 (`geometry.level_from_accel`); that is
+   (over the first `LEVEL_SECONDS` without one; when those move, over the first `LEVEL_MOVING_SECONDS`
+   with each sample turned into the first one's frame by the gyro, `geometry.level_from_motion`) with
+   heading 0 (`geometry.level_from_accel`); that is
    the orientation at the rest, carried back to the first sample by integrating gyro − bias
    (`segment.orientation_at_rest`), so the heading is 0 at the rest, not necessarily at the first
    sample. A quaternion `w,x,y,z` is the orientation at the first sample (as `initial_quaternion` of a
@@ -50,7 +52,7 @@ from service import paths
 from service.core import catalogue
 from service.core import models as model_store
 from service.core import quaternion as quat
-from service.core.geometry import level_from_accel
+from service.core.geometry import level_from_accel, level_from_motion
 from service.core.imu_check import check_imu
 from service.core.models import default_model_name
 from service.core.segment import (
@@ -71,6 +73,12 @@ from service.workflows.live import Estimator
 
 REST_SECONDS = 2.0  # the rest's length, as `orinet evaluate --calibration rest --calib-seconds 2` finds it
 LEVEL_SECONDS = 0.5  # with --rest none, --init accel levels from the first 0.5 s
+# … unless those move (accelerometer std ≥ REST_MAX_ACCEL_STD_M_S2): then from the first 2 s, each sample
+# turned into the first sample's frame by the gyro (`geometry.level_from_motion`). 2 s on the six EuRoC
+# training flights under `--rest none`: MH_01_easy (which takes off at once) 1.914° → 1.555° (5 s 1.581°,
+# 10 s 1.527°, 20 s 1.687°), the five starting at rest unchanged; the shortest window that gains, since a
+# bias error turns the later samples by δb·t.
+LEVEL_MOVING_SECONDS = 2.0
 CHUNK_SAMPLES = 10_000  # samples pushed per update (and per progress report)
 INIT_ACCEL = "accel"
 REST_AUTO, REST_NONE = "auto", "none"
@@ -181,6 +189,8 @@ class EstimateResult:
     warnings: list[str] = field(default_factory=list)
     resolved_method: str | None = None  # None: `method` itself
     imu_matches: bool | None = None  # the recording against the model's IMU (`choose_method`); None: not checked
+    level_seconds: float = LEVEL_SECONDS  # `init` accel without a rest: the levelling window's length
+    level_moving: bool = False  # … and whether its samples were turned by the gyro (a start that moves)
 
     def metadata(self) -> dict:
         """What was done, as JSON-ready fields (the job result, the CSV header). `method`: as asked;
@@ -212,7 +222,8 @@ class EstimateResult:
         lines = [f"method: {self.resolved_method or self.method}"]
         if self.init == INIT_ACCEL:
             where = ("the rest" if self.rest is not None
-                     else f"the first {LEVEL_SECONDS:g} s")
+                     else f"the first {self.level_seconds:g} s"
+                     + (", each sample turned into the first one's frame by the gyro" if self.level_moving else ""))
             lines.append(f"init: accel (levelled from the mean accelerometer over {where}, heading 0 there"
                          + (", carried back to the first sample by the gyro)" if self.rest is not None else ")"))
         else:
@@ -272,6 +283,15 @@ def _check_samples(imu: ImuData, source: str) -> None:
         bad = np.nonzero(~np.all(np.isfinite(arr), axis=1))[0]
         if bad.size:
             raise DataFormatError(f"sample {int(bad[0])} (0-based): {name} is not finite", source=source)
+
+
+def _no_rest_bias(method: str) -> np.ndarray | None:
+    """The bias `method` runs with when nothing is measured, resolved as `Estimator` resolves it: a model
+    card's IMU bias (`ModelCard.no_rest_bias_rad_s`); None for a catalogue method or a card without one."""
+    if not catalogue.is_model_method(method):
+        return None
+    card = model_store.read_card(model_store.resolve_model_path(catalogue.parse_method_name(method).model))
+    return card.no_rest_bias_rad_s
 
 
 def choose_method(method: str, imu: ImuData, bias_at_rest: np.ndarray | None, has_rest: bool,
@@ -356,6 +376,7 @@ def estimate(imu: ImuData, method: str = METHOD_AUTO, init: str | None = INIT_AC
     bias_at_rest = None if found is None else rest_bias(imu.gyro_rad_s[found.start:found.stop])
     asked = method
     method, imu_matches = choose_method(method, imu, bias_at_rest, found is not None, warnings, default_model)
+    level_moving, level_seconds = False, LEVEL_SECONDS
     if q_init is None:  # level from the accelerometer, heading 0 at the rest (or over the first 0.5 s)
         if found is not None:
             q_rest = level_from_accel(imu.accel_m_s2[found.start:found.stop])
@@ -365,10 +386,16 @@ def estimate(imu: ImuData, method: str = METHOD_AUTO, init: str | None = INIT_AC
             k = max(1, int(np.searchsorted(t, t[0] + round(LEVEL_SECONDS * 1e9), side="right")))  # s → ns
             level = imu.accel_m_s2[:k]
             a_std = _std_norm(np.linalg.norm(level, axis=1))
-            if a_std >= REST_MAX_ACCEL_STD_M_S2:
-                warnings.append(f"--init accel without a rest levels from the first {LEVEL_SECONDS:g} s, whose "
-                                f"accelerometer varies (std {a_std:.2f} m/s²); the start's tilt may be off")
-            q_first = level_from_accel(level)
+            if a_std >= REST_MAX_ACCEL_STD_M_S2:  # it moves: gravity from the gyro-turned mean over longer
+                level_moving, level_seconds = True, LEVEL_MOVING_SECONDS
+                k = max(2, int(np.searchsorted(t, t[0] + round(LEVEL_MOVING_SECONDS * 1e9), side="right")))
+                turn_bias = given_bias if given_bias is not None else _no_rest_bias(method)
+                q_first = level_from_motion(t[:k], imu.gyro_rad_s[:k], imu.accel_m_s2[:k], turn_bias)
+                warnings.append(f"--init accel without a rest: the first {LEVEL_SECONDS:g} s move (accelerometer "
+                                f"std {a_std:.2f} m/s²), so the start is levelled from the first "
+                                f"{LEVEL_MOVING_SECONDS:g} s, each sample turned by the gyro; its tilt may be off")
+            else:
+                q_first = level_from_accel(level)
             q_rest = None
         init_text = INIT_ACCEL
     else:
@@ -424,7 +451,8 @@ def estimate(imu: ImuData, method: str = METHOD_AUTO, init: str | None = INIT_AC
         rest_choice=choice, quat_first_wxyz=q_first, rest=found,
         rest_span_ns=None if found is None else (int(t[found.start]), int(t[found.stop - 1])),
         gyro_bias_rad_s=np.asarray(bias, dtype=float), bias_at_rest_rad_s=bias_at_rest, world_up=up,
-        warnings=warnings, resolved_method=est.resolved_method, imu_matches=imu_matches)
+        warnings=warnings, resolved_method=est.resolved_method, imu_matches=imu_matches,
+        level_seconds=level_seconds, level_moving=level_moving)
 
 
 def orientation_covariance(method: str, stddev_deg: float | None = None, same_imu: bool | None = True) -> np.ndarray:
