@@ -18,7 +18,7 @@ The steps, in order:
    as the rest protocol computes them. Without a rest (`none`, or `auto` finding none, which is a
    warning, not an error): a model's typical bias of its IMU (`ModelCard.no_rest_bias_rad_s`, the card's
    `imu` block), run through the card's `none` method when it has one (`Estimator.use_no_rest`; the
-   default's: `vqf-calibrated`, 2.37° mean θ_D on EuRoC's test flights where a zero bias gives ~100°),
+   default's: `vqf-calibrated`, 2.22° mean θ_D on EuRoC's test flights where a zero bias gives ~100°),
    else 0; up +z.
 3. The start (`init`): `accel` (the default) levels the IMU from the mean accelerometer over the rest
    (over the first `LEVEL_SECONDS` without one; when those move, over the first `LEVEL_MOVING_SECONDS`
