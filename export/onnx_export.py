@@ -230,14 +230,15 @@ def check_parity(
 
 def validation_curve(history: list[dict]) -> dict:
     """The training's validation curve for the card, from a checkpoint's per-epoch `history`: epoch, the
-    validation Loss1 and the dropout rate of each epoch (parallel lists; {} without a history)."""
-    rows = [h for h in history if h.get("val_loss") is not None]
+    validation Loss1 and the dropout rate of each epoch (parallel lists; an epoch without a finite
+    validation loss is left out, a dropout not recorded is None; {} without a history)."""
+    rows = [h for h in history if h.get("val_loss") is not None and np.isfinite(float(h["val_loss"]))]
     if not rows:
         return {}
     return {
         "epoch": [int(h["epoch"]) for h in rows],
         "val_loss1": [float(f"{float(h['val_loss']):.6g}") for h in rows],
-        "dropout": [float(h.get("dropout", 0.0)) for h in rows],
+        "dropout": [None if h.get("dropout") is None else float(h["dropout"]) for h in rows],
     }
 
 

@@ -358,24 +358,49 @@ def test_a_start_that_turns_and_shakes_is_levelled_from_the_gyro_turned_mean():
     assert _tilt_deg(unbiased, q0) < 0.05
 
 
-def test_estimate_levels_a_moving_start_over_two_seconds_and_says_so(v1_imu):
-    """V1_01_easy from 15 s (in flight): with --rest none the first 0.5 s move, so the start is levelled from
-    the first 2 s with the gyro (`level_from_motion` with the method's no-rest bias, 0 for a catalogue
-    method); the warning and the header say so. From 1.6 s (at rest) the first 0.5 s are quiet: the plain
-    mean over them, as before."""
+def test_estimate_levels_a_moving_start_over_two_seconds_when_it_knows_the_bias(v1_imu):
+    """V1_01_easy from 15 s (in flight), --rest none: the first 0.5 s move. With a bias to turn by (`--bias`,
+    or a model card's IMU bias) the start is levelled from the first 2 s with the gyro − bias
+    (`level_from_motion`), and the warning, the header and the job's metadata say so; a catalogue method
+    without a bias keeps the plain mean of the first 0.5 s (the raw gyro would turn the samples by EuRoC's
+    ~80 mrad/s) and says how to get the longer window. From 1.6 s (at rest) the first 0.5 s are quiet: the
+    plain mean over them, whatever the bias."""
     from service.core.geometry import level_from_motion
 
     moving = v1_imu.slice(int(np.searchsorted(v1_imu.t_ns, v1_imu.t_ns[0] + 15 * 10**9)))
-    res = estimation.estimate(moving, FAST, rest="none")
+    b = np.array([-0.002, 0.021, 0.077])
+    res = estimation.estimate(moving, FAST, rest="none", bias=b)
     k = int(np.searchsorted(moving.t_ns, moving.t_ns[0] + 2 * 10**9, side="right"))
-    np.testing.assert_allclose(res.quat_first_wxyz,
-                               level_from_motion(moving.t_ns[:k], moving.gyro_rad_s[:k], moving.accel_m_s2[:k]),
-                               rtol=0, atol=1e-12)
-    assert res.level_moving and res.level_seconds == 2.0
+    np.testing.assert_allclose(res.quat_first_wxyz, level_from_motion(moving.t_ns[:k], moving.gyro_rad_s[:k],
+                                                                      moving.accel_m_s2[:k], b), rtol=0, atol=1e-12)
+    assert res.level_moving and res.level_seconds == pytest.approx(2.0, abs=0.006)
     assert any("the first 0.5 s move" in w and "levelled from the first 2 s" in w for w in res.warnings)
     assert any("each sample turned into the first one's frame by the gyro" in ln for ln in res.header_lines())
+    assert res.metadata()["level_moving"] is True
+    plain = estimation.estimate(moving, FAST, rest="none")
+    k05 = int(np.searchsorted(moving.t_ns, moving.t_ns[0] + 5 * 10**8, side="right"))
+    np.testing.assert_array_equal(plain.quat_first_wxyz, level_from_accel(moving.accel_m_s2[:k05]))
+    assert not plain.level_moving and plain.metadata()["level_seconds"] == 0.5
+    assert any("accelerometer varies" in w and "--bias x,y,z" in w for w in plain.warnings)
     at_rest = v1_imu.slice(int(np.searchsorted(v1_imu.t_ns, v1_imu.t_ns[0] + 16 * 10**8)))
-    quiet = estimation.estimate(at_rest, FAST, rest="none")
-    k = int(np.searchsorted(at_rest.t_ns, at_rest.t_ns[0] + 5 * 10**8, side="right"))
-    np.testing.assert_array_equal(quiet.quat_first_wxyz, level_from_accel(at_rest.accel_m_s2[:k]))
+    quiet = estimation.estimate(at_rest, FAST, rest="none", bias=b)
+    k05 = int(np.searchsorted(at_rest.t_ns, at_rest.t_ns[0] + 5 * 10**8, side="right"))
+    np.testing.assert_array_equal(quiet.quat_first_wxyz, level_from_accel(at_rest.accel_m_s2[:k05]))
     assert not quiet.level_moving
+
+
+def test_the_default_levels_a_take_off_at_power_on_closer_to_the_ground_truth(euroc_root):
+    """MH_01_easy takes off at once (no rest in its first 0.5 s). The default model, --rest none, turns its
+    first 2 s by the card's IMU bias: the start's tilt against the ground truth's first state is within 1.5°,
+    where the plain mean of the first 0.5 s is off by more than 2.5°."""
+    from service.formats.euroc import load_sequence
+
+    seq = load_sequence(euroc_root / "MH_01_easy")
+    head = seq.imu.slice(0, int(np.searchsorted(seq.imu.t_ns, seq.groundtruth.t_ns[0] + 3 * 10**9)))
+    head = head.slice(int(np.searchsorted(head.t_ns, seq.groundtruth.t_ns[0])))  # from the ground truth's start
+    res = estimation.estimate(head, "orinet", rest="none")
+    assert res.level_moving
+    q_gt0 = seq.groundtruth.quat_wxyz[0]
+    k05 = int(np.searchsorted(head.t_ns, head.t_ns[0] + 5 * 10**8, side="right"))
+    assert _tilt_deg(res.quat_first_wxyz, q_gt0) < 1.5
+    assert _tilt_deg(level_from_accel(head.accel_m_s2[:k05]), q_gt0) > 2.5

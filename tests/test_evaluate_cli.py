@@ -214,10 +214,14 @@ def test_a_model_run_says_its_ga_generations_and_its_rollout(sim_sequence):
     heard: list[str] = []
     res = evaluation.evaluate([sim_sequence], ["orinet:compact-paper"], calib_seconds=1.0, stage=heard.append)
     ga = [t for t in heard if "GA generation" in t]
-    assert ga and ga[0].startswith("orinet:compact-paper: GA generation 0/50, best fitness ")  # the initial population
+    assert ga and ga[0].startswith("orinet:compact-paper: GA generation 0/50, 1 of 1 segments running, "
+                                   "lowest fitness ")  # generation 0: the initial population
     gens = [int(t.split("generation ")[1].split("/")[0]) for t in ga]
     assert gens == list(range(len(gens))) and len(gens) > 1
     best = [float(t.rsplit(" ", 1)[1]) for t in ga]
     assert all(b <= a for a, b in itertools.pairwise(best))  # the elite is kept: the best never gets worse
     samples = res.row(sim_sequence.name, "orinet:compact-paper")["samples"]
     assert heard[-1] == f"orinet:compact-paper: rollout of {samples} samples"
+    heard.clear()  # under `none` no GA runs: the rollout alone
+    res = evaluation.evaluate([sim_sequence], ["orinet:compact-paper"], calibration="none", stage=heard.append)
+    assert heard == [f"orinet:compact-paper: rollout of {res.row(sim_sequence.name, 'orinet:compact-paper')['samples']} samples"]

@@ -265,11 +265,15 @@ def test_cli_export_calibrate_and_run_model(models_root, tmp_path, monkeypatch, 
 
 def test_the_card_carries_the_validation_curve_of_the_checkpoint_history():
     """`validation_curve`: per epoch with a validation loss, its epoch, Loss1 (6 significant digits) and
-    dropout, as parallel lists; an epoch without a validation loss is left out, no history gives {}."""
+    dropout, as parallel lists; an epoch without a finite validation loss is left out, a dropout not
+    recorded is None, no history gives {}."""
     from export.onnx_export import validation_curve
 
     history = [{"epoch": 1, "train_loss": 0.5, "val_loss": 0.0785209909081459, "dropout": 0.25},
                {"epoch": 2, "train_loss": 0.2, "val_loss": None, "dropout": 0.25},
-               {"epoch": 3, "train_loss": 0.1, "val_loss": 0.0114474321, "dropout": 0.2}]
-    assert validation_curve(history) == {"epoch": [1, 3], "val_loss1": [0.078521, 0.0114474], "dropout": [0.25, 0.2]}
+               {"epoch": 3, "train_loss": 0.1, "val_loss": 0.0114474321, "dropout": 0.2},
+               {"epoch": 4, "train_loss": 0.1, "val_loss": float("nan"), "dropout": 0.2},
+               {"epoch": 5, "train_loss": 0.1, "val_loss": 0.0114}]
+    assert validation_curve(history) == {"epoch": [1, 3, 5], "val_loss1": [0.078521, 0.0114474, 0.0114],
+                                         "dropout": [0.25, 0.2, None]}
     assert validation_curve([]) == {}

@@ -65,9 +65,12 @@ def level_from_motion(t_ns: np.ndarray, gyro_rad_s: np.ndarray, accel_m_s2: np.n
     the T seconds given (zero over whole periods of a to-and-fro). Then as `level_from_accel`: the mean
     turned onto world +z by the shortest arc, heading 0. An error δb in the bias tilts the later samples'
     turn by δb·t, so keep T a few seconds. CalibrationError when the mean is zero or not finite."""
-    t = np.asarray(t_ns, dtype=np.int64)
+    t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
     g = np.asarray(gyro_rad_s, dtype=float).reshape(-1, 3)
     a = np.asarray(accel_m_s2, dtype=float).reshape(-1, 3)
+    if not len(t) == len(g) == len(a) or len(t) < 1:
+        raise CalibrationError(f"level_from_motion: {len(t)} times, {len(g)} gyro and {len(a)} accelerometer "
+                               "samples; give one of each per sample, at least one")
     if gyro_bias_rad_s is not None:
         g = g - np.asarray(gyro_bias_rad_s, dtype=float).reshape(3)
     q_0k = quat.integrate_gyro(np.array([1.0, 0.0, 0.0, 0.0]), g[:-1], np.diff(t) * 1e-9)  # body k → body 0

@@ -112,6 +112,8 @@ def run_model_detailed(
     lm = model if model is not None else load_model(model_name_of(method), intra_op_num_threads=threads)
     rv = lm.card.accel_align_rotvec_rad() if lm.card.takes_world_up else None
     if protocol is Protocol.NONE:
+        if stage is not None:
+            stage(f"{method}: rollout of {sum(len(a) for a in aligned_sequences)} samples")
         return _run_model_no_rest(lm, aligned_sequences, gate)
     cals = [calibrate(a, protocol, calib_seconds, rv) for a in aligned_sequences] if calib_seconds > 0 else None
     offset = lm.card.rest_bias_offset_rad_s if protocol is Protocol.REST else None
@@ -131,7 +133,8 @@ def run_model_detailed(
             segs = [_rest_segment(a, c) for a, c in zip(aligned_sequences, cals, strict=True)]
         cfg = ga_config(narrow=narrow, seed=seed)
         on_generation = None if stage is None else (
-            lambda g, best: stage(f"{method}: GA generation {g}/{cfg.generations}, best fitness {min(best):.3g}"))
+            lambda g, best: stage(f"{method}: GA generation {g}/{cfg.generations}, {len(best)} of {len(segs)} "
+                                  f"segments running, lowest fitness {min(best):.3g}"))
         calibs = list(calibrate_many(lm, segs, None, cfg, progress=on_generation, world_ups=ups))
         biases = [c.gyro_bias_rad_s for c in calibs]
     else:
