@@ -123,3 +123,18 @@ def test_the_write_command_writes_into_the_models_folder_by_default(tmp_path):
     assert out.returncode == 0, out.stderr
     assert set(load_mean_rows(models)) == {"sins-calibrated", "orinet:x"}
     assert "orinet:x" in out.stdout and "6.000" in out.stdout
+
+
+def test_write_refuses_a_file_measured_under_none_instead_of_filing_it_as_gt(tmp_path):
+    """A `--calibration none` file has no place in RESULTS.json (gt, rest): refused, and the file is not
+    touched (before, its rows replaced the benchmark's `gt` figures of the same methods)."""
+    gt, none = tmp_path / "gt.json", tmp_path / "none.json"
+    gt.write_text(json.dumps({"rows": [{"sequence": "mean", "method": "orinet:x", "theta_d_mean_deg": 7.2,
+                                        "calibration": "gt"}]}))
+    none.write_text(json.dumps({"rows": [{"sequence": "mean", "method": "orinet:x", "theta_d_mean_deg": 8.4,
+                                          "calibration": "none"}]}))
+    write([gt], tmp_path / RESULTS_NAME)
+    before = (tmp_path / RESULTS_NAME).read_bytes()
+    with pytest.raises(ConfigError, match="none.json: measured under none; RESULTS.json holds only gt, rest"):
+        write([none], tmp_path / RESULTS_NAME, merge=True)
+    assert (tmp_path / RESULTS_NAME).read_bytes() == before

@@ -120,7 +120,8 @@ def advisory(models_dir: Path, model_name: str) -> str | None:
 def write(results: list[Path], out: Path, merge: bool = False) -> dict:
     """Merge the mean rows of several `orinet evaluate --json` files into `out` (later files win), each
     with the `protocol` its file was measured under. `merge`: keep the rows already in `out` that the
-    files do not measure again (to add one method without rerunning every other)."""
+    files do not measure again (to add one method without rerunning every other). A file measured under
+    another protocol (`none`) is refused with ConfigError, before anything is written."""
     rows: dict[tuple[str, str], dict] = {}
     sources = []
     if merge and Path(out).is_file():
@@ -130,6 +131,11 @@ def write(results: list[Path], out: Path, merge: bool = False) -> dict:
     for p in results:
         doc = json.loads(Path(p).read_text())
         sources.append(str(p))
+        other = sorted({r["calibration"] for r in doc["rows"]
+                        if r.get("calibration") is not None and r["calibration"] not in PROTOCOL_SPLITS})
+        if other:  # it would be filed under `gt` and replace the benchmark's figures
+            raise ConfigError(f"{p}: measured under {', '.join(other)}; {RESULTS_NAME} holds only "
+                              f"{', '.join(PROTOCOL_SPLITS)}")
         protocol = next((r["calibration"] for r in doc["rows"] if r.get("calibration") in PROTOCOL_SPLITS), "gt")
         for r in doc["rows"]:
             if r.get("sequence") == "mean":
@@ -195,7 +201,10 @@ if __name__ == "__main__":
     else:
         from service import paths
 
-        d = write(a.results, a.out or paths.models_dir() / RESULTS_NAME, merge=a.merge)
+        try:
+            d = write(a.results, a.out or paths.models_dir() / RESULTS_NAME, merge=a.merge)
+        except ConfigError as exc:
+            raise SystemExit(f"error: {exc}") from None
         for r in d["rows"]:
             theta = r['theta_d_mean_deg']
             print(f"{r['protocol']:4s} {r['method']:28s} {'–' if theta is None else f'{theta:8.3f}'}")
