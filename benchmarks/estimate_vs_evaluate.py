@@ -44,11 +44,11 @@ def _json_of(argv: list[str], out: Path) -> dict:
     return json.loads(out.read_text())
 
 
-def _http_equal(url: str, imu: Path, cli_out: Path, method: str) -> bool:
+def _http_equal(url: str, imu: Path, cli_out: Path, method: str, rest: str = "auto") -> bool:
     import httpx
 
     with httpx.Client(base_url=url, timeout=60) as c:
-        r = c.post("/estimate", files={"imu": ("data.csv", imu.read_bytes())}, data={"method": method})
+        r = c.post("/estimate", files={"imu": ("data.csv", imu.read_bytes())}, data={"method": method, "rest": rest})
         r.raise_for_status()
         while (job := c.get(r.json()["status_url"]).json())["status"] in ("queued", "running"):
             time.sleep(0.5)
@@ -100,7 +100,8 @@ def main_(argv: list[str] | None = None) -> int:
             t1 = time.perf_counter()
             row: dict = {"sequence": name}
             if server is not None:
-                row["http_rows_equal"] = _http_equal(server.url, imu, est, args.method)
+                row["http_rows_equal"] = _http_equal(server.url, imu, est, args.method,
+                                                     "none" if args.protocol == "none" else "auto")
                 print(f"{name:18s} POST /estimate rows equal the CLI's: {row['http_rows_equal']}", flush=True)
                 if args.http_only:
                     rows.append(row)
