@@ -23,8 +23,7 @@ The steps, in order:
 3. The start (`init`): `accel` (the default) levels the IMU from the mean accelerometer over the rest
    (over the first `LEVEL_SECONDS` without one; when those move and the bias is known, over the first
    `LEVEL_MOVING_SECONDS` with each sample turned into the first one's frame by the gyro − bias,
-   `geometry.level_from_motion`) with
-   heading 0 (`geometry.level_from_accel`); that is
+   `geometry.level_from_motion`) with heading 0 (`geometry.level_from_accel`); that is
    the orientation at the rest, carried back to the first sample by integrating gyro − bias
    (`segment.orientation_at_rest`), so the heading is 0 at the rest, not necessarily at the first
    sample. A quaternion `w,x,y,z` is the orientation at the first sample (as `initial_quaternion` of a
@@ -76,10 +75,9 @@ REST_SECONDS = 2.0  # the rest's length, as `orinet evaluate --calibration rest 
 LEVEL_SECONDS = 0.5  # with --rest none, --init accel levels from the first 0.5 s
 # … unless those move (accelerometer std ≥ REST_MAX_ACCEL_STD_M_S2) and the bias is known (`--bias`, or the
 # model card's IMU bias): then from the first 2 s, each sample turned into the first sample's frame by the
-# gyro − bias (`geometry.level_from_motion`). 2 s on the six EuRoC
-# training flights under `--rest none`: MH_01_easy (which takes off at once) 1.914° → 1.555° (5 s 1.581°,
-# 10 s 1.527°, 20 s 1.687°), the five starting at rest unchanged; the shortest window that gains, since a
-# bias error turns the later samples by δb·t.
+# gyro − bias (`geometry.level_from_motion`). 2 s on the six EuRoC training flights under `--rest none`:
+# MH_01_easy (which takes off at once) 1.914° → 1.555° (5 s 1.581°, 10 s 1.527°, 20 s 1.687°), the five
+# starting at rest unchanged; the shortest window that gains, since a bias error turns later samples by δb·t.
 LEVEL_MOVING_SECONDS = 2.0
 CHUNK_SAMPLES = 10_000  # samples pushed per update (and per progress report)
 INIT_ACCEL = "accel"
@@ -390,10 +388,11 @@ def estimate(imu: ImuData, method: str = METHOD_AUTO, init: str | None = INIT_AC
             k = max(1, int(np.searchsorted(t, t[0] + round(LEVEL_SECONDS * 1e9), side="right")))  # s → ns
             level = imu.accel_m_s2[:k]
             a_std = _std_norm(np.linalg.norm(level, axis=1))
+            moves = a_std >= REST_MAX_ACCEL_STD_M_S2
             # it moves: gravity from the gyro-turned mean over longer, when the bias to turn with is known
             # (given, or the card's IMU bias): turned with the raw gyro (EuRoC's 80 mrad/s) it is worse
-            turn_bias = given_bias if given_bias is not None else _no_rest_bias(method)
-            if a_std >= REST_MAX_ACCEL_STD_M_S2 and turn_bias is not None:
+            turn_bias = None if not moves else given_bias if given_bias is not None else _no_rest_bias(method)
+            if turn_bias is not None:
                 k = max(2, int(np.searchsorted(t, t[0] + round(LEVEL_MOVING_SECONDS * 1e9), side="right")))
                 level_moving, level_seconds = True, (int(t[k - 1]) - int(t[0])) * 1e-9  # ns → s
                 q_first = level_from_motion(t[:k], imu.gyro_rad_s[:k], imu.accel_m_s2[:k], turn_bias)
@@ -401,7 +400,7 @@ def estimate(imu: ImuData, method: str = METHOD_AUTO, init: str | None = INIT_AC
                                 f"std {a_std:.2f} m/s²), so the start is levelled from the first "
                                 f"{level_seconds:.3g} s, each sample turned by the gyro; its tilt may be off")
             else:
-                if a_std >= REST_MAX_ACCEL_STD_M_S2:
+                if moves:
                     warnings.append(f"--init accel without a rest levels from the first {LEVEL_SECONDS:g} s, whose "
                                     f"accelerometer varies (std {a_std:.2f} m/s²); the start's tilt may be off (with "
                                     "--bias x,y,z it would be levelled over 2 s, each sample turned by the gyro)")

@@ -92,8 +92,9 @@ def run_model_detailed(
     stage: Callable[[str], None] | None = None,
 ) -> ModelRun:
     """`run_model` with everything it found (see the module docstring). `model` skips loading; `threads`:
-    onnxruntime's intra-op threads of the model loaded here (`orinet evaluate --jobs`; the numbers are
-    the same on any count: onnxruntime splits the graph's products by output, not their sums).
+    onnxruntime's intra-op threads of the model loaded here (`orinet evaluate --jobs`; the shipped
+    graphs give the same bits on 1, 2 and 4 threads, measured at batch 1 to 2000, and
+    `tests/test_evaluate_cli.py` checks the rows of two against one).
     `stage(text)` says where a long run is: each GA generation, then the rollout.
 
     `protocol` (`segment.Protocol`): `gt` calibrates on the first `calib_seconds` of the ground-truth
@@ -112,9 +113,7 @@ def run_model_detailed(
     lm = model if model is not None else load_model(model_name_of(method), intra_op_num_threads=threads)
     rv = lm.card.accel_align_rotvec_rad() if lm.card.takes_world_up else None
     if protocol is Protocol.NONE:
-        if stage is not None:
-            stage(f"{method}: rollout of {sum(len(a) for a in aligned_sequences)} samples")
-        return _run_model_no_rest(lm, aligned_sequences, gate)
+        return _run_model_no_rest(lm, aligned_sequences, gate, stage, method)
     cals = [calibrate(a, protocol, calib_seconds, rv) for a in aligned_sequences] if calib_seconds > 0 else None
     offset = lm.card.rest_bias_offset_rad_s if protocol is Protocol.REST else None
     ups = [c.world_up for c in cals] if (cals is not None and lm.card.takes_world_up) else None
@@ -142,25 +141,14 @@ def run_model_detailed(
     if offset is not None:  # the model's learned rest-to-flight offset, on a bias measured at rest
         biases = [with_rest_offset(b, offset) for b in biases]
     t1 = time.perf_counter()
-    if stage is not None:
-        stage(f"{method}: rollout of {sum(len(a) for a in aligned_sequences)} samples")
-    engine = Engine(lm, gate)
-    streams = [
-        Samples(a.t_ns, a.gyro_rad_s, a.accel_m_s2 if lm.needs_accel else None) for a in aligned_sequences
-    ]
-    outs = engine.run([a.quat_gt_wxyz[0] for a in aligned_sequences], streams, biases, ups)
+    estimates, gate_used = _rollout(lm, aligned_sequences, biases, ups, gate, stage, method)
     t2 = time.perf_counter()
-    estimates = []
-    for a, out in zip(aligned_sequences, outs):
-        if len(out) != len(a) or not np.array_equal(out.t_ns, a.t_ns):
-            raise ModelError(f"{a.name}: the engine emitted {len(out)} states for {len(a)} samples")
-        estimates.append(out.quat_wxyz)
     return ModelRun(
         model=lm.name,
         estimates=estimates,
         gyro_biases_rad_s=biases,
         calibrations=calibs,
-        gate=engine.gate.value,
+        gate=gate_used,
         extra={"bias_method": how.value if calib_seconds > 0 else None,
                "rest_bias_offset_rad_s": None if offset is None else [float(v) for v in offset]},
         calib_seconds_wall=t1 - t0,
@@ -169,13 +157,13 @@ def run_model_detailed(
     )
 
 
-def _run_model_no_rest(lm: LoadedModel, aligned_sequences: Sequence[AlignedSequence], gate: str | None) -> ModelRun:
-    """The `none` protocol for a model with graphs: its no-rest bias (`ModelCard.no_rest_bias_rad_s`, else
-    0) and, for a graph that takes the world up, +z of the ground-truth world; no GA."""
-    bias = lm.card.no_rest_bias_rad_s
-    biases = [np.zeros(3) if bias is None else bias.copy() for _ in aligned_sequences]
-    ups = [WORLD_UP_NONE.copy() for _ in aligned_sequences] if lm.card.takes_world_up else None
-    t0 = time.perf_counter()
+def _rollout(lm: LoadedModel, aligned_sequences: Sequence[AlignedSequence], biases: list[np.ndarray],
+             ups: list[np.ndarray] | None, gate: str | None, stage: Callable[[str], None] | None,
+             method: str) -> tuple[list[np.ndarray], str]:
+    """The engine over every sequence in one batch from q_gt[0] with each bias (and world up): one (K, 4)
+    estimate per sequence, aligned with its samples, and the gate that ran. `stage` hears it start."""
+    if stage is not None:
+        stage(f"{method}: rollout of {sum(len(a) for a in aligned_sequences)} samples")
     engine = Engine(lm, gate)
     streams = [Samples(a.t_ns, a.gyro_rad_s, a.accel_m_s2 if lm.needs_accel else None) for a in aligned_sequences]
     outs = engine.run([a.quat_gt_wxyz[0] for a in aligned_sequences], streams, biases, ups)
@@ -184,8 +172,20 @@ def _run_model_no_rest(lm: LoadedModel, aligned_sequences: Sequence[AlignedSeque
         if len(out) != len(a) or not np.array_equal(out.t_ns, a.t_ns):
             raise ModelError(f"{a.name}: the engine emitted {len(out)} states for {len(a)} samples")
         estimates.append(out.quat_wxyz)
+    return estimates, engine.gate.value
+
+
+def _run_model_no_rest(lm: LoadedModel, aligned_sequences: Sequence[AlignedSequence], gate: str | None,
+                       stage: Callable[[str], None] | None = None, method: str = "") -> ModelRun:
+    """The `none` protocol for a model with graphs: its no-rest bias (`ModelCard.no_rest_bias_rad_s`, else
+    0) and, for a graph that takes the world up, +z of the ground-truth world; no GA."""
+    bias = lm.card.no_rest_bias_rad_s
+    biases = [np.zeros(3) if bias is None else bias.copy() for _ in aligned_sequences]
+    ups = [WORLD_UP_NONE.copy() for _ in aligned_sequences] if lm.card.takes_world_up else None
+    t0 = time.perf_counter()
+    estimates, gate_used = _rollout(lm, aligned_sequences, biases, ups, gate, stage, method)
     return ModelRun(model=lm.name, estimates=estimates, gyro_biases_rad_s=biases,
-                    calibrations=[None] * len(estimates), gate=engine.gate.value,
+                    calibrations=[None] * len(estimates), gate=gate_used,
                     extra={"bias_method": "card" if bias is not None else None, "rest_bias_offset_rad_s": None},
                     engine_seconds_wall=time.perf_counter() - t0, samples=sum(len(a) for a in aligned_sequences))
 
