@@ -27,88 +27,20 @@ from __future__ import annotations
 
 import argparse
 import functools
-import math
 
 import numpy as np
-from numba import njit
 
 from service import paths
 from service.core import catalogue
 from service.core import quaternion as quat
 from service.core.alignment import AlignedSequence
+from service.core.bias_observer import BiasObserver, ObserverParams, prior_from_recordings
 from service.core.imu_profile import whole_recording_bias
 from service.core.metrics import tilt_heading_deg
 from service.core.models import read_card, resolve_model_path
 from service.core.segment import WORLD_UP_NONE, Calibration, Protocol
 from training.data import read_split
 from training.networks.windows import load_aligned
-
-GRAVITY_M_S2 = 9.81
-GATE_M_S2 = 2.0
-GYRO_NOISE_RAD_S = 2e-3  # the attitude error's growth per √s
-
-
-@njit(cache=True)
-def _skew(v):
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-@njit(cache=True)
-def _qmul(p, q):
-    return np.array([p[0] * q[0] - p[1] * q[1] - p[2] * q[2] - p[3] * q[3],
-                     p[0] * q[1] + p[1] * q[0] + p[2] * q[3] - p[3] * q[2],
-                     p[0] * q[2] - p[1] * q[3] + p[2] * q[0] + p[3] * q[1],
-                     p[0] * q[3] + p[1] * q[2] - p[2] * q[1] + p[3] * q[0]])
-
-
-@njit(cache=True)
-def _qexp(v):
-    th = math.sqrt(v[0] ** 2 + v[1] ** 2 + v[2] ** 2)
-    if th < 1e-12:
-        return np.array([1.0, v[0] / 2, v[1] / 2, v[2] / 2])
-    s = math.sin(th / 2) / th
-    return np.array([math.cos(th / 2), v[0] * s, v[1] * s, v[2] * s])
-
-
-@njit(cache=True)
-def _ekf(t_ns, gyro, acc, q0, b0, p0_bias, sigma_accel, out, bias_out):
-    q = q0.copy()
-    b = b0.copy()
-    p = np.zeros((6, 6))
-    p[:3, :3] = np.eye(3) * 1e-4
-    p[3:, 3:] = p0_bias
-    out[0] = q
-    bias_out[0] = b
-    eye3 = np.eye(3)
-    r = np.eye(3) * sigma_accel ** 2
-    for i in range(1, t_ns.shape[0]):
-        dt = (t_ns[i] - t_ns[i - 1]) * 1e-9
-        w = gyro[i - 1] - b
-        q = _qmul(q, _qexp(w * dt))
-        q /= math.sqrt((q ** 2).sum())
-        f = np.eye(6)
-        f[:3, :3] = eye3 - _skew(w) * dt
-        f[:3, 3:] = -eye3 * dt
-        p = f @ p @ f.T
-        for k in range(3):
-            p[k, k] += GYRO_NOISE_RAD_S ** 2 * dt
-        a = acc[i]
-        an = math.sqrt((a ** 2).sum())
-        if abs(an - GRAVITY_M_S2) < GATE_M_S2:
-            up = np.array([2 * (q[1] * q[3] - q[0] * q[2]), 2 * (q[2] * q[3] + q[0] * q[1]),
-                           1 - 2 * (q[1] ** 2 + q[2] ** 2)])  # Rᵀ e_z: the world's up in the body
-            h = np.zeros((3, 6))
-            h[:, :3] = _skew(up)
-            s = h @ p @ h.T + r
-            k_gain = p @ h.T @ np.linalg.inv(s)
-            dx = k_gain @ (a / an - up)
-            q = _qmul(q, _qexp(dx[:3]))
-            q /= math.sqrt((q ** 2).sum())
-            b = b + dx[3:]
-            ikh = np.eye(6) - k_gain @ h
-            p = ikh @ p @ ikh.T + k_gain @ r @ k_gain.T
-        out[i] = q
-        bias_out[i] = b
 
 
 def _theta_tilt_heading(est: np.ndarray, a: AlignedSequence) -> tuple[float, float, float]:
@@ -127,6 +59,16 @@ def _default_filter(a: AlignedSequence, gyro_rad_s: np.ndarray) -> tuple[float, 
     b = AlignedSequence(a.name, a.t_ns, gyro_rad_s, a.accel_m_s2, a.quat_gt_wxyz, imu=None)
     cal = Calibration(Protocol.NONE, np.zeros(3), WORLD_UP_NONE.copy(), int(a.t_ns[0]), int(a.t_ns[0]))
     return _theta_tilt_heading(catalogue.run_offline(method, b, 2.0, gains, calibration=cal), a)
+
+
+def _none_vqf(a: AlignedSequence, constant: np.ndarray, observer: ObserverParams | None) -> tuple[float, float, float]:
+    """The default's `none` method (`vqf-calibrated`, its card's gains) from `constant`, with `observer` in front."""
+    card = read_card(resolve_model_path("learned-recipe"))
+    method, gains = card.none_classical or card.classical
+    if observer is not None:
+        gains = {**gains, **observer.gains()}
+    cal = Calibration(Protocol.NONE, constant, WORLD_UP_NONE.copy(), int(a.t_ns[0]), int(a.t_ns[0]))
+    return _theta_tilt_heading(catalogue.run_offline(method, a, 2.0, gains, calibration=cal), a)
 
 
 def _matrix_fit(seqs: list[AlignedSequence], samples: int = 16) -> tuple[np.ndarray, np.ndarray]:
@@ -157,19 +99,21 @@ def main(argv: list[str] | None = None) -> None:
                     help="σ added on the prior covariance's diagonal (mrad/s)")
     ap.add_argument("--compose", action="store_true",
                     help="also run the default's filter with the constant, the Kalman bias and the oracle")
+    ap.add_argument("--vqf", choices=["up", "x", "free"], default=None,
+                    help="also run the default's `none` method (VQF) with the observer in front of it, the prior "
+                         "frozen along the training recordings' mean up (`up`), the body x axis (`x`) or nowhere")
     args = ap.parse_args(argv)
     root = paths.euroc_root() if args.data is None else args.data
     train = args.sequences.split(",") if args.sequences else read_split(root)["train"]
     flights = {a.name: a for a in load_aligned(str(root), train)}
     whole = {n: whole_recording_bias(a) for n, a in flights.items()}
-    scores, composed = [], []
+    scores, composed, vq = [], [], []
     for name, a in flights.items():
         others = np.array([whole[m] for m in train if m != name])
         floor = np.eye(3) * (args.prior_floor_mrad_s * 1e-3) ** 2
         prior = (np.cov(others.T) if len(others) > 1 else 0.0) + floor if args.prior == "cov" else np.eye(3) * 1e-14
-        out, bias = np.zeros((len(a.t_ns), 4)), np.zeros((len(a.t_ns), 3))
-        _ekf(a.t_ns, a.gyro_rad_s, a.accel_m_s2, a.quat_gt_wxyz[0].copy(), others.mean(0),
-             prior * args.prior_scale, args.sigma_accel, out, bias)
+        obs = BiasObserver(ObserverParams(args.sigma_accel, prior * args.prior_scale), a.quat_gt_wxyz[0], others.mean(0))
+        bias, out = obs.step_with_attitude(a.t_ns, a.gyro_rad_s, a.accel_m_s2)
         theta, tilt, heading = _theta_tilt_heading(out, a)
         t_s = (a.t_ns - a.t_ns[0]) * 1e-9
         errs = [np.round((bias[min(np.searchsorted(t_s, s), len(t_s) - 1)] - whole[name]) * 1e3, 1).tolist()
@@ -186,7 +130,20 @@ def main(argv: list[str] | None = None) -> None:
             composed.append([r[0] for r in res.values()])
             print("  default's filter θ_D / tilt / heading: " + ";  ".join(
                 f"{k} {r[0]:.2f} / {r[1]:.2f} / {r[2]:.2f}" for k, r in res.items()), flush=True)
+        if args.vqf:
+            up = {"up": np.mean([flights[m].accel_m_s2.mean(0) for m in train if m != name], axis=0),
+                  "x": np.array([1.0, 0, 0]), "free": None}[args.vqf]
+            cov = prior_from_recordings(others, up, args.prior_floor_mrad_s * 1e-3)
+            vq.append([_none_vqf(a, others.mean(0), None), _none_vqf(a, others.mean(0), ObserverParams(args.sigma_accel, cov))])
+            print(f"  VQF under none θ_D / tilt / heading: constant {vq[-1][0][0]:.2f} / {vq[-1][0][1]:.2f} / "
+                  f"{vq[-1][0][2]:.2f};  observer {vq[-1][1][0]:.2f} / {vq[-1][1][1]:.2f} / {vq[-1][1][2]:.2f}", flush=True)
     print(f"mean θ_D {np.mean(scores):.3f} ({args.prior}, σ_a {args.sigma_accel}, prior ×{args.prior_scale})")
+    if vq:
+        v = np.array(vq)  # (flights, 2, 3)
+        d = v[:, 0, 0] - v[:, 1, 0]
+        print("VQF under none, mean θ_D / tilt / heading: constant {:.3f} / {:.3f} / {:.3f}, observer ({}) {:.3f} / "
+              "{:.3f} / {:.3f}; constant − observer {:+.3f} ± {:.3f}° (paired standard error over flights)".format(
+                  *v[:, 0].mean(0), args.vqf, *v[:, 1].mean(0), d.mean(), d.std(ddof=1) / np.sqrt(len(d))))
     if composed:
         c = np.array(composed)
         d = c[:, 0] - c[:, 1]

@@ -1,138 +1,183 @@
 """A probe, not a product: can a causal dilated CNN gyro corrector (Brossard et al.'s loss on integrated
-orientation increments) in front of the default's learned filter beat the learned constant bias under
-the `none` protocol? Trains on the training flights minus the held-out ones (one thread), scores each
-held-out flight whole through the filter every 250 iterations (docs/results.md, "The `none` protocol").
+orientation increments) beat the learned constant bias under the `none` protocol? Trains on the training
+flights minus the held-out ones (one thread) and scores each held-out flight whole every `--every`
+iterations, three ways: through the default's learned filter, through its `none` method (VQF from the
+constant), and by plain integration (`sins-calibrated`, θ_D / tilt / heading), beside the same with the
+learned constant (the mean whole-flight bias of the other flights). docs/studies.md, "A gyro corrector for the
+IMU alone".
 
-    PYTHONPATH=. .venv/bin/python benchmarks/gyro_corrector_probe.py MH_03_medium,V2_01_easy 400
+Two settings: the first probe's (`--preset probe`: 32 channels on every layer, increments of 32/128/512
+samples, Adam 1e-3, batches of 8 crops of 4,096 samples) and one after Brossard et al.'s published
+recipe (`--preset brossard`: channels 16/32/64/128, a learned 3×3 gyro matrix beside the CNN, increments of
+16 and 32 samples, AdamW 0.01 with weight decay 0.1 and cosine warm restarts, dropout 0.1, one crop of
+16,000 samples from each training flight per step). Dilations 1/4/16/64, kernel 7 (2.5 s at 200 Hz), a
+correction of ±0.01 rad/s per unit output added to the gyro less the constant.
+
+    PYTHONPATH=. .venv/bin/python benchmarks/gyro_corrector_probe.py MH_03_medium,V2_01_easy --steps 400
+    PYTHONPATH=. .venv/bin/python benchmarks/gyro_corrector_probe.py MH_01_easy --preset brossard --steps 600
 """
-import sys
+
+from __future__ import annotations
+
+import argparse
 import time
 
 import numpy as np
 import torch
 from torch import nn
 
-torch.set_num_threads(1)
 from service import paths
 from service.core import catalogue
 from service.core import quaternion as Q
 from service.core.alignment import AlignedSequence
+from service.core.imu_profile import whole_recording_bias
+from service.core.metrics import tilt_heading_deg
 from service.core.models import read_card, resolve_model_path
 from service.core.segment import WORLD_UP_NONE, Calibration, Protocol
 from training.networks.windows import load_aligned
 
-ROOT = str(paths.euroc_root())
 TRAIN = ["MH_01_easy", "MH_03_medium", "MH_05_difficult", "V1_02_medium", "V2_01_easy", "V2_03_difficult"]
-held = sys.argv[1].split(",")
-epochs = int(sys.argv[2]) if len(sys.argv) > 2 else 300
-tr_names = [n for n in TRAIN if n not in held]
-al = {a.name: a for a in load_aligned(ROOT, TRAIN)}
-card = read_card(resolve_model_path("learned-recipe"))
-b_const = card.no_rest_bias_rad_s if card.no_rest_bias_rad_s is not None else None
-# the constant from the training flights only (leave-out honest)
-from service.core.segment import closed_form_bias
+PRESETS = {
+    "probe": {"channels": (32, 32, 32, 32), "horizons": (32, 128, 512), "lr": 1e-3, "weight_decay": 1e-4,
+              "crop": 4096, "crops": 8, "matrix": False, "dropout": 0.0, "restarts": False},
+    "brossard": {"channels": (16, 32, 64, 128), "horizons": (16, 32), "lr": 1e-2, "weight_decay": 0.1,
+                 "crop": 16000, "crops": 0, "matrix": True, "dropout": 0.1, "restarts": True},
+}
 
-bc = np.mean([closed_form_bias(al[n], (al[n].t_ns[-1]-al[n].t_ns[0])*1e-9) for n in tr_names], axis=0)
-print("constant", bc*1e3, flush=True)
-
-def tens(a):
-    g = torch.tensor(a.gyro_rad_s, dtype=torch.float32)
-    acc = torch.tensor(a.accel_m_s2, dtype=torch.float32)
-    dt = torch.tensor(np.r_[np.diff(a.t_ns)*1e-9, 0.005], dtype=torch.float32)
-    q = torch.tensor(a.quat_gt_wxyz, dtype=torch.float32)
-    return g, acc, dt, q
-
-data = {n: tens(al[n]) for n in TRAIN}
 
 class Net(nn.Module):
-    def __init__(s, c=32, k=7, dil=(1, 4, 16, 64)):
+    """Causal dilated convolutions on (gyro, accel) normalised → a gyro correction; optionally a learned
+    3×3 matrix on the gyro less the constant (Brossard's C − I)."""
+
+    def __init__(self, channels, mean, std, constant, matrix, dropout, k=7, dil=(1, 4, 16, 64)):
         super().__init__()
-        cin = 6
-        s.pads = []
-        s.convs = nn.ModuleList()
-        for d in dil:
-            s.convs.append(nn.Conv1d(cin, c, k, dilation=d)); s.pads.append((k-1)*d); cin = c
-        s.out = nn.Conv1d(c, 3, 1)
-        s.act = nn.GELU()
-        nn.init.zeros_(s.out.weight); nn.init.zeros_(s.out.bias)
-    def forward(s, x):  # x (B, 6, T)
-        h = x
-        for conv, p in zip(s.convs, s.pads):
-            h = s.act(conv(nn.functional.pad(h, (p, 0))))
-        return s.out(h) * 0.01  # rad/s
+        ch = [6, *channels]
+        self.convs = nn.ModuleList([nn.Conv1d(ch[i], ch[i + 1], k, dilation=d) for i, d in enumerate(dil)])
+        self.pads = [(k - 1) * d for d in dil]
+        self.out = nn.Conv1d(ch[-1], 3, 1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+        self.act, self.drop = nn.GELU(), nn.Dropout(dropout)
+        self.c = nn.Parameter(torch.zeros(3, 3)) if matrix else None
+        self.register_buffer("mean", mean)
+        self.register_buffer("std", std)
+        self.register_buffer("constant", torch.tensor(constant, dtype=torch.float32))
 
-MEAN_A = torch.tensor([0, 0, 9.81])
-def feats(g, acc):
-    return torch.cat([g, acc / 9.81], -1).transpose(-1, -2)
+    def forward(self, g, acc):  # (B, T, 3) each → corrected gyro (B, T, 3)
+        x = ((torch.cat([g, acc], -1) - self.mean) / self.std).transpose(1, 2)
+        for conv, p in zip(self.convs, self.pads):
+            x = self.drop(self.act(conv(nn.functional.pad(x, (p, 0)))))
+        w = g - self.constant
+        if self.c is not None:
+            w = w + w @ self.c.T
+        return w + self.out(x).transpose(1, 2) * 0.01
 
-def qmul(p, q):
-    pw, px, py, pz = p.unbind(-1); qw, qx, qy, qz = q.unbind(-1)
-    return torch.stack([pw*qw-px*qx-py*qy-pz*qz, pw*qx+px*qw+py*qz-pz*qy, pw*qy-px*qz+py*qw+pz*qx, pw*qz+px*qy-py*qx+pz*qw], -1)
-def qexp(v):
+
+def _qmul(p, q):
+    pw, px, py, pz = p.unbind(-1)
+    qw, qx, qy, qz = q.unbind(-1)
+    return torch.stack([pw * qw - px * qx - py * qy - pz * qz, pw * qx + px * qw + py * qz - pz * qy,
+                        pw * qy - px * qz + py * qw + pz * qx, pw * qz + px * qy - py * qx + pz * qw], -1)
+
+
+def _qexp(v):
     th = v.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    return torch.cat([torch.cos(th/2), torch.sin(th/2)*v/th], -1)
-def qconj(q):
-    return q * torch.tensor([1., -1, -1, -1])
-def qlog_vec(q):
-    q = torch.where(q[..., :1] < 0, -q, q)
-    v = q[..., 1:]; s = v.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    return 2*torch.atan2(s, q[..., :1]) * v / s
+    return torch.cat([torch.cos(th / 2), torch.sin(th / 2) * v / th], -1)
 
-def block_prod(e, L):
-    # e (B, T, 4), T divisible by L (power of 2): products over consecutive blocks of L
-    while L > 1:
-        e = qmul(e[:, 0::2], e[:, 1::2]); L //= 2
+
+def _qlog(q):
+    q = torch.where(q[..., :1] < 0, -q, q)
+    v = q[..., 1:]
+    s = v.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return 2 * torch.atan2(s, q[..., :1]) * v / s
+
+
+def _block_products(e, n):
+    """Products over consecutive blocks of n (a power of 2) quaternions of e (B, T, 4)."""
+    while n > 1:
+        e = _qmul(e[:, 0::2], e[:, 1::2])
+        n //= 2
     return e
 
-HORIZONS = [32, 128, 512]
-def loss_fn(net, g, acc, dt, q):
-    corr = net(feats(g, acc)).transpose(1, 2)  # (B,T,3)
-    w = g - torch.tensor(bc, dtype=torch.float32) + corr
-    e = qexp(w * dt[..., None])
-    loss = 0.
-    for H in HORIZONS:
-        T = (e.shape[1] // H) * H
-        dq = block_prod(e[:, :T], H)  # (B, T/H, 4) increments k*H -> (k+1)*H
-        q0 = q[:, 0:T:H]; q1 = q[:, H:T+1:H]
-        n = min(q1.shape[1], dq.shape[1])
-        dgt = qmul(qconj(q0[:, :n]), q1[:, :n])
-        err = qlog_vec(qmul(qconj(dgt), dq[:, :n]))
-        loss = loss + nn.functional.huber_loss(err / (H * 0.005), torch.zeros_like(err), delta=0.005) 
+
+def loss_fn(net, g, acc, dt, q, horizons):
+    """Huber loss (δ 0.005 rad) on the error of the integrated increments over each horizon, in float64."""
+    e = _qexp((net(g, acc) * dt[..., None]).double())
+    conj = torch.tensor([1.0, -1, -1, -1], dtype=torch.float64)
+    loss = 0.0
+    for h in horizons:
+        t = (e.shape[1] // h) * h
+        dq = _block_products(e[:, :t], h)
+        n = min(dq.shape[1], q[:, h:t + 1:h].shape[1])
+        gt = _qmul(q[:, 0:t:h][:, :n] * conj, q[:, h:t + 1:h][:, :n])
+        err = _qlog(_qmul(gt * conj, dq[:, :n])).float()
+        loss = loss + nn.functional.huber_loss(err, torch.zeros_like(err), delta=0.005) * 1e6 / len(horizons)
     return loss
 
-net = Net()
-opt = torch.optim.Adam(net.parameters(), lr=1e-3, weight_decay=1e-4)
-rng = np.random.default_rng(0)
-CROP, B = 4096, 8
-def corrected_gyro(net, a):
-    with torch.no_grad():
-        g, acc, _, _ = data[a.name] if a.name in data else tens(a)
-        corr = net(feats(g, acc)[None])[0].T.numpy().astype(float)
-    return a.gyro_rad_s - bc + corr
 
-method, gains = card.classical
-def score(a, gyro):
+def _scores(a: AlignedSequence, gyro: np.ndarray) -> dict[str, tuple[float, ...]]:
+    """θ_D (and tilt / heading for plain integration) of `a` with `gyro` in place of its gyro, no bias."""
+    card = read_card(resolve_model_path("learned-recipe"))
     b = AlignedSequence(a.name, a.t_ns, gyro, a.accel_m_s2, a.quat_gt_wxyz, imu=None)
     cal = Calibration(Protocol.NONE, np.zeros(3), WORLD_UP_NONE.copy(), int(a.t_ns[0]), int(a.t_ns[0]))
-    est = catalogue.run_offline(method, b, 2.0, gains, calibration=cal)
-    return float(np.mean(Q.distance_deg(est, a.quat_gt_wxyz)))
+    out = {}
+    for label, (method, gains) in (("learned filter", card.classical), ("none method", card.none_classical),
+                                   ("integration", ("sins-calibrated", {}))):
+        est = catalogue.run_offline(method, b, 2.0, gains, calibration=cal)
+        theta = round(float(np.mean(Q.distance_deg(est, a.quat_gt_wxyz))), 3)
+        tilt, heading = (round(float(np.mean(x)), 2) for x in tilt_heading_deg(est, a.quat_gt_wxyz))
+        out[label] = (theta, tilt, heading) if label == "integration" else (theta,)
+    return out
 
-for n in held:
-    print("held", n, "constant:", round(score(al[n], al[n].gyro_rad_s - bc), 3), flush=True)
-t0 = time.time()
-for ep in range(1, epochs+1):
-    net.train()
-    batch = []
-    for _ in range(B):
-        n = tr_names[rng.integers(len(tr_names))]
-        g, acc, dt, q = data[n]
-        i = rng.integers(0, len(g) - CROP - 1)
-        batch.append((g[i:i+CROP], acc[i:i+CROP], dt[i:i+CROP], q[i:i+CROP+1]))
-    g, acc, dt, q = (torch.stack(x) for x in zip(*batch))
-    # augmentation: none for now
-    loss = loss_fn(net, g, acc, dt, q)
-    opt.zero_grad(); loss.backward(); opt.step()
-    if ep % 250 == 0 or ep == epochs:
-        net.eval()
-        s = {n: round(score(al[n], corrected_gyro(net, al[n])), 3) for n in held}
-        print(f"ep {ep} loss {loss.item():.5f} held {s} {time.time()-t0:.0f}s", flush=True)
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("held", help="comma-separated held-out training flights")
+    ap.add_argument("--preset", choices=sorted(PRESETS), default="probe")
+    ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument("--every", type=int, default=100, help="score the held-out flights every N steps")
+    args = ap.parse_args(argv)
+    cfg = PRESETS[args.preset]
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    held = args.held.split(",")
+    flights = {a.name: a for a in load_aligned(str(paths.euroc_root()), TRAIN)}
+    train = [n for n in TRAIN if n not in held]
+    constant = np.mean([whole_recording_bias(flights[n]) for n in train], axis=0)
+    data = {n: (torch.tensor(a.gyro_rad_s, dtype=torch.float32), torch.tensor(a.accel_m_s2, dtype=torch.float32),
+                torch.tensor(np.r_[np.diff(a.t_ns) * 1e-9, np.median(np.diff(a.t_ns)) * 1e-9], dtype=torch.float32),
+                torch.tensor(a.quat_gt_wxyz, dtype=torch.float64)) for n, a in flights.items()}
+    x = torch.cat([torch.cat(data[n][:2], 1) for n in train])
+    net = Net(cfg["channels"], x.mean(0), x.std(0), constant, cfg["matrix"], cfg["dropout"])
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
+    sched = (torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(opt, T_0=600, T_mult=2, eta_min=1e-3 * cfg["lr"])
+             if cfg["restarts"] else None)
+    print(f"constant (mrad/s) {np.round(constant * 1e3, 2).tolist()}, preset {args.preset}", flush=True)
+    for n in held:
+        print(f"held {n}, with the constant: {_scores(flights[n], flights[n].gyro_rad_s - constant)}", flush=True)
+    t0 = time.time()
+    for step in range(1, args.steps + 1):
+        names = [train[rng.integers(len(train))] for _ in range(cfg["crops"])] if cfg["crops"] else train
+        crop = min([cfg["crop"], *(len(data[n][0]) - 1 for n in names)])
+        batch = []
+        for n in names:
+            g, acc, dt, q = data[n]
+            i = int(rng.integers(0, len(g) - crop))
+            batch.append((g[i:i + crop], acc[i:i + crop], dt[i:i + crop], q[i:i + crop + 1]))
+        loss = loss_fn(net, *(torch.stack(col) for col in zip(*batch)), cfg["horizons"])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if sched is not None:
+            sched.step()
+        if step % args.every == 0 or step == args.steps:
+            net.eval()
+            with torch.no_grad():
+                res = {n: _scores(flights[n], net(data[n][0][None], data[n][1][None])[0].double().numpy()) for n in held}
+            net.train()
+            print(f"step {step} loss {loss.item():.4f} {time.time() - t0:.0f}s held {res}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

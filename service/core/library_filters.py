@@ -23,6 +23,7 @@ from ahrs.filters import AQUA, Complementary, Madgwick, Mahony
 from vqf import VQF
 
 from service.core import quaternion as quat
+from service.core.bias_observer import BiasObserver, ObserverParams
 from service.core.geometry import WORLD_UP, quat_to_rpy, rotation_between
 from service.core.gyro_correction import GyroCorrection
 from service.core.streaming import Emitted, HoldsBias, Samples, validate_bias, validate_samples
@@ -127,7 +128,11 @@ class VqfStreamer(HoldsBias):
     runs them offline through it too); lag 0, needs accel.
 
     VQF started at q0 by setting its strapdown state `gyrQuat` (quat6D = accQuat ⊗ gyrQuat, accQuat starts
-    at identity), inside the learned correction of `service.core.gyro_correction` (the gains `gyro_matrix`,
+    at identity) with its accelerometer low-pass settled there (`settled_acc_state`: as if the sensor had
+    rested at q0; the library would start it from the mean of the first samples and turn the inclination to
+    them at once, which on a recording that starts in motion overrides the given initial state: on TUM-VI's
+    40 s pieces of handheld motion, 6–21° off 1 s in; the gain `library_start: true` keeps the library's
+    start, for comparisons), inside the learned correction of `service.core.gyro_correction` (the gains `gyro_matrix`,
     `gyro_offset_rad_s`, `accel_offset_m_s2`, `output_shift_s`, when given): the first sample emits q0; each
     later chunk goes through one `updateBatch` of M·(ω − b − b₀) and a − a₀ (sample k's rate carries
     t_k−1 → t_k), and each output is
@@ -146,9 +151,15 @@ class VqfStreamer(HoldsBias):
 
     def __init__(self, q0_wxyz: np.ndarray, gyro_bias_rad_s: np.ndarray | None = None, **gains):
         self._correction, lib = GyroCorrection.split(gains)
+        observer, lib = ObserverParams.split(lib)
+        self._library_start = lib.pop("library_start", False)
+        if not isinstance(self._library_start, bool):
+            raise ConfigError(f"vqf: gain library_start must be true or false, got {self._library_start!r}")
         self._period_s, self._gains = vqf_gains(lib)
         self._q0 = quat.normalize(np.asarray(q0_wxyz, dtype=float).reshape(4))
         self._bias = validate_bias(np.zeros(3) if gyro_bias_rad_s is None else gyro_bias_rad_s)
+        # the bias of each sample from the IMU's own signals, started from the given one (`none`'s card)
+        self._observer = None if observer is None else BiasObserver(observer, self._q0, self._bias)
         self._last_t_ns: int | None = None
         self._ts_s: float | None = None
         self._state: dict | None = None
@@ -162,6 +173,8 @@ class VqfStreamer(HoldsBias):
         """The C++ filter from `_ts_s` and `_state` (at the first samples, and after a restore)."""
         f = VQF(self._ts_s, **self._gains)
         state = f.state
+        if "accLpState" not in self._state and not self._library_start:  # a fresh start: settled at q0
+            self._state = {**self._state, **settled_acc_state(f.coeffs)}
         state.update(self._state)
         f.state = state
         self._filter = f
@@ -177,7 +190,10 @@ class VqfStreamer(HoldsBias):
         t, g, a = validate_samples(samples, self._last_t_ns, True)
         if not len(t):
             return Emitted.empty()
-        gyro = self._correction.gyro(g - self._bias)
+        if self._observer is None:
+            gyro = self._correction.gyro(g - self._bias)
+        else:
+            gyro = self._correction.gyro(g - self._observer.step(t, g, self._correction.accel(a)))
         out = np.empty((len(t), 4))
         start = 0
         if self._last_t_ns is None:  # the very first sample: the initial state
@@ -196,8 +212,26 @@ class VqfStreamer(HoldsBias):
         self._last_t_ns = int(t[-1])
         return Emitted(t.copy(), self._correction.output(out, gyro, first_is_initial=start == 1))
 
+    def set_bias(self, gyro_bias_rad_s: np.ndarray) -> None:
+        super().set_bias(gyro_bias_rad_s)
+        if self._observer is not None:
+            self._observer.set_bias(self._bias)
+
     def flush(self) -> Emitted:
         return Emitted.empty()
+
+
+def settled_acc_state(coeffs: dict, gravity_m_s2: float = 9.81) -> dict:
+    """VQF's accelerometer low-pass as if the sensor had rested at its initial state for long: the filter's
+    steady state for the earth-frame input (0, 0, g) (`accLpState`, two states an axis, the library's
+    direct form II transposed) and its last output (`lastAccLp`). Without it the library starts the
+    low-pass from the mean of the first samples and pulls the inclination to them at once."""
+    b = np.asarray(coeffs["accLpB"], dtype=float).reshape(3)
+    a = np.asarray(coeffs["accLpA"], dtype=float).reshape(2)
+    x = np.array([0.0, 0.0, gravity_m_s2])
+    s0 = (b[1] + b[2] - a[0] - a[1]) * x
+    s1 = (b[2] - a[1]) * x
+    return {"accLpState": np.column_stack([s0, s1]).reshape(6).tolist(), "lastAccLp": x.tolist()}
 
 
 def vqf_gains(gains: dict) -> tuple[float | None, dict]:

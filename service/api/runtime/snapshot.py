@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 import orjson
 
+from service.core.bias_observer import BiasObserver
 from service.core.streaming import Samples
 from service.core.timeline import OnGap, Timeline
 from service.errors import SessionError
@@ -52,7 +53,7 @@ from service.errors import SessionError
 VERSION = 1
 
 # Objects whose attributes are state: walked on capture, overlaid on restore.
-_STATEFUL_BASES: tuple[type, ...] = (Timeline,)
+_STATEFUL_BASES: tuple[type, ...] = (Timeline, BiasObserver)
 # Value objects rebuilt from their fields.
 _VALUE_CLASSES = {"service.core.streaming:Samples": Samples}
 # Objects whose state lives in C and cannot be read: the session is restored by replay.
