@@ -70,7 +70,7 @@ class ObserverParams:
             raise ConfigError("gain bias_observer_prior_cov_rad2_s2 must be 9 finite numbers (a 3 × 3 matrix, "
                               f"row by row), got {gains['bias_observer_prior_cov_rad2_s2']!r}")
         cov = cov.reshape(3, 3)
-        if not np.allclose(cov, cov.T, rtol=0, atol=1e-18) or np.linalg.eigvalsh(cov).min() < 0:
+        if not np.allclose(cov, cov.T, rtol=0, atol=1e-18) or np.linalg.eigvalsh(cov).min() < -1e-18:
             raise ConfigError("gain bias_observer_prior_cov_rad2_s2 must be symmetric and positive semi-definite, "
                               f"got {cov.tolist()}")
         return cls(float(sig[0]), cov), rest
