@@ -11,7 +11,9 @@ samples, Adam 1e-3, batches of 8 crops of 4,096 samples) and one after Brossard 
 recipe (`--preset brossard`: channels 16/32/64/128, a learned 3×3 gyro matrix beside the CNN, increments of
 16 and 32 samples, AdamW 0.01 with weight decay 0.1 and cosine warm restarts, dropout 0.1, one crop of
 16,000 samples from each training flight per step). Dilations 1/4/16/64, kernel 7 (2.5 s at 200 Hz), a
-correction of ±0.01 rad/s per unit output added to the gyro less the constant.
+correction of ±0.01 rad/s per unit output added to the gyro less the constant. The loss applies sample k's
+rate over [t_k, t_k+1] (Brossard's convention), the catalogue's filters it is scored through over
+(t_k−1, t_k]: one sample apart, which a bias-like correction does not see.
 
     PYTHONPATH=. .venv/bin/python benchmarks/gyro_corrector_probe.py MH_03_medium,V2_01_easy --steps 400
     PYTHONPATH=. .venv/bin/python benchmarks/gyro_corrector_probe.py MH_01_easy --preset brossard --steps 600

@@ -10,6 +10,7 @@ import pytest
 
 from service.api.runtime import snapshot
 from service.core import catalogue
+from service.core import quaternion as quat
 from service.core import simulate as sim
 from service.core.alignment import align_sequence
 from service.core.bias_observer import (
@@ -30,32 +31,60 @@ def _skew(v):
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
-def test_one_step_is_the_kalman_filter_written_out():
-    """From identity, bias b0 and prior P: one 5 ms propagation with ω, then the update with a tilted
-    accelerometer, by hand with numpy (F, Q, H = [⌊u⌋× 0], K = P Hᵀ S⁻¹, Joseph form)."""
-    prior = np.diag([4e-6, 9e-6, 1e-6])
-    obs = BiasObserver(ObserverParams(0.5, prior), np.array([1.0, 0, 0, 0]), np.array([1e-3, -2e-3, 3e-3]))
-    w = np.array([0.1, -0.2, 0.3])
-    acc = np.array([0.5, -0.3, 9.7])
-    out = obs.step(np.array([T0, T0 + 5_000_000]), np.array([[9.0, 9, 9], w]), np.array([[0.0, 0, 9.81], acc]))
-    np.testing.assert_array_equal(out[0], [1e-3, -2e-3, 3e-3])  # the first sample: the prior's mean
-    dt = 0.005
-    wb = w - np.array([1e-3, -2e-3, 3e-3])
-    p = np.zeros((6, 6))
-    p[:3, :3] = np.eye(3) * 1e-4
-    p[3:, 3:] = prior
+def _reference_step(q, b, p, w, acc, dt, sigma_accel):
+    """One propagation and update of the filter, written out with numpy (F, Q, H = [⌊u⌋× 0], K = P Hᵀ S⁻¹,
+    Joseph form): what `_steps_python` must compute."""
+    wb = w - b
     f = np.eye(6)
     f[:3, :3] -= _skew(wb) * dt
     f[:3, 3:] = -np.eye(3) * dt
     p = f @ p @ f.T + np.diag([GYRO_NOISE_RAD_S**2 * dt] * 3 + [0.0] * 3)
     th = np.linalg.norm(wb * dt)
-    q = np.r_[np.cos(th / 2), np.sin(th / 2) * wb * dt / th]
+    q = quat.normalize(quat.multiply(q, np.r_[np.cos(th / 2), np.sin(th / 2) * wb * dt / th]))
     up = np.array([2 * (q[1] * q[3] - q[0] * q[2]), 2 * (q[2] * q[3] + q[0] * q[1]), 1 - 2 * (q[1] ** 2 + q[2] ** 2)])
     h = np.zeros((3, 6))
     h[:, :3] = _skew(up)
-    k = p @ h.T @ np.linalg.inv(h @ p @ h.T + np.eye(3) * 0.25)
-    b = np.array([1e-3, -2e-3, 3e-3]) + (k @ (acc / np.linalg.norm(acc) - up))[3:]
-    np.testing.assert_allclose(out[1], b, rtol=0, atol=1e-15)
+    r = np.eye(3) * sigma_accel**2
+    k = p @ h.T @ np.linalg.inv(h @ p @ h.T + r)
+    dx = k @ (acc / np.linalg.norm(acc) - up)
+    e = dx[:3]
+    q = quat.normalize(quat.multiply(q, np.r_[np.cos(np.linalg.norm(e) / 2), np.sin(np.linalg.norm(e) / 2) * e / np.linalg.norm(e)]))
+    ikh = np.eye(6) - k @ h
+    return q, b + dx[3:], ikh @ p @ ikh.T + k @ r @ k.T
+
+
+def test_two_steps_are_the_kalman_filter_written_out():
+    """From a tilted start, bias b0 and prior P: two 5 ms steps with turning rates and tilted accelerometer
+    readings, against the filter's equations by hand (`_reference_step`): the bias of each sample, and after
+    the second the attitude and the covariance. The first sample only sets the start."""
+    prior = np.diag([4e-6, 9e-6, 1e-6])
+    q0 = quat.normalize(np.array([0.99, 0.05, -0.08, 0.1]))
+    b0 = np.array([1e-3, -2e-3, 3e-3])
+    obs = BiasObserver(ObserverParams(0.5, prior), q0, b0)
+    w = np.array([[9.0, 9, 9], [0.1, -0.2, 0.3], [-0.4, 0.5, 0.2]])
+    acc = np.array([[0.0, 0, 9.81], [0.5, -0.3, 9.7], [-1.2, 1.5, 9.4]])
+    out = obs.step(np.array([T0, T0 + 5_000_000, T0 + 10_000_000]), w, acc)
+    np.testing.assert_array_equal(out[0], b0)  # the first sample: the prior's mean
+    p = np.zeros((6, 6))
+    p[:3, :3] = np.eye(3) * 1e-4
+    p[3:, 3:] = prior
+    q, b = q0, b0
+    for k in (1, 2):
+        q, b, p = _reference_step(q, b, p, w[k], acc[k], 0.005, 0.5)
+        np.testing.assert_allclose(out[k], b, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(obs._q, q, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(obs._p, p, rtol=1e-10, atol=1e-20)
+
+
+def test_negative_times_are_times_like_any_other():
+    """A stream whose clock is negative (any increasing int64 is valid) runs the same as the same samples
+    shifted to positive times."""
+    a = _moving((2e-3, -3e-3, 1.5e-3), duration_s=5.0)
+    params = ObserverParams(0.5, np.eye(3) * (5e-3) ** 2)
+    pos = BiasObserver(params, a.quat_gt_wxyz[0], np.zeros(3)).step(a.t_ns, a.gyro_rad_s, a.accel_m_s2)
+    neg = BiasObserver(params, a.quat_gt_wxyz[0], np.zeros(3)).step(a.t_ns - a.t_ns[-1] - 10**9, a.gyro_rad_s, a.accel_m_s2)
+    np.testing.assert_array_equal(neg, pos)
+    assert np.abs(pos[-1]).max() > 1e-4  # it moved
 
 
 def _moving(bias, seed=1, duration_s=90.0):
@@ -145,6 +174,8 @@ def test_vqf_with_the_observer_streams_its_offline_run_to_the_bit_and_survives_a
     ({"bias_observer_sigma_accel": 0.5, "bias_observer_prior_cov_rad2_s2": [1.0, 2.0]}, "bias_observer_prior_cov_rad2_s2"),
     ({"bias_observer_sigma_accel": 0.5, "bias_observer_prior_cov_rad2_s2": [1, 1, 0, 0, 1, 0, 0, 0, 1]}, "symmetric"),
     ({"bias_observer_sigma_accel": 0.5, "bias_observer_prior_cov_rad2_s2": [-1, 0, 0, 0, 1, 0, 0, 0, 1]}, "positive"),
+    ({**ObserverParams(0.5, np.eye(3) * 1e-6).gains(), "gyro_offset_rad_s": [1e-3, 0, 0]}, "twice"),
+    ({**ObserverParams(0.5, np.eye(3) * 1e-6).gains(), "gyro_matrix": [1.01, 0, 0, 0, 1, 0, 0, 0, 1]}, "twice"),
 ])
 def test_bad_observer_gains_are_refused_by_name(gains, field):
     with pytest.raises(ConfigError, match=field):

@@ -117,6 +117,7 @@ def test_on_tumvi_the_learned_vqf_beats_every_calibrated_classical_method(tumvi_
     off = res.extra["ablation"]["nothing_learned"]["mean_deg"]
     assert off < 1.2, off  # the base is a tuned VQF (measured 1.067°)
     assert res.mean_deg < 2.0, res.mean_deg  # below every calibrated classical candidate (best 2.461°)
+    assert res.mean_deg < off + 0.5, (off, res.mean_deg)  # within 0.5° of nothing learned (measured +0.28°)
     assert res.final["method"] == "vqf" and res.final["gains"]["output_shift_s"] < 0
     assert res.final["gains"]["sample_period_s"] == pytest.approx(0.005016, abs=1e-6)  # TUM-VI's 200 Hz clock
 

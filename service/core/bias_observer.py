@@ -2,7 +2,8 @@
 each sample estimated from the IMU's own signals, started from what the model knows of its IMU.
 
 An error-state Kalman filter of six states, the attitude error and the gyro bias (measured = true + b),
-run in front of a library filter (`library_filters.VqfStreamer`, which then integrates ω − b_k):
+run in front of a library filter (`library_filters.VqfStreamer`, which then integrates ω − b_k; not with a
+learned gyro matrix or offset, which the observer would learn into b a second time: refused):
 
     propagate (sample k ≥ 1, its rate over t_k−1 → t_k):  q ← q ⊗ exp((ω_k − b)·Δt),
                                                           P ← F P Fᵀ + diag(σ_g² Δt, σ_g² Δt, σ_g² Δt, 0, 0, 0)
@@ -27,6 +28,7 @@ offline run to the bit in any chunking (tests/test_bias_observer.py).
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -110,7 +112,8 @@ class BiasObserver:
         self._p = np.zeros((6, 6))
         self._p[:3, :3] = np.eye(3) * 1e-4
         self._p[3:, 3:] = params.prior_cov_rad2_s2
-        self._last_t_ns = -1  # no sample yet
+        self._last_t_ns = 0
+        self._started = False  # no sample yet (any int64 time is a valid time, so not a sentinel)
 
     @property
     def bias_rad_s(self) -> np.ndarray:
@@ -129,33 +132,37 @@ class BiasObserver:
         """(the bias (K, 3), the observer's own attitude (K, 4) wxyz) at each of the chunk's samples."""
         out = np.empty((len(t_ns), 3))
         out_q = np.empty((len(t_ns), 4))
-        last = np.array([self._last_t_ns], dtype=np.int64)
+        last = np.array([self._last_t_ns, int(self._started)], dtype=np.int64)
         _steps()(np.ascontiguousarray(t_ns, dtype=np.int64), np.ascontiguousarray(gyro_rad_s, dtype=float),
                  np.ascontiguousarray(accel_m_s2, dtype=float), self._q, self._b, self._p, last,
                  float(self.params.sigma_accel), out, out_q)
-        self._last_t_ns = int(last[0])
+        self._last_t_ns, self._started = int(last[0]), bool(last[1])
         return out, out_q
 
 
 _COMPILED = None
+_COMPILE_LOCK = threading.Lock()  # two job threads may ask at once
 
 
 def _steps():
     """The compiled loop (numba imported on first use)."""
     global _COMPILED, _qmul_into
     if _COMPILED is None:
-        from numba import njit
+        with _COMPILE_LOCK:
+            if _COMPILED is None:
+                from numba import njit
 
-        _qmul_into = njit(cache=True)(_qmul_into)  # the loop calls it: compiled first, under the same name
-        _COMPILED = njit(cache=True)(_steps_python)
+                _qmul_into = njit(cache=True)(_qmul_into)  # the loop calls it: compiled first, same name
+                _COMPILED = njit(cache=True)(_steps_python)
     return _COMPILED
 
 
-def _steps_python(t_ns, gyro, acc, q, b, p, last_t_ns, sigma_accel, out, out_q):  # pragma: no cover - compiled
+def _steps_python(t_ns, gyro, acc, q, b, p, last, sigma_accel, out, out_q):  # pragma: no cover - compiled
+    """last = [the previous sample's t_ns, 1 once a sample was seen]."""
     r = np.eye(3) * sigma_accel * sigma_accel
     for i in range(t_ns.shape[0]):
-        if last_t_ns[0] >= 0:
-            dt = (t_ns[i] - last_t_ns[0]) * 1e-9
+        if last[1] == 1:
+            dt = (t_ns[i] - last[0]) * 1e-9
             wx, wy, wz = gyro[i, 0] - b[0], gyro[i, 1] - b[1], gyro[i, 2] - b[2]
             vx, vy, vz = wx * dt, wy * dt, wz * dt
             th = math.sqrt(vx * vx + vy * vy + vz * vz)
@@ -196,7 +203,8 @@ def _steps_python(t_ns, gyro, acc, q, b, p, last_t_ns, sigma_accel, out, out_q):
                     b[k] += dxs[3 + k]
                 ikh = np.eye(6) - k_gain @ h
                 p[:, :] = ikh @ p @ ikh.T + k_gain @ r @ k_gain.T
-        last_t_ns[0] = t_ns[i]
+        last[0] = t_ns[i]
+        last[1] = 1
         out[i, 0], out[i, 1], out[i, 2] = b[0], b[1], b[2]
         out_q[i, 0], out_q[i, 1], out_q[i, 2], out_q[i, 3] = q[0], q[1], q[2], q[3]
 

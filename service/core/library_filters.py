@@ -131,8 +131,10 @@ class VqfStreamer(HoldsBias):
     at identity) with its accelerometer low-pass settled there (`settled_acc_state`: as if the sensor had
     rested at q0; the library would start it from the mean of the first samples and turn the inclination to
     them at once, which on a recording that starts in motion overrides the given initial state: on TUM-VI's
-    40 s pieces of handheld motion, 6–21° off 1 s in; the gain `library_start: true` keeps the library's
-    start, for comparisons), inside the learned correction of `service.core.gyro_correction` (the gains `gyro_matrix`,
+    40 s pieces of handheld motion, 6–21° off 1 s in; only that low-pass is settled, VQF's bias estimation
+    starts as the library starts it; the gain `library_start: true` keeps the library's start, for
+    comparisons), with the gyro less the bias of each sample when the gains carry a bias observer
+    (`service.core.bias_observer`; `bias_rad_s` is then its starting bias), inside the learned correction of `service.core.gyro_correction` (the gains `gyro_matrix`,
     `gyro_offset_rad_s`, `accel_offset_m_s2`, `output_shift_s`, when given): the first sample emits q0; each
     later chunk goes through one `updateBatch` of M·(ω − b − b₀) and a − a₀ (sample k's rate carries
     t_k−1 → t_k), and each output is
@@ -152,6 +154,10 @@ class VqfStreamer(HoldsBias):
     def __init__(self, q0_wxyz: np.ndarray, gyro_bias_rad_s: np.ndarray | None = None, **gains):
         self._correction, lib = GyroCorrection.split(gains)
         observer, lib = ObserverParams.split(lib)
+        if observer is not None and (self._correction.gyro_matrix is not None
+                                     or self._correction.gyro_offset_rad_s is not None):
+            raise ConfigError("vqf: the bias observer cannot run with a learned gyro_matrix or gyro_offset_rad_s "
+                              "(it would learn the offset into its bias and the filter subtract it twice)")
         self._library_start = lib.pop("library_start", False)
         if not isinstance(self._library_start, bool):
             raise ConfigError(f"vqf: gain library_start must be true or false, got {self._library_start!r}")
