@@ -49,8 +49,12 @@ def _theta_tilt_heading(est: np.ndarray, a: AlignedSequence) -> tuple[float, flo
 
 
 @functools.cache
+def _default_card():
+    return read_card(resolve_model_path("learned-recipe"))
+
+
 def _default_method() -> tuple[str, dict]:
-    return read_card(resolve_model_path("learned-recipe")).classical
+    return _default_card().classical
 
 
 def _default_filter(a: AlignedSequence, gyro_rad_s: np.ndarray) -> tuple[float, float, float]:
@@ -63,7 +67,7 @@ def _default_filter(a: AlignedSequence, gyro_rad_s: np.ndarray) -> tuple[float, 
 
 def _none_vqf(a: AlignedSequence, constant: np.ndarray, observer: ObserverParams | None) -> tuple[float, float, float]:
     """The default's `none` method (`vqf-calibrated`, its card's gains) from `constant`, with `observer` in front."""
-    card = read_card(resolve_model_path("learned-recipe"))
+    card = _default_card()
     method, gains = card.none_classical or card.classical
     if observer is not None:
         gains = {**gains, **observer.gains()}

@@ -22,6 +22,7 @@ rate over [t_k, t_k+1] (Brossard's convention), the catalogue's filters it is sc
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 
 import numpy as np
@@ -117,9 +118,14 @@ def loss_fn(net, g, acc, dt, q, horizons):
     return loss
 
 
+@functools.cache
+def _default_card():
+    return read_card(resolve_model_path("learned-recipe"))
+
+
 def _scores(a: AlignedSequence, gyro: np.ndarray) -> dict[str, tuple[float, ...]]:
     """θ_D (and tilt / heading for plain integration) of `a` with `gyro` in place of its gyro, no bias."""
-    card = read_card(resolve_model_path("learned-recipe"))
+    card = _default_card()
     b = AlignedSequence(a.name, a.t_ns, gyro, a.accel_m_s2, a.quat_gt_wxyz, imu=None)
     cal = Calibration(Protocol.NONE, np.zeros(3), WORLD_UP_NONE.copy(), int(a.t_ns[0]), int(a.t_ns[0]))
     out = {}

@@ -3,7 +3,8 @@ x axis, the one that drives the heading under `none`) better than the mean of th
 training flight out, three ways: x from the other axes' whole-flight biases (least squares on the other
 flights: y and z, z alone, y alone); x against each flight's vibration (20 Hz high-passed accelerometer and
 gyro RMS per axis), its length and its mean absolute rate (correlation over the flights); and x within each
-flight in 20 s windows (the closed-form bias of each window: measured − true rate over 8-sample blocks).
+flight in 20 s windows (the closed-form bias of each window, `imu_profile.whole_recording_bias` of the recipe's
+pieces).
 docs/studies.md, "What the vertical bias could be read from".
 
     PYTHONPATH=. .venv/bin/python benchmarks/vertical_bias_probe.py
@@ -15,27 +16,17 @@ import numpy as np
 from scipy.signal import butter, sosfiltfilt
 
 from service import paths
-from service.core import quaternion as quat
 from service.core.imu_profile import whole_recording_bias
 from training.data import read_split
+from training.filters.recipe import pieces
 from training.networks.windows import load_aligned
 
 WINDOW_S = 20.0
 
 
-def _window_biases(a, seconds: float = WINDOW_S, block: int = 8) -> np.ndarray:
-    """(windows, 3) mrad/s: over each window, (Σ ω·Δt − Σ log(q_gt increments)) / its span, per 8-sample block."""
-    t_s = (a.t_ns - a.t_ns[0]) * 1e-9
-    dt = np.diff(a.t_ns) * 1e-9
-    out = []
-    for start in np.arange(0.0, t_s[-1] - seconds, seconds):
-        i, j = np.searchsorted(t_s, [start, start + seconds])
-        idx = np.arange(i, j - block, block)
-        meas = np.array([(a.gyro_rad_s[k:k + block] * dt[k:k + block, None]).sum(0) for k in idx])
-        true = quat.log_rotvec(quat.multiply(quat.conjugate(a.quat_gt_wxyz[idx]), a.quat_gt_wxyz[idx + block]))
-        span = (a.t_ns[idx[-1] + block] - a.t_ns[idx[0]]) * 1e-9
-        out.append((meas - true).sum(0) / span * 1e3)
-    return np.array(out)
+def _window_biases(a, seconds: float = WINDOW_S) -> np.ndarray:
+    """(windows, 3) mrad/s: the closed-form bias of each consecutive window (the recipe's pieces)."""
+    return np.array([whole_recording_bias(p) for p in pieces(a, seconds)]) * 1e3
 
 
 def main() -> None:

@@ -146,13 +146,13 @@ _COMPILE_LOCK = threading.Lock()  # two job threads may ask at once
 
 def _steps():
     """The compiled loop (numba imported on first use)."""
-    global _COMPILED, _qmul_into
+    global _COMPILED, _turn_into
     if _COMPILED is None:
         with _COMPILE_LOCK:
             if _COMPILED is None:
                 from numba import njit
 
-                _qmul_into = njit(cache=True)(_qmul_into)  # the loop calls it: compiled first, same name
+                _turn_into = njit(cache=True)(_turn_into)  # the loop calls it: compiled first, same name
                 _COMPILED = njit(cache=True)(_steps_python)
     return _COMPILED
 
@@ -164,14 +164,7 @@ def _steps_python(t_ns, gyro, acc, q, b, p, last, sigma_accel, out, out_q):  # p
         if last[1] == 1:
             dt = (t_ns[i] - last[0]) * 1e-9
             wx, wy, wz = gyro[i, 0] - b[0], gyro[i, 1] - b[1], gyro[i, 2] - b[2]
-            vx, vy, vz = wx * dt, wy * dt, wz * dt
-            th = math.sqrt(vx * vx + vy * vy + vz * vz)
-            if th < 1e-12:
-                dw, dx, dy, dz = 1.0, vx / 2, vy / 2, vz / 2
-            else:
-                s = math.sin(th / 2) / th
-                dw, dx, dy, dz = math.cos(th / 2), vx * s, vy * s, vz * s
-            _qmul_into(q, dw, dx, dy, dz)
+            _turn_into(q, wx * dt, wy * dt, wz * dt)
             f = np.eye(6)
             f[0, 1], f[0, 2], f[1, 0], f[1, 2], f[2, 0], f[2, 1] = wz * dt, -wy * dt, -wz * dt, wx * dt, wy * dt, -wx * dt
             for k in range(3):
@@ -191,14 +184,7 @@ def _steps_python(t_ns, gyro, acc, q, b, p, last, sigma_accel, out, out_q):  # p
                 k_gain = p @ h.T @ np.linalg.inv(s_mat)
                 z = np.array([a0 / an - u0, a1 / an - u1, a2 / an - u2])
                 dxs = k_gain @ z
-                e0, e1, e2 = dxs[0], dxs[1], dxs[2]
-                th = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
-                if th < 1e-12:
-                    dw, dx, dy, dz = 1.0, e0 / 2, e1 / 2, e2 / 2
-                else:
-                    s = math.sin(th / 2) / th
-                    dw, dx, dy, dz = math.cos(th / 2), e0 * s, e1 * s, e2 * s
-                _qmul_into(q, dw, dx, dy, dz)
+                _turn_into(q, dxs[0], dxs[1], dxs[2])
                 for k in range(3):
                     b[k] += dxs[3 + k]
                 ikh = np.eye(6) - k_gain @ h
@@ -209,8 +195,14 @@ def _steps_python(t_ns, gyro, acc, q, b, p, last, sigma_accel, out, out_q):  # p
         out_q[i, 0], out_q[i, 1], out_q[i, 2], out_q[i, 3] = q[0], q[1], q[2], q[3]
 
 
-def _qmul_into(q, dw, dx, dy, dz):  # pragma: no cover - compiled
-    """q ← normalize(q ⊗ d), in place."""
+def _turn_into(q, vx, vy, vz):  # pragma: no cover - compiled
+    """q ← normalize(q ⊗ exp(v)), in place, v the rotation vector (vx, vy, vz) in the body frame."""
+    th = math.sqrt(vx * vx + vy * vy + vz * vz)
+    if th < 1e-12:
+        dw, dx, dy, dz = 1.0, vx / 2, vy / 2, vz / 2
+    else:
+        s = math.sin(th / 2) / th
+        dw, dx, dy, dz = math.cos(th / 2), vx * s, vy * s, vz * s
     w = q[0] * dw - q[1] * dx - q[2] * dy - q[3] * dz
     x = q[0] * dx + q[1] * dw + q[2] * dz - q[3] * dy
     y = q[0] * dy - q[1] * dz + q[2] * dw + q[3] * dx

@@ -128,14 +128,14 @@ class VqfStreamer(HoldsBias):
     runs them offline through it too); lag 0, needs accel.
 
     VQF started at q0 by setting its strapdown state `gyrQuat` (quat6D = accQuat ⊗ gyrQuat, accQuat starts
-    at identity) with its accelerometer low-pass settled there (`settled_acc_state`: as if the sensor had
-    rested at q0; the library would start it from the mean of the first samples and turn the inclination to
-    them at once, which on a recording that starts in motion overrides the given initial state: on TUM-VI's
-    40 s pieces of handheld motion, 6–21° off 1 s in; only that low-pass is settled, VQF's bias estimation
-    starts as the library starts it; the gain `library_start: true` keeps the library's start, for
-    comparisons), with the gyro less the bias of each sample when the gains carry a bias observer
-    (`service.core.bias_observer`; `bias_rad_s` is then its starting bias), inside the learned correction of `service.core.gyro_correction` (the gains `gyro_matrix`,
-    `gyro_offset_rad_s`, `accel_offset_m_s2`, `output_shift_s`, when given): the first sample emits q0; each
+    at identity) with its accelerometer low-pass settled there (`settled_acc_state`, as if the sensor had
+    rested at q0; VQF's bias estimation starts as the library starts it). The library would start the
+    low-pass from the mean of the first samples and turn the inclination to them at once, overriding the
+    given state on a recording that starts in motion (TUM-VI's 40 s handheld pieces: 6–21° off 1 s in); the
+    gain `library_start: true` keeps that start, for comparisons. With a bias observer among the gains
+    (`service.core.bias_observer`) the gyro loses the observer's bias of each sample (`bias_rad_s` is then
+    its starting bias). All of it inside the learned correction of `service.core.gyro_correction` (the gains
+    `gyro_matrix`, `gyro_offset_rad_s`, `accel_offset_m_s2`, `output_shift_s`, when given): the first sample emits q0; each
     later chunk goes through one `updateBatch` of M·(ω − b − b₀) and a − a₀ (sample k's rate carries
     t_k−1 → t_k), and each output is
     shifted by τ. VQF integrates every sample over one fixed sampling time Ts: the gain `sample_period_s`
