@@ -180,27 +180,37 @@ def test_orinet_estimate_with_no_rest_runs_the_none_method_and_says_so(tmp_path,
     assert np.max(np.abs(given.quat_wxyz - want)) > 1e-3
 
 
-def test_a_session_runs_the_cards_own_method_with_its_constant(tmp_path, monkeypatch):
-    """Sessions do not switch to the `none` method (a calibration may be uploaded to a session at any time,
-    and it calibrates the card's own method): one created with nothing measured runs the card's own method
-    with the card's constant, pushed in uneven chunks equal to that offline run."""
+def test_a_session_with_nothing_measured_runs_the_none_method_and_one_calibrated_first_its_own(tmp_path, monkeypatch):
+    """A session created with nothing measured runs the card's `none` method with the card's constant,
+    pushed in uneven chunks equal to that offline run (as `orinet estimate --rest none`); one whose
+    calibration comes before its first sample runs the card's own method with that bias."""
     from service.api.runtime.methods import MethodRegistry
     from service.api.runtime.metrics import Metrics
     from service.api.runtime.sessions import SessionStore
     from service.api.settings import Settings
     from service.core.streaming import Emitted, Samples
 
-    _card_dir(tmp_path, {"method": "vqf-calibrated", "gains": {"tauAcc": 3.0}, "reason": "chosen under none"})
+    vqf_gains = {"tauAcc": 3.0}
+    _card_dir(tmp_path, {"method": "vqf-calibrated", "gains": vqf_gains, "reason": "chosen under none"})
     monkeypatch.setenv("ORINET_MODELS_DIR", str(tmp_path))
     store = SessionStore(Settings(), MethodRegistry(), Metrics())
     a = _rec(3, B_IMU, noise=sim.ADIS16448_GYRO_NOISE_DENSITY)
+    chunks = [(0, 1), (1, 11), (11, 700), (700, len(a))]
+    nothing = calibrate(a, Protocol.NONE, 2.0).with_bias(B_IMU)
     s = store.build("orinet:m", a.quat_gt_wxyz[0], None, None)
     np.testing.assert_allclose(s.gyro_bias_rad_s, B_IMU, atol=0)
     got = Emitted.concat([s.streamer.push(Samples(a.t_ns[i:j], a.gyro_rad_s[i:j], a.accel_m_s2[i:j]))
-                          for i, j in [(0, 1), (1, 11), (11, 700), (700, len(a))]]).quat_wxyz
-    own = catalogue.run_offline("sins-tilt", a, 2.0, {"gain_rad_s": 0.05},
-                                calibration=calibrate(a, Protocol.NONE, 2.0).with_bias(B_IMU))
+                          for i, j in chunks]).quat_wxyz
+    want = catalogue.run_offline("vqf-calibrated", a, 2.0, vqf_gains, calibration=nothing)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    assert s.streamer.running_method == "vqf-calibrated"
+    first = store.build("orinet:m", a.quat_gt_wxyz[0], None, None)
+    first.streamer.set_bias(B_IMU)  # a calibration upload before the first sample
+    got = Emitted.concat([first.streamer.push(Samples(a.t_ns[i:j], a.gyro_rad_s[i:j], a.accel_m_s2[i:j]))
+                          for i, j in chunks]).quat_wxyz
+    own = catalogue.run_offline("sins-tilt", a, 2.0, {"gain_rad_s": 0.05}, calibration=nothing)
     np.testing.assert_allclose(got, own, rtol=0, atol=1e-4)
+    assert np.max(np.abs(got - want)) > 1e-3
 
 
 def test_export_none_only_writes_the_block_into_an_existing_card_and_nothing_else(tmp_path, capsys):

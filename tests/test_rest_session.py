@@ -64,7 +64,7 @@ def _stream_session(srv, http, method: str, aligned, cal) -> np.ndarray:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("method", ["madgwick-calibrated", "sins-tilt", "fusion-calibrated", "orinet:tilt-accel",
-                                    "orinet:tilt-recipe"])
+                                    "orinet:tilt-recipe", "orinet:learned-recipe"])
 def test_live_session_from_the_rest_equals_offline_rest(flight, method):
     seq, aligned = flight
     cal = calibrate(aligned, "rest", 2.0)

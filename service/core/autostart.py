@@ -208,6 +208,9 @@ class AutoStart:
                     f"accel std {a_std:.2f} m/s²; a rest has < {REST_MAX_GYRO_STD_RAD_S} and < "
                     f"{REST_MAX_ACCEL_STD_M_S2}): the bias taken there may be wrong")
         inner = self._factory(q0, bias, self.method_name)
+        note = getattr(inner, "note_measured", None)  # a card's own method or its `none` method (`core.no_rest`)
+        if note is not None and (self._bias_given or self._calibrate):
+            note()
         if up is not None:
             inner.set_world_up(up)
         self.inner = inner

@@ -202,6 +202,11 @@ class UpTurned:
     def bias_rad_s(self) -> np.ndarray:
         return self._inner.bias_rad_s
 
+    @property
+    def runs_inline(self) -> bool:
+        """The filter's own (`runtime.worker.Target.inline`)."""
+        return bool(getattr(self._inner, "runs_inline", False))
+
     def set_bias(self, gyro_bias_rad_s: np.ndarray) -> None:
         self._inner.set_bias(gyro_bias_rad_s)
 

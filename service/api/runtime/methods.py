@@ -20,6 +20,7 @@ from service.core import catalogue
 from service.core import models as model_store
 from service.core.engine import Engine
 from service.core.gates import Gate
+from service.core.no_rest import NoRestStart
 from service.core.streaming import Streamer
 from service.errors import ConfigError, ModelError
 
@@ -171,8 +172,11 @@ class MethodRegistry:
     # ---- streamers ----
 
     def make_streamer(
-        self, resolved: ResolvedMethod, q0_wxyz: np.ndarray, gyro_bias_rad_s: np.ndarray, gate: Gate | None
+        self, resolved: ResolvedMethod, q0_wxyz: np.ndarray, gyro_bias_rad_s: np.ndarray, gate: Gate | None,
+        nothing_measured: bool = False,
     ) -> Streamer:
+        """The session's estimator. `nothing_measured` (no bias given, no rest to take one from): a card
+        with a `none` method gets both, chosen at the first sample or calibration (`core.no_rest`)."""
         if not resolved.is_network:
             if gate is not None:
                 raise ConfigError(f"gate applies to the orinet methods only, not to {resolved.name!r}")
@@ -182,7 +186,13 @@ class MethodRegistry:
             if gate is not None:
                 raise ConfigError(f"gate applies to network models only; {resolved.name!r} is the classical "
                                   f"method {classical[0]!r}")
-            return catalogue.make_streamer(classical[0], q0_wxyz, gyro_bias_rad_s, **classical[1])
+            own = catalogue.make_streamer(classical[0], q0_wxyz, gyro_bias_rad_s, **classical[1])
+            card = self.card_of(resolved.model_name)
+            other = None if card is None or not nothing_measured else card.none_classical
+            if other is None:
+                return own
+            none_method = catalogue.make_streamer(other[0], q0_wxyz, gyro_bias_rad_s, **other[1])
+            return NoRestStart(own, none_method, classical[0], other[0])
         return self.engine(resolved.model_name, gate).open(q0_wxyz, gyro_bias_rad_s)
 
     @staticmethod

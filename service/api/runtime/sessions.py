@@ -131,9 +131,10 @@ def _resolved(registry: MethodRegistry, name: str, asked: ResolvedMethod) -> Res
 
 
 def _make_chosen(registry: MethodRegistry, chosen: ResolvedMethod, q0: np.ndarray, bias: np.ndarray,
-                 gate: Gate | None) -> Streamer:
-    """The start's streamer; a gate asked for the model does not go to a generic filter chosen instead."""
-    return registry.make_streamer(chosen, q0, bias, gate if chosen.is_network else None)
+                 gate: Gate | None, unmeasured: bool = False) -> Streamer:
+    """The start's streamer; a gate asked for the model does not go to a generic filter chosen instead.
+    `unmeasured`: the session was created with no bias and no rest (`MethodRegistry.make_streamer`)."""
+    return registry.make_streamer(chosen, q0, bias, gate if chosen.is_network else None, unmeasured)
 
 
 # The shortest stretch the IMU check is made on: a flush before `AUTO_CHECK_SECONDS` starts from what was
@@ -198,8 +199,11 @@ class SessionStore:
         bias = np.zeros(3) if gyro_bias_rad_s is None else np.asarray(gyro_bias_rad_s, dtype=float)
         if gyro_bias_rad_s is None and resolved.model_name:  # no bias given: the model's IMU bias, if it knows one
             bias = self._no_rest_bias(resolved)
+        # nothing measured (no bias given, no rest to take one from): a card's `none` method may run (`core.no_rest`)
+        unmeasured = gyro_bias_rad_s is None and auto_calibrate_s is None
         # built at once even when the start is not known: checks the method and gate, gives lag and accel
-        streamer = self._registry.make_streamer(resolved, np.array([1.0, 0.0, 0.0, 0.0]) if q0 is None else q0, bias, gate)
+        streamer = self._registry.make_streamer(resolved, np.array([1.0, 0.0, 0.0, 0.0]) if q0 is None else q0, bias,
+                                                gate, unmeasured)
         card = self._registry.card_of(resolved.model_name) if resolved.is_network else None
         # `auto` with a model: the start decides between it and a generic filter (`_chooser`); an explicit
         # model with a rest: the start's rest bias is checked against its IMU (a warning, the model runs)
@@ -210,7 +214,7 @@ class SessionStore:
             registry = self._registry
             seconds = auto_calibrate_s or (AUTO_CHECK_SECONDS if auto and choose is not None else LEVEL_SECONDS)
             streamer = AutoStart(
-                lambda q, b, name: _make_chosen(registry, _resolved(registry, name, resolved), q, b, gate),
+                lambda q, b, name: _make_chosen(registry, _resolved(registry, name, resolved), q, b, gate, unmeasured),
                 q0_wxyz=q0, seconds=seconds, calibrate=auto_calibrate_s is not None,
                 rest=method_calibration(resolved.name, card), gyro_bias_rad_s=bias,
                 inner_needs_accel=bool(streamer.needs_accel), lag_samples=int(streamer.lag_samples),

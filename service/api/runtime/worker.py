@@ -64,8 +64,8 @@ class RoundAbandoned(SessionError):
 class Target:
     """What the worker needs of a session: its streamer and the batching key (the model, or None).
 
-    `inline`: a light classical streamer (`runs_inline`: sins, sins-tilt, the learned filter; a few µs a
-    sample of plain Python) whose small pushes the connection runs on the event loop instead of handing
+    `inline`: a light classical streamer (`runs_inline`: sins, sins-tilt, the learned filter, VQF; a few µs a
+    sample) whose small pushes the connection runs on the event loop instead of handing
     them to this thread (`Settings.inline_push_samples`; the hop costs more than the push). `lock`:
     held around every call into the streamer from any thread (the worker's ops, an inline push, a
     snapshot), so a calibration job's `set_bias` or a save never interleaves with a push."""

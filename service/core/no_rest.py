@@ -1,0 +1,104 @@
+"""A model session that may have nothing measured: the card's own method, or its `none` method.
+
+A model card can name what runs when nothing is measured (`classical.none`, `ModelCard.none_classical`:
+the recipe's choice under the `none` protocol, e.g. VQF from the IMU's learned constant bias) beside its
+own method (what runs with a bias from a rest or from the benchmark's window). A session created with no
+bias and no rest to calibrate from cannot know which it will be: a calibration may still be uploaded
+before the stream starts. `NoRestStart` holds both, started at the same state with the card's constant,
+and decides at the first event:
+
+- a calibration (`set_bias`, `set_world_up`) before the first sample: the card's own method runs, as if
+  the session had been created with that bias;
+- the first sample (or a flush) with nothing measured: the `none` method runs, as `orinet estimate
+  --rest none` and `orinet evaluate --calibration none` run the card; a calibration uploaded later
+  calibrates the `none` method (`set_bias`; a world up is refused after the first sample, as every
+  method refuses it).
+
+Both streamers stay in the object (the one not chosen never advances), so a snapshot restores either
+without a rebuild hook. Stream = offline: once chosen, every call goes to the chosen streamer unchanged.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from service.core.streaming import Emitted, Samples, Streamer, validate_bias, validate_world_up
+from service.errors import ConfigError
+
+OWN = "own"
+NONE = "none"
+
+
+class NoRestStart:
+    """The card's method (`own`) or its `none` method (`none_method`), chosen at the first event.
+
+    `own_name` / `none_name`: what each runs (for `running_method`). Both must lag alike (they are
+    classical streamers: lag 0); accel is needed when either needs it."""
+
+    def __init__(self, own: Streamer, none_method: Streamer, own_name: str, none_name: str):
+        if int(own.lag_samples) != int(none_method.lag_samples):
+            raise ConfigError(f"a card's none method ({none_name}, lag {none_method.lag_samples}) must lag as its own "
+                              f"method ({own_name}, lag {own.lag_samples})")
+        self.own = own
+        self.none_method = none_method
+        self.own_name = own_name
+        self.none_name = none_name
+        self.chosen: str | None = None
+        self.lag_samples = int(own.lag_samples)
+
+    # ---- the choice ----
+
+    @property
+    def needs_accel(self) -> bool:
+        if self.chosen is not None:
+            return bool(self._running().needs_accel)
+        return bool(self.own.needs_accel or self.none_method.needs_accel)
+
+    @property
+    def runs_inline(self) -> bool:
+        """Light enough for the service's event loop (`runtime.worker.Target.inline`) whichever runs."""
+        return bool(getattr(self.own, "runs_inline", False) and getattr(self.none_method, "runs_inline", False))
+
+    @property
+    def running_method(self) -> str | None:
+        """The method that runs (None before the first sample or calibration)."""
+        return None if self.chosen is None else self.own_name if self.chosen == OWN else self.none_name
+
+    def _running(self) -> Streamer:
+        return self.own if self.chosen == OWN else self.none_method
+
+    def _choose(self, measured: bool) -> Streamer:
+        if self.chosen is None:
+            self.chosen = OWN if measured else NONE
+        return self._running()
+
+    def note_measured(self) -> None:
+        """A bias was measured before the start (an `AutoStart` that took one while buffering): the card's
+        own method runs. After the choice it changes nothing."""
+        self._choose(True)
+
+    # ---- the Streamer protocol ----
+
+    @property
+    def bias_rad_s(self) -> np.ndarray:
+        return np.asarray((self.own if self.chosen is None else self._running()).bias_rad_s, dtype=float)
+
+    def set_bias(self, gyro_bias_rad_s: np.ndarray) -> None:
+        validate_bias(gyro_bias_rad_s)
+        self._choose(True).set_bias(gyro_bias_rad_s)
+
+    def set_world_up(self, up: np.ndarray) -> None:
+        s = self._choose(True) if self.chosen is None else self._running()
+        if not hasattr(s, "set_world_up"):  # the none method takes no up (it is past its first sample)
+            validate_world_up(up, started=True)
+            return
+        s.set_world_up(up)
+
+    def push(self, samples: Samples) -> Emitted:
+        return self._choose(False).push(samples)
+
+    def flush(self) -> Emitted:
+        return self._choose(False).flush()
+
+
+__all__ = ["NONE", "OWN", "NoRestStart"]

@@ -1,0 +1,143 @@
+"""A session with nothing measured runs what its model's card runs then (`core.no_rest.NoRestStart`).
+
+The default card names a `none` method (`classical.none`: VQF from the IMU's learned constant) beside its
+own (the learned filter). A session created with no bias and no rest holds both and decides at the first
+event: a calibration before the first sample runs the card's own method; the first sample with nothing
+measured runs the `none` method, exactly as `orinet evaluate --calibration none` runs the card.
+"""
+
+from __future__ import annotations
+
+import httpx
+import numpy as np
+import pytest
+
+from service.api.runtime import snapshot
+from service.api.runtime.methods import MethodRegistry
+from service.api.settings import Settings
+from service.client import Client, Quaternions
+from service.core import catalogue
+from service.core import quaternion as quat
+from service.core.alignment import align_sequence
+from service.core.no_rest import NoRestStart
+from service.core.streaming import Emitted, Samples
+from service.errors import SessionError
+from service.formats.euroc import load_sequence
+from service.workflows import evaluation
+from tests.server import running_server
+
+DEFAULT = "orinet:learned-recipe"
+Q0 = np.array([0.9, 0.1, -0.2, 0.3]) / np.linalg.norm([0.9, 0.1, -0.2, 0.3])
+
+
+def _samples(n: int = 600, k0: int = 0) -> Samples:
+    """A slow turn about a tilted axis at 200 Hz, the accelerometer reading the up of the start."""
+    k = np.arange(k0, k0 + n)
+    g = np.c_[0.1 * np.sin(k * 0.01), np.full(n, 0.05), -0.02 * np.cos(k * 0.003)]
+    a = np.tile(quat.rotate(quat.conjugate(Q0), np.array([0.0, 0.0, 9.81])), (n, 1)) + 0.01 * np.sin(k)[:, None]
+    return Samples(1_000_000_000 + k.astype(np.int64) * 5_000_000, g, a)
+
+
+def _cut(s: Samples, i: int, j: int) -> Samples:
+    return Samples(s.t_ns[i:j], s.gyro_rad_s[i:j], s.accel_m_s2[i:j])
+
+
+@pytest.fixture(scope="module")
+def default():
+    reg = MethodRegistry()
+    resolved = reg.resolve(DEFAULT)
+    card = reg.card_of(resolved.model_name)
+    assert card.none_classical is not None and card.none_classical[0] != card.classical[0]
+    return reg, resolved, card
+
+
+def _wrapper(default) -> NoRestStart:
+    reg, resolved, card = default
+    s = reg.make_streamer(resolved, Q0, card.no_rest_bias_rad_s, None, nothing_measured=True)
+    assert isinstance(s, NoRestStart)
+    return s
+
+
+def _plain(method_gains, bias) -> object:
+    return catalogue.make_streamer(method_gains[0], Q0, bias, **method_gains[1])
+
+
+def _same(a: Emitted, b: Emitted) -> None:
+    np.testing.assert_array_equal(a.t_ns, b.t_ns)
+    np.testing.assert_array_equal(a.quat_wxyz, b.quat_wxyz)
+
+
+def test_nothing_measured_runs_the_cards_none_method_with_its_constant_to_the_bit(default):
+    _, _, card = default
+    s, x = _wrapper(default), _samples()
+    assert s.running_method is None
+    got = Emitted.concat([s.push(_cut(x, 0, 7)), s.push(_cut(x, 7, 600)), s.flush()])
+    assert s.running_method == card.none_classical[0] == "vqf-calibrated"
+    ref = _plain(card.none_classical, card.no_rest_bias_rad_s)
+    _same(got, Emitted.concat([ref.push(x), ref.flush()]))
+    own = _plain(card.classical, card.no_rest_bias_rad_s)
+    assert not np.array_equal(own.push(x).quat_wxyz, got.quat_wxyz)  # the two methods do differ here
+
+
+def test_a_calibration_before_the_first_sample_runs_the_cards_own_method(default):
+    _, _, card = default
+    s, x, bias = _wrapper(default), _samples(), np.array([0.002, -0.001, 0.003])
+    s.set_bias(bias)
+    assert s.running_method == card.classical[0] == "sins-tilt"
+    np.testing.assert_array_equal(s.bias_rad_s, bias)
+    ref = _plain(card.classical, card.no_rest_bias_rad_s)
+    ref.set_bias(bias)
+    _same(s.push(x), ref.push(x))
+
+
+def test_a_calibration_after_the_first_sample_calibrates_the_none_method(default):
+    _, _, card = default
+    s, x, bias = _wrapper(default), _samples(), np.array([0.002, -0.001, 0.003])
+    ref = _plain(card.none_classical, card.no_rest_bias_rad_s)
+    _same(s.push(_cut(x, 0, 300)), ref.push(_cut(x, 0, 300)))
+    s.set_bias(bias)
+    ref.set_bias(bias)
+    assert s.running_method == "vqf-calibrated"
+    _same(s.push(_cut(x, 300, 600)), ref.push(_cut(x, 300, 600)))
+    with pytest.raises(SessionError, match="before the first sample"):
+        s.set_world_up([0.0, 0.0, 1.0])
+
+
+def test_the_wrapper_restores_from_a_snapshot_mid_stream_to_the_bit(default):
+    x = _samples()
+    whole = _wrapper(default)
+    ref = whole.push(x)
+    s = _wrapper(default)
+    head = s.push(_cut(x, 0, 250))
+    state, replay = snapshot.encode_state(s)
+    assert not replay
+    text = snapshot.dumps({"version": snapshot.VERSION, "s": state})
+    back = snapshot.overlay(_wrapper(default), snapshot.loads(text)["s"])
+    assert back.running_method == "vqf-calibrated"
+    _same(Emitted.concat([head, back.push(_cut(x, 250, 600))]), ref)
+
+
+def test_without_a_none_method_or_with_a_bias_nothing_is_wrapped(default):
+    reg, resolved, card = default
+    assert not isinstance(reg.make_streamer(resolved, Q0, card.no_rest_bias_rad_s, None), NoRestStart)
+    plain = reg.resolve("sins-tilt")
+    assert not isinstance(reg.make_streamer(plain, Q0, np.zeros(3), None, nothing_measured=True), NoRestStart)
+
+
+@pytest.mark.slow
+def test_a_live_session_with_nothing_measured_equals_offline_none(euroc_root):
+    """V1_01_easy (a test flight; nothing is chosen here) through a real uvicorn, created at the
+    ground-truth first state with no bias and no calibration: its θ_D equals `orinet evaluate
+    --calibration none` of the default within 0.01°."""
+    seq = load_sequence(euroc_root / "V1_01_easy")
+    aligned = align_sequence(seq)
+    offline = evaluation.evaluate([seq], [DEFAULT], 2.0, calibration="none").row("V1_01_easy", DEFAULT)
+    with running_server(Settings(max_samples_per_frame=500)) as srv, httpx.Client(base_url=srv.url, timeout=30) as http:
+        r = http.post("/sessions", json={"initial_quaternion": aligned.quat_gt_wxyz[0].tolist(), "method": DEFAULT})
+        assert r.status_code == 201, r.text
+        sid = r.json()["session_id"]
+        with Client(srv.url) as client, client.stream(sid, frame_samples=500) as stream:
+            got = Quaternions.concat([stream.send(aligned.t_ns, aligned.gyro_rad_s, aligned.accel_m_s2), stream.flush()])
+    theta = float(np.mean(quat.distance_deg(got.quat_wxyz, aligned.quat_gt_wxyz)))
+    print(f"live {theta:.6f}°, offline none {offline['theta_d_mean_deg']:.6f}°")
+    assert abs(theta - offline["theta_d_mean_deg"]) <= 0.01, (theta, offline["theta_d_mean_deg"])
