@@ -14,7 +14,8 @@ knee: for each level, that many sessions stream 200 Hz EuRoC samples in frames o
 sessions of the earlier levels are still in the table when the next level starts, finished: a finished
 session must not count against `max_sessions` (else new sessions get 503). Latency as in
 load_ws (due time of the frame → quaternion received, minus the (N−1)-sample lag); the first second of
-each session is left out. Every level checks every t_ns back once, in order; --verify-sessions of them
+each session is left out (`--no-bias`: sessions created with nothing measured, which run a model card's
+`none` method). Every level checks every t_ns back once, in order; --verify-sessions of them
 are also compared with an offline run of the same samples. Writes a markdown table (stdout, and --md)
 and a plot (--plot: p50 and p99 against sessions, log scale).
 
@@ -86,18 +87,21 @@ def _latencies(results: list[load_ws.SessionResult], rate_hz: float) -> np.ndarr
 GOLDEN = 0.6180339887498949
 
 
-def plans_for(n: int, seconds: float, method: str, rate_hz: float, offset0: int = 0, in_step: bool = False):
+def plans_for(n: int, seconds: float, method: str, rate_hz: float, offset0: int = 0, in_step: bool = False,
+              no_bias: bool = False):
     """n real-time sessions, frames of 10; unless `in_step`, each starts at its own phase of the frame period
-    (golden-ratio spread: independent sensors are not in step; in step, every frame of a period arrives at once)."""
+    (golden-ratio spread: independent sensors are not in step; in step, every frame of a period arrives at once).
+    `no_bias`: created with nothing measured (a model card's `none` method runs)."""
     period = 10 / rate_hz
+    extra = {"gyro_bias": None} if no_bias else {}
     return [load_ws.SessionPlan(method, round(seconds * rate_hz), 10, rate_hz, 0, offset=(offset0 + i * 1009) % 20_000,
-                                phase_s=0.0 if in_step else (i * GOLDEN % 1.0) * period)
+                                phase_s=0.0 if in_step else (i * GOLDEN % 1.0) * period, **extra)
             for i in range(n)]
 
 
 async def _sessions(base: str, n: int, seconds: float, method: str, rate_hz: float, offset0: int = 0,
-                    extra=None, in_step: bool = False) -> list[load_ws.SessionResult]:
-    plans = plans_for(n, seconds, method, rate_hz, offset0, in_step)
+                    extra=None, in_step: bool = False, no_bias: bool = False) -> list[load_ws.SessionResult]:
+    plans = plans_for(n, seconds, method, rate_hz, offset0, in_step, no_bias)
     start = asyncio.Event()
     ready: list = []
     n_extra = len(extra) if extra else 0
@@ -169,7 +173,7 @@ def knee(a) -> int:
             try:
                 with LoopSampler(proc.pid) as loop:
                     results = load_ws.run_client(_sessions(base, n, a.seconds, method, a.rate_hz, offset0=n,
-                                                           in_step=a.in_step))
+                                                           in_step=a.in_step, no_bias=a.no_bias))
             except Exception as exc:  # noqa: BLE001 - a level far past the knee: recorded, and the run ends
                 rows.append({"sessions": n, "p50_ms": math.nan, "p99_ms": math.nan, "max_ms": math.nan, "samples_back": 0,
                              "samples_sent": 0, "in_order": False, "verified": 0, "server_cpu": math.nan,
@@ -422,6 +426,8 @@ def main(argv: list[str] | None = None) -> int:
     k.add_argument("--rate-hz", type=float, default=200.0)
     k.add_argument("--in-step", action="store_true", help="every session's frames at the same instant (the old load_ws schedule)")
     k.add_argument("--verify-sessions", type=int, default=3, help="sessions per level compared with an offline run")
+    k.add_argument("--no-bias", action="store_true",
+                   help="sessions created with nothing measured (no gyro_bias: a model card's `none` method runs)")
     k.add_argument("--md", type=Path)
     k.add_argument("--plot", type=Path)
     k.add_argument("--json", type=Path)

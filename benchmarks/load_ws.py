@@ -140,7 +140,8 @@ class SessionPlan:
     bad_frames: int = 0
     offset: int = 0  # where in the recording this session starts
     q0: tuple[float, ...] = tuple(Q0)
-    gyro_bias: tuple[float, float, float] = (-0.002229, 0.020700, 0.076350)  # about V1_01_easy's bias, rad/s
+    # about V1_01_easy's bias, rad/s; None: the session is created with nothing measured (no `gyro_bias`)
+    gyro_bias: tuple[float, float, float] | None = (-0.002229, 0.020700, 0.076350)
     phase_s: float = 0.0  # where in the frame period this session's schedule starts (0: every session in step)
 
 
@@ -205,8 +206,10 @@ async def run_session(base_url: str, plan: SessionPlan, start: asyncio.Event, re
     res = SessionResult(plan)
     headers = {"Authorization": f"Bearer {token}"} if token else {}
     async with httpx.AsyncClient(base_url=base_url, timeout=30, headers=headers) as http:
-        r = await http.post("/sessions", json={"initial_quaternion": list(plan.q0), "method": plan.method,
-                                               "gyro_bias": list(plan.gyro_bias)})
+        body = {"initial_quaternion": list(plan.q0), "method": plan.method}
+        if plan.gyro_bias is not None:
+            body["gyro_bias"] = list(plan.gyro_bias)
+        r = await http.post("/sessions", json=body)
         if r.status_code != 201:
             res.problems.append(f"POST /sessions → {r.status_code} {r.text[:200]}")
             ready.append(res)
@@ -349,19 +352,22 @@ def classical_reference(plan: SessionPlan, stream: ImuStream) -> Emitted:
     from service.core.catalogue import make_streamer, tuned_gains
 
     params = tuned_gains(plan.method)
-    st = make_streamer(plan.method, np.array(plan.q0), np.array(plan.gyro_bias), **params)
+    st = make_streamer(plan.method, np.array(plan.q0), np.array(plan.gyro_bias or (0.0, 0.0, 0.0)), **params)
     return Emitted.concat([st.push(stream.samples(st.needs_accel)), st.flush()])
 
 
-def engine_reference(model) -> Reference:
-    """Offline reference of a network method: `engine.Engine(model).run` over the same samples."""
+def engine_reference(model, no_rest_bias: np.ndarray | None = None) -> Reference:
+    """Offline reference of a network method: `engine.Engine(model).run` over the same samples (a plan with
+    no bias: `no_rest_bias`, the card's constant a session created without one gets, else 0)."""
     from service.core.engine import Engine
 
     eng = Engine(model)
+    constant = np.zeros(3) if no_rest_bias is None else np.asarray(no_rest_bias, dtype=float)
 
     def ref(plan: SessionPlan, stream: ImuStream) -> Emitted:
         q0 = np.array(plan.q0) / np.linalg.norm(plan.q0)
-        return eng.run([q0], [stream.samples(model.needs_accel)], [np.array(plan.gyro_bias)])[0]
+        bias = constant if plan.gyro_bias is None else np.array(plan.gyro_bias)
+        return eng.run([q0], [stream.samples(model.needs_accel)], [bias])[0]
 
     return ref
 
@@ -378,14 +384,18 @@ def default_reference(method: str) -> Reference | None:
 
         registry = MethodRegistry()
         resolved = registry.resolve(method)
+        card = registry.card_of(resolved.model_name)
+        constant = np.zeros(3) if card is None or card.no_rest_bias_rad_s is None else card.no_rest_bias_rad_s
         if registry.classical_of(resolved.model_name) is not None:  # a classical card (the learned default)
 
             def ref(plan: SessionPlan, stream: ImuStream) -> Emitted:
-                st = registry.make_streamer(resolved, np.array(plan.q0), np.array(plan.gyro_bias), None)
+                # nothing measured: the card's constant, and its `none` method (as the session runs it)
+                bias = constant if plan.gyro_bias is None else np.array(plan.gyro_bias)
+                st = registry.make_streamer(resolved, np.array(plan.q0), bias, None, plan.gyro_bias is None)
                 return Emitted.concat([st.push(stream.samples(st.needs_accel)), st.flush()])
 
             return ref
-        return engine_reference(load_model(resolved.model_name))
+        return engine_reference(load_model(resolved.model_name), constant)
     return None
 
 

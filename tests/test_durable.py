@@ -54,7 +54,9 @@ def _specs():
         yield pytest.param({"method": "orinet", "initial_quaternion": Q0, "gyro_bias_rad_s": BIAS, "gate": None},
                            id="orinet")
         yield pytest.param({"method": "orinet", "initial_quaternion": None, "gyro_bias_rad_s": None, "gate": None},
-                           id="orinet-autostart")
+                           id="orinet-autostart")  # nothing measured: its card's none method (core.no_rest)
+        yield pytest.param({"method": "orinet", "initial_quaternion": Q0, "gyro_bias_rad_s": None, "gate": None},
+                           id="orinet-nothing-measured")
 
 
 @pytest.mark.parametrize("spec", list(_specs()))

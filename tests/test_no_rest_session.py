@@ -117,6 +117,51 @@ def test_the_wrapper_restores_from_a_snapshot_mid_stream_to_the_bit(default):
     _same(Emitted.concat([head, back.push(_cut(x, 250, 600))]), ref)
 
 
+def test_a_call_the_streamers_refuse_chooses_nothing(default):
+    s, x = _wrapper(default), _samples()
+    with pytest.raises(SessionError):
+        s.set_world_up([0.0, 0.0, 0.0])
+    with pytest.raises(SessionError):
+        s.set_bias([np.nan, 0.0, 0.0])
+    with pytest.raises(SessionError):
+        s.push(Samples(x.t_ns[::-1].copy(), x.gyro_rad_s, x.accel_m_s2))  # t_ns decreasing
+    assert s.chosen is None
+    s.set_bias([0.001, 0.0, 0.0])
+    assert s.running_method == "sins-tilt"
+
+
+def test_a_session_stored_before_the_wrapper_is_restored_as_it_ran(default, tmp_path):
+    """A session with nothing measured stored by a version that ran the card's own method (its state that
+    method's, not a `NoRestStart`'s) is restored into that method and goes on to the bit."""
+    from benchmarks.session_table import Q0 as TABLE_Q0
+    from benchmarks.session_table import push_frame, session_table
+    from service.api.runtime.store import SqliteStore
+    from service.api.runtime.worker import Target
+
+    x = _samples()
+    frames = [_cut(x, a, a + 50) for a in range(0, 600, 50)]
+    spec = {"method": DEFAULT, "initial_quaternion": TABLE_Q0, "gyro_bias_rad_s": None, "gate": None}
+    store = SqliteStore(tmp_path / "state.sqlite")
+    table = session_table(store)
+    s = table.create(**spec)
+    assert isinstance(s.streamer, NoRestStart)
+    s.streamer = s.streamer.own  # what the earlier version built for this spec
+    s.target = Target(s.streamer, None)
+    whole = []
+    for f in frames[:5]:
+        out, op = push_frame(s, f)
+        whole.append(out)
+        table.durable.save(s, [], op)
+    sid = s.session_id
+    ref = s.streamer
+    store.close()
+    again = session_table(SqliteStore(tmp_path / "state.sqlite"))
+    back = again.get(sid)
+    assert type(back.streamer) is type(ref) and not isinstance(back.streamer, NoRestStart)
+    for f in frames[5:]:
+        _same(push_frame(back, f)[0], ref.push(f))
+
+
 def test_without_a_none_method_or_with_a_bias_nothing_is_wrapped(default):
     reg, resolved, card = default
     assert not isinstance(reg.make_streamer(resolved, Q0, card.no_rest_bias_rad_s, None), NoRestStart)
@@ -141,3 +186,47 @@ def test_a_live_session_with_nothing_measured_equals_offline_none(euroc_root):
     theta = float(np.mean(quat.distance_deg(got.quat_wxyz, aligned.quat_gt_wxyz)))
     print(f"live {theta:.6f}°, offline none {offline['theta_d_mean_deg']:.6f}°")
     assert abs(theta - offline["theta_d_mean_deg"]) <= 0.01, (theta, offline["theta_d_mean_deg"])
+
+
+def _calibrate(http, sid: str, gyro_rad_s: np.ndarray) -> dict:
+    import time
+
+    rest = [{"t_ns": 1_000_000 * k, "gyro": [float(v) for v in gyro_rad_s], "accel": [0.0, 0.0, 9.81]}
+            for k in range(0, 400, 5)]
+    r = http.post(f"/sessions/{sid}/calibration", json={"samples": rest})
+    assert r.status_code == 202, r.text
+    deadline = time.monotonic() + 30
+    while (job := http.get(r.json()["status_url"]).json())["status"] in ("queued", "running"):
+        assert time.monotonic() < deadline, job
+        time.sleep(0.05)
+    assert job["status"] == "done", job
+    return job["result"]
+
+
+def test_over_a_socket_the_first_event_decides_and_says_so(default):
+    """A real uvicorn: a session calibrated before its first sample runs the card's own method with the
+    card's rest-to-flight offset; one that streamed first runs the `none` method, and a calibration after
+    that gives it the rest's bias without that offset; `running_method` says which."""
+    _, _, card = default
+    x, rest_gyro = _samples(200), np.array([0.001, -0.002, 0.003])
+    offset = card.rest_bias_offset_rad_s
+    assert offset is not None and np.any(offset != 0)
+    with running_server(Settings()) as srv, httpx.Client(base_url=srv.url, timeout=30) as http:
+        sids = []
+        for _ in range(2):
+            r = http.post("/sessions", json={"initial_quaternion": Q0.tolist(), "method": DEFAULT})
+            assert r.status_code == 201, r.text
+            sids.append(r.json()["session_id"])
+            assert http.get(f"/sessions/{sids[-1]}").json()["running_method"] is None
+        first, late = sids
+        got = _calibrate(http, first, rest_gyro)
+        np.testing.assert_allclose(got["gyro_bias"], rest_gyro + offset, rtol=0, atol=1e-12)
+        with Client(srv.url) as client:
+            for sid in (first, late):
+                with client.stream(sid, frame_samples=50) as stream:
+                    stream.send(x.t_ns, x.gyro_rad_s, x.accel_m_s2)
+        assert http.get(f"/sessions/{first}").json()["running_method"] == "sins-tilt"
+        assert http.get(f"/sessions/{late}").json()["running_method"] == "vqf-calibrated"
+        got = _calibrate(http, late, rest_gyro)
+        np.testing.assert_allclose(got["gyro_bias"], rest_gyro, rtol=0, atol=1e-12)
+        assert http.get(f"/sessions/{late}").json()["running_method"] == "vqf-calibrated"

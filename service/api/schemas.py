@@ -156,6 +156,11 @@ class SessionResponse(BaseModel):
     resolved_method: str | None = Field(
         None, description="the method that runs: for `auto`, null until the start chose (the model, or a "
         "generic filter for another IMU, with the reason in warnings)")
+    running_method: str | None = Field(
+        None, description="a model session created with nothing measured (no gyro_bias, no auto_calibrate) whose "
+        "card names a method for that case: the catalogue method it runs, chosen at its first event (the card's "
+        "own method when a calibration came before the first sample, else the card's `none` method); null "
+        "before that choice and for every other session")
     gate: str | None = Field(description="the gate in use (orinet methods), else null")
     window_size: int
     created_at: datetime

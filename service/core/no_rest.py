@@ -7,12 +7,16 @@ bias and no rest to calibrate from cannot know which it will be: a calibration m
 before the stream starts. `NoRestStart` holds both, started at the same state with the card's constant,
 and decides at the first event:
 
-- a calibration (`set_bias`, `set_world_up`) before the first sample: the card's own method runs, as if
-  the session had been created with that bias;
+- a calibration (`set_bias`, `set_world_up`) before the first sample (for a session that buffers its
+  start, `AutoStart`: before that start): the card's own method runs, as if the session had been created
+  with that bias;
 - the first sample (or a flush) with nothing measured: the `none` method runs, as `orinet estimate
   --rest none` and `orinet evaluate --calibration none` run the card; a calibration uploaded later
-  calibrates the `none` method (`set_bias`; a world up is refused after the first sample, as every
-  method refuses it).
+  calibrates the `none` method (`set_bias`, without the own method's learned rest-to-flight offset; a
+  world up is refused after the first sample, as every method refuses it).
+
+A call the streamers refuse (a bad bias, up or sample) chooses nothing. A session stored by a version
+without this class (its state the own method's) is restored as the own method (`runtime.durable`).
 
 Both streamers stay in the object (the one not chosen never advances), so a snapshot restores either
 without a rebuild hook. Stream = offline: once chosen, every call goes to the chosen streamer unchanged.
@@ -84,21 +88,34 @@ class NoRestStart:
         return np.asarray((self.own if self.chosen is None else self._running()).bias_rad_s, dtype=float)
 
     def set_bias(self, gyro_bias_rad_s: np.ndarray) -> None:
-        validate_bias(gyro_bias_rad_s)
+        validate_bias(gyro_bias_rad_s)  # a refused bias chooses nothing
         self._choose(True).set_bias(gyro_bias_rad_s)
 
     def set_world_up(self, up: np.ndarray) -> None:
+        validate_world_up(up, started=False)  # a refused up chooses nothing
         s = self._choose(True) if self.chosen is None else self._running()
         if not hasattr(s, "set_world_up"):  # the none method takes no up (it is past its first sample)
             validate_world_up(up, started=True)
             return
         s.set_world_up(up)
 
+    def _first(self, call):
+        """`call(streamer)` on the none method as the first event; a call it refuses chooses nothing (the
+        streamers check what they are given before they change)."""
+        if self.chosen is not None:
+            return call(self._running())
+        self.chosen = NONE
+        try:
+            return call(self.none_method)
+        except Exception:
+            self.chosen = None
+            raise
+
     def push(self, samples: Samples) -> Emitted:
-        return self._choose(False).push(samples)
+        return self._first(lambda s: s.push(samples))
 
     def flush(self) -> Emitted:
-        return self._choose(False).flush()
+        return self._first(lambda s: s.flush())
 
 
 __all__ = ["NONE", "OWN", "NoRestStart"]

@@ -136,16 +136,24 @@ def theta_deg(base: Base, gains: dict, a: AlignedSequence, calib_seconds: float,
 
 def fit(base: Base, seqs: list[AlignedSequence], calib_seconds: float, parts: tuple[str, ...] = PARTS,
         max_nfev: int = MAX_NFEV, stride: int = STRIDE, log: Callable[[str], None] | None = None,
-        prior: float = 0.0, x0: np.ndarray | None = None) -> dict:
+        prior: float | dict[str, float] = 0.0, x0: np.ndarray | None = None) -> dict:
     """The correction's gains fitted on `seqs` under the benchmark's calibration (an uncalibrated base
     uses none). `parts`: which of PARTS (or IMU_PARTS) are learned (the others stay at `x0`, else the
     identity). `prior` (° per unit², the units of `_UNITS`: mrad/s, ‰, ms, cm/s²): a Gaussian prior toward
     no correction, weighed by 1/len(seqs), so that the objective is mean θ + prior/len(seqs)·|x|²: with few
     recordings the correction stays near none, with many it may move (0: no prior; it pulls toward zero,
-    not toward `x0`). `x0`: the start (16 numbers in `_UNITS`, e.g. `increments_fit`; None: no correction)."""
+    not toward `x0`); a dict {part: weight} weighs each part on its own (the parts it leaves out: 0), e.g.
+    the gyro matrix held near the identity while the offset moves freely. `x0`: the start (16 numbers in
+    `_UNITS`, e.g. `increments_fit`; None: no correction)."""
     mask = np.zeros(_SIZE, dtype=bool)
     for p in parts:
         mask[_SLICES[p]] = True
+    weights = np.zeros(_SIZE)
+    for p, w in (prior.items() if isinstance(prior, dict) else ((q, prior) for q in _SLICES)):
+        if p not in _SLICES or not (np.isfinite(w) and w >= 0):
+            raise ConfigError(f"learned_vqf.fit: prior weight for {p!r} must be a known part and ≥ 0, got {w!r}")
+        weights[_SLICES[p]] = w
+    root_w = np.sqrt(weights[mask] / len(seqs))
     t0 = time.perf_counter()
 
     start = np.zeros(_SIZE) if x0 is None else np.asarray(x0, dtype=float).copy()
@@ -161,8 +169,8 @@ def fit(base: Base, seqs: list[AlignedSequence], calib_seconds: float, parts: tu
             except ConfigError:  # a trial point the correction refuses (a singular M): as bad as can be
                 th = np.full(len(a.t_ns[::stride]), 180.0)
             out.append(np.sqrt(th / (len(th) * len(seqs))))
-        if prior > 0:
-            out.append(np.sqrt(prior / len(seqs)) * y)
+        if root_w.any():
+            out.append(root_w * y)
         return np.concatenate(out)
 
     y0 = start[mask]

@@ -47,6 +47,8 @@ from service.api.schemas import (
     JobSubmittedResponse,
 )
 from service.core import quaternion as quat
+from service.core.no_rest import NONE as NO_REST_NONE
+from service.core.no_rest import NoRestStart
 from service.core.segment import rest_bias
 from service.errors import CalibrationError, DataFormatError, SessionError
 from service.formats.euroc import read_imu_csv
@@ -158,7 +160,12 @@ def _ga_bias(model, segment: Segment, progress) -> tuple[np.ndarray, dict]:
 
 
 def _method_calibration(ctx: AppContext, session: Session) -> MethodCalibration:
-    """What a rest gives this session's method (`service.workflows.calibration.method_calibration`)."""
+    """What a rest gives this session's method (`service.workflows.calibration.method_calibration`); a model
+    session running its card's `none` method (`core.no_rest`, chosen at a first sample with nothing
+    measured) calibrates that method, without the own method's learned rest-to-flight offset."""
+    streamer = session.streamer
+    if getattr(streamer, "chosen", None) == NO_REST_NONE and isinstance(streamer, NoRestStart):
+        return method_calibration(streamer.none_name, None)
     card = ctx.registry.card_of(session.method.model_name) if session.method.is_network else None
     return method_calibration(session.method.name, card)
 

@@ -40,6 +40,7 @@ def session_response(s: Session) -> SessionResponse:
         session_id=s.session_id,
         method=s.method.name,
         resolved_method=s.resolved_method,
+        running_method=s.running_method,
         gate=s.effective_gate,
         window_size=s.window_size,
         created_at=s.created_at,

@@ -55,6 +55,7 @@ from service.api.runtime import snapshot as snap
 from service.api.runtime.store import StateStore, StoredSession, open_store
 from service.api.runtime.worker import Target
 from service.core.autostart import AutoStart
+from service.core.no_rest import NoRestStart
 
 if TYPE_CHECKING:
     from service.api.runtime.jobs import Job, JobStore
@@ -298,6 +299,7 @@ class Durability:
         if snap._name(fresh) != st["__obj"] and isinstance(fresh, AutoStart):  # it had started: its inner
             fresh = fresh._factory(fields["initial_quaternion"], fields["gyro_bias_rad_s"],
                                    fields.get("resolved_method") or fresh.method_name)
+        fresh = _stored_as(fresh, st["__obj"])
         s.streamer = snap.overlay(fresh, st, _build_inner)
         s.target = Target(s.streamer, registry.batch_key(s.streamer))
         base_seq = int(body["base_seq"])
@@ -366,10 +368,19 @@ def _job_of(text: str) -> Job:
     return Job(**{k: snap.decode_value(body[k]) for k in _JOB_FIELDS})
 
 
+def _stored_as(fresh: Any, stored: str) -> Any:
+    """The fresh streamer to overlay a stored state of class `stored` on: a `NoRestStart` whose state was
+    stored by a version without it (a session with nothing measured ran the card's own method then) is
+    restored as that own method, so it goes on as it ran."""
+    if isinstance(fresh, NoRestStart) and snap._name(fresh) != stored and snap._name(fresh.own) == stored:
+        return fresh.own
+    return fresh
+
+
 def _build_inner(owner: Any, attr: str, cls: str) -> Any:
     """A missing stateful object in a fresh build: an `AutoStart`'s estimator, once it had started."""
     if isinstance(owner, AutoStart) and attr == "inner":
-        return owner._factory(owner.start_quaternion, owner._bias, owner.method_name)
+        return _stored_as(owner._factory(owner.start_quaternion, owner._bias, owner.method_name), cls)
     raise snap.SnapshotError(f"cannot rebuild {cls} for {type(owner).__name__}.{attr}")
 
 

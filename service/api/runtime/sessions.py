@@ -81,6 +81,12 @@ class Session:
         return bool(getattr(self.streamer, "started", True))
 
     @property
+    def running_method(self) -> str | None:
+        """The catalogue method a model session that could run either of its card's methods runs (its own,
+        or its `none` method: `core.no_rest`); None before that choice or for any other session."""
+        return getattr(self.streamer, "running_method", None)
+
+    @property
     def training_rate_hz(self) -> float | None:
         return self.timeline.expected_rate_hz
 
@@ -209,7 +215,8 @@ class SessionStore:
         # model with a rest: the start's rest bias is checked against its IMU (a warning, the model runs)
         # (only a card with an `imu` block can tell another IMU from its own)
         checkable = card is not None and card.imu is not None
-        choose = self._chooser(resolved, gate, auto) if checkable and (auto or auto_calibrate_s is not None) else None
+        choose = (self._chooser(resolved, gate, auto, unmeasured) if checkable and (auto or auto_calibrate_s is not None)
+                  else None)
         if q0 is None or auto_calibrate_s is not None or (auto and choose is not None):
             registry = self._registry
             seconds = auto_calibrate_s or (AUTO_CHECK_SECONDS if auto and choose is not None else LEVEL_SECONDS)
@@ -253,7 +260,7 @@ class SessionStore:
         known = None if card_of is None else card_of.no_rest_bias_rad_s
         return np.zeros(3) if known is None else np.asarray(known, dtype=float).copy()
 
-    def _chooser(self, resolved: ResolvedMethod, gate: Gate | None, auto: bool) -> Chooser:
+    def _chooser(self, resolved: ResolvedMethod, gate: Gate | None, auto: bool, unmeasured: bool = False) -> Chooser:
         """The start's choice (`estimation.choose_method`, as `orinet estimate` makes it on a file): for
         `auto`, the model on its own IMU and a generic filter on another; for a model named, the model
         with a warning when the stretch does not look like its IMU."""
@@ -272,7 +279,9 @@ class SessionStore:
                                         registry.default_model_name())
             chosen = _resolved(registry, name, resolved)
             card = registry.card_of(chosen.model_name) if chosen.is_network else None
-            probe = registry.make_streamer(chosen, np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), gate if chosen.is_network else None)
+            # what the factory will build (with nothing measured: both of a card's methods, `core.no_rest`)
+            probe = registry.make_streamer(chosen, np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3),
+                                           gate if chosen.is_network else None, unmeasured)
             return StartChoice(chosen.name, method_calibration(chosen.name, card), self._no_rest_bias(chosen),
                                bool(probe.needs_accel), int(probe.lag_samples), warnings)
 
