@@ -181,3 +181,22 @@ def test_the_prior_holds_the_correction_back_less_as_recordings_grow():
     frozen = learned_vqf.fit(base, [a], 2.0, parts=("scale",), prior=1e6)
     assert scale_error(free) < scale_error(ten) < scale_error(one), (scale_error(free), scale_error(ten), scale_error(one))
     np.testing.assert_allclose(np.reshape(frozen["gyro_matrix"], (3, 3)), np.eye(3), atol=1e-6)
+
+
+def test_a_prior_per_part_holds_that_part_and_lets_the_others_move():
+    """`prior` as {part: weight}: a huge weight on the scale keeps the gyro matrix at the identity while the
+    offset, not named, is found as without a prior; the same weight on every part keeps the offset at none
+    too; an unknown part or a negative weight is refused by name."""
+    from training.filters import learned_vqf
+
+    b_true = np.array([0.0, 1.0e-3, -2.0e-3])
+    a = align_sequence(_miscalibrated(1, np.eye(3), b_true))
+    base = learned_vqf.Base("vqf", {"motionBiasEstEnabled": False, "restBiasEstEnabled": False})
+    held = learned_vqf.fit(base, [a], 2.0, parts=("offset", "scale"), prior={"scale": 1e6})
+    np.testing.assert_allclose(np.reshape(held["gyro_matrix"], (3, 3)), np.eye(3), atol=1e-6)
+    np.testing.assert_allclose(held["gyro_offset_rad_s"], b_true, atol=2e-4)
+    every = learned_vqf.fit(base, [a], 2.0, parts=("offset", "scale"), prior=1e6)
+    np.testing.assert_allclose(every["gyro_offset_rad_s"], np.zeros(3), atol=1e-6)
+    for bad, name in (({"gain": 1.0}, "gain"), ({"scale": -1.0}, "scale")):
+        with pytest.raises(ConfigError, match=name):
+            learned_vqf.fit(base, [a], 2.0, prior=bad)

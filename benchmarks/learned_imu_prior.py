@@ -1,0 +1,67 @@
+"""A probe, not a product: the recipe's learned IMU with a prior on its parts, leave one recording out.
+
+The learned IMU (`training.filters.recipe.learned_imu_candidate`: VQF without any calibration inside a
+learned 3×3 gyro matrix, gyro offset, accelerometer offset and output shift) fitted exactly as the recipe
+fits it per fold (the base's τ_acc chosen on the training recordings, the closed-form start), with
+`learned_vqf.fit`'s prior weight `--weights` on the parts `--parts` (default the gyro matrix's scale and
+cross-axis terms and the accelerometer offset: what a hovering drone's rates cannot pin), each held-out
+recording scored whole (mean θ_D; the candidate measures nothing, so the figure holds under every protocol).
+
+    PYTHONPATH=. .venv/bin/python benchmarks/learned_imu_prior.py --data ../shared/data/euroc --weights 0.001
+    PYTHONPATH=. .venv/bin/python benchmarks/learned_imu_prior.py --data ../shared/data/tumvi-raw --weights 0.0001,0.001
+
+Prints one line per fold (its figure and the fitted correction) and one per weight. Results: docs/own-imu.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from training.filters import learned_vqf
+from training.filters.recipe import LEARNED_IMU_NFEV, RECIPE_UNCALIBRATED, _others, fold_groups, grid_points
+from training.networks.windows import load_aligned, training_names
+
+
+def _fit_on(group, weights: dict[str, float], calib_seconds: float):
+    """The recipe's learned-IMU fit on `group` (its base chosen there), with the prior `weights`."""
+    x0 = learned_vqf.increments_fit(group)
+    start = learned_vqf.correction_gains(x0)
+    period = float(np.median([np.median(np.diff(a.t_ns)) for a in group])) * 1e-9
+    bases = [learned_vqf.Base("vqf", {**p, "sample_period_s": period})
+             for p in grid_points({**RECIPE_UNCALIBRATED["vqf"], "motionBiasEstEnabled": [True]})]
+    scores = [float(np.mean([np.mean(learned_vqf.theta_deg(b, start, a, calib_seconds, learned_vqf.STRIDE))
+                             for a in group])) for b in bases]
+    base = bases[int(np.argmin(scores))]
+    return base, learned_vqf.fit(base, group, calib_seconds, learned_vqf.IMU_PARTS, LEARNED_IMU_NFEV, x0=x0,
+                                 prior=weights)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", required=True, help="a root in the ASL layout")
+    ap.add_argument("--sequences", default=None, help="comma-separated (default: the root's training recordings)")
+    ap.add_argument("--weights", default="0,0.001", help="prior weights to try, comma-separated (° per unit²)")
+    ap.add_argument("--parts", default="scale,cross,accel", help=f"which of {', '.join(learned_vqf.IMU_PARTS)}")
+    ap.add_argument("--calib-seconds", type=float, default=2.0)
+    args = ap.parse_args(argv)
+    names = training_names(args.data, args.sequences.split(",") if args.sequences else None)
+    seqs = load_aligned(args.data, names)
+    parts = args.parts.split(",")
+    for w in (float(x) for x in args.weights.split(",")):
+        t0, held = time.perf_counter(), {}
+        for group in fold_groups(len(seqs)):
+            base, corr = _fit_on([seqs[j] for j in _others(group, len(seqs))], {p: w for p in parts},
+                                 args.calib_seconds)
+            for i in group:
+                held[seqs[i].name] = float(np.mean(learned_vqf.theta_deg(base, corr, seqs[i], args.calib_seconds)))
+                print(f"  weight {w:g}: {seqs[i].name} {held[seqs[i].name]:.3f}° ({learned_vqf.describe(corr)})",
+                      flush=True)
+        print(f"weight {w:g} on {', '.join(parts)}: " + " / ".join(f"{v:.3f}" for v in held.values())
+              + f", mean {np.mean(list(held.values())):.3f}° ({time.perf_counter() - t0:.0f} s)", flush=True)
+
+
+if __name__ == "__main__":
+    main()
