@@ -9,6 +9,7 @@ recording scored whole (mean θ_D; the candidate measures nothing, so the figure
 
     PYTHONPATH=. .venv/bin/python benchmarks/learned_imu_prior.py --data ../shared/data/euroc --weights 0.001
     PYTHONPATH=. .venv/bin/python benchmarks/learned_imu_prior.py --data ../shared/data/tumvi-raw --weights 0.0001,0.001
+    PYTHONPATH=. .venv/bin/python benchmarks/learned_imu_prior.py --data ../shared/data/tumvi-raw --weights 0 --library-start
 
 Prints one line per fold (its figure and the fitted correction) and one per weight. Results: docs/own-imu.md.
 """
@@ -25,12 +26,14 @@ from training.filters.recipe import LEARNED_IMU_NFEV, RECIPE_UNCALIBRATED, _othe
 from training.networks.windows import load_aligned, training_names
 
 
-def _fit_on(group, weights: dict[str, float], calib_seconds: float):
-    """The recipe's learned-IMU fit on `group` (its base chosen there), with the prior `weights`."""
+def _fit_on(group, weights: dict[str, float], calib_seconds: float, library_start: bool = False):
+    """The recipe's learned-IMU fit on `group` (its base chosen there), with the prior `weights`
+    (`library_start`: VQF started as the library starts it, not settled)."""
     x0 = learned_vqf.increments_fit(group)
     start = learned_vqf.correction_gains(x0)
     period = float(np.median([np.median(np.diff(a.t_ns)) for a in group])) * 1e-9
-    bases = [learned_vqf.Base("vqf", {**p, "sample_period_s": period})
+    start_gain = {"library_start": True} if library_start else {}
+    bases = [learned_vqf.Base("vqf", {**p, "sample_period_s": period, **start_gain})
              for p in grid_points({**RECIPE_UNCALIBRATED["vqf"], "motionBiasEstEnabled": [True]})]
     scores = [float(np.mean([np.mean(learned_vqf.theta_deg(b, start, a, calib_seconds, learned_vqf.STRIDE))
                              for a in group])) for b in bases]
@@ -46,6 +49,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--weights", default="0,0.001", help="prior weights to try, comma-separated (° per unit²)")
     ap.add_argument("--parts", default="scale,cross,accel", help=f"which of {', '.join(learned_vqf.IMU_PARTS)}")
     ap.add_argument("--calib-seconds", type=float, default=2.0)
+    ap.add_argument("--library-start", action="store_true", help="VQF started as the library starts it (not settled)")
     args = ap.parse_args(argv)
     names = training_names(args.data, args.sequences.split(",") if args.sequences else None)
     seqs = load_aligned(args.data, names)
@@ -54,7 +58,7 @@ def main(argv: list[str] | None = None) -> None:
         t0, held = time.perf_counter(), {}
         for group in fold_groups(len(seqs)):
             base, corr = _fit_on([seqs[j] for j in _others(group, len(seqs))], {p: w for p in parts},
-                                 args.calib_seconds)
+                                 args.calib_seconds, args.library_start)
             for i in group:
                 held[seqs[i].name] = float(np.mean(learned_vqf.theta_deg(base, corr, seqs[i], args.calib_seconds)))
                 print(f"  weight {w:g}: {seqs[i].name} {held[seqs[i].name]:.3f}° ({learned_vqf.describe(corr)})",
