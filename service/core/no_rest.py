@@ -93,10 +93,9 @@ class NoRestStart:
 
     def set_world_up(self, up: np.ndarray) -> None:
         validate_world_up(up, started=False)  # a refused up chooses nothing
-        s = self._choose(True) if self.chosen is None else self._running()
-        if not hasattr(s, "set_world_up"):  # the none method takes no up (it is past its first sample)
+        s = self._choose(True)
+        if not hasattr(s, "set_world_up"):  # a method without an up: refused as after a first sample
             validate_world_up(up, started=True)
-            return
         s.set_world_up(up)
 
     def _first(self, call):
