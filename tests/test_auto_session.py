@@ -20,7 +20,7 @@ from service.client import Client, Quaternions
 from service.core import quaternion as quat
 from service.core import simulate as sim
 from service.core.alignment import align_sequence, first_state_align
-from service.core.models import default_model_name
+from service.core.models import default_model_name, read_card, resolve_model_path
 from service.core.streaming import Emitted, Samples
 from service.formats.euroc import load_sequence
 from service.workflows import estimation
@@ -103,6 +103,9 @@ def test_a_session_on_a_euroc_flight_keeps_the_default_model(client, euroc_root)
     _, out, info = _stream(client, imu)
     assert info["resolved_method"] == f"orinet:{default_model_name()}"
     assert not any(MISMATCH in w for w in out.warnings) and len(out.t_ns) == n
+    # no rest, no bias: the model runs what its card runs when nothing is measured
+    card = read_card(resolve_model_path(default_model_name()))
+    assert info["running_method"] == (card.none_classical or card.classical)[0]
 
 
 def test_the_start_waits_the_check_seconds_then_answers_what_it_buffered(client):
