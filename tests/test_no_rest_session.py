@@ -91,12 +91,15 @@ def test_a_calibration_before_the_first_sample_runs_the_cards_own_method(default
 
 
 def test_a_calibration_after_the_first_sample_calibrates_the_none_method(default):
+    """A bias given as the own method takes it (a rest's plus its learned offset) goes to the running
+    `none` method without that offset."""
     _, _, card = default
     s, x, bias = _wrapper(default), _samples(), np.array([0.002, -0.001, 0.003])
     ref = _plain(card.none_classical, card.no_rest_bias_rad_s)
     _same(s.push(_cut(x, 0, 300)), ref.push(_cut(x, 0, 300)))
     s.set_bias(bias)
-    ref.set_bias(bias)
+    ref.set_bias(bias - card.rest_bias_offset_rad_s)
+    np.testing.assert_array_equal(s.bias_rad_s, bias - card.rest_bias_offset_rad_s)
     assert s.running_method == "vqf-calibrated"
     _same(s.push(_cut(x, 300, 600)), ref.push(_cut(x, 300, 600)))
     with pytest.raises(SessionError, match="before the first sample"):
@@ -123,6 +126,11 @@ def test_a_call_the_streamers_refuse_chooses_nothing(default):
         s.set_world_up([0.0, 0.0, 0.0])
     with pytest.raises(SessionError):
         s.set_bias([np.nan, 0.0, 0.0])
+    no_up = NoRestStart(_plain(("sins-calibrated", {}), np.zeros(3)), _plain(default[2].none_classical, np.zeros(3)),
+                        "sins-calibrated", "vqf-calibrated")
+    with pytest.raises(SessionError, match="sins-calibrated.*takes no world up"):
+        no_up.set_world_up([0.0, 0.0, 1.0])
+    assert no_up.chosen is None
     with pytest.raises(SessionError):
         s.push(Samples(x.t_ns[::-1].copy(), x.gyro_rad_s, x.accel_m_s2))  # t_ns decreasing
     assert s.chosen is None

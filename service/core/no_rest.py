@@ -12,8 +12,10 @@ and decides at the first event:
   with that bias;
 - the first sample (or a flush) with nothing measured: the `none` method runs, as `orinet estimate
   --rest none` and `orinet evaluate --calibration none` run the card; a calibration uploaded later
-  calibrates the `none` method (`set_bias`, without the own method's learned rest-to-flight offset; a
-  world up is refused after the first sample, as every method refuses it).
+  calibrates the `none` method (`set_bias`: a bias is given as the own method takes it, a rest's bias plus
+  the own method's learned rest-to-flight offset `own_rest_offset_rad_s`; the `none` method gets it without
+  that offset, decided under the same call, so no sample can come between; a world up is refused after the
+  first sample, as every method refuses it).
 
 A call the streamers refuse (a bad bias, up or sample) chooses nothing. A session stored by a version
 without this class (its state the own method's) is restored as the own method (`runtime.durable`).
@@ -27,7 +29,7 @@ from __future__ import annotations
 import numpy as np
 
 from service.core.streaming import Emitted, Samples, Streamer, validate_bias, validate_world_up
-from service.errors import ConfigError
+from service.errors import ConfigError, SessionError
 
 OWN = "own"
 NONE = "none"
@@ -36,10 +38,13 @@ NONE = "none"
 class NoRestStart:
     """The card's method (`own`) or its `none` method (`none_method`), chosen at the first event.
 
-    `own_name` / `none_name`: what each runs (for `running_method`). Both must lag alike (they are
-    classical streamers: lag 0); accel is needed when either needs it."""
+    `own_name` / `none_name`: what each runs (for `running_method`). `own_rest_offset_rad_s`: the own
+    method's learned rest-to-flight offset (its card's), which a bias given after the `none` method started
+    is taken without. Both must lag alike (they are classical streamers: lag 0); accel is needed when either
+    needs it."""
 
-    def __init__(self, own: Streamer, none_method: Streamer, own_name: str, none_name: str):
+    def __init__(self, own: Streamer, none_method: Streamer, own_name: str, none_name: str,
+                 own_rest_offset_rad_s: np.ndarray | None = None):
         if int(own.lag_samples) != int(none_method.lag_samples):
             raise ConfigError(f"a card's none method ({none_name}, lag {none_method.lag_samples}) must lag as its own "
                               f"method ({own_name}, lag {own.lag_samples})")
@@ -49,6 +54,8 @@ class NoRestStart:
         self.none_name = none_name
         self.chosen: str | None = None
         self.lag_samples = int(own.lag_samples)
+        self.own_rest_offset_rad_s = (np.zeros(3) if own_rest_offset_rad_s is None
+                                      else validate_bias(own_rest_offset_rad_s))
 
     # ---- the choice ----
 
@@ -88,15 +95,22 @@ class NoRestStart:
         return np.asarray((self.own if self.chosen is None else self._running()).bias_rad_s, dtype=float)
 
     def set_bias(self, gyro_bias_rad_s: np.ndarray) -> None:
-        validate_bias(gyro_bias_rad_s)  # a refused bias chooses nothing
-        self._choose(True).set_bias(gyro_bias_rad_s)
+        """A bias as the own method takes it: to the own method (chosen now if nothing is), or to the
+        running `none` method less the own method's rest-to-flight offset."""
+        b = validate_bias(gyro_bias_rad_s)  # a refused bias chooses nothing
+        if self.chosen == NONE:
+            self.none_method.set_bias(b - self.own_rest_offset_rad_s)
+            return
+        self._choose(True).set_bias(b)
 
     def set_world_up(self, up: np.ndarray) -> None:
         validate_world_up(up, started=False)  # a refused up chooses nothing
-        s = self._choose(True)
-        if not hasattr(s, "set_world_up"):  # a method without an up: refused as after a first sample
-            validate_world_up(up, started=True)
+        s = self.own if self.chosen is None else self._running()
+        name = self.own_name if self.chosen in (None, OWN) else self.none_name
+        if not hasattr(s, "set_world_up"):
+            raise SessionError(f"method {name!r} takes no world up")
         s.set_world_up(up)
+        self._choose(True)
 
     def _first(self, call):
         """`call(streamer)` on the none method as the first event; a call it refuses chooses nothing (the

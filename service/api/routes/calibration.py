@@ -47,8 +47,6 @@ from service.api.schemas import (
     JobSubmittedResponse,
 )
 from service.core import quaternion as quat
-from service.core.no_rest import NONE as NO_REST_NONE
-from service.core.no_rest import NoRestStart
 from service.core.segment import rest_bias
 from service.errors import CalibrationError, DataFormatError, SessionError
 from service.formats.euroc import read_imu_csv
@@ -160,12 +158,9 @@ def _ga_bias(model, segment: Segment, progress) -> tuple[np.ndarray, dict]:
 
 
 def _method_calibration(ctx: AppContext, session: Session) -> MethodCalibration:
-    """What a rest gives this session's method (`service.workflows.calibration.method_calibration`); a model
-    session running its card's `none` method (`core.no_rest`, chosen at a first sample with nothing
-    measured) calibrates that method, without the own method's learned rest-to-flight offset."""
-    streamer = session.streamer
-    if getattr(streamer, "chosen", None) == NO_REST_NONE and isinstance(streamer, NoRestStart):
-        return method_calibration(streamer.none_name, None)
+    """What a rest gives this session's method (`service.workflows.calibration.method_calibration`). A model
+    session running its card's `none` method (`core.no_rest`) takes the bias as its own method would and
+    applies it without that method's rest-to-flight offset: the job reports the bias applied."""
     card = ctx.registry.card_of(session.method.model_name) if session.method.is_network else None
     return method_calibration(session.method.name, card)
 
@@ -217,9 +212,10 @@ def submit(ctx: AppContext, session: Session, segment: Segment) -> Job:
         extra.update(rest.offset_fields(bias))
         bias = rest.bias_from_rest(bias)
         extra.update(_world_up(ctx, session, segment, rest))
-        ctx.worker.call(session.target, "set_bias", bias)
-        session.gyro_bias_rad_s = bias.copy()
-        _save(ctx, session, ("set_bias", bias))
+        applied = ctx.worker.call(session.target, "set_bias", bias)
+        session.gyro_bias_rad_s = np.asarray(applied, dtype=float).copy()
+        _save(ctx, session, ("set_bias", bias))  # replayed through the same streamer: the same bias applied
+        bias = session.gyro_bias_rad_s
         return {
             "session_id": session.session_id,
             "method": how.value,

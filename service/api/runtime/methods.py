@@ -192,7 +192,7 @@ class MethodRegistry:
             if other is None:
                 return own
             none_method = catalogue.make_streamer(other[0], q0_wxyz, gyro_bias_rad_s, **other[1])
-            return NoRestStart(own, none_method, classical[0], other[0])
+            return NoRestStart(own, none_method, classical[0], other[0], card.rest_bias_offset_rad_s)
         return self.engine(resolved.model_name, gate).open(q0_wxyz, gyro_bias_rad_s)
 
     @staticmethod

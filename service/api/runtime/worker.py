@@ -334,9 +334,9 @@ def _apply_locked(r: _Request) -> Any:
         return s.push(r.payload)
     if r.op == "flush":
         return s.flush()
-    if r.op == "set_bias":
+    if r.op == "set_bias":  # returns the bias the streamer then uses
         s.set_bias(np.asarray(r.payload, dtype=float))
-        return None
+        return np.asarray(s.bias_rad_s, dtype=float)
     if r.op == "set_world_up":
         s.set_world_up(np.asarray(r.payload, dtype=float))
         return None
