@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> None:
     reg = MethodRegistry()
     resolved = reg.resolve(args.method)
     card = reg.card_of(resolved.model_name)
-    bias = np.zeros(3) if card is None or card.no_rest_bias_rad_s is None else card.no_rest_bias_rad_s
+    bias = reg.no_rest_bias(resolved)
     rng = np.random.default_rng(0)
     n = args.samples
     for label, unmeasured in (("nothing measured", True), ("with a bias", False)):

@@ -2,8 +2,8 @@
 
 The learned IMU (`training.filters.recipe.learned_imu_candidate`: VQF without any calibration inside a
 learned 3×3 gyro matrix, gyro offset, accelerometer offset and output shift) fitted exactly as the recipe
-fits it per fold (the base's τ_acc chosen on the training recordings, the closed-form start), with
-`learned_vqf.fit`'s prior weight `--weights` on the parts `--parts` (default the gyro matrix's scale and
+fits it per fold (`recipe.learned_imu_fit`: the base's τ_acc chosen on the training recordings, the
+closed-form start), with `learned_vqf.fit`'s prior weight `--weights` on the parts `--parts` (default the gyro matrix's scale and
 cross-axis terms and the accelerometer offset: what a hovering drone's rates cannot pin), each held-out
 recording scored whole (mean θ_D; the candidate measures nothing, so the figure holds under every protocol).
 
@@ -22,24 +22,8 @@ import time
 import numpy as np
 
 from training.filters import learned_vqf
-from training.filters.recipe import LEARNED_IMU_NFEV, RECIPE_UNCALIBRATED, _others, fold_groups, grid_points
+from training.filters.recipe import _others, fold_groups, learned_imu_fit
 from training.networks.windows import load_aligned, training_names
-
-
-def _fit_on(group, weights: dict[str, float], calib_seconds: float, library_start: bool = False):
-    """The recipe's learned-IMU fit on `group` (its base chosen there), with the prior `weights`
-    (`library_start`: VQF started as the library starts it, not settled)."""
-    x0 = learned_vqf.increments_fit(group)
-    start = learned_vqf.correction_gains(x0)
-    period = float(np.median([np.median(np.diff(a.t_ns)) for a in group])) * 1e-9
-    start_gain = {"library_start": True} if library_start else {}
-    bases = [learned_vqf.Base("vqf", {**p, "sample_period_s": period, **start_gain})
-             for p in grid_points({**RECIPE_UNCALIBRATED["vqf"], "motionBiasEstEnabled": [True]})]
-    scores = [float(np.mean([np.mean(learned_vqf.theta_deg(b, start, a, calib_seconds, learned_vqf.STRIDE))
-                             for a in group])) for b in bases]
-    base = bases[int(np.argmin(scores))]
-    return base, learned_vqf.fit(base, group, calib_seconds, learned_vqf.IMU_PARTS, LEARNED_IMU_NFEV, x0=x0,
-                                 prior=weights)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -57,8 +41,9 @@ def main(argv: list[str] | None = None) -> None:
     for w in (float(x) for x in args.weights.split(",")):
         t0, held = time.perf_counter(), {}
         for group in fold_groups(len(seqs)):
-            base, corr = _fit_on([seqs[j] for j in _others(group, len(seqs))], {p: w for p in parts},
-                                 args.calib_seconds, args.library_start)
+            base, corr = learned_imu_fit([seqs[j] for j in _others(group, len(seqs))], args.calib_seconds,
+                                         prior={p: w for p in parts},
+                                         base_gains={"library_start": True} if args.library_start else None)
             for i in group:
                 held[seqs[i].name] = float(np.mean(learned_vqf.theta_deg(base, corr, seqs[i], args.calib_seconds)))
                 print(f"  weight {w:g}: {seqs[i].name} {held[seqs[i].name]:.3f}° ({learned_vqf.describe(corr)})",

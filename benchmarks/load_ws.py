@@ -384,8 +384,7 @@ def default_reference(method: str) -> Reference | None:
 
         registry = MethodRegistry()
         resolved = registry.resolve(method)
-        card = registry.card_of(resolved.model_name)
-        constant = np.zeros(3) if card is None or card.no_rest_bias_rad_s is None else card.no_rest_bias_rad_s
+        constant = registry.no_rest_bias(resolved)
         if registry.classical_of(resolved.model_name) is not None:  # a classical card (the learned default)
 
             def ref(plan: SessionPlan, stream: ImuStream) -> Emitted:

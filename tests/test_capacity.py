@@ -45,9 +45,7 @@ def _offline(method: str, n: int) -> Emitted:
     resolved = reg.resolve(method)
     # a session created without a bias runs with its model's IMU bias (the card's `imu` block), else 0, and
     # with nothing measured: the card's `none` method when it has one
-    card = reg.card_of(resolved.model_name) if resolved.model_name else None
-    bias = card.no_rest_bias_rad_s if card is not None and card.no_rest_bias_rad_s is not None else np.zeros(3)
-    return reg.make_streamer(resolved, np.array(Q0), bias, None, nothing_measured=True).push(samples)
+    return reg.make_streamer(resolved, np.array(Q0), reg.no_rest_bias(resolved), None, nothing_measured=True).push(samples)
 
 
 def _create(http: httpx.Client, method: str) -> str:

@@ -24,6 +24,7 @@ from service.core.streaming import Emitted, Samples
 from service.errors import SessionError
 from service.formats.euroc import load_sequence
 from service.workflows import evaluation
+from tests.helpers import wait_job
 from tests.server import running_server
 
 DEFAULT = "orinet:learned-recipe"
@@ -197,16 +198,11 @@ def test_a_live_session_with_nothing_measured_equals_offline_none(euroc_root):
 
 
 def _calibrate(http, sid: str, gyro_rad_s: np.ndarray) -> dict:
-    import time
-
     rest = [{"t_ns": 1_000_000 * k, "gyro": [float(v) for v in gyro_rad_s], "accel": [0.0, 0.0, 9.81]}
             for k in range(0, 400, 5)]
     r = http.post(f"/sessions/{sid}/calibration", json={"samples": rest})
     assert r.status_code == 202, r.text
-    deadline = time.monotonic() + 30
-    while (job := http.get(r.json()["status_url"]).json())["status"] in ("queued", "running"):
-        assert time.monotonic() < deadline, job
-        time.sleep(0.05)
+    job = wait_job(http, r.json()["status_url"], timeout_s=30)
     assert job["status"] == "done", job
     return job["result"]
 

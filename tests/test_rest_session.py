@@ -9,8 +9,6 @@ equal the offline figure within 0.01° for each method that uses the calibration
 
 from __future__ import annotations
 
-import time
-
 import httpx
 import numpy as np
 import pytest
@@ -23,6 +21,7 @@ from service.core.models import read_card, resolve_model_path
 from service.core.segment import calibrate
 from service.formats.euroc import load_sequence
 from service.workflows import evaluation
+from tests.helpers import wait_job
 from tests.server import running_server
 
 FRAME = 500
@@ -45,10 +44,7 @@ def _stream_session(srv, http, method: str, aligned, cal) -> np.ndarray:
             for k in range(i0, i1)]
     r = http.post(f"/sessions/{sid}/calibration", json={"samples": rest, "quaternion": cal.quat_rest_wxyz.tolist()})
     assert r.status_code == 202, r.text
-    deadline = time.monotonic() + 60
-    while (job := http.get(r.json()["status_url"]).json())["status"] in ("queued", "running"):
-        assert time.monotonic() < deadline, job
-        time.sleep(0.05)
+    job = wait_job(http, r.json()["status_url"], timeout_s=60)
     assert job["status"] == "done", job
     # the rest's bias, plus the model's learned rest-to-flight offset when its card has one
     offset = np.zeros(3)

@@ -166,9 +166,6 @@ class VqfStreamer(HoldsBias):
         self._bias = validate_bias(np.zeros(3) if gyro_bias_rad_s is None else gyro_bias_rad_s)
         # the bias of each sample from the IMU's own signals, started from the given one (`none`'s card)
         self._observer = None if observer is None else BiasObserver(observer, self._q0, self._bias)
-        # the library's C++ batch update, ~3 µs a sample: the service runs small pushes on its event loop
-        # (not with an observer, whose loop compiles on first use)
-        self.runs_inline = observer is None
         self._last_t_ns: int | None = None
         self._ts_s: float | None = None
         self._state: dict | None = None
@@ -177,6 +174,12 @@ class VqfStreamer(HoldsBias):
             VQF(0.01, **self._gains)
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"vqf: the library rejected the gains {self._gains}: {exc}") from None
+
+    @property
+    def runs_inline(self) -> bool:
+        """The library's C++ batch update, ~3 µs a sample: the service runs small pushes on its event loop
+        (not with an observer, whose loop compiles on first use)."""
+        return self._observer is None
 
     def _rebuild(self) -> VQF:
         """The C++ filter from `_ts_s` and `_state` (at the first samples, and after a restore)."""

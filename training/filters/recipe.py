@@ -400,6 +400,25 @@ def _rollout_result(name: str, folds: dict, chosen: dict, base: learned_vqf.Base
     return res
 
 
+def learned_imu_fit(group: list[AlignedSequence], calib_seconds: float, max_nfev: int = LEARNED_IMU_NFEV,
+                    log: Callable[[str], None] | None = None, prior: float | dict[str, float] = 0.0,
+                    base_gains: dict | None = None) -> tuple[learned_vqf.Base, dict]:
+    """The learned IMU fitted on `group`: its VQF base (τ_acc from `RECIPE_UNCALIBRATED["vqf"]`, motion
+    bias estimation on, `base_gains` over them) chosen there from the closed-form start
+    (`learned_vqf.increments_fit`), then `learned_vqf.IMU_PARTS` fitted through whole rollouts (`prior`:
+    `learned_vqf.fit`'s). Returns (base, correction gains)."""
+    x0 = learned_vqf.increments_fit(group)
+    start = learned_vqf.correction_gains(x0)
+    period = float(np.median([median_dt_s(a.t_ns) for a in group]))
+    bases = [learned_vqf.Base("vqf", {**p, "sample_period_s": period, **(base_gains or {})})
+             for p in grid_points({**RECIPE_UNCALIBRATED["vqf"], "motionBiasEstEnabled": [True]})]
+    scores = [float(np.mean([np.mean(learned_vqf.theta_deg(b, start, a, calib_seconds, learned_vqf.STRIDE))
+                             for a in group])) for b in bases]
+    base = bases[int(np.argmin(scores))]
+    return base, learned_vqf.fit(base, group, calib_seconds, learned_vqf.IMU_PARTS, max_nfev, log=log, x0=x0,
+                                 prior=prior)
+
+
 def learned_imu_candidate(seqs: list[AlignedSequence], calib_seconds: float, log: Callable[[str], None],
                           max_nfev: int = LEARNED_IMU_NFEV) -> CandidateResult:
     """The learned IMU: VQF without any calibration (its own rest and motion bias estimation on; τ_acc from
@@ -412,19 +431,8 @@ def learned_imu_candidate(seqs: list[AlignedSequence], calib_seconds: float, log
     axes and its accelerometer reads 1.3 m/s² off on one, which no bias window repairs."""
     t0 = time.perf_counter()
 
-    def bases_for(group: list[AlignedSequence]) -> list[learned_vqf.Base]:
-        period = float(np.median([median_dt_s(a.t_ns) for a in group]))
-        return [learned_vqf.Base("vqf", {**p, "sample_period_s": period})
-                for p in grid_points({**RECIPE_UNCALIBRATED["vqf"], "motionBiasEstEnabled": [True]})]
-
     def fit_on(group: list[AlignedSequence]) -> tuple[learned_vqf.Base, dict]:
-        x0 = learned_vqf.increments_fit(group)
-        start = learned_vqf.correction_gains(x0)
-        bases = bases_for(group)
-        scores = [float(np.mean([np.mean(learned_vqf.theta_deg(b, start, a, calib_seconds, learned_vqf.STRIDE))
-                                 for a in group])) for b in bases]
-        base = bases[int(np.argmin(scores))]
-        return base, learned_vqf.fit(base, group, calib_seconds, learned_vqf.IMU_PARTS, max_nfev, log=log, x0=x0)
+        return learned_imu_fit(group, calib_seconds, max_nfev, log)
 
     names = [a.name for a in seqs]
     folds, chosen, nothing = {}, {}, {}

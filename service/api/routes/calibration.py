@@ -212,14 +212,13 @@ def submit(ctx: AppContext, session: Session, segment: Segment) -> Job:
         extra.update(rest.offset_fields(bias))
         bias = rest.bias_from_rest(bias)
         extra.update(_world_up(ctx, session, segment, rest))
-        applied = ctx.worker.call(session.target, "set_bias", bias)
-        session.gyro_bias_rad_s = np.asarray(applied, dtype=float).copy()
+        # the streamer's reply is the bias it then uses (a `none` method's: without the own offset)
+        session.gyro_bias_rad_s = ctx.worker.call(session.target, "set_bias", bias)
         _save(ctx, session, ("set_bias", bias))  # replayed through the same streamer: the same bias applied
-        bias = session.gyro_bias_rad_s
         return {
             "session_id": session.session_id,
             "method": how.value,
-            "gyro_bias": [float(x) for x in bias],
+            "gyro_bias": [float(x) for x in session.gyro_bias_rad_s],
             "samples": len(segment.t_ns),
             "quaternion": [float(x) for x in segment.quat_wxyz],
             **extra,

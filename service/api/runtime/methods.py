@@ -148,6 +148,13 @@ class MethodRegistry:
         with self._lock:
             return self._cards.setdefault(name, card)
 
+    def no_rest_bias(self, resolved: ResolvedMethod) -> np.ndarray:
+        """The bias a session of `resolved` starts with when none is given: its model's IMU bias (the card's
+        `imu` block), else zero (a catalogue method, a model without a card or without that block)."""
+        card = self.card_of(resolved.model_name) if resolved.model_name else None
+        known = None if card is None else card.no_rest_bias_rad_s
+        return np.zeros(3) if known is None else np.asarray(known, dtype=float).copy()
+
     def model(self, name: str):
         """The loaded model `name` (loaded on first use, then shared by every session)."""
         with self._lock:

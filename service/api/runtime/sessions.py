@@ -204,7 +204,7 @@ class SessionStore:
         q0 = None if initial_quaternion is None else quat.normalize(np.asarray(initial_quaternion, dtype=float))
         bias = np.zeros(3) if gyro_bias_rad_s is None else np.asarray(gyro_bias_rad_s, dtype=float)
         if gyro_bias_rad_s is None and resolved.model_name:  # no bias given: the model's IMU bias, if it knows one
-            bias = self._no_rest_bias(resolved)
+            bias = self._registry.no_rest_bias(resolved)
         # nothing measured (no bias given, no rest to take one from): a card's `none` method may run (`core.no_rest`)
         unmeasured = gyro_bias_rad_s is None and auto_calibrate_s is None
         # built at once even when the start is not known: checks the method and gate, gives lag and accel
@@ -252,14 +252,6 @@ class SessionStore:
             return ResolvedMethod(METHOD_AUTO, self._registry.default_model_name())
         return ResolvedMethod(FALLBACK_WITH_REST if has_rest else FALLBACK_WITHOUT_REST, None)
 
-    def _no_rest_bias(self, resolved: ResolvedMethod) -> np.ndarray:
-        """The model's IMU bias (its card's `imu` block) for a session without a bias or a rest, else zero."""
-        if not resolved.model_name:
-            return np.zeros(3)
-        card_of = self._registry.card_of(resolved.model_name)  # None: a model loaded without a card file
-        known = None if card_of is None else card_of.no_rest_bias_rad_s
-        return np.zeros(3) if known is None else np.asarray(known, dtype=float).copy()
-
     def _chooser(self, resolved: ResolvedMethod, gate: Gate | None, auto: bool, unmeasured: bool = False) -> Chooser:
         """The start's choice (`estimation.choose_method`, as `orinet estimate` makes it on a file): for
         `auto`, the model on its own IMU and a generic filter on another; for a model named, the model
@@ -282,7 +274,7 @@ class SessionStore:
             # what the factory will build (with nothing measured: both of a card's methods, `core.no_rest`)
             probe = registry.make_streamer(chosen, np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3),
                                            gate if chosen.is_network else None, unmeasured)
-            return StartChoice(chosen.name, method_calibration(chosen.name, card), self._no_rest_bias(chosen),
+            return StartChoice(chosen.name, method_calibration(chosen.name, card), registry.no_rest_bias(chosen),
                                bool(probe.needs_accel), int(probe.lag_samples), warnings)
 
         return choose
