@@ -78,14 +78,16 @@ def test_the_three_commands_on_a_new_imu(user_root, tmp_path, monkeypatch, capsy
     assert recipe["learned"] == (recipe["winner"] in learned)
     assert card.get("learned", card["variant"] != "classical") == recipe["learned"]
     # the same rule under `none`: its choice is recorded, and a classical card carries it when it differs
+    # (and VQF with its bias estimation tuned under none, a candidate of that choice only)
     choice = recipe["none_choice"]
-    assert choice["winner"] in v and choice["reason"] and set(choice["noise"]["candidates"]) == set(v)
+    assert choice["winner"] in {*v, "vqf-calibrated-none"} and choice["reason"]
+    assert set(choice["noise"]["candidates"]) == {*v, "vqf-calibrated-none"}
     if card["variant"] == "classical":
         assert ("none" in card["classical"]) == (not choice["same_as_winner"])
     assert card["training"]["sequences"] == ["A", "B", "C"]  # only the named recordings were read
     # every candidate under `none` too; whichever kind won, the card carries its IMU's bias for `none`:
     # the mean whole-recording bias of A, B, C
-    assert set(recipe["validation_none"]) == set(v)
+    assert set(recipe["validation_none"]) == {*v, "vqf-calibrated-none"}
     trained = [align_sequence(load_sequence(root / n)) for n in "ABC"]
     want = np.mean([closed_form_bias(a, (a.t_ns[-1] - a.t_ns[0]) * 1e-9) for a in trained], axis=0)
     np.testing.assert_allclose(card["imu"]["gyro_bias_rad_s"]["mean"], want, atol=1e-12)

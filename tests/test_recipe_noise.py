@@ -135,7 +135,8 @@ def test_a_spent_budget_runs_the_floor_and_names_what_it_left_out():
     out = run_recipe(seqs, 2.0, classical=("sins-tilt", "vqf-calibrated"), log=lambda _m: None, learned=True,
                      learned_iterations=0, uncalibrated={}, max_minutes=1e-9)
     assert out["winner"] == "sins-tilt" and set(out["validation"]) == {"sins-tilt"}
-    assert out["not_run"] == ["vqf-calibrated", "tilt", "tilt-noalign", "learned-vqf", "learned-imu", "bias-prior"]
+    assert out["not_run"] == ["vqf-calibrated", "tilt", "tilt-noalign", "learned-vqf", "learned-imu", "bias-prior",
+                              "vqf-calibrated-none"]
 
 
 def test_jobs_give_the_figures_of_one_process():
@@ -146,9 +147,11 @@ def test_jobs_give_the_figures_of_one_process():
           "uncalibrated": {"vqf": {"tauAcc": [1.0, 3.0]}}}
     seen: list[str] = []
     one, two = run_recipe(seqs, 2.0, jobs=1, done=seen.append, **kw), run_recipe(seqs, 2.0, jobs=2, **kw)
-    assert seen == ["sins-tilt", "vqf-calibrated", "vqf"]  # the progress callback, once per candidate
-    assert candidate_count(kw["classical"], kw["uncalibrated"], learned=False) == 3
-    assert candidate_count() == len(RECIPE_CLASSICAL) + len(RECIPE_UNCALIBRATED) + 6  # 5 learned and the learned filter
+    # the progress callback, once per candidate (the one tuned under none too: two recordings leave it out)
+    assert seen == ["sins-tilt", "vqf-calibrated", "vqf", "vqf-calibrated-none"]
+    assert candidate_count(kw["classical"], kw["uncalibrated"], learned=False) == 4
+    # the one tuned under none, 5 learned and the learned filter
+    assert candidate_count() == len(RECIPE_CLASSICAL) + len(RECIPE_UNCALIBRATED) + 1 + 6
     assert list(one["validation"]) == list(two["validation"]) == ["sins-tilt", "vqf-calibrated", "vqf"]
     assert one["validation"] == two["validation"] and one["noise"]["candidates"] == two["noise"]["candidates"]
 

@@ -631,6 +631,62 @@ def none_scores(result: CandidateResult, seqs: list[AlignedSequence], calib_seco
     return out
 
 
+# Under `none` a card's method starts from the learned constant with nothing measured, and what it does then is
+# its own bias estimation: VQF's (its motion bias estimation) is set by the library for a bias measured at a
+# rest (the start trusted to 0.5 °/s, the estimate moving on a 100 s forgetting time). This candidate is
+# `vqf-calibrated` with those gains chosen under `none`, on the same folds; it enters the `none` choice only
+# (its gains were not chosen under `gt`). The grid holds the library's values and, on EuRoC's training flights,
+# the stable side of the optimum: past biasSigmaMotion 0.03 °/s or a 30 s forgetting time the estimate runs
+# away on some flights (docs/studies.md, "VQF's bias estimation under none").
+NONE_TUNED = "vqf-calibrated-none"
+NONE_TUNED_GRID = {"tauAcc": [3.0, 10.0, 30.0], "biasSigmaInit": [0.05, 0.1, 0.5], "biasSigmaMotion": [0.03, 0.1],
+                   "biasForgettingTime": [30.0, 100.0], "motionBiasEstEnabled": [True]}
+
+
+def none_tuned_candidate(seqs: list[AlignedSequence], calib_seconds: float, log: Callable[[str], None],
+                         grid: dict[str, list] | None = None) -> CandidateResult | None:
+    """`vqf-calibrated` with its gains (`grid`, default `NONE_TUNED_GRID`) chosen under `none` by the recipe's
+    folds, nested: for the fold holding out G, each point scored on every other recording j whole with the
+    constant of the recordings outside G and j (what a card fitted without either would carry), the point
+    best on their mean scored on the held-out recordings with the fold's constant (`fold_no_rest_biases`), as
+    `none_scores` runs them. `final`: the point best on all recordings, each with its own fold's constant.
+    `extra`: `only_under` "none", the `grid` and, per held-out recording, each point's mean on the others
+    (`inner_mean_deg`). None with fewer than three recordings (no recording would be left to choose on with a constant)."""
+    if len(seqs) < 3:
+        log(f"  {NONE_TUNED}: not run (its gains are chosen under none on recordings outside a fold and the one "
+            "scored: it needs three recordings)")
+        return None
+    t0 = time.perf_counter()
+    points = grid_points(dict(grid or NONE_TUNED_GRID))
+    whole = [imu_profile.whole_recording_bias(a) for a in seqs]
+    base = [calibrate(a, Protocol.NONE, calib_seconds) for a in seqs]
+
+    def score(p: dict, j: int, bias: np.ndarray) -> float:
+        est = catalogue.run_offline("vqf-calibrated", seqs[j], calib_seconds, p, calibration=base[j].with_bias(bias))
+        return _theta_mean_deg(est, seqs[j])
+
+    n = len(seqs)
+    folds, chosen, inner_means = {}, {}, {}
+    for group in fold_groups(n):
+        others = _others(group, n)
+        inner = np.array([[score(p, j, _mean_bias_outside(whole, {*group, j})) for j in others] for p in points])
+        p = points[int(np.argmin(inner.mean(axis=1)))]
+        b = _mean_bias_outside(whole, set(group))
+        for i in group:
+            folds[seqs[i].name] = score(p, i, b)
+            chosen[seqs[i].name] = {"method": "vqf-calibrated", "gains": p}
+            inner_means[seqs[i].name] = [float(v) for v in inner.mean(axis=1)]
+    biases = fold_no_rest_biases(seqs)
+    every = np.array([[score(p, j, biases[a.name]) for j, a in enumerate(seqs)] for p in points])
+    final = {"method": "vqf-calibrated", "gains": points[int(np.argmin(every.mean(axis=1)))]}
+    # the record keeps the grid and, per held-out recording, each point's mean on the others (what chose it)
+    res = CandidateResult(NONE_TUNED, False, folds, chosen, final, time.perf_counter() - t0,
+                          {"only_under": "none", "grid": points, "inner_mean_deg": inner_means})
+    log(f"  {NONE_TUNED}: under none, leave-one-out mean θ_D {res.mean_deg:.4f}° ({len(points)} gain points, "
+        f"chosen under none, {res.seconds:.0f} s)")
+    return res
+
+
 def combined_pieces(per_protocol: dict[str, dict[str, dict[str, list[float]]]]) -> dict[str, dict[str, list[float]]]:
     """candidate → recording → the mean over protocols of each piece's θ_D (`per_protocol`: protocol →
     `piece_scores` per candidate, the same pieces under each), as the rank averages the protocols."""
@@ -728,6 +784,7 @@ def candidate_count(classical=RECIPE_CLASSICAL, uncalibrated: dict | None = None
                     learned_iterations: int = LEARNED_ITERATIONS) -> int:
     """How many candidates `run_recipe` runs with these arguments (its progress bar's steps)."""
     n = len(classical) + len(RECIPE_UNCALIBRATED if uncalibrated is None else uncalibrated)
+    n += "vqf-calibrated" in classical  # its gains chosen under none (`NONE_TUNED`)
     return n + (5 + (learned_iterations > 0) if learned else 0)  # tilt, tilt-noalign, learned-vqf, learned-imu, bias-prior
 
 
@@ -879,7 +936,17 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
     log("recipe: every candidate under `none` (no bias measured: the fold's learned constant), held-out recordings whole")
     no_rest_biases = fold_no_rest_biases(seqs)
     none_folds = {r.name: none_scores(r, seqs, calib_seconds, no_rest_biases) for r in results}
-    none_choice = choose_for_none(results, none_folds, seqs, calib_seconds, no_rest_biases, set(classical), best, log)
+    # VQF with its bias estimation tuned under `none`: a calibrated classical candidate of that choice only
+    none_only: list[CandidateResult] = []
+    if "vqf-calibrated" in classical and budget_left(NONE_TUNED):
+        tuned = none_tuned_candidate(seqs, calib_seconds, log)
+        if tuned is not None:
+            none_only.append(tuned)
+            none_folds[tuned.name] = tuned.folds
+        if done is not None:
+            done(NONE_TUNED)
+    none_choice = choose_for_none(results + none_only, none_folds, seqs, calib_seconds, no_rest_biases,
+                                  set(classical) | {r.name for r in none_only}, best, log)
     log(f"recipe: winner {best.name} ({'learned' if best.learned else 'classical'}), "
         f"{best.mean_deg:.4f}° leave-one-out mean θ_D"
         + (f", rest {rest_deg(best):.4f}°" if rest_deg(best) is not None else "")
@@ -910,7 +977,7 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
         "not_run": not_run,
         "calib_seconds": calib_seconds,
         "recordings": [a.name for a in seqs],
-        "candidates": {r.name: r.to_dict() for r in results},
+        "candidates": {r.name: r.to_dict() for r in results + none_only},
         "seconds": time.perf_counter() - t0,
     }
 
@@ -944,10 +1011,13 @@ def fold_table(recipe: dict) -> str:
     rest = recipe.get("validation_rest") or {}
     none = recipe.get("validation_none") or {}
     lines = ["| candidate | " + " | ".join(names) + " | mean | rest mean | none mean |", "|---" * (len(names) + 4) + "|"]
-    for cand, r in sorted(recipe["candidates"].items(), key=lambda kv: kv[1]["mean_deg"]):
-        cells = [f"{r['folds_deg'][n]:.3f}" for n in names]
-        lines.append(f"| {cand}{' (learned)' if r['learned'] else ''} | " + " | ".join(cells)
-                     + f" | **{r['mean_deg']:.3f}** | " + (f"{rest[cand]:.3f}" if cand in rest else "–")
+    # a candidate of the `none` choice only (its gains chosen there) has no `gt` cells: last, its none mean alone
+    for cand, r in sorted(recipe["candidates"].items(), key=lambda kv: (bool(kv[1].get("only_under")), kv[1]["mean_deg"])):
+        only = r.get("only_under")
+        cells = ["–" if only else f"{r['folds_deg'][n]:.3f}" for n in names]
+        lines.append(f"| {cand}{' (learned)' if r['learned'] else ''}{f' (chosen under {only})' if only else ''} | "
+                     + " | ".join(cells) + (" | – | " if only else f" | **{r['mean_deg']:.3f}** | ")
+                     + (f"{rest[cand]:.3f}" if cand in rest else "–")
                      + " | " + (f"{none[cand]:.3f}" if cand in none else "–") + " |")
     lines.append(f"\nwinner: {recipe['winner']} (ranked by {recipe.get('rank', 'gt')})")
     if none:
