@@ -56,6 +56,8 @@ def main() -> None:
     seqs = load_aligned(str(root), names)
     t0 = time.perf_counter()
     tuned = recipe.none_tuned_candidate(seqs, 2.0, print, grid=GRIDS[args.grid])
+    if tuned is None:
+        raise SystemExit(f"{root}: {len(seqs)} recordings; the nested choice needs three")
     biases = recipe.fold_no_rest_biases(seqs)
     base_gains = {"tauAcc": args.base_tau_acc, "motionBiasEstEnabled": True}
     print("| recording | library gains: θ_D / tilt / heading | tuned under none | chosen without it |")

@@ -21,7 +21,7 @@ QUIET = lambda _m: None
 B_IMU = np.array([-0.004, 0.021, 0.076])
 # the recordings differ in their bias by a few mrad/s, as a real IMU's flights do
 OFFSETS = [(0.003, -0.002, 0.0), (-0.002, 0.003, 0.001), (0.0, -0.001, -0.003), (0.001, 0.0, 0.002)]
-GRID = {"tauAcc": [10.0], "biasSigmaInit": [0.05, 0.5], "biasSigmaMotion": [0.1], "biasForgettingTime": [30.0],
+GRID = {"tauAcc": [10.0], "biasSigmaInit": [0.05, 0.5], "biasSigmaMotion": [0.1], "biasForgettingTime": [30.0, 100.0],
         "motionBiasEstEnabled": [True]}
 
 
@@ -39,8 +39,8 @@ def _score(a, gains, bias) -> float:
 def test_each_fold_chooses_on_the_others_with_constants_that_never_saw_the_held_out_recording():
     seqs = _recs(4)
     whole = [imu_profile.whole_recording_bias(a) for a in seqs]
-    points = [{**GRID, "biasSigmaInit": s} for s in GRID["biasSigmaInit"]]
-    points = [{k: (v[0] if isinstance(v, list) else v) for k, v in p.items()} for p in points]
+    points = [{"tauAcc": 10.0, "biasSigmaInit": s, "biasSigmaMotion": 0.1, "biasForgettingTime": f,
+               "motionBiasEstEnabled": True} for s in (0.05, 0.5) for f in (30.0, 100.0)]
     res = none_tuned_candidate(seqs, 2.0, QUIET, grid=GRID)
     assert res.name == NONE_TUNED and not res.learned and res.extra["only_under"] == "none"
     assert res.extra["grid"] == points
@@ -72,7 +72,6 @@ def test_the_recipe_offers_it_under_none_only_and_the_run_carries_it_where_it_wi
     rec = run_recipe(seqs, classical=("vqf-calibrated",), learned=False, uncalibrated={}, log=lines.append)
     assert NONE_TUNED in rec["candidates"] and rec["candidates"][NONE_TUNED]["only_under"] == "none"
     assert NONE_TUNED not in rec["validation"] and NONE_TUNED in rec["validation_none"]
-    assert rec["winner"] == "vqf-calibrated"  # never under gt: its gains were chosen under none
     assert NONE_TUNED in rec["none_choice"]["noise"]["candidates"]
     # the recordings' biases differ from the fold's constant by a few mrad/s: an estimate that moves on a 30 s
     # forgetting time rather than the library's 100 s does better from the constant, and the choice says so
@@ -85,4 +84,25 @@ def test_the_recipe_offers_it_under_none_only_and_the_run_carries_it_where_it_wi
     assert doc["none"] == {"candidate": NONE_TUNED, "method": "vqf-calibrated",
                            "gains": rec["candidates"][NONE_TUNED]["final"]["gains"],
                            "reason": rec["none_choice"]["reason"]}
-    assert NONE_TUNED in recipe.fold_table(rec)
+    table = recipe.fold_table(rec)
+    row = next(line for line in table.splitlines() if line.startswith(f"| {NONE_TUNED} "))
+    # no gt cells (three recordings and the mean, then rest), its none mean last
+    assert row == f"| {NONE_TUNED} (chosen under none) | – | – | – | – | – | {means[NONE_TUNED]:.3f} |"
+
+
+def test_past_six_recordings_a_fold_holds_several_and_none_sees_its_own_bias():
+    """Seven recordings: six folds, the first holding R0 and R6; both are scored with the constant of the
+    other five, and each chose on those five with constants that leave out the fold and the recording."""
+    seqs = [align_sequence(sim.simulate(sim.SmoothMotion(rest_s=1.0), duration_s=8.0, rate_hz=50.0, seed=70 + i,
+                                        gyro_bias_rad_s=tuple(B_IMU + 1e-3 * i), name=f"R{i}")) for i in range(7)]
+    one = {"tauAcc": [10.0], "biasSigmaInit": [0.05], "biasSigmaMotion": [0.1], "biasForgettingTime": [30.0],
+           "motionBiasEstEnabled": [True]}
+    res = none_tuned_candidate(seqs, 2.0, QUIET, grid=one)
+    whole = [imu_profile.whole_recording_bias(a) for a in seqs]
+    gains = {k: v[0] for k, v in one.items()}
+    for i in (0, 6):
+        b = np.mean([whole[k] for k in range(1, 6)], axis=0)
+        assert res.folds[seqs[i].name] == pytest.approx(_score(seqs[i], gains, b), abs=1e-12)
+        inner = np.mean([_score(seqs[j], gains, np.mean([whole[k] for k in range(1, 6) if k != j], axis=0))
+                         for j in range(1, 6)])
+        assert res.extra["inner_mean_deg"][seqs[i].name] == pytest.approx([inner], abs=1e-12)

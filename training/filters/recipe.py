@@ -20,7 +20,9 @@ the same folds. Candidates:
   so that a bad alignment fit cannot win unless it wins on held-out recordings;
 - the learned filter (`training.filters.learned`);
 - `bias-prior` (`bias_prior_candidate`): the noise rule's reference filter with its `gt` bias shrunk toward
-  the IMU's learned constant, the weight chosen on held-out recordings (1: the filter unchanged).
+  the IMU's learned constant, the weight chosen on held-out recordings (1: the filter unchanged);
+- under `none` only, `vqf-calibrated-none` (`none_tuned_candidate`): VQF from the learned constant with its
+  bias estimation's gains chosen under `none`.
 
 Validation (one rule for every candidate): leave one recording out (past `MAX_FOLDS` recordings, `MAX_FOLDS`
 folds, recording i held out in fold i mod `MAX_FOLDS`: `fold_groups`); on the others choose the
@@ -100,7 +102,9 @@ BIAS_PRIOR_INNER = 3  # the weight is chosen on at most this many other recordin
 @dataclass
 class CandidateResult:
     """One candidate's leave-one-out result. `folds`: held-out recording → θ_D mean (°); `chosen`:
-    held-out recording → the parameters chosen without it; `final`: the parameters on all recordings."""
+    held-out recording → the parameters chosen without it; `final`: the parameters on all recordings.
+    A candidate of one protocol's choice only (`extra["only_under"]`, e.g. "none": `none_tuned_candidate`)
+    holds that protocol's figures in `folds` and `mean_deg`; the others hold `gt`'s."""
 
     name: str
     learned: bool
@@ -210,7 +214,10 @@ def tilt_candidate(seqs: list[AlignedSequence], calib_seconds: float, align: boo
 
 def _mean_bias_outside(whole: list[np.ndarray], excluded: set[int]) -> np.ndarray:
     """The mean of the recordings' whole-recording biases, those at the `excluded` indices left out."""
-    return np.mean([b for j, b in enumerate(whole) if j not in excluded], axis=0)
+    kept = [b for j, b in enumerate(whole) if j not in excluded]
+    if not kept:
+        raise ConfigError(f"no recording is left for a learned constant once {len(excluded)} of {len(whole)} are left out")
+    return np.mean(kept, axis=0)
 
 
 def bias_prior_candidate(classical: list[CandidateResult], seqs: list[AlignedSequence], cals: list[Calibration],
@@ -799,7 +806,8 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
     `max_minutes`: the budget; a candidate is started only while it is left (the first calibrated classical
     candidate always runs: the floor), and those not started are named in `not_run`. `jobs` > 1: the
     classical candidates all run, in `jobs` − 1 processes beside the learned ones (`jobs` without them),
-    with the figures of one process; the budget then bounds the learned candidates only. `done(name)`
+    with the figures of one process; the budget then bounds the learned candidates and
+    `vqf-calibrated-none` only. `done(name)`
     is called as each candidate's result is in (a progress bar)."""
     uncalibrated = RECIPE_UNCALIBRATED if uncalibrated is None else uncalibrated
     if len(seqs) < 2:
