@@ -673,18 +673,19 @@ def none_tuned_candidate(seqs: list[AlignedSequence], calib_seconds: float, log:
         return _theta_mean_deg(est, seqs[j])
 
     n = len(seqs)
+    # every point on every recording with its own fold's constant (`fold_no_rest_biases`: the same folds): the
+    # held-out scores of the points the folds choose, and the final choice
+    biases = fold_no_rest_biases(seqs)
+    every = np.array([[score(p, j, biases[a.name]) for j, a in enumerate(seqs)] for p in points])
     folds, chosen, inner_means = {}, {}, {}
     for group in fold_groups(n):
         others = _others(group, n)
         inner = np.array([[score(p, j, _mean_bias_outside(whole, {*group, j})) for j in others] for p in points])
-        p = points[int(np.argmin(inner.mean(axis=1)))]
-        b = _mean_bias_outside(whole, set(group))
+        k = int(np.argmin(inner.mean(axis=1)))
         for i in group:
-            folds[seqs[i].name] = score(p, i, b)
-            chosen[seqs[i].name] = {"method": "vqf-calibrated", "gains": p}
+            folds[seqs[i].name] = float(every[k, i])
+            chosen[seqs[i].name] = {"method": "vqf-calibrated", "gains": points[k]}
             inner_means[seqs[i].name] = [float(v) for v in inner.mean(axis=1)]
-    biases = fold_no_rest_biases(seqs)
-    every = np.array([[score(p, j, biases[a.name]) for j, a in enumerate(seqs)] for p in points])
     final = {"method": "vqf-calibrated", "gains": points[int(np.argmin(every.mean(axis=1)))]}
     # the record keeps the grid and, per held-out recording, each point's mean on the others (what chose it)
     res = CandidateResult(NONE_TUNED, False, folds, chosen, final, time.perf_counter() - t0,
