@@ -20,6 +20,7 @@ from service.core import catalogue
 from service.core import quaternion as quat
 from service.core.alignment import align_sequence
 from service.core.no_rest import NoRestStart
+from service.core.segment import WORLD_UP_NONE
 from service.core.streaming import Emitted, Samples
 from service.errors import SessionError
 from service.formats.euroc import load_sequence
@@ -63,6 +64,13 @@ def _plain(method_gains, bias) -> object:
     return catalogue.make_streamer(method_gains[0], Q0, bias, **method_gains[1])
 
 
+def _none(card, bias) -> object:
+    """The card's `none` method alone, in the `none` protocol's up (+z) when it takes one, as sessions run it."""
+    method, gains = card.none_classical
+    up = {"world_up": WORLD_UP_NONE.copy()} if catalogue.get(method).takes_world_up else {}
+    return catalogue.make_streamer(method, Q0, bias, **up, **gains)
+
+
 def _same(a: Emitted, b: Emitted) -> None:
     np.testing.assert_array_equal(a.t_ns, b.t_ns)
     np.testing.assert_array_equal(a.quat_wxyz, b.quat_wxyz)
@@ -74,7 +82,7 @@ def test_nothing_measured_runs_the_cards_none_method_with_its_constant_to_the_bi
     assert s.running_method is None
     got = Emitted.concat([s.push(_cut(x, 0, 7)), s.push(_cut(x, 7, 600)), s.flush()])
     assert s.running_method == card.none_classical[0] == "vqf-calibrated"
-    ref = _plain(card.none_classical, card.no_rest_bias_rad_s)
+    ref = _none(card, card.no_rest_bias_rad_s)
     _same(got, Emitted.concat([ref.push(x), ref.flush()]))
     own = _plain(card.classical, card.no_rest_bias_rad_s)
     assert not np.array_equal(own.push(x).quat_wxyz, got.quat_wxyz)  # the two methods do differ here
@@ -96,7 +104,7 @@ def test_a_calibration_after_the_first_sample_calibrates_the_none_method(default
     `none` method without that offset."""
     _, _, card = default
     s, x, bias = _wrapper(default), _samples(), np.array([0.002, -0.001, 0.003])
-    ref = _plain(card.none_classical, card.no_rest_bias_rad_s)
+    ref = _none(card, card.no_rest_bias_rad_s)
     _same(s.push(_cut(x, 0, 300)), ref.push(_cut(x, 0, 300)))
     s.set_bias(bias)
     ref.set_bias(bias - card.rest_bias_offset_rad_s)

@@ -137,6 +137,10 @@ def test_a_spent_budget_runs_the_floor_and_names_what_it_left_out():
     assert out["winner"] == "sins-tilt" and set(out["validation"]) == {"sins-tilt"}
     assert out["not_run"] == ["vqf-calibrated", "tilt", "tilt-noalign", "learned-vqf", "learned-imu", "bias-prior",
                               "vqf-calibrated-none"]
+    # with the learned filter among them, the one built on it and the tuned VQF is named too
+    out = run_recipe(seqs, 2.0, classical=("sins-tilt", "vqf-calibrated"), log=lambda _m: None, learned=True,
+                     learned_iterations=1, uncalibrated={}, max_minutes=1e-9)
+    assert out["not_run"][-3:] == ["bias-prior", "vqf-calibrated-none", "learned-filter-vqf-bias"]
 
 
 def test_jobs_give_the_figures_of_one_process():
@@ -150,8 +154,8 @@ def test_jobs_give_the_figures_of_one_process():
     # the progress callback, once per candidate (the one tuned under none too: two recordings leave it out)
     assert seen == ["sins-tilt", "vqf-calibrated", "vqf", "vqf-calibrated-none"]
     assert candidate_count(kw["classical"], kw["uncalibrated"], learned=False) == 4
-    # the one tuned under none, 5 learned and the learned filter
-    assert candidate_count() == len(RECIPE_CLASSICAL) + len(RECIPE_UNCALIBRATED) + 1 + 6
+    # the one tuned under none, 5 learned, the learned filter and the learned filter on the tuned VQF's bias
+    assert candidate_count() == len(RECIPE_CLASSICAL) + len(RECIPE_UNCALIBRATED) + 1 + 6 + 1
     assert list(one["validation"]) == list(two["validation"]) == ["sins-tilt", "vqf-calibrated", "vqf"]
     assert one["validation"] == two["validation"] and one["noise"]["candidates"] == two["noise"]["candidates"]
 

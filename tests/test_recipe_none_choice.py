@@ -36,6 +36,10 @@ def _rec(i: int, bias, seconds: float = 50.0, noise: float = 0.0):
 
 B_IMU = np.array([-0.004, 0.021, 0.076])
 QUIET = lambda _m: None
+# a card's `none` methods: VQF from the constant, and the tilt integration on VQF's bias (a recipe's two)
+NONE_METHODS = [("vqf-calibrated", {"tauAcc": 3.0, "motionBiasEstEnabled": True}),
+                ("sins-tilt-vqf-bias", {"gain_rad_s": 0.08, "gate_sigma_m_s2": 0.8, "vqf_tauAcc": 3.0,
+                                        "vqf_biasSigmaInit": 0.05, "vqf_biasSigmaMotion": 0.03})]
 
 
 def test_none_pieces_run_with_the_folds_constant_from_each_pieces_first_state():
@@ -124,19 +128,20 @@ def test_a_card_refuses_a_none_method_it_cannot_run(tmp_path):
             read_card(d)
 
 
-def test_every_path_runs_the_none_method_with_the_constant_exactly_when_nothing_is_measured(tmp_path, monkeypatch):
+@pytest.mark.parametrize(("none_method", "vqf_gains"), NONE_METHODS)
+def test_every_path_runs_the_none_method_with_the_constant_exactly_when_nothing_is_measured(tmp_path, monkeypatch, none_method,
+                                                                                           vqf_gains):
     from service.workflows.live import Estimator
     from service.workflows.model_runs import run_model
 
-    vqf_gains = {"tauAcc": 3.0, "motionBiasEstEnabled": True}
-    d = _card_dir(tmp_path, {"method": "vqf-calibrated", "gains": vqf_gains, "reason": "chosen under none"})
+    d = _card_dir(tmp_path, {"method": none_method, "gains": vqf_gains, "reason": "chosen under none"})
     monkeypatch.setenv("ORINET_MODELS_DIR", str(tmp_path))
     card = read_card(d)
-    assert card.none_classical == ("vqf-calibrated", vqf_gains)
+    assert card.none_classical == (none_method, vqf_gains)
     assert card.protocol_classical(False) == ("sins-tilt", {"gain_rad_s": 0.05})
     a = _rec(1, B_IMU, noise=sim.ADIS16448_GYRO_NOISE_DENSITY)
     nothing = calibrate(a, Protocol.NONE, 2.0).with_bias(B_IMU)
-    want_none = catalogue.run_offline("vqf-calibrated", a, 2.0, vqf_gains, calibration=nothing)
+    want_none = catalogue.run_offline(none_method, a, 2.0, vqf_gains, calibration=nothing)
     want_gt = catalogue.run_offline("sins-tilt", a, 2.0, {"gain_rad_s": 0.05}, calibration=calibrate(a, Protocol.GT, 2.0))
     got_none = run_model("orinet:m", [a], 2.0, protocol=Protocol.NONE)[0]
     got_gt = run_model("orinet:m", [a], 2.0, protocol=Protocol.GT)[0]
@@ -146,7 +151,7 @@ def test_every_path_runs_the_none_method_with_the_constant_exactly_when_nothing_
     # the Python API: nothing measured → the none method with the constant; a bias given → the card's own
     est = Estimator("orinet:m", q0_wxyz=a.quat_gt_wxyz[0])
     np.testing.assert_allclose(est.use_no_rest(), B_IMU, atol=0)
-    assert est.running_method == "vqf-calibrated"
+    assert est.running_method == none_method
     np.testing.assert_allclose(est.run(a.t_ns, a.gyro_rad_s, a.accel_m_s2), want_none, rtol=0, atol=1e-12)
     own = Estimator("orinet:m", q0_wxyz=a.quat_gt_wxyz[0], gyro_bias_rad_s=B_IMU)
     assert own.running_method is None
@@ -155,22 +160,22 @@ def test_every_path_runs_the_none_method_with_the_constant_exactly_when_nothing_
         est.use_no_rest()
 
 
-def test_orinet_estimate_with_no_rest_runs_the_none_method_and_says_so(tmp_path, monkeypatch):
+@pytest.mark.parametrize(("none_method", "vqf_gains"), NONE_METHODS)
+def test_orinet_estimate_with_no_rest_runs_the_none_method_and_says_so(tmp_path, monkeypatch, none_method, vqf_gains):
     from service.core.types import ImuData
     from service.workflows import estimation
 
-    vqf_gains = {"tauAcc": 3.0, "motionBiasEstEnabled": True}
-    _card_dir(tmp_path, {"method": "vqf-calibrated", "gains": vqf_gains, "reason": "chosen under none"})
+    _card_dir(tmp_path, {"method": none_method, "gains": vqf_gains, "reason": "chosen under none"})
     monkeypatch.setenv("ORINET_MODELS_DIR", str(tmp_path))
     a = _rec(2, B_IMU, noise=sim.ADIS16448_GYRO_NOISE_DENSITY)
     imu = ImuData(a.t_ns, a.gyro_rad_s, a.accel_m_s2)
     q0 = ",".join(repr(float(v)) for v in a.quat_gt_wxyz[0])
     res = estimation.estimate(imu, "orinet:m", init=q0, rest="none")
     nothing = calibrate(a, Protocol.NONE, 2.0).with_bias(B_IMU)
-    want = catalogue.run_offline("vqf-calibrated", a, 2.0, vqf_gains, calibration=nothing)
+    want = catalogue.run_offline(none_method, a, 2.0, vqf_gains, calibration=nothing)
     np.testing.assert_allclose(res.quat_wxyz, want, rtol=0, atol=1e-12)
     np.testing.assert_allclose(res.gyro_bias_rad_s, B_IMU, atol=0)
-    assert any("runs vqf-calibrated" in w for w in res.warnings), res.warnings
+    assert any(f"runs {none_method}" in w for w in res.warnings), res.warnings
     # a bias given: the card's own method with it
     given = estimation.estimate(imu, "orinet:m", init=q0, rest="none", bias=",".join(map(str, B_IMU)))
     own = catalogue.run_offline("sins-tilt", a, 2.0, {"gain_rad_s": 0.05},
@@ -180,7 +185,9 @@ def test_orinet_estimate_with_no_rest_runs_the_none_method_and_says_so(tmp_path,
     assert np.max(np.abs(given.quat_wxyz - want)) > 1e-3
 
 
-def test_a_session_with_nothing_measured_runs_the_none_method_and_one_calibrated_first_its_own(tmp_path, monkeypatch):
+@pytest.mark.parametrize(("none_method", "vqf_gains"), NONE_METHODS)
+def test_a_session_with_nothing_measured_runs_the_none_method_and_one_calibrated_first_its_own(tmp_path, monkeypatch, none_method,
+                                                                                               vqf_gains):
     """A session created with nothing measured runs the card's `none` method with the card's constant,
     pushed in uneven chunks equal to that offline run (as `orinet estimate --rest none`); one whose
     calibration comes before its first sample runs the card's own method with that bias."""
@@ -190,8 +197,7 @@ def test_a_session_with_nothing_measured_runs_the_none_method_and_one_calibrated
     from service.api.settings import Settings
     from service.core.streaming import Emitted, Samples
 
-    vqf_gains = {"tauAcc": 3.0}
-    _card_dir(tmp_path, {"method": "vqf-calibrated", "gains": vqf_gains, "reason": "chosen under none"})
+    _card_dir(tmp_path, {"method": none_method, "gains": vqf_gains, "reason": "chosen under none"})
     monkeypatch.setenv("ORINET_MODELS_DIR", str(tmp_path))
     store = SessionStore(Settings(), MethodRegistry(), Metrics())
     a = _rec(3, B_IMU, noise=sim.ADIS16448_GYRO_NOISE_DENSITY)
@@ -201,9 +207,9 @@ def test_a_session_with_nothing_measured_runs_the_none_method_and_one_calibrated
     np.testing.assert_allclose(s.gyro_bias_rad_s, B_IMU, atol=0)
     got = Emitted.concat([s.streamer.push(Samples(a.t_ns[i:j], a.gyro_rad_s[i:j], a.accel_m_s2[i:j]))
                           for i, j in chunks]).quat_wxyz
-    want = catalogue.run_offline("vqf-calibrated", a, 2.0, vqf_gains, calibration=nothing)
+    want = catalogue.run_offline(none_method, a, 2.0, vqf_gains, calibration=nothing)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
-    assert s.streamer.running_method == "vqf-calibrated"
+    assert s.streamer.running_method == none_method
     first = store.build("orinet:m", a.quat_gt_wxyz[0], None, None)
     first.streamer.set_bias(B_IMU)  # a calibration upload before the first sample
     got = Emitted.concat([first.streamer.push(Samples(a.t_ns[i:j], a.gyro_rad_s[i:j], a.accel_m_s2[i:j]))

@@ -55,6 +55,7 @@ from service.core.peers import FusionStreamer, run_fusion, run_riann
 from service.core.segment import Calibration, Protocol, calibrate
 from service.core.streaming import Emitted, Samples, Streamer, validate_world_up
 from service.core.types import median_dt_s
+from service.core.vqf_bias import VqfBiasedTilt
 from service.errors import ConfigError
 
 MODEL_METHOD = "orinet"  # `orinet` = the default model; `orinet:NAME` = models/NAME
@@ -246,6 +247,18 @@ def _sins_tilt(q0, bias, world_up=None, **gains) -> Streamer:
     return TiltCorrectedIntegrator(q0, bias, world_up, TiltParams(**gains))
 
 
+def _sins_tilt_vqf_bias(q0, bias, world_up=None, **gains) -> Streamer:
+    return VqfBiasedTilt(q0, bias, world_up, **gains)
+
+
+def _vqf_bias_offline(inputs: OfflineInputs, gains: dict) -> np.ndarray:
+    """Offline `sins-tilt-vqf-bias`: its streamer over the whole recording, VQF's fixed sampling time the
+    recording's median interval unless the gains name one (`vqf_sample_period_s`), as offline VQF."""
+    st = VqfBiasedTilt(inputs.q0_wxyz, inputs.gyro_bias_rad_s, inputs.world_up,
+                       **{"vqf_sample_period_s": median_dt_s(inputs.t_ns), **gains})
+    return _streamed(inputs, st)
+
+
 def _library_stream(streamer: Callable[..., Streamer], name: str, calibrated: bool) -> StreamFactory:
     """How a library filter (`MadgwickStreamer`, `FusionStreamer`) streams: the raw gyro when uncalibrated;
     calibrated, the bias removed and, given an up, started in the measured-up world (`UpTurned`)."""
@@ -309,6 +322,9 @@ _RECORDS: list[MethodSpec] = [
                _library(run_fusion, "fusion"), stream=_library_stream(FusionStreamer, "fusion", False), gain_names=_FUSION_FIELDS),
     MethodSpec("fusion-calibrated", "x-io Fusion AHRS on the calibrated gyro", True, True,
                _library(run_fusion, "fusion-calibrated"), stream=_library_stream(FusionStreamer, "fusion-calibrated", True), gain_names=_FUSION_FIELDS),
+    # The learned filter's `none` method: sins-tilt on the bias VQF estimates beside it (`service.core.vqf_bias`).
+    MethodSpec("sins-tilt-vqf-bias", "sins-tilt on the calibrated gyro less VQF's running bias estimate (gains: "
+               "sins-tilt's and VQF's, prefixed vqf_)", True, True, _vqf_bias_offline, stream=_sins_tilt_vqf_bias),
     # RIANN: attitude only, with a heading of its own, so it cannot honour a session's initial
     # quaternion: offline only (`/sessions` refuses it). Zero-shot on EuRoC (trained on other data).
     MethodSpec("riann", "RIANN, a GRU attitude network (attitude only; tilt of its raw output)", True, False,

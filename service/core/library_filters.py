@@ -200,13 +200,34 @@ class VqfStreamer(HoldsBias):
 
     def push(self, samples: Samples) -> Emitted:
         t, g, a = validate_samples(samples, self._last_t_ns, True)
+        return self._update(t, g, a)[0] if len(t) else Emitted.empty()
+
+    def push_with_bias(self, samples: Samples) -> tuple[Emitted, np.ndarray]:
+        """`push`, and (K, 3) the gyro bias VQF holds after each sample (rad/s, in the measured gyro: the given
+        bias plus VQF's own estimate; the stream's first sample, which emits q0 and runs no update, the given
+        bias). Without a bias observer or a learned gyro correction only (ConfigError): their bias is another."""
+        c = self._correction
+        if self._observer is not None or any(v is not None for v in (c.gyro_matrix, c.gyro_offset_rad_s,
+                                                                      c.accel_offset_m_s2)) or c.output_shift_s:
+            raise ConfigError("vqf: the bias series is VQF's own: not with a bias observer or a learned gyro correction")
+        t, g, a = validate_samples(samples, self._last_t_ns, True)
+        bias = np.tile(self._bias, (len(t), 1))
         if not len(t):
-            return Emitted.empty()
+            return Emitted.empty(), bias
+        emitted, estimate = self._update(t, g, a)
+        if estimate is not None:
+            bias[len(t) - len(estimate):] += estimate
+        return emitted, bias
+
+    def _update(self, t: np.ndarray, g: np.ndarray, a: np.ndarray) -> tuple[Emitted, np.ndarray | None]:
+        """The filter over validated samples: what it emits and VQF's own bias estimate after each sample it
+        updated on (None when it updated on none: the stream's first sample alone)."""
         if self._observer is None:
             gyro = self._correction.gyro(g - self._bias)
         else:
             gyro = self._correction.gyro(g - self._observer.step(t, g, self._correction.accel(a)))
         out = np.empty((len(t), 4))
+        estimate = None
         start = 0
         if self._last_t_ns is None:  # the very first sample: the initial state
             out[0] = self._q0
@@ -221,8 +242,9 @@ class VqfStreamer(HoldsBias):
             acc = self._correction.accel(np.asarray(a[start:], dtype=float))
             res = f.updateBatch(np.ascontiguousarray(gyro[start:]), np.ascontiguousarray(acc))
             out[start:] = res["quat6D"]
+            estimate = res["bias"]
         self._last_t_ns = int(t[-1])
-        return Emitted(t.copy(), self._correction.output(out, gyro, first_is_initial=start == 1))
+        return Emitted(t.copy(), self._correction.output(out, gyro, first_is_initial=start == 1)), estimate
 
     def set_bias(self, gyro_bias_rad_s: np.ndarray) -> None:
         super().set_bias(gyro_bias_rad_s)

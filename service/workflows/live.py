@@ -27,7 +27,13 @@ import numpy as np
 from service.core import catalogue
 from service.core import models as model_store
 from service.core.engine import Engine
-from service.core.segment import REST_MAX_ACCEL_STD_M_S2, REST_MAX_GYRO_STD_RAD_S, not_a_rest, rest_bias
+from service.core.segment import (
+    REST_MAX_ACCEL_STD_M_S2,
+    REST_MAX_GYRO_STD_RAD_S,
+    WORLD_UP_NONE,
+    not_a_rest,
+    rest_bias,
+)
 from service.core.streaming import Emitted, Samples, Streamer
 from service.core.timeline import OnGap, Timeline, card_rate_hz
 from service.errors import ConfigError
@@ -103,8 +109,8 @@ class Estimator:
             self.lag_samples = int(self._streamer.lag_samples)
             self.running_method = method
             self._rest = method_calibration(method, None)  # a later calibrate_rest calibrates what runs
-            if self.world_up is not None and self._rest.uses_world_up:
-                self._streamer.set_world_up(self.world_up)
+            if self._rest.uses_world_up:  # the up measured, else the `none` protocol's (+z, as offline)
+                self._streamer.set_world_up(self.world_up if self.world_up is not None else WORLD_UP_NONE)
         else:
             self._streamer.set_bias(bias)
         return self.bias_rad_s

@@ -56,7 +56,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.core import catalogue, imu_profile
+from service.core import catalogue, imu_profile, vqf_bias
 from service.core.alignment import AlignedSequence
 from service.core.imu_profile import IMU_BLOCK
 from service.core.segment import BiasPrior, Calibration, Protocol, calibrate, flight_bias
@@ -695,6 +695,39 @@ def none_tuned_candidate(seqs: list[AlignedSequence], calib_seconds: float, log:
     return res
 
 
+# The learned filter on VQF's bias: under `none` the learned filter's tilt (its accelerometer alignment, gain
+# and gate, fitted under `gt`) with the bias VQF estimates beside it (`service.core.vqf_bias`), VQF with the
+# gains `vqf-calibrated-none` chose. Nothing new is fitted: each fold takes both parts as their own folds chose
+# them, so its figures are as nested as theirs (docs/studies.md, "The learned filter on VQF's bias").
+VQF_BIAS_FILTER = "learned-filter-vqf-bias"
+
+
+def vqf_bias_gains(filter_gains: dict, vqf_gains: dict) -> dict:
+    """The `sins-tilt-vqf-bias` gains of a learned filter's and a VQF's (`vqf_` before each of VQF's)."""
+    return {**filter_gains, **{vqf_bias.VQF_PREFIX + k: v for k, v in vqf_gains.items()}}
+
+
+def vqf_bias_candidate(filter_result: CandidateResult, tuned: CandidateResult, seqs: list[AlignedSequence],
+                       calib_seconds: float, biases: dict[str, np.ndarray], log: Callable[[str], None]) -> CandidateResult:
+    """`VQF_BIAS_FILTER`: each fold the learned filter's gains (`filter_result.chosen`) on the bias of VQF with
+    the gains `tuned` chose there, the held-out recording scored whole under `none` with the fold's constant
+    (`biases`, as `none_scores`); `final` the two finals. Learned (the filter's gains are), of the `none`
+    choice only."""
+    t0 = time.perf_counter()
+
+    def params(f: dict, v: dict) -> dict:
+        return {"method": "sins-tilt-vqf-bias", "gains": vqf_bias_gains(f["gains"], v["gains"])}
+
+    chosen = {a.name: params(filter_result.chosen[a.name], tuned.chosen[a.name]) for a in seqs}
+    res = CandidateResult(VQF_BIAS_FILTER, True, {}, chosen, params(filter_result.final, tuned.final),
+                          extra={"only_under": "none"})
+    res.folds = none_scores(res, seqs, calib_seconds, biases)
+    res.seconds = time.perf_counter() - t0
+    log(f"  {VQF_BIAS_FILTER}: under none, leave-one-out mean θ_D {res.mean_deg:.4f}° (the learned filter's folds "
+        f"on the bias of {NONE_TUNED}'s, {res.seconds:.0f} s)")
+    return res
+
+
 def combined_pieces(per_protocol: dict[str, dict[str, dict[str, list[float]]]]) -> dict[str, dict[str, list[float]]]:
     """candidate → recording → the mean over protocols of each piece's θ_D (`per_protocol`: protocol →
     `piece_scores` per candidate, the same pieces under each), as the rank averages the protocols."""
@@ -793,6 +826,7 @@ def candidate_count(classical=RECIPE_CLASSICAL, uncalibrated: dict | None = None
     """How many candidates `run_recipe` runs with these arguments (its progress bar's steps)."""
     n = len(classical) + len(RECIPE_UNCALIBRATED if uncalibrated is None else uncalibrated)
     n += "vqf-calibrated" in classical  # its gains chosen under none (`NONE_TUNED`)
+    n += "vqf-calibrated" in classical and learned and learned_iterations > 0  # `VQF_BIAS_FILTER` on both
     return n + (5 + (learned_iterations > 0) if learned else 0)  # tilt, tilt-noalign, learned-vqf, learned-imu, bias-prior
 
 
@@ -807,8 +841,9 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
     `max_minutes`: the budget; a candidate is started only while it is left (the first calibrated classical
     candidate always runs: the floor), and those not started are named in `not_run`. `jobs` > 1: the
     classical candidates all run, in `jobs` − 1 processes beside the learned ones (`jobs` without them),
-    with the figures of one process; the budget then bounds the learned candidates and
-    `vqf-calibrated-none` only. `done(name)`
+    with the figures of one process; the budget then bounds the learned candidates and the two of the `none`
+    choice (`vqf-calibrated-none`, `learned-filter-vqf-bias`, which needs both the tuned VQF and the learned
+    filter) only. `done(name)`
     is called as each candidate's result is in (a progress bar)."""
     uncalibrated = RECIPE_UNCALIBRATED if uncalibrated is None else uncalibrated
     if len(seqs) < 2:
@@ -954,8 +989,21 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
             none_folds[tuned.name] = tuned.folds
         if done is not None:
             done(NONE_TUNED)
+    # the learned filter on the tuned VQF's bias: built on both, so it runs where both did
+    if "vqf-calibrated" in classical and learned and learned_iterations > 0:
+        filt = next((r for r in results if r.name == LEARNED_FILTER), None)
+        tuned = next((r for r in none_only if r.name == NONE_TUNED), None)
+        if tuned is not None and filt is not None and budget_left(VQF_BIAS_FILTER):
+            composed = vqf_bias_candidate(filt, tuned, seqs, calib_seconds, no_rest_biases, log)
+            none_only.append(composed)
+            none_folds[composed.name] = composed.folds
+        elif filt is None or NONE_TUNED in not_run:  # a part it is built on was left out by the budget
+            not_run.append(VQF_BIAS_FILTER)
+        if done is not None:
+            done(VQF_BIAS_FILTER)
+    # the calibrated classical set of that choice: the tuned VQF is one, the learned filter on its bias is not
     none_choice = choose_for_none(results + none_only, none_folds, seqs, calib_seconds, no_rest_biases,
-                                  set(classical) | {r.name for r in none_only}, best, log)
+                                  set(classical) | {r.name for r in none_only if not r.learned}, best, log)
     log(f"recipe: winner {best.name} ({'learned' if best.learned else 'classical'}), "
         f"{best.mean_deg:.4f}° leave-one-out mean θ_D"
         + (f", rest {rest_deg(best):.4f}°" if rest_deg(best) is not None else "")
