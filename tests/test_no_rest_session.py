@@ -1,7 +1,7 @@
 """A session with nothing measured runs what its model's card runs then (`core.no_rest.NoRestStart`).
 
-The default card names a `none` method (`classical.none`: VQF from the IMU's learned constant) beside its
-own (the learned filter). A session created with no bias and no rest holds both and decides at the first
+The default card names a `none` method (`classical.none`: the learned filter on the bias VQF estimates from
+the IMU's learned constant) beside its own (the learned filter). A session created with no bias and no rest holds both and decides at the first
 event: a calibration before the first sample runs the card's own method; the first sample with nothing
 measured runs the `none` method, exactly as `orinet evaluate --calibration none` runs the card.
 """
@@ -81,7 +81,7 @@ def test_nothing_measured_runs_the_cards_none_method_with_its_constant_to_the_bi
     s, x = _wrapper(default), _samples()
     assert s.running_method is None
     got = Emitted.concat([s.push(_cut(x, 0, 7)), s.push(_cut(x, 7, 600)), s.flush()])
-    assert s.running_method == card.none_classical[0] == "vqf-calibrated"
+    assert s.running_method == card.none_classical[0] == "sins-tilt-vqf-bias"
     ref = _none(card, card.no_rest_bias_rad_s)
     _same(got, Emitted.concat([ref.push(x), ref.flush()]))
     own = _plain(card.classical, card.no_rest_bias_rad_s)
@@ -109,7 +109,7 @@ def test_a_calibration_after_the_first_sample_calibrates_the_none_method(default
     s.set_bias(bias)
     ref.set_bias(bias - card.rest_bias_offset_rad_s)
     np.testing.assert_array_equal(s.bias_rad_s, bias - card.rest_bias_offset_rad_s)
-    assert s.running_method == "vqf-calibrated"
+    assert s.running_method == "sins-tilt-vqf-bias"
     _same(s.push(_cut(x, 300, 600)), ref.push(_cut(x, 300, 600)))
     with pytest.raises(SessionError, match="before the first sample"):
         s.set_world_up([0.0, 0.0, 1.0])
@@ -125,7 +125,7 @@ def test_the_wrapper_restores_from_a_snapshot_mid_stream_to_the_bit(default):
     assert not replay
     text = snapshot.dumps({"version": snapshot.VERSION, "s": state})
     back = snapshot.overlay(_wrapper(default), snapshot.loads(text)["s"])
-    assert back.running_method == "vqf-calibrated"
+    assert back.running_method == "sins-tilt-vqf-bias"
     _same(Emitted.concat([head, back.push(_cut(x, 250, 600))]), ref)
 
 
@@ -136,7 +136,7 @@ def test_a_call_the_streamers_refuse_chooses_nothing(default):
     with pytest.raises(SessionError):
         s.set_bias([np.nan, 0.0, 0.0])
     no_up = NoRestStart(_plain(("sins-calibrated", {}), np.zeros(3)), _plain(default[2].none_classical, np.zeros(3)),
-                        "sins-calibrated", "vqf-calibrated")
+                        "sins-calibrated", default[2].none_classical[0])
     with pytest.raises(SessionError, match="sins-calibrated.*takes no world up"):
         no_up.set_world_up([0.0, 0.0, 1.0])
     assert no_up.chosen is None
@@ -238,7 +238,7 @@ def test_over_a_socket_the_first_event_decides_and_says_so(default):
                 with client.stream(sid, frame_samples=50) as stream:
                     stream.send(x.t_ns, x.gyro_rad_s, x.accel_m_s2)
         assert http.get(f"/sessions/{first}").json()["running_method"] == "sins-tilt"
-        assert http.get(f"/sessions/{late}").json()["running_method"] == "vqf-calibrated"
+        assert http.get(f"/sessions/{late}").json()["running_method"] == "sins-tilt-vqf-bias"
         got = _calibrate(http, late, rest_gyro)
         np.testing.assert_allclose(got["gyro_bias"], rest_gyro, rtol=0, atol=1e-12)
-        assert http.get(f"/sessions/{late}").json()["running_method"] == "vqf-calibrated"
+        assert http.get(f"/sessions/{late}").json()["running_method"] == "sins-tilt-vqf-bias"
