@@ -100,7 +100,7 @@ def test_evaluate_none_runs_the_model_with_its_imu_bias_and_the_filters_with_zer
                               models_dir=models_with_imu)
     card = read_card(models_with_imu / "knows-its-imu")
     method, gains = card.protocol_classical(True)  # what it runs when nothing is measured (its `none` method)
-    assert method == "vqf-calibrated"
+    assert method == "sins-tilt-vqf-bias"  # the shipped card's (the learned filter on VQF's bias)
     expected_model = catalogue.run_offline(method, a, 2.0, gains, calibration=Calibration(
         Protocol.NONE, np.asarray(BIAS), WORLD_UP_NONE, int(a.t_ns[0]), int(a.t_ns[0])))
     expected_zero = catalogue.run_offline("sins-tilt", a, 2.0, catalogue.gains_for(catalogue.get("sins-tilt"),

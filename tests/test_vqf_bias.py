@@ -157,3 +157,21 @@ def test_the_recipe_offers_it_under_none_only(monkeypatch):
     assert mine["eligible"] == (mine["diff_deg"] < -noise["z"] * mine["diff_se_deg"])
     assert len(names) == recipe.candidate_count(classical=("vqf-calibrated",), uncalibrated={}, learned_iterations=1)
     assert recipe.VQF_BIAS_FILTER in names
+
+
+def test_samples_refused_change_nothing(rec):
+    """Samples out of order or without the accelerometer are refused (SessionError) and the stream goes on as if
+    they had never come, equal to the offline run."""
+    from service.errors import SessionError
+
+    a, b, up = rec, B_TRUE, np.array([0.0, 0.0, 1.0])
+    period = median_dt_s(a.t_ns)
+    whole = VqfBiasedTilt(a.quat_gt_wxyz[0], b, up, vqf_sample_period_s=period, **GAINS).push(_samples(a)).quat_wxyz
+    st = VqfBiasedTilt(a.quat_gt_wxyz[0], b, up, vqf_sample_period_s=period, **GAINS)
+    head = st.push(_samples(a, 0, 500))
+    with pytest.raises(SessionError):
+        st.push(_samples(a, 400, 600))  # before the last sample
+    with pytest.raises(SessionError):
+        st.push(Samples(a.t_ns[500:600], a.gyro_rad_s[500:600], None))
+    tail = st.push(_samples(a, 500))
+    assert np.array_equal(Emitted.concat([head, tail]).quat_wxyz, whole)

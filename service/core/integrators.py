@@ -189,7 +189,10 @@ class TiltCorrectedIntegrator:
         self._fstate[tk.BIAS:tk.BIAS + 3] = validate_bias(gyro_bias_rad_s)
 
     def push(self, samples: Samples) -> Emitted:
-        t, g, a = validate_samples(samples, self._last_t_ns, True)
+        return self.push_checked(*validate_samples(samples, self._last_t_ns, True))
+
+    def push_checked(self, t: np.ndarray, g: np.ndarray, a: np.ndarray) -> Emitted:
+        """`push` of samples `validate_samples` already passed against this streamer's last sample."""
         out = np.empty((len(t), 4))
         if self._kernel is None:
             p = self.params

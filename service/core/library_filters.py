@@ -210,7 +210,11 @@ class VqfStreamer(HoldsBias):
         if self._observer is not None or any(v is not None for v in (c.gyro_matrix, c.gyro_offset_rad_s,
                                                                       c.accel_offset_m_s2)) or c.output_shift_s:
             raise ConfigError("vqf: the bias series is VQF's own: not with a bias observer or a learned gyro correction")
-        t, g, a = validate_samples(samples, self._last_t_ns, True)
+        return self.push_checked_with_bias(*validate_samples(samples, self._last_t_ns, True))
+
+    def push_checked_with_bias(self, t: np.ndarray, g: np.ndarray, a: np.ndarray) -> tuple[Emitted, np.ndarray]:
+        """`push_with_bias` of samples `validate_samples` already passed against this streamer's last sample
+        (a caller that feeds them to another filter too checks them once)."""
         bias = np.tile(self._bias, (len(t), 1))
         if not len(t):
             return Emitted.empty(), bias

@@ -58,12 +58,18 @@ class VqfBiasedTilt:
                  world_up: np.ndarray | None = None, **gains):
         params, self._vqf_gains = split_gains(gains)
         self._q0 = quat.normalize(np.asarray(q0_wxyz, dtype=float).reshape(4))
-        self._vqf = VqfStreamer(self._q0, gyro_bias_rad_s, **self._vqf_gains)
         self._tilt = TiltCorrectedIntegrator(self._q0, None, None, params)
         self._prev_estimate = np.zeros(3)  # VQF's own estimate after the last sample pushed (rad/s)
         self._started = False
-        if world_up is not None:
-            self.set_world_up(world_up)
+        up = None if world_up is None else validate_world_up(world_up, False)
+        if up is not None:
+            self._tilt.set_world_up(up)
+        self._vqf = self._make_vqf(up, gyro_bias_rad_s)
+
+    def _make_vqf(self, up: np.ndarray | None, bias: np.ndarray | None) -> VqfStreamer:
+        """VQF at q0, or at r ⊗ q0 in the world whose z axis is `up` (r the turn from it to +z)."""
+        q = self._q0 if up is None else quat.multiply(rotation_between(up, WORLD_UP), self._q0)
+        return VqfStreamer(q, bias, **self._vqf_gains)
 
     @property
     def bias_rad_s(self) -> np.ndarray:
@@ -76,19 +82,20 @@ class VqfBiasedTilt:
     def set_world_up(self, up: np.ndarray) -> None:
         u = validate_world_up(up, self._started)
         self._tilt.set_world_up(u)
-        bias = self._vqf.bias_rad_s
-        self._vqf = VqfStreamer(quat.multiply(rotation_between(u, WORLD_UP), self._q0), bias, **self._vqf_gains)
+        self._vqf = self._make_vqf(u, self._vqf.bias_rad_s)
 
     def push(self, samples: Samples) -> Emitted:
+        # checked once for both filters (they have seen the same samples); nothing changes when refused
         t, g, a = validate_samples(samples, self._tilt._last_t_ns, True)
         if not len(t):
             return Emitted.empty()
         self._started = True
-        _, held = self._vqf.push_with_bias(Samples(t, g, a))  # (K, 3): b + VQF's estimate after each sample
-        estimate = held - self._vqf.bias_rad_s
+        _, held = self._vqf.push_checked_with_bias(t, g, a)  # (K, 3): b + VQF's estimate after each sample
+        bias = self._vqf.bias_rad_s
+        estimate = held - bias
         before = np.vstack([self._prev_estimate[None], estimate[:-1]])  # what VQF held before each sample
         self._prev_estimate = estimate[-1].copy()
-        return self._tilt.push(Samples(t, g - self._vqf.bias_rad_s - before, a))
+        return self._tilt.push_checked(t, g - bias - before, a)
 
     def flush(self) -> Emitted:
         return Emitted.empty()
