@@ -242,3 +242,37 @@ def test_over_a_socket_the_first_event_decides_and_says_so(default):
         got = _calibrate(http, late, rest_gyro)
         np.testing.assert_allclose(got["gyro_bias"], rest_gyro, rtol=0, atol=1e-12)
         assert http.get(f"/sessions/{late}").json()["running_method"] == "sins-tilt-vqf-bias"
+
+
+def test_a_session_stored_under_an_earlier_none_method_is_restored_where_it_can_be(default):
+    """A session stored while its card named another `none` method (VQF alone, the default's before a
+    re-export with `--none-only`): one that chose its own method goes on to the bit with the card's new `none`
+    method in place of the one it never ran; one that ran the old `none` method is refused, saying why."""
+    from service.api.runtime.durable import _none_method_changed
+
+    _, _, card = default
+    x, bias = _samples(), np.array([0.002, -0.001, 0.003])
+
+    def earlier() -> NoRestStart:  # what the earlier card built for a session with nothing measured
+        old_none = catalogue.make_streamer("vqf-calibrated", Q0, card.no_rest_bias_rad_s, tauAcc=10.0)
+        return NoRestStart(_plain(card.classical, card.no_rest_bias_rad_s), old_none, card.classical[0],
+                           "vqf-calibrated", card.rest_bias_offset_rad_s)
+
+    def stored(s: NoRestStart) -> dict:
+        state, _ = snapshot.encode_state(s)
+        return snapshot.loads(snapshot.dumps({"version": snapshot.VERSION, "s": state}))["s"]
+
+    own = earlier()
+    own.set_bias(bias)  # calibrated before the first sample: its own method runs
+    head = own.push(_cut(x, 0, 250))
+    st = stored(own)
+    with pytest.raises(snapshot.SnapshotError):
+        snapshot.overlay(_wrapper(default), st)  # as it was before: the none method's class differs
+    back = snapshot.overlay(_wrapper(default), _none_method_changed(_wrapper(default), st))
+    assert back.running_method == card.classical[0] and back.none_name == card.none_classical[0]
+    _same(Emitted.concat([head, back.push(_cut(x, 250, 600))]), Emitted.concat([head, own.push(_cut(x, 250, 600))]))
+
+    ran = earlier()
+    ran.push(_cut(x, 0, 250))  # nothing measured: the old none method ran
+    with pytest.raises(snapshot.SnapshotError, match="'vqf-calibrated'.*cannot go on as it ran"):
+        _none_method_changed(_wrapper(default), stored(ran))

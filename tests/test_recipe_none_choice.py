@@ -257,3 +257,25 @@ def test_export_none_only_writes_the_block_into_an_existing_card_and_nothing_els
         recipe["record"].pop("none_choice")
         write_classical(tmp_path / "run3", recipe, 50.0)
         run(p.parse_args([str(tmp_path / "run3"), "--out", str(d), "--none-only"]))
+
+
+def test_a_rest_calibrated_after_use_no_rest_measures_the_up_through_the_none_methods_alignment(tmp_path, monkeypatch):
+    """`Estimator.use_no_rest()` then `calibrate_rest(...)` before the first sample: the up is measured through
+    the `none` method's own R_a (`accel_rotvec_rad`), as the card's own method measures it through its R_a."""
+    from service.core.segment import up_at_rest
+    from service.workflows.live import Estimator
+
+    rv = [0.05, -0.02, 0.0]
+    gains = {**NONE_METHODS[1][1], "accel_rotvec_rad": rv}
+    _card_dir(tmp_path, {"method": "sins-tilt-vqf-bias", "gains": gains, "reason": "chosen under none"})
+    monkeypatch.setenv("ORINET_MODELS_DIR", str(tmp_path))
+    q0 = quat.normalize(np.array([0.95, 0.1, -0.2, 0.05]))
+    est = Estimator("orinet:m", q0_wxyz=q0)
+    est.use_no_rest()
+    assert est.running_method == "sins-tilt-vqf-bias"
+    n = 100
+    accel = np.tile([0.3, -0.2, 9.79], (n, 1))
+    est.calibrate_rest(np.arange(n, dtype=np.int64) * 10_000_000, np.tile(B_IMU, (n, 1)), accel)
+    want = up_at_rest(accel, q0, np.asarray(rv))
+    np.testing.assert_allclose(est.world_up, want, rtol=0, atol=1e-15)
+    assert np.linalg.norm(want - up_at_rest(accel, q0, None)) > 0.03  # R_a does move it

@@ -144,8 +144,18 @@ def test_the_recipe_offers_it_under_none_only(monkeypatch):
     seqs = [align_sequence(sim.simulate(sim.SmoothMotion(rest_s=1.0), duration_s=12.0, rate_hz=50.0, seed=50 + i,
                                         gyro_bias_rad_s=tuple(B_TRUE + 0.002 * i), name=f"R{i}")) for i in range(3)]
     names: list[str] = []
+    seen_classical: list[set] = []
+    choose = recipe.choose_for_none
+
+    def spy(results, folds, seqs_, calib, biases, calibrated_classical, winner, log):
+        seen_classical.append(set(calibrated_classical))
+        return choose(results, folds, seqs_, calib, biases, calibrated_classical, winner, log)
+
+    monkeypatch.setattr(recipe, "choose_for_none", spy)
     rec = recipe.run_recipe(seqs, classical=("vqf-calibrated",), uncalibrated={}, learned_iterations=1,
                             log=lambda _m: None, done=names.append)
+    # the tuned VQF is a calibrated classical candidate of the none choice; the learned filter on its bias is not
+    assert seen_classical == [{"vqf-calibrated", recipe.NONE_TUNED}]
     c = rec["candidates"][recipe.VQF_BIAS_FILTER]
     assert c["only_under"] == "none" and c["final"]["method"] == "sins-tilt-vqf-bias"
     assert recipe.VQF_BIAS_FILTER not in rec["validation"] and recipe.VQF_BIAS_FILTER in rec["validation_none"]

@@ -206,15 +206,15 @@ class VqfStreamer(HoldsBias):
         """`push`, and (K, 3) the gyro bias VQF holds after each sample (rad/s, in the measured gyro: the given
         bias plus VQF's own estimate; the stream's first sample, which emits q0 and runs no update, the given
         bias). Without a bias observer or a learned gyro correction only (ConfigError): their bias is another."""
-        c = self._correction
-        if self._observer is not None or any(v is not None for v in (c.gyro_matrix, c.gyro_offset_rad_s,
-                                                                      c.accel_offset_m_s2)) or c.output_shift_s:
-            raise ConfigError("vqf: the bias series is VQF's own: not with a bias observer or a learned gyro correction")
         return self.push_checked_with_bias(*validate_samples(samples, self._last_t_ns, True))
 
     def push_checked_with_bias(self, t: np.ndarray, g: np.ndarray, a: np.ndarray) -> tuple[Emitted, np.ndarray]:
         """`push_with_bias` of samples `validate_samples` already passed against this streamer's last sample
         (a caller that feeds them to another filter too checks them once)."""
+        c = self._correction
+        if self._observer is not None or any(v is not None for v in (c.gyro_matrix, c.gyro_offset_rad_s,
+                                                                      c.accel_offset_m_s2)) or c.output_shift_s:
+            raise ConfigError("vqf: the bias series is VQF's own: not with a bias observer or a learned gyro correction")
         bias = np.tile(self._bias, (len(t), 1))
         if not len(t):
             return Emitted.empty(), bias

@@ -20,6 +20,7 @@ true + b. A network model lags N−1 samples; `flush()` (or `run`) finalises the
 
 from __future__ import annotations
 
+import dataclasses
 import warnings as _warnings
 
 import numpy as np
@@ -108,7 +109,10 @@ class Estimator:
             self.needs_accel = bool(self._streamer.needs_accel)
             self.lag_samples = int(self._streamer.lag_samples)
             self.running_method = method
-            self._rest = method_calibration(method, None)  # a later calibrate_rest calibrates what runs
+            # a later calibrate_rest calibrates what runs: its up measured through its own R_a, if it has one
+            rv = gains.get("accel_rotvec_rad")
+            self._rest = dataclasses.replace(method_calibration(method, None),
+                                             accel_align_rotvec_rad=None if rv is None else np.asarray(rv, dtype=float))
             if self._rest.uses_world_up:  # the up measured, else the `none` protocol's (+z, as offline)
                 self._streamer.set_world_up(self.world_up if self.world_up is not None else WORLD_UP_NONE)
         else:

@@ -999,6 +999,8 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
             none_folds[composed.name] = composed.folds
         elif filt is None or NONE_TUNED in not_run:  # a part it is built on was left out by the budget
             not_run.append(VQF_BIAS_FILTER)
+        else:
+            log(f"  {VQF_BIAS_FILTER}: not run (it is built on {NONE_TUNED}, which needs three recordings)")
         if done is not None:
             done(VQF_BIAS_FILTER)
     # the calibrated classical set of that choice: the tuned VQF is one, the learned filter on its bias is not

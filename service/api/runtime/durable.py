@@ -55,7 +55,7 @@ from service.api.runtime import snapshot as snap
 from service.api.runtime.store import StateStore, StoredSession, open_store
 from service.api.runtime.worker import Target
 from service.core.autostart import AutoStart
-from service.core.no_rest import NoRestStart
+from service.core.no_rest import NONE, NoRestStart
 
 if TYPE_CHECKING:
     from service.api.runtime.jobs import Job, JobStore
@@ -300,7 +300,7 @@ class Durability:
             fresh = fresh._factory(fields["initial_quaternion"], fields["gyro_bias_rad_s"],
                                    fields.get("resolved_method") or fresh.method_name)
         fresh = _stored_as(fresh, st["__obj"])
-        s.streamer = snap.overlay(fresh, st, _build_inner)
+        s.streamer = snap.overlay(fresh, _none_method_changed(fresh, st), _build_inner)
         s.target = Target(s.streamer, registry.batch_key(s.streamer))
         base_seq = int(body["base_seq"])
         for entry in self.store.read_log(session_id):  # ops after the base (a streamer that cannot be read)
@@ -375,6 +375,23 @@ def _stored_as(fresh: Any, stored: str) -> Any:
     if isinstance(fresh, NoRestStart) and snap._name(fresh) != stored and snap._name(fresh.own) == stored:
         return fresh.own
     return fresh
+
+
+def _none_method_changed(fresh: Any, st: dict) -> dict:
+    """The stored state of a `NoRestStart` whose card named another `none` method when it was stored (a card
+    re-exported with `--none-only`): the stored `none` method never ran unless it was chosen, so the fresh one
+    takes its place (and its name); one that ran it cannot go on to the bit (SnapshotError saying so)."""
+    if not isinstance(fresh, NoRestStart) or st.get("__obj") != snap._name(fresh):
+        return st
+    attrs = st["a"]
+    stored = (attrs.get("none_method") or {}).get("__obj")
+    if stored is None or stored == snap._name(fresh.none_method):
+        return st
+    if snap.decode_value(attrs.get("chosen")) == NONE:
+        raise snap.SnapshotError(f"the session ran {snap.decode_value(attrs.get('none_name'))!r} ({stored}), its card's "
+                                 f"method with nothing measured when it was stored; the card now runs {fresh.none_name!r} "
+                                 f"({snap._name(fresh.none_method)}) then, so the session cannot go on as it ran")
+    return {**st, "a": {k: v for k, v in attrs.items() if k not in ("none_method", "none_name")}}
 
 
 def _build_inner(owner: Any, attr: str, cls: str) -> Any:
