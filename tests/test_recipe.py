@@ -78,16 +78,18 @@ def test_the_three_commands_on_a_new_imu(user_root, tmp_path, monkeypatch, capsy
     assert recipe["learned"] == (recipe["winner"] in learned)
     assert card.get("learned", card["variant"] != "classical") == recipe["learned"]
     # the same rule under `none`: its choice is recorded, and a classical card carries it when it differs
-    # (and VQF with its bias estimation tuned under none, a candidate of that choice only)
+    # (and its two candidates of that choice only: VQF with its bias estimation tuned under none, and the
+    # learned filter on that VQF's bias)
     choice = recipe["none_choice"]
-    assert choice["winner"] in {*v, "vqf-calibrated-none"} and choice["reason"]
-    assert set(choice["noise"]["candidates"]) == {*v, "vqf-calibrated-none"}
+    none_only = {"vqf-calibrated-none", "learned-filter-vqf-bias"}
+    assert choice["winner"] in {*v, *none_only} and choice["reason"]
+    assert set(choice["noise"]["candidates"]) == {*v, *none_only}
     if card["variant"] == "classical":
         assert ("none" in card["classical"]) == (not choice["same_as_winner"])
     assert card["training"]["sequences"] == ["A", "B", "C"]  # only the named recordings were read
     # every candidate under `none` too; whichever kind won, the card carries its IMU's bias for `none`:
     # the mean whole-recording bias of A, B, C
-    assert set(recipe["validation_none"]) == {*v, "vqf-calibrated-none"}
+    assert set(recipe["validation_none"]) == {*v, *none_only}
     trained = [align_sequence(load_sequence(root / n)) for n in "ABC"]
     want = np.mean([closed_form_bias(a, (a.t_ns[-1] - a.t_ns[0]) * 1e-9) for a in trained], axis=0)
     np.testing.assert_allclose(card["imu"]["gyro_bias_rad_s"]["mean"], want, atol=1e-12)
