@@ -266,6 +266,8 @@ def _wrong_type(draw, samples, i):
     field = _vector_field(draw, s)
     if draw(st.booleans()):
         s[field] = draw(st.sampled_from(["abc", None, {"x": 1}, 1.0, 0, [[0, 0, 0]]]))
+        if field == "accel" and s[field] is None:  # an accel of null is an accel not given, on every entry point
+            return "missing", field
     else:
         s[field][draw(st.integers(0, 2))] = draw(st.sampled_from(["abc", None, [], {}, [0.0], "nan"]))
     return "wrong_type", field
