@@ -155,14 +155,15 @@ def _offline_from_stream(spec_name: str) -> OfflineRun:
     return run
 
 
-def _vqf_offline(spec_name: str) -> OfflineRun:
+def _vqf_offline(spec_name: str, period_gain: str = "sample_period_s") -> OfflineRun:
     """Offline VQF: its streamer over the whole recording (so a session runs the same code, the learned
     correction included), with VQF's fixed sampling time the recording's median interval unless the
-    gains name one (`sample_period_s`, a learned VQF's card)."""
+    gains name one (`period_gain`: `sample_period_s`, a learned VQF's card; `vqf_sample_period_s`, the VQF
+    inside `sins-tilt-vqf-bias`)."""
     streamed = _offline_from_stream(spec_name)
 
     def run(inputs: OfflineInputs, gains: dict) -> np.ndarray:
-        return streamed(inputs, {"sample_period_s": median_dt_s(inputs.t_ns), **gains})
+        return streamed(inputs, {period_gain: median_dt_s(inputs.t_ns), **gains})
 
     return run
 
@@ -247,18 +248,6 @@ def _sins_tilt(q0, bias, world_up=None, **gains) -> Streamer:
     return TiltCorrectedIntegrator(q0, bias, world_up, TiltParams(**gains))
 
 
-def _sins_tilt_vqf_bias(q0, bias, world_up=None, **gains) -> Streamer:
-    return VqfBiasedTilt(q0, bias, world_up, **gains)
-
-
-def _vqf_bias_offline(inputs: OfflineInputs, gains: dict) -> np.ndarray:
-    """Offline `sins-tilt-vqf-bias`: its streamer over the whole recording, VQF's fixed sampling time the
-    recording's median interval unless the gains name one (`vqf_sample_period_s`), as offline VQF."""
-    st = VqfBiasedTilt(inputs.q0_wxyz, inputs.gyro_bias_rad_s, inputs.world_up,
-                       **{"vqf_sample_period_s": median_dt_s(inputs.t_ns), **gains})
-    return _streamed(inputs, st)
-
-
 def _library_stream(streamer: Callable[..., Streamer], name: str, calibrated: bool) -> StreamFactory:
     """How a library filter (`MadgwickStreamer`, `FusionStreamer`) streams: the raw gyro when uncalibrated;
     calibrated, the bias removed and, given an up, started in the measured-up world (`UpTurned`)."""
@@ -324,7 +313,8 @@ _RECORDS: list[MethodSpec] = [
                _library(run_fusion, "fusion-calibrated"), stream=_library_stream(FusionStreamer, "fusion-calibrated", True), gain_names=_FUSION_FIELDS),
     # The learned filter's `none` method: sins-tilt on the bias VQF estimates beside it (`service.core.vqf_bias`).
     MethodSpec("sins-tilt-vqf-bias", "sins-tilt on the calibrated gyro less VQF's running bias estimate (gains: "
-               "sins-tilt's and VQF's, prefixed vqf_)", True, True, _vqf_bias_offline, stream=_sins_tilt_vqf_bias),
+               "sins-tilt's and VQF's, prefixed vqf_)", True, True, _vqf_offline("sins-tilt-vqf-bias", "vqf_sample_period_s"),
+               stream=VqfBiasedTilt),
     # RIANN: attitude only, with a heading of its own, so it cannot honour a session's initial
     # quaternion: offline only (`/sessions` refuses it). Zero-shot on EuRoC (trained on other data).
     MethodSpec("riann", "RIANN, a GRU attitude network (attitude only; tilt of its raw output)", True, False,

@@ -202,6 +202,14 @@ class VqfStreamer(HoldsBias):
         t, g, a = validate_samples(samples, self._last_t_ns, True)
         return self._update(t, g, a)[0] if len(t) else Emitted.empty()
 
+    @property
+    def bias_is_own(self) -> bool:
+        """VQF's bias estimate is of the gyro it is given less the given bias: no bias observer and no learned
+        gyro correction in front of it (their bias is another), so `push_with_bias` can report it."""
+        c = self._correction
+        return self._observer is None and c.output_shift_s == 0.0 and all(
+            v is None for v in (c.gyro_matrix, c.gyro_offset_rad_s, c.accel_offset_m_s2))
+
     def push_with_bias(self, samples: Samples) -> tuple[Emitted, np.ndarray]:
         """`push`, and (K, 3) the gyro bias VQF holds after each sample (rad/s, in the measured gyro: the given
         bias plus VQF's own estimate; the stream's first sample, which emits q0 and runs no update, the given
@@ -211,9 +219,7 @@ class VqfStreamer(HoldsBias):
     def push_checked_with_bias(self, t: np.ndarray, g: np.ndarray, a: np.ndarray) -> tuple[Emitted, np.ndarray]:
         """`push_with_bias` of samples `validate_samples` already passed against this streamer's last sample
         (a caller that feeds them to another filter too checks them once)."""
-        c = self._correction
-        if self._observer is not None or any(v is not None for v in (c.gyro_matrix, c.gyro_offset_rad_s,
-                                                                      c.accel_offset_m_s2)) or c.output_shift_s:
+        if not self.bias_is_own:
             raise ConfigError("vqf: the bias series is VQF's own: not with a bias observer or a learned gyro correction")
         bias = np.tile(self._bias, (len(t), 1))
         if not len(t):

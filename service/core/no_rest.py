@@ -28,11 +28,22 @@ from __future__ import annotations
 
 import numpy as np
 
+from service.core import catalogue
+from service.core.segment import WORLD_UP_NONE
 from service.core.streaming import Emitted, Samples, Streamer, validate_bias, validate_world_up
 from service.errors import ConfigError, SessionError
 
 OWN = "own"
 NONE = "none"
+
+
+def none_method_streamer(method: str, gains: dict, q0_wxyz: np.ndarray, gyro_bias_rad_s: np.ndarray,
+                         world_up: np.ndarray | None = None) -> Streamer:
+    """A card's `none` method (`ModelCard.none_classical`) as every path runs it: a method that takes a world up
+    in `world_up` when one was measured, else in the `none` protocol's (+z of the initial state's world,
+    `segment.WORLD_UP_NONE`), as `orinet evaluate --calibration none` runs it."""
+    up = {"world_up": WORLD_UP_NONE.copy() if world_up is None else world_up} if catalogue.get(method).takes_world_up else {}
+    return catalogue.make_streamer(method, q0_wxyz, gyro_bias_rad_s, **up, **gains)
 
 
 class NoRestStart:
@@ -131,4 +142,4 @@ class NoRestStart:
         return self._first(lambda s: s.flush())
 
 
-__all__ = ["NONE", "OWN", "NoRestStart"]
+__all__ = ["NONE", "OWN", "NoRestStart", "none_method_streamer"]

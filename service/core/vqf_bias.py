@@ -22,7 +22,9 @@ from collections.abc import Mapping
 import numpy as np
 
 from service.core import quaternion as quat
+from service.core.bias_observer import OBSERVER_GAINS
 from service.core.geometry import WORLD_UP, rotation_between
+from service.core.gyro_correction import CORRECTION_GAINS
 from service.core.integrators import TiltCorrectedIntegrator, TiltParams
 from service.core.library_filters import VqfStreamer
 from service.core.streaming import Emitted, Samples, validate_bias, validate_samples, validate_world_up
@@ -39,10 +41,6 @@ def split_gains(gains: Mapping[str, object]) -> tuple[TiltParams, dict]:
     if unknown:
         raise ConfigError(f"unknown sins-tilt-vqf-bias parameter(s) {unknown}; known: {', '.join(sorted(tilt_fields))} "
                           f"and VQF's gains prefixed {VQF_PREFIX!r} (e.g. vqf_tauAcc)")
-    bad = sorted(k for k in vqf if k in ("gyro_matrix", "gyro_offset_rad_s", "accel_offset_m_s2", "output_shift_s")
-                 or k.startswith("bias_observer"))
-    if bad:
-        raise ConfigError(f"sins-tilt-vqf-bias: VQF here only estimates the bias; it takes no {bad}")
     return TiltParams(**{k: v for k, v in gains.items() if k in tilt_fields}), vqf
 
 
@@ -60,11 +58,14 @@ class VqfBiasedTilt:
         self._q0 = quat.normalize(np.asarray(q0_wxyz, dtype=float).reshape(4))
         self._tilt = TiltCorrectedIntegrator(self._q0, None, None, params)
         self._prev_estimate = np.zeros(3)  # VQF's own estimate after the last sample pushed (rad/s)
-        self._started = False
         up = None if world_up is None else validate_world_up(world_up, False)
         if up is not None:
             self._tilt.set_world_up(up)
         self._vqf = self._make_vqf(up, gyro_bias_rad_s)
+        if not self._vqf.bias_is_own:
+            given = sorted(k for k in self._vqf_gains if k in CORRECTION_GAINS or k in OBSERVER_GAINS)
+            raise ConfigError(f"sins-tilt-vqf-bias: VQF here only estimates the bias; it takes no {given} (no learned "
+                              "gyro correction, no bias observer)")
 
     def _make_vqf(self, up: np.ndarray | None, bias: np.ndarray | None) -> VqfStreamer:
         """VQF at q0, or at r ⊗ q0 in the world whose z axis is `up` (r the turn from it to +z)."""
@@ -80,7 +81,7 @@ class VqfBiasedTilt:
         self._vqf.set_bias(validate_bias(gyro_bias_rad_s))
 
     def set_world_up(self, up: np.ndarray) -> None:
-        u = validate_world_up(up, self._started)
+        u = validate_world_up(up, self._tilt._last_t_ns is not None)
         self._tilt.set_world_up(u)
         self._vqf = self._make_vqf(u, self._vqf.bias_rad_s)
 
@@ -89,7 +90,6 @@ class VqfBiasedTilt:
         t, g, a = validate_samples(samples, self._tilt._last_t_ns, True)
         if not len(t):
             return Emitted.empty()
-        self._started = True
         _, held = self._vqf.push_checked_with_bias(t, g, a)  # (K, 3): b + VQF's estimate after each sample
         bias = self._vqf.bias_rad_s
         estimate = held - bias

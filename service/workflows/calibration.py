@@ -28,7 +28,7 @@ accelerometer alignment, and which learned rest-to-flight offset is added to the
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from enum import Enum
 
@@ -271,13 +271,15 @@ class MethodCalibration:
         return up_at_rest(accel_m_s2, quat_wxyz, self.accel_align_rotvec_rad)
 
 
-def method_calibration(method: str, card=None) -> MethodCalibration:
-    """`MethodCalibration` of `method` (a catalogue name, or a model method whose folder's card is `card`;
-    an in-memory model without a card uses no up and has no offset)."""
+def method_calibration(method: str, card=None, gains: Mapping[str, object] | None = None) -> MethodCalibration:
+    """`MethodCalibration` of `method` (a catalogue name, with `gains` when they carry an accelerometer
+    alignment `accel_rotvec_rad`, e.g. a card's `none` method; or a model method whose folder's card is
+    `card`; an in-memory model without a card uses no up and has no offset)."""
     if card is None:
         if method not in catalogue.names():
             return MethodCalibration()
-        return MethodCalibration(catalogue.get(method).takes_world_up)
+        rv = (gains or {}).get("accel_rotvec_rad")
+        return MethodCalibration(catalogue.get(method).takes_world_up, None if rv is None else np.asarray(rv, dtype=float))
     offset = card.rest_bias_offset_rad_s
     if card.classical is not None:
         return MethodCalibration(catalogue.get(card.classical[0]).takes_world_up, card.accel_align_rotvec_rad(), offset)

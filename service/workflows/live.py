@@ -20,7 +20,6 @@ true + b. A network model lags N−1 samples; `flush()` (or `run`) finalises the
 
 from __future__ import annotations
 
-import dataclasses
 import warnings as _warnings
 
 import numpy as np
@@ -28,13 +27,8 @@ import numpy as np
 from service.core import catalogue
 from service.core import models as model_store
 from service.core.engine import Engine
-from service.core.segment import (
-    REST_MAX_ACCEL_STD_M_S2,
-    REST_MAX_GYRO_STD_RAD_S,
-    WORLD_UP_NONE,
-    not_a_rest,
-    rest_bias,
-)
+from service.core.no_rest import none_method_streamer
+from service.core.segment import REST_MAX_ACCEL_STD_M_S2, REST_MAX_GYRO_STD_RAD_S, not_a_rest, rest_bias
 from service.core.streaming import Emitted, Samples, Streamer
 from service.core.timeline import OnGap, Timeline, card_rate_hz
 from service.errors import ConfigError
@@ -105,16 +99,11 @@ class Estimator:
         other = None if self._card is None else self._card.none_classical
         if other is not None and self._gains_given is None:
             method, gains = other
-            self._streamer = catalogue.make_streamer(method, self._q0, bias, **gains)
+            self._streamer = none_method_streamer(method, gains, self._q0, bias, self.world_up)
             self.needs_accel = bool(self._streamer.needs_accel)
             self.lag_samples = int(self._streamer.lag_samples)
             self.running_method = method
-            # a later calibrate_rest calibrates what runs: its up measured through its own R_a, if it has one
-            rv = gains.get("accel_rotvec_rad")
-            self._rest = dataclasses.replace(method_calibration(method, None),
-                                             accel_align_rotvec_rad=None if rv is None else np.asarray(rv, dtype=float))
-            if self._rest.uses_world_up:  # the up measured, else the `none` protocol's (+z, as offline)
-                self._streamer.set_world_up(self.world_up if self.world_up is not None else WORLD_UP_NONE)
+            self._rest = method_calibration(method, None, gains)  # a later calibrate_rest calibrates what runs
         else:
             self._streamer.set_bias(bias)
         return self.bias_rad_s

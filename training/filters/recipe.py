@@ -982,6 +982,7 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
     none_folds = {r.name: none_scores(r, seqs, calib_seconds, no_rest_biases) for r in results}
     # VQF with its bias estimation tuned under `none`: a calibrated classical candidate of that choice only
     none_only: list[CandidateResult] = []
+    tuned = None
     if "vqf-calibrated" in classical and budget_left(NONE_TUNED):
         tuned = none_tuned_candidate(seqs, calib_seconds, log)
         if tuned is not None:
@@ -992,7 +993,6 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
     # the learned filter on the tuned VQF's bias: built on both, so it runs where both did
     if "vqf-calibrated" in classical and learned and learned_iterations > 0:
         filt = next((r for r in results if r.name == LEARNED_FILTER), None)
-        tuned = next((r for r in none_only if r.name == NONE_TUNED), None)
         if tuned is not None and filt is not None and budget_left(VQF_BIAS_FILTER):
             composed = vqf_bias_candidate(filt, tuned, seqs, calib_seconds, no_rest_biases, log)
             none_only.append(composed)

@@ -20,8 +20,7 @@ from service.core import catalogue
 from service.core import models as model_store
 from service.core.engine import Engine
 from service.core.gates import Gate
-from service.core.no_rest import NoRestStart
-from service.core.segment import WORLD_UP_NONE
+from service.core.no_rest import NoRestStart, none_method_streamer
 from service.core.streaming import Streamer
 from service.errors import ConfigError, ModelError
 
@@ -199,9 +198,7 @@ class MethodRegistry:
             other = None if card is None or not nothing_measured else card.none_classical
             if other is None:
                 return own
-            # in the `none` protocol's up (+z of the initial state's world), as offline and `estimate` run it
-            up = {"world_up": WORLD_UP_NONE.copy()} if catalogue.get(other[0]).takes_world_up else {}
-            none_method = catalogue.make_streamer(other[0], q0_wxyz, gyro_bias_rad_s, **up, **other[1])
+            none_method = none_method_streamer(other[0], other[1], q0_wxyz, gyro_bias_rad_s)
             return NoRestStart(own, none_method, classical[0], other[0], card.rest_bias_offset_rad_s)
         return self.engine(resolved.model_name, gate).open(q0_wxyz, gyro_bias_rad_s)
 
