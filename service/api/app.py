@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 from collections.abc import AsyncIterator
 
@@ -81,6 +82,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         took_s = tilt_kernel.warm()  # sins-tilt's compiled loop: now, not on the first frame of a session
         if took_s > 1.0:
             log.info("compiled sins-tilt's loop in %.1f s (kept in numba's cache for the next start)", took_s)
+        # What the imports and the warm-up made (~200,000 objects: numba, scipy, FastAPI) lives as long as the
+        # server: frozen, a full collection no longer walks it. Unfrozen, each full collection stopped every
+        # session for 130–280 ms (docs/benchmarks.md, "Sessions with nothing measured").
+        gc.collect()
+        gc.freeze()
         ctx.worker.start()
         if ctx.durable is not None:
             failed = ctx.durable.recover_jobs(ctx.jobs)
