@@ -179,20 +179,23 @@ def test_health_models_metrics_and_unknown_job(http):
 
 
 def test_the_server_freezes_what_its_start_made_so_a_full_collection_skips_it():
-    """A full collection walks every tracked object: the ~200,000 of the imports and the warm-up, unfrozen,
+    """A full collection walks every tracked object: the ~210,000 of the imports and the warm-up, unfrozen,
     stopped every session for 130–280 ms (docs/benchmarks.md). The start moves them to the permanent
-    generation; what sessions make afterwards is collected as before."""
+    generation, the shutdown back; what sessions make meanwhile is collected as before."""
     gc.unfreeze()
     assert gc.get_freeze_count() == 0
-    with running_server(Settings()):
-        frozen = gc.get_freeze_count()
-        assert frozen > 10_000  # the process's modules, functions and classes at least
-        cycle: list = []
-        cycle.append(cycle)  # garbage made after the start is still found
-        del cycle
-        assert gc.collect() >= 1
-        assert gc.get_freeze_count() == frozen
-    gc.unfreeze()
+    try:
+        with running_server(Settings()):
+            frozen = gc.get_freeze_count()
+            assert frozen > 10_000  # the process's modules, functions and classes at least
+            cycle: list = []
+            cycle.append(cycle)  # garbage made after the start is still found
+            del cycle
+            assert gc.collect() >= 1
+            assert gc.get_freeze_count() == frozen
+        assert gc.get_freeze_count() == 0  # undone at shutdown: the app itself can be collected afterwards
+    finally:
+        gc.unfreeze()
 
 
 # ---------------------------------------------------------------------------------------------

@@ -82,9 +82,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         took_s = tilt_kernel.warm()  # sins-tilt's compiled loop: now, not on the first frame of a session
         if took_s > 1.0:
             log.info("compiled sins-tilt's loop in %.1f s (kept in numba's cache for the next start)", took_s)
-        # What the imports and the warm-up made (~200,000 objects: numba, scipy, FastAPI) lives as long as the
+        # What the imports and the warm-up made (~210,000 objects: numba, scipy, FastAPI) lives as long as the
         # server: frozen, a full collection no longer walks it. Unfrozen, each full collection stopped every
-        # session for 130–280 ms (docs/benchmarks.md, "Sessions with nothing measured").
+        # session for 130–280 ms (docs/benchmarks.md, "Sessions with nothing measured, the learned filter on
+        # VQF's bias"). Undone at shutdown: an app started in-process (tests, an embedding) is collected after.
         gc.collect()
         gc.freeze()
         ctx.worker.start()
@@ -97,6 +98,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:
             yield
         finally:
+            gc.unfreeze()  # first: nothing below can then keep it frozen
             expiry.cancel()
             watchdog.cancel()
             for s in ctx.sessions.all():
