@@ -38,7 +38,7 @@ from service.api.runtime.middleware import (
 from service.api.runtime.watchdog import stall_watchdog
 from service.api.schemas import CalibrationRequest
 from service.api.settings import Settings
-from service.core import tilt_kernel
+from service.core import imu_check, tilt_kernel
 
 log = logging.getLogger("orinet.api")
 
@@ -82,6 +82,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         took_s = tilt_kernel.warm()  # sins-tilt's compiled loop: now, not on the first frame of a session
         if took_s > 1.0:
             log.info("compiled sins-tilt's loop in %.1f s (kept in numba's cache for the next start)", took_s)
+        imu_check.warm()  # the other-IMU check of sessions with nothing measured (`runtime.imu_watch`)
         # What the imports and the warm-up made (~210,000 objects: numba, scipy, FastAPI) lives as long as the
         # server: frozen, a full collection no longer walks it. Unfrozen, each full collection stopped every
         # session for 130–280 ms (docs/benchmarks.md, "Sessions with nothing measured, the learned filter on

@@ -15,11 +15,15 @@ default model or to run a generic filter instead, each measured against the card
   that are horizontal, so on the card's IMU the ratio is well below 1 and on another IMU about 1 or more.
   Measured on the first 40 s: EuRoC's flights against the EuRoC card 0.14–0.54 (seven flights);
   TUM-VI's BMI160 (calibrated, three rooms) 0.98–1.13; its raw IMU 0.94–1.02 (`NO_REST_RATIO_MAX` 0.75).
+
+`StreamCheck` makes the same check on a stream's first `NO_REST_CHECK_S` (a session forced to the model with
+nothing measured, `service.api.runtime.imu_watch`); the tracker's loop is compiled (numba).
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -53,33 +57,67 @@ class ImuMatch:
 
 def innovation_energy(imu: ImuData, bias_rad_s: np.ndarray, seconds: float = NO_REST_CHECK_S) -> float:
     """Mean gated |â × v̂|² of the up-vector tracker (module docstring) over the first `seconds` of `imu`
-    with the gyro bias `bias_rad_s`; the first `_SETTLE_S` s are not counted."""
-    t = imu.t_ns
-    dt_s = median_dt_s(t)
-    k_end = min(len(t), round(seconds / dt_s) + 1)
-    g = np.asarray(imu.gyro_rad_s[:k_end], dtype=float) - np.asarray(bias_rad_s, dtype=float)
-    a = np.asarray(imu.accel_m_s2[:k_end], dtype=float)
-    steps = np.diff(t[:k_end]).astype(float) * 1e-9  # ns → s
-    a_lp = a[0].copy()
-    v = a[0] / max(np.linalg.norm(a[0]), 1e-12)
+    with the gyro bias `bias_rad_s`; the first `_SETTLE_S` s are not counted. NaN when nothing was counted."""
+    t = np.ascontiguousarray(imu.t_ns, dtype=np.int64)
+    k_end = min(len(t), round(seconds / median_dt_s(t)) + 1)
+    g = np.ascontiguousarray(imu.gyro_rad_s[:k_end], dtype=float)
+    a = np.ascontiguousarray(imu.accel_m_s2[:k_end], dtype=float)
+    b = np.asarray(bias_rad_s, dtype=float).reshape(3)
+    return float(_tracker()(t[:k_end], g, a, b[0], b[1], b[2], _TRACK_TAU_S, _TRACK_GAIN, _GATE_SIGMA_M_S2,
+                            GRAVITY_M_S2, _SETTLE_S))
+
+
+def _tracker_python(t_ns, gyro, acc, bx, by, bz, tau_s, gain, sigma, gravity, settle_s):  # pragma: no cover - compiled
+    """The tracker's loop in plain float maths (`innovation_energy`): v̂ ← v̂ − h·(ω − b) × v̂ − h·k·g(|a|)·e × v̂,
+    e = â × v̂, â the low-passed accelerometer's direction; returns Σ g·|e|² / Σ g after `settle_s`."""
+    lx, ly, lz = acc[0, 0], acc[0, 1], acc[0, 2]
+    n0 = max(math.sqrt(lx * lx + ly * ly + lz * lz), 1e-12)
+    vx, vy, vz = lx / n0, ly / n0, lz / n0
     t_rel = 0.0
-    num = den = 0.0
-    for i in range(1, k_end):
-        h = steps[i - 1]
+    num = 0.0
+    den = 0.0
+    for i in range(1, t_ns.shape[0]):
+        h = (t_ns[i] - t_ns[i - 1]) * 1e-9
         t_rel += h
-        a_lp += (h / (_TRACK_TAU_S + h)) * (a[i] - a_lp)
-        n_lp = np.linalg.norm(a_lp)
+        c = h / (tau_s + h)
+        lx += c * (acc[i, 0] - lx)
+        ly += c * (acc[i, 1] - ly)
+        lz += c * (acc[i, 2] - lz)
+        n_lp = math.sqrt(lx * lx + ly * ly + lz * lz)
         if n_lp < 1e-9:
             continue
-        u = a_lp / n_lp
-        gate = math.exp(-(((n_lp - GRAVITY_M_S2) / _GATE_SIGMA_M_S2) ** 2))
-        e = np.cross(u, v)
-        v = v - h * np.cross(g[i], v) - h * _TRACK_GAIN * gate * np.cross(e, v)
-        v /= np.linalg.norm(v)
-        if t_rel > _SETTLE_S:
-            num += gate * float(e @ e)
+        ux, uy, uz = lx / n_lp, ly / n_lp, lz / n_lp
+        z = (n_lp - gravity) / sigma
+        gate = math.exp(-(z * z))
+        ex, ey, ez = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+        wx, wy, wz = gyro[i, 0] - bx, gyro[i, 1] - by, gyro[i, 2] - bz
+        k = h * gain * gate
+        nx = vx - h * (wy * vz - wz * vy) - k * (ey * vz - ez * vy)
+        ny = vy - h * (wz * vx - wx * vz) - k * (ez * vx - ex * vz)
+        nz = vz - h * (wx * vy - wy * vx) - k * (ex * vy - ey * vx)
+        n = math.sqrt(nx * nx + ny * ny + nz * nz)
+        vx, vy, vz = nx / n, ny / n, nz / n
+        if t_rel > settle_s:
+            num += gate * (ex * ex + ey * ey + ez * ez)
             den += gate
     return num / den if den > 0 else math.nan
+
+
+_COMPILED = None
+_COMPILE_LOCK = threading.Lock()
+
+
+def _tracker():
+    """`_tracker_python` compiled (numba, once per process, from its cache when there; the GIL released:
+    a session's check may run beside the event loop)."""
+    global _COMPILED
+    if _COMPILED is None:
+        with _COMPILE_LOCK:
+            if _COMPILED is None:
+                import numba
+
+                _COMPILED = numba.njit(cache=True, nogil=True)(_tracker_python)
+    return _COMPILED
 
 
 def check_imu(profile: ImuProfile, imu: ImuData, rest_bias_rad_s: np.ndarray | None,
@@ -124,3 +162,53 @@ def check_imu(profile: ImuProfile, imu: ImuData, rest_bias_rad_s: np.ndarray | N
                 f"the model's IMU gives < {NO_REST_RATIO_MAX:g})")
     out.matches = not out.reasons
     return out
+
+
+def warm() -> None:
+    """Compile the tracker (or load it from numba's cache) now, not at a session's check; `orinet serve`
+    calls it at start-up."""
+    _tracker()(np.zeros(2, dtype=np.int64), np.zeros((2, 3)), np.zeros((2, 3)), 0.0, 0.0, 0.0, _TRACK_TAU_S,
+               _TRACK_GAIN, _GATE_SIGMA_M_S2, GRAVITY_M_S2, _SETTLE_S)
+
+
+class StreamCheck:
+    """`check_imu` on a stream, with nothing measured: the samples are kept until they span
+    `NO_REST_CHECK_S`, then checked once against `profile` (the card's `imu` block), as `orinet estimate`
+    checks a recording with no rest. `feed` keeps a push's samples and says, once, when the span is complete;
+    `run` then gives the verdict (it reads only this object: a thread may run it). The samples are kept in
+    three arrays grown by doubling (a few objects, not one per push, for the garbage collector to walk)."""
+
+    def __init__(self, profile: ImuProfile, has_graphs: bool, seconds: float = NO_REST_CHECK_S):
+        self.profile = profile
+        self.has_graphs = has_graphs
+        self.seconds = float(seconds)
+        self.verdict: ImuMatch | None = None
+        self.complete = False
+        self._n = 0
+        self._t = np.empty(0, dtype=np.int64)
+        self._g = np.empty((0, 3))
+        self._a = np.empty((0, 3))
+
+    def feed(self, t_ns: np.ndarray, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray | None) -> bool:
+        """Keep these samples; True at the push that completes the span (then `run`), else False (also for
+        samples without an accelerometer, which the test needs, and once complete)."""
+        if self.complete or accel_m_s2 is None or not len(t_ns):
+            return False
+        n, k = self._n, len(t_ns)
+        if n + k > len(self._t):
+            cap = max(n + k, 2 * len(self._t), 1024)
+            self._t = np.concatenate([self._t[:n], np.empty(cap - n, dtype=np.int64)])
+            self._g = np.concatenate([self._g[:n], np.empty((cap - n, 3))])
+            self._a = np.concatenate([self._a[:n], np.empty((cap - n, 3))])
+        self._t[n:n + k], self._g[n:n + k], self._a[n:n + k] = t_ns, gyro_rad_s, accel_m_s2
+        self._n = n + k
+        self.complete = (int(self._t[self._n - 1]) - int(self._t[0])) * 1e-9 >= self.seconds  # ns → s
+        return self.complete
+
+    def run(self) -> ImuMatch:
+        """The verdict over the samples kept (once `feed` said the span is complete); frees them."""
+        n = self._n
+        imu = ImuData(self._t[:n], self._g[:n], self._a[:n])
+        self.verdict = check_imu(self.profile, imu, None, self.has_graphs)
+        self._t, self._g, self._a, self._n = np.empty(0, dtype=np.int64), np.empty((0, 3)), np.empty((0, 3)), 0
+        return self.verdict

@@ -36,6 +36,7 @@ from fastapi import WebSocket, WebSocketDisconnect
 from service.api.errors import CloseCode, ErrorCode, FrameError, error_frame
 from service.api.runtime.context import AppContext
 from service.api.runtime.durable import short_id
+from service.api.runtime.imu_watch import ImuWatch
 from service.api.runtime.save_scheduler import SaveScheduler
 from service.api.runtime.sessions import Session
 from service.api.runtime.throttle import SensorTimeBucket
@@ -87,6 +88,10 @@ class Connection:
         self._samples_in = ctx.metrics.samples_in.labels(session.method.name)  # looked up once, not per frame
         self._samples_out = ctx.metrics.samples_out.labels(session.method.name)
         self._direct = ctx.metrics.direct_frames
+        # with nothing measured, a model session checks once that the stream is from the model's IMU
+        card = ctx.registry.card_of(session.method.model_name) if session.method.is_network else None
+        self._imu_watch = ImuWatch.for_session(session, card)
+        self._imu_check: asyncio.Future | None = None
 
     def request_close(self, code: int, reason: str) -> None:
         """Ask the connection to close (session deleted, server shutdown). Call on the event loop."""
@@ -219,6 +224,16 @@ class Connection:
             for w in warnings:
                 log.info("session %s: %s", short_id(self.session.session_id), w)
 
+    def _imu_checked(self, done: asyncio.Future) -> None:
+        """The other-IMU check's end (on the event loop): its warning, if any; a failed check is logged, and the
+        session goes on as it was."""
+        if done.cancelled():
+            return
+        if done.exception() is not None:
+            log.warning("session %s: the other-IMU check failed: %r", short_id(self.session.session_id), done.exception())
+            return
+        self._warn(done.result())
+
     def _error(self, exc: BaseException) -> str:
         frame = error_frame(exc)
         self.ctx.metrics.error_frames.labels(frame["error"]).inc()
@@ -241,6 +256,11 @@ class Connection:
         s.last_t_ns = int(samples.t_ns[-1])
         self._samples_in.inc(len(samples))
         self._warn(warnings)
+        if self._imu_watch is not None:
+            check = self._imu_watch.feed(s.streamer, internal)
+            if check is not None:  # once: off the event loop, its warning with a later reply
+                self._imu_check = asyncio.get_running_loop().run_in_executor(None, check)
+                self._imu_check.add_done_callback(self._imu_checked)
         return self._reply(what, emitted)
 
     def _reply(self, what: str, emitted: Emitted) -> list[str]:
