@@ -35,12 +35,13 @@ COPY . .
 RUN test -f README.md || touch README.md \
  && pip install --no-deps -e . \
  && python -c "import service.api.app" \
- && python -c "from service.core import tilt_kernel; tilt_kernel.warm()" \
+ && python -c "from service.core import imu_check, tilt_kernel; tilt_kernel.warm(); imu_check.warm()" \
  && useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin orinet \
  && mkdir -p /var/lib/orinet && chown orinet /var/lib/orinet \
  && chown -R orinet /opt/numba-cache
-# sins-tilt's loop was compiled above (tilt_kernel.warm) into NUMBA_CACHE_DIR: a container loads it in
-# well under a second instead of compiling it on every start (numba needs the folder writable).
+# sins-tilt's loop and the other-IMU check's tracker were compiled above (tilt_kernel.warm, imu_check.warm)
+# into NUMBA_CACHE_DIR: a container loads them in well under a second instead of compiling them on every
+# start (numba needs the folder writable).
 # sessions and jobs survive a restart of the container when this folder is a volume (-v orinet:/var/lib/orinet)
 ENV ORINET_STATE_PATH=/var/lib/orinet/state.sqlite
 
