@@ -13,13 +13,16 @@ import numpy as np
 import pytest
 
 from service import Estimator
-from service.api.runtime.imu_watch import WARNING_PREFIX
+from service.api.runtime.imu_watch import WARNING_PREFIX, ImuWatch
 from service.api.settings import Settings
 from service.client import Client, Quaternions
-from service.core import imu_check
+from service.core import catalogue, imu_check
 from service.core import simulate as sim
 from service.core.imu_check import NO_REST_CHECK_S, StreamCheck, check_imu, innovation_energy
 from service.core.models import default_model_name, read_card, resolve_model_path
+from service.core.no_rest import NoRestStart
+from service.core.streaming import CheckedSamples, Samples
+from service.core.types import ImuData
 from service.formats.euroc import load_sequence
 from tests.helpers import require_tumvi
 from tests.server import running_server
@@ -39,6 +42,8 @@ def _reference_energy(t_ns, gyro, acc, bias) -> float:
         t_rel += h
         a_lp += (h / (imu_check._TRACK_TAU_S + h)) * (acc[i] - a_lp)
         n_lp = np.linalg.norm(a_lp)
+        if n_lp < 1e-9:  # no accelerometer: nothing to track against
+            continue
         u = a_lp / n_lp
         gate = math.exp(-(((n_lp - imu_check.GRAVITY_M_S2) / imu_check._GATE_SIGMA_M_S2) ** 2))
         e = np.cross(u, v)
@@ -47,17 +52,26 @@ def _reference_energy(t_ns, gyro, acc, bias) -> float:
         if t_rel > imu_check._SETTLE_S:
             num += gate * float(e @ e)
             den += gate
-    return num / den
+    return num / den if den > 0 else math.nan
 
 
 def test_the_compiled_tracker_is_the_tracker_written_out():
     seq = sim.simulate(sim.SmoothMotion(rest_s=0.0), duration_s=6.0, rate_hz=200.0,
                        gyro_bias_rad_s=(0.004, -0.01, 0.02), seed=5)
     imu = seq.imu
+    acc = imu.accel_m_s2.copy()
+    acc[300:500] = 0.0  # a stretch with no accelerometer: skipped, the low-pass passes through zero
+    holed = ImuData(imu.t_ns, imu.gyro_rad_s, acc)
+    k3 = round(3.0 * 200.0) + 1  # `seconds` cuts the recording: its first 3 s
     for bias in (np.zeros(3), np.array([0.004, -0.01, 0.02]), np.array([-0.03, 0.0, 0.08])):
         want = _reference_energy(imu.t_ns, imu.gyro_rad_s, imu.accel_m_s2, bias)
-        got = innovation_energy(imu, bias, seconds=10.0)
-        assert want > 0 and got == pytest.approx(want, rel=1e-12, abs=0)
+        assert want > 0 and innovation_energy(imu, bias, seconds=10.0) == pytest.approx(want, rel=1e-12, abs=0)
+        want = _reference_energy(imu.t_ns[:k3], imu.gyro_rad_s[:k3], imu.accel_m_s2[:k3], bias)
+        assert innovation_energy(imu, bias, seconds=3.0) == pytest.approx(want, rel=1e-12, abs=0)
+        want = _reference_energy(holed.t_ns, holed.gyro_rad_s, holed.accel_m_s2, bias)
+        assert innovation_energy(holed, bias, seconds=10.0) == pytest.approx(want, rel=1e-12, abs=0)
+    # nothing counted (the settling second not over): NaN, not a division error
+    assert math.isnan(innovation_energy(imu, np.zeros(3), seconds=0.5))
 
 
 def _card():
@@ -86,6 +100,67 @@ def test_a_stream_in_pieces_is_checked_once_as_the_whole_recording():
     # gyro alone: nothing to test, nothing kept
     gyro_only = StreamCheck(card.imu, has_graphs=False)
     assert gyro_only.feed(imu.t_ns, imu.gyro_rad_s, None) is False and not gyro_only.complete
+
+
+class _Session:  # what `ImuWatch.for_session` reads of a session
+    def __init__(self, method: str, warnings: list[str] | None = None):
+        self.method = type("M", (), {"name": method})()
+        self.warnings = list(warnings or [])
+
+
+def test_the_watch_checks_only_a_model_running_its_none_method_and_once():
+    card = _card()
+    own = sim.simulate(sim.SmoothMotion(rest_s=0.0), duration_s=NO_REST_CHECK_S + 2, rate_hz=200.0,
+                       gyro_bias_rad_s=tuple(card.imu.gyro_bias_mean_rad_s), seed=4).imu
+    other = sim.simulate(sim.SmoothMotion(rest_s=0.0), duration_s=NO_REST_CHECK_S + 2, rate_hz=200.0,
+                         gyro_bias_rad_s=(0.0, 0.0, 0.0), seed=4).imu
+    assert ImuWatch.for_session(_Session("auto"), card) is None  # its start made the check
+    assert ImuWatch.for_session(_Session("orinet", [WARNING_PREFIX + " (…)"]), card) is None  # warned before
+    no_imu = type("C", (), {"imu": None, "classical": None, "name": "x"})()
+    assert ImuWatch.for_session(_Session("orinet"), no_imu) is None
+
+    def run(imu, chosen_none: bool) -> tuple[list, int]:
+        q0 = np.array([1.0, 0.0, 0.0, 0.0])
+        streamer = NoRestStart(catalogue.make_streamer("sins-tilt", q0), catalogue.make_streamer("sins-tilt", q0),
+                               "sins-tilt", "sins-tilt")
+        if chosen_none:
+            streamer.push(Samples(imu.t_ns[:1], imu.gyro_rad_s[:1], imu.accel_m_s2[:1]))
+        else:
+            streamer.set_bias(np.zeros(3))  # a bias first: the own method runs
+        watch = ImuWatch.for_session(_Session("orinet"), card)
+        jobs = []
+        for i in range(1, len(imu), 250):
+            j = slice(i, i + 250)
+            job = watch.feed(streamer, CheckedSamples(imu.t_ns[j], imu.gyro_rad_s[j], imu.accel_m_s2[j]))
+            if job is not None:
+                jobs.append(job)
+        return [job() for job in jobs], len(jobs)
+
+    warnings, jobs = run(other, chosen_none=True)
+    assert jobs == 1 and len(warnings[0]) == 1 and warnings[0][0].startswith(WARNING_PREFIX)
+    assert "innovation ratio" in warnings[0][0]
+    assert run(own, chosen_none=True) == ([[]], 1)  # checked, its own IMU: nothing said
+    assert run(other, chosen_none=False) == ([], 0)  # the own method runs: not checked
+
+
+def test_the_samples_kept_are_bounded_by_the_cards_rate():
+    card = _card()
+    fast = sim.simulate(sim.SmoothMotion(rest_s=0.0), duration_s=20.0, rate_hz=2000.0, seed=6).imu
+    check = StreamCheck(card.imu, has_graphs=False)
+    said = [check.feed(fast.t_ns[i:i + 1000], fast.gyro_rad_s[i:i + 1000], fast.accel_m_s2[i:i + 1000])
+            for i in range(0, len(fast), 1000)]
+    assert said.count(True) == 1 and check.max_samples == round(4 * NO_REST_CHECK_S * card.imu.sample_rate_hz) + 1
+    assert check._n == check.max_samples and len(check._t) == check.max_samples  # 16 s of 2 kHz, not 40 s
+    verdict = check.run()
+    assert verdict.rate_hz == pytest.approx(2000.0, rel=1e-3)
+
+
+def _imu_checks(http: httpx.Client) -> dict[str, float]:
+    out = {}
+    for line in http.get("/metrics").text.splitlines():
+        if line.startswith("orinet_imu_checks_total{"):
+            out[line.split('result="')[1].split('"')[0]] = float(line.rsplit(" ", 1)[1])
+    return out
 
 
 def _stream(srv_url: str, http: httpx.Client, imu, n: int, wait_for_warning: bool = False,
@@ -129,11 +204,15 @@ def test_a_forced_model_session_on_another_imu_is_warned_once_and_on_its_own_imu
         offline = est.update(other.t_ns[:n], other.gyro_rad_s[:n], other.accel_m_s2[:n])
         np.testing.assert_array_equal(got.t_ns, offline.t_ns)
         np.testing.assert_allclose(got.quat_wxyz, offline.quat_wxyz, rtol=0, atol=1e-12)
-        mine, info_own = _stream(srv.url, http, own, n, wait_for_warning=False)
-        time.sleep(0.5)  # the check of its own IMU has run by now (~1 ms)
+        assert _imu_checks(http) == {"other": 1.0}
+        mine, info_own = _stream(srv.url, http, own, n)
+        deadline = time.monotonic() + 10.0
+        while _imu_checks(http).get("matches", 0) < 1 and time.monotonic() < deadline:  # its check has run
+            time.sleep(0.05)
+        assert _imu_checks(http) == {"other": 1.0, "matches": 1.0}
         assert not _warned(mine.warnings + http.get(f"/sessions/{info_own['session_id']}").json()["warnings"])
         # given a bias, the card's own method runs and nothing is checked
         biased, info_b = _stream(srv.url, http, other, n, gyro_bias=[0.0, 0.0, 0.0])
         assert info_b["running_method"] != _card().none_classical[0]
-        time.sleep(0.5)
         assert not _warned(biased.warnings + http.get(f"/sessions/{info_b['session_id']}").json()["warnings"])
+        assert _imu_checks(http) == {"other": 1.0, "matches": 1.0}  # none started for it

@@ -109,14 +109,15 @@ _COMPILE_LOCK = threading.Lock()
 
 def _tracker():
     """`_tracker_python` compiled (numba, once per process, from its cache when there; the GIL released:
-    a session's check may run beside the event loop)."""
+    a session's check may run beside the event loop; numpy's error model: a division by zero gives inf or
+    NaN, as the vector maths did)."""
     global _COMPILED
     if _COMPILED is None:
         with _COMPILE_LOCK:
             if _COMPILED is None:
                 import numba
 
-                _COMPILED = numba.njit(cache=True, nogil=True)(_tracker_python)
+                _COMPILED = numba.njit(cache=True, nogil=True, error_model="numpy")(_tracker_python)
     return _COMPILED
 
 
@@ -176,12 +177,17 @@ class StreamCheck:
     `NO_REST_CHECK_S`, then checked once against `profile` (the card's `imu` block), as `orinet estimate`
     checks a recording with no rest. `feed` keeps a push's samples and says, once, when the span is complete;
     `run` then gives the verdict (it reads only this object: a thread may run it). The samples are kept in
-    three arrays grown by doubling (a few objects, not one per push, for the garbage collector to walk)."""
+    three arrays grown by doubling (a few objects, not one per push, for the garbage collector to walk), at
+    most `max_samples` (default: `seconds` at four times the card's rate): a faster stream is checked over
+    fewer seconds, and its rate is then far from the card's anyway."""
 
-    def __init__(self, profile: ImuProfile, has_graphs: bool, seconds: float = NO_REST_CHECK_S):
+    def __init__(self, profile: ImuProfile, has_graphs: bool, seconds: float = NO_REST_CHECK_S,
+                 max_samples: int | None = None):
         self.profile = profile
         self.has_graphs = has_graphs
         self.seconds = float(seconds)
+        self.max_samples = (round(4 * self.seconds * profile.sample_rate_hz) + 1 if max_samples is None
+                            else int(max_samples))
         self.verdict: ImuMatch | None = None
         self.complete = False
         self._n = 0
@@ -194,15 +200,16 @@ class StreamCheck:
         samples without an accelerometer, which the test needs, and once complete)."""
         if self.complete or accel_m_s2 is None or not len(t_ns):
             return False
-        n, k = self._n, len(t_ns)
+        n, k = self._n, min(len(t_ns), self.max_samples - self._n)
         if n + k > len(self._t):
-            cap = max(n + k, 2 * len(self._t), 1024)
+            cap = min(max(n + k, 2 * len(self._t), 1024), self.max_samples)
             self._t = np.concatenate([self._t[:n], np.empty(cap - n, dtype=np.int64)])
             self._g = np.concatenate([self._g[:n], np.empty((cap - n, 3))])
             self._a = np.concatenate([self._a[:n], np.empty((cap - n, 3))])
-        self._t[n:n + k], self._g[n:n + k], self._a[n:n + k] = t_ns, gyro_rad_s, accel_m_s2
+        self._t[n:n + k], self._g[n:n + k], self._a[n:n + k] = t_ns[:k], gyro_rad_s[:k], accel_m_s2[:k]
         self._n = n + k
-        self.complete = (int(self._t[self._n - 1]) - int(self._t[0])) * 1e-9 >= self.seconds  # ns → s
+        spans = (int(self._t[self._n - 1]) - int(self._t[0])) * 1e-9 >= self.seconds  # ns → s
+        self.complete = spans or self._n >= self.max_samples
         return self.complete
 
     def run(self) -> ImuMatch:

@@ -227,12 +227,14 @@ class Connection:
     def _imu_checked(self, done: asyncio.Future) -> None:
         """The other-IMU check's end (on the event loop): its warning, if any; a failed check is logged, and the
         session goes on as it was."""
-        if done.cancelled():
+        if done.cancelled() or done.exception() is not None:
+            self.ctx.metrics.imu_checks.labels("failed").inc()
+            log.warning("session %s: the other-IMU check failed: %r", short_id(self.session.session_id),
+                        "cancelled" if done.cancelled() else done.exception())
             return
-        if done.exception() is not None:
-            log.warning("session %s: the other-IMU check failed: %r", short_id(self.session.session_id), done.exception())
-            return
-        self._warn(done.result())
+        warnings = done.result()
+        self.ctx.metrics.imu_checks.labels("other" if warnings else "matches").inc()
+        self._warn(warnings)
 
     def _error(self, exc: BaseException) -> str:
         frame = error_frame(exc)
@@ -259,8 +261,13 @@ class Connection:
         if self._imu_watch is not None:
             check = self._imu_watch.feed(s.streamer, internal)
             if check is not None:  # once: off the event loop, its warning with a later reply
-                self._imu_check = asyncio.get_running_loop().run_in_executor(None, check)
-                self._imu_check.add_done_callback(self._imu_checked)
+                try:
+                    self._imu_check = asyncio.get_running_loop().run_in_executor(None, check)
+                except RuntimeError as exc:  # the executor is shutting down: the push stands, unchecked
+                    self.ctx.metrics.imu_checks.labels("failed").inc()
+                    log.warning("session %s: the other-IMU check could not start: %r", short_id(s.session_id), exc)
+                else:
+                    self._imu_check.add_done_callback(self._imu_checked)
         return self._reply(what, emitted)
 
     def _reply(self, what: str, emitted: Emitted) -> list[str]:

@@ -44,6 +44,11 @@ class Metrics:
             registry=self.registry,
         )
         self.jobs = Counter("orinet_jobs", "Jobs finished", ["kind", "status"], registry=self.registry)
+        self.imu_checks = Counter(
+            "orinet_imu_checks",
+            "Other-IMU checks of sessions with nothing measured (runtime.imu_watch), by result: matches, other, failed",
+            ["result"], registry=self.registry,
+        )
 
     def render(self) -> bytes:
         return generate_latest(self.registry)
