@@ -188,7 +188,6 @@ class StreamCheck:
         self.seconds = float(seconds)
         self.max_samples = (round(4 * self.seconds * profile.sample_rate_hz) + 1 if max_samples is None
                             else int(max_samples))
-        self.verdict: ImuMatch | None = None
         self.complete = False
         self._n = 0
         self._t = np.empty(0, dtype=np.int64)
@@ -216,6 +215,6 @@ class StreamCheck:
         """The verdict over the samples kept (once `feed` said the span is complete); frees them."""
         n = self._n
         imu = ImuData(self._t[:n], self._g[:n], self._a[:n])
-        self.verdict = check_imu(self.profile, imu, None, self.has_graphs)
+        verdict = check_imu(self.profile, imu, None, self.has_graphs)
         self._t, self._g, self._a, self._n = np.empty(0, dtype=np.int64), np.empty((0, 3)), np.empty((0, 3)), 0
-        return self.verdict
+        return verdict

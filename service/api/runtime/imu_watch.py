@@ -28,9 +28,8 @@ class ImuWatch:
     """`feed` each pushed frame; once the window is complete it returns the check to run (off the event loop:
     the tracker releases the GIL), which gives the warning (a one-item list) or []."""
 
-    def __init__(self, check: StreamCheck, model: str):
+    def __init__(self, check: StreamCheck):
         self.check = check
-        self.model = model
 
     @staticmethod
     def for_session(session: Session, card) -> ImuWatch | None:
@@ -39,7 +38,7 @@ class ImuWatch:
         if (card is None or card.imu is None or session.method.name == METHOD_AUTO
                 or any(w.startswith(WARNING_PREFIX) for w in session.warnings)):
             return None
-        return ImuWatch(StreamCheck(card.imu, has_graphs=card.classical is None), card.name)
+        return ImuWatch(StreamCheck(card.imu, has_graphs=card.classical is None))
 
     def feed(self, streamer, samples: CheckedSamples) -> Callable[[], list[str]] | None:
         if self.check.complete or not (isinstance(streamer, NoRestStart) and streamer.chosen == NONE):
