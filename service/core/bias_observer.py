@@ -28,12 +28,12 @@ offline run to the bit in any chunking (tests/test_bias_observer.py).
 from __future__ import annotations
 
 import math
-import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
+from service.core import jit
 from service.core.types import finite_numbers
 from service.errors import ConfigError
 
@@ -140,21 +140,9 @@ class BiasObserver:
         return out, out_q
 
 
-_COMPILED = None
-_COMPILE_LOCK = threading.Lock()  # two job threads may ask at once
-
-
 def _steps():
     """The compiled loop (numba imported on first use)."""
-    global _COMPILED, _turn_into
-    if _COMPILED is None:
-        with _COMPILE_LOCK:
-            if _COMPILED is None:
-                from numba import njit
-
-                _turn_into = njit(cache=True)(_turn_into)  # the loop calls it: compiled first, same name
-                _COMPILED = njit(cache=True)(_steps_python)
-    return _COMPILED
+    return _LOOP.get()
 
 
 def _steps_python(t_ns, gyro, acc, q, b, p, last, sigma_accel, out, out_q):  # pragma: no cover - compiled
@@ -209,3 +197,6 @@ def _turn_into(q, vx, vy, vz):  # pragma: no cover - compiled
     z = q[0] * dz + q[1] * dy - q[2] * dx + q[3] * dw
     n = math.sqrt(w * w + x * x + y * y + z * z)
     q[0], q[1], q[2], q[3] = w / n, x / n, y / n, z / n
+
+
+_LOOP = jit.Lazy(_steps_python, deps=(jit.Lazy(_turn_into),))  # the loop calls `_turn_into`: compiled first

@@ -23,11 +23,11 @@ nothing measured, `service.api.runtime.imu_watch`); the tracker's loop is compil
 from __future__ import annotations
 
 import math
-import threading
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from service.core import jit
 from service.core.imu_profile import ImuProfile
 from service.core.timeline import RATE_TOLERANCE
 from service.core.types import ImuData, median_dt_s
@@ -103,22 +103,14 @@ def _tracker_python(t_ns, gyro, acc, bx, by, bz, tau_s, gain, sigma, gravity, se
     return num / den if den > 0 else math.nan
 
 
-_COMPILED = None
-_COMPILE_LOCK = threading.Lock()
+# The GIL released: a session's check may run beside the event loop; numpy's error model: a division by zero
+# gives inf or NaN, as the vector maths did.
+_TRACKER = jit.Lazy(_tracker_python, nogil=True, error_model="numpy")
 
 
 def _tracker():
-    """`_tracker_python` compiled (numba, once per process, from its cache when there; the GIL released:
-    a session's check may run beside the event loop; numpy's error model: a division by zero gives inf or
-    NaN, as the vector maths did)."""
-    global _COMPILED
-    if _COMPILED is None:
-        with _COMPILE_LOCK:
-            if _COMPILED is None:
-                import numba
-
-                _COMPILED = numba.njit(cache=True, nogil=True, error_model="numpy")(_tracker_python)
-    return _COMPILED
+    """`_tracker_python` compiled (numba, once per process, from its cache when there)."""
+    return _TRACKER.get()
 
 
 def check_imu(profile: ImuProfile, imu: ImuData, rest_bias_rad_s: np.ndarray | None,

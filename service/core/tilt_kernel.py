@@ -29,6 +29,8 @@ import math
 
 import numpy as np
 
+from service.core import jit
+
 # fstate: the float state, in this order (TiltCorrectedIntegrator's attributes)
 Q, BIAS, UP, UP_SUM, LAST_GYRO, ACC_LP = 0, 4, 7, 10, 13, 16
 N_FSTATE = 19
@@ -140,17 +142,12 @@ def steps_python(t_ns, gyro, accel, fstate, istate, params, up_window_ns, out):
     istate[HAS_UP] = 1 if has_up else 0
 
 
-_compiled = None
+_KERNEL = jit.Lazy(steps_python)  # the GIL kept: a release would let a thread in for up to 5 ms
 
 
 def steps():
     """`steps_python` compiled (numba, once per process; from the cache when it is there)."""
-    global _compiled
-    if _compiled is None:
-        import numba
-
-        _compiled = numba.njit(cache=True)(steps_python)  # the GIL kept: a release would let a thread in for up to 5 ms
-    return _compiled
+    return _KERNEL.get()
 
 
 def warm() -> float:
