@@ -17,6 +17,7 @@ rate over [t_k, t_k+1] (Brossard's convention), the catalogue's filters it is sc
 
     PYTHONPATH=. .venv/bin/python benchmarks/gyro_corrector_probe.py MH_03_medium,V2_01_easy --steps 400
     PYTHONPATH=. .venv/bin/python benchmarks/gyro_corrector_probe.py MH_01_easy --preset brossard --steps 600
+    PYTHONPATH=. .venv/bin/python benchmarks/gyro_corrector_probe.py MH_01_easy --preset brossard-aug --steps 1800 --every 300
 """
 
 from __future__ import annotations
@@ -46,6 +47,11 @@ PRESETS = {
     "brossard": {"channels": (16, 32, 64, 128), "horizons": (16, 32), "lr": 1e-2, "weight_decay": 0.1,
                  "crop": 16000, "crops": 0, "matrix": True, "dropout": 0.1, "restarts": True},
 }
+# Brossard et al.'s input augmentation, which the preset above lacks: white noise on every sample (gyro 8e-5
+# rad/s, accelerometer 1e-3 m/s²) and a constant offset per crop, uniform in ±1e-3 on each of the six
+# channels, the targets unchanged, so a correction can only cancel an offset it reads from the signals; and
+# their schedule's floor, a learning rate of 1e-3 (not 1e-3 × the rate).
+PRESETS["brossard-aug"] = {**PRESETS["brossard"], "augment": (8e-5, 1e-3, 1e-3), "eta_min": 1e-3}
 
 
 class Net(nn.Module):
@@ -159,7 +165,7 @@ def main(argv: list[str] | None = None) -> None:
     x = torch.cat([torch.cat(data[n][:2], 1) for n in train])
     net = Net(cfg["channels"], x.mean(0), x.std(0), constant, cfg["matrix"], cfg["dropout"])
     opt = torch.optim.AdamW(net.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
-    sched = (torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(opt, T_0=600, T_mult=2, eta_min=1e-3 * cfg["lr"])
+    sched = (torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(opt, T_0=600, T_mult=2, eta_min=cfg.get("eta_min", 1e-3 * cfg["lr"]))
              if cfg["restarts"] else None)
     print(f"constant (mrad/s) {np.round(constant * 1e3, 2).tolist()}, preset {args.preset}", flush=True)
     for n in held:
@@ -172,7 +178,12 @@ def main(argv: list[str] | None = None) -> None:
         for n in names:
             g, acc, dt, q = data[n]
             i = int(rng.integers(0, len(g) - crop))
-            batch.append((g[i:i + crop], acc[i:i + crop], dt[i:i + crop], q[i:i + crop + 1]))
+            g, acc = g[i:i + crop], acc[i:i + crop]
+            if "augment" in cfg:
+                sg, sa, b0 = cfg["augment"]
+                g = g + sg * torch.randn_like(g) + b0 * (2 * torch.rand(3) - 1)
+                acc = acc + sa * torch.randn_like(acc) + b0 * (2 * torch.rand(3) - 1)
+            batch.append((g, acc, dt[i:i + crop], q[i:i + crop + 1]))
         loss = loss_fn(net, *(torch.stack(col) for col in zip(*batch)), cfg["horizons"])
         opt.zero_grad()
         loss.backward()
