@@ -199,4 +199,4 @@ def _turn_into(q, vx, vy, vz):  # pragma: no cover - compiled
     q[0], q[1], q[2], q[3] = w / n, x / n, y / n, z / n
 
 
-_LOOP = jit.Lazy(_steps_python, deps=(jit.Lazy(_turn_into),))  # the loop calls `_turn_into`: compiled first
+_LOOP = jit.Lazy(_steps_python, deps=(jit.Lazy(_turn_into),))  # the loop calls `_turn_into`: its dispatcher first
