@@ -1,19 +1,21 @@
 """A probe, not a product: can a causal dilated CNN gyro corrector (Brossard et al.'s loss on integrated
 orientation increments) beat the learned constant bias under the `none` protocol? Trains on the training
-flights minus the held-out ones (one thread) and scores each held-out flight whole every `--every`
-iterations, three ways: through the default's learned filter, through its `none` method (VQF from the
-constant), and by plain integration (`sins-calibrated`, θ_D / tilt / heading), beside the same with the
-learned constant (the mean whole-flight bias of the other flights). docs/studies.md, "A gyro corrector for the
-IMU alone".
+flights minus the held-out ones (one thread) and scores each held-out flight whole every `--every` iterations,
+three ways under `none`: through the default's learned filter, through its `none` method (the learned filter
+on the bias VQF estimates from the constant), and by plain integration (`sins-calibrated`, θ_D / tilt /
+heading); and through the learned filter under `gt` (the 2 s bias measured on the corrected gyro); beside the
+same with the learned constant (the mean whole-flight bias of the other flights). docs/studies.md, "A gyro
+corrector for the IMU alone".
 
-Two settings: the first probe's (`--preset probe`: 32 channels on every layer, increments of 32/128/512
-samples, Adam 1e-3, batches of 8 crops of 4,096 samples) and one after Brossard et al.'s published
-recipe (`--preset brossard`: channels 16/32/64/128, a learned 3×3 gyro matrix beside the CNN, increments of
-16 and 32 samples, AdamW 0.01 with weight decay 0.1 and cosine warm restarts, dropout 0.1, one crop of
-16,000 samples from each training flight per step). Dilations 1/4/16/64, kernel 7 (2.5 s at 200 Hz), a
-correction of ±0.01 rad/s per unit output added to the gyro less the constant. The loss applies sample k's
-rate over [t_k, t_k+1] (Brossard's convention), the catalogue's filters it is scored through over
-(t_k−1, t_k]: one sample apart, which a bias-like correction does not see.
+Three settings: the first probe's (`--preset probe`: 32 channels on every layer, increments of 32/128/512
+samples, Adam 1e-3, batches of 8 crops of 4,096 samples) and one after Brossard et al.'s published recipe
+(`--preset brossard`: channels 16/32/64/128, a learned 3×3 gyro matrix beside the CNN, increments of 16 and 32
+samples, AdamW 0.01 with weight decay 0.1 and cosine warm restarts, dropout 0.1, one crop of 16,000 samples
+from each training flight per step), and the same with Brossard et al.'s input augmentation (`--preset
+brossard-aug`: white noise and a constant offset per crop on the inputs, the targets unchanged). Dilations
+1/4/16/64, kernel 7 (2.5 s at 200 Hz), a correction of ±0.01 rad/s per unit output added to the gyro less the
+constant. The loss applies sample k's rate over [t_k, t_k+1] (Brossard's convention), the catalogue's filters
+it is scored through over (t_k−1, t_k]: one sample apart, which a bias-like correction does not see.
 
     PYTHONPATH=. .venv/bin/python benchmarks/gyro_corrector_probe.py MH_03_medium,V2_01_easy --steps 400
     PYTHONPATH=. .venv/bin/python benchmarks/gyro_corrector_probe.py MH_01_easy --preset brossard --steps 600
@@ -28,6 +30,7 @@ import time
 
 import numpy as np
 import torch
+from scipy.signal import lfilter
 from torch import nn
 
 from service import paths
@@ -37,7 +40,7 @@ from service.core.alignment import AlignedSequence
 from service.core.imu_profile import whole_recording_bias
 from service.core.metrics import tilt_heading_deg
 from service.core.models import read_card, resolve_model_path
-from service.core.segment import WORLD_UP_NONE, Calibration, Protocol
+from service.core.segment import WORLD_UP_NONE, Calibration, Protocol, calibrate
 from training.networks.windows import load_aligned
 
 TRAIN = ["MH_01_easy", "MH_03_medium", "MH_05_difficult", "V1_02_medium", "V2_01_easy", "V2_03_difficult"]
@@ -141,7 +144,20 @@ def _scores(a: AlignedSequence, gyro: np.ndarray) -> dict[str, tuple[float, ...]
         theta = round(float(np.mean(Q.distance_deg(est, a.quat_gt_wxyz))), 3)
         tilt, heading = (round(float(np.mean(x)), 2) for x in tilt_heading_deg(est, a.quat_gt_wxyz))
         out[label] = (theta, tilt, heading) if label == "integration" else (theta,)
+    method, gains = card.classical  # under `gt`: the benchmark's 2 s bias measured on this gyro, as evaluate does
+    cal = calibrate(b, Protocol.GT, 2.0, np.asarray(gains["accel_rotvec_rad"], dtype=float),
+                    np.reshape(np.asarray(gains["gyro_matrix"], dtype=float), (3, 3)))
+    est = catalogue.run_offline(method, b, 2.0, gains, calibration=cal)
+    out["learned filter, gt"] = (round(float(np.mean(Q.distance_deg(est, a.quat_gt_wxyz))), 3),)
     return out
+
+
+def _as_bias(a: AlignedSequence, corrected: np.ndarray, constant: np.ndarray, tau_s: float) -> np.ndarray:
+    """The gyro less the constant less the network's correction low-passed causally (first order, τ `tau_s`,
+    from no correction): what the network says of the bias, without its sample-to-sample part."""
+    base = a.gyro_rad_s - constant
+    alpha = float(np.median(np.diff(a.t_ns))) * 1e-9 / tau_s
+    return base + lfilter([alpha], [1.0, alpha - 1.0], corrected - base, axis=0)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -150,6 +166,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--preset", choices=sorted(PRESETS), default="probe")
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--every", type=int, default=100, help="score the held-out flights every N steps")
+    ap.add_argument("--bias-tau-s", type=float, default=30.0,
+                    help="also score the correction low-passed with this time constant, as a bias")
+    ap.add_argument("--save", default=None, help="write the trained network's state here (torch.save)")
     args = ap.parse_args(argv)
     cfg = PRESETS[args.preset]
     torch.set_num_threads(1)
@@ -193,9 +212,14 @@ def main(argv: list[str] | None = None) -> None:
         if step % args.every == 0 or step == args.steps:
             net.eval()
             with torch.no_grad():
-                res = {n: _scores(flights[n], net(data[n][0][None], data[n][1][None])[0].double().numpy()) for n in held}
+                corrected = {n: net(data[n][0][None], data[n][1][None])[0].double().numpy() for n in held}
             net.train()
+            res = {n: _scores(flights[n], g) for n, g in corrected.items()}
             print(f"step {step} loss {loss.item():.4f} {time.time() - t0:.0f}s held {res}", flush=True)
+            res = {n: _scores(flights[n], _as_bias(flights[n], g, constant, args.bias_tau_s)) for n, g in corrected.items()}
+            print(f"step {step} as a bias (τ {args.bias_tau_s:g} s) held {res}", flush=True)
+    if args.save:
+        torch.save({"state": net.state_dict(), "preset": args.preset, "held": held}, args.save)
 
 
 if __name__ == "__main__":
