@@ -192,7 +192,9 @@ def test_the_server_freezes_what_its_start_made_so_a_full_collection_skips_it():
             cycle.append(cycle)  # garbage made after the start is still found
             del cycle
             assert gc.collect() >= 1
-            assert gc.get_freeze_count() == frozen
+            # the collection leaves the frozen ones frozen; a few of them may die meanwhile by their refcount
+            # (the server thread's own objects: 8 of 474,153 in one run), which takes them out of the count
+            assert frozen - 1_000 < gc.get_freeze_count() <= frozen
         assert gc.get_freeze_count() == 0  # undone at shutdown: the app itself can be collected afterwards
     finally:
         gc.unfreeze()
