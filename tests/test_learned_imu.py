@@ -107,6 +107,20 @@ def test_the_increment_fit_of_too_short_recordings_is_no_correction():
     np.testing.assert_array_equal(learned_vqf.increments_fit([a], samples=8), np.zeros(16))
 
 
+def test_parts_not_learned_are_held_at_none_and_an_unknown_part_is_refused():
+    """`recipe.learned_imu_fit(..., parts=("offset", "shift"))`: the gyro matrix (whose increment fit is far
+    from the identity here) and the accelerometer offset stay at none; only the offset and the shift move."""
+    from training.filters.recipe import learned_imu_fit
+
+    seqs = [align_sequence(_intrinsics(s, M_TRUE, B_TRUE, np.zeros(3))) for s in (1, 2)]
+    _, g = learned_imu_fit(seqs, 2.0, max_nfev=20, parts=("offset", "shift"))
+    np.testing.assert_array_equal(g["gyro_matrix"], np.eye(3).ravel())
+    assert "accel_offset_m_s2" not in g
+    assert np.any(np.asarray(g["gyro_offset_rad_s"]) != 0.0)
+    with pytest.raises(ConfigError, match="unknown part 'bogus'"):
+        learned_imu_fit(seqs, 2.0, parts=("offset", "bogus"))
+
+
 @pytest.mark.slow
 def test_the_rollout_fit_finds_a_known_accelerometer_offset_and_beats_the_start():
     """Through whole rollouts, from the increment fit: the accelerometer offset (which no increment shows)

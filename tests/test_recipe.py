@@ -74,7 +74,15 @@ def test_the_three_commands_on_a_new_imu(user_root, tmp_path, monkeypatch, capsy
     noise = recipe["noise"]
     eligible = {c for c, x in noise["candidates"].items() if x["eligible"]}
     assert set(noise["candidates"]) == set(v) and eligible >= {"sins-tilt", "vqf-calibrated"}
-    assert recipe["winner"] == min(eligible, key=v.get) and noise["reason"]
+    # … and a learned one of those only when it also beats the best of them that learned nothing beyond the
+    # noise (else that one ships)
+    first, safer = min(eligible, key=v.get), noise["safer"]
+    if first in learned:
+        assert safer["candidate"] == min((c for c in eligible if c not in learned), key=v.get)
+        assert safer["kept"] == (safer["diff_deg"] < -noise["z"] * safer["diff_se_deg"])
+    else:
+        assert safer is None
+    assert recipe["winner"] == (first if safer is None or safer["kept"] else safer["candidate"]) and noise["reason"]
     assert recipe["learned"] == (recipe["winner"] in learned)
     assert card.get("learned", card["variant"] != "classical") == recipe["learned"]
     # the same rule under `none`: its choice is recorded, and a classical card carries it when it differs
@@ -83,6 +91,10 @@ def test_the_three_commands_on_a_new_imu(user_root, tmp_path, monkeypatch, capsy
     choice = recipe["none_choice"]
     none_only = {"vqf-calibrated-none", "learned-filter-vqf-bias"}
     assert choice["winner"] in {*v, *none_only} and choice["reason"]
+    nsafer = choice["noise"]["safer"]  # the same last step under none
+    if nsafer is not None:  # a learned one ranked first of the eligible: it runs, or the safer one does
+        assert (choice["learned"] and nsafer["diff_deg"] < -2 * nsafer["diff_se_deg"]) if nsafer["kept"] \
+            else (choice["winner"] == nsafer["candidate"] and not choice["learned"])
     assert set(choice["noise"]["candidates"]) == {*v, *none_only}
     if card["variant"] == "classical":
         assert ("none" in card["classical"]) == (not choice["same_as_winner"])

@@ -30,6 +30,7 @@ from training.filters.recipe import (
     rest_fold_offsets,
     rest_offset,
     run_recipe,
+    safer_choice,
 )
 
 
@@ -73,6 +74,39 @@ def test_the_rule_by_hand():
     assert c["L2"]["eligible"]
     # a looser rule admits L1: −0.1 < −1 × 0.0913
     assert noise_rule(scores, {"A", "B"}, z=1.0)["candidates"]["L1"]["eligible"]
+
+
+def _result(name: str, learned: bool, whole_deg: float) -> CandidateResult:
+    return CandidateResult(name, learned, {"r1": whole_deg}, {}, {})
+
+
+def test_a_learned_winner_gives_way_to_the_safer_one_unless_it_beats_it_beyond_the_noise():
+    """A: the calibrated reference; U learned nothing (an uncalibrated filter) and is eligible against A; the
+    learned L1 and L2 rank above U on whole recordings. L1 − U = (−0.1, +0.1, −0.05, +0.05): mean 0, std
+    (ddof 1) √(0.025/3) = 0.091287, SE 0.045644: not below −2 SE, U ships. L2 − U = −(0.2, 0.25, 0.15, 0.2):
+    mean −0.2, std √(0.005/3) = 0.040825, SE 0.020412: L2 ships."""
+    scores = {"A": {"r1": [1.0, 1.2], "r2": [1.1, 0.9]},
+              "U": {"r1": [0.5, 0.6], "r2": [0.6, 0.5]},
+              "L1": {"r1": [0.4, 0.7], "r2": [0.55, 0.55]},
+              "L2": {"r1": [0.3, 0.35], "r2": [0.45, 0.3]}}
+    a, u = _result("A", False, 1.0), _result("U", False, 0.6)
+    l1, l2 = _result("L1", True, 0.5), _result("L2", True, 0.5)
+    rule = noise_rule(scores, {"A"})["candidates"]
+    assert rule["U"]["eligible"] and rule["L1"]["eligible"] and rule["L2"]["eligible"]
+    key = lambda r: r.mean_deg
+    ships, safer = safer_choice(l1, [a, u, l1], key, scores)
+    assert ships is u and safer["candidate"] == "U" and not safer["kept"]
+    assert safer["diff_deg"] == pytest.approx(0.0, abs=1e-12)
+    assert safer["diff_se_deg"] == pytest.approx(0.0456435, rel=1e-5)
+    ships, safer = safer_choice(l2, [a, u, l2], key, scores)
+    assert ships is l2 and safer["kept"] and safer["candidate"] == "U"
+    assert safer["diff_deg"] == pytest.approx(-0.2) and safer["diff_se_deg"] == pytest.approx(0.0204124, rel=1e-5)
+    # the safer one is the best by the key of those that learned nothing: here A once U is not eligible
+    ships, safer = safer_choice(l1, [a, l1], key, scores)
+    assert ships is l1 and safer["candidate"] == "A" and safer["kept"]  # L1 − A: mean −0.5, SE 0.05
+    # a winner that learned nothing, or no safer one eligible: nothing to compare
+    assert safer_choice(u, [a, u, l1], key, scores) == (u, None)
+    assert safer_choice(l1, [l1], key, scores) == (l1, None)
 
 
 def test_the_rule_refuses_unequal_pieces_and_a_set_without_a_calibrated_classical_candidate():

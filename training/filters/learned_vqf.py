@@ -60,6 +60,13 @@ class Base:
     gains: dict
 
 
+def part_slice(part: str) -> slice:
+    """Where `part` (one of `IMU_PARTS`) lies in the fitted vector."""
+    if part not in _SLICES:
+        raise ConfigError(f"learned_vqf: unknown part {part!r} (one of {', '.join(IMU_PARTS)})")
+    return _SLICES[part]
+
+
 def correction_gains(x: np.ndarray) -> dict:
     """The fitted vector (7 or 16 numbers, in `_UNITS`) as the catalogue's correction gains (the
     accelerometer offset only when it is learned: nonzero)."""

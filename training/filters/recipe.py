@@ -409,12 +409,18 @@ def _rollout_result(name: str, folds: dict, chosen: dict, base: learned_vqf.Base
 
 def learned_imu_fit(group: list[AlignedSequence], calib_seconds: float, max_nfev: int = LEARNED_IMU_NFEV,
                     log: Callable[[str], None] | None = None, prior: float | dict[str, float] = 0.0,
-                    base_gains: dict | None = None) -> tuple[learned_vqf.Base, dict]:
+                    base_gains: dict | None = None,
+                    parts: tuple[str, ...] = learned_vqf.IMU_PARTS) -> tuple[learned_vqf.Base, dict]:
     """The learned IMU fitted on `group`: its VQF base (τ_acc from `RECIPE_UNCALIBRATED["vqf"]`, motion
     bias estimation on, `base_gains` over them) chosen there from the closed-form start
-    (`learned_vqf.increments_fit`), then `learned_vqf.IMU_PARTS` fitted through whole rollouts (`prior`:
-    `learned_vqf.fit`'s). Returns (base, correction gains)."""
+    (`learned_vqf.increments_fit`), then `parts` (the recipe's: all of `learned_vqf.IMU_PARTS`; a study may
+    learn fewer, the others held at none) fitted through whole rollouts (`prior`: `learned_vqf.fit`'s).
+    Returns (base, correction gains)."""
+    for p in parts:
+        learned_vqf.part_slice(p)  # a clear error for an unknown part
     x0 = learned_vqf.increments_fit(group)
+    for p in set(learned_vqf.IMU_PARTS) - set(parts):
+        x0[learned_vqf.part_slice(p)] = 0.0
     start = learned_vqf.correction_gains(x0)
     period = float(np.median([median_dt_s(a.t_ns) for a in group]))
     bases = [learned_vqf.Base("vqf", {**p, "sample_period_s": period, **(base_gains or {})})
@@ -422,8 +428,7 @@ def learned_imu_fit(group: list[AlignedSequence], calib_seconds: float, max_nfev
     scores = [float(np.mean([np.mean(learned_vqf.theta_deg(b, start, a, calib_seconds, learned_vqf.STRIDE))
                              for a in group])) for b in bases]
     base = bases[int(np.argmin(scores))]
-    return base, learned_vqf.fit(base, group, calib_seconds, learned_vqf.IMU_PARTS, max_nfev, log=log, x0=x0,
-                                 prior=prior)
+    return base, learned_vqf.fit(base, group, calib_seconds, tuple(parts), max_nfev, log=log, x0=x0, prior=prior)
 
 
 def learned_imu_candidate(seqs: list[AlignedSequence], calib_seconds: float, log: Callable[[str], None],
@@ -737,6 +742,58 @@ def combined_pieces(per_protocol: dict[str, dict[str, dict[str, list[float]]]]) 
                 for rec in first[c]} for c in first}
 
 
+def _flat_pieces(scores: dict[str, dict[str, list[float]]]) -> dict[str, np.ndarray]:
+    """candidate → its piece scores in one array, recordings in name order (the same pieces for every one)."""
+    flat = {c: np.concatenate([np.asarray(v, dtype=float) for _, v in sorted(per.items())]) for c, per in scores.items()}
+    n = {len(v) for v in flat.values()}
+    if len(n) != 1:
+        raise ConfigError(f"the candidates were scored on different pieces ({sorted(n)})")
+    return flat
+
+
+def _se(x: np.ndarray) -> float:
+    """The standard error of the mean of `x` (ddof 1; infinite for one value)."""
+    return float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("inf")
+
+
+def safer_choice(best: CandidateResult, eligible: list[CandidateResult], key: Callable[[CandidateResult], float],
+                 scores: dict[str, dict[str, list[float]]], z: float = NOISE_Z) -> tuple[CandidateResult, dict | None]:
+    """The last step of the rule: a learned `best` (the best by `key` of the `eligible`) ships only when it
+    also beats the safer choice, the best by `key` of the eligible candidates that learned nothing, by more
+    than the noise: its paired difference to it on the same pieces (`scores`, `piece_scores` per candidate)
+    below −z standard errors; else that one ships. Eligibility compares with the best calibrated classical
+    candidate on the pieces; this compares with the one the ranking would ship if nothing learned had run
+    (e.g. VQF without a calibration on a calibrated IMU, whose own bias estimation a learned offset adds
+    nothing to on held-out pieces). Returns (the candidate that ships, {candidate, diff_deg, diff_se_deg,
+    kept}); None in place of the dict when `best` learned nothing or no eligible candidate is safer."""
+    safer = [r for r in eligible if not r.learned]
+    if not best.learned or not safer:
+        return best, None
+    s = min(safer, key=key)
+    flat = _flat_pieces({c: scores[c] for c in (best.name, s.name)})
+    d = flat[best.name] - flat[s.name]
+    diff, diff_se = float(np.mean(d)), _se(d)
+    kept = bool(diff < -z * diff_se)
+    return (best if kept else s), {"candidate": s.name, "diff_deg": diff, "diff_se_deg": diff_se, "kept": kept}
+
+
+def _safer_reason(learned: CandidateResult, safer: dict, pieces: int, z: float, figure: float, shipped: str,
+                  under: str = "") -> str:
+    """The reason a learned candidate, first of the eligible, gave way to the safer one (`safer_choice`)."""
+    return (f"{under}{learned.name} (learned) ranked first of the eligible ({figure:.3f}° leave-one-out), but on "
+            f"{pieces} held-out pieces its difference to {safer['candidate']}, the best of the eligible that learned "
+            f"nothing, is {safer['diff_deg']:+.3f}° ± {safer['diff_se_deg']:.3f}° (paired standard error), not below "
+            f"−{z:g} standard errors: the safer {safer['candidate']} {shipped}")
+
+
+def _safer_kept(safer: dict | None, reference: str) -> str:
+    """What a reason adds when a learned winner also beat a safer candidate other than the rule's reference."""
+    if safer is None or not safer["kept"] or safer["candidate"] == reference:
+        return ""
+    return (f"; against {safer['candidate']}, the best of the eligible that learned nothing, "
+            f"{safer['diff_deg']:+.3f}° ± {safer['diff_se_deg']:.3f}°")
+
+
 def noise_rule(scores: dict[str, dict[str, list[float]]], calibrated_classical: set[str],
                z: float = NOISE_Z) -> dict:
     """The choice among candidates from their piece scores (`piece_scores`, the same recordings and
@@ -745,23 +802,17 @@ def noise_rule(scores: dict[str, dict[str, list[float]]], calibrated_classical: 
     that classical candidate, the other calibrated classical ones, and any other candidate whose
     difference is below −z standard errors. Returns {"reference", "z", "pieces", "candidates": {name:
     {mean_deg, se_deg, diff_deg, diff_se_deg, eligible}}}."""
-    flat = {c: np.concatenate([np.asarray(v, dtype=float) for _, v in sorted(per.items())]) for c, per in scores.items()}
-    n = {len(v) for v in flat.values()}
-    if len(n) != 1:
-        raise ConfigError(f"the candidates were scored on different pieces ({sorted(n)})")
-    count = n.pop()
+    flat = _flat_pieces(scores)
+    count = len(next(iter(flat.values())))
     if not calibrated_classical & set(flat):
         raise ConfigError("the noise rule needs a calibrated classical candidate to compare with")
-
-    def se(x: np.ndarray) -> float:
-        return float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("inf")
 
     ref = min((c for c in flat if c in calibrated_classical), key=lambda c: float(np.mean(flat[c])))
     out = {}
     for c, v in flat.items():
         d = v - flat[ref]
-        diff, diff_se = float(np.mean(d)), (0.0 if c == ref else se(d))
-        out[c] = {"mean_deg": float(np.mean(v)), "se_deg": se(v), "diff_deg": diff, "diff_se_deg": diff_se,
+        diff, diff_se = float(np.mean(d)), (0.0 if c == ref else _se(d))
+        out[c] = {"mean_deg": float(np.mean(v)), "se_deg": _se(v), "diff_deg": diff, "diff_se_deg": diff_se,
                   "eligible": c in calibrated_classical or diff < -z * diff_se}
     return {"reference": ref, "z": z, "pieces": count, "candidates": out}
 
@@ -793,10 +844,15 @@ def choose_for_none(results: list[CandidateResult], none_folds: dict[str, dict[s
         return r.name == winner.name or (m is not None and catalogue.get(m).streams)
 
     eligible = [r for r in results if noise["candidates"][r.name]["eligible"] and runnable(r)]
-    best = min(eligible or [winner], key=mean_none)
+    ruled = min(eligible or [winner], key=mean_none)
+    best, safer = safer_choice(ruled, eligible, mean_none, pieces_none)
+    noise["safer"] = safer
     first = min(results, key=mean_none)
     ref = noise["reference"]
-    if first.name != best.name:
+    if safer is not None and not safer["kept"]:
+        reason = _safer_reason(ruled, safer, noise["pieces"], noise["z"], mean_none(ruled), "runs under none",
+                               under="under none ")
+    elif first.name != best.name:
         c = noise["candidates"][first.name]
         reason = (f"under none {first.name} ranked first ({mean_none(first):.3f}° leave-one-out) but on "
                   f"{noise['pieces']} held-out pieces its difference to {ref} is {c['diff_deg']:+.3f}° ± "
@@ -810,6 +866,7 @@ def choose_for_none(results: list[CandidateResult], none_folds: dict[str, dict[s
         reason = (f"under none {best.name} ranked first ({mean_none(best):.3f}° leave-one-out), and on "
                   f"{noise['pieces']} held-out pieces its difference to {ref} is {c['diff_deg']:+.3f}° ± "
                   f"{c['diff_se_deg']:.3f}°, below −{noise['z']:g} standard errors: it runs under none")
+    reason += _safer_kept(safer, ref)
     log(f"recipe: {reason}")
     return {"winner": best.name, "learned": best.learned, "reason": reason, "noise": noise,
             "same_as_winner": best.name == winner.name}
@@ -957,11 +1014,15 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
     if with_rest:
         noise["per_protocol"] = {p: noise_rule(s, set(classical)) for p, s in per_protocol.items()}
     eligible = [r for r in results if noise["candidates"][r.name]["eligible"]]
-    best = min(eligible, key=rank)
+    ruled = min(eligible, key=rank)
+    best, safer = safer_choice(ruled, eligible, rank, combined_pieces(per_protocol))
+    noise["safer"] = safer
     unruled = min(results, key=rank)
     ref = noise["reference"]
     kind = "learned" if best.learned else "classical"
-    if unruled.name != best.name:
+    if safer is not None and not safer["kept"]:
+        reason = _safer_reason(ruled, safer, noise["pieces"], noise["z"], rank(ruled), "ships")
+    elif unruled.name != best.name:
         c = noise["candidates"][unruled.name]
         reason = (f"{unruled.name} ranked first ({unruled.mean_deg:.3f}° leave-one-out) but on {noise['pieces']} held-out "
                   f"pieces ({' and '.join(protocols)}) its difference to {ref} is {c['diff_deg']:+.3f}° ± {c['diff_se_deg']:.3f}° (paired standard "
@@ -975,6 +1036,7 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
                   f"({' and '.join(protocols)}) its difference to "
                   f"{ref} is {c['diff_deg']:+.3f}° ± {c['diff_se_deg']:.3f}°, below −{noise['z']:g} standard "
                   "errors: it ships")
+    reason += _safer_kept(safer, ref)
     noise["reason"] = reason
     log(f"recipe: {reason}")
     log("recipe: every candidate under `none` (no bias measured: the fold's learned constant), held-out recordings whole")
@@ -1030,7 +1092,8 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
                 "whole (mean θ_D, every sample); mean over folds; a learned or uncalibrated candidate wins only "
                 f"when it beats the best calibrated classical one on the held-out recordings scored in pieces of "
                 f"{PIECE_SECONDS:g} s (under gt, and with rests the mean of gt and rest) by more than {NOISE_Z:g} "
-                "paired standard errors",
+                "paired standard errors, and a learned one only when it also beats the best-ranked eligible candidate "
+                "that learned nothing on the same pieces by as much (else that one ships)",
         "noise": noise,
         "ranked_first": unruled.name,
         "not_run": not_run,
