@@ -14,7 +14,8 @@ recording scored whole (mean θ_D; the candidate measures nothing, so the figure
 
 `--learn` fits only those parts (the others held at none: the parts study). `--against-vqf` also scores the
 held-out recordings in the recipe's 40 s pieces beside `vqf` (no calibration, τ_acc from its grid, chosen per
-fold as the recipe does) and prints the paired difference, as the rule's last step compares them.
+fold as the recipe does) and prints the paired difference under `gt`, as the rule's last step compares them on
+recordings without rests (with rests the recipe's pieces are the mean of `gt` and `rest`).
 
 Prints one line per fold (its figure and the fitted correction) and one per weight. Results: docs/own-imu.md,
 docs/studies.md.

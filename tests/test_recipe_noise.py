@@ -103,7 +103,11 @@ def test_a_learned_winner_gives_way_to_the_safer_one_unless_it_beats_it_beyond_t
     assert safer["diff_deg"] == pytest.approx(-0.2) and safer["diff_se_deg"] == pytest.approx(0.0204124, rel=1e-5)
     # the safer one is the best by the key of those that learned nothing: here A once U is not eligible
     ships, safer = safer_choice(l1, [a, l1], key, scores)
-    assert ships is l1 and safer["candidate"] == "A" and safer["kept"]  # L1 − A: mean −0.5, SE 0.05
+    assert ships is l1 and safer["candidate"] == "A" and safer["kept"]  # L1 − A: mean −0.5, SE 0.054
+    # picked by the key, not by the pieces: C is best on the pieces but ranks below U
+    c = _result("C", False, 0.9)
+    ships, safer = safer_choice(l1, [a, c, u, l1], key, {**scores, "C": {"r1": [0.2, 0.2], "r2": [0.2, 0.2]}})
+    assert ships is u and safer["candidate"] == "U"
     # a winner that learned nothing, or no safer one eligible: nothing to compare
     assert safer_choice(u, [a, u, l1], key, scores) == (u, None)
     assert safer_choice(l1, [l1], key, scores) == (l1, None)

@@ -279,3 +279,31 @@ def test_a_rest_calibrated_after_use_no_rest_measures_the_up_through_the_none_me
     want = up_at_rest(accel, q0, np.asarray(rv))
     np.testing.assert_allclose(est.world_up, want, rtol=0, atol=1e-15)
     assert np.linalg.norm(want - up_at_rest(accel, q0, None)) > 0.03  # R_a does move it
+
+
+def test_under_none_a_learned_first_that_is_no_better_than_one_that_learned_nothing_gives_way_to_it():
+    """The rule's last step through `choose_for_none`: `L` (marked learned) runs exactly `sins-tilt`'s folds,
+    so both beat the calibrated reference (`madgwick-calibrated` with a gain that trusts the accelerometer
+    through the motion) by the same margin, and `L` is given the better whole-recording figure. On the same
+    pieces the two differ by 0 ± 0: not below −2 standard errors, so `sins-tilt`, which learned nothing, runs."""
+    from dataclasses import replace
+
+    seqs = [_rec(i, B_IMU, noise=sim.ADIS16448_GYRO_NOISE_DENSITY) for i in range(3)]
+    cals = [calibrate(a, Protocol.GT, 2.0) for a in seqs]
+    sins = classical_candidate("sins-tilt", seqs, cals, 2.0, QUIET)
+    madg = classical_candidate("madgwick-calibrated", seqs, cals, 2.0, QUIET, grid={"gain": [1.0]})
+    biases = fold_no_rest_biases(seqs)
+    # the learned filter's form: sins-tilt with gains (here sins-tilt's own, fold by fold)
+    learned = replace(sins, name="L", learned=True,
+                      chosen={k: {"method": "sins-tilt", "gains": g} for k, g in sins.chosen.items()},
+                      final={"method": "sins-tilt", "gains": sins.final})
+    folds = {r.name: none_scores(r, seqs, 2.0, biases) for r in (sins, madg)}
+    folds["L"] = {k: v - 0.1 for k, v in folds["sins-tilt"].items()}  # ranked first under none
+    choice = choose_for_none([madg, sins, learned], folds, seqs, 2.0, biases, {"madgwick-calibrated"}, madg, QUIET)
+    nz = choice["noise"]
+    assert nz["reference"] == "madgwick-calibrated"
+    assert nz["candidates"]["L"]["eligible"] and nz["candidates"]["sins-tilt"]["eligible"], nz
+    assert nz["safer"] == {"candidate": "sins-tilt", "diff_deg": 0.0, "diff_se_deg": 0.0, "kept": False}
+    assert choice["winner"] == "sins-tilt" and not choice["learned"]
+    assert choice["reason"].startswith("under none L (learned) ranked first of the eligible") and \
+        "the safer sins-tilt runs under none" in choice["reason"]

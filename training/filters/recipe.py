@@ -777,11 +777,12 @@ def safer_choice(best: CandidateResult, eligible: list[CandidateResult], key: Ca
     return (best if kept else s), {"candidate": s.name, "diff_deg": diff, "diff_se_deg": diff_se, "kept": kept}
 
 
-def _safer_reason(learned: CandidateResult, safer: dict, pieces: int, z: float, figure: float, shipped: str,
+def _safer_reason(learned: CandidateResult, safer: dict, pieces: str, z: float, figure: str, shipped: str,
                   under: str = "") -> str:
-    """The reason a learned candidate, first of the eligible, gave way to the safer one (`safer_choice`)."""
-    return (f"{under}{learned.name} (learned) ranked first of the eligible ({figure:.3f}° leave-one-out), but on "
-            f"{pieces} held-out pieces its difference to {safer['candidate']}, the best of the eligible that learned "
+    """The reason a learned candidate, first of the eligible, gave way to the safer one (`safer_choice`);
+    `figure` its ranking figure with what it is, `pieces` the pieces with their protocol."""
+    return (f"{under}{learned.name} (learned) ranked first of the eligible ({figure}), but on "
+            f"{pieces} its difference to {safer['candidate']}, the best of the eligible that learned "
             f"nothing, is {safer['diff_deg']:+.3f}° ± {safer['diff_se_deg']:.3f}° (paired standard error), not below "
             f"−{z:g} standard errors: the safer {safer['candidate']} {shipped}")
 
@@ -850,8 +851,8 @@ def choose_for_none(results: list[CandidateResult], none_folds: dict[str, dict[s
     first = min(results, key=mean_none)
     ref = noise["reference"]
     if safer is not None and not safer["kept"]:
-        reason = _safer_reason(ruled, safer, noise["pieces"], noise["z"], mean_none(ruled), "runs under none",
-                               under="under none ")
+        reason = _safer_reason(ruled, safer, f"{noise['pieces']} held-out pieces", noise["z"],
+                               f"{mean_none(ruled):.3f}° leave-one-out", "runs under none", under="under none ")
     elif first.name != best.name:
         c = noise["candidates"][first.name]
         reason = (f"under none {first.name} ranked first ({mean_none(first):.3f}° leave-one-out) but on "
@@ -1021,7 +1022,9 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
     ref = noise["reference"]
     kind = "learned" if best.learned else "classical"
     if safer is not None and not safer["kept"]:
-        reason = _safer_reason(ruled, safer, noise["pieces"], noise["z"], rank(ruled), "ships")
+        reason = _safer_reason(ruled, safer, f"{noise['pieces']} held-out pieces ({' and '.join(protocols)})",
+                               noise["z"], f"{rank(ruled):.3f}° leave-one-out, "
+                               + ("the mean of gt and rest" if offsets else "gt"), "ships")
     elif unruled.name != best.name:
         c = noise["candidates"][unruled.name]
         reason = (f"{unruled.name} ranked first ({unruled.mean_deg:.3f}° leave-one-out) but on {noise['pieces']} held-out "
