@@ -38,6 +38,7 @@ from training.filters.recipe import (
     classical_candidate,
     fold_groups,
     learned_imu_fit,
+    noise_rule,
     piece_scores,
 )
 from training.networks.windows import load_aligned, training_names
@@ -83,12 +84,11 @@ def main(argv: list[str] | None = None) -> None:
               + f", mean {np.mean(list(held.values())):.3f}° ({time.perf_counter() - t0:.0f} s)", flush=True)
         if vqf is not None:
             mine = CandidateResult("learned-imu", True, held, chosen, {})
-            flat = {r.name: np.concatenate([v for _, v in sorted(piece_scores(r, seqs, args.calib_seconds).items())])
-                    for r in (mine, vqf)}
-            d = flat["learned-imu"] - flat["vqf"]
-            print(f"  {len(d)} pieces of {PIECE_SECONDS:g} s: {flat['learned-imu'].mean():.3f}° against vqf's "
-                  f"{flat['vqf'].mean():.3f}°, paired {d.mean():+.3f}° ± {d.std(ddof=1) / np.sqrt(len(d)):.3f}°",
-                  flush=True)
+            scores = {r.name: piece_scores(r, seqs, args.calib_seconds) for r in (mine, vqf)}
+            noise = noise_rule(scores, {"vqf"})  # vqf as the reference: the learned IMU's paired difference to it
+            mine_c, vqf_c = noise["candidates"]["learned-imu"], noise["candidates"]["vqf"]
+            print(f"  {noise['pieces']} pieces of {PIECE_SECONDS:g} s: {mine_c['mean_deg']:.3f}° against vqf's "
+                  f"{vqf_c['mean_deg']:.3f}°, paired {mine_c['diff_deg']:+.3f}° ± {mine_c['diff_se_deg']:.3f}°", flush=True)
 
 
 if __name__ == "__main__":

@@ -154,7 +154,7 @@ def fit(base: Base, seqs: list[AlignedSequence], calib_seconds: float, parts: tu
     `_UNITS`, e.g. `increments_fit`; None: no correction)."""
     mask = np.zeros(_SIZE, dtype=bool)
     for p in parts:
-        mask[_SLICES[p]] = True
+        mask[part_slice(p)] = True  # a clear error for an unknown part
     weights = np.zeros(_SIZE)
     for p, w in (prior.items() if isinstance(prior, dict) else ((q, prior) for q in _SLICES)):
         if p not in _SLICES or not (np.isfinite(w) and w >= 0):

@@ -416,8 +416,6 @@ def learned_imu_fit(group: list[AlignedSequence], calib_seconds: float, max_nfev
     (`learned_vqf.increments_fit`), then `parts` (the recipe's: all of `learned_vqf.IMU_PARTS`; a study may
     learn fewer, the others held at none) fitted through whole rollouts (`prior`: `learned_vqf.fit`'s).
     Returns (base, correction gains)."""
-    for p in parts:
-        learned_vqf.part_slice(p)  # a clear error for an unknown part
     x0 = learned_vqf.increments_fit(group)
     for p in set(learned_vqf.IMU_PARTS) - set(parts):
         x0[learned_vqf.part_slice(p)] = 0.0
@@ -756,6 +754,13 @@ def _se(x: np.ndarray) -> float:
     return float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("inf")
 
 
+def paired_difference(scores: dict[str, dict[str, list[float]]], a: str, b: str) -> tuple[float, float]:
+    """The mean of `a` − `b` over the same pieces (`piece_scores` per candidate) and its standard error."""
+    flat = _flat_pieces({c: scores[c] for c in (a, b)})
+    d = flat[a] - flat[b]
+    return float(np.mean(d)), _se(d)
+
+
 def safer_choice(best: CandidateResult, eligible: list[CandidateResult], key: Callable[[CandidateResult], float],
                  scores: dict[str, dict[str, list[float]]], z: float = NOISE_Z) -> tuple[CandidateResult, dict | None]:
     """The last step of the rule: a learned `best` (the best by `key` of the `eligible`) ships only when it
@@ -770,9 +775,7 @@ def safer_choice(best: CandidateResult, eligible: list[CandidateResult], key: Ca
     if not best.learned or not safer:
         return best, None
     s = min(safer, key=key)
-    flat = _flat_pieces({c: scores[c] for c in (best.name, s.name)})
-    d = flat[best.name] - flat[s.name]
-    diff, diff_se = float(np.mean(d)), _se(d)
+    diff, diff_se = paired_difference(scores, best.name, s.name)
     kept = bool(diff < -z * diff_se)
     return (best if kept else s), {"candidate": s.name, "diff_deg": diff, "diff_se_deg": diff_se, "kept": kept}
 
@@ -1009,14 +1012,15 @@ def run_recipe(seqs: list[AlignedSequence], calib_seconds: float = 2.0, classica
             if offsets:
                 offsets[prior.name] = rest_offset(prior, seqs, calib_seconds, log)
             add_pieces(prior)
-    noise = noise_rule(combined_pieces(per_protocol), set(classical))
+    pieces_all = combined_pieces(per_protocol)
+    noise = noise_rule(pieces_all, set(classical))
     noise["piece_seconds"] = PIECE_SECONDS
     noise["protocols"] = protocols
     if with_rest:
         noise["per_protocol"] = {p: noise_rule(s, set(classical)) for p, s in per_protocol.items()}
     eligible = [r for r in results if noise["candidates"][r.name]["eligible"]]
     ruled = min(eligible, key=rank)
-    best, safer = safer_choice(ruled, eligible, rank, combined_pieces(per_protocol))
+    best, safer = safer_choice(ruled, eligible, rank, pieces_all)
     noise["safer"] = safer
     unruled = min(results, key=rank)
     ref = noise["reference"]
