@@ -76,9 +76,13 @@ def test_the_three_commands_on_a_new_imu(user_root, tmp_path, monkeypatch, capsy
     assert set(noise["candidates"]) == set(v) and eligible >= {"sins-tilt", "vqf-calibrated"}
     # … and a learned one of those only when it also beats the best of them that learned nothing beyond the
     # noise (else that one ships)
-    first, safer = min(eligible, key=v.get), noise["safer"]
+    # the rank: the gt figure, or with a rest in every recording the mean of the gt and rest figures
+    vr = recipe["validation_rest"]
+    rank = v.get if recipe["rank"] == "gt" else (lambda c: 0.5 * (v[c] + vr[c]) if c in vr else v[c])
+    assert recipe["rank"] in ("gt", "mean of gt and rest")
+    first, safer = min(eligible, key=rank), noise["safer"]
     if first in learned:
-        assert safer["candidate"] == min((c for c in eligible if c not in learned), key=v.get)
+        assert safer["candidate"] == min((c for c in eligible if c not in learned), key=rank)
         assert safer["kept"] == (safer["diff_deg"] < -noise["z"] * safer["diff_se_deg"])
     else:
         assert safer is None

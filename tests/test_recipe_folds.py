@@ -1,7 +1,8 @@
 """The recipe's folds (`training.filters.recipe.fold_groups`): leave one recording out up to `MAX_FOLDS`
 recordings, then `MAX_FOLDS` folds (recording i in fold i mod `MAX_FOLDS`), so that the learned candidates
 fit once per fold and the cost grows with the samples, not with recordings × samples. Folds by hand, a
-choice by hand that differs from leave-one-out, and the fits a learned candidate really makes."""
+choice by hand that differs from leave-one-out, and the fits a learned candidate really makes; past
+`FIT_MAX_SAMPLES` a fit takes whole recordings spread over its fold (`fit_subset`)."""
 
 from __future__ import annotations
 
@@ -9,8 +10,14 @@ import numpy as np
 
 from service.core import simulate as sim
 from service.core.alignment import align_sequence
-from training.filters import learned
-from training.filters.recipe import MAX_FOLDS, _choose_per_fold, fold_groups, learned_filter_candidate
+from training.filters import learned, recipe
+from training.filters.recipe import (
+    MAX_FOLDS,
+    _choose_per_fold,
+    fit_subset,
+    fold_groups,
+    learned_filter_candidate,
+)
 
 
 def test_one_recording_a_fold_up_to_the_limit_then_the_limit():
@@ -51,3 +58,51 @@ def test_the_learned_filter_fits_once_per_fold_on_the_folds_other_recordings(mon
     assert sizes == [5, 6, 6, 6, 6, 6, 7]  # six folds (R0 and R6 out together), then the final fit on all
     assert res.chosen["R0"] == res.chosen["R6"] != res.chosen["R1"]
     assert sorted(res.folds) == sorted(a.name for a in seqs)
+
+
+class _Rec:
+    """A stand-in recording for `fit_subset`, which reads only the length and keeps the objects."""
+
+    def __init__(self, name: str, n: int):
+        self.name, self.n = name, n
+
+    def __len__(self) -> int:
+        return self.n
+
+
+def test_a_fit_takes_whole_recordings_spread_over_its_fold_up_to_the_cap():
+    five = [_Rec(f"R{i}", 10) for i in range(5)]
+    assert fit_subset(five, 50) == five  # all fit
+    # 4 recordings: round(linspace(0, 4, 4)) = 0, 1, 3, 4 → 40 samples, over 30; 3: 0, 2, 4 → 30
+    assert [r.name for r in fit_subset(five, 30)] == ["R0", "R2", "R4"]
+    assert [r.name for r in fit_subset(five, 39)] == ["R0", "R2", "R4"]
+    assert [r.name for r in fit_subset(five, 40)] == ["R0", "R1", "R3", "R4"]
+    # two at least, even over the cap; two or fewer are never cut
+    assert [r.name for r in fit_subset(five, 5)] == ["R0", "R4"]
+    assert fit_subset(five[:2], 5) == five[:2]
+    # lengths count, not the number of recordings: the long one in the middle is left out first
+    mixed = [_Rec("a", 10), _Rec("b", 10), _Rec("long", 100), _Rec("c", 10), _Rec("d", 10)]
+    assert [r.name for r in fit_subset(mixed, 100)] == ["a", "b", "c", "d"]  # 0, 1, 3, 4
+    assert recipe.FIT_MAX_SAMPLES == 150_000
+    assert fit_subset(five) == five
+
+
+def test_past_the_cap_each_fit_takes_part_of_its_fold_and_says_so(monkeypatch):
+    seqs = [align_sequence(sim.simulate(sim.SmoothMotion(rest_s=1.0), duration_s=8.0, rate_hz=50.0, seed=40 + i,
+                                        name=f"R{i}")) for i in range(7)]
+    n = len(seqs[0])
+    assert all(len(a) == n for a in seqs)
+    monkeypatch.setattr(recipe, "FIT_MAX_SAMPLES", 4 * n)  # four recordings' worth
+    sizes, lines = [], []
+    real_fit = learned.fit
+
+    def counting_fit(rollouts, *args, **kwargs):
+        sizes.append(len(rollouts))
+        return real_fit(rollouts, *args, **kwargs)
+
+    monkeypatch.setattr(learned, "fit", counting_fit)
+    res = learned_filter_candidate(seqs, 2.0, log=lines.append, iterations=1)
+    assert sizes == [4, 4, 4, 4, 4, 4, 4]  # every fold (5 or 6 others) and the final fit (7) cut to four
+    said = [m for m in lines if "fitted on 4 of" in m]
+    assert len(said) == 7 and f"the fits' cap is {4 * n} samples" in said[-1]
+    assert sorted(res.folds) == sorted(a.name for a in seqs)  # every recording is still scored held out

@@ -143,6 +143,37 @@ def _others(group: list[int], n: int) -> list[int]:
     return [j for j in range(n) if j not in group]
 
 
+# The learned candidates' fits (one per fold and a final one, each tens to hundreds of rollouts of its
+# recordings) see at most this many samples: past it, whole recordings spread over the fold's (`fit_subset`),
+# so that their cost stops growing with the recordings while the validation still scores every held-out one
+# whole. EuRoC's six training flights (at most 130k samples a fold, 147k in all) and TUM-VI's rooms fit whole.
+FIT_MAX_SAMPLES = 150_000
+
+
+def fit_subset(group: list[AlignedSequence], max_samples: int | None = None) -> list[AlignedSequence]:
+    """The recordings of `group` a learned fit uses: all of them when they hold at most `max_samples`
+    samples (None: `FIT_MAX_SAMPLES`), else the most recordings, evenly spread over `group` (indices
+    round(linspace(0, n − 1, c))), whose samples fit in it; two at least, in `group`'s order."""
+    cap = FIT_MAX_SAMPLES if max_samples is None else max_samples
+    lengths = [len(a) for a in group]
+    if sum(lengths) <= cap or len(group) <= 2:
+        return list(group)
+    for c in range(len(group) - 1, 1, -1):
+        idx = sorted({int(i) for i in np.round(np.linspace(0, len(group) - 1, c))})
+        if sum(lengths[i] for i in idx) <= cap:
+            break
+    return [group[i] for i in idx]
+
+
+def _fit_group(name: str, group: list[AlignedSequence], log: Callable[[str], None]) -> list[AlignedSequence]:
+    """`fit_subset(group)`, logged when it leaves recordings out."""
+    sub = fit_subset(group)
+    if len(sub) < len(group):
+        log(f"  {name}: fitted on {len(sub)} of {len(group)} recordings ({sum(len(a) for a in sub)} samples; "
+            f"the fits' cap is {FIT_MAX_SAMPLES} samples)")
+    return sub
+
+
 def _choose_per_fold(names: list[str], scores: np.ndarray, points: list[dict]) -> tuple[dict, dict, dict]:
     """scores[p, i]: point p on recording i. Per fold (`fold_groups`): the point best on the other
     recordings, its score on each held-out one."""
@@ -298,6 +329,7 @@ def learned_filter_candidate(seqs: list[AlignedSequence], calib_seconds: float, 
     rest_rolls = ({a.name: learned.prepare(a, rests[a.name], calib_seconds) for a in seqs} if rests else {})
 
     def fit_on(group: list[AlignedSequence]) -> learned.LearnedParams:
+        group = _fit_group(LEARNED_FILTER, group, log)
         rolls = [gt_rolls[a.name] for a in group] + [rest_rolls[a.name] for a in group if a.name in rest_rolls]
         return learned.fit(rolls, init, learn=parts, iterations=iterations, log=lambda m: log("  " + m))
 
@@ -373,6 +405,7 @@ def learned_vqf_candidate(seqs: list[AlignedSequence], calib_seconds: float, log
 
     def fit_on(group: list[AlignedSequence], k: int) -> tuple[learned_vqf.Base, dict]:
         # base k (the best on `group` without a correction), at `group`'s period, and its correction
+        group = _fit_group(LEARNED_VQF, group, log)
         base = bases_for(group)[k]
         return base, learned_vqf.fit(base, group, calib_seconds, parts, max_nfev, log=log, prior=prior)
 
@@ -442,7 +475,7 @@ def learned_imu_candidate(seqs: list[AlignedSequence], calib_seconds: float, log
     t0 = time.perf_counter()
 
     def fit_on(group: list[AlignedSequence]) -> tuple[learned_vqf.Base, dict]:
-        return learned_imu_fit(group, calib_seconds, max_nfev, log)
+        return learned_imu_fit(_fit_group(LEARNED_IMU, group, log), calib_seconds, max_nfev, log)
 
     names = [a.name for a in seqs]
     folds, chosen, nothing = {}, {}, {}
@@ -857,11 +890,9 @@ def choose_for_none(results: list[CandidateResult], none_folds: dict[str, dict[s
         reason = _safer_reason(ruled, safer, f"{noise['pieces']} held-out pieces", noise["z"],
                                f"{mean_none(ruled):.3f}° leave-one-out", "runs under none", under="under none ")
     elif first.name != best.name:
-        c = noise["candidates"][first.name]
-        reason = (f"under none {first.name} ranked first ({mean_none(first):.3f}° leave-one-out) but on "
-                  f"{noise['pieces']} held-out pieces its difference to {ref} is {c['diff_deg']:+.3f}° ± "
-                  f"{c['diff_se_deg']:.3f}°, not below −{noise['z']:g} standard errors (or it cannot run sample by sample): "
-                  f"{best.name}, the best of the eligible ({mean_none(best):.3f}°), runs under none")
+        reason = (f"under none {first.name} ranked first ({mean_none(first):.3f}° leave-one-out) but "
+                  + _why_not_none(noise["candidates"][first.name], ref, noise["pieces"], noise["z"])
+                  + f": {best.name}, the best of the eligible ({mean_none(best):.3f}°), runs under none")
     elif best.name in calibrated_classical:
         reason = (f"under none {best.name} ranked first ({mean_none(best):.3f}° leave-one-out, with the learned "
                   "constant) and is a calibrated classical candidate: it runs under none")
@@ -874,6 +905,16 @@ def choose_for_none(results: list[CandidateResult], none_folds: dict[str, dict[s
     log(f"recipe: {reason}")
     return {"winner": best.name, "learned": best.learned, "reason": reason, "noise": noise,
             "same_as_winner": best.name == winner.name}
+
+
+def _why_not_none(c: dict, ref: str, pieces: int, z: float) -> str:
+    """Why a candidate that ranked first under `none` does not run there (`c`: its entry of the rule's
+    table): the rule stopped it, or it passed and no card can run it sample by sample there."""
+    diff = f"its difference to {ref} is {c['diff_deg']:+.3f}° ± {c['diff_se_deg']:.3f}°"
+    if not c["eligible"]:
+        return f"on {pieces} held-out pieces {diff}, not below −{z:g} standard errors"
+    return (f"it cannot run sample by sample under none on every path (no catalogue method streams it), though "
+            f"on {pieces} held-out pieces {diff}, which the rule admits")
 
 
 def _noted(result: CandidateResult, done: Callable[[str], None] | None) -> CandidateResult:
