@@ -272,12 +272,12 @@ def test_with_rests_the_rule_compares_the_mean_of_gt_and_rest_pieces():
 
 
 def test_the_none_choice_says_why_its_first_does_not_run():
-    """The reason under `none` names the one cause: the rule stopped the first, or it passed the rule and no
-    card can run it sample by sample there."""
+    """The reason under `none` names the one cause: the rule stopped the first, or it passed the rule and a
+    card cannot run it there."""
     stopped = {"diff_deg": -0.1, "diff_se_deg": 0.091287, "eligible": False}
     said = _why_not_none(stopped, "sins-tilt", 4, 2.0)
     assert said == "on 4 held-out pieces its difference to sins-tilt is -0.100° ± 0.091°, not below −2 standard errors"
     passed = {"diff_deg": -0.163, "diff_se_deg": 0.005, "eligible": True}
     said = _why_not_none(passed, "aqua-calibrated", 15, 2.0)
-    assert said.startswith("it cannot run sample by sample under none")
+    assert said.startswith("a card cannot run it under none")
     assert "-0.163° ± 0.005°, which the rule admits" in said and "not below" not in said

@@ -909,12 +909,12 @@ def choose_for_none(results: list[CandidateResult], none_folds: dict[str, dict[s
 
 def _why_not_none(c: dict, ref: str, pieces: int, z: float) -> str:
     """Why a candidate that ranked first under `none` does not run there (`c`: its entry of the rule's
-    table): the rule stopped it, or it passed and no card can run it sample by sample there."""
+    table): the rule stopped it, or it passed and a card cannot run it there (`choose_for_none`'s runnable)."""
     diff = f"its difference to {ref} is {c['diff_deg']:+.3f}° ± {c['diff_se_deg']:.3f}°"
     if not c["eligible"]:
         return f"on {pieces} held-out pieces {diff}, not below −{z:g} standard errors"
-    return (f"it cannot run sample by sample under none on every path (no catalogue method streams it), though "
-            f"on {pieces} held-out pieces {diff}, which the rule admits")
+    return (f"a card cannot run it under none (only the winner itself or a catalogue method that streams can), "
+            f"though on {pieces} held-out pieces {diff}, which the rule admits")
 
 
 def _noted(result: CandidateResult, done: Callable[[str], None] | None) -> CandidateResult:
