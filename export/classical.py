@@ -163,8 +163,7 @@ def export_classical(run_dir, out_dir, name: str | None = None, metrics: dict | 
             # its own calibration, R_a included; with a bias prior, the `gt` bias blended as the card says
             cal = (None if bias_prior is None else calibrate(aligned, Protocol.GT, cs, card.accel_align_rotvec_rad(),
                                                             card.gyro_matrix()).with_bias_prior(BiasPrior.from_dict(bias_prior)))
-            # the gains the card runs (VQF's sampling time its IMU's, `ModelCard.classical`)
-            direct = catalogue.run_offline(spec, aligned, cs, card.classical[1], calibration=cal)
+            direct = catalogue.run_offline(spec, aligned, cs, gains, calibration=cal)
             via = model_runs.run_model_detailed(f"orinet:{tmp}", [aligned], cs).estimates[0]  # the folder itself
             parity["classical_vs_folder"] = float(np.max(np.abs(direct - via)))
             if parity["classical_vs_folder"] > 1e-12:
@@ -206,7 +205,7 @@ def set_none_method(run_dir, card_dir) -> mdl.ModelCard:
     notes = card.notes.split(" When nothing is measured (`none`)")[0].rstrip()
     if notes and not notes.endswith("."):
         notes += "."
-    if (final["method"], dict(final["gains"])) == (block["method"], dict(block.get("gains", {}))):  # as written
+    if (final["method"], dict(final["gains"])) == card.classical:
         block.pop("none", None)
     else:
         block["none"] = {"candidate": choice["winner"], "method": final["method"], "gains": final["gains"],

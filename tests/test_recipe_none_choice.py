@@ -137,9 +137,7 @@ def test_every_path_runs_the_none_method_with_the_constant_exactly_when_nothing_
     d = _card_dir(tmp_path, {"method": none_method, "gains": vqf_gains, "reason": "chosen under none"})
     monkeypatch.setenv("ORINET_MODELS_DIR", str(tmp_path))
     card = read_card(d)
-    # VQF's sampling time is the card's IMU's (50 Hz), the recordings' median interval here too
-    period_gain = catalogue.get(none_method).period_gain
-    assert card.none_classical == (none_method, {**vqf_gains, period_gain: 1 / 50.0})
+    assert card.none_classical == (none_method, vqf_gains)
     assert card.protocol_classical(False) == ("sins-tilt", {"gain_rad_s": 0.05})
     a = _rec(1, B_IMU, noise=sim.ADIS16448_GYRO_NOISE_DENSITY)
     nothing = calibrate(a, Protocol.NONE, 2.0).with_bias(B_IMU)
@@ -221,41 +219,6 @@ def test_a_session_with_nothing_measured_runs_the_none_method_and_one_calibrated
     assert np.max(np.abs(got - want)) > 1e-3
 
 
-@pytest.mark.parametrize(("none_method", "vqf_gains"), NONE_METHODS)
-def test_a_session_whose_first_interval_is_off_runs_vqf_at_the_cards_rate_as_offline(tmp_path, monkeypatch, none_method,
-                                                                                     vqf_gains):
-    """One sample dropped between a stream's first two: VQF integrates over the card's IMU period (1 / its
-    `imu.sample_rate_hz`), in the session and offline alike, not over that first interval (twice the period),
-    which a session took before while offline took the recording's median."""
-    from service.api.runtime.methods import MethodRegistry
-    from service.api.runtime.metrics import Metrics
-    from service.api.runtime.sessions import SessionStore
-    from service.api.settings import Settings
-    from service.core.alignment import AlignedSequence
-    from service.core.streaming import Emitted, Samples
-    from service.workflows.model_runs import run_model
-
-    _card_dir(tmp_path, {"method": none_method, "gains": vqf_gains, "reason": "chosen under none"})
-    monkeypatch.setenv("ORINET_MODELS_DIR", str(tmp_path))
-    full = _rec(4, B_IMU, noise=sim.ADIS16448_GYRO_NOISE_DENSITY)
-    keep = np.arange(len(full)) != 1
-    a = AlignedSequence(full.name, full.t_ns[keep], full.gyro_rad_s[keep], full.accel_m_s2[keep],
-                        full.quat_gt_wxyz[keep])
-    assert a.t_ns[1] - a.t_ns[0] == 2 * (a.t_ns[2] - a.t_ns[1]) == 40_000_000  # 40 ms, then 20 ms (50 Hz)
-    store = SessionStore(Settings(), MethodRegistry(), Metrics())
-    s = store.build("orinet:m", a.quat_gt_wxyz[0], None, None)
-    chunks = [(0, 2), (2, 300), (300, len(a))]
-    got = Emitted.concat([s.streamer.push(Samples(a.t_ns[i:j], a.gyro_rad_s[i:j], a.accel_m_s2[i:j]))
-                          for i, j in chunks]).quat_wxyz
-    offline = run_model("orinet:m", [a], 2.0, protocol=Protocol.NONE)[0]
-    np.testing.assert_allclose(got, offline, rtol=0, atol=1e-12)
-    # the same method with the card's gains as written (no period): its stream takes the first interval
-    nothing = calibrate(a, Protocol.NONE, 2.0).with_bias(B_IMU)
-    raw = catalogue.get(none_method).stream(a.quat_gt_wxyz[0], nothing.gyro_bias_rad_s, None, **vqf_gains)
-    first_interval = raw.push(Samples(a.t_ns, a.gyro_rad_s, a.accel_m_s2)).quat_wxyz
-    assert np.max(np.abs(first_interval - offline)) > 1e-3
-
-
 def test_export_none_only_writes_the_block_into_an_existing_card_and_nothing_else(tmp_path, capsys):
     import argparse
 
@@ -277,11 +240,9 @@ def test_export_none_only_writes_the_block_into_an_existing_card_and_nothing_els
         assert run(p.parse_args([str(tmp_path / "run"), "--out", str(d), "--none-only"])) == 0
     assert "under none it runs vqf-calibrated" in capsys.readouterr().out
     card = read_card(d)
-    # written as the run gave it; VQF runs at the card's IMU period (50 Hz)
-    assert card.none_classical == ("vqf-calibrated", {**other["gains"], "sample_period_s": 1 / 50.0})
+    assert card.none_classical == ("vqf-calibrated", other["gains"])
     assert card.classical == ("sins-tilt", {"gain_rad_s": 0.05})
     after = json.loads((d / "model.json").read_text())
-    assert after["classical"]["none"]["gains"] == other["gains"]
     assert after["notes"].count("When nothing is measured") == 1 and "R0, R1, R2" in after["notes"]
     assert after["training"]["recipe_none"]["choice"]["winner"] == "vqf-calibrated"
     changed = {k for k in set(before) | set(after) if before.get(k) != after.get(k)}
@@ -346,21 +307,3 @@ def test_under_none_a_learned_first_that_is_no_better_than_one_that_learned_noth
     assert choice["winner"] == "sins-tilt" and not choice["learned"]
     assert choice["reason"].startswith("under none L (learned) ranked first of the eligible") and \
         "the safer sins-tilt runs under none" in choice["reason"]
-
-
-def test_a_card_names_vqfs_sampling_time_only_where_it_runs_vqf_and_gives_none(tmp_path):
-    """The period comes from the card's IMU (1 / `imu.sample_rate_hz`) for a method that runs VQF without
-    one; a period written in the gains stays; a method without VQF is as written. The shipped default: its
-    own method (`sins-tilt`) as written, its `none` method's VQF at EuRoC's 200.00256 Hz (4,999,936 ns, the
-    median interval of every test flight, so its offline figures are those it was scored with)."""
-    from service.core.models import default_model_name, resolve_model_path
-
-    given = {"tauAcc": 3.0, "sample_period_s": 0.0125}
-    d = _card_dir(tmp_path / "a", {"method": "vqf-calibrated", "gains": given, "reason": "r"})
-    assert read_card(d).none_classical == ("vqf-calibrated", given)
-    assert read_card(d).classical == ("sins-tilt", {"gain_rad_s": 0.05})
-    default = read_card(resolve_model_path(default_model_name()))
-    method, gains = default.classical
-    assert method == "sins-tilt" and not any("period" in k for k in gains)
-    method, gains = default.none_classical
-    assert method == "sins-tilt-vqf-bias" and gains["vqf_sample_period_s"] == 4_999_936e-9

@@ -95,9 +95,7 @@ class MethodSpec:
     tuned method's gains come from `tuned_gains.json`). gain_names: the gains it accepts (None: any
     keyword of the library, which checks them). attitude_only: it estimates roll and pitch only,
     referenced to gravity: scored on the tilt of its raw output, no first-state alignment, θ_D and
-    heading left empty. period_gain: the gain that holds VQF's fixed sampling time, for a method that runs
-    VQF (offline the recording's median interval unless the gains name one; in a session the stream's first
-    interval unless they do; a card names its IMU's, `ModelCard.classical`).
+    heading left empty.
     """
 
     name: str
@@ -109,7 +107,6 @@ class MethodSpec:
     tuning_grid: Mapping[str, list] | None = None
     gain_names: tuple[str, ...] | None = None
     attitude_only: bool = False
-    period_gain: str | None = None
 
     @property
     def tuned(self) -> bool:
@@ -158,15 +155,15 @@ def _offline_from_stream(spec_name: str) -> OfflineRun:
     return run
 
 
-def _vqf_offline(spec_name: str) -> OfflineRun:
+def _vqf_offline(spec_name: str, period_gain: str = "sample_period_s") -> OfflineRun:
     """Offline VQF: its streamer over the whole recording (so a session runs the same code, the learned
     correction included), with VQF's fixed sampling time the recording's median interval unless the
-    gains name one (the method's `period_gain`: `sample_period_s`; `vqf_sample_period_s` for the VQF inside
-    `sins-tilt-vqf-bias`)."""
+    gains name one (`period_gain`: `sample_period_s`, a learned VQF's card; `vqf_sample_period_s`, the VQF
+    inside `sins-tilt-vqf-bias`)."""
     streamed = _offline_from_stream(spec_name)
 
     def run(inputs: OfflineInputs, gains: dict) -> np.ndarray:
-        return streamed(inputs, {get(spec_name).period_gain: median_dt_s(inputs.t_ns), **gains})
+        return streamed(inputs, {period_gain: median_dt_s(inputs.t_ns), **gains})
 
     return run
 
@@ -293,7 +290,7 @@ _RECORDS: list[MethodSpec] = [
                _library(run_complementary, "complementary")),
     MethodSpec("mahony", "ahrs' Mahony filter, library defaults", True, False, _library(run_mahony, "mahony")),
     MethodSpec("vqf", "VQF 6D, library defaults", True, False, _vqf_offline("vqf"),
-               stream=_library_stream(VqfStreamer, "vqf", False), period_gain="sample_period_s"),
+               stream=_library_stream(VqfStreamer, "vqf", False)),
     MethodSpec("madgwick-calibrated", "Madgwick on the calibrated gyro, tuned gain", True, True,
                _library(run_madgwick, "madgwick-calibrated"), stream=_library_stream(MadgwickStreamer, "madgwick-calibrated", True),
                tuning_grid={"gain": [0.001, 0.003, 0.01, 0.033]}, gain_names=("gain",)),
@@ -307,8 +304,7 @@ _RECORDS: list[MethodSpec] = [
                tuning_grid={"k_P": [0.03, 0.1, 0.3, 1.0], "k_I": [1e-9, 0.003, 0.03]}),
     MethodSpec("vqf-calibrated", "VQF 6D on the calibrated gyro, tuned gains", True, True,
                _vqf_offline("vqf-calibrated"), stream=_library_stream(VqfStreamer, "vqf-calibrated", True),
-               tuning_grid={"tauAcc": [1.0, 3.0, 10.0, 30.0], "motionBiasEstEnabled": [True, False]},
-               period_gain="sample_period_s"),
+               tuning_grid={"tauAcc": [1.0, 3.0, 10.0, 30.0], "motionBiasEstEnabled": [True, False]}),
     # Peers from PyPI (`service.core.peers`). Fusion: fixed settings (NWU, gain 0.5, 2000 °/s,
     # acceleration rejection 10°, magnetic rejection 0, recovery 5 s, its own bias corrector), not tuned.
     MethodSpec("fusion", "x-io Fusion AHRS (imufusion), 6-axis, its own gyro bias corrector", True, False,
@@ -317,8 +313,8 @@ _RECORDS: list[MethodSpec] = [
                _library(run_fusion, "fusion-calibrated"), stream=_library_stream(FusionStreamer, "fusion-calibrated", True), gain_names=_FUSION_FIELDS),
     # The learned filter's `none` method: sins-tilt on the bias VQF estimates beside it (`service.core.vqf_bias`).
     MethodSpec("sins-tilt-vqf-bias", "sins-tilt on the calibrated gyro less VQF's running bias estimate (gains: "
-               "sins-tilt's and VQF's, prefixed vqf_)", True, True, _vqf_offline("sins-tilt-vqf-bias"),
-               stream=VqfBiasedTilt, period_gain="vqf_sample_period_s"),
+               "sins-tilt's and VQF's, prefixed vqf_)", True, True, _vqf_offline("sins-tilt-vqf-bias", "vqf_sample_period_s"),
+               stream=VqfBiasedTilt),
     # RIANN: attitude only, with a heading of its own, so it cannot honour a session's initial
     # quaternion: offline only (`/sessions` refuses it). Zero-shot on EuRoC (trained on other data).
     MethodSpec("riann", "RIANN, a GRU attitude network (attitude only; tilt of its raw output)", True, False,

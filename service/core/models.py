@@ -424,23 +424,9 @@ class ModelCard:
     @property
     def none_classical(self) -> tuple[str, dict] | None:
         """(method, gains) a `classical` card runs when nothing is measured (`classical.none`: the recipe's
-        rule chose it under `none`), else None (the card's own method runs there, with its constant); VQF's
-        period as in `classical`."""
+        rule chose it under `none`), else None (the card's own method runs there, with its constant)."""
         block = (self.extra.get("classical") or {}).get("none")
-        return None if not block else self._at_its_rate(str(block["method"]), dict(block.get("gains", {})))
-
-    def _at_its_rate(self, method: str, gains: dict) -> tuple[str, dict]:
-        """(method, gains), with VQF's fixed sampling time (the method's `period_gain`) set to this card's IMU
-        period, 1 / `imu.sample_rate_hz`, when the method runs VQF and the gains name none: offline and in a
-        session VQF then integrates over the interval the card was trained at, not over the recording's
-        median interval offline and the stream's first interval in a session (one sample dropped between
-        the first two doubled it there: the default's `none` method on MH_02_easy, 1.93° offline, 6.58°
-        through a session's streamer). Without an `imu` block the gains are as written."""
-        period_gain = catalogue.get(method).period_gain if method in catalogue.names() else None
-        imu = self.imu
-        if period_gain is None or period_gain in gains or imu is None:
-            return method, gains
-        return method, {**gains, period_gain: 1.0 / imu.sample_rate_hz}
+        return None if not block else (str(block["method"]), dict(block.get("gains", {})))
 
     def protocol_classical(self, nothing_measured: bool) -> tuple[str, dict] | None:
         """(method, gains) that run on this `classical` card: its `none` method when nothing is measured
@@ -458,12 +444,11 @@ class ModelCard:
 
     @property
     def classical(self) -> tuple[str, dict] | None:
-        """(method, gains) of a `classical` card (a catalogue method with tuned gains), else None; a method that
-        runs VQF with the card's IMU period when its gains name none (`_at_its_rate`)."""
+        """(method, gains) of a `classical` card (a catalogue method with tuned gains), else None."""
         if self.spec.graphs:
             return None
         c = self.extra["classical"]
-        return self._at_its_rate(str(c["method"]), dict(c.get("gains", {})))
+        return str(c["method"]), dict(c.get("gains", {}))
 
     @property
     def learned(self) -> bool:
